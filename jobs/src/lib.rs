@@ -1,0 +1,28 @@
+//! Jobs that read and write the experience lake.
+//!
+//! Each job reads the lake at a known snapshot and writes through the lake API, so its output
+//! is traceable (lineage) and replayable. This crate grows with the memory, self-instruction,
+//! reward, pretraining and CQL jobs; today it holds the sample-lake generator.
+
+pub mod sample_lake;
+
+pub use sample_lake::{SampleLakeConfig, SampleLakeJob, SampleLakeSummary};
+
+/// The one error type of the jobs crate.
+#[derive(Debug, thiserror::Error)]
+pub enum JobError {
+    #[error(transparent)]
+    Lake(alldaynav_lake::LakeError),
+    #[error("image: {0}")]
+    Image(String),
+    #[error("candle: {0}")]
+    Candle(#[from] candle_core::Error),
+    #[error("json: {0}")]
+    Json(#[from] serde_json::Error),
+    #[error("I/O error at `{path}`: {source}")]
+    Io {
+        path: String,
+        #[source]
+        source: std::io::Error,
+    },
+}

@@ -1,0 +1,394 @@
+//! Command definitions and their handlers.
+#![allow(clippy::print_stdout)] // commands print their results; logs go to stderr via tracing
+
+use std::io::Write;
+use std::path::{Path, PathBuf};
+
+use alldaynav_jobs::{SampleLakeConfig, SampleLakeJob};
+use alldaynav_lake::{AsOf, DEFAULT_LAKE_URI, Lake, LakeOptions};
+use alldaynav_queries::{LakeSql, OutputFormat, format_batches, named_queries, write_batches};
+use alldaynav_schemas::{SchemaOptions, TABLE_NAMES, render_schema, schema_version_of};
+use anyhow::{Context, Result, bail};
+use clap::{Args, Parser, Subcommand};
+
+/// AllDayNav-rs: lifelong navigation over a persistent experience lake.
+#[derive(Debug, Parser)]
+#[command(name = "alldaynav", version, about, long_about = None)]
+pub struct Cli {
+    /// The lake: a folder or an s3:// URI (S3 options from AWS_ENDPOINT_URL,
+    /// AWS_ACCESS_KEY_ID, AWS_SECRET_ACCESS_KEY, AWS_REGION, AWS_ALLOW_HTTP).
+    #[arg(long, global = true, env = "ALLDAYNAV_LAKE", default_value = DEFAULT_LAKE_URI)]
+    pub lake: String,
+    /// More logging (-v info, -vv debug); ALLDAYNAV_LOG overrides.
+    #[arg(short, long, global = true, action = clap::ArgAction::Count)]
+    pub verbose: u8,
+    #[command(subcommand)]
+    pub command: Command,
+}
+
+#[derive(Debug, Subcommand)]
+pub enum Command {
+    /// Create, inspect, version, tag and export the lake.
+    #[command(subcommand)]
+    Lake(LakeCommand),
+    /// Run SQL over the lake.
+    ///
+    /// Every table is registered, plus cosine_distance(a, b) and cosine_similarity(a, b)
+    /// over embedding columns. The session is read-only.
+    ///
+    /// Example: alldaynav sql "SELECT goal_source, COUNT(*) FROM episodes GROUP BY 1"
+    Sql {
+        /// The SQL statement.
+        query: String,
+        #[command(flatten)]
+        out: OutputArgs,
+    },
+    /// Run a named query from queries/sql/.
+    ///
+    /// Example: alldaynav query run_summary --format csv
+    Query {
+        /// Query name (see --list).
+        name: Option<String>,
+        /// List the named queries and exit.
+        #[arg(long)]
+        list: bool,
+        #[command(flatten)]
+        out: OutputArgs,
+    },
+    /// Write the deterministic sample lake (synthetic runs, memory, episodes, checkpoints).
+    ///
+    /// Example: alldaynav --lake /tmp/sample sample-lake --seed 7
+    SampleLake {
+        /// Root seed.
+        #[arg(long, default_value_t = 7)]
+        seed: u64,
+        /// Replace an existing lake at the same place (local folders only).
+        #[arg(long)]
+        force: bool,
+    },
+    /// The main job until the lifelong loop lands: build the sample lake, run the named
+    /// queries over it and export it to Parquet.
+    ///
+    /// Example: alldaynav demo --out out/demo
+    Demo {
+        /// Where the Parquet export and query results go.
+        #[arg(long, default_value = "out/demo")]
+        out: PathBuf,
+        /// Root seed.
+        #[arg(long, default_value_t = 7)]
+        seed: u64,
+    },
+}
+
+#[derive(Debug, Subcommand)]
+pub enum LakeCommand {
+    /// Create a lake (or add missing tables to one).
+    ///
+    /// Example: alldaynav --lake ./lake lake init --embedding-dim 256
+    Init {
+        /// Width of every embedding column; fixed for the lake's lifetime.
+        #[arg(long, default_value_t = alldaynav_schemas::DEFAULT_EMBEDDING_DIM)]
+        embedding_dim: i32,
+    },
+    /// Tables with row counts, versions and schema versions; --schema prints columns.
+    ///
+    /// Example: alldaynav lake info --schema
+    Info {
+        /// Also print every table's columns.
+        #[arg(long)]
+        schema: bool,
+    },
+    /// Lake versions (one per commit, from lineage) and tags; --table lists one table's
+    /// Lance versions.
+    ///
+    /// Example: alldaynav lake versions --limit 20
+    Versions {
+        /// A table's own versions instead of the lake's.
+        #[arg(long)]
+        table: Option<String>,
+        /// Show only the newest N.
+        #[arg(long)]
+        limit: Option<usize>,
+    },
+    /// Tag the current version of every table (a snapshot to re-train from).
+    ///
+    /// Example: alldaynav lake tag before-change
+    Tag {
+        /// Tag name (not a number: numbers are lake versions).
+        name: String,
+    },
+    /// Export every table to Parquet, a folder per table (DuckDB, pyarrow, Polars read it).
+    ///
+    /// Example: alldaynav lake export --out out/parquet --as-of before-change
+    Export {
+        /// Output folder.
+        #[arg(long)]
+        out: PathBuf,
+        /// A tag or lake version; latest when absent.
+        #[arg(long)]
+        as_of: Option<String>,
+    },
+    /// Compact the small fragments left by many appends (old versions stay readable).
+    ///
+    /// Example: alldaynav lake compact
+    Compact,
+}
+
+#[derive(Debug, Args)]
+pub struct OutputArgs {
+    /// Read the lake as of a tag or a lake version (see `lake versions`).
+    #[arg(long)]
+    pub as_of: Option<String>,
+    /// table, csv, json (one object per line) or parquet (needs --out).
+    #[arg(long, default_value = "table")]
+    pub format: String,
+    /// Write to this file instead of standard output.
+    #[arg(long)]
+    pub out: Option<PathBuf>,
+}
+
+async fn open(uri: &str) -> Result<Lake> {
+    Ok(Lake::open(uri, LakeOptions::from_env()).await?)
+}
+
+fn as_of(s: &Option<String>) -> AsOf {
+    s.as_deref().map(AsOf::parse).unwrap_or(AsOf::Latest)
+}
+
+pub async fn run(cli: Cli) -> Result<()> {
+    let uri = cli.lake.clone();
+    match cli.command {
+        Command::Lake(cmd) => lake_command(&uri, cmd).await,
+        Command::Sql { query, out } => {
+            let lake = open(&uri).await?;
+            let sql = LakeSql::new(&lake, &as_of(&out.as_of)).await?;
+            let result = sql.sql(&query).await?;
+            emit(&result, &out)
+        }
+        Command::Query { name, list, out } => {
+            if list || name.is_none() {
+                for q in named_queries() {
+                    println!("{:<26} {}", q.name, q.description);
+                }
+                return Ok(());
+            }
+            let name = name.unwrap_or_default();
+            let lake = open(&uri).await?;
+            let sql = LakeSql::new(&lake, &as_of(&out.as_of)).await?;
+            let result = sql.named(&name).await?;
+            emit(&result, &out)
+        }
+        Command::SampleLake { seed, force } => {
+            let summary = build_sample(&uri, seed, force).await?;
+            for (t, n) in &summary.rows {
+                println!("{t:<16} {n:>6} rows");
+            }
+            Ok(())
+        }
+        Command::Demo { out, seed } => demo(&uri, &out, seed).await,
+    }
+}
+
+fn emit(result: &alldaynav_queries::QueryResult, out: &OutputArgs) -> Result<()> {
+    let format: OutputFormat = out.format.parse()?;
+    match &out.out {
+        Some(path) => {
+            let mut f = std::fs::File::create(path)
+                .with_context(|| format!("cannot create output file `{}`", path.display()))?;
+            write_batches(result, format, &mut f)?;
+            f.flush()?;
+            tracing::info!(rows = result.num_rows(), path = %path.display(), "wrote query result");
+            Ok(())
+        }
+        None => {
+            let text = format_batches(result, format)?;
+            println!("{}", text.trim_end());
+            Ok(())
+        }
+    }
+}
+
+async fn lake_command(uri: &str, cmd: LakeCommand) -> Result<()> {
+    match cmd {
+        LakeCommand::Init { embedding_dim } => {
+            if embedding_dim <= 0 {
+                bail!("--embedding-dim must be positive, got {embedding_dim}");
+            }
+            let opts =
+                LakeOptions { schema: SchemaOptions { embedding_dim }, ..LakeOptions::from_env() };
+            let lake = Lake::create(uri, opts).await?;
+            println!(
+                "lake ready at {} ({} tables, embedding dim {})",
+                lake.uri(),
+                TABLE_NAMES.len(),
+                lake.schema_options().embedding_dim
+            );
+            Ok(())
+        }
+        LakeCommand::Info { schema } => {
+            let lake = open(uri).await?;
+            let snap = lake.snapshot().await?;
+            println!("lake      {}", lake.uri());
+            println!("version   {} (lineage commits)", snap.lake_version);
+            println!("embedding {} floats", lake.schema_options().embedding_dim);
+            println!();
+            println!("{:<16} {:>8} {:>8} {:>7}", "table", "rows", "version", "schema");
+            for table in TABLE_NAMES {
+                let rows = lake.count_rows(table, None).await?;
+                let ds = lake.dataset(table, None).await?;
+                let arrow_schema = arrow::datatypes::Schema::from(ds.schema());
+                let sv = schema_version_of(&arrow_schema)
+                    .map(|(_, v)| format!("v{v}"))
+                    .unwrap_or_else(|| "?".into());
+                println!("{:<16} {:>8} {:>8} {:>7}", table, rows, snap.versions[*table], sv);
+            }
+            let tags = lake.tags().await?;
+            if !tags.is_empty() {
+                println!();
+                for t in tags {
+                    println!("tag {} (lake version {})", t.name, t.versions["lineage"]);
+                }
+            }
+            if schema {
+                for table in TABLE_NAMES {
+                    println!("\n== {table}");
+                    print!("{}", render_schema(lake.stored_schema(table)?.as_ref()));
+                }
+            }
+            Ok(())
+        }
+        LakeCommand::Versions { table, limit } => {
+            let lake = open(uri).await?;
+            match table {
+                Some(t) => {
+                    if !TABLE_NAMES.contains(&t.as_str()) {
+                        bail!(alldaynav_lake::LakeError::UnknownTable(t));
+                    }
+                    let versions = lake.versions(&t).await?;
+                    let skip = limit.map_or(0, |n| versions.len().saturating_sub(n));
+                    println!("{:>8}  {}", "version", "committed_at");
+                    for v in versions.iter().skip(skip) {
+                        println!("{:>8}  {}", v.version, format_micros(v.timestamp_micros));
+                    }
+                }
+                None => {
+                    // Lineage row i (from 0) was committed as lake version i + 2.
+                    let lineage = lake.read_lineage(None).await?;
+                    let skip = limit.map_or(0, |n| lineage.len().saturating_sub(n));
+                    println!(
+                        "{:>8}  {:<26} {:<18} {:<16} {:>6}  reads",
+                        "lake", "committed_at", "job", "table@version", "rows"
+                    );
+                    for (i, l) in lineage.iter().enumerate().skip(skip) {
+                        let lake_version = i + 2;
+                        println!(
+                            "{:>8}  {:<26} {:<18} {:<16} {:>6}  {}",
+                            lake_version,
+                            format_micros(l.committed_at.0),
+                            l.job,
+                            format!("{}@{}", l.table_name, l.table_version),
+                            l.rows,
+                            l.reads.join(",")
+                        );
+                    }
+                    for t in lake.tags().await? {
+                        println!("tag {} -> lake version {}", t.name, t.versions["lineage"]);
+                    }
+                }
+            }
+            Ok(())
+        }
+        LakeCommand::Tag { name } => {
+            if name.parse::<u64>().is_ok() {
+                bail!(
+                    "tag `{name}` is a number, which `--as-of` reads as a lake version; use a name"
+                );
+            }
+            let lake = open(uri).await?;
+            let tag = lake.tag(&name).await?;
+            println!("tagged lake version {} as `{}`", tag.versions["lineage"], tag.name);
+            Ok(())
+        }
+        LakeCommand::Export { out, as_of: at } => {
+            let lake = open(uri).await?;
+            let snap = lake.resolve(&as_of(&at)).await?;
+            let exported = lake.export_parquet(&out, &snap).await?;
+            for e in exported {
+                println!("{:<16} {:>8} rows  {}", e.table, e.rows, e.path.display());
+            }
+            Ok(())
+        }
+        LakeCommand::Compact => {
+            let lake = open(uri).await?;
+            let commits = lake.compact().await?;
+            for c in &commits {
+                println!("compacted {} -> version {}", c.table, c.table_version);
+            }
+            println!("compacted {} tables of {}", commits.len(), lake.uri());
+            Ok(())
+        }
+    }
+}
+
+fn format_micros(us: i64) -> String {
+    chrono::DateTime::from_timestamp_micros(us)
+        .map(|d| d.format("%Y-%m-%dT%H:%M:%S%.3fZ").to_string())
+        .unwrap_or_else(|| us.to_string())
+}
+
+async fn build_sample(
+    uri: &str,
+    seed: u64,
+    force: bool,
+) -> Result<alldaynav_jobs::SampleLakeSummary> {
+    let local = !uri.contains("://");
+    if local && Path::new(uri).exists() {
+        let non_empty = std::fs::read_dir(uri)
+            .with_context(|| format!("cannot read `{uri}`"))?
+            .next()
+            .is_some();
+        if non_empty {
+            if !force {
+                bail!("`{uri}` already exists; pass --force to replace it or pick another --lake");
+            }
+            std::fs::remove_dir_all(uri).with_context(|| format!("cannot remove `{uri}`"))?;
+        }
+    }
+    let lake = Lake::create(uri, LakeOptions::from_env()).await?;
+    let ckpt_dir =
+        if local { Path::new(uri).join("checkpoints") } else { PathBuf::from("checkpoints") };
+    let job = SampleLakeJob::new(SampleLakeConfig { seed, ..Default::default() });
+    Ok(job.run(&lake, &ckpt_dir).await?)
+}
+
+async fn demo(uri: &str, out: &Path, seed: u64) -> Result<()> {
+    println!("== building the sample lake at {uri} (seed {seed})");
+    let summary = build_sample(uri, seed, true).await?;
+    for (t, n) in &summary.rows {
+        println!("   {t:<16} {n:>6} rows");
+    }
+    let lake = open(uri).await?;
+    lake.tag("demo-built").await?;
+    let sql = LakeSql::new(&lake, &AsOf::Latest).await?;
+    std::fs::create_dir_all(out).with_context(|| format!("cannot create `{}`", out.display()))?;
+    for name in
+        ["tables", "run_summary", "success_by_goal_source", "memory_evolution", "reward_breakdown"]
+    {
+        let result = sql.named(name).await?;
+        println!("\n== query {name}");
+        println!("{}", format_batches(&result, OutputFormat::Table)?.trim_end());
+        let mut f = std::fs::File::create(out.join(format!("{name}.csv")))?;
+        write_batches(&result, OutputFormat::Csv, &mut f)?;
+    }
+    let snap = lake.resolve(&AsOf::Tag("demo-built".into())).await?;
+    let parquet = out.join("parquet");
+    let exported = lake.export_parquet(&parquet, &snap).await?;
+    println!(
+        "\n== exported {} tables to {} (read them with DuckDB: SELECT * FROM '{}/episodes/*.parquet')",
+        exported.len(),
+        parquet.display(),
+        parquet.display()
+    );
+    println!("query results as CSV in {}", out.display());
+    Ok(())
+}

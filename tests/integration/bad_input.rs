@@ -1,0 +1,131 @@
+//! Bad input gets a clear error naming the thing, and leaves the lake exactly as it was.
+
+use std::sync::Arc;
+
+use alldaynav_lake::{AsOf, Lake, LakeError, LakeOptions, WriteContext};
+use alldaynav_queries::{LakeSql, QueryError};
+use alldaynav_schemas::{LakeRow, RunRow, SchemaOptions, TimestampMicros};
+use arrow_array::{Int32Array, RecordBatch, StringArray};
+use arrow_schema::{DataType, Field, Schema};
+
+fn runs_batch() -> RecordBatch {
+    RunRow::to_batch(
+        &[RunRow {
+            run_id: "r".into(),
+            kind: "lifelong".into(),
+            started_at: TimestampMicros(1),
+            seed: 1,
+            config_json: "{}".into(),
+            code_version: "t".into(),
+            scene: None,
+            source: "sim".into(),
+        }],
+        &SchemaOptions::default(),
+    )
+    .unwrap()
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_folder_that_is_not_a_lake() {
+    let tmp = tempfile::tempdir().unwrap();
+    std::fs::write(tmp.path().join("notes.txt"), "hello").unwrap();
+    let err = Lake::open(tmp.path().to_str().unwrap(), LakeOptions::default()).await.unwrap_err();
+    assert!(matches!(err, LakeError::NotALake { .. }), "{err}");
+    let msg = err.to_string();
+    assert!(msg.contains("not an AllDayNav lake") && msg.contains("lake init"), "{msg}");
+    // Nothing was created in the folder.
+    let names: Vec<_> =
+        std::fs::read_dir(tmp.path()).unwrap().map(|e| e.unwrap().file_name()).collect();
+    assert_eq!(names.len(), 1);
+
+    let missing = tmp.path().join("nowhere");
+    let err = Lake::open(missing.to_str().unwrap(), LakeOptions::default()).await.unwrap_err();
+    assert!(matches!(err, LakeError::NotALake { .. }));
+    assert!(!missing.exists());
+
+    let err = Lake::open("ftp://x/y", LakeOptions::default()).await.unwrap_err();
+    assert!(err.to_string().contains("unsupported scheme `ftp`"), "{err}");
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn appends_with_the_wrong_schema_change_nothing() {
+    let tmp = tempfile::tempdir().unwrap();
+    let lake = Lake::create(tmp.path().to_str().unwrap(), LakeOptions::default()).await.unwrap();
+    let ctx = WriteContext::new("t", "w");
+    lake.append_batch("runs", runs_batch(), &ctx).await.unwrap();
+    let before = lake.snapshot().await.unwrap();
+
+    // Wrong table for the batch.
+    let err = lake.append_batch("episodes", runs_batch(), &ctx).await.unwrap_err();
+    assert!(matches!(err, LakeError::SchemaMismatch { .. }), "{err}");
+    assert!(err.to_string().contains("`episodes`"), "{err}");
+
+    // Missing column.
+    let cut = runs_batch().project(&[0, 1, 2, 3, 4, 5, 6]).unwrap();
+    let err = lake.append_batch("runs", cut, &ctx).await.unwrap_err().to_string();
+    assert!(err.contains("missing column `source`"), "{err}");
+
+    // Wrong type.
+    let schema = Arc::new(Schema::new(vec![Field::new("run_id", DataType::Int32, false)]));
+    let bad = RecordBatch::try_new(schema, vec![Arc::new(Int32Array::from(vec![1]))]).unwrap();
+    let err = lake.append_batch("runs", bad, &ctx).await.unwrap_err().to_string();
+    assert!(err.contains("missing column") || err.contains("type"), "{err}");
+    let b = runs_batch();
+    let mut cols = b.columns().to_vec();
+    cols[3] = Arc::new(StringArray::from(vec!["one"]));
+    let mut fields: Vec<Field> = b.schema().fields().iter().map(|f| f.as_ref().clone()).collect();
+    fields[3] = Field::new("seed", DataType::Utf8, false);
+    let wrong = RecordBatch::try_new(Arc::new(Schema::new(fields)), cols).unwrap();
+    let err = lake.append_batch("runs", wrong, &ctx).await.unwrap_err().to_string();
+    assert!(err.contains("column `seed` has type Utf8, expected Int64"), "{err}");
+
+    // Unknown table; lineage is not writable from outside.
+    assert!(matches!(
+        lake.append_batch("nope", runs_batch(), &ctx).await.unwrap_err(),
+        LakeError::UnknownTable(_)
+    ));
+    assert!(lake.append_batch("lineage", runs_batch(), &ctx).await.is_err());
+
+    assert_eq!(lake.snapshot().await.unwrap(), before, "no table moved");
+    assert_eq!(lake.count_rows("runs", None).await.unwrap(), 1);
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn unknown_tags_versions_and_bad_queries() {
+    let tmp = tempfile::tempdir().unwrap();
+    let lake = Lake::create(tmp.path().to_str().unwrap(), LakeOptions::default()).await.unwrap();
+    lake.append_batch("runs", runs_batch(), &WriteContext::new("t", "w")).await.unwrap();
+    let before = lake.snapshot().await.unwrap();
+
+    let err = lake.resolve(&AsOf::Tag("nope".into())).await.unwrap_err();
+    assert!(err.to_string().contains("unknown tag `nope`"), "{err}");
+    let err = lake.resolve(&AsOf::LakeVersion(999)).await.unwrap_err();
+    assert!(err.to_string().contains("unknown lake version 999"), "{err}");
+    let err = lake.scan("runs", Some(999), &Default::default()).await.unwrap_err();
+    assert!(err.to_string().contains("no version 999"), "{err}");
+    let err = lake
+        .scan("runs", None, &alldaynav_lake::Scan::default().filter("no_such_col = 1"))
+        .await
+        .unwrap_err();
+    assert!(err.to_string().contains("bad filter"), "{err}");
+
+    let sql = LakeSql::new(&lake, &AsOf::Latest).await.unwrap();
+    for (q, needle) in [
+        ("SELECT * FROM no_such_table", "no_such_table"),
+        ("SELECT no_such_column FROM runs", "no_such_column"),
+        ("SELEC * FROM runs", "SELEC"),
+        ("SELECT cosine_distance(run_id, run_id) FROM runs", "cosine_distance"),
+    ] {
+        let err = sql.sql(q).await.unwrap_err();
+        assert!(matches!(err, QueryError::Sql(_)), "{q}: {err}");
+        let msg = err.to_string();
+        assert!(msg.contains(needle), "{q}: {msg}");
+        assert!(!msg.contains('\n'), "one line: {msg}");
+    }
+    for q in
+        ["CREATE TABLE x AS SELECT 1", "INSERT INTO runs SELECT * FROM runs", "DROP TABLE runs"]
+    {
+        assert!(sql.sql(q).await.is_err(), "{q} must be refused");
+    }
+    assert_eq!(lake.snapshot().await.unwrap(), before, "no table moved");
+}

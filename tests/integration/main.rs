@@ -1,0 +1,72 @@
+//! The workspace's integration suite: one binary, deterministic, on temporary lakes.
+
+mod bad_input;
+mod cli;
+mod export;
+mod lake_api;
+mod s3;
+mod sample;
+mod sql;
+
+use std::path::{Path, PathBuf};
+use std::sync::OnceLock;
+
+use alldaynav_jobs::{SampleLakeConfig, SampleLakeJob};
+use alldaynav_lake::{Lake, LakeOptions};
+
+/// Repository root.
+pub fn repo_root() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("../..").canonicalize().expect("repo root")
+}
+
+/// Whether a missing optional tool must fail the test (CI) rather than skip it.
+pub fn required() -> bool {
+    std::env::var_os("CI").is_some() || std::env::var_os("ALLDAYNAV_REQUIRE_ALL").is_some()
+}
+
+/// Builds the sample lake at `dir` with the default configuration.
+pub async fn build_sample(dir: &Path, seed: u64) -> Lake {
+    let lake =
+        Lake::create(dir.to_str().unwrap(), LakeOptions::default()).await.expect("create lake");
+    SampleLakeJob::new(SampleLakeConfig { seed, ..Default::default() })
+        .run(&lake, &dir.join("checkpoints"))
+        .await
+        .expect("sample lake job");
+    lake
+}
+
+/// A sample lake built once per test process (read-only use only).
+pub fn shared_sample() -> &'static Path {
+    static DIR: OnceLock<(tempfile::TempDir, PathBuf)> = OnceLock::new();
+    &DIR.get_or_init(|| {
+        let tmp = tempfile::tempdir().unwrap();
+        let path = tmp.path().join("sample");
+        let p = path.clone();
+        std::thread::spawn(move || {
+            tokio::runtime::Builder::new_multi_thread()
+                .worker_threads(2)
+                .enable_all()
+                .build()
+                .unwrap()
+                .block_on(async { build_sample(&p, 7).await });
+        })
+        .join()
+        .unwrap();
+        (tmp, path)
+    })
+    .1
+}
+
+/// Copies a folder tree (to work on a copy of the shared sample).
+pub fn copy_dir(from: &Path, to: &Path) {
+    std::fs::create_dir_all(to).unwrap();
+    for entry in std::fs::read_dir(from).unwrap() {
+        let entry = entry.unwrap();
+        let target = to.join(entry.file_name());
+        if entry.file_type().unwrap().is_dir() {
+            copy_dir(&entry.path(), &target);
+        } else {
+            std::fs::copy(entry.path(), target).unwrap();
+        }
+    }
+}
