@@ -70,8 +70,11 @@ pub struct SampleLakeSummary {
     pub rows: std::collections::BTreeMap<String, u64>,
 }
 
-const ROOMS: &[(&str, [u8; 3], (f32, f32, f32, f32))] = &[
-    // name, wall colour, (x0, y0, x1, y1) in metres
+/// A room's axis-aligned extent (x0, y0, x1, y1) in metres.
+type Extent = (f32, f32, f32, f32);
+
+const ROOMS: &[(&str, [u8; 3], Extent)] = &[
+    // name, wall colour, extent
     ("kitchen", [214, 196, 150], (0.0, 0.0, 4.0, 4.0)),
     ("living room", [170, 190, 150], (4.0, 0.0, 9.0, 4.0)),
     ("bathroom", [150, 190, 214], (9.0, 0.0, 12.0, 4.0)),

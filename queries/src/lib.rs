@@ -3,6 +3,8 @@
 
 mod named;
 mod output;
+pub mod plot;
+pub mod report;
 mod udf;
 
 use std::sync::Arc;
@@ -17,6 +19,7 @@ use lance::datafusion::LanceTableProvider;
 
 pub use named::{NamedQuery, named_queries, named_query};
 pub use output::{OutputFormat, format_batches, write_batches};
+pub use report::{Report, RunFigures, write_report};
 pub use udf::{cosine_distance_udf, cosine_similarity_udf};
 
 /// What SQL over the lake can fail with.

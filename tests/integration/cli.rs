@@ -120,6 +120,13 @@ async fn sql_formats_and_named_queries() {
         alldaynav(&lake, &["lake", "export", "--out", out.to_str().unwrap(), "--as-of", "snap1"]);
     assert!(o.status.success(), "{}", stderr(&o));
     assert!(out.join("memory/part-00000.parquet").is_file());
+    let report = tmp.path().join("report");
+    let o = alldaynav(&lake, &["report", "--out", report.to_str().unwrap()]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert!(stdout(&o).contains("| sample-run-00 | 8 |"), "{}", stdout(&o));
+    for f in ["report.md", "success_ema.svg", "memory_growth.svg"] {
+        assert!(report.join(f).is_file(), "{f}");
+    }
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
@@ -173,6 +180,7 @@ fn every_command_has_help_with_an_example() {
         vec!["query"],
         vec!["sample-lake"],
         vec!["demo"],
+        vec!["report"],
         vec!["lake", "init"],
         vec!["lake", "info"],
         vec!["lake", "versions"],

@@ -1,4 +1,5 @@
 //! The workspace's integration suite: one binary, deterministic, on temporary lakes.
+#![allow(clippy::print_stderr)] // tests say on stderr why an optional check was skipped
 
 mod bad_input;
 mod cli;

@@ -22,6 +22,7 @@ impl Drop for MotoServer {
     }
 }
 
+#[allow(clippy::disallowed_methods)] // polls a child process on a blocking thread
 fn start_moto() -> Option<MotoServer> {
     let port = TcpListener::bind("127.0.0.1:0").ok()?.local_addr().ok()?.port();
     let args = ["-H", "127.0.0.1", "-p", &port.to_string()];
@@ -69,12 +70,13 @@ fn create_bucket(port: u16, bucket: &str) {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn lake_on_s3_append_versions_sql() {
-    let Some(server) = start_moto() else {
+    let Some(server) = tokio::task::spawn_blocking(start_moto).await.unwrap() else {
         assert!(!crate::required(), "moto_server is required (pip install 'moto[server]')");
         eprintln!("skipping the S3 test: moto_server not available (pip install 'moto[server]')");
         return;
     };
-    create_bucket(server.port, "alldaynav-test");
+    let port = server.port;
+    tokio::task::spawn_blocking(move || create_bucket(port, "alldaynav-test")).await.unwrap();
     let opts = LakeOptions {
         storage_options: vec![
             ("aws_endpoint".into(), format!("http://127.0.0.1:{}", server.port)),

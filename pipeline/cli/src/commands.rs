@@ -66,6 +66,18 @@ pub enum Command {
         #[arg(long)]
         force: bool,
     },
+    /// Export the lake and write a report: per-run figures (report.md) and SVG plots of the
+    /// online success EMA and memory growth, computed with Polars from the Parquet export.
+    ///
+    /// Example: alldaynav report --out out/report --as-of before-change
+    Report {
+        /// Output folder (the Parquet export goes to OUT/parquet).
+        #[arg(long, default_value = "out/report")]
+        out: PathBuf,
+        /// A tag or lake version; latest when absent.
+        #[arg(long)]
+        as_of: Option<String>,
+    },
     /// The main job until the lifelong loop lands: build the sample lake, run the named
     /// queries over it and export it to Parquet.
     ///
@@ -186,6 +198,13 @@ pub async fn run(cli: Cli) -> Result<()> {
             Ok(())
         }
         Command::Demo { out, seed } => demo(&uri, &out, seed).await,
+        Command::Report { out, as_of: at } => {
+            let lake = open(&uri).await?;
+            let snap = lake.resolve(&as_of(&at)).await?;
+            let report = report(&lake, &snap, &out).await?;
+            println!("{}", std::fs::read_to_string(&report.markdown)?.trim_end());
+            Ok(())
+        }
     }
 }
 
@@ -266,7 +285,7 @@ async fn lake_command(uri: &str, cmd: LakeCommand) -> Result<()> {
                     }
                     let versions = lake.versions(&t).await?;
                     let skip = limit.map_or(0, |n| versions.len().saturating_sub(n));
-                    println!("{:>8}  {}", "version", "committed_at");
+                    println!("{:>8}  committed_at", "version");
                     for v in versions.iter().skip(skip) {
                         println!("{:>8}  {}", v.version, format_micros(v.timestamp_micros));
                     }
@@ -381,14 +400,29 @@ async fn demo(uri: &str, out: &Path, seed: u64) -> Result<()> {
         write_batches(&result, OutputFormat::Csv, &mut f)?;
     }
     let snap = lake.resolve(&AsOf::Tag("demo-built".into())).await?;
+    let report = report(&lake, &snap, out).await?;
+    println!("\n== report (Polars over the Parquet export)");
+    println!("{}", std::fs::read_to_string(&report.markdown)?.trim_end());
     let parquet = out.join("parquet");
-    let exported = lake.export_parquet(&parquet, &snap).await?;
     println!(
-        "\n== exported {} tables to {} (read them with DuckDB: SELECT * FROM '{}/episodes/*.parquet')",
-        exported.len(),
+        "\nParquet export of every table in {} (DuckDB: SELECT * FROM '{}/episodes/*.parquet')",
         parquet.display(),
         parquet.display()
     );
+    for p in &report.plots {
+        println!("plot: {}", p.display());
+    }
     println!("query results as CSV in {}", out.display());
     Ok(())
+}
+
+/// Exports `snap` to OUT/parquet and writes the Polars report and plots into OUT.
+async fn report(
+    lake: &Lake,
+    snap: &alldaynav_lake::Snapshot,
+    out: &Path,
+) -> Result<alldaynav_queries::Report> {
+    let parquet = out.join("parquet");
+    lake.export_parquet(&parquet, snap).await?;
+    Ok(alldaynav_queries::write_report(&parquet, out)?)
 }
