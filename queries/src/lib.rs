@@ -7,12 +7,14 @@ pub mod plot;
 pub mod report;
 mod udf;
 
+use std::collections::BTreeMap;
 use std::sync::Arc;
 
 use alldaynav_lake::{AsOf, Lake, LakeError, Snapshot};
 use alldaynav_schemas::TABLE_NAMES;
 use arrow_array::RecordBatch;
 use arrow_schema::SchemaRef;
+use datafusion::catalog::{SchemaProvider, TableProvider};
 use datafusion::error::DataFusionError;
 use datafusion::prelude::{SessionConfig, SessionContext};
 use lance::datafusion::LanceTableProvider;
@@ -67,6 +69,29 @@ impl std::fmt::Debug for LakeSql {
     }
 }
 
+/// The lake's tables as a DataFusion schema, kept in a `BTreeMap` so that
+/// `information_schema` lists them in name order (DataFusion's default schema is a hash map,
+/// whose order would leak into results).
+#[derive(Debug)]
+struct LakeSchema {
+    tables: BTreeMap<String, Arc<dyn TableProvider>>,
+}
+
+#[async_trait::async_trait]
+impl SchemaProvider for LakeSchema {
+    fn table_names(&self) -> Vec<String> {
+        self.tables.keys().cloned().collect()
+    }
+
+    async fn table(&self, name: &str) -> Result<Option<Arc<dyn TableProvider>>, DataFusionError> {
+        Ok(self.tables.get(name).cloned())
+    }
+
+    fn table_exist(&self, name: &str) -> bool {
+        self.tables.contains_key(name)
+    }
+}
+
 /// The result of a query: the schema (known even for zero rows) and the batches.
 #[derive(Debug, Clone)]
 pub struct QueryResult {
@@ -87,12 +112,16 @@ impl LakeSql {
         // information_schema lets users list tables and columns in SQL.
         let config = SessionConfig::new().with_information_schema(true).with_target_partitions(2);
         let ctx = SessionContext::new_with_config(config);
+        let mut tables: BTreeMap<String, Arc<dyn TableProvider>> = BTreeMap::new();
         for table in TABLE_NAMES {
             let version = snapshot.versions.get(*table).copied();
             let ds = lake.dataset(table, version).await?;
-            let provider = LanceTableProvider::new(ds, false, false);
-            ctx.register_table(*table, Arc::new(provider))?;
+            tables.insert(table.to_string(), Arc::new(LanceTableProvider::new(ds, false, false)));
         }
+        let catalog = ctx
+            .catalog("datafusion")
+            .ok_or_else(|| QueryError::Sql("DataFusion's default catalog is missing".into()))?;
+        catalog.register_schema("public", Arc::new(LakeSchema { tables }))?;
         ctx.register_udf(cosine_distance_udf());
         ctx.register_udf(cosine_similarity_udf());
         Ok(Self { ctx, snapshot })

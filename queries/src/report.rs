@@ -151,7 +151,7 @@ pub fn write_report(export: &Path, out: &Path) -> Result<Report, QueryError> {
         title: "Memory growth".into(),
         x_label: "memory decision".into(),
         y_label: "entries".into(),
-        y_range: None,
+        y_range: Some((0.0, (size as f64).max(1.0))),
         series: to_series(growth),
     };
     let mut plots = Vec::new();
