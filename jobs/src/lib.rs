@@ -5,14 +5,18 @@
 //! reward, pretraining and CQL jobs; today it holds the sample-lake generator.
 
 pub mod sample_lake;
+pub mod sim_episodes;
 
 pub use sample_lake::{SampleLakeConfig, SampleLakeJob, SampleLakeSummary};
+pub use sim_episodes::{SimEpisodesSummary, SimExpertEpisodesConfig, SimExpertEpisodesJob};
 
 /// The one error type of the jobs crate.
 #[derive(Debug, thiserror::Error)]
 pub enum JobError {
     #[error(transparent)]
     Lake(alldaynav_lake::LakeError),
+    #[error(transparent)]
+    Sim(#[from] alldaynav_sim::SimError),
     #[error("image: {0}")]
     Image(String),
     #[error("candle: {0}")]

@@ -31,6 +31,12 @@ pub enum Command {
     /// Create, inspect, version, tag and export the lake.
     #[command(subcommand)]
     Lake(LakeCommand),
+    /// The built-in simulator: render frames, draw maps, validate and generate scenes.
+    #[command(subcommand)]
+    Sim(crate::sim_cmd::SimCommand),
+    /// Benchmarks that print figures (see BENCHMARKS.md).
+    #[command(subcommand)]
+    Bench(BenchCommand),
     /// Run SQL over the lake.
     ///
     /// Every table is registered, plus cosine_distance(a, b) and cosine_similarity(a, b)
@@ -89,6 +95,23 @@ pub enum Command {
         /// Root seed.
         #[arg(long, default_value_t = 7)]
         seed: u64,
+    },
+}
+
+#[derive(Debug, Subcommand)]
+pub enum BenchCommand {
+    /// Renderer frames per second on one core.
+    ///
+    /// Example: alldaynav bench render --scene S1 --frames 5000
+    Render {
+        #[arg(long, default_value = "S1")]
+        scene: String,
+        #[arg(long, default_value_t = 5000)]
+        frames: u32,
+        #[arg(long, default_value_t = 128)]
+        width: u32,
+        #[arg(long, default_value_t = 96)]
+        height: u32,
     },
 }
 
@@ -171,6 +194,10 @@ pub async fn run(cli: Cli) -> Result<()> {
     let uri = cli.lake.clone();
     match cli.command {
         Command::Lake(cmd) => lake_command(&uri, cmd).await,
+        Command::Sim(cmd) => crate::sim_cmd::run(cmd, &uri).await,
+        Command::Bench(BenchCommand::Render { scene, frames, width, height }) => {
+            crate::sim_cmd::bench_render(&scene, frames, width, height)
+        }
         Command::Sql { query, out } => {
             let lake = open(&uri).await?;
             let sql = LakeSql::new(&lake, &as_of(&out.as_of)).await?;

@@ -3,6 +3,7 @@
 //! non-zero exit code.
 
 mod commands;
+mod sim_cmd;
 
 use std::process::ExitCode;
 

@@ -1,0 +1,168 @@
+//! `SimExpertEpisodesJob`: runs expert episodes in the built-in simulator and records every
+//! frame in `observations` and every episode in `episodes` (source `sim`), through buffered
+//! writers that commit once per episode.
+
+use alldaynav_lake::{BufferedWriter, CommitPolicy, Lake, WriteContext};
+use alldaynav_schemas::{Embedding, EpisodeRow, ObservationRow, RunRow, TimestampMicros};
+use alldaynav_sim::env::{EpisodeSpec, Environment, GroundTruth, MAX_STEPS};
+use alldaynav_sim::expert::{ExpertConfig, expert_action};
+use alldaynav_sim::{SimConfig, Simulator};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use serde::{Deserialize, Serialize};
+use tracing::info;
+
+use crate::JobError;
+
+/// Configuration of a batch of expert episodes.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields, default)]
+pub struct SimExpertEpisodesConfig {
+    pub scene: String,
+    pub episodes: u32,
+    pub seed: u64,
+    pub run_id: String,
+    pub max_steps: u32,
+    pub sim: SimConfig,
+}
+
+impl Default for SimExpertEpisodesConfig {
+    fn default() -> Self {
+        Self { scene: "S1".into(), episodes: 3, seed: 1, run_id: "sim-expert".into(), max_steps: MAX_STEPS, sim: SimConfig::default() }
+    }
+}
+
+/// What the job wrote.
+#[derive(Debug, Clone, Default, Serialize, PartialEq)]
+pub struct SimEpisodesSummary {
+    pub episodes: u32,
+    pub frames: u64,
+    pub successes: u32,
+    pub mean_spl: f32,
+}
+
+/// The job.
+#[derive(Debug, Clone)]
+pub struct SimExpertEpisodesJob {
+    pub config: SimExpertEpisodesConfig,
+}
+
+impl SimExpertEpisodesJob {
+    pub async fn run(&self, lake: &Lake) -> Result<SimEpisodesSummary, JobError> {
+        let cfg = &self.config;
+        let file = alldaynav_sim::scenes::load(&cfg.scene)?;
+        let mut sim = Simulator::new(file, cfg.sim)?;
+        let mut rng = ChaCha8Rng::seed_from_u64(cfg.seed);
+        let writer = format!("{}/explorer", cfg.run_id);
+        lake.append(
+            &[RunRow {
+                run_id: cfg.run_id.clone(),
+                kind: "sim_expert".into(),
+                started_at: TimestampMicros(0),
+                seed: cfg.seed as i64,
+                config_json: serde_json::to_string(cfg)?,
+                code_version: env!("CARGO_PKG_VERSION").into(),
+                scene: Some(sim.scene().name.clone()),
+                source: sim.source(),
+            }],
+            &WriteContext::new("sim_expert_episodes", &writer).with_params(cfg),
+        )
+        .await?;
+        let policy = CommitPolicy { max_rows: 1024, ..Default::default() };
+        let mut obs_writer = BufferedWriter::<ObservationRow>::new(WriteContext::new("sim_expert_episodes", &writer), policy);
+        let mut ep_writer = BufferedWriter::<EpisodeRow>::new(WriteContext::new("sim_expert_episodes", &writer), policy);
+        let expert = ExpertConfig::default();
+        let mut summary = SimEpisodesSummary::default();
+        let mut spl_sum = 0.0;
+        let mut clock = 0i64;
+        for ep in 0..cfg.episodes {
+            sim.set_episode(ep)?;
+            let k = rng.random_range(0..sim.scene().objects.len());
+            let object = sim.scene().objects[k].clone();
+            let vp = sim.viewpoint(k).ok_or_else(|| JobError::Sim(alldaynav_sim::SimError::InvalidScene { item: object.id.clone(), reason: "no viewpoint".into() }))?;
+            let goal = [vp.x, vp.y, vp.yaw];
+            let start = sim.random_pose(&mut rng);
+            let episode_id = format!("{}-ep{ep:04}", cfg.run_id);
+            let mut obs = sim.reset(&EpisodeSpec { start, goal: Some(goal), episode_index: ep, max_steps: cfg.max_steps })?;
+            loop {
+                let pose = sim.true_pose();
+                obs_writer.push(lake, frame_row(&cfg.run_id, &episode_id, &obs, pose, clock)?).await?;
+                summary.frames += 1;
+                let field = sim.goal_field().map(<[f32]>::to_vec).unwrap_or_default();
+                let Some(action) = expert_action(sim.grid(), &field, pose, goal, &expert) else { break };
+                let out = sim.step(&action)?;
+                obs = out.observation;
+                if out.done {
+                    obs_writer.push(lake, frame_row(&cfg.run_id, &episode_id, &obs, sim.true_pose(), clock)?).await?;
+                    summary.frames += 1;
+                    break;
+                }
+            }
+            let success = sim.success();
+            let spl = sim.spl();
+            summary.episodes += 1;
+            summary.successes += u32::from(success);
+            spl_sum += spl;
+            ep_writer
+                .push(
+                    lake,
+                    EpisodeRow {
+                        episode_id: episode_id.clone(),
+                        run_id: cfg.run_id.clone(),
+                        index: ep as i64,
+                        scene: Some(sim.scene().name.clone()),
+                        instruction_id: None,
+                        instruction: format!("go to the {}", object.describe()),
+                        goal_source: "viewpoint".into(),
+                        goal_id: object.id.clone(),
+                        confidence: None,
+                        fallback_reason: None,
+                        start_x: start[0],
+                        start_y: start[1],
+                        start_yaw: start[2],
+                        outcome: if success { "success" } else if obs.step >= cfg.max_steps { "timeout" } else { "stopped_short" }.into(),
+                        success,
+                        spl: Some(spl),
+                        length: obs.step as i64,
+                        policy_version: 0,
+                        started_at: TimestampMicros(clock),
+                    },
+                )
+                .await?;
+            clock += obs.t_micros + 1_000_000;
+            // One commit per episode for each table.
+            obs_writer.flush(lake).await?;
+            ep_writer.flush(lake).await?;
+            info!(episode = ep, success, spl, steps = obs.step, "expert episode recorded");
+        }
+        summary.mean_spl = spl_sum / summary.episodes.max(1) as f32;
+        Ok(summary)
+    }
+}
+
+/// One frame as an observations row (JPEG, pose from the simulator).
+fn frame_row(
+    run_id: &str,
+    episode_id: &str,
+    obs: &alldaynav_sim::Observation,
+    pose: [f32; 3],
+    clock: i64,
+) -> Result<ObservationRow, JobError> {
+    Ok(ObservationRow {
+        obs_id: format!("{episode_id}-s{:03}", obs.step),
+        run_id: run_id.to_string(),
+        episode_id: Some(episode_id.to_string()),
+        step: obs.step as i64,
+        t: TimestampMicros(clock + obs.t_micros),
+        pose_x: Some(pose[0]),
+        pose_y: Some(pose[1]),
+        pose_yaw: Some(pose[2]),
+        pose_source: "sim".into(),
+        image: obs.frame.to_jpeg().map_err(|e| JobError::Image(e.to_string()))?,
+        image_format: "jpeg".into(),
+        width: obs.frame.width as i32,
+        height: obs.frame.height as i32,
+        embedding: None::<Embedding>,
+        collision: obs.collision,
+    })
+}

@@ -1,0 +1,262 @@
+//! The built-in simulator: a scene, its grid, the camera and the agent's motion.
+
+use std::time::Instant;
+
+use rand::Rng;
+use serde::{Deserialize, Serialize};
+
+use crate::env::{
+    Action, EpisodeSpec, Environment, GroundTruth, MAX_STEP_M, MAX_TURN_RAD, Observation,
+    STEP_MICROS, StepOutcome, StepTiming,
+};
+use crate::geometry::{Grid, Viewpoint, check_reachability, viewpoint};
+use crate::render::{CameraConfig, Frame, RenderMeta, render};
+use crate::scene::{Scene, SceneFile};
+use crate::SimError;
+
+/// Simulator settings.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct SimConfig {
+    pub camera: CameraConfig,
+    /// Ground-truth success: stopped within this geodesic distance of the goal viewpoint...
+    pub success_radius_m: f32,
+    /// ...and facing within this many degrees of the goal viewpoint's heading.
+    pub success_yaw_deg: f32,
+}
+
+impl Default for SimConfig {
+    fn default() -> Self {
+        Self { camera: CameraConfig::default(), success_radius_m: 1.0, success_yaw_deg: 45.0 }
+    }
+}
+
+/// Wraps an angle to (-pi, pi].
+pub fn wrap(a: f32) -> f32 {
+    let mut a = a % std::f32::consts::TAU;
+    if a > std::f32::consts::PI {
+        a -= std::f32::consts::TAU;
+    } else if a <= -std::f32::consts::PI {
+        a += std::f32::consts::TAU;
+    }
+    a
+}
+
+/// The simulator. Deterministic: no randomness at all after construction except what the
+/// caller passes in (start poses come from the caller's seeded RNG).
+#[derive(Debug, Clone)]
+pub struct Simulator {
+    file: SceneFile,
+    scene: Scene,
+    grid: Grid,
+    main: Vec<bool>,
+    cfg: SimConfig,
+    pose: [f32; 3],
+    step: u32,
+    max_steps: u32,
+    t_micros: i64,
+    path: f32,
+    stopped: bool,
+    goal: Option<[f32; 3]>,
+    goal_field: Option<Vec<f32>>,
+    start_geodesic: Option<f32>,
+}
+
+impl Simulator {
+    /// Validates `file`, rasterises it and checks that every room and object is reachable.
+    pub fn new(file: SceneFile, cfg: SimConfig) -> Result<Self, SimError> {
+        let scene = file.validate()?;
+        let grid = Grid::build(&scene);
+        let main = check_reachability(&scene, &grid)?;
+        // Every state of a dynamic scene must be valid too.
+        for ev in &file.events {
+            let later = file.validate_at_episode(ev.after_episode)?;
+            check_reachability(&later, &Grid::build(&later))?;
+        }
+        let start = scene.starts.first().copied().unwrap_or_else(|| {
+            let c = (0..main.len()).find(|c| main[*c]).unwrap_or(0);
+            let p = grid.centre_of(c);
+            [p[0], p[1], 0.0]
+        });
+        Ok(Self {
+            file,
+            scene,
+            grid,
+            main,
+            cfg,
+            pose: start,
+            step: 0,
+            max_steps: crate::env::MAX_STEPS,
+            t_micros: 0,
+            path: 0.0,
+            stopped: false,
+            goal: None,
+            goal_field: None,
+            start_geodesic: None,
+        })
+    }
+
+    pub fn scene(&self) -> &Scene {
+        &self.scene
+    }
+
+    pub fn grid(&self) -> &Grid {
+        &self.grid
+    }
+
+    pub fn config(&self) -> &SimConfig {
+        &self.cfg
+    }
+
+    /// Mask of the cells in the plan's main connected component.
+    pub fn reachable(&self) -> &[bool] {
+        &self.main
+    }
+
+    /// Renders from any pose (goal images are renders at viewpoints).
+    pub fn render_at(&self, pose: [f32; 3], meta: bool) -> (Frame, Option<RenderMeta>) {
+        render(&self.scene, &self.grid, &self.cfg.camera, pose, meta)
+    }
+
+    /// Goal viewpoint of object `k`.
+    pub fn viewpoint(&self, k: usize) -> Option<Viewpoint> {
+        viewpoint(&self.scene, &self.grid, &self.main, k)
+    }
+
+    /// A uniformly drawn reachable pose.
+    pub fn random_pose(&self, rng: &mut impl Rng) -> [f32; 3] {
+        let cells: Vec<usize> = (0..self.main.len()).filter(|c| self.main[*c]).collect();
+        let c = cells[rng.random_range(0..cells.len())];
+        let p = self.grid.centre_of(c);
+        [p[0], p[1], rng.random_range(-std::f32::consts::PI..std::f32::consts::PI)]
+    }
+
+    /// Moves the scene to the state of episode `index` (dynamic scenes); returns whether it
+    /// changed.
+    pub fn set_episode(&mut self, index: u32) -> Result<bool, SimError> {
+        let applied = self.file.events.iter().filter(|e| e.after_episode <= index).count();
+        if applied == self.scene.events_applied {
+            return Ok(false);
+        }
+        self.scene = self.file.validate_at_episode(index)?;
+        self.grid = Grid::build(&self.scene);
+        self.main = check_reachability(&self.scene, &self.grid)?;
+        Ok(true)
+    }
+
+    /// Distance field to the current goal (cached per episode).
+    pub fn goal_field(&self) -> Option<&[f32]> {
+        self.goal_field.as_deref()
+    }
+
+    pub fn goal(&self) -> Option<[f32; 3]> {
+        self.goal
+    }
+
+    fn observe(&self, collision: bool) -> (Observation, u32) {
+        let t0 = Instant::now();
+        let (frame, _) = self.render_at(self.pose, false);
+        let render_micros = t0.elapsed().as_micros() as u32;
+        (Observation { frame, step: self.step, t_micros: self.t_micros, collision }, render_micros)
+    }
+
+    fn geodesic(&self, p: [f32; 2]) -> Option<f32> {
+        let field = self.goal_field.as_ref()?;
+        let c = self.grid.cell_of(p[0], p[1])?;
+        field[c].is_finite().then_some(field[c])
+    }
+}
+
+impl Environment for Simulator {
+    fn reset(&mut self, spec: &EpisodeSpec) -> Result<Observation, SimError> {
+        self.set_episode(spec.episode_index)?;
+        let [x, y, _] = spec.start;
+        if !self.grid.is_passable(x, y) {
+            return Err(SimError::BadPose { x, y, reason: "not a free position for the agent".into() });
+        }
+        self.pose = [x, y, wrap(spec.start[2])];
+        self.step = 0;
+        self.max_steps = spec.max_steps;
+        self.path = 0.0;
+        self.stopped = false;
+        self.goal = spec.goal;
+        self.goal_field = spec.goal.map(|g| self.grid.distance_field([g[0], g[1]]));
+        // l for SPL: the grid shortest path, string-pulled (the 8-connected grid length
+        // overestimates a straight-line path by up to 8%).
+        self.start_geodesic = self.goal_field.as_ref().and_then(|f| {
+            let path = self.grid.descend(f, [x, y])?;
+            Some(crate::expert::pulled_length(&self.grid, &path))
+        });
+        if spec.goal.is_some() && self.start_geodesic.is_none() {
+            return Err(SimError::BadPose { x, y, reason: "the goal cannot be reached from here".into() });
+        }
+        Ok(self.observe(false).0)
+    }
+
+    fn step(&mut self, action: &Action) -> Result<StepOutcome, SimError> {
+        if self.stopped || self.step >= self.max_steps {
+            return Err(SimError::EpisodeOver);
+        }
+        let t0 = Instant::now();
+        self.step += 1;
+        self.t_micros += STEP_MICROS;
+        let mut collision = false;
+        if action.stop {
+            self.stopped = true;
+        } else {
+            let w = action.waypoints[0].map(|v| if v.is_finite() { v.clamp(-1.0, 1.0) } else { 0.0 });
+            let (fx, fy) = (w[0] * MAX_STEP_M, w[1] * MAX_STEP_M);
+            let len = (fx * fx + fy * fy).sqrt().min(MAX_STEP_M);
+            if len > 1e-6 {
+                let yaw = self.pose[2];
+                let dir = ((fx * yaw.cos() - fy * yaw.sin()) / len, (fx * yaw.sin() + fy * yaw.cos()) / len);
+                // Sub-steps of 2 cm: stop at the last free one on contact.
+                let n = (len / 0.02).ceil() as usize;
+                for _ in 0..n {
+                    let (nx, ny) = (self.pose[0] + dir.0 * len / n as f32, self.pose[1] + dir.1 * len / n as f32);
+                    if !self.grid.is_passable(nx, ny) {
+                        collision = true;
+                        break;
+                    }
+                    self.path += len / n as f32;
+                    self.pose[0] = nx;
+                    self.pose[1] = ny;
+                }
+            }
+            self.pose[2] = wrap(self.pose[2] + w[2] * MAX_TURN_RAD);
+        }
+        let motion_micros = t0.elapsed().as_micros() as u32;
+        let (observation, render_micros) = self.observe(collision);
+        let done = self.stopped || self.step >= self.max_steps;
+        Ok(StepOutcome { observation, collision, done, stopped: self.stopped, timing: StepTiming { motion_micros, render_micros } })
+    }
+
+    fn source(&self) -> String {
+        format!("sim:{}", self.scene.name)
+    }
+}
+
+impl GroundTruth for Simulator {
+    fn true_pose(&self) -> [f32; 3] {
+        self.pose
+    }
+
+    fn geodesic_to_goal(&self) -> Option<f32> {
+        self.geodesic([self.pose[0], self.pose[1]])
+    }
+
+    fn shortest_path_length(&self) -> Option<f32> {
+        self.start_geodesic
+    }
+
+    fn path_length(&self) -> f32 {
+        self.path
+    }
+
+    fn success(&self) -> bool {
+        let (Some(goal), Some(d)) = (self.goal, self.geodesic_to_goal()) else {
+            return false;
+        };
+        self.stopped && d <= self.cfg.success_radius_m && wrap(self.pose[2] - goal[2]).abs().to_degrees() <= self.cfg.success_yaw_deg
+    }
+}
