@@ -38,3 +38,6 @@ pub enum SimError {
     #[error("the episode is over (stopped or at its step cap); call reset")]
     EpisodeOver,
 }
+
+#[cfg(test)]
+mod tests;

@@ -206,10 +206,12 @@ impl Environment for Simulator {
         } else {
             let w = action.waypoints[0].map(|v| if v.is_finite() { v.clamp(-1.0, 1.0) } else { 0.0 });
             let (fx, fy) = (w[0] * MAX_STEP_M, w[1] * MAX_STEP_M);
-            let len = (fx * fx + fy * fy).sqrt().min(MAX_STEP_M);
+            let raw = (fx * fx + fy * fy).sqrt();
+            // Speed limit: at most MAX_STEP_M per step, in the waypoint's direction.
+            let len = raw.min(MAX_STEP_M);
             if len > 1e-6 {
                 let yaw = self.pose[2];
-                let dir = ((fx * yaw.cos() - fy * yaw.sin()) / len, (fx * yaw.sin() + fy * yaw.cos()) / len);
+                let dir = ((fx * yaw.cos() - fy * yaw.sin()) / raw, (fx * yaw.sin() + fy * yaw.cos()) / raw);
                 // Sub-steps of 2 cm: stop at the last free one on contact.
                 let n = (len / 0.02).ceil() as usize;
                 for _ in 0..n {
