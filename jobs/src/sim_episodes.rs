@@ -4,7 +4,7 @@
 
 use alldaynav_lake::{BufferedWriter, CommitPolicy, Lake, WriteContext};
 use alldaynav_schemas::{Embedding, EpisodeRow, ObservationRow, RunRow, TimestampMicros};
-use alldaynav_sim::env::{EpisodeSpec, Environment, GroundTruth, MAX_STEPS};
+use alldaynav_sim::env::{Environment, EpisodeSpec, GroundTruth, MAX_STEPS};
 use alldaynav_sim::expert::{ExpertConfig, expert_action};
 use alldaynav_sim::{SimConfig, Simulator};
 use rand::{Rng, SeedableRng};
@@ -28,7 +28,14 @@ pub struct SimExpertEpisodesConfig {
 
 impl Default for SimExpertEpisodesConfig {
     fn default() -> Self {
-        Self { scene: "S1".into(), episodes: 3, seed: 1, run_id: "sim-expert".into(), max_steps: MAX_STEPS, sim: SimConfig::default() }
+        Self {
+            scene: "S1".into(),
+            episodes: 3,
+            seed: 1,
+            run_id: "sim-expert".into(),
+            max_steps: MAX_STEPS,
+            sim: SimConfig::default(),
+        }
     }
 }
 
@@ -69,8 +76,14 @@ impl SimExpertEpisodesJob {
         )
         .await?;
         let policy = CommitPolicy { max_rows: 1024, ..Default::default() };
-        let mut obs_writer = BufferedWriter::<ObservationRow>::new(WriteContext::new("sim_expert_episodes", &writer), policy);
-        let mut ep_writer = BufferedWriter::<EpisodeRow>::new(WriteContext::new("sim_expert_episodes", &writer), policy);
+        let mut obs_writer = BufferedWriter::<ObservationRow>::new(
+            WriteContext::new("sim_expert_episodes", &writer),
+            policy,
+        );
+        let mut ep_writer = BufferedWriter::<EpisodeRow>::new(
+            WriteContext::new("sim_expert_episodes", &writer),
+            policy,
+        );
         let expert = ExpertConfig::default();
         let mut summary = SimEpisodesSummary::default();
         let mut spl_sum = 0.0;
@@ -79,21 +92,40 @@ impl SimExpertEpisodesJob {
             sim.set_episode(ep)?;
             let k = rng.random_range(0..sim.scene().objects.len());
             let object = sim.scene().objects[k].clone();
-            let vp = sim.viewpoint(k).ok_or_else(|| JobError::Sim(alldaynav_sim::SimError::InvalidScene { item: object.id.clone(), reason: "no viewpoint".into() }))?;
+            let vp = sim.viewpoint(k).ok_or_else(|| {
+                JobError::Sim(alldaynav_sim::SimError::InvalidScene {
+                    item: object.id.clone(),
+                    reason: "no viewpoint".into(),
+                })
+            })?;
             let goal = [vp.x, vp.y, vp.yaw];
             let start = sim.random_pose(&mut rng);
             let episode_id = format!("{}-ep{ep:04}", cfg.run_id);
-            let mut obs = sim.reset(&EpisodeSpec { start, goal: Some(goal), episode_index: ep, max_steps: cfg.max_steps })?;
+            let mut obs = sim.reset(&EpisodeSpec {
+                start,
+                goal: Some(goal),
+                episode_index: ep,
+                max_steps: cfg.max_steps,
+            })?;
             loop {
                 let pose = sim.true_pose();
-                obs_writer.push(lake, frame_row(&cfg.run_id, &episode_id, &obs, pose, clock)?).await?;
+                obs_writer
+                    .push(lake, frame_row(&cfg.run_id, &episode_id, &obs, pose, clock)?)
+                    .await?;
                 summary.frames += 1;
                 let field = sim.goal_field().map(<[f32]>::to_vec).unwrap_or_default();
-                let Some(action) = expert_action(sim.grid(), &field, pose, goal, &expert) else { break };
+                let Some(action) = expert_action(sim.grid(), &field, pose, goal, &expert) else {
+                    break;
+                };
                 let out = sim.step(&action)?;
                 obs = out.observation;
                 if out.done {
-                    obs_writer.push(lake, frame_row(&cfg.run_id, &episode_id, &obs, sim.true_pose(), clock)?).await?;
+                    obs_writer
+                        .push(
+                            lake,
+                            frame_row(&cfg.run_id, &episode_id, &obs, sim.true_pose(), clock)?,
+                        )
+                        .await?;
                     summary.frames += 1;
                     break;
                 }
@@ -120,7 +152,14 @@ impl SimExpertEpisodesJob {
                         start_x: start[0],
                         start_y: start[1],
                         start_yaw: start[2],
-                        outcome: if success { "success" } else if obs.step >= cfg.max_steps { "timeout" } else { "stopped_short" }.into(),
+                        outcome: if success {
+                            "success"
+                        } else if obs.step >= cfg.max_steps {
+                            "timeout"
+                        } else {
+                            "stopped_short"
+                        }
+                        .into(),
                         success,
                         spl: Some(spl),
                         length: obs.step as i64,

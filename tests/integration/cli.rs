@@ -187,6 +187,12 @@ fn every_command_has_help_with_an_example() {
         vec!["lake", "tag"],
         vec!["lake", "export"],
         vec!["lake", "compact"],
+        vec!["sim", "render"],
+        vec!["sim", "map"],
+        vec!["sim", "validate"],
+        vec!["sim", "generate"],
+        vec!["sim", "episodes"],
+        vec!["bench", "render"],
     ] {
         let mut args = cmd.clone();
         args.push("--help");

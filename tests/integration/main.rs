@@ -7,6 +7,7 @@ mod export;
 mod lake_api;
 mod s3;
 mod sample;
+mod sim;
 mod sql;
 
 use std::path::{Path, PathBuf};

@@ -4,7 +4,7 @@
 use std::path::PathBuf;
 use std::time::Instant;
 
-use alldaynav_sim::env::{EpisodeSpec, Environment, GroundTruth, MAX_STEPS};
+use alldaynav_sim::env::{Environment, EpisodeSpec, GroundTruth, MAX_STEPS};
 use alldaynav_sim::expert::{ExpertConfig, expert_action};
 use alldaynav_sim::{SimConfig, Simulator, generate, map, scenes};
 use anyhow::{Context, Result, bail};
@@ -23,6 +23,9 @@ pub enum SimCommand {
         /// x,y,heading in metres and degrees; the scene's first start pose when absent.
         #[arg(long, allow_hyphen_values = true)]
         pose: Option<String>,
+        /// Render the goal image of this object (from its viewpoint) instead of --pose.
+        #[arg(long, conflicts_with = "pose")]
+        at_object: Option<String>,
         #[arg(long, default_value = "frame.png")]
         out: PathBuf,
         /// Also print what the frame shows (objects, pixel shares, room).
@@ -82,7 +85,11 @@ pub enum SimCommand {
 }
 
 fn parse_pose(s: &str) -> Result<[f32; 3]> {
-    let v: Vec<f32> = s.split(',').map(|p| p.trim().parse::<f32>()).collect::<Result<_, _>>().with_context(|| format!("--pose `{s}` must be x,y,heading_degrees"))?;
+    let v: Vec<f32> = s
+        .split(',')
+        .map(|p| p.trim().parse::<f32>())
+        .collect::<Result<_, _>>()
+        .with_context(|| format!("--pose `{s}` must be x,y,heading_degrees"))?;
     if v.len() != 3 {
         bail!("--pose `{s}` must be x,y,heading_degrees");
     }
@@ -92,22 +99,47 @@ fn parse_pose(s: &str) -> Result<[f32; 3]> {
 pub async fn run(cmd: SimCommand, lake_uri: &str) -> Result<()> {
     match cmd {
         SimCommand::Episodes { scene, episodes, seed, run } => {
-            let lake = alldaynav_lake::Lake::create(lake_uri, alldaynav_lake::LakeOptions::from_env()).await?;
+            let lake =
+                alldaynav_lake::Lake::create(lake_uri, alldaynav_lake::LakeOptions::from_env())
+                    .await?;
             let job = alldaynav_jobs::SimExpertEpisodesJob {
-                config: alldaynav_jobs::SimExpertEpisodesConfig { scene, episodes, seed, run_id: run, ..Default::default() },
+                config: alldaynav_jobs::SimExpertEpisodesConfig {
+                    scene,
+                    episodes,
+                    seed,
+                    run_id: run,
+                    ..Default::default()
+                },
             };
             let s = job.run(&lake).await?;
-            println!("recorded {} episodes, {} frames, {} successes, mean SPL {:.3} in {}", s.episodes, s.frames, s.successes, s.mean_spl, lake.uri());
+            println!(
+                "recorded {} episodes, {} frames, {} successes, mean SPL {:.3} in {}",
+                s.episodes,
+                s.frames,
+                s.successes,
+                s.mean_spl,
+                lake.uri()
+            );
             Ok(())
         }
-        SimCommand::Render { scene, pose, out, meta, width, height } => {
+        SimCommand::Render { scene, pose, at_object, out, meta, width, height } => {
             let mut cfg = SimConfig::default();
             cfg.camera.width = width;
             cfg.camera.height = height;
             let sim = Simulator::new(scenes::load(&scene)?, cfg)?;
-            let pose = match pose {
-                Some(p) => parse_pose(&p)?,
-                None => {
+            let pose = match (pose, at_object) {
+                (Some(p), _) => parse_pose(&p)?,
+                (None, Some(id)) => {
+                    let k = sim
+                        .scene()
+                        .objects
+                        .iter()
+                        .position(|o| o.id == id)
+                        .with_context(|| format!("scene `{scene}` has no object `{id}`"))?;
+                    let vp = sim.viewpoint(k).context("object has no viewpoint")?;
+                    [vp.x, vp.y, vp.yaw]
+                }
+                (None, None) => {
                     let s = sim.scene().starts.first().copied().unwrap_or([1.0, 1.0, 0.0]);
                     [s[0], s[1], s[2].to_radians()]
                 }
@@ -116,7 +148,8 @@ pub async fn run(cmd: SimCommand, lake_uri: &str) -> Result<()> {
                 bail!("pose ({}, {}) is not a free position in scene `{scene}`", pose[0], pose[1]);
             }
             let (frame, m) = sim.render_at(pose, meta);
-            std::fs::write(&out, frame.to_png()?).with_context(|| format!("cannot write `{}`", out.display()))?;
+            std::fs::write(&out, frame.to_png()?)
+                .with_context(|| format!("cannot write `{}`", out.display()))?;
             println!("wrote {} ({}x{})", out.display(), frame.width, frame.height);
             if let Some(m) = m {
                 println!("{}", serde_json::to_string_pretty(&m)?);
@@ -128,7 +161,12 @@ pub async fn run(cmd: SimCommand, lake_uri: &str) -> Result<()> {
             let (trajectory, goal) = match goal_object {
                 None => (vec![], None),
                 Some(id) => {
-                    let k = sim.scene().objects.iter().position(|o| o.id == id).with_context(|| format!("scene `{scene}` has no object `{id}`"))?;
+                    let k = sim
+                        .scene()
+                        .objects
+                        .iter()
+                        .position(|o| o.id == id)
+                        .with_context(|| format!("scene `{scene}` has no object `{id}`"))?;
                     let vp = sim.viewpoint(k).context("object has no viewpoint")?;
                     let goal = [vp.x, vp.y, vp.yaw];
                     let s = sim.scene().starts.first().copied().unwrap_or([1.0, 1.0, 0.0]);
@@ -139,13 +177,29 @@ pub async fn run(cmd: SimCommand, lake_uri: &str) -> Result<()> {
             };
             let img = map::top_down(sim.scene(), sim.grid(), &trajectory, goal);
             img.save(&out).with_context(|| format!("cannot write `{}`", out.display()))?;
-            println!("wrote {} ({} m2, {} rooms, {} objects)", out.display(), sim.scene().area(), sim.scene().rooms.len(), sim.scene().objects.len());
+            println!(
+                "wrote {} ({} m2, {} rooms, {} objects)",
+                out.display(),
+                sim.scene().area(),
+                sim.scene().rooms.len(),
+                sim.scene().objects.len()
+            );
             Ok(())
         }
         SimCommand::Validate { file } => {
             let sim = Simulator::new(scenes::load(&file)?, SimConfig::default())?;
             let s = sim.scene();
-            println!("ok: `{}` has {} rooms, {} doors, {} windows, {} objects, {} starts, {} events; {:.1} m2", s.name, s.rooms.len(), s.doors.len(), s.windows.len(), s.objects.len(), s.starts.len(), s.file.events.len(), s.area());
+            println!(
+                "ok: `{}` has {} rooms, {} doors, {} windows, {} objects, {} starts, {} events; {:.1} m2",
+                s.name,
+                s.rooms.len(),
+                s.doors.len(),
+                s.windows.len(),
+                s.objects.len(),
+                s.starts.len(),
+                s.file.events.len(),
+                s.area()
+            );
             Ok(())
         }
         SimCommand::Generate { out, eval, seeds } => {
@@ -163,7 +217,13 @@ pub async fn run(cmd: SimCommand, lake_uri: &str) -> Result<()> {
                 let path = out.join(format!("{}.json", f.name));
                 std::fs::write(&path, f.to_json() + "\n")?;
                 let sim = Simulator::new(f, SimConfig::default())?;
-                println!("wrote {} ({:.0} m2, {} rooms, {} objects)", path.display(), sim.scene().area(), sim.scene().rooms.len(), sim.scene().objects.len());
+                println!(
+                    "wrote {} ({:.0} m2, {} rooms, {} objects)",
+                    path.display(),
+                    sim.scene().area(),
+                    sim.scene().rooms.len(),
+                    sim.scene().objects.len()
+                );
             }
             Ok(())
         }
@@ -171,13 +231,18 @@ pub async fn run(cmd: SimCommand, lake_uri: &str) -> Result<()> {
 }
 
 /// Runs the expert from `start` to `goal` and returns the poses visited.
-pub fn expert_rollout(sim: &mut Simulator, start: [f32; 3], goal: [f32; 3]) -> Result<Vec<[f32; 3]>> {
+pub fn expert_rollout(
+    sim: &mut Simulator,
+    start: [f32; 3],
+    goal: [f32; 3],
+) -> Result<Vec<[f32; 3]>> {
     sim.reset(&EpisodeSpec { start, goal: Some(goal), episode_index: 0, max_steps: MAX_STEPS })?;
     let mut traj = vec![sim.true_pose()];
     let cfg = ExpertConfig::default();
     loop {
         let field = sim.goal_field().context("no goal field")?.to_vec();
-        let action = expert_action(sim.grid(), &field, sim.true_pose(), goal, &cfg).context("goal unreachable from the current pose")?;
+        let action = expert_action(sim.grid(), &field, sim.true_pose(), goal, &cfg)
+            .context("goal unreachable from the current pose")?;
         let out = sim.step(&action)?;
         traj.push(sim.true_pose());
         if out.done {
@@ -211,7 +276,11 @@ pub fn bench_render(scene: &str, frames: u32, width: u32, height: u32) -> Result
     }
     let dt_meta = t1.elapsed().as_secs_f64();
     println!("scene {scene}, {width}x{height}, {frames} frames on one thread");
-    println!("render:           {:8.0} frames/s  ({:.1} us/frame)", frames as f64 / dt, dt * 1e6 / frames as f64);
+    println!(
+        "render:           {:8.0} frames/s  ({:.1} us/frame)",
+        frames as f64 / dt,
+        dt * 1e6 / frames as f64
+    );
     println!("render + metadata {:8.0} frames/s", (frames / 4) as f64 / dt_meta);
     println!("(checksum {checksum})");
     Ok(())

@@ -23,7 +23,13 @@ impl Default for ExpertConfig {
 
 /// The expert's action at `pose` given the goal's distance field and goal pose; `None` when
 /// the goal cannot be reached from `pose`.
-pub fn expert_action(grid: &Grid, field: &[f32], pose: [f32; 3], goal: [f32; 3], cfg: &ExpertConfig) -> Option<Action> {
+pub fn expert_action(
+    grid: &Grid,
+    field: &[f32],
+    pose: [f32; 3],
+    goal: [f32; 3],
+    cfg: &ExpertConfig,
+) -> Option<Action> {
     let c = grid.cell_of(pose[0], pose[1])?;
     let remaining = field[c];
     if !remaining.is_finite() {

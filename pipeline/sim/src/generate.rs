@@ -11,7 +11,10 @@ use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
 use crate::geometry::{Grid, check_reachability, main_component, viewpoint};
-use crate::scene::{DoorSpec, EventKind, EventSpec, ObjectSpec, RoomSpec, SCENE_FORMAT_VERSION, SceneFile, Side, WindowSpec};
+use crate::scene::{
+    DoorSpec, EventKind, EventSpec, ObjectSpec, RoomSpec, SCENE_FORMAT_VERSION, SceneFile, Side,
+    WindowSpec,
+};
 use crate::vocab::{CATEGORIES, Shape};
 
 /// Generator settings.
@@ -39,7 +42,22 @@ impl GeneratorConfig {
     }
 }
 
-const KINDS: &[&str] = &["living room", "kitchen", "bedroom", "bathroom", "office", "hallway", "dining room", "laundry room", "bedroom", "office", "living room", "bedroom", "bathroom", "kitchen"];
+const KINDS: &[&str] = &[
+    "living room",
+    "kitchen",
+    "bedroom",
+    "bathroom",
+    "office",
+    "hallway",
+    "dining room",
+    "laundry room",
+    "bedroom",
+    "office",
+    "living room",
+    "bedroom",
+    "bathroom",
+    "kitchen",
+];
 
 /// Uniform in [lo, hi), or `lo` when the range is empty.
 fn uniform(rng: &mut ChaCha8Rng, lo: f32, hi: f32) -> f32 {
@@ -56,7 +74,9 @@ fn partition(rng: &mut ChaCha8Rng, w: f32, h: f32, n: usize) -> Vec<[f32; 4]> {
     let mut guard = 0;
     while rooms.len() < n && guard < 200 {
         guard += 1;
-        rooms.sort_by(|a, b| ((b[2] - b[0]) * (b[3] - b[1])).total_cmp(&((a[2] - a[0]) * (a[3] - a[1]))));
+        rooms.sort_by(|a, b| {
+            ((b[2] - b[0]) * (b[3] - b[1])).total_cmp(&((a[2] - a[0]) * (a[3] - a[1])))
+        });
         let pick = rng.random_range(0..rooms.len().min(2));
         let r = rooms[pick];
         let (rw, rh) = (r[2] - r[0], r[3] - r[1]);
@@ -75,7 +95,9 @@ fn partition(rng: &mut ChaCha8Rng, w: f32, h: f32, n: usize) -> Vec<[f32; 4]> {
             rooms.push([r[0], r[1] + cut, r[2], r[3]]);
         }
     }
-    rooms.sort_by(|a, b| (a[1], a[0]).partial_cmp(&(b[1], b[0])).unwrap_or(std::cmp::Ordering::Equal));
+    rooms.sort_by(|a, b| {
+        (a[1], a[0]).partial_cmp(&(b[1], b[0])).unwrap_or(std::cmp::Ordering::Equal)
+    });
     rooms
 }
 
@@ -99,7 +121,9 @@ fn shared_wall(a: [f32; 4], b: [f32; 4]) -> Option<(bool, f32, f32, f32)> {
 /// reachability checks (objects without a reachable viewpoint are left out).
 pub fn generate(seed: u64, cfg: &GeneratorConfig, name: &str) -> SceneFile {
     for attempt in 0..64u64 {
-        let mut rng = ChaCha8Rng::seed_from_u64(seed.wrapping_mul(0x9E37_79B9_7F4A_7C15).wrapping_add(attempt));
+        let mut rng = ChaCha8Rng::seed_from_u64(
+            seed.wrapping_mul(0x9E37_79B9_7F4A_7C15).wrapping_add(attempt),
+        );
         if let Some(file) = try_generate(&mut rng, cfg, name) {
             return file;
         }
@@ -109,10 +133,21 @@ pub fn generate(seed: u64, cfg: &GeneratorConfig, name: &str) -> SceneFile {
         format: "alldaynav-scene".into(),
         version: SCENE_FORMAT_VERSION,
         name: name.into(),
-        rooms: vec![RoomSpec { name: "living room".into(), kind: "living room".into(), rect: [0.0, 0.0, 6.0, 5.0] }],
+        rooms: vec![RoomSpec {
+            name: "living room".into(),
+            kind: "living room".into(),
+            rect: [0.0, 0.0, 6.0, 5.0],
+        }],
         doors: vec![],
         windows: vec![],
-        objects: vec![ObjectSpec { id: "sofa-1".into(), category: "sofa".into(), colour: "red".into(), size: "medium".into(), at: [3.0, 0.6], facing: Side::North }],
+        objects: vec![ObjectSpec {
+            id: "sofa-1".into(),
+            category: "sofa".into(),
+            colour: "red".into(),
+            size: "medium".into(),
+            at: [3.0, 0.6],
+            facing: Side::North,
+        }],
         starts: vec![[3.0, 3.0, 0.0]],
         events: vec![],
     }
@@ -195,7 +230,12 @@ fn try_generate(rng: &mut ChaCha8Rng, cfg: &GeneratorConfig, name: &str) -> Opti
             continue;
         }
         let from = snap(uniform(rng, lo + 0.3, hi - 0.3 - span)).max(lo + 0.3);
-        windows.push(WindowSpec { room: r.name.clone(), side, from, to: (from + span).min(hi - 0.3) });
+        windows.push(WindowSpec {
+            room: r.name.clone(),
+            side,
+            from,
+            to: (from + span).min(hi - 0.3),
+        });
     }
     let mut file = SceneFile {
         format: "alldaynav-scene".into(),
@@ -212,15 +252,20 @@ fn try_generate(rng: &mut ChaCha8Rng, cfg: &GeneratorConfig, name: &str) -> Opti
     // Objects: against walls, facing into the room; each kept only if the scene stays valid.
     let mut per_cat = std::collections::BTreeMap::<&str, usize>::new();
     for r in file.rooms.clone() {
-        let fits: Vec<_> = CATEGORIES.iter().filter(|c| c.rooms.contains(&r.kind.as_str()) && c.shape != Shape::Flat).collect();
+        let fits: Vec<_> = CATEGORIES
+            .iter()
+            .filter(|c| c.rooms.contains(&r.kind.as_str()) && c.shape != Shape::Flat)
+            .collect();
         let k = rng.random_range(cfg.objects_per_room.0..=cfg.objects_per_room.1).min(fits.len());
         let mut chosen: Vec<_> = fits.clone();
         chosen.shuffle(rng);
         let mut wanted: Vec<_> = chosen.into_iter().take(k).collect();
-        if rng.random_bool(0.4) {
-            if let Some(rug) = CATEGORIES.iter().find(|c| c.shape == Shape::Flat && c.rooms.contains(&r.kind.as_str())) {
-                wanted.push(rug);
-            }
+        if rng.random_bool(0.4)
+            && let Some(rug) = CATEGORIES
+                .iter()
+                .find(|c| c.shape == Shape::Flat && c.rooms.contains(&r.kind.as_str()))
+        {
+            wanted.push(rug);
         }
         for cat in wanted {
             let colour = cat.colours[rng.random_range(0..cat.colours.len())];
@@ -243,7 +288,14 @@ fn try_generate(rng: &mut ChaCha8Rng, cfg: &GeneratorConfig, name: &str) -> Opti
                     }
                 };
                 let at = [(at[0] * 20.0).round() / 20.0, (at[1] * 20.0).round() / 20.0];
-                file.objects.push(ObjectSpec { id: id.clone(), category: cat.name.into(), colour: colour.into(), size: size.into(), at, facing });
+                file.objects.push(ObjectSpec {
+                    id: id.clone(),
+                    category: cat.name.into(),
+                    colour: colour.into(),
+                    size: size.into(),
+                    at,
+                    facing,
+                });
                 if file.validate().is_ok() {
                     break;
                 }
@@ -283,13 +335,22 @@ fn try_generate(rng: &mut ChaCha8Rng, cfg: &GeneratorConfig, name: &str) -> Opti
 /// A fingerprint of a scene's layout and furniture (not its name or schedule).
 pub fn fingerprint(file: &SceneFile) -> u64 {
     let mut h = std::collections::hash_map::DefaultHasher::new();
-    let body = serde_json::json!({"rooms": file.rooms, "doors": file.doors, "objects": file.objects});
+    let body =
+        serde_json::json!({"rooms": file.rooms, "doors": file.doors, "objects": file.objects});
     body.to_string().hash(&mut h);
     h.finish()
 }
 
 /// Seeds of the held-out evaluation scenes (never used for training scenes).
-const EVAL_SEEDS: [(&str, u64); 7] = [("S1", 0xE7A1_0001), ("S2", 0xE7A1_0002), ("S3", 0xE7A1_0003), ("S4", 0xE7A1_0004), ("S5", 0xE7A1_0005), ("large", 0xE7A1_0100), ("dynamic", 0xE7A1_0200)];
+const EVAL_SEEDS: [(&str, u64); 7] = [
+    ("S1", 0xE7A1_0001),
+    ("S2", 0xE7A1_0002),
+    ("S3", 0xE7A1_0003),
+    ("S4", 0xE7A1_0004),
+    ("S5", 0xE7A1_0005),
+    ("large", 0xE7A1_0100),
+    ("dynamic", 0xE7A1_0200),
+];
 
 /// The evaluation scenes as the generator makes them (the committed files in
 /// `data_samples/scenes/` are these, and a test keeps them equal).
@@ -297,7 +358,11 @@ pub fn eval_scene(name: &str) -> Option<SceneFile> {
     let (_, seed) = EVAL_SEEDS.iter().find(|(n, _)| *n == name)?;
     let mut file = match name {
         "large" => generate(*seed, &GeneratorConfig::large(), name),
-        _ => generate(*seed, &GeneratorConfig { width: (10.0, 10.0), depth: (8.0, 8.0), ..Default::default() }, name),
+        _ => generate(
+            *seed,
+            &GeneratorConfig { width: (10.0, 10.0), depth: (8.0, 8.0), ..Default::default() },
+            name,
+        ),
     };
     if name == "dynamic" {
         add_schedule(&mut file, *seed);
@@ -315,11 +380,15 @@ pub fn eval_scene_names() -> Vec<&'static str> {
 fn add_schedule(file: &mut SceneFile, seed: u64) {
     let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0xD1);
     let at = 30;
-    let mut ids: Vec<String> = file.objects.iter().filter(|o| o.category != "rug").map(|o| o.id.clone()).collect();
+    let mut ids: Vec<String> =
+        file.objects.iter().filter(|o| o.category != "rug").map(|o| o.id.clone()).collect();
     ids.shuffle(&mut rng);
     let try_event = |file: &mut SceneFile, ev: EventSpec| {
         file.events.push(ev);
-        let ok = file.validate_at_episode(at).ok().is_some_and(|s| check_reachability(&s, &Grid::build(&s)).is_ok());
+        let ok = file
+            .validate_at_episode(at)
+            .ok()
+            .is_some_and(|s| check_reachability(&s, &Grid::build(&s)).is_ok());
         if !ok {
             file.events.pop();
         }
@@ -332,8 +401,17 @@ fn add_schedule(file: &mut SceneFile, seed: u64) {
         }
         for _ in 0..30 {
             let r = &file.rooms[rng.random_range(0..file.rooms.len())];
-            let to = [snap(rng.random_range(r.rect[0] + 0.8..r.rect[2] - 0.8)), snap(rng.random_range(r.rect[1] + 0.8..r.rect[3] - 0.8))];
-            if try_event(file, EventSpec { after_episode: at, change: EventKind::Move { object: id.clone(), to, facing: None } }) {
+            let to = [
+                snap(rng.random_range(r.rect[0] + 0.8..r.rect[2] - 0.8)),
+                snap(rng.random_range(r.rect[1] + 0.8..r.rect[3] - 0.8)),
+            ];
+            if try_event(
+                file,
+                EventSpec {
+                    after_episode: at,
+                    change: EventKind::Move { object: id.clone(), to, facing: None },
+                },
+            ) {
                 moved += 1;
                 break;
             }
@@ -344,9 +422,20 @@ fn add_schedule(file: &mut SceneFile, seed: u64) {
     }
     for _ in 0..30 {
         let r = &file.rooms[rng.random_range(0..file.rooms.len())];
-        let to = [snap(rng.random_range(r.rect[0] + 0.8..r.rect[2] - 0.8)), snap(rng.random_range(r.rect[1] + 0.8..r.rect[3] - 0.8))];
-        let obj = ObjectSpec { id: "plant-new".into(), category: "plant".into(), colour: "green".into(), size: "large".into(), at: to, facing: Side::North };
-        if try_event(file, EventSpec { after_episode: at, change: EventKind::Add { object: obj } }) {
+        let to = [
+            snap(rng.random_range(r.rect[0] + 0.8..r.rect[2] - 0.8)),
+            snap(rng.random_range(r.rect[1] + 0.8..r.rect[3] - 0.8)),
+        ];
+        let obj = ObjectSpec {
+            id: "plant-new".into(),
+            category: "plant".into(),
+            colour: "green".into(),
+            size: "large".into(),
+            at: to,
+            facing: Side::North,
+        };
+        if try_event(file, EventSpec { after_episode: at, change: EventKind::Add { object: obj } })
+        {
             break;
         }
     }
@@ -355,10 +444,15 @@ fn add_schedule(file: &mut SceneFile, seed: u64) {
 /// A training scene: `generate` with a seed namespace disjoint from the evaluation seeds,
 /// redrawn whenever its fingerprint equals an evaluation scene's.
 pub fn training_scene(seed: u64) -> SceneFile {
-    let eval: BTreeSet<u64> = eval_scene_names().iter().filter_map(|n| eval_scene(n)).map(|f| fingerprint(&f)).collect();
+    let eval: BTreeSet<u64> =
+        eval_scene_names().iter().filter_map(|n| eval_scene(n)).map(|f| fingerprint(&f)).collect();
     let mut k = 0u64;
     loop {
-        let file = generate(seed.wrapping_mul(2).wrapping_add(k << 40) ^ 0x7A1A_0000_0000, &GeneratorConfig::default(), &format!("train-{seed}"));
+        let file = generate(
+            seed.wrapping_mul(2).wrapping_add(k << 40) ^ 0x7A1A_0000_0000,
+            &GeneratorConfig::default(),
+            &format!("train-{seed}"),
+        );
         if !eval.contains(&fingerprint(&file)) {
             return file;
         }

@@ -59,7 +59,9 @@ impl Grid {
         let h = ((by1 - by0 + 0.4) / CELL).ceil() as usize;
         let mut cells = vec![Cell::Void; w * h];
         let mut room = vec![u8::MAX; w * h];
-        let centre = |i: usize, j: usize| (origin[0] + (i as f32 + 0.5) * CELL, origin[1] + (j as f32 + 0.5) * CELL);
+        let centre = |i: usize, j: usize| {
+            (origin[0] + (i as f32 + 0.5) * CELL, origin[1] + (j as f32 + 0.5) * CELL)
+        };
         let half_t = WALL_THICKNESS / 2.0;
         for j in 0..h {
             for i in 0..w {
@@ -68,7 +70,10 @@ impl Grid {
                 if let Some(r) = scene.room_at(x, y) {
                     room[idx] = r as u8;
                     let rect = scene.rooms[r].rect;
-                    let near_wall = x - rect[0] < half_t || rect[2] - x < half_t || y - rect[1] < half_t || rect[3] - y < half_t;
+                    let near_wall = x - rect[0] < half_t
+                        || rect[2] - x < half_t
+                        || y - rect[1] < half_t
+                        || rect[3] - y < half_t;
                     cells[idx] = if near_wall { Cell::Wall } else { Cell::Free };
                 } else {
                     // Just outside the plan: the outer half of the boundary wall.
@@ -84,7 +89,11 @@ impl Grid {
         }
         // Doors: carve the opening through the wall band.
         for d in &scene.doors {
-            let (hx, hy) = if d.vertical { (half_t + CELL, d.width / 2.0) } else { (d.width / 2.0, half_t + CELL) };
+            let (hx, hy) = if d.vertical {
+                (half_t + CELL, d.width / 2.0)
+            } else {
+                (d.width / 2.0, half_t + CELL)
+            };
             for j in 0..h {
                 for i in 0..w {
                     let (x, y) = centre(i, j);
@@ -109,10 +118,18 @@ impl Grid {
                     }
                     let (x, y) = centre(i, j);
                     let on = match win.side {
-                        Side::North => (y - rect[3]).abs() <= half_t + 1e-3 && x >= win.from && x <= win.to,
-                        Side::South => (y - rect[1]).abs() <= half_t + 1e-3 && x >= win.from && x <= win.to,
-                        Side::East => (x - rect[2]).abs() <= half_t + 1e-3 && y >= win.from && y <= win.to,
-                        Side::West => (x - rect[0]).abs() <= half_t + 1e-3 && y >= win.from && y <= win.to,
+                        Side::North => {
+                            (y - rect[3]).abs() <= half_t + 1e-3 && x >= win.from && x <= win.to
+                        }
+                        Side::South => {
+                            (y - rect[1]).abs() <= half_t + 1e-3 && x >= win.from && x <= win.to
+                        }
+                        Side::East => {
+                            (x - rect[2]).abs() <= half_t + 1e-3 && y >= win.from && y <= win.to
+                        }
+                        Side::West => {
+                            (x - rect[0]).abs() <= half_t + 1e-3 && y >= win.from && y <= win.to
+                        }
                     };
                     if on {
                         cells[idx] = Cell::Window;
@@ -128,7 +145,10 @@ impl Grid {
                 for i in 0..w {
                     let (x, y) = centre(i, j);
                     let idx = j * w + i;
-                    if (x - o.x).abs() < o.half[0] && (y - o.y).abs() < o.half[1] && cells[idx] == Cell::Free {
+                    if (x - o.x).abs() < o.half[0]
+                        && (y - o.y).abs() < o.half[1]
+                        && cells[idx] == Cell::Free
+                    {
                         cells[idx] = Cell::Object(k as u16);
                     }
                 }
@@ -157,7 +177,11 @@ impl Grid {
                 }
                 out[j * self.w + i] = offsets.iter().all(|(di, dj)| {
                     let (ii, jj) = (i as isize + di, j as isize + dj);
-                    ii >= 0 && jj >= 0 && (ii as usize) < self.w && (jj as usize) < self.h && self.cells[jj as usize * self.w + ii as usize] == Cell::Free
+                    ii >= 0
+                        && jj >= 0
+                        && (ii as usize) < self.w
+                        && (jj as usize) < self.h
+                        && self.cells[jj as usize * self.w + ii as usize] == Cell::Free
                 });
             }
         }
@@ -194,8 +218,10 @@ impl Grid {
         let step_j: isize = if dy >= 0.0 { 1 } else { -1 };
         let t_dx = if dx.abs() < 1e-9 { f32::INFINITY } else { (1.0 / dx).abs() };
         let t_dy = if dy.abs() < 1e-9 { f32::INFINITY } else { (1.0 / dy).abs() };
-        let mut t_max_x = if dx >= 0.0 { (i as f32 + 1.0 - gx) * t_dx } else { (gx - i as f32) * t_dx };
-        let mut t_max_y = if dy >= 0.0 { (j as f32 + 1.0 - gy) * t_dy } else { (gy - j as f32) * t_dy };
+        let mut t_max_x =
+            if dx >= 0.0 { (i as f32 + 1.0 - gx) * t_dx } else { (gx - i as f32) * t_dx };
+        let mut t_max_y =
+            if dy >= 0.0 { (j as f32 + 1.0 - gy) * t_dy } else { (gy - j as f32) * t_dy };
         let mut last_room = self.cell_of(x, y).map_or(0, |c| self.room[c]);
         let max_t = max_dist / CELL;
         loop {
@@ -211,14 +237,26 @@ impl Grid {
                 (t, false)
             };
             if t > max_t || i < 0 || j < 0 || i as usize >= self.w || j as usize >= self.h {
-                return WallHit { dist: max_dist, x_side, along: 0.0, window: false, room: last_room };
+                return WallHit {
+                    dist: max_dist,
+                    x_side,
+                    along: 0.0,
+                    window: false,
+                    room: last_room,
+                };
             }
             let idx = j as usize * self.w + i as usize;
             match self.cells[idx] {
                 Cell::Wall | Cell::Window | Cell::Void => {
                     let dist = t * CELL;
                     let along = if x_side { y + dy * dist } else { x + dx * dist };
-                    return WallHit { dist, x_side, along, window: self.cells[idx] == Cell::Window, room: last_room };
+                    return WallHit {
+                        dist,
+                        x_side,
+                        along,
+                        window: self.cells[idx] == Cell::Window,
+                        room: last_room,
+                    };
                 }
                 _ => {
                     if self.room[idx] != u8::MAX {
@@ -279,7 +317,8 @@ impl Grid {
     /// orthogonal cells are passable (no corner cutting).
     pub fn neighbours(&self, c: usize) -> impl Iterator<Item = (usize, f32)> + '_ {
         let (i, j) = ((c % self.w) as isize, (c / self.w) as isize);
-        const D: [(isize, isize); 8] = [(1, 0), (-1, 0), (0, 1), (0, -1), (1, 1), (1, -1), (-1, 1), (-1, -1)];
+        const D: [(isize, isize); 8] =
+            [(1, 0), (-1, 0), (0, 1), (0, -1), (1, 1), (1, -1), (-1, 1), (-1, -1)];
         D.iter().filter_map(move |(di, dj)| {
             let (ni, nj) = (i + di, j + dj);
             if ni < 0 || nj < 0 || ni as usize >= self.w || nj as usize >= self.h {
@@ -310,7 +349,8 @@ impl Grid {
         }
         let mut path = vec![self.centre_of(c)];
         while field[c] > 0.0 {
-            let next = self.neighbours(c).min_by(|a, b| (field[a.0] + 0.0).total_cmp(&field[b.0]))?;
+            let next =
+                self.neighbours(c).min_by(|a, b| (field[a.0] + 0.0).total_cmp(&field[b.0]))?;
             if field[next.0] >= field[c] {
                 return None;
             }
@@ -387,7 +427,8 @@ pub fn main_component(grid: &Grid) -> Vec<bool> {
     for l in labels.iter().filter(|l| **l != u32::MAX) {
         *sizes.entry(*l).or_default() += 1;
     }
-    let main_label = sizes.iter().max_by_key(|(l, n)| (**n, std::cmp::Reverse(**l))).map(|(l, _)| *l);
+    let main_label =
+        sizes.iter().max_by_key(|(l, n)| (**n, std::cmp::Reverse(**l))).map(|(l, _)| *l);
     labels.iter().map(|l| Some(*l) == main_label).collect()
 }
 
@@ -396,7 +437,10 @@ pub fn main_component(grid: &Grid) -> Vec<bool> {
 pub fn check_reachability(scene: &Scene, grid: &Grid) -> Result<Vec<bool>, SimError> {
     let main = main_component(grid);
     if !main.iter().any(|m| *m) {
-        return Err(SimError::InvalidScene { item: "rooms".into(), reason: "no space an agent fits in".into() });
+        return Err(SimError::InvalidScene {
+            item: "rooms".into(),
+            reason: "no space an agent fits in".into(),
+        });
     }
     for (r, room) in scene.rooms.iter().enumerate() {
         let reachable = (0..main.len()).any(|c| main[c] && grid.room[c] == r as u8);
@@ -411,7 +455,8 @@ pub fn check_reachability(scene: &Scene, grid: &Grid) -> Result<Vec<bool>, SimEr
         if viewpoint(scene, grid, &main, k).is_none() {
             return Err(SimError::InvalidScene {
                 item: format!("objects[{k}] `{}`", o.id),
-                reason: "unreachable goal: no free, reachable viewpoint with a line of sight".into(),
+                reason: "unreachable goal: no free, reachable viewpoint with a line of sight"
+                    .into(),
             });
         }
     }

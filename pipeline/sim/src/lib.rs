@@ -17,7 +17,7 @@ pub mod scenes;
 pub mod sim;
 pub mod vocab;
 
-pub use env::{Action, EpisodeSpec, Environment, GroundTruth, Observation, StepOutcome};
+pub use env::{Action, Environment, EpisodeSpec, GroundTruth, Observation, StepOutcome};
 pub use render::{CameraConfig, Frame, RenderMeta};
 pub use scene::{Scene, SceneFile};
 pub use sim::{SimConfig, Simulator};

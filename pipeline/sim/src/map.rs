@@ -44,7 +44,12 @@ fn disc(img: &mut RgbImage, p: (i64, i64), r: i64, c: [u8; 3]) {
 /// Renders the map: floors tinted by room kind, walls black, windows blue, objects in their
 /// colour, unreachable free space hatched grey; then the trajectory (red), start (green) and
 /// goal (blue, with its heading).
-pub fn top_down(scene: &Scene, grid: &Grid, trajectory: &[[f32; 3]], goal: Option<[f32; 3]>) -> RgbImage {
+pub fn top_down(
+    scene: &Scene,
+    grid: &Grid,
+    trajectory: &[[f32; 3]],
+    goal: Option<[f32; 3]>,
+) -> RgbImage {
     let mut img = RgbImage::new(grid.w as u32 * PX, grid.h as u32 * PX);
     for j in 0..grid.h {
         for i in 0..grid.w {
@@ -70,7 +75,12 @@ pub fn top_down(scene: &Scene, grid: &Grid, trajectory: &[[f32; 3]], goal: Optio
         }
     }
     for w in trajectory.windows(2) {
-        line(&mut img, to_px(grid, [w[0][0], w[0][1]]), to_px(grid, [w[1][0], w[1][1]]), [220, 30, 30]);
+        line(
+            &mut img,
+            to_px(grid, [w[0][0], w[0][1]]),
+            to_px(grid, [w[1][0], w[1][1]]),
+            [220, 30, 30],
+        );
     }
     if let Some(s) = trajectory.first() {
         disc(&mut img, to_px(grid, [s[0], s[1]]), 5, [30, 170, 50]);

@@ -97,7 +97,9 @@ pub struct RenderMeta {
 }
 
 fn hash2(a: i32, b: i32, seed: u32) -> u32 {
-    let mut h = (a as u32).wrapping_mul(0x9E37_79B1) ^ (b as u32).wrapping_mul(0x85EB_CA77) ^ seed.wrapping_mul(0xC2B2_AE3D);
+    let mut h = (a as u32).wrapping_mul(0x9E37_79B1)
+        ^ (b as u32).wrapping_mul(0x85EB_CA77)
+        ^ seed.wrapping_mul(0xC2B2_AE3D);
     h ^= h >> 15;
     h = h.wrapping_mul(0x2C1B_3C6D);
     h ^= h >> 12;
@@ -111,7 +113,11 @@ fn noise(a: i32, b: i32, seed: u32) -> f32 {
 }
 
 fn scale(c: [u8; 3], f: f32) -> [u8; 3] {
-    [(c[0] as f32 * f).clamp(0.0, 255.0) as u8, (c[1] as f32 * f).clamp(0.0, 255.0) as u8, (c[2] as f32 * f).clamp(0.0, 255.0) as u8]
+    [
+        (c[0] as f32 * f).clamp(0.0, 255.0) as u8,
+        (c[1] as f32 * f).clamp(0.0, 255.0) as u8,
+        (c[2] as f32 * f).clamp(0.0, 255.0) as u8,
+    ]
 }
 
 fn mix(a: [u8; 3], b: [u8; 3], t: f32) -> [u8; 3] {
@@ -127,9 +133,15 @@ fn wall_texture(style: WallStyle, base: [u8; 3], along: f32, z: f32) -> [u8; 3] 
         return scale(base, 0.55); // baseboard
     }
     match style {
-        WallStyle::Paint => scale(base, 0.96 + 0.04 * noise((along * 20.0) as i32, (z * 20.0) as i32, 3)),
+        WallStyle::Paint => {
+            scale(base, 0.96 + 0.04 * noise((along * 20.0) as i32, (z * 20.0) as i32, 3))
+        }
         WallStyle::Stripes => {
-            if (along * 4.0).rem_euclid(1.0) < 0.5 { base } else { scale(base, 0.85) }
+            if (along * 4.0).rem_euclid(1.0) < 0.5 {
+                base
+            } else {
+                scale(base, 0.85)
+            }
         }
         WallStyle::Tiles => {
             let (u, v) = ((along * 5.0).rem_euclid(1.0), (z * 5.0).rem_euclid(1.0));
@@ -159,10 +171,20 @@ fn floor_texture(style: FloorStyle, base: [u8; 3], x: f32, y: f32) -> [u8; 3] {
         FloorStyle::Tiles => {
             let (i, j) = ((x * 2.5).floor() as i32, (y * 2.5).floor() as i32);
             let (u, v) = ((x * 2.5).rem_euclid(1.0), (y * 2.5).rem_euclid(1.0));
-            if u < 0.04 || v < 0.04 { scale(base, 0.6) } else if (i + j) % 2 == 0 { base } else { scale(base, 0.88) }
+            if u < 0.04 || v < 0.04 {
+                scale(base, 0.6)
+            } else if (i + j) % 2 == 0 {
+                base
+            } else {
+                scale(base, 0.88)
+            }
         }
-        FloorStyle::Carpet => scale(base, 0.9 + 0.15 * noise((x * 30.0) as i32, (y * 30.0) as i32, 17)),
-        FloorStyle::Concrete => scale(base, 0.92 + 0.1 * noise((x * 8.0) as i32, (y * 8.0) as i32, 19)),
+        FloorStyle::Carpet => {
+            scale(base, 0.9 + 0.15 * noise((x * 30.0) as i32, (y * 30.0) as i32, 17))
+        }
+        FloorStyle::Concrete => {
+            scale(base, 0.92 + 0.1 * noise((x * 8.0) as i32, (y * 8.0) as i32, 19))
+        }
     }
 }
 
@@ -263,13 +285,22 @@ fn profile(o: &Object, u: f32, v: f32) -> Option<[u8; 3]> {
                 let book = (u * 24.0).floor() as i32;
                 let shelf = (v * 5.0).floor() as i32;
                 let k = hash2(book, shelf, 29) % 5;
-                [[150, 40, 40], [40, 90, 150], [200, 170, 60], [50, 120, 60], [230, 230, 220]][k as usize]
+                [[150, 40, 40], [40, 90, 150], [200, 170, 60], [50, 120, 60], [230, 230, 220]]
+                    [k as usize]
             }
         }
         Shape::Drum => {
             let (du, dv) = (u - 0.5, (v - 0.5) * 0.9);
             let r2 = du * du + dv * dv;
-            if r2 < 0.06 { [70, 80, 95] } else if r2 < 0.08 { [160, 160, 165] } else if v > 0.9 { scale(c, 0.85) } else { c }
+            if r2 < 0.06 {
+                [70, 80, 95]
+            } else if r2 < 0.08 {
+                [160, 160, 165]
+            } else if v > 0.9 {
+                scale(c, 0.85)
+            } else {
+                c
+            }
         }
         Shape::Bowl => {
             if v > 0.6 {
@@ -281,14 +312,24 @@ fn profile(o: &Object, u: f32, v: f32) -> Option<[u8; 3]> {
             }
         }
         Shape::Tub => {
-            if v > 0.85 { scale(c, 1.05) } else { c }
+            if v > 0.85 {
+                scale(c, 1.05)
+            } else {
+                c
+            }
         }
         Shape::Flat => c,
     })
 }
 
 /// Renders one frame from pose (x, y, yaw), and optionally what it shows.
-pub fn render(scene: &Scene, grid: &Grid, cam: &CameraConfig, pose: [f32; 3], meta: bool) -> (Frame, Option<RenderMeta>) {
+pub fn render(
+    scene: &Scene,
+    grid: &Grid,
+    cam: &CameraConfig,
+    pose: [f32; 3],
+    meta: bool,
+) -> (Frame, Option<RenderMeta>) {
     let (w, h) = (cam.width as usize, cam.height as usize);
     let mut rgb = vec![0u8; w * h * 3];
     let mut owner = if meta { vec![u16::MAX; w * h] } else { Vec::new() };
@@ -297,9 +338,13 @@ pub fn render(scene: &Scene, grid: &Grid, cam: &CameraConfig, pose: [f32; 3], me
     let f = (w as f32 / 2.0) / (cam.fov_deg.to_radians() / 2.0).tan();
     let horizon = h as f32 / 2.0;
     let light: Vec<f32> = (0..scene.rooms.len())
-        .map(|r| 1.0 + cam.lighting_jitter * (2.0 * noise(r as i32, 0, cam.lighting_seed as u32) - 1.0))
+        .map(|r| {
+            1.0 + cam.lighting_jitter * (2.0 * noise(r as i32, 0, cam.lighting_seed as u32) - 1.0)
+        })
         .collect();
-    let shade = |c: [u8; 3], d: f32, room: usize| scale(c, light.get(room).copied().unwrap_or(1.0) / (1.0 + 0.06 * d));
+    let shade = |c: [u8; 3], d: f32, room: usize| {
+        scale(c, light.get(room).copied().unwrap_or(1.0) / (1.0 + 0.06 * d))
+    };
     let [x, y, yaw] = pose;
     let cam_room = scene.room_at(x, y).unwrap_or(0);
     // Object candidates once per frame: everything but what is behind a wall is tested per column.
@@ -312,7 +357,8 @@ pub fn render(scene: &Scene, grid: &Grid, cam: &CameraConfig, pose: [f32; 3], me
         let cos_off = offset.cos();
         let wall = grid.cast(x, y, angle, cam.max_dist);
         let wall_perp = wall.dist * cos_off;
-        let wall_top = (horizon - f * (cam.ceiling_m - cam.height_m) / wall_perp.max(1e-3)).max(0.0);
+        let wall_top =
+            (horizon - f * (cam.ceiling_m - cam.height_m) / wall_perp.max(1e-3)).max(0.0);
         let wall_bottom = (horizon + f * cam.height_m / wall_perp.max(1e-3)).min(h as f32);
         for row in 0..h {
             let r = row as f32 + 0.5;
@@ -322,11 +368,22 @@ pub fn render(scene: &Scene, grid: &Grid, cam: &CameraConfig, pose: [f32; 3], me
                 let d = (cam.ceiling_m - cam.height_m) * f / (horizon - r) / cos_off;
                 let (cx, cy) = (x + dx * d, y + dy * d);
                 let room = grid.cell_of(cx, cy).map_or(cam_room, |i| grid.room[i] as usize);
-                shade(scale([235, 232, 225], 0.97 + 0.03 * noise((cx * 4.0) as i32, (cy * 4.0) as i32, 31)), d, room)
+                shade(
+                    scale(
+                        [235, 232, 225],
+                        0.97 + 0.03 * noise((cx * 4.0) as i32, (cy * 4.0) as i32, 31),
+                    ),
+                    d,
+                    room,
+                )
             } else if r >= wall_bottom {
                 let d = cam.height_m * f / (r - horizon) / cos_off;
                 let (fx, fy) = (x + dx * d, y + dy * d);
-                let room = grid.cell_of(fx, fy).map(|i| grid.room[i] as usize).filter(|r| *r < scene.rooms.len()).unwrap_or(cam_room);
+                let room = grid
+                    .cell_of(fx, fy)
+                    .map(|i| grid.room[i] as usize)
+                    .filter(|r| *r < scene.rooms.len())
+                    .unwrap_or(cam_room);
                 let k = scene.rooms[room].kind;
                 shade(floor_texture(k.floor, k.floor_rgb, fx, fy), d, room)
             } else {
@@ -360,7 +417,11 @@ pub fn render(scene: &Scene, grid: &Grid, cam: &CameraConfig, pose: [f32; 3], me
                 continue;
             }
             let t_in = tmin.max(0.05);
-            let along = if face_x { y + dy * t_in - (o.y - o.half[1]) } else { x + dx * t_in - (o.x - o.half[0]) };
+            let along = if face_x {
+                y + dy * t_in - (o.y - o.half[1])
+            } else {
+                x + dx * t_in - (o.x - o.half[0])
+            };
             let width = if face_x { 2.0 * o.half[1] } else { 2.0 * o.half[0] };
             hits.push((t_in, tmax.min(wall.dist), (along / width).clamp(0.0, 1.0), k));
         }
@@ -372,12 +433,21 @@ pub fn render(scene: &Scene, grid: &Grid, cam: &CameraConfig, pose: [f32; 3], me
             let top_front = horizon - f * (o.height - cam.height_m) / d_in;
             let bottom = (horizon + f * cam.height_m / d_in).min(h as f32);
             // The top surface is visible between its front and back edges when below the eye.
-            let top_back = if o.height < cam.height_m { horizon - f * (o.height - cam.height_m) / d_out } else { top_front };
+            let top_back = if o.height < cam.height_m {
+                horizon - f * (o.height - cam.height_m) / d_out
+            } else {
+                top_front
+            };
             let start = top_back.min(top_front).max(0.0) as usize;
             for row in start..bottom.max(0.0) as usize {
                 let r = row as f32 + 0.5;
                 let c = if r < top_front {
-                    if o.category.shape == Shape::Table || o.category.shape == Shape::Flat || o.category.shape == Shape::Bed || o.category.shape == Shape::Tub || o.category.shape == Shape::Box {
+                    if o.category.shape == Shape::Table
+                        || o.category.shape == Shape::Flat
+                        || o.category.shape == Shape::Bed
+                        || o.category.shape == Shape::Tub
+                        || o.category.shape == Shape::Box
+                    {
                         Some(scale(o.rgb, if o.category.shape == Shape::Tub { 0.6 } else { 1.08 }))
                     } else {
                         None
@@ -424,7 +494,11 @@ pub fn render(scene: &Scene, grid: &Grid, cam: &CameraConfig, pose: [f32; 3], me
         })
         .collect();
     objects.sort_by(|a, b| b.pixel_share.total_cmp(&a.pixel_share).then(a.id.cmp(&b.id)));
-    let meta = RenderMeta { room: scene.rooms[cam_room].name.clone(), objects, window_share: window_px as f32 / total };
+    let meta = RenderMeta {
+        room: scene.rooms[cam_room].name.clone(),
+        objects,
+        window_share: window_px as f32 / total,
+    };
     (frame, Some(meta))
 }
 

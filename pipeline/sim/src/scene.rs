@@ -24,8 +24,8 @@
 
 use serde::{Deserialize, Serialize};
 
-use crate::vocab::{self, Category, RoomKind};
 use crate::SimError;
+use crate::vocab::{self, Category, RoomKind};
 
 /// Current version of the scene format.
 pub const SCENE_FORMAT_VERSION: u32 = 1;
@@ -252,12 +252,18 @@ impl SceneFile {
     /// Validates the scene with every event scheduled up to `episode` applied, in file order.
     pub fn validate_at_episode(&self, episode: u32) -> Result<Scene, SimError> {
         if self.format != "alldaynav-scene" {
-            return Err(bad("format", format!("expected \"alldaynav-scene\", found {:?}", self.format)));
+            return Err(bad(
+                "format",
+                format!("expected \"alldaynav-scene\", found {:?}", self.format),
+            ));
         }
         if self.version != SCENE_FORMAT_VERSION {
             return Err(bad(
                 "version",
-                format!("unsupported version {} (this build reads {SCENE_FORMAT_VERSION})", self.version),
+                format!(
+                    "unsupported version {} (this build reads {SCENE_FORMAT_VERSION})",
+                    self.version
+                ),
             ));
         }
         let mut objects = self.objects.clone();
@@ -281,7 +287,10 @@ impl SceneFile {
                 }
                 EventKind::Add { object } => {
                     if objects.iter().any(|o| o.id == object.id) {
-                        return Err(bad(&item, format!("adds `{}` which already exists", object.id)));
+                        return Err(bad(
+                            &item,
+                            format!("adds `{}` which already exists", object.id),
+                        ));
                     }
                     objects.push(object.clone());
                 }
@@ -346,8 +355,10 @@ impl SceneFile {
         let mut doors = Vec::new();
         for (i, d) in self.doors.iter().enumerate() {
             let item = format!("doors[{i}]");
-            let a = room_of(&d.rooms[0]).ok_or_else(|| bad(&item, format!("unknown room `{}`", d.rooms[0])))?;
-            let b = room_of(&d.rooms[1]).ok_or_else(|| bad(&item, format!("unknown room `{}`", d.rooms[1])))?;
+            let a = room_of(&d.rooms[0])
+                .ok_or_else(|| bad(&item, format!("unknown room `{}`", d.rooms[0])))?;
+            let b = room_of(&d.rooms[1])
+                .ok_or_else(|| bad(&item, format!("unknown room `{}`", d.rooms[1])))?;
             if a == b {
                 return Err(bad(&item, "a door joins two different rooms"));
             }
@@ -358,8 +369,10 @@ impl SceneFile {
             let [x, y] = d.at;
             let half = d.width / 2.0;
             // Shared vertical wall (constant x) or horizontal wall (constant y).
-            let vertical = ((ra[2] - rb[0]).abs() < EPS || (rb[2] - ra[0]).abs() < EPS) && (x - ra[2]).abs().min((x - ra[0]).abs()) < EPS;
-            let horizontal = ((ra[3] - rb[1]).abs() < EPS || (rb[3] - ra[1]).abs() < EPS) && (y - ra[3]).abs().min((y - ra[1]).abs()) < EPS;
+            let vertical = ((ra[2] - rb[0]).abs() < EPS || (rb[2] - ra[0]).abs() < EPS)
+                && (x - ra[2]).abs().min((x - ra[0]).abs()) < EPS;
+            let horizontal = ((ra[3] - rb[1]).abs() < EPS || (rb[3] - ra[1]).abs() < EPS)
+                && (y - ra[3]).abs().min((y - ra[1]).abs()) < EPS;
             let ok = if vertical {
                 let lo = ra[1].max(rb[1]);
                 let hi = ra[3].min(rb[3]);
@@ -386,7 +399,8 @@ impl SceneFile {
         let mut windows = Vec::new();
         for (i, w) in self.windows.iter().enumerate() {
             let item = format!("windows[{i}]");
-            let r = room_of(&w.room).ok_or_else(|| bad(&item, format!("unknown room `{}`", w.room)))?;
+            let r =
+                room_of(&w.room).ok_or_else(|| bad(&item, format!("unknown room `{}`", w.room)))?;
             let rect = rooms[r].rect;
             let (lo, hi, on_outer) = match w.side {
                 Side::North => (rect[0], rect[2], (rect[3] - bounds[3]).abs() < EPS),
@@ -395,10 +409,19 @@ impl SceneFile {
                 Side::West => (rect[1], rect[3], (rect[0] - bounds[0]).abs() < EPS),
             };
             if !on_outer {
-                return Err(bad(&item, format!("the {:?} wall of `{}` is not an outer wall", w.side, w.room)));
+                return Err(bad(
+                    &item,
+                    format!("the {:?} wall of `{}` is not an outer wall", w.side, w.room),
+                ));
             }
-            if !(w.from >= lo + WALL_THICKNESS - EPS && w.to <= hi - WALL_THICKNESS + EPS && w.to - w.from >= 0.3) {
-                return Err(bad(&item, format!("span {}..{} does not fit the wall ({lo}..{hi})", w.from, w.to)));
+            if !(w.from >= lo + WALL_THICKNESS - EPS
+                && w.to <= hi - WALL_THICKNESS + EPS
+                && w.to - w.from >= 0.3)
+            {
+                return Err(bad(
+                    &item,
+                    format!("span {}..{} does not fit the wall ({lo}..{hi})", w.from, w.to),
+                ));
             }
             windows.push(Window { room: r, side: w.side, from: w.from, to: w.to });
         }
@@ -407,12 +430,28 @@ impl SceneFile {
         for (i, o) in objects.iter().enumerate() {
             let item = format!("objects[{i}] `{}`", o.id);
             let category = vocab::category(&o.category).ok_or_else(|| {
-                bad(&item, format!("unknown category `{}` ({} known, e.g. sofa, bed, sink)", o.category, vocab::CATEGORIES.len()))
+                bad(
+                    &item,
+                    format!(
+                        "unknown category `{}` ({} known, e.g. sofa, bed, sink)",
+                        o.category,
+                        vocab::CATEGORIES.len()
+                    ),
+                )
             })?;
             let rgb = vocab::colour(&o.colour).ok_or_else(|| {
-                bad(&item, format!("unknown colour `{}` (known: {})", o.colour, vocab::COLOURS.iter().map(|c| c.0).collect::<Vec<_>>().join(", ")))
+                bad(
+                    &item,
+                    format!(
+                        "unknown colour `{}` (known: {})",
+                        o.colour,
+                        vocab::COLOURS.iter().map(|c| c.0).collect::<Vec<_>>().join(", ")
+                    ),
+                )
             })?;
-            let scale = vocab::size_scale(&o.size).ok_or_else(|| bad(&item, format!("unknown size `{}` (small, medium, large)", o.size)))?;
+            let scale = vocab::size_scale(&o.size).ok_or_else(|| {
+                bad(&item, format!("unknown size `{}` (small, medium, large)", o.size))
+            })?;
             if objs.iter().any(|p| p.id == o.id) {
                 return Err(bad(&item, "duplicate object id"));
             }
@@ -423,24 +462,40 @@ impl SceneFile {
                 Side::East | Side::West => [d / 2.0, w / 2.0],
             };
             let [x, y] = o.at;
-            let room = rooms.iter().position(|r| r.contains(x, y)).ok_or_else(|| bad(&item, format!("({x}, {y}) is outside every room")))?;
+            let room = rooms
+                .iter()
+                .position(|r| r.contains(x, y))
+                .ok_or_else(|| bad(&item, format!("({x}, {y}) is outside every room")))?;
             let rect = rooms[room].rect;
             let inner = WALL_THICKNESS / 2.0;
-            if x - half[0] < rect[0] + inner - EPS || x + half[0] > rect[2] - inner + EPS || y - half[1] < rect[1] + inner - EPS || y + half[1] > rect[3] - inner + EPS {
-                return Err(bad(&item, format!("its footprint crosses a wall of room `{}`", rooms[room].name)));
+            if x - half[0] < rect[0] + inner - EPS
+                || x + half[0] > rect[2] - inner + EPS
+                || y - half[1] < rect[1] + inner - EPS
+                || y + half[1] > rect[3] - inner + EPS
+            {
+                return Err(bad(
+                    &item,
+                    format!("its footprint crosses a wall of room `{}`", rooms[room].name),
+                ));
             }
             if category.shape != vocab::Shape::Flat {
                 for p in objs.iter().filter(|p| p.category.shape != vocab::Shape::Flat) {
-                    let ox = (x + half[0]).min(p.x + p.half[0]) - (x - half[0]).max(p.x - p.half[0]);
-                    let oy = (y + half[1]).min(p.y + p.half[1]) - (y - half[1]).max(p.y - p.half[1]);
+                    let ox =
+                        (x + half[0]).min(p.x + p.half[0]) - (x - half[0]).max(p.x - p.half[0]);
+                    let oy =
+                        (y + half[1]).min(p.y + p.half[1]) - (y - half[1]).max(p.y - p.half[1]);
                     if ox > 0.02 && oy > 0.02 {
                         return Err(bad(&item, format!("overlaps object `{}`", p.id)));
                     }
                 }
             }
             for (di, door) in doors.iter().enumerate() {
-                let (dx, dy) = if door.vertical { (0.6, door.width / 2.0) } else { (door.width / 2.0, 0.6) };
-                if (x - door.at[0]).abs() < half[0] + dx && (y - door.at[1]).abs() < half[1] + dy && category.shape != vocab::Shape::Flat {
+                let (dx, dy) =
+                    if door.vertical { (0.6, door.width / 2.0) } else { (door.width / 2.0, 0.6) };
+                if (x - door.at[0]).abs() < half[0] + dx
+                    && (y - door.at[1]).abs() < half[1] + dy
+                    && category.shape != vocab::Shape::Flat
+                {
                     return Err(bad(&item, format!("blocks doors[{di}]")));
                 }
             }

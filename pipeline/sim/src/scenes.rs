@@ -32,9 +32,11 @@ pub fn load(name_or_path: &str) -> Result<SceneFile, SimError> {
     if !path.exists() {
         return Err(SimError::UnknownScene {
             name: name_or_path.into(),
-            known: BUILTIN.iter().map(|(n, _)| *n).collect::<Vec<_>>().join(", ") + ", train:<seed>",
+            known: BUILTIN.iter().map(|(n, _)| *n).collect::<Vec<_>>().join(", ")
+                + ", train:<seed>",
         });
     }
-    let text = std::fs::read_to_string(path).map_err(|e| SimError::SceneIo { path: name_or_path.into(), reason: e.to_string() })?;
+    let text = std::fs::read_to_string(path)
+        .map_err(|e| SimError::SceneIo { path: name_or_path.into(), reason: e.to_string() })?;
     SceneFile::parse(&text)
 }

@@ -5,14 +5,14 @@ use std::time::Instant;
 use rand::Rng;
 use serde::{Deserialize, Serialize};
 
+use crate::SimError;
 use crate::env::{
-    Action, EpisodeSpec, Environment, GroundTruth, MAX_STEP_M, MAX_TURN_RAD, Observation,
+    Action, Environment, EpisodeSpec, GroundTruth, MAX_STEP_M, MAX_TURN_RAD, Observation,
     STEP_MICROS, StepOutcome, StepTiming,
 };
 use crate::geometry::{Grid, Viewpoint, check_reachability, viewpoint};
 use crate::render::{CameraConfig, Frame, RenderMeta, render};
 use crate::scene::{Scene, SceneFile};
-use crate::SimError;
 
 /// Simulator settings.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
@@ -172,7 +172,11 @@ impl Environment for Simulator {
         self.set_episode(spec.episode_index)?;
         let [x, y, _] = spec.start;
         if !self.grid.is_passable(x, y) {
-            return Err(SimError::BadPose { x, y, reason: "not a free position for the agent".into() });
+            return Err(SimError::BadPose {
+                x,
+                y,
+                reason: "not a free position for the agent".into(),
+            });
         }
         self.pose = [x, y, wrap(spec.start[2])];
         self.step = 0;
@@ -188,7 +192,11 @@ impl Environment for Simulator {
             Some(crate::expert::pulled_length(&self.grid, &path))
         });
         if spec.goal.is_some() && self.start_geodesic.is_none() {
-            return Err(SimError::BadPose { x, y, reason: "the goal cannot be reached from here".into() });
+            return Err(SimError::BadPose {
+                x,
+                y,
+                reason: "the goal cannot be reached from here".into(),
+            });
         }
         Ok(self.observe(false).0)
     }
@@ -204,18 +212,25 @@ impl Environment for Simulator {
         if action.stop {
             self.stopped = true;
         } else {
-            let w = action.waypoints[0].map(|v| if v.is_finite() { v.clamp(-1.0, 1.0) } else { 0.0 });
+            let w =
+                action.waypoints[0].map(|v| if v.is_finite() { v.clamp(-1.0, 1.0) } else { 0.0 });
             let (fx, fy) = (w[0] * MAX_STEP_M, w[1] * MAX_STEP_M);
             let raw = (fx * fx + fy * fy).sqrt();
             // Speed limit: at most MAX_STEP_M per step, in the waypoint's direction.
             let len = raw.min(MAX_STEP_M);
             if len > 1e-6 {
                 let yaw = self.pose[2];
-                let dir = ((fx * yaw.cos() - fy * yaw.sin()) / raw, (fx * yaw.sin() + fy * yaw.cos()) / raw);
+                let dir = (
+                    (fx * yaw.cos() - fy * yaw.sin()) / raw,
+                    (fx * yaw.sin() + fy * yaw.cos()) / raw,
+                );
                 // Sub-steps of 2 cm: stop at the last free one on contact.
                 let n = (len / 0.02).ceil() as usize;
                 for _ in 0..n {
-                    let (nx, ny) = (self.pose[0] + dir.0 * len / n as f32, self.pose[1] + dir.1 * len / n as f32);
+                    let (nx, ny) = (
+                        self.pose[0] + dir.0 * len / n as f32,
+                        self.pose[1] + dir.1 * len / n as f32,
+                    );
                     if !self.grid.is_passable(nx, ny) {
                         collision = true;
                         break;
@@ -230,7 +245,13 @@ impl Environment for Simulator {
         let motion_micros = t0.elapsed().as_micros() as u32;
         let (observation, render_micros) = self.observe(collision);
         let done = self.stopped || self.step >= self.max_steps;
-        Ok(StepOutcome { observation, collision, done, stopped: self.stopped, timing: StepTiming { motion_micros, render_micros } })
+        Ok(StepOutcome {
+            observation,
+            collision,
+            done,
+            stopped: self.stopped,
+            timing: StepTiming { motion_micros, render_micros },
+        })
     }
 
     fn source(&self) -> String {
@@ -259,6 +280,8 @@ impl GroundTruth for Simulator {
         let (Some(goal), Some(d)) = (self.goal, self.geodesic_to_goal()) else {
             return false;
         };
-        self.stopped && d <= self.cfg.success_radius_m && wrap(self.pose[2] - goal[2]).abs().to_degrees() <= self.cfg.success_yaw_deg
+        self.stopped
+            && d <= self.cfg.success_radius_m
+            && wrap(self.pose[2] - goal[2]).abs().to_degrees() <= self.cfg.success_yaw_deg
     }
 }

@@ -3,7 +3,7 @@
 
 use rand::SeedableRng;
 
-use crate::env::{Action, EpisodeSpec, Environment, GroundTruth, MAX_STEPS};
+use crate::env::{Action, Environment, EpisodeSpec, GroundTruth, MAX_STEPS};
 use crate::expert::{ExpertConfig, expert_action};
 use crate::generate::{eval_scene, eval_scene_names, fingerprint, training_scene};
 use crate::geometry::{CELL, Grid};
@@ -52,7 +52,12 @@ fn geodesic_distances_match_brute_force() {
             assert_eq!(field[c].is_finite(), bf[c].is_finite(), "reachability differs at cell {c}");
             if field[c].is_finite() {
                 finite += 1;
-                assert!((field[c] - bf[c]).abs() < 1e-3, "cell {c}: dijkstra {} vs brute force {}", field[c], bf[c]);
+                assert!(
+                    (field[c] - bf[c]).abs() < 1e-3,
+                    "cell {c}: dijkstra {} vs brute force {}",
+                    field[c],
+                    bf[c]
+                );
             }
         }
         assert!(finite > 1000);
@@ -62,7 +67,10 @@ fn geodesic_distances_match_brute_force() {
         let straight = ((start[0] - goal[0]).powi(2) + (start[1] - goal[1]).powi(2)).sqrt();
         assert!(field[sc] + CELL >= straight);
         let path = grid.descend(&field, [start[0], start[1]]).unwrap();
-        let len: f32 = path.windows(2).map(|w| ((w[1][0] - w[0][0]).powi(2) + (w[1][1] - w[0][1]).powi(2)).sqrt()).sum();
+        let len: f32 = path
+            .windows(2)
+            .map(|w| ((w[1][0] - w[0][0]).powi(2) + (w[1][1] - w[0][1]).powi(2)).sqrt())
+            .sum();
         assert!((len - field[sc]).abs() < 1e-2, "path {len} vs field {}", field[sc]);
     }
 }
@@ -90,8 +98,14 @@ fn rendering_is_deterministic_to_the_bit() {
     cfg.camera.lighting_seed = 9;
     let lit = Simulator::new(scenes::load("S1").unwrap(), cfg).unwrap();
     let pose = a.random_pose(&mut rng);
-    assert_eq!(pixel_hash(&lit.render_at(pose, false).0.rgb), pixel_hash(&lit.render_at(pose, false).0.rgb));
-    assert_ne!(pixel_hash(&lit.render_at(pose, false).0.rgb), pixel_hash(&a.render_at(pose, false).0.rgb));
+    assert_eq!(
+        pixel_hash(&lit.render_at(pose, false).0.rgb),
+        pixel_hash(&lit.render_at(pose, false).0.rgb)
+    );
+    assert_ne!(
+        pixel_hash(&lit.render_at(pose, false).0.rgb),
+        pixel_hash(&a.render_at(pose, false).0.rgb)
+    );
 }
 
 #[test]
@@ -103,7 +117,12 @@ fn frames_look_like_rooms_and_metadata_names_the_goal() {
         let meta = meta.unwrap();
         let o = &s.scene().objects[k];
         let seen = meta.objects.iter().find(|v| v.id == o.id);
-        assert!(seen.is_some(), "goal `{}` not visible from its viewpoint: {:?}", o.id, meta.objects);
+        assert!(
+            seen.is_some(),
+            "goal `{}` not visible from its viewpoint: {:?}",
+            o.id,
+            meta.objects
+        );
         // Not a flat image: many distinct colours.
         let mut colours: Vec<[u8; 3]> = frame.rgb.chunks(3).map(|c| [c[0], c[1], c[2]]).collect();
         colours.sort_unstable();
@@ -117,7 +136,11 @@ fn committed_scene_files_are_the_generators_and_disjoint_from_training() {
     let mut eval_prints = std::collections::BTreeSet::new();
     for name in eval_scene_names() {
         let committed = scenes::load(name).unwrap();
-        assert_eq!(committed, eval_scene(name).unwrap(), "data_samples/scenes/{name}.json differs from the generator; run `alldaynav sim generate --eval --out data_samples/scenes`");
+        assert_eq!(
+            committed,
+            eval_scene(name).unwrap(),
+            "data_samples/scenes/{name}.json differs from the generator; run `alldaynav sim generate --eval --out data_samples/scenes`"
+        );
         Simulator::new(committed.clone(), SimConfig::default()).unwrap();
         eval_prints.insert(fingerprint(&committed));
     }
@@ -137,7 +160,12 @@ fn committed_scene_files_are_the_generators_and_disjoint_from_training() {
 fn scene_set_covers_the_home() {
     let s1 = sim("S1");
     let large = sim("large");
-    assert!(large.scene().area() >= 4.0 * s1.scene().area(), "large {} vs S1 {}", large.scene().area(), s1.scene().area());
+    assert!(
+        large.scene().area() >= 4.0 * s1.scene().area(),
+        "large {} vs S1 {}",
+        large.scene().area(),
+        s1.scene().area()
+    );
     let mut kinds = std::collections::BTreeSet::new();
     let mut cats = std::collections::BTreeSet::new();
     for name in eval_scene_names() {
@@ -199,9 +227,13 @@ fn bad_scene_files_are_rejected_naming_the_item() {
     // An object pushed into a wall.
     let e = reject(&mutate(s1, |v| {
         let room = v["rooms"][0]["rect"].clone();
-        v["objects"][0]["at"] = serde_json::json!([room[0].as_f64().unwrap() + 0.05, room[1].as_f64().unwrap() + 1.5]);
+        v["objects"][0]["at"] =
+            serde_json::json!([room[0].as_f64().unwrap() + 0.05, room[1].as_f64().unwrap() + 1.5]);
     }));
-    assert!(e.contains("objects[0]") && (e.contains("crosses a wall") || e.contains("outside")), "{e}");
+    assert!(
+        e.contains("objects[0]") && (e.contains("crosses a wall") || e.contains("outside")),
+        "{e}"
+    );
     // An unreachable goal: a room whose doors are all removed.
     let e = reject(&mutate(s1, |v| v["doors"] = serde_json::json!([])));
     assert!(e.contains("cannot be reached") || e.contains("unreachable goal"), "{e}");
@@ -224,14 +256,34 @@ fn arbitrary_edits_never_panic() {
         let n = v["objects"].as_array().unwrap().len();
         let k = rng.random_range(0..n);
         match rng.random_range(0..5) {
-            0 => v["objects"][k]["at"] = serde_json::json!([rng.random_range(-5.0..30.0f32), rng.random_range(-5.0..30.0f32)]),
-            1 => v["rooms"][0]["rect"][rng.random_range(0..4)] = serde_json::json!(rng.random_range(-5.0..30.0f32)),
+            0 => {
+                v["objects"][k]["at"] = serde_json::json!([
+                    rng.random_range(-5.0..30.0f32),
+                    rng.random_range(-5.0..30.0f32)
+                ])
+            }
+            1 => {
+                v["rooms"][0]["rect"][rng.random_range(0..4)] =
+                    serde_json::json!(rng.random_range(-5.0..30.0f32))
+            }
             2 => v["doors"][0]["width"] = serde_json::json!(rng.random_range(-1.0..5.0f32)),
-            3 => v["starts"][0] = serde_json::json!([rng.random_range(-5.0..30.0f32), rng.random_range(-5.0..30.0f32), 0.0]),
-            _ => v["objects"][k]["facing"] = serde_json::json!(["north", "south", "up"][rng.random_range(0..3)]),
+            3 => {
+                v["starts"][0] = serde_json::json!([
+                    rng.random_range(-5.0..30.0f32),
+                    rng.random_range(-5.0..30.0f32),
+                    0.0
+                ])
+            }
+            _ => {
+                v["objects"][k]["facing"] =
+                    serde_json::json!(["north", "south", "up"][rng.random_range(0..3)])
+            }
         }
         let text = v.to_string();
-        let result = std::panic::catch_unwind(|| SceneFile::parse(&text).and_then(|f| Simulator::new(f, SimConfig::default()).map(|_| ())));
+        let result = std::panic::catch_unwind(|| {
+            SceneFile::parse(&text)
+                .and_then(|f| Simulator::new(f, SimConfig::default()).map(|_| ()))
+        });
         assert!(result.is_ok(), "panicked on {text}");
     }
 }
@@ -274,7 +326,13 @@ fn walking_into_a_wall_is_a_collision_and_stops_there() {
 fn the_step_cap_ends_an_episode() {
     let mut s = sim("S3");
     let st = s.scene().starts[1];
-    s.reset(&EpisodeSpec { start: [st[0], st[1], 0.0], goal: None, episode_index: 0, max_steps: MAX_STEPS }).unwrap();
+    s.reset(&EpisodeSpec {
+        start: [st[0], st[1], 0.0],
+        goal: None,
+        episode_index: 0,
+        max_steps: MAX_STEPS,
+    })
+    .unwrap();
     let spin = Action { waypoints: [[0.0, 0.0, 1.0]; 8], stop: false };
     let mut steps = 0;
     loop {
@@ -298,16 +356,28 @@ fn the_expert_reaches_every_kind_of_goal() {
             let vp = s.viewpoint(k).unwrap();
             let goal = [vp.x, vp.y, vp.yaw];
             let start = s.random_pose(&mut rng);
-            s.reset(&EpisodeSpec { start, goal: Some(goal), episode_index: 0, max_steps: MAX_STEPS }).unwrap();
+            s.reset(&EpisodeSpec {
+                start,
+                goal: Some(goal),
+                episode_index: 0,
+                max_steps: MAX_STEPS,
+            })
+            .unwrap();
             loop {
                 let field = s.goal_field().unwrap().to_vec();
-                let a = expert_action(s.grid(), &field, s.true_pose(), goal, &ExpertConfig::default()).unwrap();
+                let a =
+                    expert_action(s.grid(), &field, s.true_pose(), goal, &ExpertConfig::default())
+                        .unwrap();
                 assert!(a.waypoints.iter().flatten().all(|v| (-1.0..=1.0).contains(v)), "{a:?}");
                 if s.step(&a).unwrap().done {
                     break;
                 }
             }
-            assert!(s.success(), "{name}: expert failed to reach {} from {start:?}", s.scene().objects[k].id);
+            assert!(
+                s.success(),
+                "{name}: expert failed to reach {} from {start:?}",
+                s.scene().objects[k].id
+            );
             let spl = s.spl();
             assert!(spl > 0.8 && spl <= 1.0, "{name}: spl {spl}");
         }
