@@ -69,6 +69,33 @@ async fn expert_episodes_are_recorded_in_the_lake() {
     let lake2 = Lake::open(again.to_str().unwrap(), LakeOptions::default()).await.unwrap();
     let frames2: Vec<ObservationRow> = lake2.read(None, &Scan::default()).await.unwrap();
     assert!(frames == frames2, "recording is deterministic");
+    let map = tmp.path().join("ep.png");
+    let o = alldaynav(&[
+        "--lake",
+        lake_dir.to_str().unwrap(),
+        "sim",
+        "map",
+        "--scene",
+        "S2",
+        "--episode",
+        &episodes[1].episode_id,
+        "--out",
+        map.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let o = alldaynav(&[
+        "--lake",
+        lake_dir.to_str().unwrap(),
+        "sim",
+        "map",
+        "--scene",
+        "S2",
+        "--episode",
+        "nope",
+        "--out",
+        map.to_str().unwrap(),
+    ]);
+    assert!(err_line(&o).contains("episode `nope` has no observations"));
 }
 
 #[test]

@@ -39,14 +39,18 @@ pub enum SimCommand {
     /// Top-down PNG of a scene, with an expert trajectory to an object if asked.
     ///
     /// Example: alldaynav sim map --scene large --goal-object sofa-1 --out map.png
+    ///          alldaynav sim map --scene S2 --episode sim-expert-ep0001 --out ep1.png
     Map {
         #[arg(long, default_value = "S1")]
         scene: String,
         #[arg(long, default_value = "map.png")]
         out: PathBuf,
         /// Draw the expert's path from the first start pose to this object's viewpoint.
-        #[arg(long)]
+        #[arg(long, conflicts_with = "episode")]
         goal_object: Option<String>,
+        /// Draw the trajectory of a recorded episode, read from the lake's observations.
+        #[arg(long)]
+        episode: Option<String>,
     },
     /// Check a scene file and report the first problem, naming the item.
     ///
@@ -156,11 +160,12 @@ pub async fn run(cmd: SimCommand, lake_uri: &str) -> Result<()> {
             }
             Ok(())
         }
-        SimCommand::Map { scene, out, goal_object } => {
+        SimCommand::Map { scene, out, goal_object, episode } => {
             let mut sim = Simulator::new(scenes::load(&scene)?, SimConfig::default())?;
-            let (trajectory, goal) = match goal_object {
-                None => (vec![], None),
-                Some(id) => {
+            let (trajectory, goal) = match (goal_object, episode) {
+                (None, Some(ep)) => (recorded_trajectory(lake_uri, &ep).await?, None),
+                (None, None) => (vec![], None),
+                (Some(id), _) => {
                     let k = sim
                         .scene()
                         .objects
@@ -228,6 +233,40 @@ pub async fn run(cmd: SimCommand, lake_uri: &str) -> Result<()> {
             Ok(())
         }
     }
+}
+
+/// Poses of a recorded episode, in step order, from the lake's observations.
+async fn recorded_trajectory(lake_uri: &str, episode: &str) -> Result<Vec<[f32; 3]>> {
+    let lake =
+        alldaynav_lake::Lake::open(lake_uri, alldaynav_lake::LakeOptions::from_env()).await?;
+    let filter = format!("episode_id = '{}'", episode.replace('\'', "''"));
+    let scan = alldaynav_lake::Scan::default()
+        .filter(filter)
+        .columns(&["step", "pose_x", "pose_y", "pose_yaw"]);
+    let mut rows: Vec<(i64, [f32; 3])> = Vec::new();
+    for b in lake.scan("observations", None, &scan).await? {
+        use arrow::array::{Array, AsArray};
+        use arrow::datatypes::{Float32Type, Int64Type};
+        let step = b.column(0).as_primitive::<Int64Type>();
+        let (x, y, yaw) = (
+            b.column(1).as_primitive::<Float32Type>(),
+            b.column(2).as_primitive::<Float32Type>(),
+            b.column(3).as_primitive::<Float32Type>(),
+        );
+        for i in 0..b.num_rows() {
+            if x.is_valid(i) && y.is_valid(i) {
+                rows.push((
+                    step.value(i),
+                    [x.value(i), y.value(i), if yaw.is_valid(i) { yaw.value(i) } else { 0.0 }],
+                ));
+            }
+        }
+    }
+    if rows.is_empty() {
+        bail!("episode `{episode}` has no observations with poses in lake `{lake_uri}`");
+    }
+    rows.sort_by_key(|r| r.0);
+    Ok(rows.into_iter().map(|r| r.1).collect())
 }
 
 /// Runs the expert from `start` to `goal` and returns the poses visited.
