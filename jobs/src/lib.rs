@@ -4,6 +4,7 @@
 //! is traceable (lineage) and replayable. This crate grows with the memory, self-instruction,
 //! reward, pretraining and CQL jobs; today it holds the sample-lake generator.
 
+pub mod fast_mlp;
 pub mod sample_lake;
 pub mod sim_episodes;
 
@@ -17,6 +18,8 @@ pub enum JobError {
     Lake(alldaynav_lake::LakeError),
     #[error(transparent)]
     Sim(#[from] alldaynav_sim::SimError),
+    #[error("configuration: {0}")]
+    Config(String),
     #[error("image: {0}")]
     Image(String),
     #[error("candle: {0}")]

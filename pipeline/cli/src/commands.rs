@@ -100,6 +100,22 @@ pub enum Command {
 
 #[derive(Debug, Subcommand)]
 pub enum BenchCommand {
+    /// Our train step (plain candle and the fast path) against the same step in JAX/XLA.
+    ///
+    /// Example: alldaynav bench train-step --net critic --batch 256 --threads 1
+    TrainStep {
+        #[arg(long, default_value = "critic")]
+        net: String,
+        #[arg(long, default_value_t = 256)]
+        batch: usize,
+        #[arg(long, default_value_t = 1)]
+        threads: usize,
+        /// Steps per timed round.
+        #[arg(long, default_value_t = 200)]
+        steps: usize,
+        #[arg(long, default_value_t = 5)]
+        rounds: usize,
+    },
     /// Renderer frames per second on one core.
     ///
     /// Example: alldaynav bench render --scene S1 --frames 5000
@@ -195,6 +211,9 @@ pub async fn run(cli: Cli) -> Result<()> {
     match cli.command {
         Command::Lake(cmd) => lake_command(&uri, cmd).await,
         Command::Sim(cmd) => crate::sim_cmd::run(cmd, &uri).await,
+        Command::Bench(BenchCommand::TrainStep { net, batch, threads, steps, rounds }) => {
+            crate::bench_train::run(&net, batch, threads, steps, rounds)
+        }
         Command::Bench(BenchCommand::Render { scene, frames, width, height }) => {
             crate::sim_cmd::bench_render(&scene, frames, width, height)
         }

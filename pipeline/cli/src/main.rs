@@ -2,6 +2,7 @@
 //! parses arguments, runs one command and turns any error into a one-line message and a
 //! non-zero exit code.
 
+mod bench_train;
 mod commands;
 mod sim_cmd;
 

@@ -1,0 +1,557 @@
+//! A fast train step for ReLU MLPs (the CQL critic, 280-256-256-256-1): forward, backward
+//! and AdamW on pre-allocated buffers, with every matmul a single `gemm` call (the kernel
+//! library candle itself uses) and bias, ReLU, loss and optimiser fused into single passes.
+//!
+//! It computes exactly what the plain candle path computes (`candle_nn::Linear` layers with
+//! ReLU, `candle_nn::loss::mse`, `candle_nn::AdamW`): a test checks loss and parameters agree
+//! within 1e-5 over 10 steps. Weights use candle's layout ([out, in] row-major) and move to
+//! and from a `VarMap` under candle's parameter names (`l0.weight`, `l0.bias`, ...), so the
+//! model stays an ordinary candle module for inference and checkpoints.
+//!
+//! Why it is faster: candle builds a graph of ~40 tensors per step, allocates each, and runs
+//! the optimiser as ~10 separate element-wise kernels per parameter; here the temporaries
+//! are allocated once, backward writes gradients in place, and AdamW is one loop.
+
+use candle_core::{DType, Device, Tensor};
+use candle_nn::VarMap;
+
+use crate::JobError;
+
+/// AdamW hyper-parameters (candle's `ParamsAdamW` defaults).
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct AdamWConfig {
+    pub lr: f64,
+    pub beta1: f64,
+    pub beta2: f64,
+    pub eps: f64,
+    pub weight_decay: f64,
+}
+
+impl Default for AdamWConfig {
+    fn default() -> Self {
+        let p = candle_nn::ParamsAdamW::default();
+        Self { lr: p.lr, beta1: p.beta1, beta2: p.beta2, eps: p.eps, weight_decay: p.weight_decay }
+    }
+}
+
+impl From<AdamWConfig> for candle_nn::ParamsAdamW {
+    fn from(c: AdamWConfig) -> Self {
+        Self { lr: c.lr, beta1: c.beta1, beta2: c.beta2, eps: c.eps, weight_decay: c.weight_decay }
+    }
+}
+
+/// One dense layer's parameters and optimiser state, flat.
+#[derive(Debug, Clone)]
+struct Layer {
+    input: usize,
+    output: usize,
+    /// [output, input] row-major, as `candle_nn::Linear`.
+    w: Vec<f32>,
+    b: Vec<f32>,
+    gw: Vec<f32>,
+    gb: Vec<f32>,
+    mw: Vec<f32>,
+    vw: Vec<f32>,
+    mb: Vec<f32>,
+    vb: Vec<f32>,
+}
+
+/// The fast MLP trainer. Hidden layers use ReLU, the last layer is linear.
+#[derive(Debug, Clone)]
+pub struct FastMlp {
+    layers: Vec<Layer>,
+    batch: usize,
+    /// acts[0] = input copy; acts[l + 1] = output of layer l (after ReLU for hidden layers).
+    acts: Vec<Vec<f32>>,
+    /// Gradient w.r.t. each layer's output (pre-activation after masking).
+    deltas: Vec<Vec<f32>>,
+    adam: AdamWConfig,
+    step_t: i32,
+    threads: usize,
+}
+
+/// A raw matmul on row-major buffers: dst[m x n] = (accumulate ? dst : 0) + A * B, where A is
+/// m x k and B is k x n, each given with (row stride, column stride).
+#[allow(unsafe_code)]
+#[allow(clippy::too_many_arguments)]
+fn matmul(
+    m: usize,
+    n: usize,
+    k: usize,
+    dst: &mut [f32],
+    accumulate: bool,
+    a: &[f32],
+    a_strides: (usize, usize),
+    b: &[f32],
+    b_strides: (usize, usize),
+    threads: usize,
+) {
+    // The slices must cover every element the strides reach.
+    let last =
+        |rows: usize, cols: usize, (rs, cs): (usize, usize)| (rows - 1) * rs + (cols - 1) * cs;
+    assert!(
+        dst.len() >= m * n && a.len() > last(m, k, a_strides) && b.len() > last(k, n, b_strides)
+    );
+    let par = if threads > 1 { gemm::Parallelism::Rayon(threads) } else { gemm::Parallelism::None };
+    // SAFETY: the assert above keeps every index gemm computes from these strides inside the
+    // three slices; `dst` is borrowed mutably, so it does not alias `a` or `b`.
+    unsafe {
+        gemm::gemm(
+            m,
+            n,
+            k,
+            dst.as_mut_ptr(),
+            1,
+            n as isize,
+            accumulate,
+            a.as_ptr(),
+            a_strides.1 as isize,
+            a_strides.0 as isize,
+            b.as_ptr(),
+            b_strides.1 as isize,
+            b_strides.0 as isize,
+            1.0,
+            1.0,
+            false,
+            false,
+            false,
+            par,
+        );
+    }
+}
+
+impl FastMlp {
+    /// A trainer for layer sizes `sizes` (input first) at a fixed batch size, with the given
+    /// initial weights ([out, in] row-major) and biases per layer.
+    pub fn new(
+        sizes: &[usize],
+        batch: usize,
+        weights: Vec<(Vec<f32>, Vec<f32>)>,
+        adam: AdamWConfig,
+        threads: usize,
+    ) -> Result<Self, JobError> {
+        if sizes.len() < 2 || weights.len() != sizes.len() - 1 {
+            return Err(JobError::Config(format!(
+                "{} layer sizes need {} weight pairs, got {}",
+                sizes.len(),
+                sizes.len().saturating_sub(1),
+                weights.len()
+            )));
+        }
+        let mut layers = Vec::new();
+        for (l, (w, b)) in weights.into_iter().enumerate() {
+            let (input, output) = (sizes[l], sizes[l + 1]);
+            if w.len() != input * output || b.len() != output {
+                return Err(JobError::Config(format!(
+                    "layer {l}: weight {} / bias {} do not fit {input} -> {output}",
+                    w.len(),
+                    b.len()
+                )));
+            }
+            layers.push(Layer {
+                input,
+                output,
+                w,
+                b,
+                gw: vec![0.0; input * output],
+                gb: vec![0.0; output],
+                mw: vec![0.0; input * output],
+                vw: vec![0.0; input * output],
+                mb: vec![0.0; output],
+                vb: vec![0.0; output],
+            });
+        }
+        let acts = sizes.iter().map(|s| vec![0.0; batch * s]).collect();
+        let deltas = sizes[1..].iter().map(|s| vec![0.0; batch * s]).collect();
+        Ok(Self { layers, batch, acts, deltas, adam, step_t: 0, threads: threads.max(1) })
+    }
+
+    /// Reads initial parameters from a `VarMap` with candle's names `{prefix}{l}.weight/bias`.
+    pub fn from_varmap(
+        varmap: &VarMap,
+        prefix: &str,
+        sizes: &[usize],
+        batch: usize,
+        adam: AdamWConfig,
+        threads: usize,
+    ) -> Result<Self, JobError> {
+        let data =
+            varmap.data().lock().map_err(|_| JobError::Config("varmap lock poisoned".into()))?;
+        let mut weights = Vec::new();
+        for l in 0..sizes.len() - 1 {
+            let get = |n: &str| -> Result<Vec<f32>, JobError> {
+                let v = data
+                    .get(&format!("{prefix}{l}.{n}"))
+                    .ok_or_else(|| JobError::Config(format!("varmap has no `{prefix}{l}.{n}`")))?;
+                Ok(v.as_tensor().flatten_all()?.to_vec1::<f32>()?)
+            };
+            weights.push((get("weight")?, get("bias")?));
+        }
+        drop(data);
+        Self::new(sizes, batch, weights, adam, threads)
+    }
+
+    /// Writes the current parameters into `varmap` (for checkpoints and inference).
+    pub fn to_varmap(&self, varmap: &VarMap, prefix: &str) -> Result<(), JobError> {
+        let data =
+            varmap.data().lock().map_err(|_| JobError::Config("varmap lock poisoned".into()))?;
+        for (l, layer) in self.layers.iter().enumerate() {
+            if let Some(v) = data.get(&format!("{prefix}{l}.weight")) {
+                v.set(&Tensor::from_slice(&layer.w, (layer.output, layer.input), &Device::Cpu)?)?;
+            }
+            if let Some(v) = data.get(&format!("{prefix}{l}.bias")) {
+                v.set(&Tensor::from_slice(&layer.b, layer.output, &Device::Cpu)?)?;
+            }
+        }
+        Ok(())
+    }
+
+    /// Parameters as (weight, bias) per layer.
+    pub fn parameters(&self) -> Vec<(&[f32], &[f32])> {
+        self.layers.iter().map(|l| (l.w.as_slice(), l.b.as_slice())).collect()
+    }
+
+    /// Forward pass on `x` ([batch, input] row-major); returns the output buffer.
+    pub fn forward(&mut self, x: &[f32]) -> &[f32] {
+        self.acts[0].copy_from_slice(x);
+        let n_layers = self.layers.len();
+        for l in 0..n_layers {
+            let (lower, upper) = self.acts.split_at_mut(l + 1);
+            let (inp, out) = (&lower[l], &mut upper[0]);
+            let layer = &self.layers[l];
+            for row in out.chunks_exact_mut(layer.output) {
+                row.copy_from_slice(&layer.b);
+            }
+            // out[B, o] += inp[B, i] * W^T, with W [o, i] read through transposed strides.
+            matmul(
+                self.batch,
+                layer.output,
+                layer.input,
+                out,
+                true,
+                inp,
+                (layer.input, 1),
+                &layer.w,
+                (1, layer.input),
+                self.threads,
+            );
+            if l + 1 < n_layers {
+                for v in out.iter_mut() {
+                    *v = v.max(0.0);
+                }
+            }
+        }
+        &self.acts[n_layers]
+    }
+
+    /// One training step on MSE to `target` ([batch, output]): forward, backward, AdamW.
+    /// Returns the loss before the update.
+    pub fn train_step(&mut self, x: &[f32], target: &[f32]) -> f32 {
+        let n_layers = self.layers.len();
+        self.forward(x);
+        // d(mean (q - y)^2)/dq = 2 (q - y) / N
+        let out = &self.acts[n_layers];
+        let scale = 2.0 / out.len() as f32;
+        let mut loss = 0.0f64;
+        for ((d, q), y) in self.deltas[n_layers - 1].iter_mut().zip(out).zip(target) {
+            let e = q - y;
+            loss += (e * e) as f64;
+            *d = e * scale;
+        }
+        let loss = (loss / out.len() as f64) as f32;
+        for l in (0..n_layers).rev() {
+            let (input, output) = (self.layers[l].input, self.layers[l].output);
+            {
+                let delta = &self.deltas[l];
+                let layer = &mut self.layers[l];
+                // gW[o, i] = delta^T[o, B] * act[B, i]
+                matmul(
+                    output,
+                    input,
+                    self.batch,
+                    &mut layer.gw,
+                    false,
+                    delta,
+                    (1, output),
+                    &self.acts[l],
+                    (input, 1),
+                    self.threads,
+                );
+                layer.gb.fill(0.0);
+                for row in delta.chunks_exact(output) {
+                    for (g, d) in layer.gb.iter_mut().zip(row) {
+                        *g += d;
+                    }
+                }
+            }
+            if l > 0 {
+                // delta_prev[B, i] = delta[B, o] * W[o, i], masked by the ReLU of layer l-1.
+                let (lower, upper) = self.deltas.split_at_mut(l);
+                let prev = &mut lower[l - 1];
+                matmul(
+                    self.batch,
+                    input,
+                    output,
+                    prev,
+                    false,
+                    &upper[0],
+                    (output, 1),
+                    &self.layers[l].w,
+                    (input, 1),
+                    self.threads,
+                );
+                for (d, a) in prev.iter_mut().zip(&self.acts[l]) {
+                    if *a <= 0.0 {
+                        *d = 0.0;
+                    }
+                }
+            }
+        }
+        self.adamw();
+        loss
+    }
+
+    /// Fused AdamW, the same arithmetic as `candle_nn::AdamW::step`.
+    fn adamw(&mut self) {
+        self.step_t += 1;
+        let c = self.adam;
+        let (b1, b2) = (c.beta1 as f32, c.beta2 as f32);
+        // candle computes 1 - beta in f64 and multiplies by it as an f32 constant.
+        let (one_b1, one_b2) = ((1.0 - c.beta1) as f32, (1.0 - c.beta2) as f32);
+        let scale_m = (1.0 / (1.0 - c.beta1.powi(self.step_t))) as f32;
+        let scale_v = (1.0 / (1.0 - c.beta2.powi(self.step_t))) as f32;
+        let decay = (1.0 - c.lr * c.weight_decay) as f32;
+        let (lr, eps) = (c.lr as f32, c.eps as f32);
+        let update = |theta: &mut [f32], g: &[f32], m: &mut [f32], v: &mut [f32]| {
+            for (((t, g), m), v) in theta.iter_mut().zip(g).zip(m.iter_mut()).zip(v.iter_mut()) {
+                *m = *m * b1 + g * one_b1;
+                *v = *v * b2 + (g * g) * one_b2;
+                let adjusted = (*m * scale_m) / ((*v * scale_v).sqrt() + eps);
+                *t = *t * decay - adjusted * lr;
+            }
+        };
+        for layer in &mut self.layers {
+            update(&mut layer.w, &layer.gw, &mut layer.mw, &mut layer.vw);
+            update(&mut layer.b, &layer.gb, &mut layer.mb, &mut layer.vb);
+        }
+    }
+}
+
+/// The same MLP and step in plain candle, the reference the fast path must match.
+pub struct CandleMlp {
+    pub varmap: VarMap,
+    layers: Vec<candle_nn::Linear>,
+    opt: candle_nn::AdamW,
+}
+
+impl std::fmt::Debug for CandleMlp {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("CandleMlp").field("layers", &self.layers.len()).finish()
+    }
+}
+
+impl CandleMlp {
+    /// Builds the MLP with the given initial parameters under names `{prefix}{l}.weight/bias`.
+    pub fn new(
+        sizes: &[usize],
+        weights: &[(Vec<f32>, Vec<f32>)],
+        adam: AdamWConfig,
+        prefix: &str,
+    ) -> Result<Self, JobError> {
+        use candle_nn::Optimizer;
+        let varmap = VarMap::new();
+        let vb = candle_nn::VarBuilder::from_varmap(&varmap, DType::F32, &Device::Cpu);
+        let mut layers = Vec::new();
+        for l in 0..sizes.len() - 1 {
+            layers.push(candle_nn::linear(sizes[l], sizes[l + 1], vb.pp(format!("{prefix}{l}")))?);
+        }
+        {
+            let data = varmap
+                .data()
+                .lock()
+                .map_err(|_| JobError::Config("varmap lock poisoned".into()))?;
+            for (l, (w, b)) in weights.iter().enumerate() {
+                data[&format!("{prefix}{l}.weight")].set(&Tensor::from_slice(
+                    w,
+                    (sizes[l + 1], sizes[l]),
+                    &Device::Cpu,
+                )?)?;
+                data[&format!("{prefix}{l}.bias")].set(&Tensor::from_slice(
+                    b,
+                    sizes[l + 1],
+                    &Device::Cpu,
+                )?)?;
+            }
+        }
+        // A stable order of variables: AdamW's result does not depend on it, but sorted names
+        // keep any debugging output reproducible.
+        let mut vars: Vec<(String, candle_core::Var)> = varmap
+            .data()
+            .lock()
+            .map_err(|_| JobError::Config("varmap lock poisoned".into()))?
+            .iter()
+            .map(|(k, v)| (k.clone(), v.clone()))
+            .collect();
+        vars.sort_by(|a, b| a.0.cmp(&b.0));
+        let opt = candle_nn::AdamW::new(vars.into_iter().map(|(_, v)| v).collect(), adam.into())?;
+        Ok(Self { varmap, layers, opt })
+    }
+
+    pub fn forward(&self, x: &Tensor) -> Result<Tensor, JobError> {
+        use candle_core::Module;
+        let mut h = x.clone();
+        for (l, layer) in self.layers.iter().enumerate() {
+            h = layer.forward(&h)?;
+            if l + 1 < self.layers.len() {
+                h = h.relu()?;
+            }
+        }
+        Ok(h)
+    }
+
+    /// One step on MSE to `target`; returns the loss before the update.
+    pub fn train_step(&mut self, x: &Tensor, target: &Tensor) -> Result<f32, JobError> {
+        use candle_nn::Optimizer;
+        let q = self.forward(x)?;
+        let loss = candle_nn::loss::mse(&q, target)?;
+        self.opt.backward_step(&loss)?;
+        Ok(loss.to_scalar::<f32>()?)
+    }
+}
+
+/// Seeded initial parameters, uniform in +-1/sqrt(fan_in) (candle's default Linear range).
+pub fn seeded_parameters(sizes: &[usize], seed: u64) -> Vec<(Vec<f32>, Vec<f32>)> {
+    use rand::{Rng, SeedableRng};
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+    (0..sizes.len() - 1)
+        .map(|l| {
+            let bound = 1.0 / (sizes[l] as f32).sqrt();
+            let w = (0..sizes[l] * sizes[l + 1]).map(|_| rng.random_range(-bound..bound)).collect();
+            let b = (0..sizes[l + 1]).map(|_| rng.random_range(-bound..bound)).collect();
+            (w, b)
+        })
+        .collect()
+}
+
+/// The critic of DESIGN.md's CQL: [state features; action] = 280 inputs, three hidden layers
+/// of 256, one Q value.
+pub const CRITIC_SIZES: [usize; 5] = [280, 256, 256, 256, 1];
+
+/// Nominal FLOPs of one train step of an MLP at batch `b`: forward 2*b*in*out per layer and
+/// backward twice that (the convention behind the 312 MFLOP for the critic).
+pub fn train_step_flops(sizes: &[usize], b: usize) -> f64 {
+    sizes.windows(2).map(|w| 6.0 * (b * w[0] * w[1]) as f64).sum()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn batch(sizes: &[usize], b: usize, seed: u64) -> (Vec<f32>, Vec<f32>) {
+        use rand::{Rng, SeedableRng};
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+        let x = (0..b * sizes[0]).map(|_| rng.random_range(-1.0..1.0f32)).collect();
+        let y = (0..b * sizes[sizes.len() - 1]).map(|_| rng.random_range(-1.0..1.0f32)).collect();
+        (x, y)
+    }
+
+    #[test]
+    fn fast_path_matches_plain_candle_over_ten_steps() {
+        let sizes = CRITIC_SIZES;
+        let b = 256;
+        let init = seeded_parameters(&sizes, 42);
+        for threads in [1, 2] {
+            let mut fast =
+                FastMlp::new(&sizes, b, init.clone(), AdamWConfig::default(), threads).unwrap();
+            let mut plain = CandleMlp::new(&sizes, &init, AdamWConfig::default(), "l").unwrap();
+            for step in 0..10 {
+                let (x, y) = batch(&sizes, b, 100 + step);
+                let xt = Tensor::from_slice(&x, (b, sizes[0]), &Device::Cpu).unwrap();
+                let yt = Tensor::from_slice(&y, (b, 1), &Device::Cpu).unwrap();
+                let lp = plain.train_step(&xt, &yt).unwrap();
+                let lf = fast.train_step(&x, &y);
+                assert!(
+                    (lp - lf).abs() <= 1e-5 * lp.abs().max(1.0),
+                    "step {step}: loss {lp} vs {lf}"
+                );
+            }
+            let data = plain.varmap.data().lock().unwrap();
+            for (l, (w, bias)) in fast.parameters().iter().enumerate() {
+                let pw = data[&format!("l{l}.weight")]
+                    .as_tensor()
+                    .flatten_all()
+                    .unwrap()
+                    .to_vec1::<f32>()
+                    .unwrap();
+                let pb = data[&format!("l{l}.bias")].as_tensor().to_vec1::<f32>().unwrap();
+                let dw = pw.iter().zip(w.iter()).map(|(a, b)| (a - b).abs()).fold(0.0f32, f32::max);
+                let db =
+                    pb.iter().zip(bias.iter()).map(|(a, b)| (a - b).abs()).fold(0.0f32, f32::max);
+                assert!(
+                    dw <= 1e-5 && db <= 1e-5,
+                    "threads {threads}, layer {l}: max |dw| {dw}, |db| {db}"
+                );
+            }
+        }
+    }
+
+    #[test]
+    fn round_trips_through_a_varmap() {
+        let sizes = [4, 3, 1];
+        let init = seeded_parameters(&sizes, 1);
+        let plain = CandleMlp::new(&sizes, &init, AdamWConfig::default(), "l").unwrap();
+        let fast =
+            FastMlp::from_varmap(&plain.varmap, "l", &sizes, 2, AdamWConfig::default(), 1).unwrap();
+        assert_eq!(fast.parameters()[0].0, init[0].0.as_slice());
+        let mut fast2 = fast.clone();
+        fast2.train_step(&[0.1; 8], &[1.0, -1.0]);
+        fast2.to_varmap(&plain.varmap, "l").unwrap();
+        let w = plain.varmap.data().lock().unwrap()["l0.weight"]
+            .as_tensor()
+            .flatten_all()
+            .unwrap()
+            .to_vec1::<f32>()
+            .unwrap();
+        assert_eq!(w.as_slice(), fast2.parameters()[0].0);
+        assert!((train_step_flops(&CRITIC_SIZES, 256) / 1e6 - 311.8).abs() < 0.1);
+    }
+}
+
+#[cfg(test)]
+mod profile {
+    use super::*;
+
+    /// `cargo test --profile tuned -p alldaynav-jobs profile_matmuls -- --ignored --nocapture`
+    #[test]
+    #[ignore]
+    #[allow(clippy::print_stdout)]
+    fn profile_matmuls() {
+        let time =
+            |name: &str, m: usize, n: usize, k: usize, a_s: (usize, usize), b_s: (usize, usize)| {
+                let a = vec![0.5f32; m * k + 8];
+                let b = vec![0.25f32; k * n + 8];
+                let mut d = vec![0.0f32; m * n];
+                for _ in 0..20 {
+                    matmul(m, n, k, &mut d, false, &a, a_s, &b, b_s, 1);
+                }
+                let t = std::time::Instant::now();
+                let reps = 200;
+                for _ in 0..reps {
+                    matmul(m, n, k, &mut d, false, &a, a_s, &b, b_s, 1);
+                }
+                let dt = t.elapsed().as_secs_f64() / reps as f64;
+                println!(
+                    "{name:<28} {m}x{n}x{k}: {:.3} ms, {:.1} GFLOP/s",
+                    dt * 1e3,
+                    2.0 * (m * n * k) as f64 / dt / 1e9
+                );
+            };
+        time("fwd x*W^T (W row-major)", 256, 256, 256, (256, 1), (1, 256));
+        time("fwd x*W (W col-major)", 256, 256, 256, (256, 1), (256, 1));
+        time("gW = d^T * a", 256, 256, 256, (1, 256), (256, 1));
+        time("dprev = d * W", 256, 256, 256, (256, 1), (256, 1));
+        time("fwd l0 280", 256, 256, 280, (280, 1), (1, 280));
+        time("gW l0", 256, 280, 256, (1, 256), (280, 1));
+    }
+}
