@@ -69,13 +69,16 @@ pub struct FastMlp {
     adam: AdamWConfig,
     step_t: i32,
     threads: usize,
+    kernel: MatmulKernel,
 }
 
 /// A raw matmul on row-major buffers: dst[m x n] = (accumulate ? dst : 0) + A * B, where A is
-/// m x k and B is k x n, each given with (row stride, column stride).
-#[allow(unsafe_code)]
+/// m x k and B is k x n, each given with (row stride, column stride). With the `openblas`
+/// feature the product runs in OpenBLAS's sgemm (about twice the `gemm` crate's speed on this
+/// machine's 256-wide products), otherwise in the `gemm` crate.
 #[allow(clippy::too_many_arguments)]
 fn matmul(
+    kernel: MatmulKernel,
     m: usize,
     n: usize,
     k: usize,
@@ -93,9 +96,53 @@ fn matmul(
     assert!(
         dst.len() >= m * n && a.len() > last(m, k, a_strides) && b.len() > last(k, n, b_strides)
     );
+    match kernel {
+        #[cfg(feature = "openblas")]
+        MatmulKernel::OpenBlas => {
+            openblas::sgemm(m, n, k, dst, accumulate, a, a_strides, b, b_strides, threads)
+        }
+        MatmulKernel::GemmCrate => {
+            gemm_crate(m, n, k, dst, accumulate, a, a_strides, b, b_strides, threads)
+        }
+    }
+}
+
+/// Which matmul kernel the fast path uses.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum MatmulKernel {
+    /// OpenBLAS sgemm (feature `openblas`, the default): the fastest here.
+    #[cfg(feature = "openblas")]
+    OpenBlas,
+    /// The `gemm` crate, candle's own kernel: bit-for-bit closest to plain candle.
+    GemmCrate,
+}
+
+impl Default for MatmulKernel {
+    fn default() -> Self {
+        #[cfg(feature = "openblas")]
+        return MatmulKernel::OpenBlas;
+        #[cfg(not(feature = "openblas"))]
+        return MatmulKernel::GemmCrate;
+    }
+}
+
+#[allow(unsafe_code)]
+#[allow(clippy::too_many_arguments)]
+fn gemm_crate(
+    m: usize,
+    n: usize,
+    k: usize,
+    dst: &mut [f32],
+    accumulate: bool,
+    a: &[f32],
+    a_strides: (usize, usize),
+    b: &[f32],
+    b_strides: (usize, usize),
+    threads: usize,
+) {
     let par = if threads > 1 { gemm::Parallelism::Rayon(threads) } else { gemm::Parallelism::None };
-    // SAFETY: the assert above keeps every index gemm computes from these strides inside the
-    // three slices; `dst` is borrowed mutably, so it does not alias `a` or `b`.
+    // SAFETY: `matmul` asserted that every index these strides reach lies inside the three
+    // slices; `dst` is borrowed mutably, so it does not alias `a` or `b`.
     unsafe {
         gemm::gemm(
             m,
@@ -118,6 +165,88 @@ fn matmul(
             false,
             par,
         );
+    }
+}
+
+#[cfg(feature = "openblas")]
+#[allow(unsafe_code)]
+mod openblas {
+    use std::os::raw::c_int;
+
+    const ROW_MAJOR: c_int = 101;
+    const NO_TRANS: c_int = 111;
+    const TRANS: c_int = 112;
+
+    #[link(name = "openblas")]
+    unsafe extern "C" {
+        fn cblas_sgemm(
+            order: c_int,
+            trans_a: c_int,
+            trans_b: c_int,
+            m: c_int,
+            n: c_int,
+            k: c_int,
+            alpha: f32,
+            a: *const f32,
+            lda: c_int,
+            b: *const f32,
+            ldb: c_int,
+            beta: f32,
+            c: *mut f32,
+            ldc: c_int,
+        );
+        fn openblas_set_num_threads(n: c_int);
+    }
+
+    /// (transpose flag, leading dimension) of a `rows x cols` view with the given strides.
+    /// BLAS wants ld >= cols (no transpose) or >= rows (transposed), also for one-row or
+    /// one-column views whose other stride is irrelevant.
+    fn layout(rows: usize, cols: usize, (rs, cs): (usize, usize)) -> (c_int, c_int) {
+        if cs == 1 && (rows == 1 || rs >= cols) {
+            (NO_TRANS, rs.max(cols) as c_int)
+        } else {
+            (TRANS, cs.max(rows) as c_int)
+        }
+    }
+
+    #[allow(clippy::too_many_arguments)]
+    pub(super) fn sgemm(
+        m: usize,
+        n: usize,
+        k: usize,
+        dst: &mut [f32],
+        accumulate: bool,
+        a: &[f32],
+        a_strides: (usize, usize),
+        b: &[f32],
+        b_strides: (usize, usize),
+        threads: usize,
+    ) {
+        assert!(a_strides.0 == 1 || a_strides.1 == 1, "A must be row- or column-major");
+        assert!(b_strides.0 == 1 || b_strides.1 == 1, "B must be row- or column-major");
+        let (ta, lda) = layout(m, k, a_strides);
+        let (tb, ldb) = layout(k, n, b_strides);
+        // SAFETY: the caller asserted the slices cover every element reached with these leading
+        // dimensions; OpenBLAS reads `a`, `b` and writes only `dst` (m x n, ldc = n).
+        unsafe {
+            openblas_set_num_threads(threads as c_int);
+            cblas_sgemm(
+                ROW_MAJOR,
+                ta,
+                tb,
+                m as c_int,
+                n as c_int,
+                k as c_int,
+                1.0,
+                a.as_ptr(),
+                lda,
+                b.as_ptr(),
+                ldb,
+                if accumulate { 1.0 } else { 0.0 },
+                dst.as_mut_ptr(),
+                n as c_int,
+            );
+        }
     }
 }
 
@@ -164,7 +293,22 @@ impl FastMlp {
         }
         let acts = sizes.iter().map(|s| vec![0.0; batch * s]).collect();
         let deltas = sizes[1..].iter().map(|s| vec![0.0; batch * s]).collect();
-        Ok(Self { layers, batch, acts, deltas, adam, step_t: 0, threads: threads.max(1) })
+        Ok(Self {
+            layers,
+            batch,
+            acts,
+            deltas,
+            adam,
+            step_t: 0,
+            threads: threads.max(1),
+            kernel: MatmulKernel::default(),
+        })
+    }
+
+    /// Chooses the matmul kernel (default: [`MatmulKernel::default`]).
+    pub fn with_kernel(mut self, kernel: MatmulKernel) -> Self {
+        self.kernel = kernel;
+        self
     }
 
     /// Reads initial parameters from a `VarMap` with candle's names `{prefix}{l}.weight/bias`.
@@ -225,6 +369,7 @@ impl FastMlp {
             }
             // out[B, o] += inp[B, i] * W^T, with W [o, i] read through transposed strides.
             matmul(
+                self.kernel,
                 self.batch,
                 layer.output,
                 layer.input,
@@ -267,6 +412,7 @@ impl FastMlp {
                 let layer = &mut self.layers[l];
                 // gW[o, i] = delta^T[o, B] * act[B, i]
                 matmul(
+                    self.kernel,
                     output,
                     input,
                     self.batch,
@@ -290,6 +436,7 @@ impl FastMlp {
                 let (lower, upper) = self.deltas.split_at_mut(l);
                 let prev = &mut lower[l - 1];
                 matmul(
+                    self.kernel,
                     self.batch,
                     input,
                     output,
@@ -456,43 +603,60 @@ mod tests {
         (x, y)
     }
 
-    #[test]
-    fn fast_path_matches_plain_candle_over_ten_steps() {
+    /// Runs 10 steps on both paths from the same seed; returns (max relative loss difference,
+    /// max parameter difference).
+    fn compare(kernel: MatmulKernel, threads: usize) -> (f32, f32) {
         let sizes = CRITIC_SIZES;
         let b = 256;
         let init = seeded_parameters(&sizes, 42);
+        let mut fast = FastMlp::new(&sizes, b, init.clone(), AdamWConfig::default(), threads)
+            .unwrap()
+            .with_kernel(kernel);
+        let mut plain = CandleMlp::new(&sizes, &init, AdamWConfig::default(), "l").unwrap();
+        let mut worst = (0.0f32, 0.0f32);
+        for step in 0..10 {
+            let (x, y) = batch(&sizes, b, 100 + step);
+            let xt = Tensor::from_slice(&x, (b, sizes[0]), &Device::Cpu).unwrap();
+            let yt = Tensor::from_slice(&y, (b, 1), &Device::Cpu).unwrap();
+            let lp = plain.train_step(&xt, &yt).unwrap();
+            let lf = fast.train_step(&x, &y);
+            worst.0 = worst.0.max((lp - lf).abs() / lp.abs().max(1.0));
+        }
+        let data = plain.varmap.data().lock().unwrap();
+        for (l, (w, bias)) in fast.parameters().iter().enumerate() {
+            let pw = data[&format!("l{l}.weight")]
+                .as_tensor()
+                .flatten_all()
+                .unwrap()
+                .to_vec1::<f32>()
+                .unwrap();
+            let pb = data[&format!("l{l}.bias")].as_tensor().to_vec1::<f32>().unwrap();
+            let dw = pw.iter().zip(w.iter()).map(|(a, b)| (a - b).abs()).fold(0.0f32, f32::max);
+            let db = pb.iter().zip(bias.iter()).map(|(a, b)| (a - b).abs()).fold(0.0f32, f32::max);
+            worst.1 = worst.1.max(dw).max(db);
+        }
+        worst
+    }
+
+    /// With candle's own kernel the fused path computes the same step: loss and every
+    /// parameter within 1e-5 after 10 AdamW steps, on one thread and on two.
+    #[test]
+    fn fast_path_matches_plain_candle_over_ten_steps() {
         for threads in [1, 2] {
-            let mut fast =
-                FastMlp::new(&sizes, b, init.clone(), AdamWConfig::default(), threads).unwrap();
-            let mut plain = CandleMlp::new(&sizes, &init, AdamWConfig::default(), "l").unwrap();
-            for step in 0..10 {
-                let (x, y) = batch(&sizes, b, 100 + step);
-                let xt = Tensor::from_slice(&x, (b, sizes[0]), &Device::Cpu).unwrap();
-                let yt = Tensor::from_slice(&y, (b, 1), &Device::Cpu).unwrap();
-                let lp = plain.train_step(&xt, &yt).unwrap();
-                let lf = fast.train_step(&x, &y);
-                assert!(
-                    (lp - lf).abs() <= 1e-5 * lp.abs().max(1.0),
-                    "step {step}: loss {lp} vs {lf}"
-                );
-            }
-            let data = plain.varmap.data().lock().unwrap();
-            for (l, (w, bias)) in fast.parameters().iter().enumerate() {
-                let pw = data[&format!("l{l}.weight")]
-                    .as_tensor()
-                    .flatten_all()
-                    .unwrap()
-                    .to_vec1::<f32>()
-                    .unwrap();
-                let pb = data[&format!("l{l}.bias")].as_tensor().to_vec1::<f32>().unwrap();
-                let dw = pw.iter().zip(w.iter()).map(|(a, b)| (a - b).abs()).fold(0.0f32, f32::max);
-                let db =
-                    pb.iter().zip(bias.iter()).map(|(a, b)| (a - b).abs()).fold(0.0f32, f32::max);
-                assert!(
-                    dw <= 1e-5 && db <= 1e-5,
-                    "threads {threads}, layer {l}: max |dw| {dw}, |db| {db}"
-                );
-            }
+            let (dl, dp) = compare(MatmulKernel::GemmCrate, threads);
+            assert!(dl <= 1e-5 && dp <= 1e-5, "threads {threads}: loss {dl}, params {dp}");
+        }
+    }
+
+    /// OpenBLAS sums in another order, and AdamW divides by sqrt(v), so a parameter whose
+    /// gradient is near zero can move by a fraction of the learning rate differently. Losses
+    /// still agree to 1e-5 and parameters to half a learning rate (5e-4).
+    #[cfg(feature = "openblas")]
+    #[test]
+    fn openblas_kernel_agrees_with_plain_candle() {
+        for threads in [1, 2] {
+            let (dl, dp) = compare(MatmulKernel::OpenBlas, threads);
+            assert!(dl <= 1e-5 && dp <= 5e-4, "threads {threads}: loss {dl}, params {dp}");
         }
     }
 
@@ -533,12 +697,12 @@ mod profile {
                 let b = vec![0.25f32; k * n + 8];
                 let mut d = vec![0.0f32; m * n];
                 for _ in 0..20 {
-                    matmul(m, n, k, &mut d, false, &a, a_s, &b, b_s, 1);
+                    matmul(MatmulKernel::default(), m, n, k, &mut d, false, &a, a_s, &b, b_s, 1);
                 }
                 let t = std::time::Instant::now();
                 let reps = 200;
                 for _ in 0..reps {
-                    matmul(m, n, k, &mut d, false, &a, a_s, &b, b_s, 1);
+                    matmul(MatmulKernel::default(), m, n, k, &mut d, false, &a, a_s, &b, b_s, 1);
                 }
                 let dt = t.elapsed().as_secs_f64() / reps as f64;
                 println!(
