@@ -688,7 +688,7 @@ mod profile {
 
     /// `cargo test --profile tuned -p alldaynav-jobs profile_matmuls -- --ignored --nocapture`
     #[test]
-    #[ignore]
+    #[ignore = "a profiling aid that prints timings; run it with --ignored --nocapture"]
     #[allow(clippy::print_stdout)]
     fn profile_matmuls() {
         let time =

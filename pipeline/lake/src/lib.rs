@@ -349,6 +349,18 @@ impl Lake {
         let stamped = stamp_write_id(&batch, &logical, &write_id)?;
         let added = tbl.add(stamped).execute().await?;
         let table_version = if added.version == 0 { tbl.version().await? } else { added.version };
+        self.record_commit(table, table_version, rows, write_id, ctx).await
+    }
+
+    /// Writes the lineage row of a data commit and returns the commit.
+    async fn record_commit(
+        &self,
+        table: &str,
+        table_version: u64,
+        rows: u64,
+        write_id: String,
+        ctx: &WriteContext,
+    ) -> Result<Commit> {
         let lake_version = self
             .write_lineage(LineageRow {
                 write_id: write_id.clone(),
@@ -385,26 +397,7 @@ impl Lake {
         merge.when_matched_update_all(None).when_not_matched_insert_all();
         let res = merge.execute(Box::new(reader)).await?;
         let table_version = if res.version == 0 { tbl.version().await? } else { res.version };
-        let lake_version = self
-            .write_lineage(LineageRow {
-                write_id: write_id.clone(),
-                job: ctx.job.clone(),
-                writer: ctx.writer.clone(),
-                table_name: table.to_string(),
-                table_version: table_version as i64,
-                rows: rows.len() as i64,
-                reads: ctx.reads.clone(),
-                params_json: ctx.params_json.clone(),
-                committed_at: now_micros(),
-            })
-            .await?;
-        Ok(Commit {
-            table: table.to_string(),
-            table_version,
-            rows: rows.len() as u64,
-            write_id,
-            lake_version,
-        })
+        self.record_commit(table, table_version, rows.len() as u64, write_id, ctx).await
     }
 
     fn next_write_id(&self, ctx: &WriteContext) -> String {
