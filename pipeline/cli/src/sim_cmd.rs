@@ -182,13 +182,7 @@ pub async fn run(cmd: SimCommand, lake_uri: &str) -> Result<()> {
             };
             let img = map::top_down(sim.scene(), sim.grid(), &trajectory, goal);
             img.save(&out).with_context(|| format!("cannot write `{}`", out.display()))?;
-            println!(
-                "wrote {} ({} m2, {} rooms, {} objects)",
-                out.display(),
-                sim.scene().area(),
-                sim.scene().rooms.len(),
-                sim.scene().objects.len()
-            );
+            println!("wrote {} ({})", out.display(), summary(&sim));
             Ok(())
         }
         SimCommand::Validate { file } => {
@@ -222,17 +216,17 @@ pub async fn run(cmd: SimCommand, lake_uri: &str) -> Result<()> {
                 let path = out.join(format!("{}.json", f.name));
                 std::fs::write(&path, f.to_json() + "\n")?;
                 let sim = Simulator::new(f, SimConfig::default())?;
-                println!(
-                    "wrote {} ({:.0} m2, {} rooms, {} objects)",
-                    path.display(),
-                    sim.scene().area(),
-                    sim.scene().rooms.len(),
-                    sim.scene().objects.len()
-                );
+                println!("wrote {} ({})", path.display(), summary(&sim));
             }
             Ok(())
         }
     }
+}
+
+/// "80 m2, 6 rooms, 21 objects"
+fn summary(sim: &Simulator) -> String {
+    let s = sim.scene();
+    format!("{:.0} m2, {} rooms, {} objects", s.area(), s.rooms.len(), s.objects.len())
 }
 
 /// Poses of a recorded episode, in step order, from the lake's observations.
