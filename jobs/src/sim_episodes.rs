@@ -5,7 +5,7 @@
 use alldaynav_lake::{BufferedWriter, CommitPolicy, Lake, WriteContext};
 use alldaynav_schemas::{Embedding, EpisodeRow, ObservationRow, RunRow, TimestampMicros};
 use alldaynav_sim::env::{Environment, EpisodeSpec, GroundTruth, MAX_STEPS};
-use alldaynav_sim::expert::{ExpertConfig, expert_action};
+use alldaynav_sim::expert::ExpertConfig;
 use alldaynav_sim::{SimConfig, Simulator};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -113,8 +113,7 @@ impl SimExpertEpisodesJob {
                     .push(lake, frame_row(&cfg.run_id, &episode_id, &obs, pose, clock)?)
                     .await?;
                 summary.frames += 1;
-                let field = sim.goal_field().map(<[f32]>::to_vec).unwrap_or_default();
-                let Some(action) = expert_action(sim.grid(), &field, pose, goal, &expert) else {
+                let Some(action) = sim.expert_action(&expert) else {
                     break;
                 };
                 let out = sim.step(&action)?;

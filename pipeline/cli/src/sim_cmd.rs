@@ -5,7 +5,7 @@ use std::path::PathBuf;
 use std::time::Instant;
 
 use alldaynav_sim::env::{Environment, EpisodeSpec, GroundTruth, MAX_STEPS};
-use alldaynav_sim::expert::{ExpertConfig, expert_action};
+use alldaynav_sim::expert::ExpertConfig;
 use alldaynav_sim::{SimConfig, Simulator, generate, map, scenes};
 use anyhow::{Context, Result, bail};
 use clap::Subcommand;
@@ -133,20 +133,8 @@ pub async fn run(cmd: SimCommand, lake_uri: &str) -> Result<()> {
             let sim = Simulator::new(scenes::load(&scene)?, cfg)?;
             let pose = match (pose, at_object) {
                 (Some(p), _) => parse_pose(&p)?,
-                (None, Some(id)) => {
-                    let k = sim
-                        .scene()
-                        .objects
-                        .iter()
-                        .position(|o| o.id == id)
-                        .with_context(|| format!("scene `{scene}` has no object `{id}`"))?;
-                    let vp = sim.viewpoint(k).context("object has no viewpoint")?;
-                    [vp.x, vp.y, vp.yaw]
-                }
-                (None, None) => {
-                    let s = sim.scene().starts.first().copied().unwrap_or([1.0, 1.0, 0.0]);
-                    [s[0], s[1], s[2].to_radians()]
-                }
+                (None, Some(id)) => object_goal(&sim, &scene, &id)?,
+                (None, None) => first_start(&sim),
             };
             if !sim.grid().is_passable(pose[0], pose[1]) {
                 bail!("pose ({}, {}) is not a free position in scene `{scene}`", pose[0], pose[1]);
@@ -166,16 +154,8 @@ pub async fn run(cmd: SimCommand, lake_uri: &str) -> Result<()> {
                 (None, Some(ep)) => (recorded_trajectory(lake_uri, &ep).await?, None),
                 (None, None) => (vec![], None),
                 (Some(id), _) => {
-                    let k = sim
-                        .scene()
-                        .objects
-                        .iter()
-                        .position(|o| o.id == id)
-                        .with_context(|| format!("scene `{scene}` has no object `{id}`"))?;
-                    let vp = sim.viewpoint(k).context("object has no viewpoint")?;
-                    let goal = [vp.x, vp.y, vp.yaw];
-                    let s = sim.scene().starts.first().copied().unwrap_or([1.0, 1.0, 0.0]);
-                    let start = [s[0], s[1], s[2].to_radians()];
+                    let goal = object_goal(&sim, &scene, &id)?;
+                    let start = first_start(&sim);
                     let traj = expert_rollout(&mut sim, start, goal)?;
                     (traj, Some(goal))
                 }
@@ -221,6 +201,24 @@ pub async fn run(cmd: SimCommand, lake_uri: &str) -> Result<()> {
             Ok(())
         }
     }
+}
+
+/// The goal viewpoint (x, y, yaw) of object `id`.
+fn object_goal(sim: &Simulator, scene: &str, id: &str) -> Result<[f32; 3]> {
+    let k = sim
+        .scene()
+        .objects
+        .iter()
+        .position(|o| o.id == id)
+        .with_context(|| format!("scene `{scene}` has no object `{id}`"))?;
+    let vp = sim.viewpoint(k).context("object has no viewpoint")?;
+    Ok([vp.x, vp.y, vp.yaw])
+}
+
+/// The scene's first fixed start pose, heading in radians.
+fn first_start(sim: &Simulator) -> [f32; 3] {
+    let s = sim.scene().starts.first().copied().unwrap_or([1.0, 1.0, 0.0]);
+    [s[0], s[1], s[2].to_radians()]
 }
 
 /// "80 m2, 6 rooms, 21 objects"
@@ -273,9 +271,7 @@ pub fn expert_rollout(
     let mut traj = vec![sim.true_pose()];
     let cfg = ExpertConfig::default();
     loop {
-        let field = sim.goal_field().context("no goal field")?.to_vec();
-        let action = expert_action(sim.grid(), &field, sim.true_pose(), goal, &cfg)
-            .context("goal unreachable from the current pose")?;
+        let action = sim.expert_action(&cfg).context("goal unreachable from the current pose")?;
         let out = sim.step(&action)?;
         traj.push(sim.true_pose());
         if out.done {

@@ -444,8 +444,11 @@ fn add_schedule(file: &mut SceneFile, seed: u64) {
 /// A training scene: `generate` with a seed namespace disjoint from the evaluation seeds,
 /// redrawn whenever its fingerprint equals an evaluation scene's.
 pub fn training_scene(seed: u64) -> SceneFile {
-    let eval: BTreeSet<u64> =
-        eval_scene_names().iter().filter_map(|n| eval_scene(n)).map(|f| fingerprint(&f)).collect();
+    // Generating the seven evaluation scenes costs more than one training scene: once.
+    static EVAL: std::sync::OnceLock<BTreeSet<u64>> = std::sync::OnceLock::new();
+    let eval = EVAL.get_or_init(|| {
+        eval_scene_names().iter().filter_map(|n| eval_scene(n)).map(|f| fingerprint(&f)).collect()
+    });
     let mut k = 0u64;
     loop {
         let file = generate(

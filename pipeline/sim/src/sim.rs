@@ -153,6 +153,13 @@ impl Simulator {
         self.goal
     }
 
+    /// The expert's action from the current pose towards the episode's goal (`None` without a
+    /// goal or when it cannot be reached). Uses the cached distance field, no copy.
+    pub fn expert_action(&self, cfg: &crate::expert::ExpertConfig) -> Option<crate::env::Action> {
+        let (goal, field) = (self.goal?, self.goal_field.as_deref()?);
+        crate::expert::expert_action(&self.grid, field, self.pose, goal, cfg)
+    }
+
     fn observe(&self, collision: bool) -> (Observation, u32) {
         let t0 = Instant::now();
         let (frame, _) = self.render_at(self.pose, false);

@@ -4,7 +4,7 @@
 use rand::SeedableRng;
 
 use crate::env::{Action, Environment, EpisodeSpec, GroundTruth, MAX_STEPS};
-use crate::expert::{ExpertConfig, expert_action};
+use crate::expert::ExpertConfig;
 use crate::generate::{eval_scene, eval_scene_names, fingerprint, training_scene};
 use crate::geometry::{CELL, Grid};
 use crate::scene::{EventKind, SceneFile};
@@ -364,10 +364,7 @@ fn the_expert_reaches_every_kind_of_goal() {
             })
             .unwrap();
             loop {
-                let field = s.goal_field().unwrap().to_vec();
-                let a =
-                    expert_action(s.grid(), &field, s.true_pose(), goal, &ExpertConfig::default())
-                        .unwrap();
+                let a = s.expert_action(&ExpertConfig::default()).unwrap();
                 assert!(a.waypoints.iter().flatten().all(|v| (-1.0..=1.0).contains(v)), "{a:?}");
                 if s.step(&a).unwrap().done {
                     break;
