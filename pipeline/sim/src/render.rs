@@ -82,6 +82,8 @@ pub struct VisibleObject {
     pub pixel_share: f32,
     /// Nearest visible distance, metres.
     pub distance: f32,
+    /// Mean column of its pixels, 0 (left edge) to 1 (right edge).
+    pub centre_x: f32,
     pub room: String,
 }
 
@@ -90,6 +92,8 @@ pub struct VisibleObject {
 pub struct RenderMeta {
     /// Room the camera is in.
     pub room: String,
+    /// That room's kind ("kitchen", "living room"...).
+    pub room_kind: String,
     /// Visible objects, largest pixel share first.
     pub objects: Vec<VisibleObject>,
     /// Share of pixels showing a window.
@@ -472,8 +476,10 @@ pub fn render(
         return (frame, None);
     }
     let mut counts = vec![0usize; scene.objects.len()];
-    for o in owner.iter().filter(|o| **o != u16::MAX) {
+    let mut column_sum = vec![0usize; scene.objects.len()];
+    for (px, o) in owner.iter().enumerate().filter(|(_, o)| **o != u16::MAX) {
         counts[*o as usize] += 1;
+        column_sum[*o as usize] += px % w;
     }
     let total = (w * h) as f32;
     let mut objects: Vec<VisibleObject> = counts
@@ -489,6 +495,7 @@ pub fn render(
                 size: o.size_name.clone(),
                 pixel_share: *n as f32 / total,
                 distance: nearest[k],
+                centre_x: (column_sum[k] as f32 / *n as f32 + 0.5) / w as f32,
                 room: scene.rooms[o.room].name.clone(),
             }
         })
@@ -496,6 +503,7 @@ pub fn render(
     objects.sort_by(|a, b| b.pixel_share.total_cmp(&a.pixel_share).then(a.id.cmp(&b.id)));
     let meta = RenderMeta {
         room: scene.rooms[cam_room].name.clone(),
+        room_kind: scene.rooms[cam_room].kind.name.to_string(),
         objects,
         window_share: window_px as f32 / total,
     };

@@ -1,0 +1,551 @@
+//! The built-in VLM for the simulator. Captions come from the renderer's ground truth of the
+//! frame (room, salient objects with their attributes, where they are in view, simple
+//! relations), phrased in several ways; instruction writing and selection work from the
+//! caption text alone, never from the scene.
+
+use async_trait::async_trait;
+
+use alldaynav_sim::render::{RenderMeta, VisibleObject};
+use alldaynav_sim::vocab::{CATEGORIES, COLOURS, ROOM_KINDS};
+
+use super::{InstructionCategory, MemoryChoice, Selection, Vlm, VlmFrame, VlmInstruction};
+use crate::ModelError;
+
+/// Objects smaller than this share of the frame are not mentioned.
+const MIN_SHARE: f32 = 0.01;
+/// At most this many objects per caption.
+const MAX_OBJECTS: usize = 3;
+
+/// What people need, and the categories that serve it (the functional instructions).
+pub(crate) const AFFORDANCES: &[(&str, &[&str])] = &[
+    ("I need to wash my hands", &["sink"]),
+    ("I want to take a nap", &["bed", "sofa"]),
+    ("I need to print a document", &["printer"]),
+    ("I want something cold to drink", &["fridge"]),
+    ("I want to watch the news", &["tv"]),
+    ("I need to do the laundry", &["washing machine", "laundry basket"]),
+    ("I need to bake a cake", &["oven"]),
+    ("I want to read a book", &["bookshelf", "armchair"]),
+    ("I need to charge my phone", &["desk", "nightstand"]),
+    ("I need the toilet", &["toilet"]),
+    ("I want to take a bath", &["bathtub"]),
+    ("I need to water the plants", &["plant"]),
+    ("I want to play some music", &["piano"]),
+    ("I need to throw something away", &["trash can"]),
+    ("I want to check my hair", &["mirror"]),
+    ("I need to put my shoes away", &["shoe rack"]),
+    ("I want to hang up my coat", &["coat rack"]),
+    ("I need to file some papers", &["filing cabinet"]),
+    ("I need to load the dishes", &["dishwasher"]),
+    ("I want to sit down and eat", &["dining table", "kitchen island"]),
+    ("I need to work on the computer", &["monitor", "desk", "office chair"]),
+    ("I need a place to put my clothes", &["wardrobe", "dresser"]),
+    ("I want to sit down for a while", &["sofa", "armchair", "bench", "chair"]),
+    ("I need more light", &["lamp"]),
+    ("I need somewhere to store things", &["cabinet", "dresser"]),
+];
+
+/// Places for an activity (the compositional instructions).
+pub(crate) const SETTINGS: &[(&str, &[&str])] = &[
+    ("a quiet place to read", &["bookshelf", "armchair", "lamp"]),
+    ("somewhere comfortable to relax", &["sofa", "armchair", "rug"]),
+    ("a place to have a meal", &["dining table", "kitchen island", "chair"]),
+    ("a place to get some work done", &["desk", "monitor", "office chair"]),
+    ("somewhere to freshen up", &["sink", "mirror", "bathtub"]),
+    ("a place to get ready in the morning", &["wardrobe", "mirror", "dresser"]),
+];
+
+fn hash(s: &str) -> u64 {
+    // FNV-1a: stable across runs and platforms (a caption's phrasing depends on it).
+    s.bytes().fold(0xcbf2_9ce4_8422_2325u64, |h, b| (h ^ b as u64).wrapping_mul(0x100_0000_01b3))
+}
+
+fn position(o: &VisibleObject) -> &'static str {
+    if o.centre_x < 0.36 {
+        "on the left"
+    } else if o.centre_x > 0.64 {
+        "on the right"
+    } else {
+        "ahead"
+    }
+}
+
+fn distance(o: &VisibleObject) -> &'static str {
+    if o.distance < 1.3 {
+        "close by"
+    } else if o.distance > 3.2 {
+        "in the distance"
+    } else {
+        ""
+    }
+}
+
+fn noun(o: &VisibleObject) -> String {
+    if o.size == "medium" {
+        format!("{} {}", o.colour, o.category)
+    } else {
+        format!("{} {} {}", o.size, o.colour, o.category)
+    }
+}
+
+fn article(phrase: &str) -> &'static str {
+    if phrase.starts_with(['a', 'e', 'i', 'o', 'u']) { "an" } else { "a" }
+}
+
+fn with_article(phrase: &str) -> String {
+    format!("{} {phrase}", article(phrase))
+}
+
+fn placed(o: &VisibleObject) -> String {
+    let d = distance(o);
+    let n = with_article(&noun(o));
+    if d.is_empty() { format!("{n} {}", position(o)) } else { format!("{n} {} {d}", position(o)) }
+}
+
+fn capitalise(s: &str) -> String {
+    let mut c = s.chars();
+    match c.next() {
+        Some(f) => f.to_uppercase().collect::<String>() + c.as_str(),
+        None => String::new(),
+    }
+}
+
+fn join(items: &[String]) -> String {
+    match items.len() {
+        0 => String::new(),
+        1 => items[0].clone(),
+        n => format!("{} and {}", items[..n - 1].join(", "), items[n - 1]),
+    }
+}
+
+/// A caption of a frame from its ground truth; `variant` picks the phrasing (the built-in
+/// VLM derives it from the frame, training draws it at random).
+pub fn caption_from_meta(meta: &RenderMeta, variant: u64) -> String {
+    let objects: Vec<&VisibleObject> =
+        meta.objects.iter().filter(|o| o.pixel_share >= MIN_SHARE).take(MAX_OBJECTS).collect();
+    let room = meta.room_kind.as_str();
+    let window = if meta.window_share > 0.12 {
+        " with a large window"
+    } else if meta.window_share > 0.03 {
+        " with a window"
+    } else {
+        ""
+    };
+    if objects.is_empty() {
+        return match variant % 3 {
+            0 => format!("A bare wall of the {room}{window}."),
+            1 => format!("An empty corner of the {room}{window}."),
+            _ => format!("Nothing but walls in the {room}{window}."),
+        };
+    }
+    let parts: Vec<String> = objects.iter().map(|o| placed(o)).collect();
+    // A relation between the two largest objects when they are apart in the view.
+    let relation = if objects.len() >= 2 && (objects[0].centre_x - objects[1].centre_x).abs() > 0.2
+    {
+        let (l, r) = if objects[0].centre_x < objects[1].centre_x {
+            (objects[0], objects[1])
+        } else {
+            (objects[1], objects[0])
+        };
+        Some(format!("the {} is to the left of the {}", noun(l), noun(r)))
+    } else {
+        None
+    };
+    let rel = relation.map(|r| format!("; {r}")).unwrap_or_default();
+    match variant % 4 {
+        0 => format!("A {room}{window}; {}{rel}.", join(&parts)),
+        1 => format!("{} in the {room}{window}{rel}.", capitalise(&join(&parts))),
+        2 => format!("View of the {room}{window}: {}{rel}.", join(&parts)),
+        _ => format!("In the {room}{window}, {}{rel}.", join(&parts)),
+    }
+}
+
+/// Parsed content of a caption: room kinds, objects as (colour or "", category), window.
+#[derive(Debug, Default, Clone, PartialEq)]
+pub(crate) struct CaptionFacts {
+    pub rooms: Vec<&'static str>,
+    pub objects: Vec<(String, &'static str)>,
+    pub window: bool,
+}
+
+/// Categories mentioned in lower-case text, longest names first so "office chair" is not
+/// also a "chair"; with the colour word just before each, if any.
+pub(crate) fn facts(text: &str) -> CaptionFacts {
+    let lower = text.to_ascii_lowercase();
+    let mut taken = vec![false; lower.len()];
+    let mut cats: Vec<&'static str> = CATEGORIES.iter().map(|c| c.name).collect();
+    cats.sort_by_key(|c| std::cmp::Reverse(c.len()));
+    let mut found: Vec<(usize, String, &'static str)> = Vec::new();
+    for cat in cats {
+        let mut from = 0;
+        while let Some(off) = lower[from..].find(cat) {
+            let at = from + off;
+            let end = at + cat.len();
+            from = end;
+            let word_start = at == 0 || !lower.as_bytes()[at - 1].is_ascii_alphabetic();
+            let word_end = end >= lower.len()
+                || !lower.as_bytes()[end].is_ascii_alphabetic()
+                || lower[end..].starts_with('s');
+            if !word_start || !word_end || taken[at..end].iter().any(|t| *t) {
+                continue;
+            }
+            taken[at..end].iter_mut().for_each(|t| *t = true);
+            let before: Vec<&str> = lower[..at].split_whitespace().rev().take(2).collect();
+            let colour = before
+                .iter()
+                .find_map(|w| COLOURS.iter().find(|(c, _)| c == w).map(|(c, _)| c.to_string()))
+                .unwrap_or_default();
+            found.push((at, colour, cat));
+        }
+    }
+    found.sort_by_key(|f| f.0);
+    // A relation clause names objects again: keep each (colour, category) once.
+    let mut objects: Vec<(String, &'static str)> = Vec::new();
+    for (_, c, k) in found {
+        if !objects.iter().any(|(c2, k2)| *c2 == c && *k2 == k) {
+            objects.push((c, k));
+        }
+    }
+    let mut rooms: Vec<&'static str> = Vec::new();
+    for k in ROOM_KINDS {
+        if lower.contains(k.name) && !rooms.contains(&k.name) {
+            rooms.push(k.name);
+        }
+    }
+    // "living room" also contains "room"; no kind is a substring of another, so no clash.
+    CaptionFacts {
+        rooms,
+        objects,
+        window: lower.contains("window"),
+    }
+}
+
+/// The built-in VLM. Stateless and deterministic.
+#[derive(Debug, Default, Clone)]
+pub struct BuiltinVlm;
+
+impl BuiltinVlm {
+    pub fn new() -> Self {
+        Self
+    }
+
+    /// Instructions from captions alone, cycling through the five categories; the same
+    /// captions give the same instructions. Duplicates are dropped.
+    pub fn write_instructions(&self, captions: &[String], n: usize) -> Vec<VlmInstruction> {
+        let all: Vec<CaptionFacts> = captions.iter().map(|c| facts(c)).collect();
+        let mut by_cat: Vec<Vec<String>> = vec![Vec::new(); 5];
+        let push = |v: &mut Vec<String>, s: String| {
+            if !v.contains(&s) {
+                v.push(s);
+            }
+        };
+        let mut categories_seen: Vec<&'static str> = Vec::new();
+        for f in &all {
+            for (colour, cat) in &f.objects {
+                if !categories_seen.contains(cat) {
+                    categories_seen.push(cat);
+                }
+                let obj = if colour.is_empty() { cat.to_string() } else { format!("{colour} {cat}") };
+                push(&mut by_cat[0], format!("go to the {obj}"));
+                push(&mut by_cat[2], format!("the room with the {obj}"));
+            }
+            for r in &f.rooms {
+                push(&mut by_cat[2], format!("go to the {r}"));
+                if f.window {
+                    push(&mut by_cat[2], format!("the {r} with the window"));
+                }
+            }
+            if f.objects.len() >= 2 {
+                let a = &f.objects[0];
+                let b = &f.objects[1];
+                if a.1 != b.1 {
+                    push(&mut by_cat[3], format!("the {} next to the {}", a.1, b.1));
+                }
+            }
+        }
+        for (need, cats) in AFFORDANCES {
+            if cats.iter().any(|c| categories_seen.contains(c)) {
+                push(&mut by_cat[1], need.to_string());
+            }
+        }
+        for (place, cats) in SETTINGS {
+            if cats.iter().filter(|c| categories_seen.contains(c)).count() >= 1 {
+                push(&mut by_cat[3], place.to_string());
+            }
+        }
+        for t in [
+            "the place seen at the start",
+            "go back to the place you saw most recently",
+            "the place you visited a few minutes ago",
+        ] {
+            push(&mut by_cat[4], t.to_string());
+        }
+        if let Some(cat) = categories_seen.first() {
+            push(&mut by_cat[4], format!("the {cat} you saw first"));
+        }
+        // Round-robin over the categories, so any n is spread evenly.
+        let mut out = Vec::with_capacity(n);
+        let mut cursor = [0usize; 5];
+        while out.len() < n {
+            let before = out.len();
+            for (k, cat) in InstructionCategory::ALL.iter().enumerate() {
+                if out.len() >= n {
+                    break;
+                }
+                if let Some(text) = by_cat[k].get(cursor[k]) {
+                    cursor[k] += 1;
+                    out.push(VlmInstruction { category: *cat, text: text.clone() });
+                }
+            }
+            if out.len() == before {
+                break;
+            }
+        }
+        out
+    }
+
+    /// Scores every entry against the instruction from text alone, then a softmax over the
+    /// scores gives the confidence of the best.
+    pub fn choose(&self, instruction: &str, entries: &[MemoryChoice], now: i64) -> Option<Selection> {
+        if entries.is_empty() {
+            return None;
+        }
+        let lower = instruction.to_ascii_lowercase();
+        let want = facts(&lower);
+        let mut wanted_cats: Vec<(&'static str, f32)> =
+            want.objects.iter().map(|(_, c)| (*c, 3.0)).collect();
+        for (need, cats) in AFFORDANCES.iter().chain(SETTINGS) {
+            if lower.contains(&need.to_ascii_lowercase()) {
+                for (rank, c) in cats.iter().enumerate() {
+                    wanted_cats.push((c, 3.0 - 0.5 * rank as f32));
+                }
+            }
+        }
+        let temporal = temporal_target(&lower, entries, now);
+        let scores: Vec<f32> = entries
+            .iter()
+            .enumerate()
+            .map(|(i, e)| {
+                let f = facts(&e.caption);
+                let mut s = 0.0;
+                for (cat, w) in &wanted_cats {
+                    if let Some((colour, _)) = f.objects.iter().find(|(_, c)| c == cat) {
+                        s += w;
+                        let asked = want.objects.iter().find(|(_, c)| c == cat).map(|(c, _)| c);
+                        if let Some(asked) = asked.filter(|c| !c.is_empty()) {
+                            s += if asked == colour { 1.5 } else { -1.5 };
+                        }
+                    }
+                }
+                for r in &want.rooms {
+                    if f.rooms.contains(r) {
+                        s += 2.0;
+                    }
+                }
+                if want.window && f.window {
+                    s += 1.5;
+                }
+                if let Some(t) = &temporal {
+                    s += t[i];
+                }
+                s
+            })
+            .collect();
+        let best = scores
+            .iter()
+            .enumerate()
+            .max_by(|a, b| a.1.total_cmp(b.1).then(b.0.cmp(&a.0)))
+            .map(|(i, _)| i)
+            .unwrap_or(0);
+        let max = scores[best];
+        let z: f32 = scores.iter().map(|s| (s - max).exp()).sum();
+        Some(Selection { index: best, confidence: 1.0 / z })
+    }
+}
+
+/// Per-entry bonus for temporal cues: "start/first" favours the earliest entries,
+/// "recent/last" the latest, "N minutes/seconds/hours ago" the entries seen near then.
+fn temporal_target(lower: &str, entries: &[MemoryChoice], now: i64) -> Option<Vec<f32>> {
+    let (min_t, max_t) = entries
+        .iter()
+        .fold((i64::MAX, i64::MIN), |(a, b), e| (a.min(e.timestamp_micros), b.max(e.timestamp_micros)));
+    let span = ((max_t - min_t) as f32).max(1.0);
+    let rel = |e: &MemoryChoice| (e.timestamp_micros - min_t) as f32 / span;
+    if ["at the start", "first", "beginning", "earliest"].iter().any(|k| lower.contains(k)) {
+        return Some(entries.iter().map(|e| 3.0 * (1.0 - rel(e))).collect());
+    }
+    if ["most recent", "recently", "last", "latest", "just now"].iter().any(|k| lower.contains(k)) {
+        return Some(entries.iter().map(|e| 3.0 * rel(e)).collect());
+    }
+    let words: Vec<&str> = lower.split_whitespace().collect();
+    let ago = words.iter().position(|w| w.trim_matches(|c: char| !c.is_alphabetic()) == "ago")?;
+    if ago < 1 {
+        return None;
+    }
+    let unit = words[ago - 1];
+    let seconds = if unit.starts_with("sec") {
+        1.0
+    } else if unit.starts_with("min") {
+        60.0
+    } else if unit.starts_with("hour") {
+        3600.0
+    } else {
+        return None;
+    };
+    let count = if ago >= 2 {
+        match words[ago - 2] {
+            "a" | "an" | "one" => 1.0,
+            "few" | "several" | "couple" => 3.0,
+            w => w.parse::<f32>().ok()?,
+        }
+    } else {
+        1.0
+    };
+    let target = now as f32 - count * seconds * 1e6;
+    let tolerance = (0.3 * count * seconds * 1e6).max(30e6);
+    Some(
+        entries
+            .iter()
+            .map(|e| 4.0 * (-((e.timestamp_micros as f32 - target).abs() / tolerance)).exp())
+            .collect(),
+    )
+}
+
+#[async_trait]
+impl Vlm for BuiltinVlm {
+    fn name(&self) -> &str {
+        "builtin-vlm"
+    }
+
+    async fn caption(&self, frame: &VlmFrame) -> Result<String, ModelError> {
+        let meta = frame.meta.as_ref().ok_or_else(|| ModelError::Unsupported {
+            model: "the built-in VLM".into(),
+            what: "caption this frame".into(),
+            reason: "it captions simulator frames from their render metadata only; for robot \
+                     images use an OpenAI-compatible server (--vlm openai:URL) or a local \
+                     Qwen3-VL folder"
+                .into(),
+        })?;
+        let key = format!(
+            "{}|{}",
+            meta.room,
+            meta.objects.iter().map(|o| o.id.as_str()).collect::<Vec<_>>().join(",")
+        );
+        Ok(caption_from_meta(meta, hash(&key)))
+    }
+
+    async fn generate_instructions(
+        &self,
+        captions: &[String],
+        n: usize,
+    ) -> Result<Vec<VlmInstruction>, ModelError> {
+        Ok(self.write_instructions(captions, n))
+    }
+
+    async fn select(
+        &self,
+        instruction: &str,
+        entries: &[MemoryChoice],
+        now_micros: i64,
+    ) -> Result<Selection, ModelError> {
+        self.choose(instruction, entries, now_micros)
+            .ok_or_else(|| ModelError::Input("select from an empty memory".into()))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn obj(cat: &str, colour: &str, x: f32, share: f32) -> VisibleObject {
+        VisibleObject {
+            id: format!("{cat}-1"),
+            category: cat.into(),
+            colour: colour.into(),
+            size: "medium".into(),
+            pixel_share: share,
+            distance: 2.0,
+            centre_x: x,
+            room: "living room".into(),
+        }
+    }
+
+    fn meta(objects: Vec<VisibleObject>) -> RenderMeta {
+        RenderMeta {
+            room: "living room".into(),
+            room_kind: "living room".into(),
+            objects,
+            window_share: 0.2,
+        }
+    }
+
+    #[test]
+    fn captions_name_objects_positions_and_relations() {
+        let m = meta(vec![obj("sofa", "red", 0.2, 0.3), obj("lamp", "yellow", 0.8, 0.05)]);
+        let c = caption_from_meta(&m, 0);
+        assert_eq!(
+            c,
+            "A living room with a large window; a red sofa on the left and a yellow lamp on the \
+             right; the red sofa is to the left of the yellow lamp."
+        );
+        let variants: std::collections::BTreeSet<String> =
+            (0..4).map(|v| caption_from_meta(&m, v)).collect();
+        assert_eq!(variants.len(), 4);
+        assert!(caption_from_meta(&meta(vec![]), 1).contains("corner of the living room"));
+        let f = facts(&c);
+        assert_eq!(f.rooms, vec!["living room"]);
+        assert_eq!(f.objects, vec![("red".into(), "sofa"), ("yellow".into(), "lamp")]);
+    }
+
+    #[test]
+    fn longest_category_wins() {
+        let f = facts("A black office chair ahead and a brown chair on the left.");
+        assert_eq!(f.objects, vec![("black".into(), "office chair"), ("brown".into(), "chair")]);
+    }
+
+    fn entries() -> Vec<MemoryChoice> {
+        [
+            "A kitchen with a white sink on the left and a grey fridge ahead.",
+            "A living room with a red sofa ahead.",
+            "An office with a brown desk on the right and a black monitor ahead.",
+            "A bedroom with a blue bed ahead.",
+        ]
+        .iter()
+        .enumerate()
+        .map(|(i, c)| MemoryChoice {
+            caption: c.to_string(),
+            timestamp_micros: i as i64 * 120_000_000,
+        })
+        .collect()
+    }
+
+    #[test]
+    fn selection_uses_objects_affordances_and_time() {
+        let vlm = BuiltinVlm::new();
+        let e = entries();
+        let now = 8 * 60_000_000;
+        let pick = |s: &str| vlm.choose(s, &e, now).unwrap();
+        assert_eq!(pick("go to the red sofa").index, 1);
+        assert_eq!(pick("I need to wash my hands").index, 0);
+        assert_eq!(pick("I need to print a document").confidence < 0.5, true);
+        assert_eq!(pick("I need to work on the computer").index, 2);
+        assert_eq!(pick("the place seen at the start").index, 0);
+        assert_eq!(pick("go back to the place you saw most recently").index, 3);
+        // Entry 2 was seen at 4 min, i.e. 4 minutes before "now" (8 min).
+        assert_eq!(pick("the place I was 4 minutes ago").index, 2);
+        assert!(pick("go to the red sofa").confidence > 0.8);
+    }
+
+    #[test]
+    fn instructions_cover_every_category() {
+        let caps: Vec<String> = entries().into_iter().map(|e| e.caption).collect();
+        let v = BuiltinVlm::new().write_instructions(&caps, 50);
+        for cat in InstructionCategory::ALL {
+            assert!(v.iter().any(|i| i.category == cat), "no {cat:?} in {v:?}");
+        }
+        assert!(v.iter().any(|i| i.text == "I need to wash my hands"));
+        let unique: std::collections::BTreeSet<&str> = v.iter().map(|i| i.text.as_str()).collect();
+        assert_eq!(unique.len(), v.len());
+        assert_eq!(v, BuiltinVlm::new().write_instructions(&caps, 50));
+    }
+}
