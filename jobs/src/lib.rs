@@ -4,10 +4,14 @@
 //! is traceable (lineage) and replayable. This crate grows with the memory, self-instruction,
 //! reward, pretraining and CQL jobs; today it holds the sample-lake generator.
 
+pub mod embedder_calibration;
+pub mod embedder_train;
 pub mod fast_mlp;
+mod progress;
 pub mod sample_lake;
 pub mod sim_episodes;
 
+pub use embedder_train::{TrainEmbedderConfig, TrainEmbedderJob, TrainEmbedderSummary};
 pub use sample_lake::{SampleLakeConfig, SampleLakeJob, SampleLakeSummary};
 pub use sim_episodes::{SimEpisodesSummary, SimExpertEpisodesConfig, SimExpertEpisodesJob};
 
@@ -24,6 +28,8 @@ pub enum JobError {
     Image(String),
     #[error("candle: {0}")]
     Candle(#[from] candle_core::Error),
+    #[error(transparent)]
+    Model(#[from] alldaynav_models::ModelError),
     #[error("json: {0}")]
     Json(#[from] serde_json::Error),
     #[error("I/O error at `{path}`: {source}")]

@@ -5,6 +5,7 @@ mod bad_input;
 mod cli;
 mod export;
 mod lake_api;
+mod models;
 mod s3;
 mod sample;
 mod sim;

@@ -18,6 +18,24 @@ fn median(mut v: Vec<f64>) -> f64 {
     v[v.len() / 2]
 }
 
+/// Unless `RAYON_NUM_THREADS` is already `threads`, runs this same command again with it set
+/// (candle reads it once per process) and returns true once that child has finished.
+pub fn reexec_with_threads(threads: usize) -> Result<bool> {
+    if std::env::var("RAYON_NUM_THREADS").ok().and_then(|v| v.parse::<usize>().ok())
+        == Some(threads)
+    {
+        return Ok(false);
+    }
+    let status = Command::new(std::env::current_exe()?)
+        .args(std::env::args_os().skip(1))
+        .env("RAYON_NUM_THREADS", threads.to_string())
+        .status()?;
+    if !status.success() {
+        bail!("benchmark child failed");
+    }
+    Ok(true)
+}
+
 /// Runs the benchmark. With `threads` different from `RAYON_NUM_THREADS`, re-runs itself with
 /// that variable set, since candle reads it once per process.
 pub fn run(net: &str, batch: usize, threads: usize, steps: usize, rounds: usize) -> Result<()> {
@@ -26,16 +44,7 @@ pub fn run(net: &str, batch: usize, threads: usize, steps: usize, rounds: usize)
             "--net {net}: only `critic` exists yet (the tiny policy lands with the policy issue)"
         );
     }
-    if std::env::var("RAYON_NUM_THREADS").ok().and_then(|v| v.parse::<usize>().ok())
-        != Some(threads)
-    {
-        let status = Command::new(std::env::current_exe()?)
-            .args(std::env::args_os().skip(1))
-            .env("RAYON_NUM_THREADS", threads.to_string())
-            .status()?;
-        if !status.success() {
-            bail!("benchmark child failed");
-        }
+    if reexec_with_threads(threads)? {
         return Ok(());
     }
     let sizes = CRITIC_SIZES;

@@ -37,6 +37,12 @@ pub enum Command {
     /// Benchmarks that print figures (see BENCHMARKS.md).
     #[command(subcommand)]
     Bench(BenchCommand),
+    /// Train the built-in models.
+    #[command(subcommand)]
+    Train(crate::models_cmd::TrainCommand),
+    /// Evaluate and calibrate models against the simulator's ground truth.
+    #[command(subcommand)]
+    Eval(crate::models_cmd::EvalCommand),
     /// Run SQL over the lake.
     ///
     /// Every table is registered, plus cosine_distance(a, b) and cosine_similarity(a, b)
@@ -114,6 +120,19 @@ pub enum BenchCommand {
         #[arg(long, default_value_t = 200)]
         steps: usize,
         #[arg(long, default_value_t = 5)]
+        rounds: usize,
+    },
+    /// Image-text embedder throughput (images/s through the image tower; texts/s).
+    ///
+    /// Example: alldaynav bench embedder --batch 32 --threads 1
+    Embedder {
+        #[arg(long, default_value = "scene-clip")]
+        embedder: String,
+        #[arg(long, default_value_t = 32)]
+        batch: usize,
+        #[arg(long, default_value_t = 1)]
+        threads: usize,
+        #[arg(long, default_value_t = 20)]
         rounds: usize,
     },
     /// Renderer frames per second on one core.
@@ -214,6 +233,11 @@ pub async fn run(cli: Cli) -> Result<()> {
         Command::Bench(BenchCommand::TrainStep { net, batch, threads, steps, rounds }) => {
             crate::bench_train::run(&net, batch, threads, steps, rounds)
         }
+        Command::Bench(BenchCommand::Embedder { embedder, batch, threads, rounds }) => {
+            crate::models_cmd::bench(&embedder, batch, threads, rounds)
+        }
+        Command::Train(cmd) => crate::models_cmd::train(cmd),
+        Command::Eval(cmd) => crate::models_cmd::eval(cmd),
         Command::Bench(BenchCommand::Render { scene, frames, width, height }) => {
             crate::sim_cmd::bench_render(&scene, frames, width, height)
         }

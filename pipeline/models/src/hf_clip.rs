@@ -62,9 +62,7 @@ impl HfClipConfig {
             {
                 return Err(ModelError::Invalid {
                     path: path.display().to_string(),
-                    reason: format!(
-                        "hidden_act `{act}`: candle's CLIP implements quick_gelu only"
-                    ),
+                    reason: format!("hidden_act `{act}`: candle's CLIP implements quick_gelu only"),
                 });
             }
         }
@@ -101,11 +99,15 @@ impl HfClipConfig {
 }
 
 /// candle's CLIP config from a Hugging Face `config.json` value.
-pub(crate) fn candle_config(value: &serde_json::Value, path: &Path) -> Result<ClipConfig, ModelError> {
-    let hf: HfClipConfig = serde_json::from_value(value.clone()).map_err(|e| ModelError::Invalid {
-        path: path.display().to_string(),
-        reason: format!("config.json is not a CLIP config: {e}"),
-    })?;
+pub(crate) fn candle_config(
+    value: &serde_json::Value,
+    path: &Path,
+) -> Result<ClipConfig, ModelError> {
+    let hf: HfClipConfig =
+        serde_json::from_value(value.clone()).map_err(|e| ModelError::Invalid {
+            path: path.display().to_string(),
+            reason: format!("config.json is not a CLIP config: {e}"),
+        })?;
     hf.to_candle(path)
 }
 
@@ -144,9 +146,8 @@ impl HfClipEmbedder {
         })?;
         let tokenizer = folder.tokenizer()?;
         // CLIP pools at the end-of-text token (the largest id), so pad with it.
-        let pad_id = tokenizer
-            .token_to_id("<|endoftext|>")
-            .unwrap_or(cfg.text_config.vocab_size as u32 - 1);
+        let pad_id =
+            tokenizer.token_to_id("<|endoftext|>").unwrap_or(cfg.text_config.vocab_size as u32 - 1);
         Ok(Self {
             model,
             tokenizer,
@@ -207,8 +208,14 @@ impl ImageTextEmbedder for HfClipEmbedder {
         unit_rows(&self.model.get_image_features(&x)?)
     }
     fn embed_texts(&self, texts: &[&str]) -> Result<Vec<Vec<f32>>, ModelError> {
-        let ids =
-            tokenize_padded(&self.tokenizer, texts, self.max_tokens, self.pad_id, false, &self.device)?;
+        let ids = tokenize_padded(
+            &self.tokenizer,
+            texts,
+            self.max_tokens,
+            self.pad_id,
+            false,
+            &self.device,
+        )?;
         unit_rows(&self.model.get_text_features(&ids)?)
     }
 }

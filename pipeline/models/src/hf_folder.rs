@@ -64,7 +64,11 @@ impl HfFolder {
     }
 
     /// The weights as a VarBuilder (memory-mapped safetensors, one file or shards).
-    pub fn weights(&self, dtype: DType, device: &Device) -> Result<VarBuilder<'static>, ModelError> {
+    pub fn weights(
+        &self,
+        dtype: DType,
+        device: &Device,
+    ) -> Result<VarBuilder<'static>, ModelError> {
         let single = self.dir.join("model.safetensors");
         let files = if single.is_file() {
             vec![single]
@@ -78,11 +82,9 @@ impl HfFolder {
                 });
             }
             let text = std::fs::read_to_string(&index).map_err(|e| ModelError::io(&index, e))?;
-            let v: serde_json::Value =
-                serde_json::from_str(&text).map_err(|e| ModelError::Invalid {
-                    path: index.display().to_string(),
-                    reason: e.to_string(),
-                })?;
+            let v: serde_json::Value = serde_json::from_str(&text).map_err(|e| {
+                ModelError::Invalid { path: index.display().to_string(), reason: e.to_string() }
+            })?;
             let mut shards: Vec<String> = v["weight_map"]
                 .as_object()
                 .map(|m| m.values().filter_map(|s| s.as_str().map(str::to_string)).collect())

@@ -35,8 +35,8 @@ pub use minilm::{MINILM_DIM, MiniLm};
 pub use qwen3_vl::Qwen3VlLocal;
 pub use scene_clip::{SceneClip, SceneClipConfig, SceneClipEmbedder};
 pub use vlm::{
-    BuiltinVlm, InstructionCategory, MemoryChoice, OpenAiVlm, OpenAiVlmConfig, Selection,
-    VlmFrame, VlmInstruction, Vlm,
+    BuiltinVlm, InstructionCategory, MemoryChoice, OpenAiVlm, OpenAiVlmConfig, Selection, Vlm,
+    VlmFrame, VlmInstruction,
 };
 
 /// Where downloaded or trained models live: `$ALLDAYNAV_MODELS`, else
@@ -51,3 +51,49 @@ pub fn models_dir() -> std::path::PathBuf {
 
 #[cfg(test)]
 mod tests;
+
+/// An embedder from a spec: `scene-clip` (the shipped weights), `scene-clip:DIR`,
+/// `clip:DIR` or `siglip:DIR`.
+pub fn load_embedder(
+    spec: &str,
+    device: &candle_core::Device,
+) -> Result<Box<dyn ImageTextEmbedder>, ModelError> {
+    let (kind, path) = spec.split_once(':').unwrap_or((spec, ""));
+    let dir = |default: std::path::PathBuf| {
+        if path.is_empty() { default } else { std::path::PathBuf::from(path) }
+    };
+    Ok(match kind {
+        "scene-clip" => {
+            Box::new(SceneClipEmbedder::load(&dir(SceneClipEmbedder::default_dir()), device)?)
+        }
+        "clip" if !path.is_empty() => Box::new(HfClipEmbedder::load(&dir(".".into()), device)?),
+        "siglip" if !path.is_empty() => Box::new(HfSiglipEmbedder::load(&dir(".".into()), device)?),
+        _ => {
+            return Err(ModelError::Input(format!(
+                "embedder `{spec}`: use scene-clip, scene-clip:DIR, clip:DIR or siglip:DIR"
+            )));
+        }
+    })
+}
+
+/// A VLM from a spec: `builtin`, `openai:URL` (model from `ALLDAYNAV_VLM_MODEL`, key from
+/// `OPENAI_API_KEY`) or `qwen3-vl:DIR`.
+pub fn load_vlm(spec: &str, device: &candle_core::Device) -> Result<Box<dyn Vlm>, ModelError> {
+    if spec == "builtin" {
+        return Ok(Box::new(BuiltinVlm::new()));
+    }
+    if let Some(url) = spec.strip_prefix("openai:") {
+        let mut cfg = OpenAiVlmConfig { base_url: url.to_string(), ..Default::default() };
+        if let Ok(m) = std::env::var("ALLDAYNAV_VLM_MODEL") {
+            cfg.model = m;
+        }
+        cfg.api_key = std::env::var("OPENAI_API_KEY").ok();
+        return Ok(Box::new(OpenAiVlm::new(cfg)?));
+    }
+    if let Some(dir) = spec.strip_prefix("qwen3-vl:") {
+        return Ok(Box::new(Qwen3VlLocal::load(std::path::Path::new(dir), device)?));
+    }
+    Err(ModelError::Input(format!(
+        "VLM `{spec}`: use builtin, openai:http://HOST:PORT/v1 or qwen3-vl:DIR"
+    )))
+}

@@ -66,7 +66,10 @@ impl MiniLm {
             ..Default::default()
         }));
         tokenizer
-            .with_truncation(Some(TruncationParams { max_length: MAX_TOKENS, ..Default::default() }))
+            .with_truncation(Some(TruncationParams {
+                max_length: MAX_TOKENS,
+                ..Default::default()
+            }))
             .map_err(|e| ModelError::Tokenizer(e.to_string()))?;
         Ok(Self { model, tokenizer, device: device.clone(), hidden, dir: dir.to_path_buf() })
     }

@@ -125,7 +125,12 @@ impl Qwen3VlLocal {
         let w = (((w0 * scale) / factor).floor().max(1.0) * factor) as usize;
         let h = (((h0 * scale) / factor).floor().max(1.0) * factor) as usize;
         let x = crate::image_prep::batch_nchw_normalised_rect(
-            &[img], w as u32, h as u32, MEAN, STD, &self.device,
+            &[img],
+            w as u32,
+            h as u32,
+            MEAN,
+            STD,
+            &self.device,
         )?; // (1, C, H, W)
         let c = 3;
         let (gh, gw) = (h / p, w / p);
@@ -174,7 +179,17 @@ impl Qwen3VlLocal {
         let mut logits = None;
         let step = |model: &Qwen3VLModel, id: u32, offset: usize| -> Result<Tensor, ModelError> {
             let ids = Tensor::new(&[[id]], &self.device)?;
-            Ok(model.forward(&ids, None, None, None, None, vec![1], vec![vec![]], vec![vec![]], &[offset])?)
+            Ok(model.forward(
+                &ids,
+                None,
+                None,
+                None,
+                None,
+                vec![1],
+                vec![vec![]],
+                vec![vec![]],
+                &[offset],
+            )?)
         };
         for id in &before {
             logits = Some(step(&model, *id, offset)?);
@@ -213,7 +228,8 @@ impl Qwen3VlLocal {
             offset += 1;
         }
         let ids: Vec<u32> = tokens.iter().map(|t| t.0).collect();
-        let text = self.tokenizer.decode(&ids, true).map_err(|e| ModelError::Tokenizer(e.to_string()))?;
+        let text =
+            self.tokenizer.decode(&ids, true).map_err(|e| ModelError::Tokenizer(e.to_string()))?;
         Ok(Generation { text, tokens })
     }
 

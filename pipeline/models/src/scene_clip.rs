@@ -11,7 +11,7 @@ use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 use std::sync::Mutex;
 
-use candle_core::{DType, Device, Module, Tensor};
+use candle_core::{CpuStorage, CustomOp1, DType, Device, Layout, Module, Shape, Tensor};
 use candle_nn::{Linear, VarBuilder, linear};
 use image::RgbImage;
 use serde::{Deserialize, Serialize};
@@ -26,7 +26,8 @@ pub struct SceneClipConfig {
     /// Input size; frames of another size are resized (the simulator renders 128 x 96).
     pub image_width: u32,
     pub image_height: u32,
-    /// Channels after the 4x4 stem, and after each of the two 2x2 patch merges.
+    /// Channels after the 4x4 stem, and after each of the two 2x2 patch merges (each merge is
+    /// followed by a residual 3x3 convolution at its width).
     pub channels: [usize; 3],
     /// Width of the hidden layer of the image head.
     pub head_hidden: usize,
@@ -52,6 +53,96 @@ impl Default for SceneClipConfig {
     }
 }
 
+/// im2col for a 3x3, stride 1, zero-padded window in NHWC: (B, H, W, C) to (B, H, W, 9C),
+/// taps in row-major order. One pass each way; candle's own conv2d backward convolves with
+/// the whole feature map as a kernel, and narrow/cat im2col allocates nine times over.
+#[derive(Debug, Clone, Copy)]
+struct Im2Col3x3;
+
+/// The adjoint of [`Im2Col3x3`]: sums each tap's gradient back onto its source pixel.
+#[derive(Debug, Clone, Copy)]
+struct Col2Im3x3;
+
+fn contiguous_f32<'a>(s: &'a CpuStorage, l: &Layout, op: &str) -> candle_core::Result<&'a [f32]> {
+    let CpuStorage::F32(v) = s else {
+        candle_core::bail!("{op}: f32 only");
+    };
+    match l.contiguous_offsets() {
+        Some((a, b)) => Ok(&v[a..b]),
+        None => candle_core::bail!("{op}: the input must be contiguous"),
+    }
+}
+
+/// Visits every (destination pixel, tap, source pixel) of a 3x3 window with zero padding.
+fn for_each_tap(b: usize, h: usize, w: usize, mut f: impl FnMut(usize, usize, usize)) {
+    for bi in 0..b {
+        for y in 0..h {
+            for x in 0..w {
+                let dst = (bi * h + y) * w + x;
+                for dy in 0..3 {
+                    let sy = y + dy;
+                    if sy == 0 || sy > h {
+                        continue;
+                    }
+                    for dx in 0..3 {
+                        let sx = x + dx;
+                        if sx == 0 || sx > w {
+                            continue;
+                        }
+                        f(dst, dy * 3 + dx, (bi * h + sy - 1) * w + sx - 1);
+                    }
+                }
+            }
+        }
+    }
+}
+
+impl CustomOp1 for Im2Col3x3 {
+    fn name(&self) -> &'static str {
+        "im2col3x3-nhwc"
+    }
+
+    fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> candle_core::Result<(CpuStorage, Shape)> {
+        let (b, h, w, c) = l.shape().dims4()?;
+        let x = contiguous_f32(s, l, self.name())?;
+        let mut out = vec![0f32; b * h * w * 9 * c];
+        for_each_tap(b, h, w, |dst, tap, src| {
+            let o = (dst * 9 + tap) * c;
+            out[o..o + c].copy_from_slice(&x[src * c..src * c + c]);
+        });
+        Ok((CpuStorage::F32(out), Shape::from((b, h, w, 9 * c))))
+    }
+
+    fn bwd(
+        &self,
+        _arg: &Tensor,
+        _res: &Tensor,
+        grad: &Tensor,
+    ) -> candle_core::Result<Option<Tensor>> {
+        Ok(Some(grad.contiguous()?.apply_op1_no_bwd(&Col2Im3x3)?))
+    }
+}
+
+impl CustomOp1 for Col2Im3x3 {
+    fn name(&self) -> &'static str {
+        "col2im3x3-nhwc"
+    }
+
+    fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> candle_core::Result<(CpuStorage, Shape)> {
+        let (b, h, w, c9) = l.shape().dims4()?;
+        let c = c9 / 9;
+        let g = contiguous_f32(s, l, self.name())?;
+        let mut out = vec![0f32; b * h * w * c];
+        for_each_tap(b, h, w, |dst, tap, src| {
+            let i = (dst * 9 + tap) * c;
+            for (o, v) in out[src * c..src * c + c].iter_mut().zip(&g[i..i + c]) {
+                *o += v;
+            }
+        });
+        Ok((CpuStorage::F32(out), Shape::from((b, h, w, c))))
+    }
+}
+
 /// A 3x3, stride 1, zero-padded convolution in NHWC as im2col + one matmul.
 #[derive(Debug, Clone)]
 struct Conv3x3 {
@@ -67,14 +158,7 @@ impl Conv3x3 {
 impl Module for Conv3x3 {
     fn forward(&self, x: &Tensor) -> candle_core::Result<Tensor> {
         let (b, h, w, c) = x.dims4()?;
-        let p = x.pad_with_zeros(1, 1, 1)?.pad_with_zeros(2, 1, 1)?;
-        let mut taps = Vec::with_capacity(9);
-        for dy in 0..3 {
-            for dx in 0..3 {
-                taps.push(p.narrow(1, dy, h)?.narrow(2, dx, w)?);
-            }
-        }
-        let cols = Tensor::cat(&taps, 3)?.reshape((b * h * w, 9 * c))?;
+        let cols = x.contiguous()?.apply_op1(Im2Col3x3)?.reshape((b * h * w, 9 * c))?;
         self.proj.forward(&cols)?.reshape((b, h, w, ()))
     }
 }
@@ -123,10 +207,10 @@ impl ImageTower {
         let (gw, gh) = Self::grid(cfg);
         Ok(Self {
             stem: PatchMerge::new(4, 3, c0, vb.pp("stem"))?,
-            conv1: Conv3x3::new(c0, c0, vb.pp("conv1"))?,
             merge1: PatchMerge::new(2, c0, c1, vb.pp("merge1"))?,
-            conv2: Conv3x3::new(c1, c1, vb.pp("conv2"))?,
+            conv1: Conv3x3::new(c1, c1, vb.pp("conv1"))?,
             merge2: PatchMerge::new(2, c1, c2, vb.pp("merge2"))?,
+            conv2: Conv3x3::new(c2, c2, vb.pp("conv2"))?,
             fc1: linear(gw * gh * c2, cfg.head_hidden, vb.pp("fc1"))?,
             fc2: linear(cfg.head_hidden, cfg.embed_dim, vb.pp("fc2"))?,
         })
@@ -142,16 +226,16 @@ impl Module for ImageTower {
     fn forward(&self, x: &Tensor) -> candle_core::Result<Tensor> {
         // Centre the input so the first layer starts unbiased.
         let x = (x - 0.5)?;
-        let x = self.stem.forward(&x)?.gelu()?;
-        let x = (&x + self.conv1.forward(&x)?.gelu()?)?;
-        let x = self.merge1.forward(&x)?.gelu()?;
-        let x = (&x + self.conv2.forward(&x)?.gelu()?)?;
-        let x = self.merge2.forward(&x)?.gelu()?;
+        let x = self.stem.forward(&x)?.relu()?;
+        let x = self.merge1.forward(&x)?.relu()?;
+        let x = (&x + self.conv1.forward(&x)?.relu()?)?;
+        let x = self.merge2.forward(&x)?.relu()?;
+        let x = (&x + self.conv2.forward(&x)?.relu()?)?;
         // 2x2 average pool in NHWC.
         let (b, h, w, c) = x.dims4()?;
         let x = x.reshape((b, h / 2, 2, w / 2, 2, c))?.mean(4)?.mean(2)?;
         let x = x.reshape((b, ()))?;
-        self.fc2.forward(&self.fc1.forward(&x)?.gelu()?)
+        self.fc2.forward(&self.fc1.forward(&x)?.relu()?)
     }
 }
 
@@ -167,7 +251,7 @@ pub struct SceneClip {
 impl SceneClip {
     /// Parameter paths: `image.*`, `text_projection.*`, `logit_scale`.
     pub fn new(cfg: &SceneClipConfig, vb: VarBuilder<'_>) -> candle_core::Result<Self> {
-        if cfg.image_width % 32 != 0 || cfg.image_height % 32 != 0 {
+        if !cfg.image_width.is_multiple_of(32) || !cfg.image_height.is_multiple_of(32) {
             candle_core::bail!(
                 "SceneClip input {}x{} must be a multiple of 32 in each direction",
                 cfg.image_width,
@@ -229,6 +313,10 @@ impl std::fmt::Debug for SceneClipEmbedder {
     }
 }
 
+/// Text encodings kept before the cache starts over (a lifelong run's captions and
+/// instructions number in the thousands).
+const TEXT_CACHE_LIMIT: usize = 100_000;
+
 /// Where the project's trained SceneClip weights are committed.
 pub const SCENE_CLIP_DIR: &str = "data_samples/models/scene-clip";
 
@@ -238,7 +326,8 @@ impl SceneClipEmbedder {
         if let Some(d) = std::env::var_os("ALLDAYNAV_SCENE_CLIP") {
             return d.into();
         }
-        Path::new(env!("CARGO_MANIFEST_DIR")).join("../..").join(SCENE_CLIP_DIR)
+        let repo = Path::new(env!("CARGO_MANIFEST_DIR")).join("../..");
+        repo.canonicalize().unwrap_or(repo).join(SCENE_CLIP_DIR)
     }
 
     /// Loads SceneClip from `dir` (config.json + model.safetensors) and MiniLM from its
@@ -307,12 +396,8 @@ impl ImageTextEmbedder for SceneClipEmbedder {
 
     fn embed_images(&self, images: &[&RgbImage]) -> Result<Vec<Vec<f32>>, ModelError> {
         let cfg = &self.clip.cfg;
-        let x = crate::image_prep::batch_nhwc(
-            images,
-            cfg.image_width,
-            cfg.image_height,
-            &self.device,
-        )?;
+        let x =
+            crate::image_prep::batch_nhwc(images, cfg.image_width, cfg.image_height, &self.device)?;
         unit_rows(&self.clip.image_features(&x)?)
     }
 
@@ -329,6 +414,9 @@ impl ImageTextEmbedder for SceneClipEmbedder {
             let enc = self.minilm.encode(&todo)?;
             let rows = unit_rows(&self.clip.text_features(&enc)?)?;
             let mut cache = self.text_cache.lock().unwrap_or_else(|p| p.into_inner());
+            if cache.len() + todo.len() > TEXT_CACHE_LIMIT {
+                cache.clear();
+            }
             for (t, r) in todo.iter().zip(rows) {
                 cache.insert(t.to_string(), r);
             }
@@ -339,5 +427,91 @@ impl ImageTextEmbedder for SceneClipEmbedder {
             }
         }
         Ok(out.into_iter().map(|o| o.unwrap_or_default()).collect())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The custom im2col equals the narrow/cat construction, forward and backward.
+    #[test]
+    fn im2col_matches_narrow_and_cat() {
+        let dev = Device::Cpu;
+        let x = Tensor::arange(0f32, 2.0 * 3.0 * 4.0 * 5.0, &dev)
+            .unwrap()
+            .reshape((2, 3, 4, 5))
+            .unwrap();
+        let x = candle_core::Var::from_tensor(&((x * 0.01).unwrap().sin().unwrap())).unwrap();
+        let ours = x.as_tensor().apply_op1(Im2Col3x3).unwrap();
+        let p = x.pad_with_zeros(1, 1, 1).unwrap().pad_with_zeros(2, 1, 1).unwrap();
+        let mut taps = Vec::new();
+        for dy in 0..3 {
+            for dx in 0..3 {
+                taps.push(p.narrow(1, dy, 3).unwrap().narrow(2, dx, 4).unwrap());
+            }
+        }
+        let reference = Tensor::cat(&taps, 3).unwrap();
+        let d = (&ours - &reference)
+            .unwrap()
+            .abs()
+            .unwrap()
+            .max_all()
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap();
+        assert_eq!(d, 0.0);
+        let weights = Tensor::arange(0f32, ours.elem_count() as f32, &dev)
+            .unwrap()
+            .reshape(ours.shape())
+            .unwrap()
+            .cos()
+            .unwrap();
+        let g1 = (ours * &weights).unwrap().sum_all().unwrap().backward().unwrap();
+        let g2 = (reference * &weights).unwrap().sum_all().unwrap().backward().unwrap();
+        let a = g1.get(&x).unwrap();
+        let b = g2.get(&x).unwrap();
+        let d = (a - b).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap();
+        assert!(d < 1e-5, "{d}");
+    }
+
+    #[test]
+    #[allow(clippy::print_stderr)] // a timing aid prints its figures
+    #[ignore = "timing aid, not a test: prints forward/backward times of the image tower"]
+    fn profile_image_tower() {
+        let dev = Device::Cpu;
+        let vm = candle_nn::VarMap::new();
+        let cfg = SceneClipConfig::default();
+        let m = SceneClip::new(&cfg, VarBuilder::from_varmap(&vm, DType::F32, &dev)).unwrap();
+        let x = Tensor::rand(0f32, 1.0, (128, 96, 128, 3), &dev).unwrap();
+        let im = &m.image;
+        let lap = |what: &str, t: &mut std::time::Instant| {
+            eprintln!("  {what}: {:?}", t.elapsed());
+            *t = std::time::Instant::now();
+        };
+        let mut t = std::time::Instant::now();
+        let a = (&x - 0.5).unwrap();
+        lap("centre", &mut t);
+        let a = im.stem.forward(&a).unwrap();
+        lap("stem", &mut t);
+        let a = a.relu().unwrap();
+        lap("relu", &mut t);
+        let a = im.merge1.forward(&a).unwrap().relu().unwrap();
+        lap("merge1", &mut t);
+        let cols = a.contiguous().unwrap().apply_op1(Im2Col3x3).unwrap();
+        lap("im2col1", &mut t);
+        let (b, h, w, c) = a.dims4().unwrap();
+        let y = im.conv1.proj.forward(&cols.reshape((b * h * w, 9 * c)).unwrap()).unwrap();
+        lap("conv1 matmul", &mut t);
+        let _ = y.relu().unwrap();
+        lap("relu", &mut t);
+        for _ in 0..3 {
+            let t = std::time::Instant::now();
+            let y = m.image_features(&x).unwrap();
+            let f = t.elapsed();
+            let t = std::time::Instant::now();
+            let _g = y.sum_all().unwrap().backward().unwrap();
+            eprintln!("forward {f:?} backward {:?}", t.elapsed());
+        }
     }
 }

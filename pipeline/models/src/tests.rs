@@ -113,8 +113,12 @@ fn scene_clip_round_trips_through_its_folder() {
         |vb| SceneClip::new(&cfg, vb),
     )
     .unwrap();
-    let e = SceneClipEmbedder::load_with(&clip_dir, MiniLm::load(&bert, &Device::Cpu).unwrap(), &Device::Cpu)
-        .unwrap();
+    let e = SceneClipEmbedder::load_with(
+        &clip_dir,
+        MiniLm::load(&bert, &Device::Cpu).unwrap(),
+        &Device::Cpu,
+    )
+    .unwrap();
     check_embedder(&e, 16);
     // A 128 x 96 render and a 64 x 48 one both work (resized).
     let big = RgbImage::from_pixel(128, 96, image::Rgb([10, 200, 30]));
@@ -125,13 +129,18 @@ fn scene_clip_round_trips_through_its_folder() {
 fn real_minilm_knows_what_words_mean() {
     let dir = MiniLm::default_dir();
     if !dir.join("model.safetensors").is_file() {
-        let required = std::env::var_os("CI").is_some() || std::env::var_os("ALLDAYNAV_REQUIRE_ALL").is_some();
+        let required =
+            std::env::var_os("CI").is_some() || std::env::var_os("ALLDAYNAV_REQUIRE_ALL").is_some();
         assert!(!required, "all-MiniLM-L6-v2 is not at {} (run scripts/setup.sh)", dir.display());
         return;
     }
     let m = MiniLm::load(&dir, &Device::Cpu).unwrap();
     let v: Vec<Vec<f32>> = m
-        .encode(&["go to the red sofa", "a red couch in the living room", "a white toilet in the bathroom"])
+        .encode(&[
+            "go to the red sofa",
+            "a red couch in the living room",
+            "a white toilet in the bathroom",
+        ])
         .unwrap()
         .to_vec2()
         .unwrap();
@@ -266,7 +275,13 @@ async fn openai_client_speaks_the_protocol() {
     let cap = vlm.caption(&VlmFrame { image: jpeg, meta: None }).await.unwrap();
     assert_eq!(cap, "A kitchen with a white sink.");
     let ins = vlm.generate_instructions(&["A kitchen with a white sink.".into()], 5).await.unwrap();
-    assert_eq!(ins, vec![VlmInstruction { category: InstructionCategory::Functional, text: "I need to wash my hands".into() }]);
+    assert_eq!(
+        ins,
+        vec![VlmInstruction {
+            category: InstructionCategory::Functional,
+            text: "I need to wash my hands".into()
+        }]
+    );
     let entries: Vec<MemoryChoice> = (0..20)
         .map(|i| MemoryChoice { caption: format!("place {i}"), timestamp_micros: i * 1_000_000 })
         .collect();
@@ -278,7 +293,9 @@ async fn openai_client_speaks_the_protocol() {
     let uri = reqs[0]["messages"][1]["content"][0]["image_url"]["url"].as_str().unwrap();
     assert!(uri.starts_with("data:image/jpeg;base64,/9j/"), "{uri:.40}");
     assert_eq!(reqs[2]["logprobs"], serde_json::json!(true));
-    assert!(reqs[2]["messages"][1]["content"].as_str().unwrap().contains("19. (11 s ago) place 19"));
+    assert!(
+        reqs[2]["messages"][1]["content"].as_str().unwrap().contains("19. (11 s ago) place 19")
+    );
 }
 
 #[tokio::test(flavor = "current_thread")]
@@ -287,7 +304,13 @@ async fn openai_client_reports_bad_replies_and_retries() {
     let server = fake_server(vec![
         (200, completion("I think it's the second one", Some(&[]))),
         (503, "overloaded".into()),
-        (200, completion(r#"{"index": 1}"#, Some(&[("{\"index\": ", -0.5), ("1", -0.05), ("}", 0.0)]))),
+        (
+            200,
+            completion(
+                r#"{"index": 1}"#,
+                Some(&[("{\"index\": ", -0.5), ("1", -0.05), ("}", 0.0)]),
+            ),
+        ),
     ])
     .await;
     let entries = vec![
@@ -319,9 +342,13 @@ async fn openai_client_reports_bad_replies_and_retries() {
     let e = vlm.generate_instructions(&["x".into()], 3).await.unwrap_err().to_string();
     assert!(e.contains("unknown instruction category `poetry`"), "{e}");
     // Nothing listening: a clear transport error naming the URL.
-    let e = client("http://127.0.0.1:9/v1", 0).select("b", &entries, 0).await.unwrap_err().to_string();
+    let e =
+        client("http://127.0.0.1:9/v1", 0).select("b", &entries, 0).await.unwrap_err().to_string();
     assert!(e.contains("127.0.0.1:9") && e.contains("request failed"), "{e}");
-    assert!(OpenAiVlm::new(OpenAiVlmConfig { base_url: "localhost:8000".into(), ..Default::default() }).is_err());
+    assert!(
+        OpenAiVlm::new(OpenAiVlmConfig { base_url: "localhost:8000".into(), ..Default::default() })
+            .is_err()
+    );
 }
 
 #[tokio::test(flavor = "current_thread")]

@@ -18,11 +18,65 @@ use crate::ModelError;
 
 /// The words every tiny tokenizer knows (enough for the tests' captions and instructions).
 pub const TINY_WORDS: &[&str] = &[
-    "a", "the", "red", "blue", "green", "white", "black", "grey", "yellow", "brown", "sofa",
-    "chair", "table", "bed", "lamp", "plant", "sink", "fridge", "tv", "desk", "kitchen",
-    "bedroom", "bathroom", "office", "hallway", "living", "room", "go", "to", "in", "on", "left",
-    "right", "ahead", "near", "of", "and", "with", "is", "0", "1", "2", "3", "4", "5", "6", "7",
-    "8", "9", "{", "}", "\"", ":", ",", "index", "caption", "instructions", "text", "category",
+    "a",
+    "the",
+    "red",
+    "blue",
+    "green",
+    "white",
+    "black",
+    "grey",
+    "yellow",
+    "brown",
+    "sofa",
+    "chair",
+    "table",
+    "bed",
+    "lamp",
+    "plant",
+    "sink",
+    "fridge",
+    "tv",
+    "desk",
+    "kitchen",
+    "bedroom",
+    "bathroom",
+    "office",
+    "hallway",
+    "living",
+    "room",
+    "go",
+    "to",
+    "in",
+    "on",
+    "left",
+    "right",
+    "ahead",
+    "near",
+    "of",
+    "and",
+    "with",
+    "is",
+    "0",
+    "1",
+    "2",
+    "3",
+    "4",
+    "5",
+    "6",
+    "7",
+    "8",
+    "9",
+    "{",
+    "}",
+    "\"",
+    ":",
+    ",",
+    "index",
+    "caption",
+    "instructions",
+    "text",
+    "category",
     ".",
 ];
 
@@ -73,14 +127,16 @@ pub fn vocab_size(tok: &Tokenizer) -> usize {
     tok.get_vocab_size(true)
 }
 
-/// Overwrites every variable of `vm` with seeded values: norm gains near 1, biases near 0,
-/// matrices uniform in +-1/sqrt(fan_in). Variables are visited in name order.
-pub fn randomise(vm: &VarMap, seed: u64) -> Result<(), ModelError> {
+/// Overwrites every variable of `vm` but those named in `keep` with seeded values: norm
+/// gains near 1, biases near 0, matrices uniform in +-1/sqrt(fan_in) (PyTorch's default for
+/// linear layers). Variables are visited in name order, so a seed gives one set of weights
+/// (candle's own initialisers draw from an unseeded generator).
+pub fn randomise(vm: &VarMap, seed: u64, keep: &[&str]) -> Result<(), ModelError> {
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
     let data = vm.data().lock().unwrap_or_else(|p| p.into_inner());
     let mut names: Vec<&String> = data.keys().collect();
     names.sort();
-    for name in names {
+    for name in names.into_iter().filter(|n| !keep.contains(&n.as_str())) {
         let var = &data[name];
         let dims = var.dims().to_vec();
         let n: usize = dims.iter().product();
@@ -112,7 +168,7 @@ pub fn write_checkpoint<M>(
     let vm = VarMap::new();
     let vb = VarBuilder::from_varmap(&vm, DType::F32, &Device::Cpu);
     build(vb).map_err(|e| io(dir, format!("building the tiny model: {e}")))?;
-    randomise(&vm, seed)?;
+    randomise(&vm, seed, &[])?;
     vm.save(dir.join("model.safetensors"))?;
     let cfg = serde_json::to_string_pretty(config).map_err(|e| io(dir, e))?;
     std::fs::write(dir.join("config.json"), cfg).map_err(|e| ModelError::io(dir, e))?;

@@ -213,11 +213,7 @@ pub(crate) fn facts(text: &str) -> CaptionFacts {
         }
     }
     // "living room" also contains "room"; no kind is a substring of another, so no clash.
-    CaptionFacts {
-        rooms,
-        objects,
-        window: lower.contains("window"),
-    }
+    CaptionFacts { rooms, objects, window: lower.contains("window") }
 }
 
 /// The built-in VLM. Stateless and deterministic.
@@ -245,7 +241,8 @@ impl BuiltinVlm {
                 if !categories_seen.contains(cat) {
                     categories_seen.push(cat);
                 }
-                let obj = if colour.is_empty() { cat.to_string() } else { format!("{colour} {cat}") };
+                let obj =
+                    if colour.is_empty() { cat.to_string() } else { format!("{colour} {cat}") };
                 push(&mut by_cat[0], format!("go to the {obj}"));
                 push(&mut by_cat[2], format!("the room with the {obj}"));
             }
@@ -306,7 +303,12 @@ impl BuiltinVlm {
 
     /// Scores every entry against the instruction from text alone, then a softmax over the
     /// scores gives the confidence of the best.
-    pub fn choose(&self, instruction: &str, entries: &[MemoryChoice], now: i64) -> Option<Selection> {
+    pub fn choose(
+        &self,
+        instruction: &str,
+        entries: &[MemoryChoice],
+        now: i64,
+    ) -> Option<Selection> {
         if entries.is_empty() {
             return None;
         }
@@ -366,9 +368,9 @@ impl BuiltinVlm {
 /// Per-entry bonus for temporal cues: "start/first" favours the earliest entries,
 /// "recent/last" the latest, "N minutes/seconds/hours ago" the entries seen near then.
 fn temporal_target(lower: &str, entries: &[MemoryChoice], now: i64) -> Option<Vec<f32>> {
-    let (min_t, max_t) = entries
-        .iter()
-        .fold((i64::MAX, i64::MIN), |(a, b), e| (a.min(e.timestamp_micros), b.max(e.timestamp_micros)));
+    let (min_t, max_t) = entries.iter().fold((i64::MAX, i64::MIN), |(a, b), e| {
+        (a.min(e.timestamp_micros), b.max(e.timestamp_micros))
+    });
     let span = ((max_t - min_t) as f32).max(1.0);
     let rel = |e: &MemoryChoice| (e.timestamp_micros - min_t) as f32 / span;
     if ["at the start", "first", "beginning", "earliest"].iter().any(|k| lower.contains(k)) {
@@ -527,7 +529,7 @@ mod tests {
         let pick = |s: &str| vlm.choose(s, &e, now).unwrap();
         assert_eq!(pick("go to the red sofa").index, 1);
         assert_eq!(pick("I need to wash my hands").index, 0);
-        assert_eq!(pick("I need to print a document").confidence < 0.5, true);
+        assert!(pick("I need to print a document").confidence < 0.5);
         assert_eq!(pick("I need to work on the computer").index, 2);
         assert_eq!(pick("the place seen at the start").index, 0);
         assert_eq!(pick("go back to the place you saw most recently").index, 3);

@@ -55,7 +55,8 @@ impl InstructionCategory {
     pub fn parse(s: &str) -> Option<Self> {
         let s = s.trim().to_ascii_lowercase();
         Self::ALL.into_iter().find(|c| {
-            s == c.as_str() || (*c == Self::Object && (s == "object-centric" || s == "object_centric"))
+            s == c.as_str()
+                || (*c == Self::Object && (s == "object-centric" || s == "object_centric"))
         })
     }
 }

@@ -141,7 +141,10 @@ impl OpenAiVlm {
             if !status.is_success() {
                 return Err(ModelError::Server {
                     url,
-                    reason: format!("HTTP {status}: {}", text.chars().take(300).collect::<String>()),
+                    reason: format!(
+                        "HTTP {status}: {}",
+                        text.chars().take(300).collect::<String>()
+                    ),
                 });
             }
             return serde_json::from_str(&text).map_err(|e| ModelError::BadReply {
@@ -149,7 +152,10 @@ impl OpenAiVlm {
                 reply: text.chars().take(400).collect(),
             });
         }
-        Err(ModelError::Server { url, reason: format!("gave up after {} attempts: {last}", self.cfg.retries + 1) })
+        Err(ModelError::Server {
+            url,
+            reason: format!("gave up after {} attempts: {last}", self.cfg.retries + 1),
+        })
     }
 
     fn content(c: &Completion) -> Result<&str, ModelError> {
@@ -175,7 +181,10 @@ impl OpenAiVlm {
                 }
             }
         }
-        Err(err.unwrap_or_else(|| ModelError::BadReply { reason: "no reply".into(), reply: String::new() }))
+        Err(err.unwrap_or_else(|| ModelError::BadReply {
+            reason: "no reply".into(),
+            reply: String::new(),
+        }))
     }
 
     fn text_message(system: &str, user: &str) -> Value {
@@ -235,7 +244,10 @@ impl Vlm for OpenAiVlm {
         self.ask(body, |c| {
             let text = Self::content(c)?.trim();
             if text.is_empty() {
-                return Err(ModelError::BadReply { reason: "empty caption".into(), reply: String::new() });
+                return Err(ModelError::BadReply {
+                    reason: "empty caption".into(),
+                    reply: String::new(),
+                });
             }
             Ok(text.to_string())
         })

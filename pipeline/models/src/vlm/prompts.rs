@@ -13,9 +13,8 @@ pub const CAPTION_SYSTEM: &str = "You describe what a mobile robot's camera sees
 pub const CAPTION_USER: &str = "Describe this view.";
 
 pub fn instructions_prompt(captions: &[String], n: usize) -> String {
-    let mut s = String::from(
-        "These are captions of places a robot has seen, one per memory entry:\n",
-    );
+    let mut s =
+        String::from("These are captions of places a robot has seen, one per memory entry:\n");
     for (i, c) in captions.iter().enumerate() {
         s.push_str(&format!("{i}. {c}\n"));
     }
@@ -123,7 +122,10 @@ struct SelectReply {
 
 /// Parses `{"index": N}` with N < `len`; also returns the byte span of N's digits in the
 /// reply, which the logprob confidence needs.
-pub fn parse_select(reply: &str, len: usize) -> Result<(usize, std::ops::Range<usize>), ModelError> {
+pub fn parse_select(
+    reply: &str,
+    len: usize,
+) -> Result<(usize, std::ops::Range<usize>), ModelError> {
     let body = json_body(reply);
     let parsed: SelectReply = serde_json::from_str(body)
         .map_err(|e| bad(format!("not the selection JSON ({e})"), reply))?;
@@ -151,7 +153,10 @@ mod tests {
         assert_eq!(v[1].category, InstructionCategory::Temporal);
         let fenced = format!("```json\n{r}\n```");
         assert_eq!(parse_instructions(&fenced, 1).unwrap().len(), 1);
-        assert!(parse_instructions(r#"{"instructions": [{"category": "poetic", "text": "x"}]}"#, 5).is_err());
+        assert!(
+            parse_instructions(r#"{"instructions": [{"category": "poetic", "text": "x"}]}"#, 5)
+                .is_err()
+        );
         assert!(parse_instructions(r#"{"instructions": []}"#, 5).is_err());
         assert!(parse_instructions("Sure! Here are some instructions", 5).is_err());
         let (i, span) = parse_select(r#"{"index": 12}"#, 20).unwrap();

@@ -1,0 +1,193 @@
+//! `alldaynav train embedder`, `alldaynav eval embedder`, `alldaynav bench embedder`.
+#![allow(clippy::print_stdout)] // commands print their results
+
+use std::path::PathBuf;
+use std::time::Instant;
+
+use alldaynav_jobs::embedder_calibration::{CalibrationConfig, EmbedderCalibrationJob};
+use alldaynav_jobs::{TrainEmbedderConfig, TrainEmbedderJob};
+use alldaynav_models::{MiniLm, load_embedder};
+use anyhow::{Context, Result};
+use candle_core::Device;
+use clap::Subcommand;
+
+#[derive(Debug, Subcommand)]
+pub enum TrainCommand {
+    /// Train SceneClip, the built-in image-text embedder, on renders of generated scenes.
+    ///
+    /// Writes OUT/config.json, OUT/model.safetensors and OUT/training.json (the resolved
+    /// config and the figures). Needs all-MiniLM-L6-v2 (scripts/setup.sh fetches it).
+    ///
+    /// Example: alldaynav train embedder --out data_samples/models/scene-clip
+    Embedder {
+        #[arg(long, default_value = "out/scene-clip")]
+        out: PathBuf,
+        /// A JSON file overriding any of the defaults (see training.json of the shipped model).
+        #[arg(long)]
+        config: Option<PathBuf>,
+        /// A small run for a quick look (4 scenes, 2 epochs).
+        #[arg(long)]
+        quick: bool,
+    },
+}
+
+#[derive(Debug, Subcommand)]
+pub enum EvalCommand {
+    /// Calibrate an embedder against ground truth: cosine against geodesic distance and
+    /// heading on S1-S5, the paper's thresholds and replacements, text-to-image recall.
+    ///
+    /// Example: alldaynav eval embedder --out out/embedder-calibration --save-to-model
+    Embedder {
+        /// scene-clip, scene-clip:DIR, clip:DIR or siglip:DIR.
+        #[arg(long, default_value = "scene-clip")]
+        embedder: String,
+        #[arg(long, default_value = "out/embedder-calibration")]
+        out: PathBuf,
+        /// Also write calibration.json into the model folder (scene-clip only), where the
+        /// memory and reward jobs read their thresholds from.
+        #[arg(long)]
+        save_to_model: bool,
+        /// Goals per scene (each with 16 poses), at most one per object with a viewpoint.
+        #[arg(long, default_value_t = 30)]
+        goals: usize,
+    },
+}
+
+pub fn train(cmd: TrainCommand) -> Result<()> {
+    match cmd {
+        TrainCommand::Embedder { out, config, quick } => {
+            let mut cfg: TrainEmbedderConfig = match &config {
+                Some(p) => serde_json::from_str(
+                    &std::fs::read_to_string(p)
+                        .with_context(|| format!("reading {}", p.display()))?,
+                )
+                .with_context(|| format!("{} is not an embedder training config", p.display()))?,
+                None => TrainEmbedderConfig::default(),
+            };
+            if quick {
+                cfg.scenes = 4;
+                cfg.epochs = 2;
+            }
+            let minilm = MiniLm::load_default(&Device::Cpu)?;
+            let t = Instant::now();
+            let s = TrainEmbedderJob { cfg, out: out.clone() }.run(&minilm)?;
+            println!(
+                "trained SceneClip on {} images ({} captions) in {:.0} s (render {:.0} s, text {:.0} s, train {:.0} s)",
+                s.images,
+                s.unique_captions,
+                t.elapsed().as_secs_f64(),
+                s.seconds_rendering,
+                s.seconds_encoding_text,
+                s.seconds_training
+            );
+            for (i, l) in s.epoch_loss.iter().enumerate() {
+                println!(
+                    "epoch {:>2}: loss {l:.4}  held-out recall@1 {:.3}  @5 {:.3}",
+                    i + 1,
+                    s.holdout_recall_at_1[i],
+                    s.holdout_recall_at_5[i]
+                );
+            }
+            println!("wrote {}", out.display());
+            Ok(())
+        }
+    }
+}
+
+pub fn eval(cmd: EvalCommand) -> Result<()> {
+    match cmd {
+        EvalCommand::Embedder { embedder, out, save_to_model, goals } => {
+            let e = load_embedder(&embedder, &Device::Cpu)?;
+            let cfg = CalibrationConfig { goals_per_scene: goals, ..Default::default() };
+            let r = EmbedderCalibrationJob { cfg, out: out.clone() }.run(e.as_ref())?;
+            let t = &r.thresholds;
+            println!("{}: {} pairs", r.embedder, r.pairs);
+            println!(
+                "success   paper 0.75 -> P {:.3} R {:.3}; ours {:.3} -> P {:.3} R {:.3}",
+                r.paper_success.precision,
+                r.paper_success.recall,
+                t.success,
+                r.calibrated_success.precision,
+                r.calibrated_success.recall
+            );
+            println!(
+                "duplicate paper 0.70 -> P {:.3} R {:.3}; ours {:.3} -> P {:.3} R {:.3}",
+                r.paper_duplicate.precision,
+                r.paper_duplicate.recall,
+                t.duplicate,
+                r.calibrated_duplicate.precision,
+                r.calibrated_duplicate.recall
+            );
+            println!("progress  paper [0.5, 0.6, 0.7]; ours {:.3?}", t.progress);
+            println!(
+                "change    paper 0.15; ours {:.3} (1 m: {:.3}, 30 deg: {:.3}, still: {:.3})",
+                t.change, r.median_change_1m, r.median_change_30deg, r.median_change_still
+            );
+            println!(
+                "text->image recall held-out R@1 {:.3} R@5 {:.3}; S1-S5 R@1 {:.3} R@5 {:.3}",
+                r.recall_at_1, r.recall_at_5, r.recall_at_1_eval_scenes, r.recall_at_5_eval_scenes
+            );
+            if save_to_model {
+                let (kind, path) = embedder.split_once(':').unwrap_or((&embedder, ""));
+                anyhow::ensure!(kind == "scene-clip", "--save-to-model works for scene-clip only");
+                let dir = if path.is_empty() {
+                    alldaynav_models::SceneClipEmbedder::default_dir()
+                } else {
+                    PathBuf::from(path)
+                };
+                std::fs::copy(out.join("calibration.json"), dir.join("calibration.json"))
+                    .with_context(|| format!("writing calibration.json into {}", dir.display()))?;
+                println!("wrote {}", dir.join("calibration.json").display());
+            }
+            println!("report: {}", out.join("report.md").display());
+            Ok(())
+        }
+    }
+}
+
+/// Images per second through the embedder's image tower, and texts per second.
+pub fn bench(embedder: &str, batch: usize, threads: usize, rounds: usize) -> Result<()> {
+    if crate::bench_train::reexec_with_threads(threads)? {
+        return Ok(());
+    }
+    let e = load_embedder(embedder, &Device::Cpu)?;
+    let sim = alldaynav_sim::Simulator::new(
+        alldaynav_sim::scenes::load("S1")?,
+        alldaynav_sim::SimConfig::default(),
+    )?;
+    let mut rng = <rand_chacha::ChaCha8Rng as rand::SeedableRng>::seed_from_u64(5);
+    let cam = sim.config().camera;
+    let images: Vec<image::RgbImage> = (0..batch)
+        .map(|_| {
+            let pose = sim.random_pose(&mut rng);
+            image::RgbImage::from_raw(cam.width, cam.height, sim.render_at(pose, false).0.rgb)
+                .context("frame size")
+        })
+        .collect::<Result<_>>()?;
+    let refs: Vec<&image::RgbImage> = images.iter().collect();
+    e.embed_images(&refs)?; // warm-up
+    let mut per_round = Vec::new();
+    for _ in 0..rounds {
+        let t = Instant::now();
+        e.embed_images(&refs)?;
+        per_round.push(t.elapsed().as_secs_f64());
+    }
+    per_round.sort_by(f64::total_cmp);
+    let med = per_round[per_round.len() / 2];
+    // Distinct texts each round, so the text cache does not flatter the figure.
+    let t = Instant::now();
+    let texts: Vec<String> = (0..batch)
+        .map(|i| format!("a red sofa on the left number {i} in the living room"))
+        .collect();
+    let trefs: Vec<&str> = texts.iter().map(String::as_str).collect();
+    e.embed_texts(&trefs)?;
+    let text_s = t.elapsed().as_secs_f64();
+    println!(
+        "{}: images {:.0}/s ({:.1} ms per batch of {batch}, {threads} thread(s), median of {rounds}); texts {:.0}/s",
+        e.name(),
+        batch as f64 / med,
+        med * 1e3,
+        batch as f64 / text_s
+    );
+    Ok(())
+}

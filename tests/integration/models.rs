@@ -1,0 +1,185 @@
+//! The model roles through the CLI: training SceneClip, calibrating an embedder, and the
+//! shipped weights doing their job on a scene they never saw.
+
+use std::process::Command;
+
+use alldaynav_models::{ImageTextEmbedder, MiniLm, SceneClipEmbedder, cosine};
+use alldaynav_sim::{SimConfig, Simulator};
+use image::RgbImage;
+use rand::SeedableRng;
+
+fn alldaynav(args: &[&str]) -> std::process::Output {
+    Command::new(env!("CARGO_BIN_EXE_alldaynav")).args(args).output().unwrap()
+}
+
+fn stderr(o: &std::process::Output) -> String {
+    String::from_utf8_lossy(&o.stderr).to_string()
+}
+
+/// MiniLM is fetched by scripts/setup.sh; without it these tests skip (or fail under CI).
+fn have_minilm() -> bool {
+    let ok = MiniLm::default_dir().join("model.safetensors").is_file();
+    if !ok {
+        assert!(!crate::required(), "all-MiniLM-L6-v2 missing: run scripts/setup.sh");
+        eprintln!("skipped: all-MiniLM-L6-v2 not fetched (scripts/setup.sh)");
+    }
+    ok
+}
+
+#[test]
+fn train_embedder_is_deterministic_and_loadable() {
+    if !have_minilm() {
+        return;
+    }
+    let tmp = tempfile::tempdir().unwrap();
+    let cfg = tmp.path().join("cfg.json");
+    std::fs::write(
+        &cfg,
+        r#"{"scenes": 1, "views_per_scene": 24, "holdout_scenes": 1,
+            "holdout_views_per_scene": 10, "epochs": 1, "batch": 8, "warmup_steps": 1}"#,
+    )
+    .unwrap();
+    let mut bytes = Vec::new();
+    for run in ["a", "b"] {
+        let out = tmp.path().join(run);
+        let o = alldaynav(&[
+            "train",
+            "embedder",
+            "--config",
+            cfg.to_str().unwrap(),
+            "--out",
+            out.to_str().unwrap(),
+        ]);
+        assert!(o.status.success(), "{}", stderr(&o));
+        bytes.push(std::fs::read(out.join("model.safetensors")).unwrap());
+        let training: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(out.join("training.json")).unwrap())
+                .unwrap();
+        // The resolved config is saved next to the result.
+        assert_eq!(training["config"]["views_per_scene"], 24);
+        assert_eq!(training["config"]["lr"], 2e-3);
+        assert_eq!(training["summary"]["steps"], 3);
+    }
+    assert!(bytes[0] == bytes[1], "same seed, different weights");
+    let e = SceneClipEmbedder::load(&tmp.path().join("a"), &candle_core::Device::Cpu).unwrap();
+    assert_eq!(e.dim(), 256);
+
+    // A config with a misspelt field is refused, naming the file.
+    std::fs::write(&cfg, r#"{"epoch": 3}"#).unwrap();
+    let o = alldaynav(&["train", "embedder", "--config", cfg.to_str().unwrap()]);
+    assert!(!o.status.success());
+    assert!(
+        stderr(&o).contains("cfg.json") && stderr(&o).contains("unknown field `epoch`"),
+        "{}",
+        stderr(&o)
+    );
+}
+
+fn render(sim: &Simulator, pose: [f32; 3]) -> RgbImage {
+    let cam = &sim.config().camera;
+    RgbImage::from_raw(cam.width, cam.height, sim.render_at(pose, false).0.rgb).unwrap()
+}
+
+/// The committed weights on S1 (an evaluation scene, never trained on): captions find their
+/// views, and image similarity falls with distance from a goal view.
+#[test]
+fn shipped_scene_clip_grounds_captions_and_places() {
+    if !have_minilm() {
+        return;
+    }
+    let e = SceneClipEmbedder::load(&SceneClipEmbedder::default_dir(), &candle_core::Device::Cpu)
+        .expect("the shipped SceneClip weights load");
+    let sim =
+        Simulator::new(alldaynav_sim::scenes::load("S1").unwrap(), SimConfig::default()).unwrap();
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(42);
+    let views = alldaynav_jobs::embedder_train::render_views(&sim, 40, None, &mut rng);
+    let cam = &sim.config().camera;
+    let images: Vec<RgbImage> = views
+        .iter()
+        .map(|(v, _)| RgbImage::from_raw(cam.width, cam.height, v.rgb.clone()).unwrap())
+        .collect();
+    let refs: Vec<&RgbImage> = images.iter().collect();
+    let img = e.embed_images(&refs).unwrap();
+    let keys: Vec<String> = views.iter().map(|(v, _)| v.key.clone()).collect();
+    let krefs: Vec<&str> = keys.iter().map(String::as_str).collect();
+    let txt = e.embed_texts(&krefs).unwrap();
+    let (r1, r5) = alldaynav_jobs::embedder_train::recall_at(
+        &img,
+        &txt,
+        &keys,
+        std::slice::from_ref(&(0..40)),
+    );
+    // Chance is 1/40 and 5/40.
+    assert!(r1 > 0.15 && r5 > 0.45, "recall@1 {r1}, recall@5 {r5}");
+
+    // Near a goal view versus far from it, over several goals.
+    let (mut near, mut far) = (0.0, 0.0);
+    let mut n = 0;
+    for k in 0..sim.scene().objects.len() {
+        let Some(v) = sim.viewpoint(k) else { continue };
+        let goal = [v.x, v.y, v.yaw];
+        let close = [v.x - 0.3 * v.yaw.cos(), v.y - 0.3 * v.yaw.sin(), v.yaw + 0.1];
+        if !sim.grid().is_passable(close[0], close[1]) {
+            continue;
+        }
+        let away = sim.random_pose(&mut rng);
+        let em = e
+            .embed_images(&[&render(&sim, goal), &render(&sim, close), &render(&sim, away)])
+            .unwrap();
+        near += cosine(&em[0], &em[1]);
+        far += cosine(&em[0], &em[2]);
+        n += 1;
+        if n == 10 {
+            break;
+        }
+    }
+    assert!(n >= 5);
+    let (near, far) = (near / n as f32, far / n as f32);
+    assert!(near > far + 0.2, "near {near} far {far}");
+}
+
+#[test]
+fn calibration_writes_its_report() {
+    if !have_minilm() {
+        return;
+    }
+    let tmp = tempfile::tempdir().unwrap();
+    let out = tmp.path().join("cal");
+    let o = alldaynav(&["eval", "embedder", "--goals", "2", "--out", out.to_str().unwrap()]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let stdout = String::from_utf8_lossy(&o.stdout);
+    assert!(stdout.contains("success   paper 0.75"), "{stdout}");
+    for f in [
+        "calibration.json",
+        "pairs.csv",
+        "report.md",
+        "cosine_vs_distance.svg",
+        "cosine_vs_heading.svg",
+    ] {
+        assert!(out.join(f).is_file(), "{f} missing");
+    }
+    let cal: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("calibration.json")).unwrap())
+            .unwrap();
+    let t = &cal["thresholds"];
+    for k in ["change", "duplicate", "success"] {
+        let v = t[k].as_f64().unwrap();
+        assert!((-1.0..=1.0).contains(&v), "{k} = {v}");
+    }
+    let pairs = std::fs::read_to_string(out.join("pairs.csv")).unwrap();
+    assert!(pairs.lines().count() > 100);
+}
+
+#[test]
+fn bad_model_specs_are_clear_errors() {
+    let o = alldaynav(&["eval", "embedder", "--embedder", "clip:/nonexistent/clip-vit"]);
+    assert!(!o.status.success());
+    let e = stderr(&o);
+    assert!(e.contains("/nonexistent/clip-vit") && e.contains("no such folder"), "{e}");
+    let o = alldaynav(&["bench", "embedder", "--embedder", "dino:/x"]);
+    assert!(
+        stderr(&o).contains("use scene-clip, scene-clip:DIR, clip:DIR or siglip:DIR"),
+        "{}",
+        stderr(&o)
+    );
+}
