@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # Installs everything AllDayNav-rs needs on a fresh Debian machine with a Rust toolchain:
-# protoc (lance's build), OpenBLAS (the fast train step), and the Python tools the tests use (moto's S3 server, DuckDB and
-# pyarrow to read the Parquet export). Idempotent; sourced by run-main.sh and test.sh.
+# protoc (lance's build), OpenBLAS (the fast train step), the Python tools the tests use (moto's S3 server, DuckDB and
+# pyarrow to read the Parquet export, numpy for the MiniLM reference), and all-MiniLM-L6-v2. Idempotent; sourced by run-main.sh and test.sh.
 set -euo pipefail
 
 log() { printf '[setup] %s\n' "$*" >&2; }
@@ -19,9 +19,9 @@ if [ ${#APT[@]} -gt 0 ]; then
 fi
 
 PY=${PYTHON:-python3}
-if ! "$PY" -c 'import moto.server, duckdb, pyarrow' >/dev/null 2>&1; then
-    log "installing Python test tools: moto[server] duckdb pyarrow"
-    "$PY" -m pip install --quiet --disable-pip-version-check 'moto[server]>=5' duckdb pyarrow
+if ! "$PY" -c 'import moto.server, duckdb, pyarrow, numpy' >/dev/null 2>&1; then
+    log "installing Python test tools: moto[server] duckdb pyarrow numpy"
+    "$PY" -m pip install --quiet --disable-pip-version-check 'moto[server]>=5' duckdb pyarrow numpy
 fi
 
 # all-MiniLM-L6-v2, the frozen text tower of the built-in embedder: a plain Hugging Face folder

@@ -5,7 +5,12 @@ use std::path::PathBuf;
 use super::*;
 
 fn snapshot_dir() -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("snapshots")
+    // Run time first: a shared target cache may hold a binary built in another checkout,
+    // and cargo does not rebuild when only the checkout's path differs.
+    std::env::var_os("CARGO_MANIFEST_DIR")
+        .map(PathBuf::from)
+        .unwrap_or_else(|| PathBuf::from(env!("CARGO_MANIFEST_DIR")))
+        .join("snapshots")
 }
 
 /// Every stored schema must match `schemas/snapshots/<table>.txt`. After a deliberate

@@ -19,7 +19,13 @@ use alldaynav_lake::{Lake, LakeOptions};
 
 /// Repository root.
 pub fn repo_root() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("../..").canonicalize().expect("repo root")
+    // Run time first (see alldaynav_models::repo_root).
+    std::env::var_os("CARGO_MANIFEST_DIR")
+        .map(PathBuf::from)
+        .unwrap_or_else(|| PathBuf::from(env!("CARGO_MANIFEST_DIR")))
+        .join("../..")
+        .canonicalize()
+        .expect("repo root")
 }
 
 /// Whether a missing optional tool must fail the test (CI) rather than skip it.

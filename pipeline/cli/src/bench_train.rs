@@ -59,7 +59,7 @@ pub fn run(net: &str, batch: usize, threads: usize, steps: usize, rounds: usize)
     let mut fast = FastMlp::new(&sizes, batch, init, AdamWConfig::default(), threads)?;
 
     // The JAX peer, pinned to as many cores as we use.
-    let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../..");
+    let root = alldaynav_models::repo_root();
     let setup = root.join("scripts/bench/setup.sh");
     let _ = Command::new("bash").arg(&setup).status();
     let cpus = (0..threads).map(|c| c.to_string()).collect::<Vec<_>>().join(",");

@@ -52,6 +52,25 @@ pub fn models_dir() -> std::path::PathBuf {
 #[cfg(test)]
 mod tests;
 
+/// The repository root, for files the binary reads from the checkout (the shipped models,
+/// scripts): `$ALLDAYNAV_REPO`; else the nearest folder at or above the current directory
+/// that holds `data_samples/models`; else the checkout this was compiled in. Not only the
+/// last: a shared target cache can serve a binary built in another checkout.
+pub fn repo_root() -> std::path::PathBuf {
+    if let Some(dir) = std::env::var_os("ALLDAYNAV_REPO") {
+        return dir.into();
+    }
+    if let Ok(cwd) = std::env::current_dir() {
+        for dir in cwd.ancestors() {
+            if dir.join("data_samples/models").is_dir() && dir.join("Cargo.toml").is_file() {
+                return dir.to_path_buf();
+            }
+        }
+    }
+    let compiled = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../..");
+    compiled.canonicalize().unwrap_or(compiled)
+}
+
 /// An embedder from a spec: `scene-clip` (the shipped weights), `scene-clip:DIR`,
 /// `clip:DIR` or `siglip:DIR`.
 pub fn load_embedder(

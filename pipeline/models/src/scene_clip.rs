@@ -321,13 +321,13 @@ const TEXT_CACHE_LIMIT: usize = 100_000;
 pub const SCENE_CLIP_DIR: &str = "data_samples/models/scene-clip";
 
 impl SceneClipEmbedder {
-    /// `$ALLDAYNAV_SCENE_CLIP`, else `data_samples/models/scene-clip` under the repository.
+    /// `$ALLDAYNAV_SCENE_CLIP`, else `data_samples/models/scene-clip` under the repository
+    /// ([`crate::repo_root`]).
     pub fn default_dir() -> PathBuf {
         if let Some(d) = std::env::var_os("ALLDAYNAV_SCENE_CLIP") {
             return d.into();
         }
-        let repo = Path::new(env!("CARGO_MANIFEST_DIR")).join("../..");
-        repo.canonicalize().unwrap_or(repo).join(SCENE_CLIP_DIR)
+        crate::repo_root().join(SCENE_CLIP_DIR)
     }
 
     /// Loads SceneClip from `dir` (config.json + model.safetensors) and MiniLM from its

@@ -148,6 +148,25 @@ fn real_minilm_knows_what_words_mean() {
     let near = cosine(&v[0], &v[1]);
     let far = cosine(&v[0], &v[2]);
     assert!(near > far + 0.2, "sofa~couch {near}, sofa~toilet {far}");
+
+    // Against an independent numpy implementation of the same model (tokeniser, encoder,
+    // pooling), batched with padding on our side and one at a time on its side.
+    let sentences =
+        ["A red sofa on the left, close by.", "go to the kitchen", "I need to wash my hands"];
+    let ours: Vec<Vec<f32>> = m.encode(&sentences).unwrap().to_vec2().unwrap();
+    let script = crate::repo_root().join("scripts/check_minilm.py");
+    let out = std::process::Command::new("python3")
+        .arg(script)
+        .arg(&dir)
+        .args(sentences)
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let reference: Vec<Vec<f32>> = serde_json::from_slice(&out.stdout).unwrap();
+    for (a, b) in ours.iter().zip(&reference) {
+        let worst = a.iter().zip(b).map(|(x, y)| (x - y).abs()).fold(0.0f32, f32::max);
+        assert!(worst < 1e-4, "MiniLM differs from the numpy reference by {worst}");
+    }
 }
 
 #[tokio::test(flavor = "current_thread")]
