@@ -7,11 +7,13 @@
 pub mod embedder_calibration;
 pub mod embedder_train;
 pub mod fast_mlp;
+pub mod memory;
 mod progress;
 pub mod sample_lake;
 pub mod sim_episodes;
 
 pub use embedder_train::{TrainEmbedderConfig, TrainEmbedderJob, TrainEmbedderSummary};
+pub use memory::{MemoryBuildJob, MemoryBuildSummary, MemoryConfig, MemoryUpdateJob};
 pub use sample_lake::{SampleLakeConfig, SampleLakeJob, SampleLakeSummary};
 pub use sim_episodes::{SimEpisodesSummary, SimExpertEpisodesConfig, SimExpertEpisodesJob};
 

@@ -183,3 +183,82 @@ fn bad_model_specs_are_clear_errors() {
         stderr(&o)
     );
 }
+
+/// Expert episodes in S1, then the keyframe and memory jobs over them: every candidate is
+/// one decision row, entries carry captions, and the same input gives the same memory.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn memory_build_over_a_simulator_run() {
+    if !have_minilm() {
+        return;
+    }
+    let tmp = tempfile::tempdir().unwrap();
+    let mut memories = Vec::new();
+    for name in ["a", "b"] {
+        let lake_dir = tmp.path().join(name);
+        let lake = lake_dir.to_str().unwrap();
+        let o = alldaynav(&[
+            "--lake",
+            lake,
+            "sim",
+            "episodes",
+            "--scene",
+            "S1",
+            "--episodes",
+            "3",
+            "--seed",
+            "4",
+        ]);
+        assert!(o.status.success(), "{}", stderr(&o));
+        let o = alldaynav(&["--lake", lake, "memory", "build", "--run", "sim-expert"]);
+        assert!(o.status.success(), "{}", stderr(&o));
+        let out = String::from_utf8_lossy(&o.stdout).to_string();
+        assert!(out.contains("memory holds"), "{out}");
+
+        let lake =
+            alldaynav_lake::Lake::open(lake, alldaynav_lake::LakeOptions::default()).await.unwrap();
+        let scan = alldaynav_lake::Scan::default();
+        let keyframes: Vec<alldaynav_schemas::KeyframeRow> = lake.read(None, &scan).await.unwrap();
+        let events: Vec<alldaynav_schemas::MemoryEventRow> = lake.read(None, &scan).await.unwrap();
+        let mut memory: Vec<alldaynav_schemas::MemoryRow> = lake.read(None, &scan).await.unwrap();
+        assert!(!keyframes.is_empty());
+        assert_eq!(events.len(), keyframes.len(), "one decision per candidate");
+        let inserts = events.iter().filter(|e| e.kind == "insert").count();
+        assert_eq!(inserts, memory.len());
+        assert!(memory.len() >= 3, "{} entries", memory.len());
+        for e in &events {
+            assert!(
+                ["insert", "replace", "skip_duplicate", "skip_worse"].contains(&e.kind.as_str())
+            );
+            if e.kind != "insert" {
+                assert!(e.similarity.unwrap() > 0.7, "{e:?}");
+                assert!(e.align_new.is_some() && e.align_old.is_some());
+            }
+            if e.kind == "replace" {
+                assert!(e.align_new > e.align_old);
+            }
+        }
+        let replaced: usize = memory.iter().map(|m| m.revision as usize).sum();
+        assert_eq!(replaced, events.iter().filter(|e| e.kind == "replace").count());
+        for m in &memory {
+            assert!(!m.caption.is_empty() && m.caption.ends_with('.'), "{}", m.caption);
+        }
+        memory.sort_by(|a, b| a.entry_id.cmp(&b.entry_id));
+        memories.push(
+            memory
+                .into_iter()
+                .map(|m| (m.entry_id, m.caption, m.revision, m.source_obs_id))
+                .collect::<Vec<_>>(),
+        );
+    }
+    assert_eq!(memories[0], memories[1], "same episodes, same memory");
+
+    let o = alldaynav(&[
+        "--lake",
+        tmp.path().join("a").to_str().unwrap(),
+        "memory",
+        "build",
+        "--run",
+        "nope",
+    ]);
+    assert!(stderr(&o).contains("no run `nope`"), "{}", stderr(&o));
+}

@@ -37,6 +37,9 @@ pub enum Command {
     /// Benchmarks that print figures (see BENCHMARKS.md).
     #[command(subcommand)]
     Bench(BenchCommand),
+    /// The self-evolving memory: build it from a recorded run.
+    #[command(subcommand)]
+    Memory(crate::models_cmd::MemoryCommand),
     /// Train the built-in models.
     #[command(subcommand)]
     Train(crate::models_cmd::TrainCommand),
@@ -230,6 +233,7 @@ pub async fn run(cli: Cli) -> Result<()> {
     match cli.command {
         Command::Lake(cmd) => lake_command(&uri, cmd).await,
         Command::Sim(cmd) => crate::sim_cmd::run(cmd, &uri).await,
+        Command::Memory(cmd) => crate::models_cmd::memory(cmd, &open(&uri).await?).await,
         Command::Bench(BenchCommand::TrainStep { net, batch, threads, steps, rounds }) => {
             crate::bench_train::run(&net, batch, threads, steps, rounds)
         }

@@ -53,6 +53,64 @@ pub enum EvalCommand {
     },
 }
 
+#[derive(Debug, Subcommand)]
+pub enum MemoryCommand {
+    /// Run the keyframe and memory-update jobs over a recorded run (a simulator run or an
+    /// ingested log): every decision lands in memory_events, every entry in memory.
+    ///
+    /// Example: alldaynav memory build --run sim-expert
+    Build {
+        #[arg(long)]
+        run: String,
+        /// scene-clip, scene-clip:DIR, clip:DIR or siglip:DIR.
+        #[arg(long, default_value = "scene-clip")]
+        embedder: String,
+        /// builtin, openai:URL or qwen3-vl:DIR.
+        #[arg(long, default_value = "builtin")]
+        vlm: String,
+        /// Use the embedder's calibrated thresholds (its calibration.json) instead of the
+        /// paper's.
+        #[arg(long)]
+        calibrated: bool,
+    },
+}
+
+pub async fn memory(cmd: MemoryCommand, lake: &alldaynav_lake::Lake) -> Result<()> {
+    match cmd {
+        MemoryCommand::Build { run, embedder, vlm, calibrated } => {
+            let e = load_embedder(&embedder, &Device::Cpu)?;
+            let v = alldaynav_models::load_vlm(&vlm, &Device::Cpu)?;
+            let cfg = if calibrated {
+                let (kind, path) = embedder.split_once(':').unwrap_or((&embedder, ""));
+                anyhow::ensure!(kind == "scene-clip", "--calibrated needs a scene-clip embedder");
+                let dir = if path.is_empty() {
+                    alldaynav_models::SceneClipEmbedder::default_dir()
+                } else {
+                    PathBuf::from(path)
+                };
+                alldaynav_jobs::MemoryConfig::calibrated(&dir.join("calibration.json"))?
+            } else {
+                alldaynav_jobs::MemoryConfig::default()
+            };
+            let s =
+                alldaynav_jobs::MemoryBuildJob { lake, embedder: e.as_ref(), vlm: v.as_ref(), cfg }
+                    .run(&run)
+                    .await?;
+            println!(
+                "run {run}: {} observations, {} keyframes; {} inserted, {} replaced, {} skipped as duplicate, {} as worse; memory holds {} entries",
+                s.observations,
+                s.keyframes,
+                s.inserts,
+                s.replaces,
+                s.skip_duplicate,
+                s.skip_worse,
+                s.memory_entries
+            );
+            Ok(())
+        }
+    }
+}
+
 pub fn train(cmd: TrainCommand) -> Result<()> {
     match cmd {
         TrainCommand::Embedder { out, config, quick } => {

@@ -582,6 +582,37 @@ impl Lake {
         Ok(stream.try_collect().await?)
     }
 
+    /// The `k` rows of `table` nearest to `query` by cosine distance in the vector column
+    /// `column`, at `version` (latest when `None`), nearest first, each with a `_distance`
+    /// column (1 - cosine). Exact unless `use_index` and the column has an ANN index.
+    pub async fn nearest(
+        &self,
+        table: &str,
+        column: &str,
+        query: &[f32],
+        k: usize,
+        version: Option<u64>,
+        use_index: bool,
+    ) -> Result<Vec<RecordBatch>> {
+        let ds = self.dataset(table, version).await?;
+        if ds.count_rows(None).await? == 0 {
+            return Ok(Vec::new());
+        }
+        let q = arrow_array::Float32Array::from(query.to_vec());
+        let mut scanner = ds.scan();
+        scanner
+            .nearest(column, &q, k)
+            .map_err(|e| LakeError::BadFilter {
+                table: table.into(),
+                filter: format!("nearest({column})"),
+                reason: first_line(&e.to_string()),
+            })?
+            .distance_metric(lancedb::DistanceType::Cosine.into())
+            .use_index(use_index);
+        let batches: Vec<RecordBatch> = scanner.try_into_stream().await?.try_collect().await?;
+        Ok(batches)
+    }
+
     /// Reads typed rows of `R`'s table.
     pub async fn read<R: LakeRow>(&self, version: Option<u64>, scan: &Scan) -> Result<Vec<R>> {
         let batches = self.scan(R::TABLE, version, scan).await?;

@@ -1,0 +1,378 @@
+//! The self-evolving memory as lake jobs (DESIGN.md section 4, "Memory"): keyframe
+//! candidates from an observation stream, and the memory update that inserts, replaces or
+//! skips each, every decision a `memory_events` row with the numbers that decided it.
+//!
+//! - keyframes: every `capture_every` steps, a candidate when `1 - cos(e_t, e_last) >
+//!   change_threshold` (the first sampled frame of an episode is always one);
+//! - update: the nearest memory entry by cosine (a LanceDB vector search on `memory`); novel
+//!   when the best similarity is `<= duplicate_threshold`: captioned by the VLM and inserted;
+//!   otherwise entry j's image, timestamp and embedding are replaced only if
+//!   `e_new . E_txt(d_j) > e_j . E_txt(d_j)` (its caption d_j stays). A candidate that is the
+//!   same view again (similarity >= 0.999) is `skip_duplicate`; one that does not align
+//!   better is `skip_worse`.
+
+use alldaynav_lake::{Lake, Scan, WriteContext};
+use alldaynav_models::{ImageTextEmbedder, Vlm, VlmFrame, cosine};
+use alldaynav_schemas::{
+    Embedding, KeyframeRow, LakeRow, MemoryEventRow, MemoryRow, ObservationRow, RunRow,
+};
+use alldaynav_sim::{SimConfig, Simulator};
+use arrow_array::cast::AsArray;
+use serde::{Deserialize, Serialize};
+
+use crate::JobError;
+
+/// Similarity at or above which a candidate is the same view as its match.
+const SAME_VIEW: f32 = 0.999;
+
+/// Every memory hyperparameter; defaults from the paper.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct MemoryConfig {
+    /// Sample a frame every this many steps.
+    pub capture_every: i64,
+    /// Candidate when `1 - cos(e_t, e_last)` exceeds this.
+    pub change_threshold: f32,
+    /// Novel when the best match's cosine is at most this.
+    pub duplicate_threshold: f32,
+    /// The "no cross-episode memory" ablation: memory starts empty each episode.
+    pub clear_each_episode: bool,
+    /// Use the ANN index for the nearest-entry search when the table has one.
+    pub use_index: bool,
+}
+
+impl Default for MemoryConfig {
+    fn default() -> Self {
+        Self {
+            capture_every: 5,
+            change_threshold: 0.15,
+            duplicate_threshold: 0.7,
+            clear_each_episode: false,
+            use_index: true,
+        }
+    }
+}
+
+impl MemoryConfig {
+    /// The paper's rules with the thresholds of an embedder's `calibration.json`
+    /// (`alldaynav eval embedder --save-to-model`).
+    pub fn calibrated(path: &std::path::Path) -> Result<Self, JobError> {
+        let text = std::fs::read_to_string(path)
+            .map_err(|e| JobError::Io { path: path.display().to_string(), source: e })?;
+        let v: serde_json::Value = serde_json::from_str(&text)?;
+        let t = &v["thresholds"];
+        let get = |k: &str| {
+            t[k].as_f64().map(|x| x as f32).ok_or_else(|| {
+                JobError::Config(format!("{} has no thresholds.{k}", path.display()))
+            })
+        };
+        Ok(Self {
+            change_threshold: get("change")?,
+            duplicate_threshold: get("duplicate")?,
+            ..Self::default()
+        })
+    }
+}
+
+/// Picks keyframe candidates from one episode's embeddings in step order.
+#[derive(Debug, Clone)]
+pub struct KeyframeSelector {
+    every: i64,
+    threshold: f32,
+    last: Option<Vec<f32>>,
+}
+
+impl KeyframeSelector {
+    pub fn new(cfg: &MemoryConfig) -> Self {
+        Self { every: cfg.capture_every.max(1), threshold: cfg.change_threshold, last: None }
+    }
+
+    /// The change score when the frame at `step` is a candidate.
+    pub fn offer(&mut self, step: i64, e: &[f32]) -> Option<f32> {
+        if step % self.every != 0 {
+            return None;
+        }
+        let change = match &self.last {
+            None => 1.0,
+            Some(last) => 1.0 - cosine(last, e),
+        };
+        if self.last.is_none() || change > self.threshold {
+            self.last = Some(e.to_vec());
+            Some(change)
+        } else {
+            None
+        }
+    }
+}
+
+/// A keyframe candidate for the memory update.
+#[derive(Debug, Clone)]
+pub struct Candidate {
+    pub obs: ObservationRow,
+    pub embedding: Vec<f32>,
+    /// For the built-in VLM: the renderer's ground truth of the frame.
+    pub meta: Option<alldaynav_sim::RenderMeta>,
+}
+
+/// The memory update of one candidate.
+pub struct MemoryUpdateJob<'a> {
+    pub lake: &'a Lake,
+    pub embedder: &'a dyn ImageTextEmbedder,
+    pub vlm: &'a dyn Vlm,
+    pub cfg: MemoryConfig,
+    pub writer: String,
+}
+
+impl MemoryUpdateJob<'_> {
+    fn ctx(&self) -> WriteContext {
+        WriteContext::new("memory_update", &self.writer)
+    }
+
+    /// Decides one candidate, writes the decision (and the entry) and returns the event.
+    pub async fn decide(&self, c: &Candidate) -> Result<MemoryEventRow, JobError> {
+        let lake = self.lake;
+        let memory_version = lake.snapshot().await.map_err(JobError::Lake)?.versions["memory"];
+        let hits = lake
+            .nearest(
+                "memory",
+                "embedding",
+                &c.embedding,
+                1,
+                Some(memory_version),
+                self.cfg.use_index,
+            )
+            .await
+            .map_err(JobError::Lake)?;
+        let best = match hits.iter().find(|b| b.num_rows() > 0) {
+            Some(b) => {
+                let row = MemoryRow::from_batch(b).map_err(|e| JobError::Config(e.to_string()))?;
+                let dist = b
+                    .column_by_name("_distance")
+                    .map(|d| d.as_primitive::<arrow_array::types::Float32Type>().value(0));
+                row.into_iter().next().zip(dist)
+            }
+            None => None,
+        };
+        let obs = &c.obs;
+        let event_id = format!("ev-{}", obs.obs_id);
+        let mut event = MemoryEventRow {
+            event_id,
+            run_id: obs.run_id.clone(),
+            t: obs.t,
+            kind: String::new(),
+            entry_id: None,
+            obs_id: obs.obs_id.clone(),
+            similarity: None,
+            align_new: None,
+            align_old: None,
+            memory_version: memory_version as i64,
+        };
+        match best {
+            Some((entry, distance)) if 1.0 - distance > self.cfg.duplicate_threshold => {
+                let similarity = 1.0 - distance;
+                let cap = &entry.caption_embedding.0;
+                let align_new = cosine(&c.embedding, cap);
+                let align_old = cosine(&entry.embedding.0, cap);
+                event.similarity = Some(similarity);
+                event.align_new = Some(align_new);
+                event.align_old = Some(align_old);
+                event.entry_id = Some(entry.entry_id.clone());
+                if similarity >= SAME_VIEW {
+                    event.kind = "skip_duplicate".into();
+                } else if align_new > align_old {
+                    event.kind = "replace".into();
+                    let replaced = MemoryRow {
+                        image: obs.image.clone(),
+                        image_format: obs.image_format.clone(),
+                        timestamp: obs.t,
+                        embedding: Embedding(c.embedding.clone()),
+                        pose_x: obs.pose_x,
+                        pose_y: obs.pose_y,
+                        pose_yaw: obs.pose_yaw,
+                        source_obs_id: obs.obs_id.clone(),
+                        revision: entry.revision + 1,
+                        ..entry
+                    };
+                    lake.upsert("entry_id", &[replaced], &self.ctx())
+                        .await
+                        .map_err(JobError::Lake)?;
+                } else {
+                    event.kind = "skip_worse".into();
+                }
+            }
+            other => {
+                event.similarity = other.map(|(_, d)| 1.0 - d);
+                let frame = VlmFrame { image: obs.image.clone(), meta: c.meta.clone() };
+                let caption = self.vlm.caption(&frame).await?;
+                let caption_embedding =
+                    self.embedder.embed_texts(&[caption.as_str()])?.pop().ok_or_else(|| {
+                        JobError::Config("the embedder returned no text vector".into())
+                    })?;
+                let entry_id = format!("mem-{}", obs.obs_id);
+                let row = MemoryRow {
+                    entry_id: entry_id.clone(),
+                    image: obs.image.clone(),
+                    image_format: obs.image_format.clone(),
+                    caption,
+                    timestamp: obs.t,
+                    embedding: Embedding(c.embedding.clone()),
+                    caption_embedding: Embedding(caption_embedding),
+                    pose_x: obs.pose_x,
+                    pose_y: obs.pose_y,
+                    pose_yaw: obs.pose_yaw,
+                    source_obs_id: obs.obs_id.clone(),
+                    revision: 0,
+                };
+                lake.append(&[row], &self.ctx()).await.map_err(JobError::Lake)?;
+                event.kind = "insert".into();
+                event.entry_id = Some(entry_id);
+            }
+        }
+        lake.append(std::slice::from_ref(&event), &self.ctx()).await.map_err(JobError::Lake)?;
+        tracing::debug!(obs = %obs.obs_id, kind = %event.kind, similarity = ?event.similarity, "memory decision");
+        Ok(event)
+    }
+}
+
+/// What a memory build wrote.
+#[derive(Debug, Clone, Default, Serialize, PartialEq)]
+pub struct MemoryBuildSummary {
+    pub observations: usize,
+    pub keyframes: usize,
+    pub inserts: usize,
+    pub replaces: usize,
+    pub skip_duplicate: usize,
+    pub skip_worse: usize,
+    pub memory_entries: u64,
+}
+
+/// `alldaynav memory build --run R`: keyframes and memory over a recorded run. Frames of a
+/// simulator run are captioned from the render metadata of their pose (the scene is the
+/// run's `scene`; dynamic scenes are rendered in their first state).
+pub struct MemoryBuildJob<'a> {
+    pub lake: &'a Lake,
+    pub embedder: &'a dyn ImageTextEmbedder,
+    pub vlm: &'a dyn Vlm,
+    pub cfg: MemoryConfig,
+}
+
+impl MemoryBuildJob<'_> {
+    pub async fn run(&self, run_id: &str) -> Result<MemoryBuildSummary, JobError> {
+        let lake = self.lake;
+        let quoted = run_id.replace('\'', "''");
+        let runs: Vec<RunRow> = lake
+            .read(None, &Scan::default().filter(format!("run_id = '{quoted}'")))
+            .await
+            .map_err(JobError::Lake)?;
+        let run = runs.into_iter().next().ok_or_else(|| {
+            JobError::Config(format!(
+                "no run `{run_id}` in the lake (see `alldaynav query run_summary`)"
+            ))
+        })?;
+        let sim = match &run.scene {
+            Some(scene) if run.source.starts_with("sim") => {
+                Some(Simulator::new(alldaynav_sim::scenes::load(scene)?, SimConfig::default())?)
+            }
+            _ => None,
+        };
+        let mut obs: Vec<ObservationRow> = lake
+            .read(None, &Scan::default().filter(format!("run_id = '{quoted}'")))
+            .await
+            .map_err(JobError::Lake)?;
+        obs.sort_by(|a, b| {
+            a.episode_id.cmp(&b.episode_id).then(a.step.cmp(&b.step)).then(a.obs_id.cmp(&b.obs_id))
+        });
+        let writer = format!("{run_id}/memory");
+        let update = MemoryUpdateJob {
+            lake,
+            embedder: self.embedder,
+            vlm: self.vlm,
+            cfg: self.cfg.clone(),
+            writer: writer.clone(),
+        };
+        let mut summary = MemoryBuildSummary { observations: obs.len(), ..Default::default() };
+        let mut selector = KeyframeSelector::new(&self.cfg);
+        let mut episode: Option<Option<String>> = None;
+        let mut keyframes = Vec::new();
+        for o in obs {
+            if episode.as_ref() != Some(&o.episode_id) {
+                episode = Some(o.episode_id.clone());
+                selector = KeyframeSelector::new(&self.cfg);
+            }
+            if o.step % self.cfg.capture_every.max(1) != 0 {
+                continue;
+            }
+            let img = image::load_from_memory(&o.image)
+                .map_err(|e| JobError::Image(format!("observation {}: {e}", o.obs_id)))?
+                .to_rgb8();
+            let e = self.embedder.embed_images(&[&img])?.pop().unwrap_or_default();
+            let Some(change) = selector.offer(o.step, &e) else { continue };
+            keyframes.push(KeyframeRow {
+                keyframe_id: format!("kf-{}", o.obs_id),
+                run_id: o.run_id.clone(),
+                obs_id: o.obs_id.clone(),
+                step: o.step,
+                t: o.t,
+                change_score: change,
+                embedding: Embedding(e.clone()),
+            });
+            let meta = match (&sim, o.pose_x, o.pose_y, o.pose_yaw) {
+                (Some(s), Some(x), Some(y), Some(yaw)) => s.render_at([x, y, yaw], true).1,
+                _ => None,
+            };
+            let ev = update.decide(&Candidate { obs: o, embedding: e, meta }).await?;
+            match ev.kind.as_str() {
+                "insert" => summary.inserts += 1,
+                "replace" => summary.replaces += 1,
+                "skip_duplicate" => summary.skip_duplicate += 1,
+                _ => summary.skip_worse += 1,
+            }
+        }
+        summary.keyframes = keyframes.len();
+        if !keyframes.is_empty() {
+            lake.append(
+                &keyframes,
+                &WriteContext::new("keyframes", &writer).with_params(&self.cfg),
+            )
+            .await
+            .map_err(JobError::Lake)?;
+        }
+        summary.memory_entries = lake.count_rows("memory", None).await.map_err(JobError::Lake)?;
+        Ok(summary)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn keyframes_sample_every_n_steps_and_need_change() {
+        let cfg = MemoryConfig::default();
+        let mut k = KeyframeSelector::new(&cfg);
+        let a = [1.0, 0.0];
+        let near = [0.99, 0.14]; // 1 - cos = 0.0099
+        let far = [0.0, 1.0];
+        assert_eq!(k.offer(0, &a), Some(1.0), "an episode's first sample is a candidate");
+        assert_eq!(k.offer(3, &far), None, "not a sampled step");
+        assert_eq!(k.offer(5, &near), None, "too little change");
+        let c = k.offer(10, &far).unwrap();
+        assert!((c - 1.0).abs() < 1e-6);
+        // Change is measured against the last keyframe, not the last sample.
+        assert_eq!(k.offer(15, &far), None);
+    }
+
+    #[test]
+    fn calibrated_thresholds_come_from_the_model_folder() {
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("calibration.json");
+        std::fs::write(&p, r#"{"thresholds": {"change": 0.2, "duplicate": 0.4, "success": 0.6}}"#)
+            .unwrap();
+        let c = MemoryConfig::calibrated(&p).unwrap();
+        assert_eq!((c.change_threshold, c.duplicate_threshold, c.capture_every), (0.2, 0.4, 5));
+        std::fs::write(&p, r#"{"thresholds": {}}"#).unwrap();
+        assert!(
+            MemoryConfig::calibrated(&p).unwrap_err().to_string().contains("thresholds.change")
+        );
+    }
+}
