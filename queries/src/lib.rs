@@ -35,6 +35,8 @@ pub enum QueryError {
         "unknown named query `{name}` (known: {known}); list them with `alldaynav query --list`"
     )]
     UnknownQuery { name: String, known: String },
+    #[error("named query `{query}` has no parameter `{param}` (it takes: {known})")]
+    UnknownParam { query: String, param: String, known: String },
     #[error("output error: {0}")]
     Output(String),
 }
@@ -149,9 +151,18 @@ impl LakeSql {
         Ok(QueryResult { schema, batches })
     }
 
-    /// Runs a named query from `queries/sql/`.
+    /// Runs a named query from `queries/sql/` with its parameters' defaults.
     pub async fn named(&self, name: &str) -> Result<QueryResult, QueryError> {
+        self.named_with(name, &[]).await
+    }
+
+    /// Runs a named query with `name=value` parameters (bound as SQL string literals).
+    pub async fn named_with(
+        &self,
+        name: &str,
+        params: &[(String, String)],
+    ) -> Result<QueryResult, QueryError> {
         let q = named_query(name)?;
-        self.sql(q.sql).await
+        self.sql(&q.bind(params)?).await
     }
 }

@@ -28,12 +28,55 @@ const FILES: &[&str] = named!(
     "lineage_of_memory",
     "checkpoints_timeline",
     "instructions_by_category",
+    "memory_growth_per_episode",
+    "memory_replacements_per_entry",
+    "memory_captions_containing",
+    "memory_seen_between",
 );
 
 fn header<'a>(sql: &'a str, key: &str) -> Option<&'a str> {
     sql.lines()
         .map_while(|l| l.strip_prefix("--"))
         .find_map(|l| l.trim().strip_prefix(key).map(|v| v.trim_start_matches(':').trim()))
+}
+
+impl NamedQuery {
+    /// Parameters from `-- param: NAME = DEFAULT` header lines, in order.
+    pub fn params(&self) -> Vec<(&'static str, &'static str)> {
+        self.sql
+            .lines()
+            .map_while(|l| l.strip_prefix("--"))
+            .filter_map(|l| l.trim().strip_prefix("param:"))
+            .filter_map(|l| l.split_once('='))
+            .map(|(k, v)| (k.trim(), v.trim()))
+            .collect()
+    }
+
+    /// The SQL with every `${NAME}` replaced by a quoted string literal: the given value, or
+    /// the parameter's default. An unknown name is an error.
+    pub fn bind(&self, given: &[(String, String)]) -> Result<String, QueryError> {
+        let declared = self.params();
+        for (k, _) in given {
+            if !declared.iter().any(|(d, _)| d == k) {
+                return Err(QueryError::UnknownParam {
+                    query: self.name.to_string(),
+                    param: k.clone(),
+                    known: if declared.is_empty() {
+                        "none".into()
+                    } else {
+                        declared.iter().map(|(d, _)| *d).collect::<Vec<_>>().join(", ")
+                    },
+                });
+            }
+        }
+        let mut sql = self.sql.to_string();
+        for (name, default) in declared {
+            let value = given.iter().rev().find(|(k, _)| k == name).map(|(_, v)| v.as_str());
+            let literal = format!("'{}'", value.unwrap_or(default).replace('\'', "''"));
+            sql = sql.replace(&format!("${{{name}}}"), &literal);
+        }
+        Ok(sql)
+    }
 }
 
 /// Every named query, sorted by name.

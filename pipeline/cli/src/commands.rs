@@ -67,6 +67,9 @@ pub enum Command {
         /// List the named queries and exit.
         #[arg(long)]
         list: bool,
+        /// A query parameter, NAME=VALUE (repeatable), e.g. --param word=sofa.
+        #[arg(long = "param", value_parser = parse_param)]
+        params: Vec<(String, String)>,
         #[command(flatten)]
         out: OutputArgs,
     },
@@ -220,6 +223,12 @@ pub struct OutputArgs {
     pub out: Option<PathBuf>,
 }
 
+fn parse_param(s: &str) -> std::result::Result<(String, String), String> {
+    s.split_once('=')
+        .map(|(k, v)| (k.trim().to_string(), v.to_string()))
+        .ok_or_else(|| format!("`{s}` is not NAME=VALUE"))
+}
+
 async fn open(uri: &str) -> Result<Lake> {
     Ok(Lake::open(uri, LakeOptions::from_env()).await?)
 }
@@ -251,17 +260,17 @@ pub async fn run(cli: Cli) -> Result<()> {
             let result = sql.sql(&query).await?;
             emit(&result, &out)
         }
-        Command::Query { name, list, out } => {
+        Command::Query { name, list, params, out } => {
             if list || name.is_none() {
                 for q in named_queries() {
-                    println!("{:<26} {}", q.name, q.description);
+                    println!("{:<30} {}", q.name, q.description);
                 }
                 return Ok(());
             }
             let name = name.unwrap_or_default();
             let lake = open(&uri).await?;
             let sql = LakeSql::new(&lake, &as_of(&out.as_of)).await?;
-            let result = sql.named(&name).await?;
+            let result = sql.named_with(&name, &params).await?;
             emit(&result, &out)
         }
         Command::SampleLake { seed, force } => {
