@@ -13,7 +13,10 @@ pub mod sample_lake;
 pub mod sim_episodes;
 
 pub use embedder_train::{TrainEmbedderConfig, TrainEmbedderJob, TrainEmbedderSummary};
-pub use memory::{MemoryBuildJob, MemoryBuildSummary, MemoryConfig, MemoryUpdateJob};
+pub use memory::{
+    MemoryBuildJob, MemoryBuildSummary, MemoryConfig, MemoryParams, MemoryReplayJob,
+    MemoryUpdateJob, ReplayReport,
+};
 pub use sample_lake::{SampleLakeConfig, SampleLakeJob, SampleLakeSummary};
 pub use sim_episodes::{SimEpisodesSummary, SimExpertEpisodesConfig, SimExpertEpisodesJob};
 

@@ -123,15 +123,36 @@ pub struct MemoryUpdateJob<'a> {
     pub writer: String,
 }
 
+/// What every memory commit records in lineage, so a replay can run the same way.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct MemoryParams {
+    pub memory: MemoryConfig,
+    pub embedder: String,
+    pub vlm: String,
+}
+
 impl MemoryUpdateJob<'_> {
-    fn ctx(&self) -> WriteContext {
+    fn ctx(&self, snapshot: &alldaynav_lake::Snapshot) -> WriteContext {
         WriteContext::new("memory_update", &self.writer)
+            .reading(snapshot, &["memory"])
+            .with_params(&self.params())
+    }
+
+    pub fn params(&self) -> MemoryParams {
+        MemoryParams {
+            memory: self.cfg.clone(),
+            embedder: self.embedder.name().to_string(),
+            vlm: self.vlm.name().to_string(),
+        }
     }
 
     /// Decides one candidate, writes the decision (and the entry) and returns the event.
     pub async fn decide(&self, c: &Candidate) -> Result<MemoryEventRow, JobError> {
         let lake = self.lake;
-        let memory_version = lake.snapshot().await.map_err(JobError::Lake)?.versions["memory"];
+        let snapshot = lake.snapshot().await.map_err(JobError::Lake)?;
+        let memory_version = snapshot.versions["memory"];
+        let ctx = self.ctx(&snapshot);
         let hits = lake
             .nearest(
                 "memory",
@@ -193,9 +214,7 @@ impl MemoryUpdateJob<'_> {
                         revision: entry.revision + 1,
                         ..entry
                     };
-                    lake.upsert("entry_id", &[replaced], &self.ctx())
-                        .await
-                        .map_err(JobError::Lake)?;
+                    lake.upsert("entry_id", &[replaced], &ctx).await.map_err(JobError::Lake)?;
                 } else {
                     event.kind = "skip_worse".into();
                 }
@@ -223,12 +242,12 @@ impl MemoryUpdateJob<'_> {
                     source_obs_id: obs.obs_id.clone(),
                     revision: 0,
                 };
-                lake.append(&[row], &self.ctx()).await.map_err(JobError::Lake)?;
+                lake.append(&[row], &ctx).await.map_err(JobError::Lake)?;
                 event.kind = "insert".into();
                 event.entry_id = Some(entry_id);
             }
         }
-        lake.append(std::slice::from_ref(&event), &self.ctx()).await.map_err(JobError::Lake)?;
+        lake.append(std::slice::from_ref(&event), &ctx).await.map_err(JobError::Lake)?;
         tracing::debug!(obs = %obs.obs_id, kind = %event.kind, similarity = ?event.similarity, "memory decision");
         Ok(event)
     }
@@ -246,6 +265,12 @@ pub struct MemoryBuildSummary {
     pub memory_entries: u64,
 }
 
+impl MemoryBuildSummary {
+    pub fn decisions(&self) -> usize {
+        self.inserts + self.replaces + self.skip_duplicate + self.skip_worse
+    }
+}
+
 /// `alldaynav memory build --run R`: keyframes and memory over a recorded run. Frames of a
 /// simulator run are captioned from the render metadata of their pose (the scene is the
 /// run's `scene`; dynamic scenes are rendered in their first state).
@@ -254,6 +279,8 @@ pub struct MemoryBuildJob<'a> {
     pub embedder: &'a dyn ImageTextEmbedder,
     pub vlm: &'a dyn Vlm,
     pub cfg: MemoryConfig,
+    /// Stop after this many decisions (a replay up to a recorded point).
+    pub max_decisions: Option<usize>,
 }
 
 impl MemoryBuildJob<'_> {
@@ -307,6 +334,9 @@ impl MemoryBuildJob<'_> {
                 .to_rgb8();
             let e = self.embedder.embed_images(&[&img])?.pop().unwrap_or_default();
             let Some(change) = selector.offer(o.step, &e) else { continue };
+            if self.max_decisions.is_some_and(|m| summary.decisions() >= m) {
+                break;
+            }
             keyframes.push(KeyframeRow {
                 keyframe_id: format!("kf-{}", o.obs_id),
                 run_id: o.run_id.clone(),
@@ -340,6 +370,181 @@ impl MemoryBuildJob<'_> {
         summary.memory_entries = lake.count_rows("memory", None).await.map_err(JobError::Lake)?;
         Ok(summary)
     }
+}
+
+/// The outcome of a replay.
+#[derive(Debug, Clone, Serialize)]
+pub struct ReplayReport {
+    pub run_id: String,
+    pub lake_version: u64,
+    pub recorded_entries: usize,
+    pub replayed_entries: usize,
+    pub recorded_events: usize,
+    pub replayed_events: usize,
+    /// Empty when the replay equals the record.
+    pub differences: Vec<String>,
+}
+
+/// `alldaynav memory replay --run R [--until VERSION]`: rebuilds run R's memory from its
+/// observation log alone, in a scratch lake, with the parameters its commits recorded, and
+/// compares entries and decisions with the record. Covers a memory built from empty by R's
+/// own frames (entries of other runs that R's frames replaced are not rebuilt).
+pub struct MemoryReplayJob<'a> {
+    pub source: &'a Lake,
+    pub embedder: &'a dyn ImageTextEmbedder,
+    pub vlm: &'a dyn Vlm,
+}
+
+impl MemoryReplayJob<'_> {
+    pub async fn run(
+        &self,
+        run_id: &str,
+        until: Option<u64>,
+        scratch_uri: &str,
+    ) -> Result<ReplayReport, JobError> {
+        let src = self.source;
+        // A decision is two commits (the entry, then its event): a version between them is
+        // moved back to the last whole decision.
+        let until = match until {
+            Some(v) if v >= 2 => {
+                let lineage = src.read_lineage(Some(v)).await.map_err(JobError::Lake)?;
+                Some(match lineage.last() {
+                    Some(l) if l.job == "memory_update" && l.table_name == "memory" => v - 1,
+                    _ => v,
+                })
+            }
+            other => other,
+        };
+        let as_of =
+            until.map(alldaynav_lake::AsOf::LakeVersion).unwrap_or(alldaynav_lake::AsOf::Latest);
+        let snap = src.resolve(&as_of).await.map_err(JobError::Lake)?;
+        let v = |t: &str| Some(snap.versions[t]);
+        let quoted = run_id.replace('\'', "''");
+        let by_run = Scan::default().filter(format!("run_id = '{quoted}'"));
+        let runs: Vec<RunRow> = src.read(v("runs"), &by_run).await.map_err(JobError::Lake)?;
+        if runs.is_empty() {
+            return Err(JobError::Config(format!(
+                "no run `{run_id}` in the lake at version {}",
+                snap.lake_version
+            )));
+        }
+        // The parameters the recorded decisions ran with.
+        let writer = format!("{run_id}/memory");
+        let lineage = src.read_lineage(Some(snap.lake_version)).await.map_err(JobError::Lake)?;
+        let recorded = lineage
+            .iter()
+            .find(|l| l.job == "memory_update" && l.writer == writer)
+            .ok_or_else(|| JobError::Config(format!("run `{run_id}` has no memory decisions to replay (run `alldaynav memory build --run {run_id}` first)")))?;
+        let params: MemoryParams = serde_json::from_str(&recorded.params_json)?;
+        if params.embedder != self.embedder.name() || params.vlm != self.vlm.name() {
+            return Err(JobError::Config(format!(
+                "run `{run_id}` was decided with embedder `{}` and VLM `{}`; replay with the same (got `{}` and `{}`)",
+                params.embedder,
+                params.vlm,
+                self.embedder.name(),
+                self.vlm.name()
+            )));
+        }
+        let mut rec_events: Vec<MemoryEventRow> =
+            src.read(v("memory_events"), &by_run).await.map_err(JobError::Lake)?;
+        let prefix = format!("mem-{}", run_id.replace('%', "").replace('\'', "''"));
+        let mut rec_memory: Vec<MemoryRow> = src
+            .read(v("memory"), &Scan::default().filter(format!("entry_id LIKE '{prefix}%'")))
+            .await
+            .map_err(JobError::Lake)?;
+        let observations: Vec<ObservationRow> =
+            src.read(v("observations"), &by_run).await.map_err(JobError::Lake)?;
+
+        let scratch = Lake::create(scratch_uri, alldaynav_lake::LakeOptions::default())
+            .await
+            .map_err(JobError::Lake)?;
+        let ctx = WriteContext::new("memory_replay", format!("{run_id}/replay"))
+            .reading(&snap, &["runs", "observations"]);
+        scratch.append(&runs, &ctx).await.map_err(JobError::Lake)?;
+        if !observations.is_empty() {
+            scratch.append(&observations, &ctx).await.map_err(JobError::Lake)?;
+        }
+        MemoryBuildJob {
+            lake: &scratch,
+            embedder: self.embedder,
+            vlm: self.vlm,
+            cfg: params.memory,
+            max_decisions: Some(rec_events.len()),
+        }
+        .run(run_id)
+        .await?;
+        let mut rep_events: Vec<MemoryEventRow> =
+            scratch.read(None, &by_run).await.map_err(JobError::Lake)?;
+        let mut rep_memory: Vec<MemoryRow> =
+            scratch.read(None, &Scan::default()).await.map_err(JobError::Lake)?;
+
+        rec_memory.sort_by(|a, b| a.entry_id.cmp(&b.entry_id));
+        rep_memory.sort_by(|a, b| a.entry_id.cmp(&b.entry_id));
+        // The memory table's own version differs between lakes; everything else must not.
+        for e in rec_events.iter_mut().chain(rep_events.iter_mut()) {
+            e.memory_version = 0;
+        }
+        rec_events.sort_by(|a, b| a.event_id.cmp(&b.event_id));
+        rep_events.sort_by(|a, b| a.event_id.cmp(&b.event_id));
+        let mut differences = Vec::new();
+        let ids = |m: &[MemoryRow]| {
+            m.iter().map(|r| r.entry_id.clone()).collect::<std::collections::BTreeSet<_>>()
+        };
+        let (a, b) = (ids(&rec_memory), ids(&rep_memory));
+        for id in a.difference(&b) {
+            differences.push(format!("entry {id} is recorded but not replayed"));
+        }
+        for id in b.difference(&a) {
+            differences.push(format!("entry {id} is replayed but not recorded"));
+        }
+        for r in &rec_memory {
+            if let Some(p) = rep_memory.iter().find(|p| p.entry_id == r.entry_id)
+                && p != r
+            {
+                differences.push(format!(
+                    "entry {} differs (recorded revision {} from {}, replayed revision {} from {})",
+                    r.entry_id, r.revision, r.source_obs_id, p.revision, p.source_obs_id
+                ));
+            }
+        }
+        for (r, p) in rec_events.iter().zip(&rep_events) {
+            if r != p {
+                differences.push(format!(
+                    "decision {} differs: recorded {} {:?}, replayed {} {:?}",
+                    r.event_id, r.kind, r.entry_id, p.kind, p.entry_id
+                ));
+            }
+        }
+        if rec_events.len() != rep_events.len() {
+            differences.push(format!(
+                "{} decisions recorded, {} replayed",
+                rec_events.len(),
+                rep_events.len()
+            ));
+        }
+        Ok(ReplayReport {
+            run_id: run_id.to_string(),
+            lake_version: snap.lake_version,
+            recorded_entries: rec_memory.len(),
+            replayed_entries: rep_memory.len(),
+            recorded_events: rec_events.len(),
+            replayed_events: rep_events.len(),
+            differences,
+        })
+    }
+}
+
+/// Every decision about one memory entry, oldest first (`alldaynav memory history`).
+pub async fn entry_history(
+    lake: &Lake,
+    entry_id: &str,
+) -> Result<(Option<MemoryRow>, Vec<MemoryEventRow>), JobError> {
+    let q = entry_id.replace('\'', "''");
+    let filter = Scan::default().filter(format!("entry_id = '{q}'"));
+    let entry: Vec<MemoryRow> = lake.read(None, &filter).await.map_err(JobError::Lake)?;
+    let mut events: Vec<MemoryEventRow> = lake.read(None, &filter).await.map_err(JobError::Lake)?;
+    events.sort_by(|a, b| a.t.0.cmp(&b.t.0).then(a.event_id.cmp(&b.event_id)));
+    Ok((entry.into_iter().next(), events))
 }
 
 #[cfg(test)]

@@ -252,6 +252,46 @@ async fn memory_build_over_a_simulator_run() {
     }
     assert_eq!(memories[0], memories[1], "same episodes, same memory");
 
+    // Replay from the observation log alone, whole and up to an earlier lake version.
+    let lake_a = tmp.path().join("a");
+    let la = lake_a.to_str().unwrap();
+    for until in [None, Some("30")] {
+        let scratch = tmp.path().join(format!("scratch-{}", until.unwrap_or("all")));
+        let mut args = vec![
+            "--lake",
+            la,
+            "memory",
+            "replay",
+            "--run",
+            "sim-expert",
+            "--scratch",
+            scratch.to_str().unwrap(),
+        ];
+        if let Some(u) = until {
+            args.extend(["--until", u]);
+        }
+        let o = alldaynav(&args);
+        let out = String::from_utf8_lossy(&o.stdout);
+        assert!(o.status.success() && out.contains("identical"), "{out}\n{}", stderr(&o));
+    }
+    // A replay with another VLM than the record's is refused, naming both.
+    let o = alldaynav(&[
+        "--lake",
+        la,
+        "memory",
+        "replay",
+        "--run",
+        "sim-expert",
+        "--vlm",
+        "openai:http://127.0.0.1:9/v1",
+    ]);
+    assert!(stderr(&o).contains("builtin-vlm"), "{}", stderr(&o));
+    // History of the first entry.
+    let first = &memories[0][0].0;
+    let o = alldaynav(&["--lake", la, "memory", "history", first]);
+    let out = String::from_utf8_lossy(&o.stdout);
+    assert!(o.status.success() && out.contains("insert"), "{out}");
+
     let o = alldaynav(&[
         "--lake",
         tmp.path().join("a").to_str().unwrap(),

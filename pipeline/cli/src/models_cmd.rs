@@ -73,10 +73,107 @@ pub enum MemoryCommand {
         #[arg(long)]
         calibrated: bool,
     },
+    /// Rebuild a run's memory from its observation log alone, in a scratch lake, with the
+    /// parameters its commits recorded, and check it equals the recorded memory.
+    ///
+    /// Example: alldaynav memory replay --run sim-expert --until 40
+    Replay {
+        #[arg(long)]
+        run: String,
+        /// A lake version: replay the decisions recorded up to it.
+        #[arg(long)]
+        until: Option<u64>,
+        #[arg(long, default_value = "scene-clip")]
+        embedder: String,
+        #[arg(long, default_value = "builtin")]
+        vlm: String,
+        /// Where the scratch lake goes (a new folder; a temporary one by default).
+        #[arg(long)]
+        scratch: Option<PathBuf>,
+    },
+    /// How one memory entry evolved: every decision that inserted, replaced or matched it.
+    ///
+    /// Example: alldaynav memory history mem-sim-expert-ep0000-s005
+    History { entry: String },
 }
 
 pub async fn memory(cmd: MemoryCommand, lake: &alldaynav_lake::Lake) -> Result<()> {
     match cmd {
+        MemoryCommand::Replay { run, until, embedder, vlm, scratch } => {
+            let e = load_embedder(&embedder, &Device::Cpu)?;
+            let v = alldaynav_models::load_vlm(&vlm, &Device::Cpu)?;
+            let tmp;
+            let tmp_scratch = scratch.is_none();
+            let scratch = match scratch {
+                Some(p) => p,
+                None => {
+                    tmp = std::env::temp_dir()
+                        .join(format!("alldaynav-replay-{}", std::process::id()));
+                    tmp.clone()
+                }
+            };
+            anyhow::ensure!(
+                !scratch.exists(),
+                "scratch lake {} already exists; give another --scratch",
+                scratch.display()
+            );
+            let scratch_uri = scratch.to_str().context("scratch path is not UTF-8")?;
+            let r = alldaynav_jobs::MemoryReplayJob {
+                source: lake,
+                embedder: e.as_ref(),
+                vlm: v.as_ref(),
+            }
+            .run(&run, until, scratch_uri)
+            .await?;
+            println!(
+                "replayed run {} up to lake version {}: {} of {} entries, {} of {} decisions",
+                r.run_id,
+                r.lake_version,
+                r.replayed_entries,
+                r.recorded_entries,
+                r.replayed_events,
+                r.recorded_events
+            );
+            if r.differences.is_empty() {
+                if tmp_scratch {
+                    let _ = std::fs::remove_dir_all(&scratch);
+                    println!("identical to the recorded memory");
+                } else {
+                    println!(
+                        "identical to the recorded memory (scratch lake: {})",
+                        scratch.display()
+                    );
+                }
+                Ok(())
+            } else {
+                for d in r.differences.iter().take(20) {
+                    println!("  {d}");
+                }
+                anyhow::bail!(
+                    "the replay differs from the record in {} places (scratch lake: {})",
+                    r.differences.len(),
+                    scratch.display()
+                )
+            }
+        }
+        MemoryCommand::History { entry } => {
+            let (row, events) = alldaynav_jobs::memory::entry_history(lake, &entry).await?;
+            let row = row.with_context(|| format!("no memory entry `{entry}` (list them with `alldaynav query memory_captions_containing`)"))?;
+            println!("{} (revision {}): {}", row.entry_id, row.revision, row.caption);
+            for e in events {
+                let f = |x: Option<f32>| x.map(|v| format!("{v:.3}")).unwrap_or_else(|| "-".into());
+                println!(
+                    "  {:>10.1} s  {:<14} from {:<28} similarity {}  align new {} old {}",
+                    e.t.0 as f64 / 1e6,
+                    e.kind,
+                    e.obs_id,
+                    f(e.similarity),
+                    f(e.align_new),
+                    f(e.align_old)
+                );
+            }
+            Ok(())
+        }
         MemoryCommand::Build { run, embedder, vlm, calibrated } => {
             let e = load_embedder(&embedder, &Device::Cpu)?;
             let v = alldaynav_models::load_vlm(&vlm, &Device::Cpu)?;
@@ -92,10 +189,15 @@ pub async fn memory(cmd: MemoryCommand, lake: &alldaynav_lake::Lake) -> Result<(
             } else {
                 alldaynav_jobs::MemoryConfig::default()
             };
-            let s =
-                alldaynav_jobs::MemoryBuildJob { lake, embedder: e.as_ref(), vlm: v.as_ref(), cfg }
-                    .run(&run)
-                    .await?;
+            let s = alldaynav_jobs::MemoryBuildJob {
+                lake,
+                embedder: e.as_ref(),
+                vlm: v.as_ref(),
+                cfg,
+                max_decisions: None,
+            }
+            .run(&run)
+            .await?;
             println!(
                 "run {run}: {} observations, {} keyframes; {} inserted, {} replaced, {} skipped as duplicate, {} as worse; memory holds {} entries",
                 s.observations,
