@@ -148,22 +148,38 @@ impl MemoryUpdateJob<'_> {
     }
 
     /// Decides one candidate, writes the decision (and the entry) and returns the event.
-    pub async fn decide(&self, c: &Candidate) -> Result<MemoryEventRow, JobError> {
+    /// `visible`, when given, is the only entries the candidate may match (the "no
+    /// cross-episode memory" ablation: this episode's own entries).
+    pub async fn decide(
+        &self,
+        c: &Candidate,
+        visible: Option<&std::collections::BTreeSet<String>>,
+    ) -> Result<MemoryEventRow, JobError> {
         let lake = self.lake;
+        let filter = visible.map(|ids| {
+            let list: Vec<String> =
+                ids.iter().map(|id| format!("'{}'", id.replace('\'', "''"))).collect();
+            format!("entry_id IN ({})", list.join(", "))
+        });
         let snapshot = lake.snapshot().await.map_err(JobError::Lake)?;
         let memory_version = snapshot.versions["memory"];
         let ctx = self.ctx(&snapshot);
-        let hits = lake
-            .nearest(
+        let search = visible.is_none_or(|ids| !ids.is_empty());
+        let hits = if !search {
+            Vec::new()
+        } else {
+            lake.nearest(
                 "memory",
                 "embedding",
                 &c.embedding,
                 1,
                 Some(memory_version),
                 self.cfg.use_index,
+                filter.as_deref(),
             )
             .await
-            .map_err(JobError::Lake)?;
+            .map_err(JobError::Lake)?
+        };
         let best = match hits.iter().find(|b| b.num_rows() > 0) {
             Some(b) => {
                 let row = MemoryRow::from_batch(b).map_err(|e| JobError::Config(e.to_string()))?;
@@ -321,10 +337,14 @@ impl MemoryBuildJob<'_> {
         let mut selector = KeyframeSelector::new(&self.cfg);
         let mut episode: Option<Option<String>> = None;
         let mut keyframes = Vec::new();
+        let mut visible: Option<std::collections::BTreeSet<String>> = None;
         for o in obs {
             if episode.as_ref() != Some(&o.episode_id) {
                 episode = Some(o.episode_id.clone());
                 selector = KeyframeSelector::new(&self.cfg);
+                if self.cfg.clear_each_episode {
+                    visible = Some(std::collections::BTreeSet::new());
+                }
             }
             if o.step % self.cfg.capture_every.max(1) != 0 {
                 continue;
@@ -350,7 +370,13 @@ impl MemoryBuildJob<'_> {
                 (Some(s), Some(x), Some(y), Some(yaw)) => s.render_at([x, y, yaw], true).1,
                 _ => None,
             };
-            let ev = update.decide(&Candidate { obs: o, embedding: e, meta }).await?;
+            let ev =
+                update.decide(&Candidate { obs: o, embedding: e, meta }, visible.as_ref()).await?;
+            if let (Some(v), "insert", Some(id)) =
+                (visible.as_mut(), ev.kind.as_str(), &ev.entry_id)
+            {
+                v.insert(id.clone());
+            }
             match ev.kind.as_str() {
                 "insert" => summary.inserts += 1,
                 "replace" => summary.replaces += 1,

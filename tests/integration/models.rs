@@ -292,6 +292,45 @@ async fn memory_build_over_a_simulator_run() {
     let out = String::from_utf8_lossy(&o.stdout);
     assert!(o.status.success() && out.contains("insert"), "{out}");
 
+    // The ablation: no entry of an earlier episode is matched, so every episode starts with
+    // an insert and nothing is replaced across episodes.
+    let lake_c = tmp.path().join("c");
+    let lc = lake_c.to_str().unwrap();
+    let o = alldaynav(&[
+        "--lake",
+        lc,
+        "sim",
+        "episodes",
+        "--scene",
+        "S1",
+        "--episodes",
+        "3",
+        "--seed",
+        "4",
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let o = alldaynav(&[
+        "--lake",
+        lc,
+        "memory",
+        "build",
+        "--run",
+        "sim-expert",
+        "--no-cross-episode-memory",
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let lake =
+        alldaynav_lake::Lake::open(lc, alldaynav_lake::LakeOptions::default()).await.unwrap();
+    let events: Vec<alldaynav_schemas::MemoryEventRow> =
+        lake.read(None, &alldaynav_lake::Scan::default()).await.unwrap();
+    let episode =
+        |id: &str| id.trim_start_matches("mem-").split("-s").next().unwrap_or("").to_string();
+    for e in events.iter().filter(|e| e.kind != "insert") {
+        let entry = e.entry_id.as_deref().unwrap();
+        assert_eq!(episode(entry), episode(&e.obs_id), "{e:?} matched another episode's entry");
+    }
+    assert!(events.iter().filter(|e| e.kind == "insert").count() > memories[0].len());
+
     let o = alldaynav(&[
         "--lake",
         tmp.path().join("a").to_str().unwrap(),

@@ -72,6 +72,10 @@ pub enum MemoryCommand {
         /// paper's.
         #[arg(long)]
         calibrated: bool,
+        /// The "no cross-episode memory" ablation: each episode's candidates only match that
+        /// episode's own entries.
+        #[arg(long)]
+        no_cross_episode_memory: bool,
     },
     /// Rebuild a run's memory from its observation log alone, in a scratch lake, with the
     /// parameters its commits recorded, and check it equals the recorded memory.
@@ -174,7 +178,7 @@ pub async fn memory(cmd: MemoryCommand, lake: &alldaynav_lake::Lake) -> Result<(
             }
             Ok(())
         }
-        MemoryCommand::Build { run, embedder, vlm, calibrated } => {
+        MemoryCommand::Build { run, embedder, vlm, calibrated, no_cross_episode_memory } => {
             let e = load_embedder(&embedder, &Device::Cpu)?;
             let v = alldaynav_models::load_vlm(&vlm, &Device::Cpu)?;
             let cfg = if calibrated {
@@ -189,6 +193,8 @@ pub async fn memory(cmd: MemoryCommand, lake: &alldaynav_lake::Lake) -> Result<(
             } else {
                 alldaynav_jobs::MemoryConfig::default()
             };
+            let cfg =
+                alldaynav_jobs::MemoryConfig { clear_each_episode: no_cross_episode_memory, ..cfg };
             let s = alldaynav_jobs::MemoryBuildJob {
                 lake,
                 embedder: e.as_ref(),

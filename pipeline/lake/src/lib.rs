@@ -585,6 +585,7 @@ impl Lake {
     /// The `k` rows of `table` nearest to `query` by cosine distance in the vector column
     /// `column`, at `version` (latest when `None`), nearest first, each with a `_distance`
     /// column (1 - cosine). Exact unless `use_index` and the column has an ANN index.
+    /// `filter` (SQL) restricts the candidates before the search.
     pub async fn nearest(
         &self,
         table: &str,
@@ -593,6 +594,7 @@ impl Lake {
         k: usize,
         version: Option<u64>,
         use_index: bool,
+        filter: Option<&str>,
     ) -> Result<Vec<RecordBatch>> {
         let ds = self.dataset(table, version).await?;
         if ds.count_rows(None).await? == 0 {
@@ -600,6 +602,13 @@ impl Lake {
         }
         let q = arrow_array::Float32Array::from(query.to_vec());
         let mut scanner = ds.scan();
+        if let Some(f) = filter {
+            scanner.prefilter(true).filter(f).map_err(|e| LakeError::BadFilter {
+                table: table.into(),
+                filter: f.into(),
+                reason: first_line(&e.to_string()),
+            })?;
+        }
         scanner
             .nearest(column, &q, k)
             .map_err(|e| LakeError::BadFilter {
