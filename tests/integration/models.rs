@@ -292,6 +292,18 @@ async fn memory_build_over_a_simulator_run() {
     let out = String::from_utf8_lossy(&o.stdout);
     assert!(o.status.success() && out.contains("insert"), "{out}");
 
+    // The contact sheet: a PNG of numbered images and an SVG with the captions.
+    let sheet = tmp.path().join("sheet/memory");
+    let o = alldaynav(&["--lake", la, "memory", "show", "--out", sheet.to_str().unwrap()]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let png = image::open(sheet.with_extension("png")).unwrap();
+    assert!(png.width() > 128 && png.height() > 96);
+    let svg = std::fs::read_to_string(sheet.with_extension("svg")).unwrap();
+    assert_eq!(svg.matches("<image ").count(), memories[0].len());
+    assert!(
+        svg.contains(&memories[0][0].1.split_whitespace().take(3).collect::<Vec<_>>().join(" "))
+    );
+
     // The ablation: no entry of an earlier episode is matched, so every episode starts with
     // an insert and nothing is replaced across episodes.
     let lake_c = tmp.path().join("c");

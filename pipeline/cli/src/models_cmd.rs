@@ -95,6 +95,20 @@ pub enum MemoryCommand {
         #[arg(long)]
         scratch: Option<PathBuf>,
     },
+    /// A contact sheet of the current entries: OUT.png (numbered images) and OUT.svg (the
+    /// same images with their captions).
+    ///
+    /// Example: alldaynav memory show --out out/memory
+    Show {
+        /// Output path without extension.
+        #[arg(long, default_value = "out/memory")]
+        out: PathBuf,
+        #[arg(long, default_value_t = 6)]
+        columns: u32,
+        /// Read the lake as of a tag or a lake version.
+        #[arg(long)]
+        as_of: Option<String>,
+    },
     /// How one memory entry evolved: every decision that inserted, replaced or matched it.
     ///
     /// Example: alldaynav memory history mem-sim-expert-ep0000-s005
@@ -159,6 +173,28 @@ pub async fn memory(cmd: MemoryCommand, lake: &alldaynav_lake::Lake) -> Result<(
                     scratch.display()
                 )
             }
+        }
+        MemoryCommand::Show { out, columns, as_of } => {
+            let as_of = as_of
+                .as_deref()
+                .map(alldaynav_lake::AsOf::parse)
+                .unwrap_or(alldaynav_lake::AsOf::Latest);
+            let snap = lake.resolve(&as_of).await?;
+            let mut entries: Vec<alldaynav_schemas::MemoryRow> =
+                lake.read(Some(snap.versions["memory"]), &alldaynav_lake::Scan::default()).await?;
+            entries.sort_by(|a, b| {
+                a.timestamp.0.cmp(&b.timestamp.0).then(a.entry_id.cmp(&b.entry_id))
+            });
+            let (png, svg) = alldaynav_jobs::memory_sheet::contact_sheet(&entries, columns)?;
+            if let Some(dir) = out.parent().filter(|d| !d.as_os_str().is_empty()) {
+                std::fs::create_dir_all(dir)
+                    .with_context(|| format!("creating {}", dir.display()))?;
+            }
+            let (p, s) = (out.with_extension("png"), out.with_extension("svg"));
+            std::fs::write(&p, png).with_context(|| format!("writing {}", p.display()))?;
+            std::fs::write(&s, svg).with_context(|| format!("writing {}", s.display()))?;
+            println!("{} entries: {} and {}", entries.len(), p.display(), s.display());
+            Ok(())
         }
         MemoryCommand::History { entry } => {
             let (row, events) = alldaynav_jobs::memory::entry_history(lake, &entry).await?;
