@@ -139,6 +139,34 @@ impl MemoryUpdateJob<'_> {
             .with_params(&self.params())
     }
 
+    /// Records that a candidate could not be decided, and why; nothing else is written.
+    pub async fn reject(
+        &self,
+        obs: &ObservationRow,
+        reason: String,
+    ) -> Result<MemoryEventRow, JobError> {
+        let snapshot = self.lake.snapshot().await.map_err(JobError::Lake)?;
+        tracing::warn!(obs = %obs.obs_id, %reason, "memory candidate rejected");
+        let event = MemoryEventRow {
+            event_id: format!("ev-{}", obs.obs_id),
+            run_id: obs.run_id.clone(),
+            t: obs.t,
+            kind: "reject".into(),
+            entry_id: None,
+            obs_id: obs.obs_id.clone(),
+            similarity: None,
+            align_new: None,
+            align_old: None,
+            memory_version: snapshot.versions["memory"] as i64,
+            reason: Some(reason),
+        };
+        self.lake
+            .append(std::slice::from_ref(&event), &self.ctx(&snapshot))
+            .await
+            .map_err(JobError::Lake)?;
+        Ok(event)
+    }
+
     pub fn params(&self) -> MemoryParams {
         MemoryParams {
             memory: self.cfg.clone(),
@@ -203,6 +231,7 @@ impl MemoryUpdateJob<'_> {
             align_new: None,
             align_old: None,
             memory_version: memory_version as i64,
+            reason: None,
         };
         match best {
             Some((entry, distance)) if 1.0 - distance > self.cfg.duplicate_threshold => {
@@ -278,12 +307,14 @@ pub struct MemoryBuildSummary {
     pub replaces: usize,
     pub skip_duplicate: usize,
     pub skip_worse: usize,
+    /// Candidates that could not be decided (see `memory_events.reason`).
+    pub rejects: usize,
     pub memory_entries: u64,
 }
 
 impl MemoryBuildSummary {
     pub fn decisions(&self) -> usize {
-        self.inserts + self.replaces + self.skip_duplicate + self.skip_worse
+        self.inserts + self.replaces + self.skip_duplicate + self.skip_worse + self.rejects
     }
 }
 
@@ -349,14 +380,25 @@ impl MemoryBuildJob<'_> {
             if o.step % self.cfg.capture_every.max(1) != 0 {
                 continue;
             }
-            let img = image::load_from_memory(&o.image)
-                .map_err(|e| JobError::Image(format!("observation {}: {e}", o.obs_id)))?
-                .to_rgb8();
-            let e = self.embedder.embed_images(&[&img])?.pop().unwrap_or_default();
-            let Some(change) = selector.offer(o.step, &e) else { continue };
-            if self.max_decisions.is_some_and(|m| summary.decisions() >= m) {
+            let full = self.max_decisions.is_some_and(|m| summary.decisions() >= m);
+            if full {
                 break;
             }
+            let img = match image::load_from_memory(&o.image) {
+                Ok(img) => img.to_rgb8(),
+                Err(err) => {
+                    update.reject(&o, format!("the image does not decode: {err}")).await?;
+                    summary.rejects += 1;
+                    continue;
+                }
+            };
+            let e = self.embedder.embed_images(&[&img])?.pop().unwrap_or_default();
+            if e.iter().any(|x| !x.is_finite()) || e.iter().all(|x| *x == 0.0) {
+                update.reject(&o, "the embedding is zero or not finite".into()).await?;
+                summary.rejects += 1;
+                continue;
+            }
+            let Some(change) = selector.offer(o.step, &e) else { continue };
             keyframes.push(KeyframeRow {
                 keyframe_id: format!("kf-{}", o.obs_id),
                 run_id: o.run_id.clone(),
@@ -370,8 +412,14 @@ impl MemoryBuildJob<'_> {
                 (Some(s), Some(x), Some(y), Some(yaw)) => s.render_at([x, y, yaw], true).1,
                 _ => None,
             };
-            let ev =
-                update.decide(&Candidate { obs: o, embedding: e, meta }, visible.as_ref()).await?;
+            let candidate = Candidate { obs: o, embedding: e, meta };
+            let ev = match update.decide(&candidate, visible.as_ref()).await {
+                Ok(ev) => ev,
+                // A model failure (the VLM server down, a frame it cannot caption) is this
+                // candidate's outcome, not the run's.
+                Err(JobError::Model(err)) => update.reject(&candidate.obs, err.to_string()).await?,
+                Err(other) => return Err(other),
+            };
             if let (Some(v), "insert", Some(id)) =
                 (visible.as_mut(), ev.kind.as_str(), &ev.entry_id)
             {
@@ -381,6 +429,7 @@ impl MemoryBuildJob<'_> {
                 "insert" => summary.inserts += 1,
                 "replace" => summary.replaces += 1,
                 "skip_duplicate" => summary.skip_duplicate += 1,
+                "reject" => summary.rejects += 1,
                 _ => summary.skip_worse += 1,
             }
         }
@@ -388,7 +437,7 @@ impl MemoryBuildJob<'_> {
         if !keyframes.is_empty() {
             lake.append(
                 &keyframes,
-                &WriteContext::new("keyframes", &writer).with_params(&self.cfg),
+                &WriteContext::new("keyframes", &writer).with_params(&update.params()),
             )
             .await
             .map_err(JobError::Lake)?;

@@ -144,6 +144,7 @@ mod tests {
         let mut img = RgbImage::new(40, 20);
         draw_number(&mut img, 0, 0, 10);
         // The "1" of "10": its top-middle cell is lit.
-        assert_eq!(img.get_pixel(2 * 2 + 2, 2 + 1), &Rgb([255, 255, 255]));
+        assert_eq!(img.get_pixel(4, 2), &Rgb([255, 255, 255]));
+        assert_eq!(img.get_pixel(2, 2), &Rgb([0, 0, 0]));
     }
 }

@@ -578,6 +578,7 @@ impl SampleLakeJob {
                                         align_new: Some(align_new),
                                         align_old: Some(align_old),
                                         memory_version,
+                                        reason: None,
                                     });
                                 }
                                 other => {
@@ -594,6 +595,7 @@ impl SampleLakeJob {
                                         align_new: None,
                                         align_old: None,
                                         memory_version,
+                                        reason: None,
                                     });
                                     memory.push(MemEntry {
                                         row: MemoryRow {

@@ -136,11 +136,11 @@ lake_table! {
 
 lake_table! {
     /// One memory decision, with the numbers that decided it.
-    MemoryEventRow, table = "memory_events", version = 1, {
+    MemoryEventRow, table = "memory_events", version = 2, {
         event_id: String,
         run_id: String,
         t: TimestampMicros,
-        /// insert | replace | skip_duplicate | skip_worse
+        /// insert | replace | skip_duplicate | skip_worse | reject
         kind: String,
         /// Entry inserted, replaced or matched.
         entry_id: Option<String>,
@@ -154,6 +154,9 @@ lake_table! {
         align_old: Option<f32>,
         /// Memory table version the decision read.
         memory_version: i64,
+        /// Why a candidate was rejected (kind = reject): an image that does not decode, a
+        /// zero or non-finite embedding, a VLM error. Null otherwise.
+        reason: Option<String>,
     }
 }
 

@@ -42,7 +42,9 @@ fn schemas_match_snapshots() {
 fn every_schema_has_version_and_name() {
     for table in TABLE_NAMES {
         let s = schema_for(table, &SchemaOptions::default()).unwrap();
-        assert_eq!(schema_version_of(&s), Some((table.to_string(), 1)), "{table}");
+        // memory_events is at 2: it gained `reason` (rejected candidates).
+        let expected = if *table == "memory_events" { 2 } else { 1 };
+        assert_eq!(schema_version_of(&s), Some((table.to_string(), expected)), "{table}");
     }
     assert!(matches!(
         schema_for("nope", &SchemaOptions::default()),

@@ -321,6 +321,19 @@ async fn memory_build_over_a_simulator_run() {
         "4",
     ]);
     assert!(o.status.success(), "{}", stderr(&o));
+    // A corrupt frame in the log: rejected with its reason, and the job goes on.
+    {
+        let lake =
+            alldaynav_lake::Lake::open(lc, alldaynav_lake::LakeOptions::default()).await.unwrap();
+        let mut bad: Vec<alldaynav_schemas::ObservationRow> = lake
+            .read(None, &alldaynav_lake::Scan::default().filter("step = 0").limit(1))
+            .await
+            .unwrap();
+        bad[0].obs_id = "sim-expert-ep9999-s000".into();
+        bad[0].episode_id = Some("sim-expert-ep9999".into());
+        bad[0].image = b"not a jpeg".to_vec();
+        lake.append(&bad, &alldaynav_lake::WriteContext::new("test", "test")).await.unwrap();
+    }
     let o = alldaynav(&[
         "--lake",
         lc,
@@ -337,11 +350,19 @@ async fn memory_build_over_a_simulator_run() {
         lake.read(None, &alldaynav_lake::Scan::default()).await.unwrap();
     let episode =
         |id: &str| id.trim_start_matches("mem-").split("-s").next().unwrap_or("").to_string();
-    for e in events.iter().filter(|e| e.kind != "insert") {
+    for e in events.iter().filter(|e| e.kind != "insert" && e.kind != "reject") {
         let entry = e.entry_id.as_deref().unwrap();
         assert_eq!(episode(entry), episode(&e.obs_id), "{e:?} matched another episode's entry");
     }
     assert!(events.iter().filter(|e| e.kind == "insert").count() > memories[0].len());
+    let rejected: Vec<_> = events.iter().filter(|e| e.kind == "reject").collect();
+    assert_eq!(rejected.len(), 1);
+    assert_eq!(rejected[0].obs_id, "sim-expert-ep9999-s000");
+    assert!(
+        rejected[0].reason.as_deref().unwrap().contains("does not decode"),
+        "{:?}",
+        rejected[0]
+    );
 
     let o = alldaynav(&[
         "--lake",

@@ -241,13 +241,14 @@ pub async fn memory(cmd: MemoryCommand, lake: &alldaynav_lake::Lake) -> Result<(
             .run(&run)
             .await?;
             println!(
-                "run {run}: {} observations, {} keyframes; {} inserted, {} replaced, {} skipped as duplicate, {} as worse; memory holds {} entries",
+                "run {run}: {} observations, {} keyframes; {} inserted, {} replaced, {} skipped as duplicate, {} as worse, {} rejected; memory holds {} entries",
                 s.observations,
                 s.keyframes,
                 s.inserts,
                 s.replaces,
                 s.skip_duplicate,
                 s.skip_worse,
+                s.rejects,
                 s.memory_entries
             );
             Ok(())
