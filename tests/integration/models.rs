@@ -374,3 +374,76 @@ async fn memory_build_over_a_simulator_run() {
     ]);
     assert!(stderr(&o).contains("no run `nope`"), "{}", stderr(&o));
 }
+
+/// The ANN index on the memory table answers like the exact search.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn indexed_and_exact_nearest_entries_agree() {
+    use rand::Rng;
+    let tmp = tempfile::tempdir().unwrap();
+    let lake =
+        alldaynav_lake::Lake::create(tmp.path().join("l").to_str().unwrap(), Default::default())
+            .await
+            .unwrap();
+    let dim = lake.schema_options().embedding_dim as usize;
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(9);
+    let unit = |rng: &mut rand_chacha::ChaCha8Rng| {
+        let mut v: Vec<f32> = (0..dim).map(|_| rng.random_range(-1.0f32..1.0)).collect();
+        alldaynav_models::l2_normalise(&mut v);
+        v
+    };
+    let rows: Vec<alldaynav_schemas::MemoryRow> = (0..800)
+        .map(|i| alldaynav_schemas::MemoryRow {
+            entry_id: format!("mem-{i:04}"),
+            image: vec![0xFF, 0xD8],
+            image_format: "jpeg".into(),
+            caption: format!("entry {i}"),
+            timestamp: alldaynav_schemas::TimestampMicros(i),
+            embedding: alldaynav_schemas::Embedding(unit(&mut rng)),
+            caption_embedding: alldaynav_schemas::Embedding(unit(&mut rng)),
+            pose_x: None,
+            pose_y: None,
+            pose_yaw: None,
+            source_obs_id: format!("obs-{i}"),
+            revision: 0,
+        })
+        .collect();
+    let ctx = alldaynav_lake::WriteContext::new("test", "test");
+    lake.append(&rows, &ctx).await.unwrap();
+    lake.create_vector_index(
+        "memory",
+        "embedding",
+        &alldaynav_lake::WriteContext::new("index", "test"),
+    )
+    .await
+    .unwrap();
+    let lineage = lake.read_lineage(None).await.unwrap();
+    assert_eq!(lineage.last().unwrap().job, "index");
+
+    let top = |batches: Vec<arrow_array::RecordBatch>| {
+        let b = batches.into_iter().find(|b| b.num_rows() > 0).unwrap();
+        let col = b.column_by_name("entry_id").unwrap();
+        arrow_array::cast::AsArray::as_string::<i32>(col).value(0).to_string()
+    };
+    let mut agree = 0;
+    for q in 0..40 {
+        // Half are noisy copies of an entry (that entry must come back), half random.
+        let query: Vec<f32> = if q % 2 == 0 {
+            let noise = unit(&mut rng);
+            let mut v: Vec<f32> =
+                rows[q * 17].embedding.0.iter().zip(&noise).map(|(a, b)| a + 0.3 * b).collect();
+            alldaynav_models::l2_normalise(&mut v);
+            v
+        } else {
+            unit(&mut rng)
+        };
+        let exact =
+            top(lake.nearest("memory", "embedding", &query, 1, None, false, None).await.unwrap());
+        let indexed =
+            top(lake.nearest("memory", "embedding", &query, 1, None, true, None).await.unwrap());
+        if q % 2 == 0 {
+            assert_eq!(exact, rows[q * 17].entry_id);
+        }
+        agree += (exact == indexed) as usize;
+    }
+    assert!(agree >= 38, "indexed and exact agree on {agree} of 40");
+}

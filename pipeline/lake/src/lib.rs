@@ -582,6 +582,30 @@ impl Lake {
         Ok(stream.try_collect().await?)
     }
 
+    /// Builds (or rebuilds) an IVF-Flat cosine index on the vector column `column` of
+    /// `table`, with about sqrt(rows) partitions; recorded in lineage like a data commit.
+    pub async fn create_vector_index(
+        &self,
+        table: &str,
+        column: &str,
+        ctx: &WriteContext,
+    ) -> Result<Commit> {
+        let tbl = self.table(table)?;
+        let rows = tbl.count_rows(None).await? as u64;
+        let partitions = ((rows as f64).sqrt() as u32).clamp(1, 256);
+        let builder = lancedb::index::vector::IvfFlatIndexBuilder::default()
+            .distance_type(lancedb::DistanceType::Cosine)
+            .num_partitions(partitions);
+        tbl.create_index(&[column], lancedb::index::Index::IvfFlat(builder))
+            .replace(true)
+            .execute()
+            .await?;
+        let version = tbl.version().await?;
+        let write_id = self.next_write_id(ctx);
+        info!(table, column, partitions, rows, "vector index built");
+        self.record_commit(table, version, 0, write_id, ctx).await
+    }
+
     /// The `k` rows of `table` nearest to `query` by cosine distance in the vector column
     /// `column`, at `version` (latest when `None`), nearest first, each with a `_distance`
     /// column (1 - cosine). Exact unless `use_index` and the column has an ANN index.
@@ -618,6 +642,11 @@ impl Lake {
             })?
             .distance_metric(lancedb::DistanceType::Cosine.into())
             .use_index(use_index);
+        if use_index {
+            // Probe enough partitions that the indexed answer is the exact one almost always
+            // (a memory has thousands of entries, not billions).
+            scanner.nprobes(32);
+        }
         let batches: Vec<RecordBatch> = scanner.try_into_stream().await?.try_collect().await?;
         Ok(batches)
     }
