@@ -292,7 +292,7 @@ impl Vlm for Qwen3VlLocal {
         n: usize,
     ) -> Result<Vec<VlmInstruction>, ModelError> {
         let g = self.generate(
-            "You write navigation instructions for a home robot.",
+            prompts::INSTRUCTIONS_SYSTEM,
             &prompts::instructions_prompt(captions, n),
             None,
             self.max_new_tokens.max(32 * n),
@@ -306,11 +306,9 @@ impl Vlm for Qwen3VlLocal {
         entries: &[MemoryChoice],
         now_micros: i64,
     ) -> Result<Selection, ModelError> {
-        if entries.is_empty() {
-            return Err(ModelError::Input("select from an empty memory".into()));
-        }
+        prompts::require_entries(entries)?;
         let g = self.generate(
-            "You match a robot's navigation instruction to one of its memories.",
+            prompts::SELECT_SYSTEM,
             &prompts::select_prompt(instruction, entries, now_micros),
             None,
             16,

@@ -264,7 +264,7 @@ impl Vlm for OpenAiVlm {
             "temperature": 0.7,
             "response_format": {"type": "json_object"},
             "messages": Self::text_message(
-                "You write navigation instructions for a home robot.",
+                prompts::INSTRUCTIONS_SYSTEM,
                 &prompts::instructions_prompt(captions, n),
             ),
         });
@@ -277,9 +277,7 @@ impl Vlm for OpenAiVlm {
         entries: &[MemoryChoice],
         now_micros: i64,
     ) -> Result<Selection, ModelError> {
-        if entries.is_empty() {
-            return Err(ModelError::Input("select from an empty memory".into()));
-        }
+        prompts::require_entries(entries)?;
         let body = json!({
             "model": self.cfg.model,
             "temperature": 0.0,
@@ -287,7 +285,7 @@ impl Vlm for OpenAiVlm {
             "top_logprobs": 1,
             "response_format": {"type": "json_object"},
             "messages": Self::text_message(
-                "You match a robot's navigation instruction to one of its memories.",
+                prompts::SELECT_SYSTEM,
                 &prompts::select_prompt(instruction, entries, now_micros),
             ),
         });

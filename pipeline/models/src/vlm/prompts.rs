@@ -12,6 +12,20 @@ pub const CAPTION_SYSTEM: &str = "You describe what a mobile robot's camera sees
 
 pub const CAPTION_USER: &str = "Describe this view.";
 
+pub const INSTRUCTIONS_SYSTEM: &str = "You write navigation instructions for a home robot.";
+
+pub const SELECT_SYSTEM: &str =
+    "You match a robot's navigation instruction to one of its memories.";
+
+/// Selection needs something to select from.
+pub fn require_entries(entries: &[MemoryChoice]) -> Result<(), ModelError> {
+    if entries.is_empty() {
+        Err(ModelError::Input("select from an empty memory".into()))
+    } else {
+        Ok(())
+    }
+}
+
 pub fn instructions_prompt(captions: &[String], n: usize) -> String {
     let mut s =
         String::from("These are captions of places a robot has seen, one per memory entry:\n");
