@@ -373,15 +373,8 @@ impl TrainEmbedderJob {
                 bar.set_message(format!("epoch {} loss {l:.3}", epoch + 1));
             }
             epoch_loss.push(sum / steps_per_epoch.max(1) as f64);
-            let (r1, r5) = holdout_recall(
-                &model,
-                &holdout,
-                &groups,
-                &captions,
-                &caption_index,
-                &text_table,
-                &dev,
-            )?;
+            let (r1, r5) =
+                holdout_recall(&model, &holdout, &groups, &caption_index, &text_table, &dev)?;
             recall1.push(r1);
             recall5.push(r5);
             tracing::info!(
@@ -437,7 +430,6 @@ fn holdout_recall(
     model: &SceneClip,
     views: &[View],
     groups: &[std::ops::Range<usize>],
-    _captions: &[&str],
     caption_index: &BTreeMap<&str, usize>,
     text_table: &Tensor,
     dev: &Device,

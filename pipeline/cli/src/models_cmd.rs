@@ -218,13 +218,8 @@ pub async fn memory(cmd: MemoryCommand, lake: &alldaynav_lake::Lake) -> Result<(
             let e = load_embedder(&embedder, &Device::Cpu)?;
             let v = alldaynav_models::load_vlm(&vlm, &Device::Cpu)?;
             let cfg = if calibrated {
-                let (kind, path) = embedder.split_once(':').unwrap_or((&embedder, ""));
-                anyhow::ensure!(kind == "scene-clip", "--calibrated needs a scene-clip embedder");
-                let dir = if path.is_empty() {
-                    alldaynav_models::SceneClipEmbedder::default_dir()
-                } else {
-                    PathBuf::from(path)
-                };
+                let dir = alldaynav_models::scene_clip_dir(&embedder)
+                    .context("--calibrated needs a scene-clip embedder")?;
                 alldaynav_jobs::MemoryConfig::calibrated(&dir.join("calibration.json"))?
             } else {
                 alldaynav_jobs::MemoryConfig::default()
@@ -331,13 +326,8 @@ pub fn eval(cmd: EvalCommand) -> Result<()> {
                 r.recall_at_1, r.recall_at_5, r.recall_at_1_eval_scenes, r.recall_at_5_eval_scenes
             );
             if save_to_model {
-                let (kind, path) = embedder.split_once(':').unwrap_or((&embedder, ""));
-                anyhow::ensure!(kind == "scene-clip", "--save-to-model works for scene-clip only");
-                let dir = if path.is_empty() {
-                    alldaynav_models::SceneClipEmbedder::default_dir()
-                } else {
-                    PathBuf::from(path)
-                };
+                let dir = alldaynav_models::scene_clip_dir(&embedder)
+                    .context("--save-to-model works for scene-clip only")?;
                 std::fs::copy(out.join("calibration.json"), dir.join("calibration.json"))
                     .with_context(|| format!("writing calibration.json into {}", dir.display()))?;
                 println!("wrote {}", dir.join("calibration.json").display());

@@ -63,12 +63,20 @@ impl HfFolder {
         self.config()
     }
 
-    /// The weights as a VarBuilder (memory-mapped safetensors, one file or shards).
+    /// The weights as a VarBuilder (safetensors, one file or shards).
     pub fn weights(
         &self,
         dtype: DType,
         device: &Device,
     ) -> Result<VarBuilder<'static>, ModelError> {
+        Ok(VarBuilder::from_tensors(self.tensors(device)?, dtype, device))
+    }
+
+    /// Every tensor of the weights by name (safetensors, one file or shards), read once.
+    pub fn tensors(
+        &self,
+        device: &Device,
+    ) -> Result<std::collections::HashMap<String, candle_core::Tensor>, ModelError> {
         let single = self.dir.join("model.safetensors");
         let files = if single.is_file() {
             vec![single]
@@ -111,7 +119,7 @@ impl HfFolder {
             })?;
             tensors.extend(loaded);
         }
-        Ok(VarBuilder::from_tensors(tensors, dtype, device))
+        Ok(tensors)
     }
 
     /// `tokenizer.json`.

@@ -71,6 +71,16 @@ pub fn repo_root() -> std::path::PathBuf {
     compiled.canonicalize().unwrap_or(compiled)
 }
 
+/// The SceneClip folder a spec names (`scene-clip` is the shipped one, `scene-clip:DIR` any
+/// other); `None` for other embedders.
+pub fn scene_clip_dir(spec: &str) -> Option<std::path::PathBuf> {
+    match spec.split_once(':').unwrap_or((spec, "")) {
+        ("scene-clip", "") => Some(SceneClipEmbedder::default_dir()),
+        ("scene-clip", dir) => Some(dir.into()),
+        _ => None,
+    }
+}
+
 /// An embedder from a spec: `scene-clip` (the shipped weights), `scene-clip:DIR`,
 /// `clip:DIR` or `siglip:DIR`.
 pub fn load_embedder(
@@ -78,15 +88,13 @@ pub fn load_embedder(
     device: &candle_core::Device,
 ) -> Result<Box<dyn ImageTextEmbedder>, ModelError> {
     let (kind, path) = spec.split_once(':').unwrap_or((spec, ""));
-    let dir = |default: std::path::PathBuf| {
-        if path.is_empty() { default } else { std::path::PathBuf::from(path) }
-    };
+    let dir = std::path::Path::new(path);
+    if let Some(dir) = scene_clip_dir(spec) {
+        return Ok(Box::new(SceneClipEmbedder::load(&dir, device)?));
+    }
     Ok(match kind {
-        "scene-clip" => {
-            Box::new(SceneClipEmbedder::load(&dir(SceneClipEmbedder::default_dir()), device)?)
-        }
-        "clip" if !path.is_empty() => Box::new(HfClipEmbedder::load(&dir(".".into()), device)?),
-        "siglip" if !path.is_empty() => Box::new(HfSiglipEmbedder::load(&dir(".".into()), device)?),
+        "clip" if !path.is_empty() => Box::new(HfClipEmbedder::load(dir, device)?),
+        "siglip" if !path.is_empty() => Box::new(HfSiglipEmbedder::load(dir, device)?),
         _ => {
             return Err(ModelError::Input(format!(
                 "embedder `{spec}`: use scene-clip, scene-clip:DIR, clip:DIR or siglip:DIR"

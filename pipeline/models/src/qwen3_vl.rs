@@ -68,13 +68,13 @@ impl Qwen3VlLocal {
              with vLLM and use --vlm openai:URL",
         )?;
         let cfg: Config = folder.config()?;
-        let vb = folder.weights(DType::F32, device)?;
+        let tensors = folder.tensors(device)?;
         // Build once to check every weight is there and has the right shape.
-        Qwen3VLModel::new(&cfg, vb).map_err(|e| ModelError::Invalid {
-            path: dir.display().to_string(),
-            reason: format!("weights do not match config.json: {e}"),
-        })?;
-        let tensors = load_tensors(&folder, device)?;
+        Qwen3VLModel::new(&cfg, VarBuilder::from_tensors(tensors.clone(), DType::F32, device))
+            .map_err(|e| ModelError::Invalid {
+                path: dir.display().to_string(),
+                reason: format!("weights do not match config.json: {e}"),
+            })?;
         let tokenizer = folder.tokenizer()?;
         let id = |t: &str| {
             tokenizer.token_to_id(t).ok_or_else(|| ModelError::Invalid {
@@ -247,27 +247,6 @@ impl Qwen3VlLocal {
         }
         p
     }
-}
-
-fn load_tensors(folder: &HfFolder, device: &Device) -> Result<HashMap<String, Tensor>, ModelError> {
-    let mut out = HashMap::new();
-    let dir = folder.dir();
-    let single = dir.join("model.safetensors");
-    let files: Vec<std::path::PathBuf> = if single.is_file() {
-        vec![single]
-    } else {
-        let mut v: Vec<_> = std::fs::read_dir(dir)
-            .map_err(|e| ModelError::io(dir, e))?
-            .filter_map(|e| e.ok().map(|e| e.path()))
-            .filter(|p| p.extension().is_some_and(|x| x == "safetensors"))
-            .collect();
-        v.sort();
-        v
-    };
-    for f in files {
-        out.extend(candle_core::safetensors::load(&f, device)?);
-    }
-    Ok(out)
 }
 
 fn decode_image(bytes: &[u8]) -> Result<RgbImage, ModelError> {
