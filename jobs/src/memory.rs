@@ -17,7 +17,6 @@ use alldaynav_schemas::{
     Embedding, KeyframeRow, LakeRow, MemoryEventRow, MemoryRow, ObservationRow, RunRow,
 };
 use alldaynav_sim::{SimConfig, Simulator};
-use arrow_array::cast::AsArray;
 use serde::{Deserialize, Serialize};
 
 use crate::JobError;
@@ -39,6 +38,12 @@ pub struct MemoryConfig {
     pub clear_each_episode: bool,
     /// Use the ANN index for the nearest-entry search when the table has one.
     pub use_index: bool,
+    /// Build the ANN index once the memory has this many entries (0: never); exact search
+    /// below it. See BENCHMARKS.md, "Memory lookup", for where the index starts to pay.
+    pub index_min_entries: u64,
+    /// Decisions per commit (a batch also ends with its episode). Changes no decision, only
+    /// how many lake versions a build makes.
+    pub commit_every: usize,
 }
 
 impl Default for MemoryConfig {
@@ -49,6 +54,8 @@ impl Default for MemoryConfig {
             duplicate_threshold: 0.7,
             clear_each_episode: false,
             use_index: true,
+            index_min_entries: 10_000,
+            commit_every: 64,
         }
     }
 }
@@ -114,15 +121,6 @@ pub struct Candidate {
     pub meta: Option<alldaynav_sim::RenderMeta>,
 }
 
-/// The memory update of one candidate.
-pub struct MemoryUpdateJob<'a> {
-    pub lake: &'a Lake,
-    pub embedder: &'a dyn ImageTextEmbedder,
-    pub vlm: &'a dyn Vlm,
-    pub cfg: MemoryConfig,
-    pub writer: String,
-}
-
 /// What every memory commit records in lineage, so a replay can run the same way.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -132,39 +130,101 @@ pub struct MemoryParams {
     pub vlm: String,
 }
 
-impl MemoryUpdateJob<'_> {
-    fn ctx(&self, snapshot: &alldaynav_lake::Snapshot) -> WriteContext {
-        WriteContext::new("memory_update", &self.writer)
-            .reading(snapshot, &["memory"])
-            .with_params(&self.params())
-    }
-
-    /// Records that a candidate could not be decided, and why; nothing else is written.
-    pub async fn reject(
-        &self,
-        obs: &ObservationRow,
+/// One thing to decide, in arrival order.
+#[derive(Debug, Clone)]
+enum Item {
+    Candidate(Box<Candidate>),
+    /// Could not even be a candidate (its image or embedding is bad).
+    Rejected {
+        obs: ObservationRow,
         reason: String,
-    ) -> Result<MemoryEventRow, JobError> {
-        let snapshot = self.lake.snapshot().await.map_err(JobError::Lake)?;
-        tracing::warn!(obs = %obs.obs_id, %reason, "memory candidate rejected");
-        let event = MemoryEventRow {
-            event_id: format!("ev-{}", obs.obs_id),
-            run_id: obs.run_id.clone(),
-            t: obs.t,
-            kind: "reject".into(),
-            entry_id: None,
-            obs_id: obs.obs_id.clone(),
-            similarity: None,
-            align_new: None,
-            align_old: None,
-            memory_version: snapshot.versions["memory"] as i64,
-            reason: Some(reason),
-        };
-        self.lake
-            .append(std::slice::from_ref(&event), &self.ctx(&snapshot))
-            .await
-            .map_err(JobError::Lake)?;
-        Ok(event)
+    },
+}
+
+impl Item {
+    fn obs(&self) -> &ObservationRow {
+        match self {
+            Item::Candidate(c) => &c.obs,
+            Item::Rejected { obs, .. } => obs,
+        }
+    }
+}
+
+/// An entry this batch inserted or replaced, not yet committed.
+#[derive(Debug, Clone)]
+struct PendingEntry {
+    row: MemoryRow,
+    /// False while its caption is still to be written (an insert of this batch).
+    captioned: bool,
+}
+
+/// A caption and its text embedding, or why the VLM or the embedder could not give them.
+type CaptionResult = Result<(String, Vec<f32>), String>;
+
+/// The nearest entry found for a candidate.
+struct Match {
+    row: MemoryRow,
+    similarity: f32,
+    captioned: bool,
+}
+
+/// The memory update: decides candidates one at a time against the memory table (a LanceDB
+/// vector search at the batch's base version) plus the batch's own uncommitted entries, and
+/// commits a batch of decisions at once (every `commit_every` decisions, at each episode's
+/// end and on [`MemoryUpdateJob::flush`]): one commit per table per batch.
+///
+/// Captioning is off the decision path: an insert's caption is written only when a later
+/// decision needs it (a candidate matched the new entry) or when the batch commits, and then
+/// for every waiting entry at once, concurrently. The decisions are the same as captioning
+/// each insert at once: a decision reads a caption only through its match, which is
+/// captioned first, and a caption that fails turns its insert into a `reject` and the batch
+/// is decided again from its start with that outcome known (captions are cached, so
+/// nothing is asked twice).
+pub struct MemoryUpdateJob<'a> {
+    lake: &'a Lake,
+    embedder: &'a dyn ImageTextEmbedder,
+    vlm: &'a dyn Vlm,
+    cfg: MemoryConfig,
+    writer: String,
+    /// The lake state this batch reads.
+    base: Option<alldaynav_lake::Snapshot>,
+    /// This batch's items and, for the first `events.len()` of them, their decisions.
+    items: Vec<Item>,
+    events: Vec<MemoryEventRow>,
+    entries: std::collections::BTreeMap<String, PendingEntry>,
+    keyframes: Vec<KeyframeRow>,
+    /// Per observation id, for inserts of this batch.
+    captions: std::collections::BTreeMap<String, CaptionResult>,
+    episode: Option<Option<String>>,
+    /// The "no cross-episode memory" ablation: the committed entries of this episode.
+    episode_entries: std::collections::BTreeSet<String>,
+    committed: Vec<MemoryEventRow>,
+}
+
+impl<'a> MemoryUpdateJob<'a> {
+    pub fn new(
+        lake: &'a Lake,
+        embedder: &'a dyn ImageTextEmbedder,
+        vlm: &'a dyn Vlm,
+        cfg: MemoryConfig,
+        writer: impl Into<String>,
+    ) -> Self {
+        Self {
+            lake,
+            embedder,
+            vlm,
+            cfg,
+            writer: writer.into(),
+            base: None,
+            items: Vec::new(),
+            events: Vec::new(),
+            entries: Default::default(),
+            keyframes: Vec::new(),
+            captions: Default::default(),
+            episode: None,
+            episode_entries: Default::default(),
+            committed: Vec::new(),
+        }
     }
 
     pub fn params(&self) -> MemoryParams {
@@ -175,53 +235,142 @@ impl MemoryUpdateJob<'_> {
         }
     }
 
-    /// Decides one candidate, writes the decision (and the entry) and returns the event.
-    /// `visible`, when given, is the only entries the candidate may match (the "no
-    /// cross-episode memory" ablation: this episode's own entries).
-    pub async fn decide(
-        &self,
-        c: &Candidate,
-        visible: Option<&std::collections::BTreeSet<String>>,
-    ) -> Result<MemoryEventRow, JobError> {
-        let lake = self.lake;
-        let filter = visible.map(|ids| {
-            let list: Vec<String> =
-                ids.iter().map(|id| format!("'{}'", id.replace('\'', "''"))).collect();
-            format!("entry_id IN ({})", list.join(", "))
-        });
-        let snapshot = lake.snapshot().await.map_err(JobError::Lake)?;
-        let memory_version = snapshot.versions["memory"];
-        let ctx = self.ctx(&snapshot);
-        let search = visible.is_none_or(|ids| !ids.is_empty());
-        let hits = if !search {
-            Vec::new()
-        } else {
-            lake.nearest(
-                "memory",
-                "embedding",
-                &c.embedding,
-                1,
-                Some(memory_version),
-                self.cfg.use_index,
-                filter.as_deref(),
-            )
-            .await
-            .map_err(JobError::Lake)?
-        };
-        let best = match hits.iter().find(|b| b.num_rows() > 0) {
-            Some(b) => {
-                let row = MemoryRow::from_batch(b).map_err(|e| JobError::Config(e.to_string()))?;
-                let dist = b
-                    .column_by_name("_distance")
-                    .map(|d| d.as_primitive::<arrow_array::types::Float32Type>().value(0));
-                row.into_iter().next().zip(dist)
+    /// Decisions offered so far, committed or not.
+    pub fn decisions(&self) -> usize {
+        self.committed.len() + self.items.len()
+    }
+
+    /// Every committed decision since this job started, in decision order.
+    pub fn committed_events(&self) -> &[MemoryEventRow] {
+        &self.committed
+    }
+
+    fn ctx(&self, job: &str, reads: &[&str]) -> WriteContext {
+        let ctx = WriteContext::new(job, &self.writer).with_params(&self.params());
+        match &self.base {
+            Some(s) => ctx.reading(s, reads),
+            None => ctx,
+        }
+    }
+
+    /// Starts a batch on a new episode when `obs` opens one.
+    async fn enter(&mut self, obs: &ObservationRow) -> Result<(), JobError> {
+        if self.episode.as_ref() != Some(&obs.episode_id) {
+            self.flush().await?;
+            self.episode = Some(obs.episode_id.clone());
+            self.episode_entries.clear();
+        }
+        if self.base.is_none() {
+            self.base = Some(self.lake.snapshot().await.map_err(JobError::Lake)?);
+        }
+        Ok(())
+    }
+
+    /// Records a keyframe candidate (written with the batch's commit).
+    pub fn keyframe(&mut self, row: KeyframeRow) {
+        self.keyframes.push(row);
+    }
+
+    /// Records that an observation could not be decided, and why.
+    pub async fn reject(&mut self, obs: ObservationRow, reason: String) -> Result<(), JobError> {
+        tracing::warn!(obs = %obs.obs_id, %reason, "memory candidate rejected");
+        self.enter(&obs).await?;
+        self.items.push(Item::Rejected { obs, reason });
+        self.settle().await?;
+        self.flush_if_full().await
+    }
+
+    /// Decides one candidate (written with the batch's commit).
+    pub async fn offer(&mut self, c: Candidate) -> Result<(), JobError> {
+        self.enter(&c.obs).await?;
+        self.items.push(Item::Candidate(Box::new(c)));
+        self.settle().await?;
+        self.flush_if_full().await
+    }
+
+    async fn flush_if_full(&mut self) -> Result<(), JobError> {
+        if self.items.len() >= self.cfg.commit_every.max(1) {
+            self.flush().await?;
+        }
+        Ok(())
+    }
+
+    /// Decides every undecided item of the batch, captioning entries when a decision needs
+    /// their caption.
+    async fn settle(&mut self) -> Result<(), JobError> {
+        while self.events.len() < self.items.len() {
+            let i = self.events.len();
+            match self.decide(i).await? {
+                Some(event) => self.events.push(event),
+                None => self.caption_waiting().await?,
             }
-            None => None,
-        };
-        let obs = &c.obs;
-        let event_id = format!("ev-{}", obs.obs_id);
+        }
+        Ok(())
+    }
+
+    /// The nearest visible entry: the committed table's (through LanceDB, without the
+    /// entries this batch changed) or this batch's own, whichever is more similar.
+    async fn nearest(&self, e: &[f32]) -> Result<Option<Match>, JobError> {
+        let quote = |id: &String| format!("'{}'", id.replace('\'', "''"));
+        let mut filters = Vec::new();
+        if self.cfg.clear_each_episode {
+            let visible: Vec<String> = self
+                .episode_entries
+                .iter()
+                .filter(|id| !self.entries.contains_key(*id))
+                .map(quote)
+                .collect();
+            if !visible.is_empty() {
+                filters.push(format!("entry_id IN ({})", visible.join(", ")));
+            }
+        }
+        if !self.entries.is_empty() {
+            let changed: Vec<String> = self.entries.keys().map(quote).collect();
+            filters.push(format!("entry_id NOT IN ({})", changed.join(", ")));
+        }
+        let search_lake = !self.cfg.clear_each_episode
+            || self.episode_entries.iter().any(|id| !self.entries.contains_key(id));
+        let base = self.base.as_ref().map(|s| s.versions["memory"]);
+        let mut best: Option<Match> = None;
+        if search_lake {
+            let filter = (!filters.is_empty()).then(|| filters.join(" AND "));
+            let hits = self
+                .lake
+                .nearest("memory", "embedding", e, 1, base, self.cfg.use_index, filter.as_deref())
+                .await
+                .map_err(JobError::Lake)?;
+            if let Some(b) = hits.iter().find(|b| b.num_rows() > 0) {
+                let row = MemoryRow::from_batch(b).map_err(|e| JobError::Config(e.to_string()))?;
+                if let Some(row) = row.into_iter().next() {
+                    // Our own cosine, so a decision's numbers do not depend on which side
+                    // (lake or batch) the entry was on.
+                    let similarity = cosine(e, &row.embedding.0);
+                    best = Some(Match { row, similarity, captioned: true });
+                }
+            }
+        }
+        for p in self.entries.values() {
+            let similarity = cosine(e, &p.row.embedding.0);
+            let better = match &best {
+                None => true,
+                Some(b) => {
+                    similarity > b.similarity
+                        || (similarity == b.similarity && p.row.entry_id < b.row.entry_id)
+                }
+            };
+            if better {
+                best = Some(Match { row: p.row.clone(), similarity, captioned: p.captioned });
+            }
+        }
+        Ok(best)
+    }
+
+    /// The decision of item `i`, or `None` when it needs a caption not yet written.
+    async fn decide(&mut self, i: usize) -> Result<Option<MemoryEventRow>, JobError> {
+        let memory_version = self.base.as_ref().map_or(0, |s| s.versions["memory"]) as i64;
+        let obs = self.items[i].obs();
         let mut event = MemoryEventRow {
-            event_id,
+            event_id: format!("ev-{}", obs.obs_id),
             run_id: obs.run_id.clone(),
             t: obs.t,
             kind: String::new(),
@@ -230,20 +379,32 @@ impl MemoryUpdateJob<'_> {
             similarity: None,
             align_new: None,
             align_old: None,
-            memory_version: memory_version as i64,
+            memory_version,
             reason: None,
         };
-        match best {
-            Some((entry, distance)) if 1.0 - distance > self.cfg.duplicate_threshold => {
-                let similarity = 1.0 - distance;
+        let c = match &self.items[i] {
+            Item::Rejected { reason, .. } => {
+                event.kind = "reject".into();
+                event.reason = Some(reason.clone());
+                return Ok(Some(event));
+            }
+            Item::Candidate(c) => c.clone(),
+        };
+        let obs = &c.obs;
+        match self.nearest(&c.embedding).await? {
+            Some(m) if m.similarity > self.cfg.duplicate_threshold => {
+                if !m.captioned {
+                    return Ok(None);
+                }
+                let entry = m.row;
                 let cap = &entry.caption_embedding.0;
                 let align_new = cosine(&c.embedding, cap);
                 let align_old = cosine(&entry.embedding.0, cap);
-                event.similarity = Some(similarity);
+                event.similarity = Some(m.similarity);
                 event.align_new = Some(align_new);
                 event.align_old = Some(align_old);
                 event.entry_id = Some(entry.entry_id.clone());
-                if similarity >= SAME_VIEW {
+                if m.similarity >= SAME_VIEW {
                     event.kind = "skip_duplicate".into();
                 } else if align_new > align_old {
                     event.kind = "replace".into();
@@ -259,19 +420,25 @@ impl MemoryUpdateJob<'_> {
                         revision: entry.revision + 1,
                         ..entry
                     };
-                    lake.upsert("entry_id", &[replaced], &ctx).await.map_err(JobError::Lake)?;
+                    self.entries.insert(
+                        replaced.entry_id.clone(),
+                        PendingEntry { row: replaced, captioned: true },
+                    );
                 } else {
                     event.kind = "skip_worse".into();
                 }
             }
             other => {
-                event.similarity = other.map(|(_, d)| 1.0 - d);
-                let frame = VlmFrame { image: obs.image.clone(), meta: c.meta.clone() };
-                let caption = self.vlm.caption(&frame).await?;
-                let caption_embedding =
-                    self.embedder.embed_texts(&[caption.as_str()])?.pop().ok_or_else(|| {
-                        JobError::Config("the embedder returned no text vector".into())
-                    })?;
+                event.similarity = other.map(|m| m.similarity);
+                let (caption, caption_embedding, captioned) = match self.captions.get(&obs.obs_id) {
+                    Some(Err(reason)) => {
+                        event.kind = "reject".into();
+                        event.reason = Some(reason.clone());
+                        return Ok(Some(event));
+                    }
+                    Some(Ok((caption, e))) => (caption.clone(), e.clone(), true),
+                    None => (String::new(), Vec::new(), false),
+                };
                 let entry_id = format!("mem-{}", obs.obs_id);
                 let row = MemoryRow {
                     entry_id: entry_id.clone(),
@@ -287,14 +454,150 @@ impl MemoryUpdateJob<'_> {
                     source_obs_id: obs.obs_id.clone(),
                     revision: 0,
                 };
-                lake.append(&[row], &ctx).await.map_err(JobError::Lake)?;
+                self.entries.insert(entry_id.clone(), PendingEntry { row, captioned });
                 event.kind = "insert".into();
                 event.entry_id = Some(entry_id);
             }
         }
-        lake.append(std::slice::from_ref(&event), &ctx).await.map_err(JobError::Lake)?;
         tracing::debug!(obs = %obs.obs_id, kind = %event.kind, similarity = ?event.similarity, "memory decision");
-        Ok(event)
+        Ok(Some(event))
+    }
+
+    /// Captions every entry of the batch still waiting for one, concurrently. When one
+    /// fails, the batch is decided again from its start.
+    async fn caption_waiting(&mut self) -> Result<(), JobError> {
+        let waiting: Vec<(String, VlmFrame)> = self
+            .items
+            .iter()
+            .filter_map(|item| match item {
+                Item::Candidate(c)
+                    if self
+                        .entries
+                        .get(&format!("mem-{}", c.obs.obs_id))
+                        .is_some_and(|p| !p.captioned) =>
+                {
+                    Some((
+                        c.obs.obs_id.clone(),
+                        VlmFrame { image: c.obs.image.clone(), meta: c.meta.clone() },
+                    ))
+                }
+                _ => None,
+            })
+            .collect();
+        if waiting.is_empty() {
+            return Ok(());
+        }
+        let vlm = self.vlm;
+        let answers = futures::future::join_all(waiting.iter().map(|(_, f)| vlm.caption(f))).await;
+        let mut texts = Vec::new();
+        for ((obs_id, _), answer) in waiting.iter().zip(answers) {
+            match answer {
+                Ok(caption) => texts.push((obs_id.clone(), caption)),
+                Err(err) => {
+                    tracing::warn!(obs = %obs_id, %err, "caption failed; the insert becomes a reject");
+                    self.captions.insert(obs_id.clone(), Err(err.to_string()));
+                }
+            }
+        }
+        // One text per call: batched BERT pads to the longest caption and padding changes
+        // the low bits, so a caption's vector would depend on which captions shared its
+        // batch (measured: differences of about 1e-7 in the alignments).
+        for (obs_id, caption) in texts {
+            let result = match self.embedder.embed_texts(&[caption.as_str()]) {
+                Ok(mut v) if v.len() == 1 => Ok((caption, v.remove(0))),
+                Ok(_) => Err("the embedder returned no text vector".to_string()),
+                Err(err) => Err(err.to_string()),
+            };
+            self.captions.insert(obs_id, result);
+        }
+        let failed = waiting.iter().any(|(id, _)| matches!(self.captions.get(id), Some(Err(_))));
+        if failed {
+            // Decide the batch again: the failed inserts are rejects now, and a later
+            // decision may have counted the failed entry as its nearest.
+            self.events.clear();
+            self.entries.clear();
+        } else {
+            for (obs_id, _) in &waiting {
+                if let (Some(p), Some(Ok((caption, v)))) =
+                    (self.entries.get_mut(&format!("mem-{obs_id}")), self.captions.get(obs_id))
+                {
+                    p.row.caption = caption.clone();
+                    p.row.caption_embedding = Embedding(v.clone());
+                    p.captioned = true;
+                }
+            }
+        }
+        Ok(())
+    }
+
+    /// Commits the batch: the changed entries in one upsert, then the decisions, then the
+    /// keyframes; builds or refreshes the ANN index when the memory has grown enough.
+    pub async fn flush(&mut self) -> Result<(), JobError> {
+        while self.entries.values().any(|p| !p.captioned) {
+            self.caption_waiting().await?;
+            self.settle().await?;
+        }
+        if !self.entries.is_empty() {
+            let rows: Vec<MemoryRow> = self.entries.values().map(|p| p.row.clone()).collect();
+            let ctx = self.ctx("memory_update", &["memory"]);
+            self.lake.upsert("entry_id", &rows, &ctx).await.map_err(JobError::Lake)?;
+        }
+        if !self.events.is_empty() {
+            let ctx = self.ctx("memory_update", &["memory"]);
+            self.lake.append(&self.events, &ctx).await.map_err(JobError::Lake)?;
+        }
+        if !self.keyframes.is_empty() {
+            let ctx = self.ctx("keyframes", &[]);
+            self.lake.append(&self.keyframes, &ctx).await.map_err(JobError::Lake)?;
+        }
+        for ev in &self.events {
+            if let ("insert", Some(id)) = (ev.kind.as_str(), &ev.entry_id)
+                && self.cfg.clear_each_episode
+            {
+                self.episode_entries.insert(id.clone());
+            }
+        }
+        let had_changes = !self.entries.is_empty();
+        self.committed.append(&mut self.events);
+        self.items.clear();
+        self.entries.clear();
+        self.keyframes.clear();
+        self.captions.clear();
+        self.base = None;
+        if had_changes {
+            self.maybe_index().await?;
+        }
+        Ok(())
+    }
+
+    /// Builds the ANN index once the memory reaches `index_min_entries`, and rebuilds it when
+    /// the rows it does not cover outnumber those it does.
+    async fn maybe_index(&self) -> Result<(), JobError> {
+        let min = self.cfg.index_min_entries;
+        if !self.cfg.use_index || min == 0 {
+            return Ok(());
+        }
+        let rows = self.lake.count_rows("memory", None).await.map_err(JobError::Lake)?;
+        if rows < min {
+            return Ok(());
+        }
+        let stale = match self
+            .lake
+            .vector_index_stats("memory", "embedding")
+            .await
+            .map_err(JobError::Lake)?
+        {
+            None => true,
+            Some((indexed, unindexed)) => unindexed > indexed,
+        };
+        if stale {
+            let ctx = WriteContext::new("memory_index", &self.writer).with_params(&self.params());
+            self.lake
+                .create_vector_index("memory", "embedding", &ctx)
+                .await
+                .map_err(JobError::Lake)?;
+        }
+        Ok(())
     }
 }
 
@@ -357,49 +660,39 @@ impl MemoryBuildJob<'_> {
             a.episode_id.cmp(&b.episode_id).then(a.step.cmp(&b.step)).then(a.obs_id.cmp(&b.obs_id))
         });
         let writer = format!("{run_id}/memory");
-        let update = MemoryUpdateJob {
-            lake,
-            embedder: self.embedder,
-            vlm: self.vlm,
-            cfg: self.cfg.clone(),
-            writer: writer.clone(),
-        };
+        let mut update =
+            MemoryUpdateJob::new(lake, self.embedder, self.vlm, self.cfg.clone(), writer);
         let mut summary = MemoryBuildSummary { observations: obs.len(), ..Default::default() };
         let mut selector = KeyframeSelector::new(&self.cfg);
         let mut episode: Option<Option<String>> = None;
-        let mut keyframes = Vec::new();
-        let mut visible: Option<std::collections::BTreeSet<String>> = None;
+        let bar = crate::progress::bar(obs.len() as u64, "memory build (frames)");
         for o in obs {
+            bar.inc(1);
             if episode.as_ref() != Some(&o.episode_id) {
                 episode = Some(o.episode_id.clone());
                 selector = KeyframeSelector::new(&self.cfg);
-                if self.cfg.clear_each_episode {
-                    visible = Some(std::collections::BTreeSet::new());
-                }
             }
             if o.step % self.cfg.capture_every.max(1) != 0 {
                 continue;
             }
-            let full = self.max_decisions.is_some_and(|m| summary.decisions() >= m);
-            if full {
+            if self.max_decisions.is_some_and(|m| update.decisions() >= m) {
                 break;
             }
             let img = match image::load_from_memory(&o.image) {
                 Ok(img) => img.to_rgb8(),
                 Err(err) => {
-                    update.reject(&o, format!("the image does not decode: {err}")).await?;
-                    summary.rejects += 1;
+                    update.reject(o, format!("the image does not decode: {err}")).await?;
                     continue;
                 }
             };
             let e = self.embedder.embed_images(&[&img])?.pop().unwrap_or_default();
             if e.iter().any(|x| !x.is_finite()) || e.iter().all(|x| *x == 0.0) {
-                update.reject(&o, "the embedding is zero or not finite".into()).await?;
-                summary.rejects += 1;
+                update.reject(o, "the embedding is zero or not finite".into()).await?;
                 continue;
             }
             let Some(change) = selector.offer(o.step, &e) else { continue };
-            keyframes.push(KeyframeRow {
+            summary.keyframes += 1;
+            update.keyframe(KeyframeRow {
                 keyframe_id: format!("kf-{}", o.obs_id),
                 run_id: o.run_id.clone(),
                 obs_id: o.obs_id.clone(),
@@ -412,19 +705,11 @@ impl MemoryBuildJob<'_> {
                 (Some(s), Some(x), Some(y), Some(yaw)) => s.render_at([x, y, yaw], true).1,
                 _ => None,
             };
-            let candidate = Candidate { obs: o, embedding: e, meta };
-            let ev = match update.decide(&candidate, visible.as_ref()).await {
-                Ok(ev) => ev,
-                // A model failure (the VLM server down, a frame it cannot caption) is this
-                // candidate's outcome, not the run's.
-                Err(JobError::Model(err)) => update.reject(&candidate.obs, err.to_string()).await?,
-                Err(other) => return Err(other),
-            };
-            if let (Some(v), "insert", Some(id)) =
-                (visible.as_mut(), ev.kind.as_str(), &ev.entry_id)
-            {
-                v.insert(id.clone());
-            }
+            update.offer(Candidate { obs: o, embedding: e, meta }).await?;
+        }
+        update.flush().await?;
+        bar.finish_and_clear();
+        for ev in update.committed_events() {
             match ev.kind.as_str() {
                 "insert" => summary.inserts += 1,
                 "replace" => summary.replaces += 1,
@@ -432,15 +717,6 @@ impl MemoryBuildJob<'_> {
                 "reject" => summary.rejects += 1,
                 _ => summary.skip_worse += 1,
             }
-        }
-        summary.keyframes = keyframes.len();
-        if !keyframes.is_empty() {
-            lake.append(
-                &keyframes,
-                &WriteContext::new("keyframes", &writer).with_params(&update.params()),
-            )
-            .await
-            .map_err(JobError::Lake)?;
         }
         summary.memory_entries = lake.count_rows("memory", None).await.map_err(JobError::Lake)?;
         Ok(summary)

@@ -193,6 +193,7 @@ async fn memory_build_over_a_simulator_run() {
     }
     let tmp = tempfile::tempdir().unwrap();
     let mut memories = Vec::new();
+    let mut decisions = Vec::new();
     for name in ["a", "b"] {
         let lake_dir = tmp.path().join(name);
         let lake = lake_dir.to_str().unwrap();
@@ -209,7 +210,14 @@ async fn memory_build_over_a_simulator_run() {
             "4",
         ]);
         assert!(o.status.success(), "{}", stderr(&o));
-        let o = alldaynav(&["--lake", lake, "memory", "build", "--run", "sim-expert"]);
+        // Lake b commits every decision on its own; a's batches must decide the same.
+        let cfg = tmp.path().join("one-per-commit.json");
+        std::fs::write(&cfg, r#"{"commit_every": 1}"#).unwrap();
+        let mut args = vec!["--lake", lake, "memory", "build", "--run", "sim-expert"];
+        if name == "b" {
+            args.extend(["--config", cfg.to_str().unwrap()]);
+        }
+        let o = alldaynav(&args);
         assert!(o.status.success(), "{}", stderr(&o));
         let out = String::from_utf8_lossy(&o.stdout).to_string();
         assert!(out.contains("memory holds"), "{out}");
@@ -246,16 +254,38 @@ async fn memory_build_over_a_simulator_run() {
         memories.push(
             memory
                 .into_iter()
-                .map(|m| (m.entry_id, m.caption, m.revision, m.source_obs_id))
+                .map(|m| (m.entry_id, m.caption, m.revision, m.source_obs_id, m.embedding))
                 .collect::<Vec<_>>(),
         );
+        let mut events = events;
+        events.sort_by(|a, b| a.event_id.cmp(&b.event_id));
+        for e in &mut events {
+            e.memory_version = 0;
+        }
+        decisions.push(events);
     }
-    assert_eq!(memories[0], memories[1], "same episodes, same memory");
+    assert_eq!(memories[0], memories[1], "same episodes, same memory, whatever the batch size");
+    assert_eq!(decisions[0], decisions[1], "same decisions, whatever the batch size");
 
     // Replay from the observation log alone, whole and up to an earlier lake version.
     let lake_a = tmp.path().join("a");
     let la = lake_a.to_str().unwrap();
-    for until in [None, Some("30")] {
+    // A version in the middle of the build: just after its first memory commit, before that
+    // batch's decisions were committed (the replay snaps back to the last whole batch).
+    let mid = {
+        let lake =
+            alldaynav_lake::Lake::open(la, alldaynav_lake::LakeOptions::default()).await.unwrap();
+        let lineage = lake.read_lineage(None).await.unwrap();
+        let memory_commits: Vec<usize> = lineage
+            .iter()
+            .enumerate()
+            .filter(|(_, l)| l.job == "memory_update" && l.table_name == "memory")
+            .map(|(i, _)| i)
+            .collect();
+        assert!(memory_commits.len() >= 2, "{} memory commits", memory_commits.len());
+        (memory_commits[1] + 2).to_string()
+    };
+    for until in [None, Some(mid.as_str())] {
         let scratch = tmp.path().join(format!("scratch-{}", until.unwrap_or("all")));
         let mut args = vec![
             "--lake",
@@ -446,4 +476,106 @@ async fn indexed_and_exact_nearest_entries_agree() {
         agree += (exact == indexed) as usize;
     }
     assert!(agree >= 38, "indexed and exact agree on {agree} of 40");
+}
+
+/// A VLM that cannot caption some frames (a server that errs on them), deterministically.
+struct FlakyVlm(alldaynav_models::vlm::BuiltinVlm);
+
+#[async_trait::async_trait]
+impl alldaynav_models::vlm::Vlm for FlakyVlm {
+    fn name(&self) -> &str {
+        "flaky-builtin"
+    }
+    async fn caption(
+        &self,
+        frame: &alldaynav_models::vlm::VlmFrame,
+    ) -> Result<String, alldaynav_models::ModelError> {
+        let caption = self.0.caption(frame).await?;
+        let odd = caption.bytes().map(u32::from).sum::<u32>() % 3 == 0;
+        if odd {
+            return Err(alldaynav_models::ModelError::Server {
+                url: "http://flaky".into(),
+                reason: "503 Service Unavailable".into(),
+            });
+        }
+        Ok(caption)
+    }
+    async fn generate_instructions(
+        &self,
+        captions: &[String],
+        n: usize,
+    ) -> Result<Vec<alldaynav_models::vlm::VlmInstruction>, alldaynav_models::ModelError> {
+        self.0.generate_instructions(captions, n).await
+    }
+    async fn select(
+        &self,
+        instruction: &str,
+        entries: &[alldaynav_models::vlm::MemoryChoice],
+        now_micros: i64,
+    ) -> Result<alldaynav_models::vlm::Selection, alldaynav_models::ModelError> {
+        self.0.select(instruction, entries, now_micros).await
+    }
+}
+
+/// Deferred, batched captioning decides exactly as captioning every insert at once, also
+/// when captions fail (each failed insert a `reject`, and later decisions never see it).
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn deferred_captions_decide_like_immediate_ones() {
+    if !have_minilm() {
+        return;
+    }
+    let tmp = tempfile::tempdir().unwrap();
+    let embedder =
+        alldaynav_models::load_embedder("scene-clip", &candle_core::Device::Cpu).unwrap();
+    let vlm = FlakyVlm(alldaynav_models::vlm::BuiltinVlm::default());
+    let mut outcomes = Vec::new();
+    for commit_every in [1, 64] {
+        let dir = tmp.path().join(format!("c{commit_every}"));
+        let lake = dir.to_str().unwrap();
+        let o = alldaynav(&[
+            "--lake",
+            lake,
+            "sim",
+            "episodes",
+            "--scene",
+            "S2",
+            "--episodes",
+            "2",
+            "--seed",
+            "5",
+        ]);
+        assert!(o.status.success(), "{}", stderr(&o));
+        let lake =
+            alldaynav_lake::Lake::open(lake, alldaynav_lake::LakeOptions::default()).await.unwrap();
+        let cfg = alldaynav_jobs::MemoryConfig { commit_every, ..Default::default() };
+        let s = alldaynav_jobs::MemoryBuildJob {
+            lake: &lake,
+            embedder: embedder.as_ref(),
+            vlm: &vlm,
+            cfg,
+            max_decisions: None,
+        }
+        .run("sim-expert")
+        .await
+        .unwrap();
+        assert!(s.rejects > 0 && s.inserts > 0, "{s:?}");
+        let mut events: Vec<alldaynav_schemas::MemoryEventRow> =
+            lake.read(None, &alldaynav_lake::Scan::default()).await.unwrap();
+        events.sort_by(|a, b| a.event_id.cmp(&b.event_id));
+        for e in &mut events {
+            e.memory_version = 0;
+        }
+        let mut memory: Vec<alldaynav_schemas::MemoryRow> =
+            lake.read(None, &alldaynav_lake::Scan::default()).await.unwrap();
+        memory.sort_by(|a, b| a.entry_id.cmp(&b.entry_id));
+        for r in events.iter().filter(|e| e.kind == "reject") {
+            assert!(r.reason.as_deref().unwrap().contains("503"), "{r:?}");
+            let id = format!("mem-{}", r.obs_id);
+            assert!(memory.iter().all(|m| m.entry_id != id));
+            assert!(events.iter().all(|e| e.entry_id.as_deref() != Some(id.as_str())));
+        }
+        assert!(memory.iter().all(|m| !m.caption.is_empty() && !m.caption_embedding.0.is_empty()));
+        outcomes.push((events, memory));
+    }
+    assert_eq!(outcomes[0], outcomes[1]);
 }

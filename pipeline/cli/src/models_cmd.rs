@@ -76,6 +76,10 @@ pub enum MemoryCommand {
         /// episode's own entries.
         #[arg(long)]
         no_cross_episode_memory: bool,
+        /// A JSON file of `MemoryConfig` fields (unknown fields refused); `--calibrated` and
+        /// `--no-cross-episode-memory` apply on top of it.
+        #[arg(long)]
+        config: Option<PathBuf>,
     },
     /// Rebuild a run's memory from its observation log alone, in a scratch lake, with the
     /// parameters its commits recorded, and check it equals the recorded memory.
@@ -214,18 +218,33 @@ pub async fn memory(cmd: MemoryCommand, lake: &alldaynav_lake::Lake) -> Result<(
             }
             Ok(())
         }
-        MemoryCommand::Build { run, embedder, vlm, calibrated, no_cross_episode_memory } => {
+        MemoryCommand::Build {
+            run,
+            embedder,
+            vlm,
+            calibrated,
+            no_cross_episode_memory,
+            config,
+        } => {
             let e = load_embedder(&embedder, &Device::Cpu)?;
             let v = alldaynav_models::load_vlm(&vlm, &Device::Cpu)?;
-            let cfg = if calibrated {
+            let mut cfg: alldaynav_jobs::MemoryConfig = match &config {
+                Some(p) => serde_json::from_str(
+                    &std::fs::read_to_string(p)
+                        .with_context(|| format!("reading {}", p.display()))?,
+                )
+                .with_context(|| format!("{} is not a memory config", p.display()))?,
+                None => alldaynav_jobs::MemoryConfig::default(),
+            };
+            if calibrated {
                 let dir = alldaynav_models::scene_clip_dir(&embedder)
                     .context("--calibrated needs a scene-clip embedder")?;
-                alldaynav_jobs::MemoryConfig::calibrated(&dir.join("calibration.json"))?
-            } else {
-                alldaynav_jobs::MemoryConfig::default()
-            };
-            let cfg =
-                alldaynav_jobs::MemoryConfig { clear_each_episode: no_cross_episode_memory, ..cfg };
+                let c = alldaynav_jobs::MemoryConfig::calibrated(&dir.join("calibration.json"))?;
+                cfg.change_threshold = c.change_threshold;
+                cfg.duplicate_threshold = c.duplicate_threshold;
+            }
+            cfg.clear_each_episode |= no_cross_episode_memory;
+            let started = Instant::now();
             let s = alldaynav_jobs::MemoryBuildJob {
                 lake,
                 embedder: e.as_ref(),
@@ -245,6 +264,12 @@ pub async fn memory(cmd: MemoryCommand, lake: &alldaynav_lake::Lake) -> Result<(
                 s.skip_worse,
                 s.rejects,
                 s.memory_entries
+            );
+            let secs = started.elapsed().as_secs_f64();
+            println!(
+                "{} decisions in {secs:.1} s ({:.1} keyframes/s)",
+                s.decisions(),
+                s.decisions() as f64 / secs.max(1e-9)
             );
             Ok(())
         }

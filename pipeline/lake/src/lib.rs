@@ -606,6 +606,23 @@ impl Lake {
         self.record_commit(table, version, 0, write_id, ctx).await
     }
 
+    /// Rows covered and not covered by the ANN index on `column`, or `None` without one.
+    pub async fn vector_index_stats(
+        &self,
+        table: &str,
+        column: &str,
+    ) -> Result<Option<(u64, u64)>> {
+        let tbl = self.table(table)?;
+        for idx in tbl.list_indices().await? {
+            if idx.columns.iter().any(|c| c == column)
+                && let Some(st) = tbl.index_stats(&idx.name).await?
+            {
+                return Ok(Some((st.num_indexed_rows as u64, st.num_unindexed_rows as u64)));
+            }
+        }
+        Ok(None)
+    }
+
     /// The `k` rows of `table` nearest to `query` by cosine distance in the vector column
     /// `column`, at `version` (latest when `None`), nearest first, each with a `_distance`
     /// column (1 - cosine). Exact unless `use_index` and the column has an ANN index.
@@ -620,6 +637,22 @@ impl Lake {
         use_index: bool,
         filter: Option<&str>,
     ) -> Result<Vec<RecordBatch>> {
+        self.nearest_columns(table, column, query, k, version, use_index, filter, None).await
+    }
+
+    /// [`Lake::nearest`] returning only `columns` (and `_distance`): a lookup that does not
+    /// read the images of its candidates.
+    pub async fn nearest_columns(
+        &self,
+        table: &str,
+        column: &str,
+        query: &[f32],
+        k: usize,
+        version: Option<u64>,
+        use_index: bool,
+        filter: Option<&str>,
+        columns: Option<&[&str]>,
+    ) -> Result<Vec<RecordBatch>> {
         let ds = self.dataset(table, version).await?;
         if ds.count_rows(None).await? == 0 {
             return Ok(Vec::new());
@@ -630,6 +663,13 @@ impl Lake {
             scanner.prefilter(true).filter(f).map_err(|e| LakeError::BadFilter {
                 table: table.into(),
                 filter: f.into(),
+                reason: first_line(&e.to_string()),
+            })?;
+        }
+        if let Some(cols) = columns {
+            scanner.project(cols).map_err(|e| LakeError::BadFilter {
+                table: table.into(),
+                filter: format!("columns {cols:?}"),
                 reason: first_line(&e.to_string()),
             })?;
         }
