@@ -8,6 +8,7 @@ pub mod embedder_calibration;
 pub mod embedder_train;
 pub mod fast_mlp;
 pub mod memory;
+pub mod memory_bench;
 pub mod memory_sheet;
 mod progress;
 pub mod sample_lake;

@@ -44,6 +44,9 @@ pub struct MemoryConfig {
     /// Decisions per commit (a batch also ends with its episode). Changes no decision, only
     /// how many lake versions a build makes.
     pub commit_every: usize,
+    /// Compact the memory table's fragments after this many commits to it (0: never); each
+    /// upsert adds a fragment, and a search visits every fragment.
+    pub compact_every: usize,
 }
 
 impl Default for MemoryConfig {
@@ -56,6 +59,7 @@ impl Default for MemoryConfig {
             use_index: true,
             index_min_entries: 10_000,
             commit_every: 64,
+            compact_every: 16,
         }
     }
 }
@@ -199,6 +203,7 @@ pub struct MemoryUpdateJob<'a> {
     /// The "no cross-episode memory" ablation: the committed entries of this episode.
     episode_entries: std::collections::BTreeSet<String>,
     committed: Vec<MemoryEventRow>,
+    memory_commits: usize,
 }
 
 impl<'a> MemoryUpdateJob<'a> {
@@ -224,6 +229,7 @@ impl<'a> MemoryUpdateJob<'a> {
             episode: None,
             episode_entries: Default::default(),
             committed: Vec::new(),
+            memory_commits: 0,
         }
     }
 
@@ -565,6 +571,12 @@ impl<'a> MemoryUpdateJob<'a> {
         self.captions.clear();
         self.base = None;
         if had_changes {
+            self.memory_commits += 1;
+            let every = self.cfg.compact_every;
+            if every > 0 && self.memory_commits % every == 0 {
+                let ctx = WriteContext::new("memory_compact", &self.writer);
+                self.lake.compact_table("memory", &ctx).await.map_err(JobError::Lake)?;
+            }
             self.maybe_index().await?;
         }
         Ok(())

@@ -141,6 +141,22 @@ pub enum BenchCommand {
         #[arg(long, default_value_t = 20)]
         rounds: usize,
     },
+    /// The memory update's nearest-entry lookup (p50/p99 ms), exact and through the IVF
+    /// index, at growing memory sizes on synthetic vectors; scratch lakes under --dir.
+    ///
+    /// Example: alldaynav bench memory-lookup --sizes 1000,10000 --queries 100
+    MemoryLookup {
+        #[arg(long, value_delimiter = ',', default_values_t = [1_000usize, 10_000, 100_000, 1_000_000])]
+        sizes: Vec<usize>,
+        #[arg(long, default_value_t = 100)]
+        queries: usize,
+        /// Where the scratch lakes go (removed after each size).
+        #[arg(long, default_value = "target/bench-memory-lookup")]
+        dir: std::path::PathBuf,
+        /// Also write the figures as JSON here.
+        #[arg(long)]
+        json: Option<std::path::PathBuf>,
+    },
     /// Renderer frames per second on one core.
     ///
     /// Example: alldaynav bench render --scene S1 --frames 5000
@@ -251,6 +267,41 @@ pub async fn run(cli: Cli) -> Result<()> {
         }
         Command::Train(cmd) => crate::models_cmd::train(cmd),
         Command::Eval(cmd) => crate::models_cmd::eval(cmd),
+        Command::Bench(BenchCommand::MemoryLookup { sizes, queries, dir, json }) => {
+            let cfg = alldaynav_jobs::memory_bench::LookupBenchConfig {
+                sizes,
+                queries,
+                ..Default::default()
+            };
+            std::fs::create_dir_all(&dir)?;
+            let figures = alldaynav_jobs::memory_bench::run(&cfg, &dir).await?;
+            println!(
+                "{:>9}  {:<8} {:>9} {:>9} {:>9} {:>10} {:>9}",
+                "entries", "mode", "p50 ms", "p99 ms", "mean ms", "agreement", "build s"
+            );
+            for f in &figures {
+                println!(
+                    "{:>9}  {:<8} {:>9.2} {:>9.2} {:>9.2} {:>10.2} {:>9}",
+                    f.entries,
+                    f.mode,
+                    f.p50_ms,
+                    f.p99_ms,
+                    f.mean_ms,
+                    f.agreement,
+                    f.build_s.map(|b| format!("{b:.1}")).unwrap_or_else(|| "-".into())
+                );
+            }
+            if let Some(p) = json {
+                std::fs::write(
+                    &p,
+                    serde_json::to_string_pretty(&serde_json::json!({
+                        "config": cfg,
+                        "figures": figures,
+                    }))?,
+                )?;
+            }
+            Ok(())
+        }
         Command::Bench(BenchCommand::Render { scene, frames, width, height }) => {
             crate::sim_cmd::bench_render(&scene, frames, width, height)
         }

@@ -760,45 +760,58 @@ impl Lake {
     /// lake version to its commit.
     pub async fn compact(&self) -> Result<Vec<Commit>> {
         let mut commits = Vec::new();
-        for (name, tbl) in &self.tables {
+        for name in self.tables.keys() {
             if name == "lineage" {
                 continue;
             }
-            let before = tbl.version().await?;
-            tbl.optimize(lancedb::table::OptimizeAction::Compact {
-                options: Default::default(),
-                remap_options: None,
-            })
-            .await?;
-            let after = tbl.version().await?;
-            if after == before {
-                continue;
+            if let Some(c) = self.compact_table(name, &WriteContext::new("compact", "lake")).await?
+            {
+                commits.push(c);
             }
-            let ctx = WriteContext::new("compact", "lake");
-            let write_id = self.next_write_id(&ctx);
-            let lake_version = self
-                .write_lineage(LineageRow {
-                    write_id: write_id.clone(),
-                    job: ctx.job.clone(),
-                    writer: ctx.writer.clone(),
-                    table_name: name.clone(),
-                    table_version: after as i64,
-                    rows: 0,
-                    reads: vec![format!("{name}@{before}")],
-                    params_json: "{}".into(),
-                    committed_at: now_micros(),
-                })
-                .await?;
-            debug!(table = name, before, after, "compacted");
-            commits.push(Commit {
-                table: name.clone(),
-                table_version: after,
-                rows: 0,
-                write_id,
-                lake_version,
-            });
         }
         Ok(commits)
+    }
+
+    /// Compacts one table's fragments (recorded in lineage under `ctx`'s job and writer);
+    /// `None` when there was nothing to merge. The lineage table is never compacted (its
+    /// scan order is the commit order).
+    pub async fn compact_table(&self, name: &str, ctx: &WriteContext) -> Result<Option<Commit>> {
+        if name == "lineage" {
+            return Ok(None);
+        }
+        let tbl = self.table(name)?;
+        let before = tbl.version().await?;
+        tbl.optimize(lancedb::table::OptimizeAction::Compact {
+            options: Default::default(),
+            remap_options: None,
+        })
+        .await?;
+        let after = tbl.version().await?;
+        if after == before {
+            return Ok(None);
+        }
+        let write_id = self.next_write_id(ctx);
+        let lake_version = self
+            .write_lineage(LineageRow {
+                write_id: write_id.clone(),
+                job: ctx.job.clone(),
+                writer: ctx.writer.clone(),
+                table_name: name.to_string(),
+                table_version: after as i64,
+                rows: 0,
+                reads: vec![format!("{name}@{before}")],
+                params_json: ctx.params_json.clone(),
+                committed_at: now_micros(),
+            })
+            .await?;
+        debug!(table = name, before, after, "compacted");
+        Ok(Some(Commit {
+            table: name.to_string(),
+            table_version: after,
+            rows: 0,
+            write_id,
+            lake_version,
+        }))
     }
 }
 
