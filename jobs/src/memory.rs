@@ -634,8 +634,8 @@ impl MemoryBuildSummary {
 }
 
 /// `alldaynav memory build --run R`: keyframes and memory over a recorded run. Frames of a
-/// simulator run are captioned from the render metadata of their pose (the scene is the
-/// run's `scene`; dynamic scenes are rendered in their first state).
+/// run with a `scene` (a simulator run, or an ingested log of one) are captioned from the
+/// render metadata of their pose (dynamic scenes are rendered in their first state).
 pub struct MemoryBuildJob<'a> {
     pub lake: &'a Lake,
     pub embedder: &'a dyn ImageTextEmbedder,
@@ -659,7 +659,8 @@ impl MemoryBuildJob<'_> {
             ))
         })?;
         let sim = match &run.scene {
-            Some(scene) if run.source.starts_with("sim") => {
+            // A simulator run, or a log of one (an ingest of our own MCAP names its scene).
+            Some(scene) => {
                 Some(Simulator::new(alldaynav_sim::scenes::load(scene)?, SimConfig::default())?)
             }
             _ => None,

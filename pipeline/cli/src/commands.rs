@@ -43,6 +43,10 @@ pub enum Command {
     /// Train the built-in models.
     #[command(subcommand)]
     Train(crate::models_cmd::TrainCommand),
+    Ingest(crate::ingest_cmd::IngestArgs),
+    /// Export a run for robot tools (MCAP).
+    #[command(subcommand)]
+    Export(crate::ingest_cmd::ExportCommand),
     /// Evaluate and calibrate models against the simulator's ground truth.
     #[command(subcommand)]
     Eval(crate::models_cmd::EvalCommand),
@@ -259,6 +263,8 @@ pub async fn run(cli: Cli) -> Result<()> {
         Command::Lake(cmd) => lake_command(&uri, cmd).await,
         Command::Sim(cmd) => crate::sim_cmd::run(cmd, &uri).await,
         Command::Memory(cmd) => crate::models_cmd::memory(cmd, &open(&uri).await?).await,
+        Command::Ingest(args) => crate::ingest_cmd::ingest(args, &uri).await,
+        Command::Export(cmd) => crate::ingest_cmd::export(cmd, &uri).await,
         Command::Bench(BenchCommand::TrainStep { net, batch, threads, steps, rounds }) => {
             crate::bench_train::run(&net, batch, threads, steps, rounds)
         }

@@ -41,7 +41,10 @@ impl<'a> CdrReader<'a> {
 
     fn take(&mut self, n: usize) -> Result<&'a [u8], IngestError> {
         let end = self.pos.checked_add(n).filter(|e| *e <= self.buf.len()).ok_or_else(|| {
-            bad(self.pos + 4, format!("needs {n} more bytes, {} left", self.buf.len().saturating_sub(self.pos)))
+            bad(
+                self.pos + 4,
+                format!("needs {n} more bytes, {} left", self.buf.len().saturating_sub(self.pos)),
+            )
         })?;
         let s = &self.buf[self.pos..end];
         self.pos = end;
@@ -80,7 +83,10 @@ impl<'a> CdrReader<'a> {
         let n = self.u32()? as usize;
         let left = self.buf.len().saturating_sub(self.pos);
         if n.saturating_mul(elem) > left {
-            return Err(bad(self.pos + 4, format!("a length of {n} exceeds the {left} bytes left")));
+            return Err(bad(
+                self.pos + 4,
+                format!("a length of {n} exceeds the {left} bytes left"),
+            ));
         }
         Ok(n)
     }

@@ -11,7 +11,7 @@ pub struct Header {
     pub frame_id: String,
 }
 
-fn header(r: &mut CdrReader) -> Result<Header, IngestError> {
+fn header(r: &mut CdrReader<'_>) -> Result<Header, IngestError> {
     let sec = r.i32()?;
     let nanosec = r.u32()?;
     let frame_id = r.string()?;
@@ -33,7 +33,7 @@ pub struct Pose2 {
 }
 
 /// Reads `geometry_msgs/Pose` (point, quaternion) as a planar pose.
-fn pose(r: &mut CdrReader) -> Result<Pose2, IngestError> {
+fn pose(r: &mut CdrReader<'_>) -> Result<Pose2, IngestError> {
     let p = r.f64_array(3)?;
     let q = r.f64_array(4)?;
     Ok(Pose2 { x: p[0], y: p[1], yaw: yaw_of(q[0], q[1], q[2], q[3]) })
@@ -235,9 +235,8 @@ const POSE_MSGS: &str = "MSG: geometry_msgs/Pose\nPoint position\nQuaternion ori
 /// The `ros2msg` schema text of a message type (with its dependencies, as rosbag2 writes
 /// them), for the types `export mcap --ros2` writes.
 pub fn schema_text(name: &str) -> Option<String> {
-    let with_header = |body: &str, extra: &str| {
-        format!("{body}{SEP}{HEADER_MSG}{SEP}{TIME_MSG}{extra}")
-    };
+    let with_header =
+        |body: &str, extra: &str| format!("{body}{SEP}{HEADER_MSG}{SEP}{TIME_MSG}{extra}");
     Some(match name {
         "sensor_msgs/msg/CompressedImage" => {
             with_header("std_msgs/Header header\nstring format\nuint8[] data\n", "")
@@ -292,7 +291,12 @@ mod tests {
         assert!((PoseStamped::decode(&p.encode()).unwrap().pose.yaw + 3.0).abs() < 1e-9);
         let t = Twist { vx: 0.3, vy: 0.0, wz: -0.2 };
         assert_eq!(Twist::decode(&t.encode()).unwrap(), t);
-        let s = LaserScan { header: h, range_min: 0.1, range_max: 10.0, ranges: vec![f32::INFINITY, 0.05, 2.0, 0.4] };
+        let s = LaserScan {
+            header: h,
+            range_min: 0.1,
+            range_max: 10.0,
+            ranges: vec![f32::INFINITY, 0.05, 2.0, 0.4],
+        };
         let d = LaserScan::decode(&s.encode()).unwrap();
         assert_eq!(d.nearest(), Some(0.4));
     }

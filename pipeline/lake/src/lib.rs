@@ -667,6 +667,12 @@ impl Lake {
             })?;
         }
         if let Some(cols) = columns {
+            // `_distance` named explicitly: lance includes it anyway for now and warns.
+            let mut cols: Vec<&str> = cols.to_vec();
+            if !cols.contains(&"_distance") {
+                cols.push("_distance");
+            }
+            let cols = cols.as_slice();
             scanner.project(cols).map_err(|e| LakeError::BadFilter {
                 table: table.into(),
                 filter: format!("columns {cols:?}"),

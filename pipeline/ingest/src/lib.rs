@@ -1,0 +1,41 @@
+//! `alldaynav ingest`: robot logs (MCAP from ROS 2 or Foxglove) into lake runs, and `export
+//! mcap` back out. Decoders for ROS 2 CDR (`cdr`, `ros`) and the Foxglove schemas
+//! (`foxglove`), the MCAP reading and topic discovery (`read`), the ingest job
+//! (`ingest`) and the writer (`export`).
+//!
+//! An ingest is all or nothing: every file is read and every frame decoded before the first
+//! write; then the observations go in one commit and the `runs` row in a second, last, so a
+//! run that a crash cut between the two has no `runs` row and no job (`memory build`,
+//! queries by run) sees it; a re-ingest under the same name replaces nothing (the name is
+//! refused while a `runs` row has it).
+
+pub mod cdr;
+pub mod export;
+pub mod foxglove;
+pub mod ingest;
+pub mod read;
+pub mod ros;
+
+pub use export::{ExportFlavour, McapExportJob};
+pub use ingest::{IngestConfig, IngestJob, IngestSummary};
+pub use read::{TopicInfo, TopicKind};
+
+/// Everything an ingest or export can fail with; messages name the file, topic or field
+/// and the fix.
+#[derive(Debug, thiserror::Error)]
+pub enum IngestError {
+    #[error("CDR: at byte {at}: {reason}")]
+    Cdr { at: usize, reason: String },
+    #[error("{0}")]
+    Decode(String),
+    #[error("{file}: {reason}")]
+    Mcap { file: String, reason: String },
+    #[error("I/O error at `{path}`: {source}")]
+    Io { path: String, source: std::io::Error },
+    #[error("{0}")]
+    Topics(String),
+    #[error("{0}")]
+    Input(String),
+    #[error(transparent)]
+    Lake(#[from] alldaynav_lake::LakeError),
+}

@@ -1,0 +1,241 @@
+//! Reading MCAP files (chunked with zstd or lz4, unchunked, summaryless, split over several
+//! files) into messages, and finding the topics by their schemas.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+
+use mcap::read::Options;
+
+use crate::IngestError;
+
+/// What a topic carries, from its schema name and message encoding.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, serde::Serialize)]
+pub enum TopicKind {
+    RosCompressedImage,
+    RosImage,
+    RosOdometry,
+    RosPoseStamped,
+    RosTwist,
+    RosLaserScan,
+    FoxgloveCompressedImage,
+    FoxgloveRawImage,
+    FoxglovePoseInFrame,
+    /// A schema this ingest does not read.
+    Other,
+}
+
+impl TopicKind {
+    pub fn classify(schema: &str, message_encoding: &str) -> Self {
+        // rosbag2 names types `pkg/msg/Type`; ROS 1 style `pkg/Type` is accepted too.
+        let ros = schema.replace("/msg/", "/");
+        match (ros.as_str(), message_encoding) {
+            ("sensor_msgs/CompressedImage", "cdr") => Self::RosCompressedImage,
+            ("sensor_msgs/Image", "cdr") => Self::RosImage,
+            ("nav_msgs/Odometry", "cdr") => Self::RosOdometry,
+            ("geometry_msgs/PoseStamped", "cdr") => Self::RosPoseStamped,
+            ("geometry_msgs/Twist", "cdr") => Self::RosTwist,
+            ("sensor_msgs/LaserScan", "cdr") => Self::RosLaserScan,
+            ("foxglove.CompressedImage", "protobuf" | "json") => Self::FoxgloveCompressedImage,
+            ("foxglove.RawImage", "protobuf" | "json") => Self::FoxgloveRawImage,
+            ("foxglove.PoseInFrame", "protobuf" | "json") => Self::FoxglovePoseInFrame,
+            _ => Self::Other,
+        }
+    }
+    pub fn is_image(self) -> bool {
+        matches!(
+            self,
+            Self::RosCompressedImage
+                | Self::RosImage
+                | Self::FoxgloveCompressedImage
+                | Self::FoxgloveRawImage
+        )
+    }
+    pub fn is_pose(self) -> bool {
+        matches!(self, Self::RosOdometry | Self::RosPoseStamped | Self::FoxglovePoseInFrame)
+    }
+}
+
+/// A topic found in the recording.
+#[derive(Debug, Clone, PartialEq, serde::Serialize)]
+pub struct TopicInfo {
+    pub topic: String,
+    pub schema: String,
+    pub message_encoding: String,
+    pub kind: TopicKind,
+    pub messages: usize,
+}
+
+/// One message, owned.
+#[derive(Debug, Clone)]
+pub struct RawMessage {
+    pub topic: String,
+    pub log_time_ns: u64,
+    pub data: Vec<u8>,
+}
+
+/// The messages of a recording, in log-time order, and what was found.
+#[derive(Debug, Default)]
+pub struct Recording {
+    pub files: Vec<PathBuf>,
+    pub topics: BTreeMap<String, TopicInfo>,
+    pub messages: Vec<RawMessage>,
+    /// Key-value metadata records (`alldaynav` holds the simulator scene of our own logs).
+    pub metadata: BTreeMap<String, BTreeMap<String, String>>,
+    pub warnings: Vec<String>,
+}
+
+impl Recording {
+    pub fn topic_list(&self) -> String {
+        if self.topics.is_empty() {
+            return "none".into();
+        }
+        self.topics
+            .values()
+            .map(|t| format!("{} ({}, {} messages)", t.topic, t.schema, t.messages))
+            .collect::<Vec<_>>()
+            .join(", ")
+    }
+}
+
+/// The `.mcap` files of the arguments: files as given, folders' `.mcap` files by name (a
+/// split recording).
+pub fn expand(paths: &[PathBuf]) -> Result<Vec<PathBuf>, IngestError> {
+    let mut out = Vec::new();
+    for p in paths {
+        if p.is_dir() {
+            let mut files: Vec<PathBuf> = std::fs::read_dir(p)
+                .map_err(|e| IngestError::Io { path: p.display().to_string(), source: e })?
+                .filter_map(|e| e.ok().map(|e| e.path()))
+                .filter(|f| f.extension().is_some_and(|x| x == "mcap"))
+                .collect();
+            files.sort();
+            if files.is_empty() {
+                return Err(IngestError::Input(format!("{} has no .mcap files", p.display())));
+            }
+            out.extend(files);
+        } else if p.exists() {
+            out.push(p.clone());
+        } else {
+            return Err(IngestError::Input(format!("{} does not exist", p.display())));
+        }
+    }
+    Ok(out)
+}
+
+/// Reads one file's messages. A file that ends early (truncated, a chunk that never
+/// closes) or fails a CRC is an error naming the file and how many messages came before
+/// the fault, unless `allow_truncated`, when those are kept with a warning.
+pub fn read_file(
+    path: &Path,
+    allow_truncated: bool,
+    rec: &mut Recording,
+) -> Result<(), IngestError> {
+    let file = path.display().to_string();
+    let bytes =
+        std::fs::read(path).map_err(|e| IngestError::Io { path: file.clone(), source: e })?;
+    if bytes.len() < 8 || &bytes[..8] != mcap::MAGIC {
+        return Err(IngestError::Mcap {
+            file,
+            reason: "not an MCAP file (no MCAP magic at the start)".into(),
+        });
+    }
+    // Whole files end with the magic; one still being written (or cut off) does not.
+    let complete = bytes.ends_with(mcap::MAGIC);
+    let mut opts = enumset::EnumSet::only(Options::ValidateChunkCrcs);
+    if !complete {
+        opts |= Options::IgnoreEndMagic;
+    }
+    let stream = mcap::MessageStream::new_with_options(&bytes, opts)
+        .map_err(|e| IngestError::Mcap { file: file.clone(), reason: e.to_string() })?;
+    let mut n = 0usize;
+    let mut fault: Option<String> = None;
+    for m in stream {
+        match m {
+            Ok(m) => {
+                let topic = m.channel.topic.clone();
+                let info = rec.topics.entry(topic.clone()).or_insert_with(|| {
+                    let schema =
+                        m.channel.schema.as_ref().map(|s| s.name.clone()).unwrap_or_default();
+                    TopicInfo {
+                        kind: TopicKind::classify(&schema, &m.channel.message_encoding),
+                        topic: topic.clone(),
+                        schema,
+                        message_encoding: m.channel.message_encoding.clone(),
+                        messages: 0,
+                    }
+                });
+                info.messages += 1;
+                if info.kind != TopicKind::Other {
+                    rec.messages.push(RawMessage {
+                        topic,
+                        log_time_ns: m.log_time,
+                        data: m.data.into_owned(),
+                    });
+                }
+                n += 1;
+            }
+            Err(e) => {
+                fault = Some(e.to_string());
+                break;
+            }
+        }
+    }
+    if !complete && fault.is_none() {
+        fault = Some(
+            "the file does not end with the MCAP magic (cut off or still being written)".into(),
+        );
+    }
+    if let Some(reason) = fault {
+        let what = format!("{file}: unreadable after {n} messages: {reason}");
+        if !allow_truncated {
+            return Err(IngestError::Mcap {
+                file,
+                reason: format!(
+                    "unreadable after {n} messages ({reason}); pass --allow-truncated to keep the messages before the fault"
+                ),
+            });
+        }
+        tracing::warn!("{what}");
+        rec.warnings.push(what);
+    }
+    if complete && let Ok(Some(summary)) = mcap::Summary::read(&bytes) {
+        for idx in &summary.metadata_indexes {
+            if let Ok(md) = mcap::read::metadata(&bytes, idx) {
+                rec.metadata.insert(md.name.clone(), md.metadata.into_iter().collect());
+            }
+        }
+    }
+    rec.files.push(path.to_path_buf());
+    Ok(())
+}
+
+/// Reads every file, then orders all messages by log time (a stable sort, so messages of
+/// one time keep file order).
+pub fn read_all(paths: &[PathBuf], allow_truncated: bool) -> Result<Recording, IngestError> {
+    let mut rec = Recording::default();
+    for p in expand(paths)? {
+        read_file(&p, allow_truncated, &mut rec)?;
+    }
+    rec.messages.sort_by_key(|m| m.log_time_ns);
+    Ok(rec)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn classify_ros_and_foxglove() {
+        assert_eq!(
+            TopicKind::classify("sensor_msgs/msg/CompressedImage", "cdr"),
+            TopicKind::RosCompressedImage
+        );
+        assert_eq!(TopicKind::classify("sensor_msgs/Image", "cdr"), TopicKind::RosImage);
+        assert_eq!(
+            TopicKind::classify("foxglove.PoseInFrame", "json"),
+            TopicKind::FoxglovePoseInFrame
+        );
+        assert_eq!(TopicKind::classify("std_msgs/msg/String", "cdr"), TopicKind::Other);
+        assert_eq!(TopicKind::classify("sensor_msgs/msg/Image", "ros1"), TopicKind::Other);
+    }
+}

@@ -1,0 +1,323 @@
+//! MCAP ingest and export: our own recordings in every layout round-trip through the lake,
+//! real rosbag2 files are read and refused clearly, and damaged input never half-commits.
+
+use std::path::Path;
+use std::process::Command;
+
+use alldaynav_lake::{Lake, LakeOptions, Scan};
+use alldaynav_schemas::ObservationRow;
+
+fn alldaynav(args: &[&str]) -> std::process::Output {
+    Command::new(env!("CARGO_BIN_EXE_alldaynav")).args(args).output().unwrap()
+}
+
+fn ok(o: &std::process::Output) -> String {
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    String::from_utf8_lossy(&o.stdout).to_string()
+}
+
+fn err(o: &std::process::Output) -> String {
+    assert!(!o.status.success(), "expected a failure: {}", String::from_utf8_lossy(&o.stdout));
+    String::from_utf8_lossy(&o.stderr).to_string()
+}
+
+async fn frames(lake: &str, run: &str) -> Vec<ObservationRow> {
+    let lake = Lake::open(lake, LakeOptions::default()).await.unwrap();
+    let mut rows: Vec<ObservationRow> =
+        lake.read(None, &Scan::default().filter(format!("run_id = '{run}'"))).await.unwrap();
+    rows.sort_by_key(|r| (r.t.0, r.obs_id.clone()));
+    rows
+}
+
+async fn lake_version(lake: &str) -> u64 {
+    Lake::open(lake, LakeOptions::default()).await.unwrap().snapshot().await.unwrap().lake_version
+}
+
+fn fixture(name: &str) -> String {
+    crate::repo_root().join("data_samples/mcap/fixtures").join(name).display().to_string()
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn simulator_runs_round_trip_through_mcap() {
+    let tmp = tempfile::tempdir().unwrap();
+    let src = tmp.path().join("src");
+    let s = src.to_str().unwrap();
+    ok(&alldaynav(&[
+        "--lake",
+        s,
+        "sim",
+        "episodes",
+        "--scene",
+        "S1",
+        "--episodes",
+        "2",
+        "--seed",
+        "3",
+    ]));
+    let original = frames(s, "sim-expert").await;
+    assert!(original.len() > 20);
+
+    let cases: &[(&str, &[&str])] = &[
+        ("ros2-zstd", &["--ros2"]),
+        ("ros2-lz4", &["--ros2", "--layout", "lz4"]),
+        ("ros2-unchunked", &["--ros2", "--layout", "unchunked"]),
+        ("ros2-summaryless", &["--ros2", "--layout", "summaryless"]),
+        ("foxglove-uncompressed", &["--layout", "uncompressed"]),
+        ("ros2-split", &["--ros2", "--split-every", "10"]),
+    ];
+    for (name, extra) in cases {
+        let dir = tmp.path().join(name);
+        std::fs::create_dir_all(&dir).unwrap();
+        let out = dir.join(format!("{name}.mcap"));
+        let mut args = vec![
+            "--lake",
+            s,
+            "export",
+            "mcap",
+            "--run",
+            "sim-expert",
+            "--out",
+            out.to_str().unwrap(),
+        ];
+        args.extend_from_slice(extra);
+        ok(&alldaynav(&args));
+        let input = if name.ends_with("split") {
+            assert!(std::fs::read_dir(&dir).unwrap().count() >= 3, "split into several files");
+            dir.display().to_string()
+        } else {
+            out.display().to_string()
+        };
+        let dst = tmp.path().join(format!("lake-{name}"));
+        let d = dst.to_str().unwrap();
+        let said = ok(&alldaynav(&["--lake", d, "ingest", &input, "--run", "robot"]));
+        assert!(said.contains(&format!("{} frames", original.len())), "{name}: {said}");
+        let got = frames(d, "robot").await;
+        assert_eq!(got.len(), original.len(), "{name}");
+        for (a, b) in original.iter().zip(&got) {
+            assert_eq!(a.image, b.image, "{name}: JPEG bytes kept as recorded");
+            assert_eq!(a.t, b.t, "{name}");
+            assert_eq!((b.width, b.height, b.image_format.as_str()), (a.width, a.height, "jpeg"));
+            for (p, q) in [(a.pose_x, b.pose_x), (a.pose_y, b.pose_y), (a.pose_yaw, b.pose_yaw)] {
+                assert!((p.unwrap() - q.unwrap()).abs() < 1e-5, "{name}: {p:?} vs {q:?}");
+            }
+            assert_eq!(b.collision, a.collision && name.starts_with("ros2"), "{name}");
+            let expected = if name.starts_with("ros2") { "odometry" } else { "pose_stamped" };
+            assert_eq!(b.pose_source, expected);
+        }
+    }
+
+    // An ingested simulator log (its scene named in the recording's metadata) builds a
+    // captioned memory with the built-in VLM.
+    let d = tmp.path().join("lake-ros2-zstd");
+    let said =
+        ok(&alldaynav(&["--lake", d.to_str().unwrap(), "memory", "build", "--run", "robot"]));
+    assert!(said.contains("memory holds") && !said.contains("memory holds 0 "), "{said}");
+    // The same name twice is refused, and nothing is written.
+    let before = lake_version(d.to_str().unwrap()).await;
+    let input = tmp.path().join("ros2-zstd/ros2-zstd.mcap");
+    let e = err(&alldaynav(&[
+        "--lake",
+        d.to_str().unwrap(),
+        "ingest",
+        input.to_str().unwrap(),
+        "--run",
+        "robot",
+    ]));
+    assert!(e.contains("already in the lake"), "{e}");
+    assert_eq!(lake_version(d.to_str().unwrap()).await, before);
+
+    // Damaged copies: cut off, a flipped byte in a chunk. Each is refused naming the file and
+    // the fix, nothing is written; --allow-truncated keeps the frames before the fault.
+    let bytes = std::fs::read(&input).unwrap();
+    let cut = tmp.path().join("cut.mcap");
+    std::fs::write(&cut, &bytes[..bytes.len() * 2 / 3]).unwrap();
+    let mut flipped = bytes.clone();
+    let mid = flipped.len() / 2;
+    flipped[mid] ^= 0xff;
+    let flip = tmp.path().join("flipped.mcap");
+    std::fs::write(&flip, &flipped).unwrap();
+    let junk = tmp.path().join("junk.mcap");
+    std::fs::write(&junk, b"not an mcap at all").unwrap();
+    let lake_e = tmp.path().join("lake-errors");
+    let le = lake_e.to_str().unwrap();
+    for (f, want) in
+        [(&cut, "--allow-truncated"), (&flip, "flipped.mcap"), (&junk, "not an MCAP file")]
+    {
+        let e = err(&alldaynav(&["--lake", le, "ingest", f.to_str().unwrap()]));
+        assert!(e.contains(want), "{}: {e}", f.display());
+        assert!(!e.contains("panicked"), "{e}");
+    }
+    assert!(frames(le, "cut").await.is_empty());
+    let said =
+        ok(&alldaynav(&["--lake", le, "ingest", cut.to_str().unwrap(), "--allow-truncated"]));
+    assert!(said.contains("warning: ") && said.contains("unreadable after"), "{said}");
+    let kept = frames(le, "cut").await.len();
+    assert!(kept > 0 && kept < original.len(), "{kept}");
+}
+
+/// Writes an MCAP of hand-made messages: raw images in three encodings (one corrupt), a
+/// Foxglove JSON pose topic, and no laser.
+fn write_raw_mcap(path: &Path) {
+    use alldaynav_ingest::ros;
+    let f = std::io::BufWriter::new(std::fs::File::create(path).unwrap());
+    let mut w = mcap::WriteOptions::new().create(f).unwrap();
+    let none = Default::default();
+    let s = w.add_schema("sensor_msgs/msg/Image", "ros2msg", b"").unwrap();
+    let img = w.add_channel(s, "/cam", "cdr", &none).unwrap();
+    let s = w.add_schema("foxglove.PoseInFrame", "jsonschema", b"{}").unwrap();
+    let pose = w.add_channel(s, "/pose", "json", &none).unwrap();
+    let s = w.add_schema("std_msgs/msg/String", "ros2msg", b"string data").unwrap();
+    let other = w.add_channel(s, "/chatter", "cdr", &none).unwrap();
+    let mut seq = 0;
+    let mut put = |w: &mut mcap::Writer<_>, ch: u16, t: u64, data: &[u8]| {
+        seq += 1;
+        w.write_to_known_channel(
+            &mcap::records::MessageHeader {
+                channel_id: ch,
+                sequence: seq,
+                log_time: t,
+                publish_time: t,
+            },
+            data,
+        )
+        .unwrap();
+    };
+    for (i, enc) in ["rgb8", "bgr8", "mono8", "rgb8"].iter().enumerate() {
+        let t = 1_000_000_000 + i as u64 * 200_000_000;
+        let ch = if *enc == "mono8" { 1 } else { 3 };
+        let mut data = vec![0u8; 4 * 3 * ch];
+        data[0] = 200; // first byte: red in rgb8, blue in bgr8
+        if i == 3 {
+            data.truncate(5); // corrupt: too short for its size
+        }
+        let m = ros::Image {
+            header: ros::Header { stamp_ns: t as i64, frame_id: "cam".into() },
+            height: 3,
+            width: 4,
+            encoding: enc.to_string(),
+            is_bigendian: 0,
+            step: (4 * ch) as u32,
+            data,
+        };
+        put(&mut w, img, t, &m.encode());
+    }
+    for k in 0..3u64 {
+        let t = 900_000_000 + k * 400_000_000;
+        let j = format!(
+            r#"{{"timestamp":{{"sec":{},"nsec":{}}},"frame_id":"map","pose":{{"position":{{"x":{},"y":0,"z":0}},"orientation":{{"x":0,"y":0,"z":0,"w":1}}}}}}"#,
+            t / 1_000_000_000,
+            t % 1_000_000_000,
+            k as f64
+        );
+        put(&mut w, pose, t, j.as_bytes());
+    }
+    put(&mut w, other, 5, &[0, 1, 0, 0, 3, 0, 0, 0, b'h', b'i', 0]);
+    w.finish().unwrap();
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn raw_images_json_poses_and_bad_frames() {
+    let tmp = tempfile::tempdir().unwrap();
+    let f = tmp.path().join("raw.mcap");
+    write_raw_mcap(&f);
+    let lake = tmp.path().join("lake");
+    let l = lake.to_str().unwrap();
+    let said = ok(&alldaynav(&["--lake", l, "ingest", f.to_str().unwrap()]));
+    assert!(said.contains("3 frames from /cam"), "{said}");
+    assert!(said.contains("/cam: 1 of 4 messages skipped"), "{said}");
+    let rows = frames(l, "raw").await;
+    assert_eq!(rows.len(), 3);
+    let px =
+        |r: &ObservationRow| image::load_from_memory(&r.image).unwrap().to_rgb8().get_pixel(0, 0).0;
+    assert_eq!(px(&rows[0]), [200, 0, 0], "rgb8");
+    assert_eq!(px(&rows[1]), [0, 0, 200], "bgr8 reordered");
+    assert_eq!(px(&rows[2]), [200, 200, 200], "mono8");
+    assert!(rows.iter().all(|r| r.image_format == "png" && r.width == 4 && r.height == 3));
+    // Frames at 1.0 s and 1.4 s: poses sampled at 0.9, 1.3, 1.7 s are 0.4 s apart.
+    assert_eq!(rows[0].pose_source, "interpolated");
+    assert!((rows[0].pose_x.unwrap() - 0.25).abs() < 1e-5, "{:?}", rows[0].pose_x);
+    assert!((rows[2].pose_x.unwrap() - 1.25).abs() < 1e-5, "{:?}", rows[2].pose_x);
+
+    // Named topics that are not there, or not images, are clear errors.
+    let e = err(&alldaynav(&[
+        "--lake",
+        l,
+        "ingest",
+        f.to_str().unwrap(),
+        "--run",
+        "x",
+        "--image-topic",
+        "/nope",
+    ]));
+    assert!(e.contains("no topic `/nope`") && e.contains("/cam"), "{e}");
+    let e = err(&alldaynav(&[
+        "--lake",
+        l,
+        "ingest",
+        f.to_str().unwrap(),
+        "--run",
+        "x",
+        "--image-topic",
+        "/chatter",
+    ]));
+    assert!(e.contains("std_msgs/msg/String"), "{e}");
+}
+
+/// Real rosbag2 recordings: read, and refused for lack of a camera, naming what they hold.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn real_rosbag2_files_without_cameras_are_refused_clearly() {
+    let tmp = tempfile::tempdir().unwrap();
+    let l = tmp.path().join("lake");
+    let before = {
+        Lake::create(l.to_str().unwrap(), LakeOptions::default()).await.unwrap();
+        lake_version(l.to_str().unwrap()).await
+    };
+    for (file, topic) in [
+        ("talker.mcap", "/topic (std_msgs/msg/String, 10 messages)"),
+        ("cdr_test_0.mcap", "/test_topic (test_msgs/msg/BasicTypes"),
+    ] {
+        let e = err(&alldaynav(&["--lake", l.to_str().unwrap(), "ingest", &fixture(file)]));
+        assert!(e.contains("no camera image topic") && e.contains(topic), "{e}");
+    }
+    assert_eq!(lake_version(l.to_str().unwrap()).await, before, "nothing written");
+}
+
+/// The committed ROS 2 sample is what the project's writer makes today, and ingests.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn committed_sample_mcap_is_current() {
+    let tmp = tempfile::tempdir().unwrap();
+    let l = tmp.path().join("lake");
+    let l = l.to_str().unwrap();
+    ok(&alldaynav(&[
+        "--lake",
+        l,
+        "sim",
+        "episodes",
+        "--scene",
+        "S1",
+        "--episodes",
+        "3",
+        "--seed",
+        "3",
+    ]));
+    let out = tmp.path().join("fresh.mcap");
+    ok(&alldaynav(&[
+        "--lake",
+        l,
+        "export",
+        "mcap",
+        "--run",
+        "sim-expert",
+        "--ros2",
+        "--out",
+        out.to_str().unwrap(),
+    ]));
+    let committed = crate::repo_root().join("data_samples/mcap/sim-s1-ros2.mcap");
+    assert!(
+        std::fs::read(&out).unwrap() == std::fs::read(&committed).unwrap(),
+        "data_samples/mcap/sim-s1-ros2.mcap is stale: run scripts/make-sample-mcap.sh"
+    );
+    let said =
+        ok(&alldaynav(&["--lake", l, "ingest", committed.to_str().unwrap(), "--run", "robot"]));
+    assert!(said.contains("89 frames") && said.contains("89 exact"), "{said}");
+}
