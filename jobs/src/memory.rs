@@ -140,7 +140,7 @@ enum Item {
     Candidate(Box<Candidate>),
     /// Could not even be a candidate (its image or embedding is bad).
     Rejected {
-        obs: ObservationRow,
+        obs: Box<ObservationRow>,
         reason: String,
     },
 }
@@ -281,7 +281,7 @@ impl<'a> MemoryUpdateJob<'a> {
     pub async fn reject(&mut self, obs: ObservationRow, reason: String) -> Result<(), JobError> {
         tracing::warn!(obs = %obs.obs_id, %reason, "memory candidate rejected");
         self.enter(&obs).await?;
-        self.items.push(Item::Rejected { obs, reason });
+        self.items.push(Item::Rejected { obs: Box::new(obs), reason });
         self.settle().await?;
         self.flush_if_full().await
     }
@@ -573,7 +573,7 @@ impl<'a> MemoryUpdateJob<'a> {
         if had_changes {
             self.memory_commits += 1;
             let every = self.cfg.compact_every;
-            if every > 0 && self.memory_commits % every == 0 {
+            if every > 0 && self.memory_commits.is_multiple_of(every) {
                 let ctx = WriteContext::new("memory_compact", &self.writer);
                 self.lake.compact_table("memory", &ctx).await.map_err(JobError::Lake)?;
             }

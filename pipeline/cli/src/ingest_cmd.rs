@@ -1,4 +1,5 @@
 //! `alldaynav ingest` and `alldaynav export mcap`.
+#![allow(clippy::print_stdout)] // commands print their results
 
 use std::path::PathBuf;
 
