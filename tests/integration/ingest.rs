@@ -321,3 +321,46 @@ async fn committed_sample_mcap_is_current() {
         ok(&alldaynav(&["--lake", l, "ingest", committed.to_str().unwrap(), "--run", "robot"]));
     assert!(said.contains("89 frames") && said.contains("89 exact"), "{said}");
 }
+
+/// `--follow` on a recording that grows while it is read ends with the same frames as an
+/// ingest of the finished file.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn follow_ingests_a_growing_recording() {
+    let tmp = tempfile::tempdir().unwrap();
+    let sample = crate::repo_root().join("data_samples/mcap/sim-s1-ros2.mcap");
+    let bytes = std::fs::read(&sample).unwrap();
+    let growing = tmp.path().join("growing.mcap");
+    std::fs::write(&growing, &bytes[..bytes.len() / 4]).unwrap();
+    let l = tmp.path().join("lake");
+    let child = Command::new(env!("CARGO_BIN_EXE_alldaynav"))
+        .args(["--lake", l.to_str().unwrap(), "ingest", growing.to_str().unwrap()])
+        .args(["--run", "live", "--follow", "--poll-ms", "100", "--idle-exit", "20"])
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    for part in [2, 3, 4] {
+        std::thread::sleep(std::time::Duration::from_millis(700));
+        std::fs::write(&growing, &bytes[..bytes.len() * part / 4]).unwrap();
+    }
+    let out = child.wait_with_output().unwrap();
+    let said = ok(&out);
+    assert!(said.contains("89 frames"), "{said}");
+    let lake = Lake::open(l.to_str().unwrap(), LakeOptions::default()).await.unwrap();
+    let lineage = lake.read_lineage(None).await.unwrap();
+    let commits =
+        lineage.iter().filter(|r| r.job == "ingest" && r.table_name == "observations").count();
+    assert!(commits >= 2, "frames committed as they came ({commits} commits)");
+    let live = frames(l.to_str().unwrap(), "live").await;
+    let l2 = tmp.path().join("lake2");
+    ok(&alldaynav(&[
+        "--lake",
+        l2.to_str().unwrap(),
+        "ingest",
+        sample.to_str().unwrap(),
+        "--run",
+        "live",
+    ]));
+    let whole = frames(l2.to_str().unwrap(), "live").await;
+    assert_eq!(live, whole);
+}

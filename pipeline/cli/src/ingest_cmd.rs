@@ -31,6 +31,14 @@ pub struct IngestArgs {
     /// refusing the file.
     #[arg(long)]
     pub allow_truncated: bool,
+    /// Tail one recording that is still being written, committing frames as they arrive;
+    /// ends when the file is complete or has not grown for --idle-exit seconds.
+    #[arg(long)]
+    pub follow: bool,
+    #[arg(long, default_value_t = 500)]
+    pub poll_ms: u64,
+    #[arg(long, default_value_t = 30)]
+    pub idle_exit: u64,
 }
 
 #[derive(Debug, Clone, Copy, ValueEnum)]
@@ -74,7 +82,18 @@ pub async fn ingest(args: IngestArgs, lake_uri: &str) -> Result<()> {
         allow_truncated: args.allow_truncated,
         ..Default::default()
     };
-    let s = IngestJob { lake: &lake, cfg }.run(&args.paths).await?;
+    let job = IngestJob { lake: &lake, cfg };
+    let s = if args.follow {
+        anyhow::ensure!(args.paths.len() == 1, "--follow tails one file");
+        job.follow(
+            &args.paths[0],
+            std::time::Duration::from_millis(args.poll_ms),
+            std::time::Duration::from_secs(args.idle_exit),
+        )
+        .await?
+    } else {
+        job.run(&args.paths).await?
+    };
     println!(
         "ingested run {}: {} frames from {} ({} file{}); poses {} exact, {} interpolated, {} missing (pose topic {}); {} collisions (scan topic {})",
         s.run_id,

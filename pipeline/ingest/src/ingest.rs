@@ -10,6 +10,7 @@ use alldaynav_schemas::{ObservationRow, RunRow, TimestampMicros};
 use serde::{Deserialize, Serialize};
 
 use crate::IngestError;
+use crate::frames::{encode_raw, pose_at, probe};
 use crate::read::{Recording, TopicKind, read_all};
 use crate::ros::{self, Pose2};
 
@@ -121,70 +122,6 @@ fn pick(
     }
 }
 
-/// Encodes a raw image (rgb8, bgr8, mono8, rgba8, bgra8) once, as PNG.
-fn encode_raw(
-    width: u32,
-    height: u32,
-    encoding: &str,
-    step: u32,
-    data: &[u8],
-) -> Result<Vec<u8>, String> {
-    let channels = match encoding {
-        "rgb8" | "bgr8" | "8UC3" => 3,
-        "mono8" | "8UC1" => 1,
-        "rgba8" | "bgra8" => 4,
-        other => {
-            return Err(format!(
-                "raw encoding `{other}` is not supported (rgb8, bgr8, mono8, rgba8, bgra8)"
-            ));
-        }
-    };
-    let row = (width * channels) as usize;
-    let step = if step == 0 { row } else { step as usize };
-    if step < row
-        || data.len() < step * (height as usize).saturating_sub(1) + row
-        || width == 0
-        || height == 0
-    {
-        return Err(format!(
-            "{width}x{height} {encoding} needs {} bytes, the message has {}",
-            step * height as usize,
-            data.len()
-        ));
-    }
-    let mut rgb = image::RgbImage::new(width, height);
-    for y in 0..height as usize {
-        let line = &data[y * step..y * step + row];
-        for x in 0..width as usize {
-            let px = &line[x * channels as usize..(x + 1) * channels as usize];
-            let c = match encoding {
-                "bgr8" | "bgra8" => [px[2], px[1], px[0]],
-                "mono8" | "8UC1" => [px[0]; 3],
-                _ => [px[0], px[1], px[2]],
-            };
-            rgb.put_pixel(x as u32, y as u32, image::Rgb(c));
-        }
-    }
-    let mut out = Vec::new();
-    image::DynamicImage::ImageRgb8(rgb)
-        .write_to(&mut std::io::Cursor::new(&mut out), image::ImageFormat::Png)
-        .map_err(|e| e.to_string())?;
-    Ok(out)
-}
-
-/// Checks a compressed image decodes; its format and size.
-fn probe(data: &[u8]) -> Result<(String, u32, u32), String> {
-    let format = match image::guess_format(data) {
-        Ok(image::ImageFormat::Jpeg) => "jpeg",
-        Ok(image::ImageFormat::Png) => "png",
-        Ok(other) => return Err(format!("image format {other:?} is not supported (JPEG or PNG)")),
-        Err(e) => return Err(format!("the image does not decode: {e}")),
-    };
-    let img =
-        image::load_from_memory(data).map_err(|e| format!("the image does not decode: {e}"))?;
-    Ok((format.into(), img.width(), img.height()))
-}
-
 fn stamp_or(stamp_ns: Option<i64>, log_ns: u64) -> i64 {
     match stamp_ns {
         Some(s) if s > 0 => s,
@@ -192,38 +129,98 @@ fn stamp_or(stamp_ns: Option<i64>, log_ns: u64) -> i64 {
     }
 }
 
-fn lerp_yaw(a: f64, b: f64, w: f64) -> f64 {
-    let d = (b - a + std::f64::consts::PI).rem_euclid(std::f64::consts::TAU) - std::f64::consts::PI;
-    let y = a + w * d;
-    (y + std::f64::consts::PI).rem_euclid(std::f64::consts::TAU) - std::f64::consts::PI
-}
-
-/// The pose at `t` from time-sorted samples: exact within 1 ms, interpolated between
-/// samples at most `gap` apart, else none.
-pub fn pose_at(samples: &[(i64, Pose2)], t: i64, gap_ns: i64) -> Option<(Pose2, bool)> {
-    let i = samples.partition_point(|(ts, _)| *ts < t);
-    let exact = |k: usize| {
-        samples.get(k).filter(|(ts, _)| (ts - t).abs() <= 1_000_000).map(|(_, p)| (*p, true))
-    };
-    if let Some(e) = exact(i).or_else(|| i.checked_sub(1).and_then(exact)) {
-        return Some(e);
-    }
-    let (a, b) = (samples.get(i.checked_sub(1)?)?, samples.get(i)?);
-    if b.0 - a.0 > gap_ns {
-        return None;
-    }
-    let w = (t - a.0) as f64 / (b.0 - a.0) as f64;
-    let p = Pose2 {
-        x: a.1.x + w * (b.1.x - a.1.x),
-        y: a.1.y + w * (b.1.y - a.1.y),
-        yaw: lerp_yaw(a.1.yaw, b.1.yaw, w),
-    };
-    Some((p, false))
-}
-
 impl IngestJob<'_> {
     pub async fn run(&self, paths: &[PathBuf]) -> Result<IngestSummary, IngestError> {
         let rec = read_all(paths, self.cfg.allow_truncated)?;
+        let (summary, rows, _) = self.prepare(&rec)?;
+        self.refuse_existing(&summary.run_id).await?;
+        self.commit(&summary, &rows, true).await?;
+        tracing::info!(run = %summary.run_id, frames = summary.frames, "ingested");
+        Ok(summary)
+    }
+
+    async fn refuse_existing(&self, run_id: &str) -> Result<(), IngestError> {
+        let quoted = run_id.replace('\'', "''");
+        let existing: Vec<RunRow> =
+            self.lake.read(None, &Scan::default().filter(format!("run_id = '{quoted}'"))).await?;
+        if !existing.is_empty() {
+            return Err(IngestError::Input(format!(
+                "run `{run_id}` is already in the lake; ingest under another name with --run"
+            )));
+        }
+        Ok(())
+    }
+
+    /// `--follow`: ingests a recording that is still being written. Every `poll` the file is
+    /// read again; frames up to the last pose sample (so their poses are final) are
+    /// committed, one commit per poll (the `runs` row comes with the first). Ends when the
+    /// file is complete (it ends with the MCAP magic) or has not grown for `idle`.
+    pub async fn follow(
+        &self,
+        path: &std::path::Path,
+        poll: std::time::Duration,
+        idle: std::time::Duration,
+    ) -> Result<IngestSummary, IngestError> {
+        let mut committed = 0usize;
+        let mut last_len = None;
+        let mut last_change = std::time::Instant::now();
+        let mut checked = false;
+        loop {
+            let bytes = std::fs::read(path)
+                .map_err(|e| IngestError::Io { path: path.display().to_string(), source: e })?;
+            let complete = bytes.ends_with(crate::read::MAGIC_END);
+            if last_len != Some(bytes.len()) {
+                last_len = Some(bytes.len());
+                last_change = std::time::Instant::now();
+            }
+            let timed_out = last_change.elapsed() >= idle;
+            let mut rec = Recording::default();
+            // A file being written ends in a partial record: read what is whole.
+            crate::read::read_bytes(&bytes, &path.display().to_string(), true, &mut rec)?;
+            rec.files.push(path.to_path_buf());
+            rec.messages.sort_by_key(|m| m.log_time_ns);
+            let last_poll = complete || timed_out;
+            match self.prepare(&rec) {
+                Ok((mut summary, rows, last_pose)) => {
+                    if !checked {
+                        self.refuse_existing(&summary.run_id).await?;
+                        checked = true;
+                    }
+                    let ready = rows
+                        .iter()
+                        .take_while(|r| last_poll || last_pose.is_some_and(|p| r.t.0 * 1000 <= p))
+                        .count();
+                    if ready > committed {
+                        let batch = &rows[committed..ready];
+                        summary.frames = ready;
+                        self.commit(&summary, batch, committed == 0).await?;
+                        tracing::info!(run = %summary.run_id, frames = ready, "followed");
+                        committed = ready;
+                    }
+                    if last_poll {
+                        if !complete {
+                            summary.warnings.push(format!(
+                                "{} stopped growing for {} s before it was complete",
+                                path.display(),
+                                idle.as_secs()
+                            ));
+                        }
+                        summary.frames = committed;
+                        return Ok(summary);
+                    }
+                }
+                Err(e) if last_poll => return Err(e),
+                // Not yet a camera topic or a decodable frame: the recording has just begun.
+                Err(_) => {}
+            }
+            tokio::time::sleep(poll).await;
+        }
+    }
+
+    fn prepare(
+        &self,
+        rec: &Recording,
+    ) -> Result<(IngestSummary, Vec<ObservationRow>, Option<i64>), IngestError> {
         let first = rec.files.first().cloned().unwrap_or_default();
         let run_id = match &self.cfg.run {
             Some(r) => r.clone(),
@@ -263,15 +260,6 @@ impl IngestJob<'_> {
             tracing::warn!("{w}");
             summary.warnings.push(w);
         }
-        let quoted = run_id.replace('\'', "''");
-        let existing: Vec<RunRow> =
-            self.lake.read(None, &Scan::default().filter(format!("run_id = '{quoted}'"))).await?;
-        if !existing.is_empty() {
-            return Err(IngestError::Input(format!(
-                "run `{run_id}` is already in the lake; ingest under another name with --run"
-            )));
-        }
-
         let mut frames: Vec<Frame> = Vec::new();
         let mut poses: Vec<(i64, Pose2)> = Vec::new();
         let mut scans: Vec<(i64, Option<f32>)> = Vec::new();
@@ -444,11 +432,23 @@ impl IngestJob<'_> {
             });
         }
         summary.frames = rows.len();
+        Ok((summary, rows, poses.last().map(|p| p.0)))
+    }
+
+    /// Appends `rows`, then (with `with_run`) the `runs` row last.
+    async fn commit(
+        &self,
+        summary: &IngestSummary,
+        rows: &[ObservationRow],
+        with_run: bool,
+    ) -> Result<(), IngestError> {
+        let run_id = summary.run_id.clone();
+        let files = &summary.files;
         let config_json =
-            serde_json::to_string(&serde_json::json!({ "ingest": &self.cfg, "summary": &summary }))
+            serde_json::to_string(&serde_json::json!({ "ingest": &self.cfg, "summary": summary }))
                 .map_err(|e| IngestError::Input(e.to_string()))?;
         let ctx = WriteContext::new("ingest", format!("{run_id}/ingest")).with_params(&self.cfg);
-        self.lake.append(&rows, &ctx).await?;
+        self.lake.append(rows, &ctx).await?;
         let run = RunRow {
             run_id: run_id.clone(),
             kind: "ingest".into(),
@@ -466,42 +466,9 @@ impl IngestJob<'_> {
                     .join(",")
             ),
         };
-        self.lake.append(&[run], &ctx).await?;
-        tracing::info!(run = %run_id, frames = summary.frames, "ingested");
-        Ok(summary)
-    }
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    #[test]
-    fn poses_interpolate_and_wrap() {
-        let s = vec![
-            (0, Pose2 { x: 0.0, y: 0.0, yaw: 3.0 }),
-            (100_000_000, Pose2 { x: 1.0, y: 2.0, yaw: -3.0 }),
-            (2_000_000_000, Pose2 { x: 5.0, y: 5.0, yaw: 0.0 }),
-        ];
-        let (p, exact) = pose_at(&s, 50_000_000, 500_000_000).unwrap();
-        assert!(!exact && (p.x - 0.5).abs() < 1e-9 && (p.y - 1.0).abs() < 1e-9);
-        // Halfway from 3.0 to -3.0 rad the short way round is near pi, not 0.
-        assert!(p.yaw.abs() > 3.1, "{}", p.yaw);
-        assert!(pose_at(&s, 100_500_000, 500_000_000).unwrap().1, "within 1 ms is exact");
-        assert!(pose_at(&s, 1_000_000_000, 500_000_000).is_none(), "samples too far apart");
-        assert!(pose_at(&s, 3_000_000_000, 500_000_000).is_none(), "after the last sample");
-    }
-
-    #[test]
-    fn raw_images_encode_once_as_png() {
-        let bgr = [0u8, 0, 255, 0, 255, 0]; // red, green
-        let png = encode_raw(2, 1, "bgr8", 6, &bgr).unwrap();
-        let img = image::load_from_memory(&png).unwrap().to_rgb8();
-        assert_eq!(img.get_pixel(0, 0).0, [255, 0, 0]);
-        assert_eq!(img.get_pixel(1, 0).0, [0, 255, 0]);
-        assert!(encode_raw(2, 1, "rgb8", 6, &bgr[..4]).unwrap_err().contains("needs"));
-        assert!(encode_raw(2, 1, "yuv422", 4, &bgr).unwrap_err().contains("not supported"));
-        let mono = encode_raw(1, 1, "mono8", 1, &[7]).unwrap();
-        assert_eq!(image::load_from_memory(&mono).unwrap().to_rgb8().get_pixel(0, 0).0, [7, 7, 7]);
+        if with_run {
+            self.lake.append(&[run], &ctx).await?;
+        }
+        Ok(())
     }
 }

@@ -10,13 +10,18 @@
 //! refused while a `runs` row has it).
 
 pub mod cdr;
+#[cfg(feature = "lake")]
 pub mod export;
 pub mod foxglove;
+pub mod frames;
+#[cfg(feature = "lake")]
 pub mod ingest;
 pub mod read;
 pub mod ros;
 
+#[cfg(feature = "lake")]
 pub use export::{ExportFlavour, McapExportJob};
+#[cfg(feature = "lake")]
 pub use ingest::{IngestConfig, IngestJob, IngestSummary};
 pub use read::{TopicInfo, TopicKind};
 
@@ -36,6 +41,7 @@ pub enum IngestError {
     Topics(String),
     #[error("{0}")]
     Input(String),
+    #[cfg(feature = "lake")]
     #[error(transparent)]
     Lake(#[from] alldaynav_lake::LakeError),
 }

@@ -55,6 +55,9 @@ impl TopicKind {
     }
 }
 
+/// The bytes a complete MCAP file ends with.
+pub const MAGIC_END: &[u8] = mcap::MAGIC;
+
 /// A topic found in the recording.
 #[derive(Debug, Clone, PartialEq, serde::Serialize)]
 pub struct TopicInfo {
@@ -133,6 +136,19 @@ pub fn read_file(
     let file = path.display().to_string();
     let bytes =
         std::fs::read(path).map_err(|e| IngestError::Io { path: file.clone(), source: e })?;
+    read_bytes(&bytes, &file, allow_truncated, rec)?;
+    rec.files.push(path.to_path_buf());
+    Ok(())
+}
+
+/// [`read_file`] on bytes already in memory; `file` names them in errors.
+pub fn read_bytes(
+    bytes: &[u8],
+    file: &str,
+    allow_truncated: bool,
+    rec: &mut Recording,
+) -> Result<(), IngestError> {
+    let file = file.to_string();
     if bytes.len() < 8 || &bytes[..8] != mcap::MAGIC {
         return Err(IngestError::Mcap {
             file,
@@ -145,7 +161,7 @@ pub fn read_file(
     if !complete {
         opts |= Options::IgnoreEndMagic;
     }
-    let stream = mcap::MessageStream::new_with_options(&bytes, opts)
+    let stream = mcap::MessageStream::new_with_options(bytes, opts)
         .map_err(|e| IngestError::Mcap { file: file.clone(), reason: e.to_string() })?;
     let mut n = 0usize;
     let mut fault: Option<String> = None;
@@ -198,14 +214,13 @@ pub fn read_file(
         tracing::warn!("{what}");
         rec.warnings.push(what);
     }
-    if complete && let Ok(Some(summary)) = mcap::Summary::read(&bytes) {
+    if complete && let Ok(Some(summary)) = mcap::Summary::read(bytes) {
         for idx in &summary.metadata_indexes {
-            if let Ok(md) = mcap::read::metadata(&bytes, idx) {
+            if let Ok(md) = mcap::read::metadata(bytes, idx) {
                 rec.metadata.insert(md.name.clone(), md.metadata.into_iter().collect());
             }
         }
     }
-    rec.files.push(path.to_path_buf());
     Ok(())
 }
 
