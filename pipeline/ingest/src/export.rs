@@ -184,7 +184,7 @@ impl McapExportJob<'_> {
         };
         let mut poses = 0;
         for o in obs {
-            let t_ns = (o.t.0.max(0) as u64) * 1000;
+            let t_ns = (o.t.0.max(0) as u64).saturating_mul(1000);
             let stamp = Header { stamp_ns: t_ns as i64, frame_id: "camera".into() };
             let format = if o.image_format == "png" { "png" } else { "jpeg" };
             let img = match self.flavour {

@@ -22,8 +22,10 @@ impl Timestamp {
     pub fn from_ns(ns: i64) -> Self {
         Self { seconds: ns.div_euclid(1_000_000_000), nanos: ns.rem_euclid(1_000_000_000) as i32 }
     }
+    /// Nanoseconds, saturating: a corrupt timestamp must not overflow (found by the
+    /// `foxglove_messages` fuzz target).
     pub fn ns(&self) -> i64 {
-        self.seconds * 1_000_000_000 + self.nanos as i64
+        self.seconds.saturating_mul(1_000_000_000).saturating_add(i64::from(self.nanos))
     }
 }
 
@@ -262,7 +264,7 @@ fn json_stamp(v: &serde_json::Value) -> Option<i64> {
     let t = v.get("timestamp")?;
     let sec = t.get("sec").or_else(|| t.get("seconds"))?.as_i64()?;
     let nsec = t.get("nsec").or_else(|| t.get("nanos")).and_then(|n| n.as_i64()).unwrap_or(0);
-    Some(sec * 1_000_000_000 + nsec)
+    Some(sec.saturating_mul(1_000_000_000).saturating_add(nsec))
 }
 
 fn json_bytes(v: &serde_json::Value, key: &str) -> Result<Vec<u8>, IngestError> {
@@ -411,6 +413,10 @@ mod tests {
         assert_eq!(t, Some(1_000_000_000));
         assert!((p.yaw - std::f64::consts::FRAC_PI_2).abs() < 1e-6 && p.x == 1.0);
         assert!(decode_pose("cbor", j).is_err());
+        // Out-of-range stamps saturate instead of overflowing (a fuzz finding).
+        assert_eq!(Timestamp { seconds: i64::MAX, nanos: 5 }.ns(), i64::MAX);
+        let j = br#"{"timestamp":{"sec":9223372036854775807,"nsec":9},"pose":{}}"#;
+        assert_eq!(decode_pose("json", j).unwrap().0, Some(i64::MAX));
         assert!(decode_image("foxglove.RawImage", "json", b"{").is_err());
     }
 }

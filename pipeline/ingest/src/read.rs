@@ -4,8 +4,6 @@
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
-use mcap::read::Options;
-
 use crate::IngestError;
 
 /// What a topic carries, from its schema name and message encoding.
@@ -157,17 +155,27 @@ pub fn read_bytes(
     }
     // Whole files end with the magic; one still being written (or cut off) does not.
     let complete = bytes.ends_with(mcap::MAGIC);
-    let mut opts = enumset::EnumSet::only(Options::ValidateChunkCrcs);
-    if !complete {
-        opts |= Options::IgnoreEndMagic;
-    }
-    let stream = mcap::MessageStream::new_with_options(bytes, opts)
-        .map_err(|e| IngestError::Mcap { file: file.clone(), reason: e.to_string() })?;
+    // The sans-io reader with a record length limit: mcap 0.26's `MessageStream` applies no
+    // limit inside chunks, so a corrupt record length there made it allocate that length and
+    // abort the process (found by the `mcap_read` fuzz target).
+    let mut reader = mcap::sans_io::MessageReader::new_with_options(
+        mcap::sans_io::LinearReaderOptions::default()
+            .with_record_length_limit(MAX_RECORD_BYTES)
+            .with_skip_end_magic(!complete)
+            .with_validate_chunk_crcs(true),
+    );
+    let mut rest = bytes;
     let mut n = 0usize;
     let mut fault: Option<String> = None;
-    for m in stream {
-        match m {
-            Ok(m) => {
+    while let Some(event) = reader.next_event() {
+        match event {
+            Ok(mcap::sans_io::MessageReadEvent::ReadRequest(need)) => {
+                let len = need.min(rest.len());
+                reader.insert(len).copy_from_slice(&rest[..len]);
+                reader.notify_read(len);
+                rest = &rest[len..];
+            }
+            Ok(mcap::sans_io::MessageReadEvent::Message(m)) => {
                 let topic = m.channel.topic.clone();
                 let info = rec.topics.entry(topic.clone()).or_insert_with(|| {
                     let schema =
@@ -224,6 +232,10 @@ pub fn read_bytes(
     Ok(())
 }
 
+/// The largest record (and decompressed chunk) an ingest reads. rosbag2 and Foxglove write
+/// chunks of about 1 MiB and frames far smaller; a length beyond this is a corrupt header.
+pub const MAX_RECORD_BYTES: usize = 256 << 20;
+
 /// Reads every file, then orders all messages by log time (a stable sort, so messages of
 /// one time keep file order).
 pub fn read_all(paths: &[PathBuf], allow_truncated: bool) -> Result<Recording, IngestError> {
@@ -252,5 +264,33 @@ mod tests {
         );
         assert_eq!(TopicKind::classify("std_msgs/msg/String", "cdr"), TopicKind::Other);
         assert_eq!(TopicKind::classify("sensor_msgs/msg/Image", "ros1"), TopicKind::Other);
+    }
+}
+
+#[cfg(test)]
+mod fuzz_findings {
+    use super::*;
+
+    /// A record inside a chunk that declares an enormous length: once an abort on
+    /// allocation, now an error naming the file.
+    #[test]
+    fn huge_record_inside_a_chunk_is_an_error() {
+        let b = include_bytes!("../testdata/fuzz-mcap-huge-record.mcap");
+        let mut rec = Recording::default();
+        let e = read_bytes(b, "crash.mcap", false, &mut rec).unwrap_err().to_string();
+        assert!(e.contains("crash.mcap") && e.contains("--allow-truncated"), "{e}");
+        let mut rec = Recording::default();
+        read_bytes(b, "crash.mcap", true, &mut rec).unwrap();
+        assert_eq!(rec.warnings.len(), 1);
+    }
+
+    #[test]
+    fn foxglove_stamp_overflow_is_not_a_panic() {
+        let b = include_bytes!("../testdata/fuzz-foxglove-stamp-overflow.bin");
+        for enc in ["protobuf", "json"] {
+            let _ = crate::foxglove::decode_image("foxglove.CompressedImage", enc, b);
+            let _ = crate::foxglove::decode_image("foxglove.RawImage", enc, b);
+            let _ = crate::foxglove::decode_pose(enc, b);
+        }
     }
 }
