@@ -340,7 +340,7 @@ async fn follow_ingests_a_growing_recording() {
         .spawn()
         .unwrap();
     for part in [2, 3, 4] {
-        std::thread::sleep(std::time::Duration::from_millis(700));
+        tokio::time::sleep(std::time::Duration::from_millis(700)).await;
         std::fs::write(&growing, &bytes[..bytes.len() * part / 4]).unwrap();
     }
     let out = child.wait_with_output().unwrap();

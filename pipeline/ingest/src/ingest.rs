@@ -230,7 +230,7 @@ impl IngestJob<'_> {
                 .unwrap_or_else(|| "ingest".into()),
         };
         let files: Vec<String> = rec.files.iter().map(|f| f.display().to_string()).collect();
-        let image_topic = pick(&rec, self.cfg.image_topic.as_deref(), "camera image", "--image-topic", TopicKind::is_image)?
+        let image_topic = pick(rec, self.cfg.image_topic.as_deref(), "camera image", "--image-topic", TopicKind::is_image)?
             .ok_or_else(|| {
                 IngestError::Topics(format!(
                     "no camera image topic in {} (looked for sensor_msgs/msg/CompressedImage, sensor_msgs/msg/Image, foxglove.CompressedImage, foxglove.RawImage); topics found: {}",
@@ -239,9 +239,9 @@ impl IngestJob<'_> {
                 ))
             })?;
         let pose_topic =
-            pick(&rec, self.cfg.pose_topic.as_deref(), "pose", "--pose-topic", TopicKind::is_pose)?;
+            pick(rec, self.cfg.pose_topic.as_deref(), "pose", "--pose-topic", TopicKind::is_pose)?;
         let scan_topic =
-            pick(&rec, None, "laser scan", "(one laser topic)", |k| k == TopicKind::RosLaserScan)?;
+            pick(rec, None, "laser scan", "(one laser topic)", |k| k == TopicKind::RosLaserScan)?;
         let mut summary = IngestSummary {
             run_id: run_id.clone(),
             files: files.clone(),
