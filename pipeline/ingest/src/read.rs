@@ -158,6 +158,93 @@ pub fn read_bytes(
     // The sans-io reader with a record length limit: mcap 0.26's `MessageStream` applies no
     // limit inside chunks, so a corrupt record length there made it allocate that length and
     // abort the process (found by the `mcap_read` fuzz target).
+    if let Some(reason) = bad_uncompressed_chunk(bytes, complete) {
+        return fail(&file, 0, reason, allow_truncated, rec);
+    }
+    let read = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
+        read_messages(bytes, complete, rec)
+    }));
+    let (n, mut fault) = match read {
+        Ok(r) => r,
+        // A backstop: the reader's own arithmetic on a malformed record.
+        Err(_) => (0, Some("the MCAP reader failed on a malformed record".to_string())),
+    };
+    if !complete && fault.is_none() {
+        fault = Some(
+            "the file does not end with the MCAP magic (cut off or still being written)".into(),
+        );
+    }
+    if let Some(reason) = fault {
+        fail(&file, n, reason, allow_truncated, rec)?;
+    }
+    if complete && let Ok(Some(summary)) = mcap::Summary::read(bytes) {
+        for idx in &summary.metadata_indexes {
+            if let Ok(md) = mcap::read::metadata(bytes, idx) {
+                rec.metadata.insert(md.name.clone(), md.metadata.into_iter().collect());
+            }
+        }
+    }
+    Ok(())
+}
+
+/// A damaged file: an error naming it, or with `allow_truncated` a warning.
+fn fail(
+    file: &str,
+    n: usize,
+    reason: String,
+    allow_truncated: bool,
+    rec: &mut Recording,
+) -> Result<(), IngestError> {
+    if !allow_truncated {
+        return Err(IngestError::Mcap {
+            file: file.to_string(),
+            reason: format!(
+                "unreadable after {n} messages ({reason}); pass --allow-truncated to keep the messages before the fault"
+            ),
+        });
+    }
+    let what = format!("{file}: unreadable after {n} messages: {reason}");
+    tracing::warn!("{what}");
+    rec.warnings.push(what);
+    Ok(())
+}
+
+/// A record inside an uncompressed chunk that runs past the chunk's end. mcap 0.26 subtracts
+/// its length from what is left of the chunk without a check (an overflow panic, found by
+/// the `mcap_read` fuzz target), so such chunks are refused first.
+fn bad_uncompressed_chunk(bytes: &[u8], complete: bool) -> Option<String> {
+    let opts = if complete { Default::default() } else { enumset_ignore_end_magic() };
+    let reader = mcap::read::LinearReader::new_with_options(bytes, opts).ok()?;
+    for (i, record) in reader.enumerate() {
+        let Ok(record) = record else { break };
+        let mcap::records::Record::Chunk { header, data } = record else { continue };
+        if !header.compression.is_empty() {
+            continue;
+        }
+        let mut rest: &[u8] = &data;
+        while !rest.is_empty() {
+            if rest.len() < 9 {
+                return Some(format!("chunk at record {i} ends inside a record header"));
+            }
+            let len = u64::from_le_bytes(rest[1..9].try_into().unwrap_or([0xff; 8]));
+            if len > (rest.len() - 9) as u64 {
+                return Some(format!(
+                    "a record in the chunk at record {i} declares {len} bytes, more than the chunk holds"
+                ));
+            }
+            rest = &rest[9 + len as usize..];
+        }
+    }
+    None
+}
+
+fn enumset_ignore_end_magic() -> enumset::EnumSet<mcap::read::Options> {
+    enumset::EnumSet::only(mcap::read::Options::IgnoreEndMagic)
+}
+
+/// The messages of a whole file through the sans-io reader: how many were read, and the
+/// fault that stopped it.
+fn read_messages(bytes: &[u8], complete: bool, rec: &mut Recording) -> (usize, Option<String>) {
     let mut reader = mcap::sans_io::MessageReader::new_with_options(
         mcap::sans_io::LinearReaderOptions::default()
             .with_record_length_limit(MAX_RECORD_BYTES)
@@ -204,32 +291,7 @@ pub fn read_bytes(
             }
         }
     }
-    if !complete && fault.is_none() {
-        fault = Some(
-            "the file does not end with the MCAP magic (cut off or still being written)".into(),
-        );
-    }
-    if let Some(reason) = fault {
-        let what = format!("{file}: unreadable after {n} messages: {reason}");
-        if !allow_truncated {
-            return Err(IngestError::Mcap {
-                file,
-                reason: format!(
-                    "unreadable after {n} messages ({reason}); pass --allow-truncated to keep the messages before the fault"
-                ),
-            });
-        }
-        tracing::warn!("{what}");
-        rec.warnings.push(what);
-    }
-    if complete && let Ok(Some(summary)) = mcap::Summary::read(bytes) {
-        for idx in &summary.metadata_indexes {
-            if let Ok(md) = mcap::read::metadata(bytes, idx) {
-                rec.metadata.insert(md.name.clone(), md.metadata.into_iter().collect());
-            }
-        }
-    }
-    Ok(())
+    (n, fault)
 }
 
 /// The largest record (and decompressed chunk) an ingest reads. rosbag2 and Foxglove write
@@ -282,6 +344,16 @@ mod fuzz_findings {
         let mut rec = Recording::default();
         read_bytes(b, "crash.mcap", true, &mut rec).unwrap();
         assert_eq!(rec.warnings.len(), 1);
+    }
+
+    /// A record in an uncompressed chunk longer than the chunk: once an overflow panic in
+    /// mcap, now an error.
+    #[test]
+    fn record_overrunning_an_uncompressed_chunk_is_an_error() {
+        let b = include_bytes!("../testdata/fuzz-mcap-chunk-overrun.mcap");
+        let mut rec = Recording::default();
+        let e = read_bytes(b, "overrun.mcap", false, &mut rec).unwrap_err().to_string();
+        assert!(e.contains("overrun.mcap"), "{e}");
     }
 
     #[test]
