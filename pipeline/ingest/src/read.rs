@@ -158,7 +158,7 @@ pub fn read_bytes(
     // The sans-io reader with a record length limit: mcap 0.26's `MessageStream` applies no
     // limit inside chunks, so a corrupt record length there made it allocate that length and
     // abort the process (found by the `mcap_read` fuzz target).
-    if let Some(reason) = bad_uncompressed_chunk(bytes, complete) {
+    if let Some(reason) = bad_uncompressed_chunk(bytes) {
         return fail(&file, 0, reason, allow_truncated, rec);
     }
     let read = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
@@ -209,37 +209,62 @@ fn fail(
     Ok(())
 }
 
-/// A record inside an uncompressed chunk that runs past the chunk's end. mcap 0.26 subtracts
-/// its length from what is left of the chunk without a check (an overflow panic, found by
-/// the `mcap_read` fuzz target), so such chunks are refused first.
-fn bad_uncompressed_chunk(bytes: &[u8], complete: bool) -> Option<String> {
-    let opts = if complete { Default::default() } else { enumset_ignore_end_magic() };
-    let reader = mcap::read::LinearReader::new_with_options(bytes, opts).ok()?;
-    for (i, record) in reader.enumerate() {
-        let Ok(record) = record else { break };
-        let mcap::records::Record::Chunk { header, data } = record else { continue };
-        if !header.compression.is_empty() {
-            continue;
-        }
-        let mut rest: &[u8] = &data;
-        while !rest.is_empty() {
-            if rest.len() < 9 {
-                return Some(format!("chunk at record {i} ends inside a record header"));
-            }
-            let len = u64::from_le_bytes(rest[1..9].try_into().unwrap_or([0xff; 8]));
-            if len > (rest.len() - 9) as u64 {
+/// A chunk whose layout does not add up: a record inside an uncompressed chunk that runs
+/// past the chunk's end (mcap 0.26 subtracts its length from what is left of the chunk
+/// without a check, an overflow panic found by the `mcap_read` fuzz target), or a header
+/// whose fields run past the record. Scanned by hand, not with mcap's parser, so a damaged
+/// record before the chunk cannot hide it.
+fn bad_uncompressed_chunk(bytes: &[u8]) -> Option<String> {
+    const CHUNK: u8 = 0x06;
+    let u64_at = |b: &[u8], at: usize| -> Option<u64> {
+        b.get(at..at.saturating_add(8)).map(|s| u64::from_le_bytes(s.try_into().unwrap_or([0; 8])))
+    };
+    let mut pos = mcap::MAGIC.len();
+    while let (Some(&op), Some(len)) = (bytes.get(pos), u64_at(bytes, pos + 1)) {
+        let start = pos + 9;
+        let Some(end) = usize::try_from(len).ok().and_then(|l| start.checked_add(l)) else {
+            break;
+        };
+        // A chunk cut off by the end of the file is still checked as far as it goes.
+        let cut = end > bytes.len();
+        let Some(body) = bytes.get(start..end.min(bytes.len())) else { break };
+        if op == CHUNK {
+            // start, end, uncompressed size (u64 each), CRC (u32), compression (string),
+            // compressed size (u64), records.
+            let name_len =
+                body.get(28..32).map(|s| u32::from_le_bytes(s.try_into().unwrap_or([0; 4])));
+            let Some(name_len) = name_len else { break };
+            let name_end = 32usize.saturating_add(name_len as usize);
+            let Some(compressed) = u64_at(body, name_end) else { break };
+            let Some(records) = body.get(name_end.saturating_add(8)..) else { break };
+            if !cut && compressed > records.len() as u64 {
                 return Some(format!(
-                    "a record in the chunk at record {i} declares {len} bytes, more than the chunk holds"
+                    "the chunk at byte {pos} declares {compressed} compressed bytes and holds {}",
+                    records.len()
                 ));
             }
-            rest = &rest[9 + len as usize..];
+            if name_len == 0 {
+                let mut remaining = compressed;
+                let mut rest = &records[..records.len().min(compressed as usize)];
+                while remaining > 0 && rest.len() >= 9 {
+                    let inner = u64_at(rest, 1).unwrap_or(u64::MAX);
+                    if inner.saturating_add(9) > remaining {
+                        return Some(format!(
+                            "a record in the uncompressed chunk at byte {pos} runs past the chunk's end"
+                        ));
+                    }
+                    remaining -= inner.saturating_add(9);
+                    let Some(next) = rest.get((inner as usize).saturating_add(9)..) else { break };
+                    rest = next;
+                }
+            }
         }
+        if cut {
+            break;
+        }
+        pos = end;
     }
     None
-}
-
-fn enumset_ignore_end_magic() -> enumset::EnumSet<mcap::read::Options> {
-    enumset::EnumSet::only(mcap::read::Options::IgnoreEndMagic)
 }
 
 /// The messages of a whole file through the sans-io reader: how many were read, and the
@@ -350,10 +375,22 @@ mod fuzz_findings {
     /// mcap, now an error.
     #[test]
     fn record_overrunning_an_uncompressed_chunk_is_an_error() {
-        let b = include_bytes!("../testdata/fuzz-mcap-chunk-overrun.mcap");
+        for b in [
+            &include_bytes!("../testdata/fuzz-mcap-chunk-overrun.mcap")[..],
+            &include_bytes!("../testdata/fuzz-mcap-chunk-overrun-2.mcap")[..],
+        ] {
+            let mut rec = Recording::default();
+            let e = read_bytes(b, "overrun.mcap", false, &mut rec).unwrap_err().to_string();
+            assert!(e.contains("overrun.mcap") && e.contains("chunk"), "{e}");
+        }
+    }
+
+    /// Lengths near u64::MAX in a chunk header: the pre-scan itself must not overflow.
+    #[test]
+    fn pre_scan_lengths_saturate() {
+        let b = include_bytes!("../testdata/fuzz-mcap-scan-overflow.mcap");
         let mut rec = Recording::default();
-        let e = read_bytes(b, "overrun.mcap", false, &mut rec).unwrap_err().to_string();
-        assert!(e.contains("overrun.mcap"), "{e}");
+        let _ = read_bytes(b, "overflow.mcap", true, &mut rec);
     }
 
     #[test]
