@@ -161,9 +161,7 @@ pub fn read_bytes(
     if let Some(reason) = bad_uncompressed_chunk(bytes) {
         return fail(&file, 0, reason, allow_truncated, rec);
     }
-    let read = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
-        read_messages(bytes, complete, rec)
-    }));
+    let read = quietly(|| read_messages(bytes, complete, rec));
     let (n, mut fault) = match read {
         Ok(r) => r,
         // A backstop: the reader's own arithmetic on a malformed record.
@@ -185,6 +183,31 @@ pub fn read_bytes(
         }
     }
     Ok(())
+}
+
+thread_local! {
+    static QUIET: std::cell::Cell<bool> = const { std::cell::Cell::new(false) };
+}
+
+/// Runs `f` catching a panic without printing it: mcap 0.26 still has unchecked arithmetic
+/// on some malformed uncompressed chunks that the pre-scan does not foresee (overflow
+/// panics in builds with overflow checks; found by the `mcap_read` fuzz target), and such a
+/// file is a damaged file to report, not a crash. The panic hook is wrapped once; panics
+/// outside `quietly` go to the previous hook as before.
+fn quietly<T>(f: impl FnOnce() -> T) -> std::thread::Result<T> {
+    static HOOK: std::sync::Once = std::sync::Once::new();
+    HOOK.call_once(|| {
+        let previous = std::panic::take_hook();
+        std::panic::set_hook(Box::new(move |info| {
+            if !QUIET.with(std::cell::Cell::get) {
+                previous(info);
+            }
+        }));
+    });
+    QUIET.with(|q| q.set(true));
+    let r = std::panic::catch_unwind(std::panic::AssertUnwindSafe(f));
+    QUIET.with(|q| q.set(false));
+    r
 }
 
 /// A damaged file: an error naming it, or with `allow_truncated` a warning.
@@ -383,6 +406,15 @@ mod fuzz_findings {
             let e = read_bytes(b, "overrun.mcap", false, &mut rec).unwrap_err().to_string();
             assert!(e.contains("overrun.mcap") && e.contains("chunk"), "{e}");
         }
+    }
+
+    /// A malformed chunk the pre-scan misses: mcap panics inside, the read reports it.
+    #[test]
+    fn reader_panics_become_errors() {
+        let b = include_bytes!("../testdata/fuzz-mcap-chunk-overrun-3.mcap");
+        let mut rec = Recording::default();
+        let e = read_bytes(b, "panic.mcap", false, &mut rec).unwrap_err().to_string();
+        assert!(e.contains("panic.mcap"), "{e}");
     }
 
     /// Lengths near u64::MAX in a chunk header: the pre-scan itself must not overflow.
