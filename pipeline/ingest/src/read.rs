@@ -175,11 +175,23 @@ pub fn read_bytes(
     if let Some(reason) = fault {
         fail(&file, n, reason, allow_truncated, rec)?;
     }
-    if complete && let Ok(Some(summary)) = mcap::Summary::read(bytes) {
-        for idx in &summary.metadata_indexes {
-            if let Ok(md) = mcap::read::metadata(bytes, idx) {
-                rec.metadata.insert(md.name.clone(), md.metadata.into_iter().collect());
+    if complete {
+        // The summary goes through the same reader code; a summary that breaks it only
+        // costs the metadata.
+        let metadata = quietly(|| {
+            let mut out = Vec::new();
+            if let Ok(Some(summary)) = mcap::Summary::read(bytes) {
+                for idx in &summary.metadata_indexes {
+                    if let Ok(md) = mcap::read::metadata(bytes, idx) {
+                        out.push((md.name.clone(), md.metadata.into_iter().collect()));
+                    }
+                }
             }
+            out
+        });
+        match metadata {
+            Ok(found) => rec.metadata.extend(found),
+            Err(_) => rec.warnings.push(format!("{file}: the summary section is unreadable")),
         }
     }
     Ok(())
@@ -415,6 +427,10 @@ mod fuzz_findings {
         let mut rec = Recording::default();
         let e = read_bytes(b, "panic.mcap", false, &mut rec).unwrap_err().to_string();
         assert!(e.contains("panic.mcap"), "{e}");
+        // The same in the summary section: the messages stand, the metadata is lost.
+        let b = include_bytes!("../testdata/fuzz-mcap-summary-overrun.mcap");
+        let mut rec = Recording::default();
+        let _ = read_bytes(b, "summary.mcap", true, &mut rec);
     }
 
     /// Lengths near u64::MAX in a chunk header: the pre-scan itself must not overflow.
