@@ -364,3 +364,84 @@ async fn follow_ingests_a_growing_recording() {
     let whole = frames(l2.to_str().unwrap(), "live").await;
     assert_eq!(live, whole);
 }
+
+/// `export lerobot`: the LeRobot v3.0 layout, read back by pyarrow.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn lerobot_export_reads_back_in_pyarrow() {
+    let tmp = tempfile::tempdir().unwrap();
+    let l = tmp.path().join("lake");
+    let l = l.to_str().unwrap();
+    ok(&alldaynav(&[
+        "--lake",
+        l,
+        "sim",
+        "episodes",
+        "--scene",
+        "S1",
+        "--episodes",
+        "3",
+        "--seed",
+        "3",
+    ]));
+    let out = tmp.path().join("lerobot");
+    let said = ok(&alldaynav(&[
+        "--lake",
+        l,
+        "export",
+        "lerobot",
+        "--run",
+        "sim-expert",
+        "--out",
+        out.to_str().unwrap(),
+    ]));
+    assert!(said.contains("3 episodes, 89 frames"), "{said}");
+    let e = err(&alldaynav(&[
+        "--lake",
+        l,
+        "export",
+        "lerobot",
+        "--run",
+        "sim-expert",
+        "--out",
+        out.to_str().unwrap(),
+    ]));
+    assert!(e.contains("already holds"), "{e}");
+    let info: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("meta/info.json")).unwrap())
+            .unwrap();
+    assert_eq!(info["codebase_version"], "v3.0");
+    assert_eq!(info["total_frames"], 89);
+    assert_eq!(info["features"]["observation.image"]["shape"], serde_json::json!([96, 128, 3]));
+    let check = r#"
+import sys, pyarrow.parquet as pq
+root = sys.argv[1]
+d = pq.read_table(f"{root}/data/chunk-000/file-000.parquet")
+assert d.num_rows == 89, d.num_rows
+cols = set(d.column_names)
+for c in ["observation.image", "observation.state", "action", "timestamp", "frame_index", "episode_index", "index", "task_index"]:
+    assert c in cols, c
+img = d.column("observation.image")[0].as_py()
+assert img["bytes"][:2] == b"\xff\xd8", "a JPEG"
+assert len(d.column("observation.state")[0].as_py()) == 3
+e = pq.read_table(f"{root}/meta/episodes/chunk-000/file-000.parquet").to_pylist()
+assert [r["length"] for r in e] == [r["dataset_to_index"] - r["dataset_from_index"] for r in e]
+assert e[0]["dataset_from_index"] == 0 and e[-1]["dataset_to_index"] == 89
+t = pq.read_table(f"{root}/meta/tasks.parquet").to_pylist()
+assert len(t) >= 1 and all(r["task"] for r in t)
+print("ok", d.num_rows, len(e), len(t))
+"#;
+    let o = Command::new("python3").args(["-c", check, out.to_str().unwrap()]).output();
+    match o {
+        Ok(o) if o.status.success() => {
+            assert!(String::from_utf8_lossy(&o.stdout).starts_with("ok 89 3"));
+        }
+        Ok(o)
+            if !crate::required()
+                && String::from_utf8_lossy(&o.stderr).contains("No module named") =>
+        {
+            eprintln!("skipped: pyarrow missing (scripts/setup.sh installs it)");
+        }
+        Ok(o) => panic!("pyarrow check failed: {}", String::from_utf8_lossy(&o.stderr)),
+        Err(e) => assert!(!crate::required(), "python3: {e}"),
+    }
+}

@@ -44,7 +44,7 @@ pub enum Command {
     #[command(subcommand)]
     Train(crate::models_cmd::TrainCommand),
     Ingest(crate::ingest_cmd::IngestArgs),
-    /// Export a run for robot tools (MCAP).
+    /// Export a run for robot tools (MCAP, LeRobot).
     #[command(subcommand)]
     Export(crate::ingest_cmd::ExportCommand),
     /// Evaluate and calibrate models against the simulator's ground truth.

@@ -69,6 +69,16 @@ pub enum ExportCommand {
         #[arg(long)]
         split_every: Option<usize>,
     },
+    /// A run as a LeRobot v3.0 dataset (images as an `image` feature in Parquet, state =
+    /// pose, action = motion to the next frame).
+    ///
+    /// Example: alldaynav export lerobot --run sim-expert --out out/lerobot
+    Lerobot {
+        #[arg(long)]
+        run: String,
+        #[arg(long)]
+        out: PathBuf,
+    },
 }
 
 pub async fn ingest(args: IngestArgs, lake_uri: &str) -> Result<()> {
@@ -134,6 +144,21 @@ pub async fn export(cmd: ExportCommand, lake_uri: &str) -> Result<()> {
             };
             let s = job.run(&run, &out).await?;
             println!("wrote {} frames and {} poses to {}", s.frames, s.poses, s.files.join(", "));
+            Ok(())
+        }
+        ExportCommand::Lerobot { run, out } => {
+            let lake =
+                alldaynav_lake::Lake::open(lake_uri, alldaynav_lake::LakeOptions::from_env())
+                    .await?;
+            let s = alldaynav_ingest::lerobot::export_lerobot(&lake, &run, &out).await?;
+            println!(
+                "wrote a LeRobot v3.0 dataset to {}: {} episodes, {} frames, {} tasks, {} fps",
+                out.display(),
+                s.episodes,
+                s.frames,
+                s.tasks,
+                s.fps
+            );
             Ok(())
         }
     }

@@ -16,6 +16,8 @@ pub mod foxglove;
 pub mod frames;
 #[cfg(feature = "lake")]
 pub mod ingest;
+#[cfg(feature = "lake")]
+pub mod lerobot;
 pub mod read;
 pub mod ros;
 
