@@ -153,8 +153,9 @@ impl IngestJob<'_> {
 
     /// `--follow`: ingests a recording that is still being written. Every `poll` the file is
     /// read again; frames up to the last pose sample (so their poses are final) are
-    /// committed, one commit per poll (the `runs` row comes with the first). Ends when the
-    /// file is complete (it ends with the MCAP magic) or has not grown for `idle`.
+    /// committed, one commit per poll (the `runs` row comes with the first; a recording
+    /// without a pose topic commits when it ends). Ends when the file is complete (it ends
+    /// with the MCAP magic) or has not grown for `idle`.
     pub async fn follow(
         &self,
         path: &std::path::Path,
