@@ -474,44 +474,4 @@ mod tests {
         let d = (a - b).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap();
         assert!(d < 1e-5, "{d}");
     }
-
-    #[test]
-    #[allow(clippy::print_stderr)] // a timing aid prints its figures
-    #[ignore = "timing aid, not a test: prints forward/backward times of the image tower"]
-    fn profile_image_tower() {
-        let dev = Device::Cpu;
-        let vm = candle_nn::VarMap::new();
-        let cfg = SceneClipConfig::default();
-        let m = SceneClip::new(&cfg, VarBuilder::from_varmap(&vm, DType::F32, &dev)).unwrap();
-        let x = Tensor::rand(0f32, 1.0, (128, 96, 128, 3), &dev).unwrap();
-        let im = &m.image;
-        let lap = |what: &str, t: &mut std::time::Instant| {
-            eprintln!("  {what}: {:?}", t.elapsed());
-            *t = std::time::Instant::now();
-        };
-        let mut t = std::time::Instant::now();
-        let a = (&x - 0.5).unwrap();
-        lap("centre", &mut t);
-        let a = im.stem.forward(&a).unwrap();
-        lap("stem", &mut t);
-        let a = a.relu().unwrap();
-        lap("relu", &mut t);
-        let a = im.merge1.forward(&a).unwrap().relu().unwrap();
-        lap("merge1", &mut t);
-        let cols = a.contiguous().unwrap().apply_op1(Im2Col3x3).unwrap();
-        lap("im2col1", &mut t);
-        let (b, h, w, c) = a.dims4().unwrap();
-        let y = im.conv1.proj.forward(&cols.reshape((b * h * w, 9 * c)).unwrap()).unwrap();
-        lap("conv1 matmul", &mut t);
-        let _ = y.relu().unwrap();
-        lap("relu", &mut t);
-        for _ in 0..3 {
-            let t = std::time::Instant::now();
-            let y = m.image_features(&x).unwrap();
-            let f = t.elapsed();
-            let t = std::time::Instant::now();
-            let _g = y.sum_all().unwrap().backward().unwrap();
-            eprintln!("forward {f:?} backward {:?}", t.elapsed());
-        }
-    }
 }
