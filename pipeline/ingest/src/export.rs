@@ -130,44 +130,31 @@ impl McapExportJob<'_> {
         };
         let mut w = opts.create(std::io::BufWriter::new(file)).map_err(|e| mcap_err(path, e))?;
         let none = BTreeMap::new();
+        let mut channel = |ty: &str, topic: &str| -> Result<u16, IngestError> {
+            let (schema_encoding, schema, encoding) = match self.flavour {
+                ExportFlavour::Foxglove => (
+                    "protobuf",
+                    crate::foxglove::descriptor_set(ty).unwrap_or_default(),
+                    "protobuf",
+                ),
+                ExportFlavour::Ros2 => {
+                    ("ros2msg", ros::schema_text(ty).unwrap_or_default().into_bytes(), "cdr")
+                }
+            };
+            let s = w.add_schema(ty, schema_encoding, &schema).map_err(|e| mcap_err(path, e))?;
+            w.add_channel(s, topic, encoding, &none).map_err(|e| mcap_err(path, e))
+        };
         let (img_ch, pose_ch, scan_ch) = match self.flavour {
-            ExportFlavour::Foxglove => {
-                let s = w
-                    .add_schema(
-                        "foxglove.CompressedImage",
-                        "protobuf",
-                        &crate::foxglove::descriptor_set("foxglove.CompressedImage")
-                            .unwrap_or_default(),
-                    )
-                    .map_err(|e| mcap_err(path, e))?;
-                let img = w
-                    .add_channel(s, "/camera", "protobuf", &none)
-                    .map_err(|e| mcap_err(path, e))?;
-                let s = w
-                    .add_schema(
-                        "foxglove.PoseInFrame",
-                        "protobuf",
-                        &crate::foxglove::descriptor_set("foxglove.PoseInFrame")
-                            .unwrap_or_default(),
-                    )
-                    .map_err(|e| mcap_err(path, e))?;
-                let pose =
-                    w.add_channel(s, "/pose", "protobuf", &none).map_err(|e| mcap_err(path, e))?;
-                (img, pose, None)
-            }
-            ExportFlavour::Ros2 => {
-                let mut ch = |ty: &str, topic: &str| -> Result<u16, IngestError> {
-                    let text = ros::schema_text(ty).unwrap_or_default();
-                    let s = w
-                        .add_schema(ty, "ros2msg", text.as_bytes())
-                        .map_err(|e| mcap_err(path, e))?;
-                    w.add_channel(s, topic, "cdr", &none).map_err(|e| mcap_err(path, e))
-                };
-                let img = ch("sensor_msgs/msg/CompressedImage", "/camera/image/compressed")?;
-                let pose = ch("nav_msgs/msg/Odometry", "/odom")?;
-                let scan = ch("sensor_msgs/msg/LaserScan", "/scan")?;
-                (img, pose, Some(scan))
-            }
+            ExportFlavour::Foxglove => (
+                channel("foxglove.CompressedImage", "/camera")?,
+                channel("foxglove.PoseInFrame", "/pose")?,
+                None,
+            ),
+            ExportFlavour::Ros2 => (
+                channel("sensor_msgs/msg/CompressedImage", "/camera/image/compressed")?,
+                channel("nav_msgs/msg/Odometry", "/odom")?,
+                Some(channel("sensor_msgs/msg/LaserScan", "/scan")?),
+            ),
         };
         let mut seq = 0u32;
         let mut put = |w: &mut mcap::Writer<_>,

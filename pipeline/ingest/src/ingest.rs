@@ -88,6 +88,27 @@ struct Frame {
     height: u32,
 }
 
+impl Frame {
+    /// A JPEG or PNG kept as recorded, once it is known to decode.
+    fn compressed(t_ns: i64, image: Vec<u8>) -> Result<Self, String> {
+        let (format, width, height) = probe(&image)?;
+        Ok(Self { t_ns, image, format, width, height })
+    }
+
+    /// A raw image, encoded once as PNG.
+    fn raw(
+        t_ns: i64,
+        width: u32,
+        height: u32,
+        encoding: &str,
+        step: u32,
+        data: &[u8],
+    ) -> Result<Self, String> {
+        let image = encode_raw(width, height, encoding, step, data)?;
+        Ok(Self { t_ns, image, format: "png".into(), width, height })
+    }
+}
+
 fn pick(
     rec: &Recording,
     named: Option<&str>,
@@ -169,7 +190,7 @@ impl IngestJob<'_> {
         loop {
             let bytes = std::fs::read(path)
                 .map_err(|e| IngestError::Io { path: path.display().to_string(), source: e })?;
-            let complete = bytes.ends_with(crate::read::MAGIC_END);
+            let complete = bytes.ends_with(mcap::MAGIC);
             if last_len != Some(bytes.len()) {
                 last_len = Some(bytes.len());
                 last_change = std::time::Instant::now();
@@ -282,43 +303,30 @@ impl IngestJob<'_> {
                 match kind {
                     TopicKind::RosCompressedImage => {
                         let c = ros::CompressedImage::decode(&m.data).map_err(|e| e.to_string())?;
-                        let (format, width, height) = probe(&c.data)?;
-                        frames.push(Frame {
-                            t_ns: stamp_or(Some(c.header.stamp_ns), m.log_time_ns),
-                            image: c.data,
-                            format,
-                            width,
-                            height,
-                        });
+                        let t = stamp_or(Some(c.header.stamp_ns), m.log_time_ns);
+                        frames.push(Frame::compressed(t, c.data)?);
                     }
                     TopicKind::RosImage => {
                         let i = ros::Image::decode(&m.data).map_err(|e| e.to_string())?;
-                        let png = encode_raw(i.width, i.height, &i.encoding, i.step, &i.data)?;
-                        frames.push(Frame {
-                            t_ns: stamp_or(Some(i.header.stamp_ns), m.log_time_ns),
-                            image: png,
-                            format: "png".into(),
-                            width: i.width,
-                            height: i.height,
-                        });
+                        let t = stamp_or(Some(i.header.stamp_ns), m.log_time_ns);
+                        frames.push(Frame::raw(
+                            t,
+                            i.width,
+                            i.height,
+                            &i.encoding,
+                            i.step,
+                            &i.data,
+                        )?);
                     }
                     TopicKind::FoxgloveCompressedImage | TopicKind::FoxgloveRawImage => {
-                        match crate::foxglove::decode_image(schema, encoding, &m.data)
-                            .map_err(|e| e.to_string())?
-                        {
-                            crate::foxglove::FoxgloveImage::Compressed {
-                                stamp_ns, data, ..
-                            } => {
-                                let (format, width, height) = probe(&data)?;
-                                frames.push(Frame {
-                                    t_ns: stamp_or(stamp_ns, m.log_time_ns),
-                                    image: data,
-                                    format,
-                                    width,
-                                    height,
-                                });
+                        use crate::foxglove::FoxgloveImage;
+                        let image = crate::foxglove::decode_image(schema, encoding, &m.data)
+                            .map_err(|e| e.to_string())?;
+                        frames.push(match image {
+                            FoxgloveImage::Compressed { stamp_ns, data, .. } => {
+                                Frame::compressed(stamp_or(stamp_ns, m.log_time_ns), data)?
                             }
-                            crate::foxglove::FoxgloveImage::Raw {
+                            FoxgloveImage::Raw {
                                 stamp_ns,
                                 width,
                                 height,
@@ -326,16 +334,10 @@ impl IngestJob<'_> {
                                 step,
                                 data,
                             } => {
-                                let png = encode_raw(width, height, &encoding, step, &data)?;
-                                frames.push(Frame {
-                                    t_ns: stamp_or(stamp_ns, m.log_time_ns),
-                                    image: png,
-                                    format: "png".into(),
-                                    width,
-                                    height,
-                                });
+                                let t = stamp_or(stamp_ns, m.log_time_ns);
+                                Frame::raw(t, width, height, &encoding, step, &data)?
                             }
-                        }
+                        });
                     }
                     TopicKind::RosOdometry => {
                         let o = ros::Odometry::decode(&m.data).map_err(|e| e.to_string())?;
@@ -443,31 +445,26 @@ impl IngestJob<'_> {
         rows: &[ObservationRow],
         with_run: bool,
     ) -> Result<(), IngestError> {
-        let run_id = summary.run_id.clone();
-        let files = &summary.files;
-        let config_json =
-            serde_json::to_string(&serde_json::json!({ "ingest": &self.cfg, "summary": summary }))
-                .map_err(|e| IngestError::Input(e.to_string()))?;
+        let run_id = &summary.run_id;
         let ctx = WriteContext::new("ingest", format!("{run_id}/ingest")).with_params(&self.cfg);
         self.lake.append(rows, &ctx).await?;
-        let run = RunRow {
-            run_id: run_id.clone(),
-            kind: "ingest".into(),
-            started_at: rows[0].t,
-            seed: 0,
-            config_json,
-            code_version: concat!("alldaynav-ingest ", env!("CARGO_PKG_VERSION")).into(),
-            scene: summary.scene.clone(),
-            source: format!(
-                "mcap:{}",
-                files
-                    .iter()
-                    .map(|f| f.rsplit('/').next().unwrap_or(f))
-                    .collect::<Vec<_>>()
-                    .join(",")
-            ),
-        };
         if with_run {
+            let config_json = serde_json::to_string(
+                &serde_json::json!({ "ingest": &self.cfg, "summary": summary }),
+            )
+            .map_err(|e| IngestError::Input(e.to_string()))?;
+            let names: Vec<&str> =
+                summary.files.iter().map(|f| f.rsplit('/').next().unwrap_or(f)).collect();
+            let run = RunRow {
+                run_id: run_id.clone(),
+                kind: "ingest".into(),
+                started_at: rows[0].t,
+                seed: 0,
+                config_json,
+                code_version: concat!("alldaynav-ingest ", env!("CARGO_PKG_VERSION")).into(),
+                scene: summary.scene.clone(),
+                source: format!("mcap:{}", names.join(",")),
+            };
             self.lake.append(&[run], &ctx).await?;
         }
         Ok(())

@@ -53,9 +53,6 @@ impl TopicKind {
     }
 }
 
-/// The bytes a complete MCAP file ends with.
-pub const MAGIC_END: &[u8] = mcap::MAGIC;
-
 /// A topic found in the recording.
 #[derive(Debug, Clone, PartialEq, serde::Serialize)]
 pub struct TopicInfo {

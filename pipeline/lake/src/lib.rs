@@ -658,13 +658,14 @@ impl Lake {
             return Ok(Vec::new());
         }
         let q = arrow_array::Float32Array::from(query.to_vec());
+        let bad = |what: String, e: lance::Error| LakeError::BadFilter {
+            table: table.into(),
+            filter: what,
+            reason: first_line(&e.to_string()),
+        };
         let mut scanner = ds.scan();
         if let Some(f) = filter {
-            scanner.prefilter(true).filter(f).map_err(|e| LakeError::BadFilter {
-                table: table.into(),
-                filter: f.into(),
-                reason: first_line(&e.to_string()),
-            })?;
+            scanner.prefilter(true).filter(f).map_err(|e| bad(f.into(), e))?;
         }
         if let Some(cols) = columns {
             // `_distance` named explicitly: lance includes it anyway for now and warns.
@@ -672,20 +673,11 @@ impl Lake {
             if !cols.contains(&"_distance") {
                 cols.push("_distance");
             }
-            let cols = cols.as_slice();
-            scanner.project(cols).map_err(|e| LakeError::BadFilter {
-                table: table.into(),
-                filter: format!("columns {cols:?}"),
-                reason: first_line(&e.to_string()),
-            })?;
+            scanner.project(&cols).map_err(|e| bad(format!("columns {cols:?}"), e))?;
         }
         scanner
             .nearest(column, &q, k)
-            .map_err(|e| LakeError::BadFilter {
-                table: table.into(),
-                filter: format!("nearest({column})"),
-                reason: first_line(&e.to_string()),
-            })?
+            .map_err(|e| bad(format!("nearest({column})"), e))?
             .distance_metric(lancedb::DistanceType::Cosine.into())
             .use_index(use_index);
         if use_index {
