@@ -42,18 +42,7 @@ async fn simulator_runs_round_trip_through_mcap() {
     let tmp = tempfile::tempdir().unwrap();
     let src = tmp.path().join("src");
     let s = src.to_str().unwrap();
-    ok(&alldaynav(&[
-        "--lake",
-        s,
-        "sim",
-        "episodes",
-        "--scene",
-        "S1",
-        "--episodes",
-        "2",
-        "--seed",
-        "3",
-    ]));
+    crate::sim_expert_episodes(s, "S1", 2, 3);
     let original = frames(s, "sim-expert").await;
     assert!(original.len() > 20);
 
@@ -288,18 +277,7 @@ async fn committed_sample_mcap_is_current() {
     let tmp = tempfile::tempdir().unwrap();
     let l = tmp.path().join("lake");
     let l = l.to_str().unwrap();
-    ok(&alldaynav(&[
-        "--lake",
-        l,
-        "sim",
-        "episodes",
-        "--scene",
-        "S1",
-        "--episodes",
-        "3",
-        "--seed",
-        "3",
-    ]));
+    crate::sim_expert_episodes(l, "S1", 3, 3);
     let out = tmp.path().join("fresh.mcap");
     ok(&alldaynav(&[
         "--lake",
@@ -371,18 +349,7 @@ async fn lerobot_export_reads_back_in_pyarrow() {
     let tmp = tempfile::tempdir().unwrap();
     let l = tmp.path().join("lake");
     let l = l.to_str().unwrap();
-    ok(&alldaynav(&[
-        "--lake",
-        l,
-        "sim",
-        "episodes",
-        "--scene",
-        "S1",
-        "--episodes",
-        "3",
-        "--seed",
-        "3",
-    ]));
+    crate::sim_expert_episodes(l, "S1", 3, 3);
     let out = tmp.path().join("lerobot");
     let said = ok(&alldaynav(&[
         "--lake",

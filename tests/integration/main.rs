@@ -29,6 +29,28 @@ pub fn repo_root() -> PathBuf {
         .expect("repo root")
 }
 
+/// Records `episodes` expert episodes of `scene` (seeded) into the lake at `lake` through the
+/// CLI, as run `sim-expert`.
+pub fn sim_expert_episodes(lake: &str, scene: &str, episodes: u32, seed: u64) {
+    let (n, seed) = (episodes.to_string(), seed.to_string());
+    let o = std::process::Command::new(env!("CARGO_BIN_EXE_alldaynav"))
+        .args([
+            "--lake",
+            lake,
+            "sim",
+            "episodes",
+            "--scene",
+            scene,
+            "--episodes",
+            &n,
+            "--seed",
+            &seed,
+        ])
+        .output()
+        .expect("run alldaynav");
+    assert!(o.status.success(), "sim episodes: {}", String::from_utf8_lossy(&o.stderr));
+}
+
 /// Whether a missing optional tool must fail the test (CI) rather than skip it.
 pub fn required() -> bool {
     std::env::var_os("CI").is_some() || std::env::var_os("ALLDAYNAV_REQUIRE_ALL").is_some()

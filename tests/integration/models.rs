@@ -197,19 +197,7 @@ async fn memory_build_over_a_simulator_run() {
     for name in ["a", "b"] {
         let lake_dir = tmp.path().join(name);
         let lake = lake_dir.to_str().unwrap();
-        let o = alldaynav(&[
-            "--lake",
-            lake,
-            "sim",
-            "episodes",
-            "--scene",
-            "S1",
-            "--episodes",
-            "3",
-            "--seed",
-            "4",
-        ]);
-        assert!(o.status.success(), "{}", stderr(&o));
+        crate::sim_expert_episodes(lake, "S1", 3, 4);
         // Lake b commits every decision on its own; a's batches must decide the same.
         let cfg = tmp.path().join("one-per-commit.json");
         std::fs::write(&cfg, r#"{"commit_every": 1}"#).unwrap();
@@ -338,19 +326,7 @@ async fn memory_build_over_a_simulator_run() {
     // an insert and nothing is replaced across episodes.
     let lake_c = tmp.path().join("c");
     let lc = lake_c.to_str().unwrap();
-    let o = alldaynav(&[
-        "--lake",
-        lc,
-        "sim",
-        "episodes",
-        "--scene",
-        "S1",
-        "--episodes",
-        "3",
-        "--seed",
-        "4",
-    ]);
-    assert!(o.status.success(), "{}", stderr(&o));
+    crate::sim_expert_episodes(lc, "S1", 3, 4);
     // A corrupt frame in the log: rejected with its reason, and the job goes on.
     {
         let lake =
@@ -532,19 +508,7 @@ async fn deferred_captions_decide_like_immediate_ones() {
     for commit_every in [1, 64] {
         let dir = tmp.path().join(format!("c{commit_every}"));
         let lake = dir.to_str().unwrap();
-        let o = alldaynav(&[
-            "--lake",
-            lake,
-            "sim",
-            "episodes",
-            "--scene",
-            "S2",
-            "--episodes",
-            "2",
-            "--seed",
-            "5",
-        ]);
-        assert!(o.status.success(), "{}", stderr(&o));
+        crate::sim_expert_episodes(lake, "S2", 2, 5);
         let lake =
             alldaynav_lake::Lake::open(lake, alldaynav_lake::LakeOptions::default()).await.unwrap();
         let cfg = alldaynav_jobs::MemoryConfig { commit_every, ..Default::default() };
