@@ -176,7 +176,9 @@ impl IngestJob<'_> {
     /// read again; frames up to the last pose sample (so their poses are final) are
     /// committed, one commit per poll (the `runs` row comes with the first; a recording
     /// without a pose topic commits when it ends). Ends when the file is complete (it ends
-    /// with the MCAP magic) or has not grown for `idle`.
+    /// with the MCAP magic) or has not grown for `idle`. Each poll reads and decodes the whole
+    /// file again, which suits recordings of minutes; an hour-long log wants an incremental
+    /// reader that keeps its place (not built yet).
     pub async fn follow(
         &self,
         path: &std::path::Path,
