@@ -2,16 +2,21 @@
 //!
 //! Each job reads the lake at a known snapshot and writes through the lake API, so its output
 //! is traceable (lineage) and replayable. This crate grows with the memory, self-instruction,
-//! reward, pretraining and CQL jobs; today it holds the sample-lake generator.
+//! reward, pretraining and CQL jobs.
 
 pub mod embedder_calibration;
 pub mod embedder_train;
 pub mod fast_mlp;
+pub mod gallery;
+pub mod goal;
+pub mod heldout;
 pub mod memory;
 pub mod memory_bench;
 pub mod memory_sheet;
 mod progress;
+pub mod retrieval_eval;
 pub mod sample_lake;
+pub mod self_instruction;
 pub mod sim_episodes;
 
 pub use embedder_train::{TrainEmbedderConfig, TrainEmbedderJob, TrainEmbedderSummary};

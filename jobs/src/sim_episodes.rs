@@ -107,6 +107,7 @@ impl SimExpertEpisodesJob {
                 episode_index: ep,
                 max_steps: cfg.max_steps,
             })?;
+            let started = obs.t_micros;
             loop {
                 let pose = sim.true_pose();
                 obs_writer
@@ -163,11 +164,12 @@ impl SimExpertEpisodesJob {
                         spl: Some(spl),
                         length: obs.step as i64,
                         policy_version: 0,
-                        started_at: TimestampMicros(clock),
+                        started_at: TimestampMicros(clock + started),
                     },
                 )
                 .await?;
-            clock += obs.t_micros + 1_000_000;
+            // The simulator's clock runs on across episodes; a 1 s gap separates them.
+            clock += 1_000_000;
             // One commit per episode for each table.
             obs_writer.flush(lake).await?;
             ep_writer.flush(lake).await?;

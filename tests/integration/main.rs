@@ -4,6 +4,7 @@
 mod bad_input;
 mod cli;
 mod export;
+mod goal;
 mod ingest;
 mod lake_api;
 mod models;

@@ -503,7 +503,7 @@ async fn deferred_captions_decide_like_immediate_ones() {
     let tmp = tempfile::tempdir().unwrap();
     let embedder =
         alldaynav_models::load_embedder("scene-clip", &candle_core::Device::Cpu).unwrap();
-    let vlm = FlakyVlm(alldaynav_models::vlm::BuiltinVlm);
+    let vlm = FlakyVlm(alldaynav_models::vlm::BuiltinVlm::new());
     let mut outcomes = Vec::new();
     for commit_every in [1, 64] {
         let dir = tmp.path().join(format!("c{commit_every}"));

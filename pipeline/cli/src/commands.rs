@@ -50,6 +50,22 @@ pub enum Command {
     /// Evaluate and calibrate models against the simulator's ground truth.
     #[command(subcommand)]
     Eval(crate::models_cmd::EvalCommand),
+    /// The held-out evaluation instructions (data_samples/heldout).
+    #[command(subcommand)]
+    Heldout(crate::goal_cmd::HeldoutCommand),
+    /// The goal gallery (the paper's internet images): build the images, load them.
+    #[command(subcommand)]
+    Gallery(crate::goal_cmd::GalleryCommand),
+    /// Write a self-instruction round from the memory's captions (50 instructions over
+    /// the five categories), if one is due.
+    ///
+    /// Example: alldaynav instruct --run explore-S1 --force
+    Instruct(crate::goal_cmd::InstructArgs),
+    /// Ground an instruction to a goal image: memory first, the gallery when memory is
+    /// sparse or the VLM unsure. Prints the goal and writes its image.
+    ///
+    /// Example: alldaynav goal "I need to wash my hands" --out out/goal
+    Goal(crate::goal_cmd::GoalArgs),
     /// Run SQL over the lake.
     ///
     /// Every table is registered, plus cosine_distance(a, b) and cosine_similarity(a, b)
@@ -249,7 +265,7 @@ fn parse_param(s: &str) -> std::result::Result<(String, String), String> {
         .ok_or_else(|| format!("`{s}` is not NAME=VALUE"))
 }
 
-async fn open(uri: &str) -> Result<Lake> {
+pub(crate) async fn open(uri: &str) -> Result<Lake> {
     Ok(Lake::open(uri, LakeOptions::from_env()).await?)
 }
 
@@ -272,7 +288,11 @@ pub async fn run(cli: Cli) -> Result<()> {
             crate::models_cmd::bench(&embedder, batch, threads, rounds)
         }
         Command::Train(cmd) => crate::models_cmd::train(cmd),
-        Command::Eval(cmd) => crate::models_cmd::eval(cmd),
+        Command::Eval(cmd) => crate::models_cmd::eval(cmd, &uri).await,
+        Command::Heldout(cmd) => crate::goal_cmd::heldout(cmd).await,
+        Command::Gallery(cmd) => crate::goal_cmd::gallery(cmd, &uri).await,
+        Command::Instruct(args) => crate::goal_cmd::instruct(args, &open(&uri).await?).await,
+        Command::Goal(args) => crate::goal_cmd::goal(args, &open(&uri).await?).await,
         Command::Bench(BenchCommand::MemoryLookup { sizes, queries, dir, json }) => {
             let cfg = alldaynav_jobs::memory_bench::LookupBenchConfig {
                 sizes,

@@ -4,6 +4,7 @@
 
 mod bench_train;
 mod commands;
+mod goal_cmd;
 mod ingest_cmd;
 mod models_cmd;
 mod sim_cmd;

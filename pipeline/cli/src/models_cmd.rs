@@ -51,6 +51,35 @@ pub enum EvalCommand {
         #[arg(long, default_value_t = 30)]
         goals: usize,
     },
+    /// Goal retrieval on a scene's held-out instructions against the memory a run built
+    /// there: accuracy by category (ground-truth regions), fallback rate against memory
+    /// size, the selector's reliability table.
+    ///
+    /// Example: alldaynav eval retrieval --scene S1 --run explore-S1
+    Retrieval {
+        #[arg(long, default_value = "S1")]
+        scene: String,
+        /// The run that built the memory (default explore-SCENE).
+        #[arg(long)]
+        run: Option<String>,
+        /// Report folder (default out/retrieval-SCENE).
+        #[arg(long)]
+        out: Option<PathBuf>,
+        #[arg(long, default_value = "scene-clip")]
+        embedder: String,
+        #[arg(long, default_value = "builtin")]
+        vlm: String,
+    },
+    /// Fit the built-in selector's confidence calibration on generated training scenes and
+    /// print its reliability table.
+    ///
+    /// Example: alldaynav eval selector --out out/selector-calibration
+    Selector {
+        #[arg(long, default_value = "out/selector-calibration")]
+        out: PathBuf,
+        #[arg(long, default_value_t = 8)]
+        scenes: u64,
+    },
 }
 
 #[derive(Debug, Subcommand)]
@@ -317,8 +346,14 @@ pub fn train(cmd: TrainCommand) -> Result<()> {
     }
 }
 
-pub fn eval(cmd: EvalCommand) -> Result<()> {
+pub async fn eval(cmd: EvalCommand, uri: &str) -> Result<()> {
     match cmd {
+        EvalCommand::Retrieval { scene, run, out, embedder, vlm } => {
+            let out = out.unwrap_or_else(|| PathBuf::from(format!("out/retrieval-{scene}")));
+            let lake = crate::commands::open(uri).await?;
+            crate::goal_cmd::eval_retrieval(&lake, scene, run, out, &embedder, &vlm).await
+        }
+        EvalCommand::Selector { out, scenes } => crate::goal_cmd::eval_selector(out, scenes),
         EvalCommand::Embedder { embedder, out, save_to_model, goals } => {
             let e = load_embedder(&embedder, &Device::Cpu)?;
             let cfg = CalibrationConfig { goals_per_scene: goals, ..Default::default() };

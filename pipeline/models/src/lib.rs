@@ -35,8 +35,8 @@ pub use minilm::{MINILM_DIM, MiniLm};
 pub use qwen3_vl::Qwen3VlLocal;
 pub use scene_clip::{SceneClip, SceneClipConfig, SceneClipEmbedder};
 pub use vlm::{
-    BuiltinVlm, InstructionCategory, MemoryChoice, OpenAiVlm, OpenAiVlmConfig, Selection, Vlm,
-    VlmFrame, VlmInstruction,
+    BuiltinVlm, InstructionCategory, MemoryChoice, OpenAiVlm, OpenAiVlmConfig, Selection,
+    SelectorCalibration, Vlm, VlmFrame, VlmInstruction,
 };
 
 /// Where downloaded or trained models live: `$ALLDAYNAV_MODELS`, else

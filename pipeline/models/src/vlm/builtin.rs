@@ -8,6 +8,11 @@ use async_trait::async_trait;
 use alldaynav_sim::render::{RenderMeta, VisibleObject};
 use alldaynav_sim::vocab::{CATEGORIES, COLOURS, ROOM_KINDS};
 
+use serde::{Deserialize, Serialize};
+
+use super::lexicon::{
+    NEEDS, NUMBER_WORDS, Need, RECENT_CUES, START_CUES, canonical, has_cue, words,
+};
 use super::{InstructionCategory, MemoryChoice, Selection, Vlm, VlmFrame, VlmInstruction};
 use crate::ModelError;
 
@@ -216,13 +221,110 @@ pub(crate) fn facts(text: &str) -> CaptionFacts {
     CaptionFacts { rooms, objects, window: lower.contains("window") }
 }
 
-/// The built-in VLM. Stateless and deterministic.
+/// Turns the selector's evidence scores into a calibrated confidence, in two steps:
+/// 1. the share of the choice's group in a softmax at `temperature` over the entries plus a
+///    "none of these" option worth `null_score` (and ln n, so an instruction that nothing in
+///    memory matches gets a small share however large the memory); the group is the entries
+///    within `tie_margin` of the best (they show the same evidence, or for temporal cues
+///    nearly the same moment, so they stand or fall together);
+/// 2. Platt scaling: `sigmoid(a * logit(share) + b * best_score + c)`, because how often a
+///    choice is right depends on how much evidence it has as well as how it compares.
+///
+/// Fitted by the jobs crate's `SelectorCalibrationJob` (`alldaynav eval selector`) on
+/// generated training scenes, never the evaluation scenes; the defaults are its result.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct SelectorCalibration {
+    pub temperature: f32,
+    pub null_score: f32,
+    pub tie_margin: f32,
+    pub platt_share: f32,
+    pub platt_score: f32,
+    pub platt_bias: f32,
+}
+
+impl Default for SelectorCalibration {
+    fn default() -> Self {
+        FITTED_CALIBRATION
+    }
+}
+
+/// `alldaynav eval selector` (8 training scenes, 800 instructions; see BENCHMARKS.md).
+const FITTED_CALIBRATION: SelectorCalibration = SelectorCalibration {
+    temperature: 0.25,
+    null_score: -2.0,
+    tie_margin: 0.5,
+    platt_share: -0.930_316_87,
+    platt_score: 1.294_703,
+    platt_bias: 7.219_57,
+};
+
+/// What the calibration reads from a score vector.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ScoreFeatures {
+    pub index: usize,
+    pub best_score: f32,
+    /// logit of the group's share (step 1), clamped to +-12.
+    pub share_logit: f32,
+}
+
+impl SelectorCalibration {
+    /// Step 1: the chosen entry (best score, lowest index on ties) and its group's share.
+    pub fn features(&self, scores: &[f32]) -> Option<ScoreFeatures> {
+        let (index, max) = scores
+            .iter()
+            .copied()
+            .enumerate()
+            .max_by(|a, b| a.1.total_cmp(&b.1).then(b.0.cmp(&a.0)))?;
+        let t = self.temperature.max(1e-3);
+        // Everything relative to the best score, so nothing overflows.
+        let (mut group, mut rest) = (0.0f64, 0.0f64);
+        for s in scores {
+            let w = (((s - max) / t) as f64).exp();
+            if max - s <= self.tie_margin + 1e-4 {
+                group += w;
+            } else {
+                rest += w;
+            }
+        }
+        let null = (((self.null_score - max) / t) as f64 + (scores.len() as f64).ln()).exp();
+        let share = (group / (group + rest + null)).clamp(1e-6, 1.0 - 1e-6);
+        let share_logit = ((share / (1.0 - share)).ln() as f32).clamp(-12.0, 12.0);
+        Some(ScoreFeatures { index, best_score: max, share_logit })
+    }
+
+    /// Step 2: the calibrated confidence of a choice.
+    pub fn confidence(&self, f: &ScoreFeatures) -> f32 {
+        let z =
+            self.platt_share * f.share_logit + self.platt_score * f.best_score + self.platt_bias;
+        1.0 / (1.0 + (-z).exp())
+    }
+
+    /// The chosen entry and its calibrated confidence.
+    pub fn select(&self, scores: &[f32]) -> Option<Selection> {
+        let f = self.features(scores)?;
+        Some(Selection { index: f.index, confidence: self.confidence(&f) })
+    }
+}
+
+/// The built-in VLM. Deterministic.
 #[derive(Debug, Default, Clone)]
-pub struct BuiltinVlm;
+pub struct BuiltinVlm {
+    calibration: SelectorCalibration,
+}
 
 impl BuiltinVlm {
     pub fn new() -> Self {
-        Self
+        Self::default()
+    }
+
+    /// With another confidence calibration (the fitting job tries many).
+    pub fn with_calibration(calibration: SelectorCalibration) -> Self {
+        Self { calibration }
+    }
+
+    pub fn calibration(&self) -> SelectorCalibration {
+        self.calibration
     }
 
     /// Instructions from captions alone, cycling through the five categories; the same
@@ -301,36 +403,39 @@ impl BuiltinVlm {
         out
     }
 
-    /// Scores every entry against the instruction from text alone, then a softmax over the
-    /// scores gives the confidence of the best.
-    pub fn choose(
-        &self,
-        instruction: &str,
-        entries: &[MemoryChoice],
-        now: i64,
-    ) -> Option<Selection> {
-        if entries.is_empty() {
-            return None;
-        }
-        let lower = instruction.to_ascii_lowercase();
-        let want = facts(&lower);
-        let mut wanted_cats: Vec<(&'static str, f32)> =
+    /// The evidence score of every entry for the instruction, from text alone: objects asked
+    /// for by name (synonyms mapped) with their colour, the categories that serve a need or
+    /// an activity the instruction voices, rooms, windows, and temporal cues against the
+    /// entries' timestamps.
+    pub fn scores(&self, instruction: &str, entries: &[MemoryChoice], now: i64) -> Vec<f32> {
+        let canon = canonical(instruction);
+        let ws = words(&canon);
+        let want = facts(&canon);
+        let mut wanted: Vec<(&'static str, f32)> =
             want.objects.iter().map(|(_, c)| (*c, 3.0)).collect();
-        for (need, cats) in AFFORDANCES.iter().chain(SETTINGS) {
-            if lower.contains(&need.to_ascii_lowercase()) {
-                for (rank, c) in cats.iter().enumerate() {
-                    wanted_cats.push((c, 3.0 - 0.5 * rank as f32));
+        let needs: Vec<&Need> =
+            NEEDS.iter().filter(|n| n.cues.iter().any(|c| has_cue(&ws, c))).collect();
+        tracing::debug!(instruction, needs = ?needs.iter().map(|n| n.name).collect::<Vec<_>>(), objects = ?want.objects, rooms = ?want.rooms, "selector query");
+        for need in needs {
+            {
+                for (rank, c) in need.serves.iter().enumerate() {
+                    let w = 2.5 - 0.5 * rank as f32;
+                    match wanted.iter_mut().find(|(k, _)| k == c) {
+                        Some(e) => e.1 = e.1.max(w),
+                        None => wanted.push((c, w)),
+                    }
                 }
             }
         }
-        let temporal = temporal_target(&lower, entries, now);
-        let scores: Vec<f32> = entries
+        let large_window = canon.contains("large window") || canon.contains("big window");
+        let temporal = temporal_bonus(&canon, entries, now);
+        entries
             .iter()
             .enumerate()
             .map(|(i, e)| {
                 let f = facts(&e.caption);
                 let mut s = 0.0;
-                for (cat, w) in &wanted_cats {
+                for (cat, w) in &wanted {
                     if let Some((colour, _)) = f.objects.iter().find(|(_, c)| c == cat) {
                         s += w;
                         let asked = want.objects.iter().find(|(_, c)| c == cat).map(|(c, _)| c);
@@ -346,71 +451,120 @@ impl BuiltinVlm {
                 }
                 if want.window && f.window {
                     s += 1.5;
+                    if large_window && e.caption.contains("large window") {
+                        s += 0.5;
+                    }
                 }
                 if let Some(t) = &temporal {
                     s += t[i];
                 }
                 s
             })
-            .collect();
-        let best = scores
-            .iter()
-            .enumerate()
-            .max_by(|a, b| a.1.total_cmp(b.1).then(b.0.cmp(&a.0)))
-            .map(|(i, _)| i)
-            .unwrap_or(0);
-        let max = scores[best];
-        let z: f32 = scores.iter().map(|s| (s - max).exp()).sum();
-        Some(Selection { index: best, confidence: 1.0 / z })
+            .collect()
+    }
+
+    /// The best entry and its calibrated confidence.
+    pub fn choose(
+        &self,
+        instruction: &str,
+        entries: &[MemoryChoice],
+        now: i64,
+    ) -> Option<Selection> {
+        self.calibration.select(&self.scores(instruction, entries, now))
     }
 }
 
-/// Per-entry bonus for temporal cues: "start/first" favours the earliest entries,
-/// "recent/last" the latest, "N minutes/seconds/hours ago" the entries seen near then.
-fn temporal_target(lower: &str, entries: &[MemoryChoice], now: i64) -> Option<Vec<f32>> {
+/// When an instruction refers to, in microseconds on the entries' clock, if it says.
+#[derive(Debug, Clone, Copy, PartialEq)]
+enum When {
+    Start,
+    Latest,
+    /// A moment, with the tolerance around it.
+    At {
+        t: f64,
+        tolerance: f64,
+    },
+}
+
+/// Seconds per unit word.
+fn unit_seconds(w: &str) -> Option<f64> {
+    let w = w.trim_end_matches('s');
+    match w {
+        "sec" | "second" => Some(1.0),
+        "min" | "minute" => Some(60.0),
+        "hour" | "hr" | "h" => Some(3600.0),
+        _ => None,
+    }
+}
+
+fn number(w: &str) -> Option<f64> {
+    NUMBER_WORDS.iter().find(|(n, _)| *n == w).map(|(_, v)| *v).or_else(|| w.parse().ok())
+}
+
+/// Parses the time an instruction refers to: "at the start", "most recently", "N minutes
+/// ago / earlier / before / back", "half an hour ago", "N minutes into the run" (from the
+/// earliest entry) and clock times "at 14:05" (UTC, against the timestamps' time of day).
+fn when(lower: &str, entries: &[MemoryChoice], now: i64) -> Option<When> {
+    let ws = words(lower);
+    let min_t = entries.iter().map(|e| e.timestamp_micros).min()? as f64;
+    for (i, w) in ws.iter().enumerate() {
+        // Clock time: "at 14:05" or "14:05".
+        if let Some((h, m)) = w.split_once(':') {
+            if let (Ok(h), Ok(m)) = (h.parse::<u32>(), m.parse::<u32>()) {
+                if h < 24 && m < 60 {
+                    let day = 86_400e6;
+                    let want = (h as f64 * 3600.0 + m as f64 * 60.0) * 1e6;
+                    // The latest moment at or before now with that time of day.
+                    let now_f = now as f64;
+                    let mut t = (now_f / day).floor() * day + want;
+                    if t > now_f {
+                        t -= day;
+                    }
+                    return Some(When::At { t, tolerance: 120e6 });
+                }
+            }
+        }
+        let Some(unit) = unit_seconds(w) else { continue };
+        let count = if i >= 1 { number(&ws[i - 1]) } else { None };
+        let count = match (i >= 2, count) {
+            (true, _) if ws[i - 1] == "an" && ws[i - 2] == "half" => 0.5,
+            (_, Some(c)) => c,
+            _ => continue,
+        };
+        let span = count * unit * 1e6;
+        let tolerance = (0.3 * span).max(30e6);
+        let after = ws.get(i + 1).map(String::as_str);
+        if matches!(after, Some("ago" | "earlier" | "before" | "back" | "previously")) {
+            return Some(When::At { t: now as f64 - span, tolerance });
+        }
+        if after == Some("into") {
+            return Some(When::At { t: min_t + span, tolerance });
+        }
+    }
+    if START_CUES.iter().any(|c| has_cue(&ws, c)) {
+        return Some(When::Start);
+    }
+    if RECENT_CUES.iter().any(|c| has_cue(&ws, c)) {
+        return Some(When::Latest);
+    }
+    None
+}
+
+/// Per-entry bonus for the time the instruction refers to.
+fn temporal_bonus(lower: &str, entries: &[MemoryChoice], now: i64) -> Option<Vec<f32>> {
     let (min_t, max_t) = entries.iter().fold((i64::MAX, i64::MIN), |(a, b), e| {
         (a.min(e.timestamp_micros), b.max(e.timestamp_micros))
     });
     let span = ((max_t - min_t) as f32).max(1.0);
     let rel = |e: &MemoryChoice| (e.timestamp_micros - min_t) as f32 / span;
-    if ["at the start", "first", "beginning", "earliest"].iter().any(|k| lower.contains(k)) {
-        return Some(entries.iter().map(|e| 3.0 * (1.0 - rel(e))).collect());
-    }
-    if ["most recent", "recently", "last", "latest", "just now"].iter().any(|k| lower.contains(k)) {
-        return Some(entries.iter().map(|e| 3.0 * rel(e)).collect());
-    }
-    let words: Vec<&str> = lower.split_whitespace().collect();
-    let ago = words.iter().position(|w| w.trim_matches(|c: char| !c.is_alphabetic()) == "ago")?;
-    if ago < 1 {
-        return None;
-    }
-    let unit = words[ago - 1];
-    let seconds = if unit.starts_with("sec") {
-        1.0
-    } else if unit.starts_with("min") {
-        60.0
-    } else if unit.starts_with("hour") {
-        3600.0
-    } else {
-        return None;
-    };
-    let count = if ago >= 2 {
-        match words[ago - 2] {
-            "a" | "an" | "one" => 1.0,
-            "few" | "several" | "couple" => 3.0,
-            w => w.parse::<f32>().ok()?,
-        }
-    } else {
-        1.0
-    };
-    let target = now as f32 - count * seconds * 1e6;
-    let tolerance = (0.3 * count * seconds * 1e6).max(30e6);
-    Some(
-        entries
+    Some(match when(lower, entries, now)? {
+        When::Start => entries.iter().map(|e| 3.0 * (1.0 - rel(e)).powi(4)).collect(),
+        When::Latest => entries.iter().map(|e| 3.0 * rel(e).powi(4)).collect(),
+        When::At { t, tolerance } => entries
             .iter()
-            .map(|e| 4.0 * (-((e.timestamp_micros as f32 - target).abs() / tolerance)).exp())
+            .map(|e| 4.0 * (-((e.timestamp_micros as f64 - t).abs() / tolerance)).exp() as f32)
             .collect(),
-    )
+    })
 }
 
 #[async_trait]
@@ -536,6 +690,44 @@ mod tests {
         // Entry 2 was seen at 4 min, i.e. 4 minutes before "now" (8 min).
         assert_eq!(pick("the place I was 4 minutes ago").index, 2);
         assert!(pick("go to the red sofa").confidence > 0.8);
+        // Nothing in memory serves it: below the hybrid goal's 0.6, so the gallery is used.
+        assert!(pick("I need to print a document").confidence < 0.6);
+    }
+
+    #[test]
+    fn selection_understands_paraphrases_synonyms_and_times() {
+        let vlm = BuiltinVlm::new();
+        let e = entries();
+        let now = 8 * 60_000_000;
+        let pick = |s: &str| vlm.choose(s, &e, now).unwrap().index;
+        assert_eq!(pick("Find the couch in the lounge"), 1);
+        assert_eq!(pick("My fingers are sticky, where can I rinse them?"), 0);
+        assert_eq!(pick("I am thirsty, is there any juice?"), 0);
+        assert_eq!(pick("Where can I answer my email?"), 2);
+        assert_eq!(pick("I am exhausted and would like to sleep"), 3);
+        // Entries were seen at 0, 2, 4 and 6 min; now is 8 min.
+        assert_eq!(pick("wherever you were 6 min earlier"), 1);
+        assert_eq!(pick("the spot from two minutes before"), 3);
+        assert_eq!(pick("where were you half an hour ago"), 0);
+        assert_eq!(pick("the place seen 4 minutes into the run"), 2);
+        assert_eq!(pick("where you began"), 0);
+        assert_eq!(pick("the area you passed through lately"), 3);
+        // Clock times against the entries' time of day (UTC): 00:04 is entry 2.
+        assert_eq!(pick("the place you saw at 00:04"), 2);
+    }
+
+    #[test]
+    fn calibration_is_monotone_in_evidence() {
+        let c = SelectorCalibration::default();
+        let strong = c.select(&[6.0, 0.0, 0.0, 0.0]).unwrap();
+        let weak = c.select(&[2.0, 0.0, 0.0, 0.0]).unwrap();
+        let none = c.select(&[0.0, 0.0, 0.0, 0.0]).unwrap();
+        assert_eq!(strong.index, 0);
+        assert!(strong.confidence > weak.confidence && weak.confidence > none.confidence);
+        // No evidence at all: below the hybrid goal's 0.6 (the fit puts it near the chance
+        // that an arbitrary entry is right on the training scenes).
+        assert!(none.confidence < 0.6, "no evidence at all: {}", none.confidence);
+        assert!(c.select(&[]).is_none());
     }
 
     #[test]

@@ -2,13 +2,14 @@
 //! memory entry an instruction refers to, with a confidence.
 
 mod builtin;
+mod lexicon;
 mod openai;
 pub(crate) mod prompts;
 
 use async_trait::async_trait;
 use serde::{Deserialize, Serialize};
 
-pub use builtin::{BuiltinVlm, caption_from_meta};
+pub use builtin::{BuiltinVlm, ScoreFeatures, SelectorCalibration, caption_from_meta};
 pub use openai::{OpenAiVlm, OpenAiVlmConfig};
 
 use crate::ModelError;

@@ -1,0 +1,753 @@
+//! Held-out evaluation instructions and their ground truth.
+//!
+//! 100 instructions per evaluation scene (20 per category), written from the scene file with
+//! templates, phrasings and vocabulary of their own, disjoint from the self-instruction
+//! generator's (the paper's zero instruction prior; `tests::held_out_vocabulary_is_disjoint`
+//! checks it word by word). Each carries the goal region(s) that count as correct:
+//! - `objects`: a view that shows any of these object instances (pixel share >= 1%, the share at which a caption names an object);
+//! - `rooms`: a pose inside any of these rooms;
+//! - `anchor`: a pose in the room the agent was in at that moment of the run.
+//!
+//! Object regions name instances, so in the dynamic scene they follow the objects when they
+//! move; scoring renders against the scene as it is at the episode scored.
+
+use std::collections::BTreeSet;
+use std::path::Path;
+
+use alldaynav_sim::render::RenderMeta;
+use alldaynav_sim::scene::{Scene, SceneFile};
+use alldaynav_sim::{SimConfig, Simulator};
+use rand::SeedableRng;
+use rand::seq::SliceRandom;
+use rand_chacha::ChaCha8Rng;
+use serde::{Deserialize, Serialize};
+
+use crate::JobError;
+
+/// Minimum share of the frame a target object must cover for a view to count as showing it.
+pub const MIN_TARGET_SHARE: f32 = 0.01;
+/// Instructions per category and scene.
+pub const PER_CATEGORY: usize = 20;
+/// Objects of a pair ("the lamp beside the sofa") are at most this far apart, metres.
+const PAIR_DISTANCE_M: f32 = 2.5;
+
+/// When a temporal instruction refers to.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, tag = "at", rename_all = "snake_case")]
+pub enum TimeAnchor {
+    /// The run's first frame.
+    Start,
+    /// The run's last frame before the question.
+    Latest,
+    /// This many minutes before the question.
+    MinutesAgo { minutes: f32 },
+}
+
+/// The goal region(s) of an instruction.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, tag = "kind", rename_all = "snake_case")]
+pub enum GoalTarget {
+    Objects { ids: Vec<String> },
+    Rooms { names: Vec<String> },
+    Anchor { anchor: TimeAnchor },
+}
+
+/// One held-out instruction.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct HeldOutInstruction {
+    pub instruction_id: String,
+    pub scene: String,
+    /// object | functional | spatial | compositional | temporal
+    pub category: String,
+    pub text: String,
+    pub target: GoalTarget,
+}
+
+// ---- templates: none of their words (other than object, colour, room names and a few
+// function words) occur in the self-instruction generator's output ----
+
+const OBJECT_TEMPLATES: &[&str] = &[
+    "Head over to the {o}.",
+    "Could you find the {o} for me?",
+    "Navigate toward the {o}, please.",
+    "Where is the {o}? Bring me near it.",
+    "Show me the way to the {o}.",
+    "Drive over to the {o}.",
+    "Approach the {o}.",
+    "I am looking for the {o}.",
+];
+
+/// Paraphrased needs and the categories that serve them.
+const FUNCTIONAL: &[(&[&str], &[&str])] = &[
+    (
+        &[
+            "My fingers are sticky. Where could I rinse them off?",
+            "I would like to scrub my palms with soap.",
+            "Where can I clean these greasy fingers?",
+        ],
+        &["sink"],
+    ),
+    (
+        &[
+            "I am exhausted and would like to sleep.",
+            "Where could I doze off for an hour?",
+            "I am so drowsy I could snooze right now.",
+        ],
+        &["bed", "sofa"],
+    ),
+    (
+        &[
+            "I require a hard copy of this report.",
+            "Where can I make a printout?",
+            "My boss wants a physical version of this letter.",
+        ],
+        &["printer"],
+    ),
+    (
+        &[
+            "I am thirsty; is there chilled juice anywhere?",
+            "Where is the milk kept?",
+            "Where are the leftovers from yesterday?",
+        ],
+        &["fridge"],
+    ),
+    (
+        &[
+            "Is there anywhere I could catch a movie?",
+            "I would like to see tonight's episode of my series.",
+            "Where could the kids enjoy cartoons?",
+        ],
+        &["tv"],
+    ),
+    (
+        &[
+            "These dirty socks and towels must be cleaned.",
+            "Where is the detergent kept?",
+            "Where should this pile of dirty garments be left?",
+        ],
+        &["washing machine", "laundry basket"],
+    ),
+    (
+        &[
+            "I would like to roast a chicken.",
+            "Where could I warm this casserole?",
+            "Where can I cook a pizza?",
+        ],
+        &["oven"],
+    ),
+    (
+        &[
+            "I feel like picking a novel to enjoy.",
+            "Where are the magazines kept?",
+            "Where could I find a story for the kids?",
+        ],
+        &["bookshelf", "armchair"],
+    ),
+    (
+        &[
+            "My laptop battery is almost empty.",
+            "Where could I plug in this charger?",
+            "Where is a socket for my tablet?",
+        ],
+        &["desk", "nightstand"],
+    ),
+    (
+        &[
+            "Nature calls, I must find a potty.",
+            "I urgently must pee.",
+            "Where could I relieve myself?",
+        ],
+        &["toilet"],
+    ),
+    (
+        &[
+            "I would love a long soak in hot bubbles.",
+            "Where could I bathe?",
+            "Where could I bathe the dog?",
+        ],
+        &["bathtub"],
+    ),
+    (
+        &[
+            "Those leaves look dry; where is the greenery?",
+            "Where are the flowers kept?",
+            "The soil of the pot is dry.",
+        ],
+        &["plant"],
+    ),
+    (
+        &[
+            "I feel like practising my scales.",
+            "Where could I compose a melody?",
+            "Where could I learn a new song?",
+        ],
+        &["piano"],
+    ),
+    (
+        &[
+            "Where could I dispose of this wrapper?",
+            "I am holding banana peel and litter.",
+            "Where does rubbish belong here?",
+        ],
+        &["trash can"],
+    ),
+    (
+        &[
+            "How does my outfit look? I must see my reflection.",
+            "Where could I fix my makeup?",
+            "Is my appearance fine for the interview?",
+        ],
+        &["mirror"],
+    ),
+    (
+        &[
+            "Where should muddy boots be left?",
+            "Where could I leave my sneakers?",
+            "Where does footwear belong?",
+        ],
+        &["shoe rack"],
+    ),
+    (
+        &[
+            "Where should my wet jacket be left?",
+            "Where could I leave this scarf and hat?",
+            "Where does a raincoat belong?",
+        ],
+        &["coat rack"],
+    ),
+    (
+        &[
+            "Where should these invoices and receipts be archived?",
+            "Where is the paperwork archived?",
+            "Where are the old records kept?",
+        ],
+        &["filing cabinet"],
+    ),
+    (
+        &[
+            "Where should the dirty plates and mugs be cleaned?",
+            "The crockery must be cleaned.",
+            "Where could this saucepan be cleaned?",
+        ],
+        &["dishwasher", "sink"],
+    ),
+    (
+        &[
+            "I am hungry, where is supper served?",
+            "Where could the family dine together?",
+            "Where could we enjoy breakfast?",
+        ],
+        &["dining table", "kitchen island"],
+    ),
+    (
+        &[
+            "I must answer my email and finish a spreadsheet.",
+            "Where could I write some code?",
+            "Where can I finish my homework?",
+        ],
+        &["desk", "monitor", "office chair"],
+    ),
+    (
+        &[
+            "Where are my sweaters and trousers kept?",
+            "Where could I find a clean shirt?",
+            "Where are the garments kept?",
+        ],
+        &["wardrobe", "dresser"],
+    ),
+    (
+        &[
+            "My legs ache; I would like a seat.",
+            "Where could I perch for a bit?",
+            "Is there a seat anywhere?",
+        ],
+        &["sofa", "armchair", "bench", "chair"],
+    ),
+    (
+        &[
+            "I cannot see, it is too dim.",
+            "It is too dark in here.",
+            "Where could I illuminate this corner?",
+        ],
+        &["lamp"],
+    ),
+    (
+        &[
+            "Where could these tools be kept?",
+            "Where could I stash these spare parts?",
+            "Is there storage for these boxes?",
+        ],
+        &["cabinet", "dresser"],
+    ),
+];
+
+/// Paraphrased activities (compositional) and the categories that make the setting.
+const ACTIVITIES: &[(&str, &[&str])] = &[
+    ("A peaceful corner for enjoying a novel.", &["bookshelf", "armchair", "lamp"]),
+    ("Where could I unwind after a long day?", &["sofa", "armchair", "rug"]),
+    ("A spot to dine with friends.", &["dining table", "kitchen island", "chair"]),
+    ("Where could I focus on my spreadsheet?", &["desk", "monitor", "office chair"]),
+    ("A spot to shave and brush my teeth.", &["sink", "mirror", "bathtub"]),
+    ("Where would I dress before leaving the house?", &["wardrobe", "mirror", "dresser"]),
+];
+
+const PAIR_TEMPLATES: &[&str] =
+    &["The {a} beside the {b}.", "The {a} alongside the {b}.", "The {a} close to the {b}."];
+
+const ROOM_TEMPLATES: &[&str] =
+    &["Which way is the {r}? Lead me there.", "Bring me inside the {r}.", "Enter the {r}."];
+const ROOM_OBJECT_TEMPLATES: &[&str] =
+    &["The part of the house that contains the {o}.", "Stand inside the {r} that has the {o}."];
+const ROOM_WINDOW_TEMPLATE: &str = "Over by the windows of the {r}.";
+
+const TEMPORAL: &[(&str, TimeAnchor)] = &[
+    ("Where you began this trip.", TimeAnchor::Start),
+    ("The spot from the very beginning.", TimeAnchor::Start),
+    ("Return to your initial spot.", TimeAnchor::Start),
+    ("The area you passed through lately.", TimeAnchor::Latest),
+    ("Your newest memory of a spot.", TimeAnchor::Latest),
+];
+const MINUTES: &[f32] = &[2.0, 5.0, 8.0, 12.0, 15.0, 20.0, 25.0, 30.0];
+const MINUTE_TEMPLATES: &[&str] =
+    &["Wherever you were {n} min earlier.", "The spot from {n} mins previously."];
+
+fn ids_of(scene: &Scene, categories: &[&str]) -> Vec<String> {
+    scene
+        .objects
+        .iter()
+        .filter(|o| categories.contains(&o.category.name))
+        .map(|o| o.id.clone())
+        .collect()
+}
+
+/// A phrase naming object `k`, with its colour when that tells it apart from the others of
+/// its category; the ids of every object the phrase fits.
+fn object_phrase(scene: &Scene, k: usize) -> (String, Vec<String>) {
+    let o = &scene.objects[k];
+    let same: Vec<&alldaynav_sim::scene::Object> =
+        scene.objects.iter().filter(|p| p.category.name == o.category.name).collect();
+    if same.len() == 1 {
+        return (o.category.name.to_string(), vec![o.id.clone()]);
+    }
+    let coloured: Vec<String> =
+        same.iter().filter(|p| p.colour_name == o.colour_name).map(|p| p.id.clone()).collect();
+    (format!("{} {}", o.colour_name, o.category.name), coloured)
+}
+
+/// Takes `n` items from `pool` after a seeded shuffle, cycling if there are fewer, and keeps
+/// texts unique (a repeated text takes the next template instead).
+fn take_unique(
+    pool: Vec<(String, GoalTarget)>,
+    n: usize,
+    rng: &mut ChaCha8Rng,
+) -> Vec<(String, GoalTarget)> {
+    let mut pool = pool;
+    pool.shuffle(rng);
+    let mut seen = BTreeSet::new();
+    pool.into_iter().filter(|(t, _)| seen.insert(t.clone())).take(n).collect()
+}
+
+/// The held-out set of one scene: 20 instructions per category, deterministic per scene.
+pub fn held_out_set(file: &SceneFile) -> Result<Vec<HeldOutInstruction>, JobError> {
+    let scene = file.validate()?;
+    let mut rng = ChaCha8Rng::seed_from_u64(alldaynav_sim::generate::fingerprint(file));
+    let mut out = Vec::new();
+    let push = |category: &str, items: Vec<(String, GoalTarget)>, out: &mut Vec<_>| {
+        for (text, target) in items {
+            out.push(HeldOutInstruction {
+                instruction_id: format!("{}-h{:03}", scene.name, out.len()),
+                scene: scene.name.clone(),
+                category: category.into(),
+                text,
+                target,
+            });
+        }
+    };
+
+    let mut objects = Vec::new();
+    for k in 0..scene.objects.len() {
+        let (phrase, ids) = object_phrase(&scene, k);
+        for t in OBJECT_TEMPLATES {
+            objects.push((t.replace("{o}", &phrase), GoalTarget::Objects { ids: ids.clone() }));
+        }
+    }
+    push("object", take_unique(objects, PER_CATEGORY, &mut rng), &mut out);
+
+    let mut functional = Vec::new();
+    for (texts, serves) in FUNCTIONAL {
+        let ids = ids_of(&scene, serves);
+        if ids.is_empty() {
+            continue;
+        }
+        for t in *texts {
+            functional.push((t.to_string(), GoalTarget::Objects { ids: ids.clone() }));
+        }
+    }
+    push("functional", take_unique(functional, PER_CATEGORY, &mut rng), &mut out);
+
+    let mut spatial = Vec::new();
+    let mut kinds: Vec<&str> = scene.rooms.iter().map(|r| r.kind.name).collect();
+    kinds.sort_unstable();
+    kinds.dedup();
+    for kind in &kinds {
+        let names: Vec<String> =
+            scene.rooms.iter().filter(|r| r.kind.name == *kind).map(|r| r.name.clone()).collect();
+        for t in ROOM_TEMPLATES {
+            spatial.push((t.replace("{r}", kind), GoalTarget::Rooms { names: names.clone() }));
+        }
+        let windowed: Vec<String> = scene
+            .rooms
+            .iter()
+            .enumerate()
+            .filter(|(i, r)| r.kind.name == *kind && scene.windows.iter().any(|w| w.room == *i))
+            .map(|(_, r)| r.name.clone())
+            .collect();
+        if !windowed.is_empty() {
+            spatial.push((
+                ROOM_WINDOW_TEMPLATE.replace("{r}", kind),
+                GoalTarget::Rooms { names: windowed },
+            ));
+        }
+    }
+    for k in 0..scene.objects.len() {
+        let (phrase, ids) = object_phrase(&scene, k);
+        let mut rooms: Vec<String> = scene
+            .objects
+            .iter()
+            .filter(|o| ids.contains(&o.id))
+            .map(|o| scene.rooms[o.room].name.clone())
+            .collect();
+        rooms.sort();
+        rooms.dedup();
+        let kind = scene.rooms[scene.objects[k].room].kind.name;
+        for t in ROOM_OBJECT_TEMPLATES {
+            spatial.push((
+                t.replace("{r}", kind).replace("{o}", &phrase),
+                GoalTarget::Rooms { names: rooms.clone() },
+            ));
+        }
+    }
+    push("spatial", take_unique(spatial, PER_CATEGORY, &mut rng), &mut out);
+
+    let mut compositional = Vec::new();
+    for (text, serves) in ACTIVITIES {
+        let ids = ids_of(&scene, serves);
+        if !ids.is_empty() {
+            compositional.push((text.to_string(), GoalTarget::Objects { ids }));
+        }
+    }
+    for a in &scene.objects {
+        for b in &scene.objects {
+            let close = (a.x - b.x).hypot(a.y - b.y) <= PAIR_DISTANCE_M;
+            if a.category.name == b.category.name || a.room != b.room || !close {
+                continue;
+            }
+            // Every `a`-category object near some `b`-category object counts.
+            let ids: Vec<String> = scene
+                .objects
+                .iter()
+                .filter(|p| {
+                    p.category.name == a.category.name
+                        && scene.objects.iter().any(|q| {
+                            q.category.name == b.category.name
+                                && (p.x - q.x).hypot(p.y - q.y) <= PAIR_DISTANCE_M
+                        })
+                })
+                .map(|p| p.id.clone())
+                .collect();
+            for t in PAIR_TEMPLATES {
+                compositional.push((
+                    t.replace("{a}", a.category.name).replace("{b}", b.category.name),
+                    GoalTarget::Objects { ids: ids.clone() },
+                ));
+            }
+        }
+    }
+    push("compositional", take_unique(compositional, PER_CATEGORY, &mut rng), &mut out);
+
+    let mut temporal: Vec<(String, GoalTarget)> =
+        TEMPORAL.iter().map(|(t, a)| (t.to_string(), GoalTarget::Anchor { anchor: *a })).collect();
+    for m in MINUTES {
+        for t in MINUTE_TEMPLATES {
+            temporal.push((
+                t.replace("{n}", &format!("{m}")),
+                GoalTarget::Anchor { anchor: TimeAnchor::MinutesAgo { minutes: *m } },
+            ));
+        }
+    }
+    push("temporal", take_unique(temporal, PER_CATEGORY, &mut rng), &mut out);
+
+    for cat in ["object", "functional", "spatial", "compositional", "temporal"] {
+        let n = out.iter().filter(|i| i.category == cat).count();
+        if n < PER_CATEGORY {
+            return Err(JobError::Config(format!(
+                "scene `{}` yields only {n} {cat} held-out instructions (need {PER_CATEGORY}); \
+                 it needs more objects or rooms",
+                scene.name
+            )));
+        }
+    }
+    Ok(out)
+}
+
+/// Writes `DIR/<scene>.jsonl` for every evaluation scene (S1-S5, large, dynamic).
+pub fn write_held_out_sets(dir: &Path) -> Result<Vec<(String, usize)>, JobError> {
+    std::fs::create_dir_all(dir).map_err(|e| io(dir, e))?;
+    let mut written = Vec::new();
+    for name in alldaynav_sim::generate::eval_scene_names() {
+        let file = alldaynav_sim::scenes::load(name)?;
+        let set = held_out_set(&file)?;
+        let mut text = String::new();
+        for i in &set {
+            text.push_str(&serde_json::to_string(i)?);
+            text.push('\n');
+        }
+        let path = dir.join(format!("{name}.jsonl"));
+        std::fs::write(&path, text).map_err(|e| io(&path, e))?;
+        written.push((name.to_string(), set.len()));
+    }
+    Ok(written)
+}
+
+fn io(path: &Path, source: std::io::Error) -> JobError {
+    JobError::Io { path: path.display().to_string(), source }
+}
+
+/// Reads a held-out file; a line that does not parse is an error naming the line.
+pub fn read_held_out(path: &Path) -> Result<Vec<HeldOutInstruction>, JobError> {
+    let text = std::fs::read_to_string(path).map_err(|e| io(path, e))?;
+    text.lines()
+        .enumerate()
+        .filter(|(_, l)| !l.trim().is_empty())
+        .map(|(n, l)| {
+            serde_json::from_str(l).map_err(|e| {
+                JobError::Config(format!(
+                    "{}:{}: not a held-out instruction: {e}",
+                    path.display(),
+                    n + 1
+                ))
+            })
+        })
+        .collect()
+}
+
+/// Where the agent was when: the run's frames as (time, pose), sorted by time.
+#[derive(Debug, Clone, Default)]
+pub struct Trajectory(pub Vec<(i64, [f32; 3])>);
+
+impl Trajectory {
+    /// The pose at `t` (the last frame at or before it; the first frame before the start).
+    pub fn at(&self, t: i64) -> Option<[f32; 3]> {
+        let i = self.0.partition_point(|(ti, _)| *ti <= t);
+        self.0.get(i.saturating_sub(1)).map(|(_, p)| *p)
+    }
+    pub fn start(&self) -> Option<i64> {
+        self.0.first().map(|(t, _)| *t)
+    }
+    pub fn end(&self) -> Option<i64> {
+        self.0.last().map(|(t, _)| *t)
+    }
+}
+
+/// Decides by ground truth whether a goal pose lies in an instruction's goal region.
+pub struct GroundTruthScorer {
+    sim: Simulator,
+    trajectory: Trajectory,
+    /// "Now" for temporal anchors: the time the question is asked.
+    now: i64,
+}
+
+impl GroundTruthScorer {
+    /// Scores against `file` as it is at `episode` (dynamic scenes change with it).
+    pub fn new(
+        file: SceneFile,
+        episode: u32,
+        trajectory: Trajectory,
+        now: i64,
+    ) -> Result<Self, JobError> {
+        let mut sim = Simulator::new(file, SimConfig::default())?;
+        sim.set_episode(episode)?;
+        Ok(Self { sim, trajectory, now })
+    }
+
+    pub fn scene(&self) -> &Scene {
+        self.sim.scene()
+    }
+
+    /// What a view from `pose` shows.
+    pub fn view(&self, pose: [f32; 3]) -> RenderMeta {
+        self.sim.render_at(pose, true).1.unwrap_or(RenderMeta {
+            room: String::new(),
+            room_kind: String::new(),
+            objects: Vec::new(),
+            window_share: 0.0,
+        })
+    }
+
+    fn room_name(&self, x: f32, y: f32) -> Option<&str> {
+        let scene = self.sim.scene();
+        scene.room_at(x, y).map(|i| scene.rooms[i].name.as_str())
+    }
+
+    /// The moment an anchor refers to.
+    pub fn anchor_time(&self, anchor: TimeAnchor) -> Option<i64> {
+        let (start, end) = (self.trajectory.start()?, self.trajectory.end()?.min(self.now));
+        Some(match anchor {
+            TimeAnchor::Start => start,
+            TimeAnchor::Latest => end,
+            TimeAnchor::MinutesAgo { minutes } => {
+                (self.now - (minutes as f64 * 60e6) as i64).clamp(start, end)
+            }
+        })
+    }
+
+    /// Whether a goal seen from `pose` is correct for `target`.
+    pub fn hit(&self, target: &GoalTarget, pose: [f32; 3]) -> bool {
+        match target {
+            GoalTarget::Objects { ids } => self
+                .view(pose)
+                .objects
+                .iter()
+                .any(|o| o.pixel_share >= MIN_TARGET_SHARE && ids.contains(&o.id)),
+            GoalTarget::Rooms { names } => {
+                self.room_name(pose[0], pose[1]).is_some_and(|r| names.iter().any(|n| n == r))
+            }
+            GoalTarget::Anchor { anchor } => {
+                let Some(at) = self.anchor_time(*anchor).and_then(|t| self.trajectory.at(t)) else {
+                    return false;
+                };
+                let want = self.room_name(at[0], at[1]);
+                want.is_some() && want == self.room_name(pose[0], pose[1])
+            }
+        }
+    }
+
+    /// Whether an image of `category` (a gallery goal, no pose) fits the target: only object
+    /// targets can be met by a picture from elsewhere.
+    pub fn category_hit(&self, target: &GoalTarget, category: &str) -> bool {
+        match target {
+            GoalTarget::Objects { ids } => self
+                .sim
+                .scene()
+                .objects
+                .iter()
+                .any(|o| ids.contains(&o.id) && o.category.name == category),
+            _ => false,
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use alldaynav_models::vlm::BuiltinVlm;
+    use alldaynav_sim::vocab::{CATEGORIES, COLOURS, ROOM_KINDS, SIZES};
+
+    /// Words any English sentence needs; both sides may use them.
+    const FUNCTION_WORDS: &[&str] = &[
+        "the", "a", "an", "to", "of", "in", "on", "at", "for", "with", "and", "i", "you", "me",
+        "my", "it", "is", "are", "there", "that", "this", "some", "your",
+    ];
+
+    /// Object, colour, size and room names: the things instructions are about.
+    fn slot_words() -> BTreeSet<String> {
+        let mut s = BTreeSet::new();
+        let names = CATEGORIES
+            .iter()
+            .map(|c| c.name)
+            .chain(ROOM_KINDS.iter().map(|r| r.name))
+            .chain(COLOURS.iter().map(|c| c.0))
+            .chain(SIZES.iter().map(|c| c.0))
+            .chain(["window", "windows"]);
+        for n in names {
+            s.extend(n.split(' ').map(str::to_string));
+        }
+        s
+    }
+
+    fn content_words(text: &str, slots: &BTreeSet<String>) -> BTreeSet<String> {
+        text.to_ascii_lowercase()
+            .split(|c: char| !c.is_ascii_alphabetic() && c != '\'')
+            .filter(|w| !w.is_empty() && !FUNCTION_WORDS.contains(w) && !slots.contains(*w))
+            .filter(|w| w.parse::<f32>().is_err())
+            .map(str::to_string)
+            .collect()
+    }
+
+    /// Everything the generator can say about a scene: its instructions over captions of
+    /// many views of it.
+    fn generator_output(file: &SceneFile) -> Vec<String> {
+        let sim = Simulator::new(file.clone(), SimConfig::default()).unwrap();
+        let mut rng = ChaCha8Rng::seed_from_u64(3);
+        let vlm = BuiltinVlm::new();
+        let captions: Vec<String> = (0..300)
+            .map(|i| {
+                let (_, meta) = sim.render_at(sim.random_pose(&mut rng), true);
+                alldaynav_models::vlm::caption_from_meta(&meta.unwrap(), i)
+            })
+            .collect();
+        vlm.write_instructions(&captions, 10_000).into_iter().map(|i| i.text).collect()
+    }
+
+    #[test]
+    fn held_out_vocabulary_is_disjoint() {
+        let slots = slot_words();
+        for name in alldaynav_sim::generate::eval_scene_names() {
+            let file = alldaynav_sim::scenes::load(name).unwrap();
+            let generated = generator_output(&file);
+            let gen_words: BTreeSet<String> =
+                generated.iter().flat_map(|t| content_words(t, &slots)).collect();
+            let set = held_out_set(&file).unwrap();
+            assert_eq!(set.len(), 5 * PER_CATEGORY);
+            let mut bad = Vec::new();
+            for h in &set {
+                assert!(!generated.contains(&h.text), "{name}: `{}` is a generator text", h.text);
+                let shared: Vec<String> =
+                    content_words(&h.text, &slots).intersection(&gen_words).cloned().collect();
+                if !shared.is_empty() {
+                    bad.push(format!("`{}` shares {shared:?}", h.text));
+                }
+            }
+            assert!(bad.is_empty(), "{name}: with the generator:\n{}", bad.join("\n"));
+        }
+    }
+
+    #[test]
+    fn committed_sets_equal_a_fresh_generation() {
+        let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("../data_samples/heldout");
+        for name in alldaynav_sim::generate::eval_scene_names() {
+            let file = alldaynav_sim::scenes::load(name).unwrap();
+            let committed = read_held_out(&dir.join(format!("{name}.jsonl"))).unwrap();
+            assert_eq!(
+                committed,
+                held_out_set(&file).unwrap(),
+                "{name}: run `alldaynav heldout write`"
+            );
+        }
+    }
+
+    #[test]
+    fn ground_truth_regions() {
+        let file = alldaynav_sim::scenes::load("S1").unwrap();
+        let sim = Simulator::new(file.clone(), SimConfig::default()).unwrap();
+        let traj = Trajectory(vec![(0, [1.5, 2.0, 0.0]), (600_000_000, [7.0, 1.5, 0.0])]);
+        let scorer = GroundTruthScorer::new(file, 0, traj, 600_000_000).unwrap();
+        let k = 0;
+        let vp = sim.viewpoint(k).unwrap();
+        let id = sim.scene().objects[k].id.clone();
+        let target = GoalTarget::Objects { ids: vec![id] };
+        assert!(scorer.hit(&target, [vp.x, vp.y, vp.yaw]));
+        // Facing away from it.
+        assert!(!scorer.hit(&target, [vp.x, vp.y, vp.yaw + std::f32::consts::PI]));
+        let start = GoalTarget::Anchor { anchor: TimeAnchor::Start };
+        assert!(scorer.hit(&start, [2.0, 3.0, 1.0]));
+        assert!(!scorer.hit(&start, [7.0, 1.5, 0.0]));
+        let latest = GoalTarget::Anchor { anchor: TimeAnchor::Latest };
+        assert!(scorer.hit(&latest, [8.0, 2.0, 0.0]));
+        let ago = GoalTarget::Anchor { anchor: TimeAnchor::MinutesAgo { minutes: 9.0 } };
+        assert!(scorer.hit(&ago, [2.0, 3.0, 1.0]), "9 min before 10 min is the first frame");
+        let rooms = GoalTarget::Rooms { names: vec!["bedroom".into()] };
+        assert!(scorer.hit(&rooms, [7.0, 1.5, 0.0]) && !scorer.hit(&rooms, [1.0, 1.0, 0.0]));
+    }
+}

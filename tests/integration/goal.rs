@@ -1,0 +1,237 @@
+//! Self-instruction rounds, the hybrid goal and its fallbacks, `alldaynav goal`, and the
+//! retrieval evaluation on held-out instructions.
+
+use std::process::Command;
+
+use alldaynav_jobs::gallery::{default_gallery_dir, load_gallery};
+use alldaynav_jobs::goal::{
+    FallbackReason, GoalConfig, GoalSource, HybridGoalRetriever, MemorySnapshot,
+};
+use alldaynav_lake::{Lake, LakeOptions, Scan, WriteContext};
+use alldaynav_models::vlm::{MemoryChoice, Selection, Vlm, VlmFrame, VlmInstruction};
+use alldaynav_models::{MiniLm, ModelError};
+use alldaynav_schemas::{Embedding, InstructionRow, LineageRow, MemoryRow, TimestampMicros};
+use async_trait::async_trait;
+use rand::SeedableRng;
+
+fn alldaynav(args: &[&str]) -> std::process::Output {
+    Command::new(env!("CARGO_BIN_EXE_alldaynav")).args(args).output().unwrap()
+}
+
+fn text(o: &std::process::Output) -> String {
+    format!("{}{}", String::from_utf8_lossy(&o.stdout), String::from_utf8_lossy(&o.stderr))
+}
+
+fn have_minilm() -> bool {
+    let ok = MiniLm::default_dir().join("model.safetensors").is_file();
+    if !ok {
+        assert!(!crate::required(), "all-MiniLM-L6-v2 missing: run scripts/setup.sh");
+        eprintln!("skipped: all-MiniLM-L6-v2 not fetched (scripts/setup.sh)");
+    }
+    ok
+}
+
+/// A selector that always answers entry 0 with a set confidence: the retriever's fallback
+/// rules are what is under test here, not the selector.
+struct FixedSelector(f32);
+
+#[async_trait]
+impl Vlm for FixedSelector {
+    fn name(&self) -> &str {
+        "fixed"
+    }
+    async fn caption(&self, _: &VlmFrame) -> Result<String, ModelError> {
+        Ok("a room".into())
+    }
+    async fn generate_instructions(
+        &self,
+        _: &[String],
+        _: usize,
+    ) -> Result<Vec<VlmInstruction>, ModelError> {
+        Ok(Vec::new())
+    }
+    async fn select(&self, _: &str, _: &[MemoryChoice], _: i64) -> Result<Selection, ModelError> {
+        Ok(Selection { index: 0, confidence: self.0 })
+    }
+}
+
+fn entry(i: usize) -> MemoryRow {
+    let mut e = vec![0.0f32; alldaynav_schemas::DEFAULT_EMBEDDING_DIM as usize];
+    let n = e.len();
+    e[i % n] = 1.0;
+    MemoryRow {
+        entry_id: format!("m-{i:03}"),
+        image: vec![0xFF, 0xD8],
+        image_format: "jpeg".into(),
+        caption: format!("A kitchen with a white sink, view {i}."),
+        timestamp: TimestampMicros(i as i64 * 1_000_000),
+        embedding: Embedding(e.clone()),
+        caption_embedding: Embedding(e),
+        pose_x: Some(1.0),
+        pose_y: Some(2.0),
+        pose_yaw: Some(0.5),
+        source_obs_id: format!("obs-{i}"),
+        revision: 0,
+    }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn hybrid_goal_falls_back_as_the_paper_says() {
+    if !have_minilm() {
+        return;
+    }
+    let tmp = tempfile::tempdir().unwrap();
+    let lake =
+        Lake::create(tmp.path().join("l").to_str().unwrap(), LakeOptions::default()).await.unwrap();
+    let embedder =
+        alldaynav_models::load_embedder("scene-clip", &candle_core::Device::Cpu).unwrap();
+    let loaded = load_gallery(&lake, &default_gallery_dir(), embedder.as_ref()).await.unwrap();
+    assert_eq!(loaded as u64, lake.count_rows("gallery", None).await.unwrap());
+    // Loading again is an upsert: nothing doubles.
+    load_gallery(&lake, &default_gallery_dir(), embedder.as_ref()).await.unwrap();
+    assert_eq!(loaded as u64, lake.count_rows("gallery", None).await.unwrap());
+
+    let (sure, unsure) = (FixedSelector(0.9), FixedSelector(0.5));
+    let config = GoalConfig::default();
+    let r_sure =
+        HybridGoalRetriever { lake: &lake, vlm: &sure, embedder: embedder.as_ref(), config };
+    let r_unsure =
+        HybridGoalRetriever { lake: &lake, vlm: &unsure, embedder: embedder.as_ref(), config };
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(3);
+
+    // Empty memory: always the gallery, and the gallery image shows what was asked for.
+    let empty = MemorySnapshot::default();
+    let g = r_sure.choose("go to the red sofa", &empty, 0, &mut rng).await.unwrap();
+    assert_eq!(
+        (g.source, g.fallback_reason),
+        (GoalSource::Gallery, Some(FallbackReason::EmptyMemory))
+    );
+    assert!(g.goal_id.starts_with("gallery-"), "{}", g.goal_id);
+    assert!(image::load_from_memory(&g.image).is_ok());
+
+    // 10 entries: the gallery with probability 1 - 10/20 = 0.5.
+    let ctx = WriteContext::new("test", "test");
+    lake.append(&(0..10).map(entry).collect::<Vec<_>>(), &ctx).await.unwrap();
+    let memory = MemorySnapshot::read(&lake, None).await.unwrap();
+    assert_eq!(memory.entries.len(), 10);
+    let mut sparse = 0;
+    for _ in 0..200 {
+        let g = r_sure.choose("go to the sink", &memory, 0, &mut rng).await.unwrap();
+        match g.fallback_reason {
+            Some(FallbackReason::SparseMemory) => sparse += 1,
+            None => assert_eq!(
+                (g.source, g.goal_id.as_str(), g.confidence),
+                (GoalSource::Memory, "m-000", Some(0.9))
+            ),
+            other => panic!("unexpected fallback {other:?}"),
+        }
+    }
+    assert!((70..130).contains(&sparse), "{sparse} of 200 sparse fallbacks, expected about 100");
+
+    // 20 entries: never sparse; an unsure choice falls back and keeps what it chose.
+    lake.append(&(10..20).map(entry).collect::<Vec<_>>(), &ctx).await.unwrap();
+    let memory = MemorySnapshot::read(&lake, None).await.unwrap();
+    for _ in 0..20 {
+        let g = r_sure.choose("go to the sink", &memory, 0, &mut rng).await.unwrap();
+        assert_eq!(g.source, GoalSource::Memory);
+        assert_eq!(g.pose, Some([1.0, 2.0, 0.5]));
+        let g = r_unsure.choose("go to the sink", &memory, 0, &mut rng).await.unwrap();
+        assert_eq!(g.source, GoalSource::Gallery);
+        assert_eq!(g.fallback_reason, Some(FallbackReason::LowConfidence));
+        assert_eq!((g.confidence, g.memory_choice.as_deref()), (Some(0.5), Some("m-000")));
+    }
+}
+
+#[test]
+fn self_instruction_goal_and_retrieval_eval_over_a_built_memory() {
+    if !have_minilm() {
+        return;
+    }
+    let tmp = tempfile::tempdir().unwrap();
+    let lake_dir = tmp.path().join("lake");
+    let lake = lake_dir.to_str().unwrap();
+    crate::sim_expert_episodes(lake, "S1", 4, 2);
+    let o = alldaynav(&["--lake", lake, "memory", "build", "--run", "sim-expert"]);
+    assert!(o.status.success(), "{}", text(&o));
+
+    // No round yet: one is due.
+    let o = alldaynav(&["--lake", lake, "instruct", "--run", "sim-expert"]);
+    assert!(o.status.success(), "{}", text(&o));
+    assert!(text(&o).contains("round 1:"), "{}", text(&o));
+    // Three episodes later, memory unchanged: not due.
+    let o = alldaynav(&["--lake", lake, "instruct", "--run", "sim-expert", "--episode", "3"]);
+    assert!(text(&o).contains("no round due"), "{}", text(&o));
+    // Ten episodes after the first round: due (the schedule is resumed from the lake).
+    let o = alldaynav(&["--lake", lake, "instruct", "--run", "sim-expert", "--episode", "10"]);
+    assert!(text(&o).contains("round 2:"), "{}", text(&o));
+
+    let (rows, lineage, memory_versions) =
+        tokio::runtime::Runtime::new().unwrap().block_on(async {
+            let l = Lake::open(lake, LakeOptions::default()).await.unwrap();
+            let rows: Vec<InstructionRow> = l.read(None, &Scan::default()).await.unwrap();
+            let lineage: Vec<LineageRow> = l.read_lineage(None).await.unwrap();
+            let versions: Vec<u64> =
+                l.versions("memory").await.unwrap().iter().map(|v| v.version).collect();
+            (rows, lineage, versions)
+        });
+    for round in [1, 2] {
+        let r: Vec<&InstructionRow> = rows.iter().filter(|r| r.round == round).collect();
+        assert!(r.len() >= 25 && r.len() <= 50, "round {round}: {} instructions", r.len());
+        for cat in ["object", "functional", "spatial", "compositional", "temporal"] {
+            assert!(r.iter().any(|i| i.category == cat), "round {round} has no {cat}");
+        }
+        assert!(
+            r.iter().all(|i| !i.held_out && memory_versions.contains(&(i.memory_version as u64)))
+        );
+    }
+    let rounds: Vec<&LineageRow> = lineage.iter().filter(|l| l.job == "self_instruction").collect();
+    assert_eq!(rounds.len(), 2);
+    assert!(rounds.iter().all(|l| l.reads.iter().any(|r| r.starts_with("memory@"))));
+
+    // The goal command: a gallery item or a memory entry, its image written.
+    let out = tmp.path().join("goal");
+    let o = alldaynav(&[
+        "--lake",
+        lake,
+        "goal",
+        "I need to wash my hands",
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", text(&o));
+    let t = text(&o);
+    assert!(t.contains("goal:") && t.contains("confidence:") && t.contains("image:"), "{t}");
+    let img = std::fs::read(out.with_extension("jpg")).unwrap();
+    assert!(image::load_from_memory(&img).is_ok());
+
+    // The retrieval evaluation on S1's held-out set against this small memory.
+    let report = tmp.path().join("retrieval");
+    let o = alldaynav(&[
+        "--lake",
+        lake,
+        "eval",
+        "retrieval",
+        "--scene",
+        "S1",
+        "--run",
+        "sim-expert",
+        "--out",
+        report.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", text(&o));
+    let results: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(report.join("results.json")).unwrap())
+            .unwrap();
+    assert_eq!(results["outcomes"].as_array().unwrap().len(), 100);
+    assert_eq!(results["by_category"].as_object().unwrap().len(), 5);
+    let bins = results["reliability"].as_array().unwrap();
+    let counted: u64 = bins.iter().map(|b| b["count"].as_u64().unwrap()).sum();
+    assert_eq!(counted, 100);
+    for f in ["report.md", "outcomes.csv", "fallback_vs_memory.svg", "reliability.svg"] {
+        assert!(report.join(f).is_file(), "{f} missing");
+    }
+    // A missing held-out run is a clear error.
+    let o = alldaynav(&["--lake", lake, "eval", "retrieval", "--scene", "S1", "--run", "nope"]);
+    assert!(!o.status.success());
+    assert!(text(&o).contains("run `nope` has no frames"), "{}", text(&o));
+}
