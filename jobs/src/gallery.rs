@@ -93,10 +93,10 @@ fn grade(img: &mut image::RgbImage, rng: &mut ChaCha8Rng) {
         let dx = (x as f32 + 0.5) / w - 0.5;
         let dy = (y as f32 + 0.5) / h - 0.5;
         let vignette = 1.0 - 0.8 * (dx * dx + dy * dy);
-        for c in 0..3 {
-            let v = p.0[c] as f32 / 255.0;
-            let v = ((v - 0.5) * contrast + 0.5) * tint[c] * vignette;
-            p.0[c] = (v.clamp(0.0, 1.0) * 255.0).round() as u8;
+        for (c, t) in p.0.iter_mut().zip(tint) {
+            let v = *c as f32 / 255.0;
+            let v = ((v - 0.5) * contrast + 0.5) * t * vignette;
+            *c = (v.clamp(0.0, 1.0) * 255.0).round() as u8;
         }
     }
 }

@@ -140,12 +140,12 @@ impl HybridGoalRetriever<'_> {
         let sparse = (1.0 - n as f32 / self.config.sparse_memory_size).max(0.0);
         if n == 0 {
             return self
-                .from_gallery(instruction, memory, None, None, FallbackReason::EmptyMemory)
+                .gallery_goal(instruction, memory, None, None, FallbackReason::EmptyMemory)
                 .await;
         }
         if u < sparse {
             return self
-                .from_gallery(instruction, memory, None, None, FallbackReason::SparseMemory)
+                .gallery_goal(instruction, memory, None, None, FallbackReason::SparseMemory)
                 .await;
         }
         let sel = self.vlm.select(instruction, &memory.choices(), now_micros).await?;
@@ -154,7 +154,7 @@ impl HybridGoalRetriever<'_> {
         })?;
         if sel.confidence < self.config.min_confidence {
             return self
-                .from_gallery(
+                .gallery_goal(
                     instruction,
                     memory,
                     Some(sel.confidence),
@@ -183,7 +183,7 @@ impl HybridGoalRetriever<'_> {
         })
     }
 
-    async fn from_gallery(
+    async fn gallery_goal(
         &self,
         instruction: &str,
         memory: &MemorySnapshot,

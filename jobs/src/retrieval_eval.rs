@@ -105,6 +105,8 @@ pub struct InstructionOutcome {
     pub text: String,
     pub memory_entry: String,
     pub memory_caption: String,
+    /// Times the chosen entry's image was replaced (its caption is the first image's).
+    pub memory_revision: i64,
     pub confidence: f32,
     pub memory_correct: bool,
     pub source: String,
@@ -259,6 +261,7 @@ impl RetrievalEvalJob<'_> {
                 text: h.text.clone(),
                 memory_entry: entry.entry_id.clone(),
                 memory_caption: entry.caption.clone(),
+                memory_revision: entry.revision,
                 confidence: sel.confidence,
                 memory_correct,
                 source: goal.source.as_str().into(),
@@ -541,6 +544,7 @@ fn retrieval_markdown(r: &RetrievalReport) -> String {
 
 /// Logistic regression by Newton's method with a small ridge (so separable data stays
 /// finite): weights `w` of `P(y) = sigmoid(w . x)`.
+#[allow(clippy::needless_range_loop)] // gradient and Hessian indexed as in the formulas
 pub fn logistic_fit(data: &[([f64; 3], bool)]) -> [f64; 3] {
     let mut w = [0.0f64; 3];
     for _ in 0..50 {
@@ -575,6 +579,7 @@ pub fn logistic_fit(data: &[([f64; 3], bool)]) -> [f64; 3] {
 }
 
 /// Solves `a x = b` for 3x3 `a` by Gaussian elimination with partial pivoting.
+#[allow(clippy::needless_range_loop)] // elimination reads two rows of `a` by index
 fn solve3(mut a: [[f64; 3]; 3], mut b: [f64; 3]) -> Option<[f64; 3]> {
     for c in 0..3 {
         let p = (c..3).max_by(|i, j| a[*i][c].abs().total_cmp(&a[*j][c].abs()))?;
@@ -605,16 +610,14 @@ fn solve3(mut a: [[f64; 3]; 3], mut b: [f64; 3]) -> Option<[f64; 3]> {
 pub struct SelectorCalibrationConfig {
     /// Generated training scenes (seeds 0..scenes of `training_scene`).
     pub scenes: u64,
-    /// Memory entries per scene: views from object viewpoints and random poses.
-    pub entries_per_scene: usize,
-    /// Simulated seconds between entries (temporal instructions need a timeline).
-    pub seconds_between_entries: f64,
+    /// Expert episodes walked per scene (the pseudo-memory and the timeline come from them).
+    pub episodes_per_scene: u32,
     pub seed: u64,
 }
 
 impl Default for SelectorCalibrationConfig {
     fn default() -> Self {
-        Self { scenes: 8, entries_per_scene: 60, seconds_between_entries: 20.0, seed: 5 }
+        Self { scenes: 8, episodes_per_scene: 200, seed: 5 }
     }
 }
 
@@ -648,46 +651,78 @@ pub struct SelectorCalibrationJob {
 }
 
 impl SelectorCalibrationJob {
-    /// Builds the calibration set: per training scene, a pseudo-memory of captioned views
-    /// with a timeline, and the scene's held-out-style instructions scored against it.
+    /// Builds the calibration set. Per training scene the expert walks `episodes_per_scene`
+    /// episodes between random objects (its trajectory anchors temporal instructions); every
+    /// 5th frame whose room and visible objects are new becomes a captioned pseudo-memory
+    /// entry, so the memory grows fast at first and slowly later, as a real one does; the
+    /// scene's held-out-style instructions are scored against it.
     pub fn scored_set(&self) -> Result<(Vec<ScoredInstruction>, Vec<String>), JobError> {
+        use alldaynav_sim::env::{Environment, EpisodeSpec, GroundTruth};
         let cfg = &self.config;
         let vlm = BuiltinVlm::new();
+        let expert = alldaynav_sim::expert::ExpertConfig::default();
         let mut out = Vec::new();
         let mut used = Vec::new();
         for s in 0..cfg.scenes {
             let file = alldaynav_sim::generate::training_scene(1000 + s);
             let Ok(set) = held_out_set(&file) else { continue };
-            let sim = Simulator::new(file.clone(), SimConfig::default())?;
+            let mut sim = Simulator::new(file.clone(), SimConfig::default())?;
             let mut rng = ChaCha8Rng::seed_from_u64(cfg.seed ^ s);
             let n_obj = sim.scene().objects.len();
-            let mut poses = Vec::new();
-            while poses.len() < cfg.entries_per_scene {
-                let pose = if rng.random::<bool>() {
-                    match sim.viewpoint(rng.random_range(0..n_obj)) {
-                        Some(vp) => [vp.x, vp.y, vp.yaw],
-                        None => continue,
-                    }
-                } else {
-                    sim.random_pose(&mut rng)
+            let mut trajectory = Vec::new();
+            let mut entries: Vec<MemoryChoice> = Vec::new();
+            let mut poses: Vec<[f32; 3]> = Vec::new();
+            let mut views: Vec<RenderMeta> = Vec::new();
+            let mut seen = std::collections::BTreeSet::new();
+            let mut gap = 0i64;
+            for ep in 0..cfg.episodes_per_scene {
+                let Some(vp) = sim.viewpoint(rng.random_range(0..n_obj)) else { continue };
+                let start = sim.random_pose(&mut rng);
+                let spec = EpisodeSpec {
+                    start,
+                    goal: Some([vp.x, vp.y, vp.yaw]),
+                    episode_index: ep,
+                    max_steps: alldaynav_sim::env::MAX_STEPS,
                 };
-                poses.push(pose);
+                let mut obs = sim.reset(&spec)?;
+                loop {
+                    let pose = sim.true_pose();
+                    let t = gap + obs.t_micros;
+                    trajectory.push((t, pose));
+                    if obs.step % 5 == 0
+                        && let (_, Some(meta)) = sim.render_at(pose, true)
+                    {
+                        let mut key: Vec<&str> = meta
+                            .objects
+                            .iter()
+                            .filter(|o| o.pixel_share >= crate::heldout::MIN_TARGET_SHARE)
+                            .take(3)
+                            .map(|o| o.id.as_str())
+                            .collect();
+                        key.sort_unstable();
+                        if seen.insert(format!("{}|{}", meta.room, key.join(","))) {
+                            entries.push(MemoryChoice {
+                                caption: alldaynav_models::vlm::caption_from_meta(
+                                    &meta,
+                                    rng.random(),
+                                ),
+                                timestamp_micros: t,
+                            });
+                            poses.push(pose);
+                            views.push(meta);
+                        }
+                    }
+                    let Some(action) = sim.expert_action(&expert) else { break };
+                    let step = sim.step(&action)?;
+                    obs = step.observation;
+                    if step.done {
+                        break;
+                    }
+                }
+                gap += 1_000_000;
             }
-            let step = (cfg.seconds_between_entries * 1e6) as i64;
-            let views: Vec<RenderMeta> =
-                poses.iter().filter_map(|p| sim.render_at(*p, true).1).collect();
-            let entries: Vec<MemoryChoice> = views
-                .iter()
-                .enumerate()
-                .map(|(i, m)| MemoryChoice {
-                    caption: alldaynav_models::vlm::caption_from_meta(m, rng.random()),
-                    timestamp_micros: i as i64 * step,
-                })
-                .collect();
-            let now = entries.len() as i64 * step;
-            let trajectory =
-                Trajectory(poses.iter().enumerate().map(|(i, p)| (i as i64 * step, *p)).collect());
-            let scorer = GroundTruthScorer::new(file.clone(), 0, trajectory, now)?;
+            let now = trajectory.last().map_or(0, |(t, _)| *t);
+            let scorer = GroundTruthScorer::new(file.clone(), 0, Trajectory(trajectory), now)?;
             for h in &set {
                 let correct: Vec<bool> = poses
                     .iter()
@@ -705,6 +740,7 @@ impl SelectorCalibrationJob {
                     correct,
                 });
             }
+            info!(scene = %file.name, entries = entries.len(), minutes = now as f64 / 60e6, "calibration memory");
             used.push(file.name.clone());
         }
         Ok((out, used))

@@ -317,9 +317,15 @@ async fn follow_ingests_a_growing_recording() {
         .stderr(std::process::Stdio::piped())
         .spawn()
         .unwrap();
+    // Appended as a recorder does (never truncated and rewritten).
     for part in [2, 3, 4] {
         tokio::time::sleep(std::time::Duration::from_millis(700)).await;
-        std::fs::write(&growing, &bytes[..bytes.len() * part / 4]).unwrap();
+        let mut f = std::fs::OpenOptions::new().append(true).open(&growing).unwrap();
+        std::io::Write::write_all(
+            &mut f,
+            &bytes[bytes.len() * (part - 1) / 4..bytes.len() * part / 4],
+        )
+        .unwrap();
     }
     let out = child.wait_with_output().unwrap();
     let said = ok(&out);

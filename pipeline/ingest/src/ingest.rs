@@ -198,6 +198,11 @@ impl IngestJob<'_> {
                 last_change = std::time::Instant::now();
             }
             let timed_out = last_change.elapsed() >= idle;
+            // A recorder that has just created the file may not have written the magic yet.
+            if bytes.len() < mcap::MAGIC.len() && !timed_out {
+                tokio::time::sleep(poll).await;
+                continue;
+            }
             let mut rec = Recording::default();
             // A file being written ends in a partial record: read what is whole.
             crate::read::read_bytes(&bytes, &path.display().to_string(), true, &mut rec)?;

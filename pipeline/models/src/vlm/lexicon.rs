@@ -284,10 +284,10 @@ pub(crate) const NUMBER_WORDS: &[(&str, f64)] = &[
 /// A crude stemmer for cue matching: plural and verb endings off.
 pub(crate) fn stem(word: &str) -> &str {
     for suffix in ["ing", "ed", "es", "s"] {
-        if word.len() > suffix.len() + 3 {
-            if let Some(s) = word.strip_suffix(suffix) {
-                return s;
-            }
+        if word.len() > suffix.len() + 3
+            && let Some(s) = word.strip_suffix(suffix)
+        {
+            return s;
         }
     }
     word
