@@ -6,6 +6,7 @@
 
 pub mod embedder_calibration;
 pub mod embedder_train;
+pub mod explore;
 pub mod fast_mlp;
 pub mod gallery;
 pub mod goal;

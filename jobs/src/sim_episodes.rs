@@ -181,7 +181,7 @@ impl SimExpertEpisodesJob {
 }
 
 /// One frame as an observations row (JPEG, pose from the simulator).
-fn frame_row(
+pub(crate) fn frame_row(
     run_id: &str,
     episode_id: &str,
     obs: &alldaynav_sim::Observation,

@@ -15,10 +15,13 @@ bin="$CARGO_TARGET_DIR/tuned/alldaynav"
 mkdir -p "$out"
 for s in S1 S2 S3 S4 S5 large dynamic; do
   lake="$out/lake-$s"
-  if [ ! -d "$lake/memory.lance" ]; then
+  # A finished exploration is kept (the marker is written after its memory build).
+  if [ ! -f "$out/explored-$s" ]; then
     rm -rf "$lake"
+    start=$(date +%s)
     "$bin" --lake "$lake" sim episodes --scene "$s" --episodes "$episodes" --seed 1 --run "explore-$s"
     "$bin" --lake "$lake" memory build --run "explore-$s"
+    echo "$s: exploration and memory build $(( $(date +%s) - start )) s" | tee "$out/explored-$s"
   fi
   "$bin" --lake "$lake" eval retrieval --scene "$s" --run "explore-$s" --out "$out/$s"
 done

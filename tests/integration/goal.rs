@@ -235,3 +235,69 @@ fn self_instruction_goal_and_retrieval_eval_over_a_built_memory() {
     assert!(!o.status.success());
     assert!(text(&o).contains("run `nope` has no frames"), "{}", text(&o));
 }
+
+/// `alldaynav explore`: self-instruction rounds, hybrid goals recorded on every episode row,
+/// the memory growing online; the same seed gives the same lake content.
+#[test]
+fn explore_records_instructions_and_goals_deterministically() {
+    if !have_minilm() {
+        return;
+    }
+    let tmp = tempfile::tempdir().unwrap();
+    let mut runs = Vec::new();
+    for name in ["a", "b"] {
+        let lake = tmp.path().join(name);
+        let lake = lake.to_str().unwrap();
+        let o = alldaynav(&[
+            "--lake",
+            lake,
+            "explore",
+            "--scene",
+            "S1",
+            "--episodes",
+            "12",
+            "--seed",
+            "4",
+        ]);
+        assert!(o.status.success(), "{}", text(&o));
+        assert!(text(&o).contains("12 episodes"), "{}", text(&o));
+        let rt = tokio::runtime::Runtime::new().unwrap();
+        runs.push(rt.block_on(async {
+            let l = Lake::open(lake, LakeOptions::default()).await.unwrap();
+            let mut eps: Vec<alldaynav_schemas::EpisodeRow> =
+                l.read(None, &Scan::default()).await.unwrap();
+            eps.sort_by_key(|e| e.index);
+            let mut ins: Vec<InstructionRow> = l.read(None, &Scan::default()).await.unwrap();
+            ins.sort_by(|a, b| a.instruction_id.cmp(&b.instruction_id));
+            // Wall-clock columns aside, the lake content must match.
+            ins.iter_mut().for_each(|i| i.created_at = TimestampMicros(0));
+            let mut mem: Vec<MemoryRow> = l.read(None, &Scan::default()).await.unwrap();
+            mem.sort_by(|a, b| a.entry_id.cmp(&b.entry_id));
+            (eps, ins, mem)
+        }));
+    }
+    let (eps, ins, mem) = &runs[0];
+    assert_eq!(runs[0], runs[1], "same seed, same episodes, instructions and memory");
+    assert_eq!(eps.len(), 12);
+    assert!(!mem.is_empty());
+    assert_eq!(eps[0].goal_source, "exploration", "no memory, no instructions yet");
+    assert!(eps.iter().any(|e| e.goal_source == "memory"));
+    for e in eps.iter().filter(|e| e.goal_source != "exploration") {
+        let id = e.instruction_id.as_deref().unwrap();
+        let row = ins.iter().find(|i| i.instruction_id == id).expect("instruction in the lake");
+        assert_eq!(row.text, e.instruction);
+        match (e.goal_source.as_str(), e.fallback_reason.as_deref()) {
+            ("memory", None) => assert!(e.confidence.unwrap() >= 0.6, "{e:?}"),
+            ("gallery", Some("low_confidence")) => assert!(e.confidence.unwrap() < 0.6, "{e:?}"),
+            ("gallery", Some("sparse_memory" | "empty_memory")) => assert!(e.confidence.is_none()),
+            other => panic!("unexpected goal record {other:?}"),
+        }
+        if e.goal_source == "memory" {
+            assert!(mem.iter().any(|m| m.entry_id == e.goal_id) || e.goal_id.starts_with("mem-"));
+        } else {
+            assert!(e.goal_id.starts_with("gallery-"), "{e:?}");
+        }
+    }
+    let rounds: std::collections::BTreeSet<i64> = ins.iter().map(|i| i.round).collect();
+    assert!(rounds.len() >= 2, "rounds {rounds:?}");
+}

@@ -61,6 +61,12 @@ pub enum Command {
     ///
     /// Example: alldaynav instruct --run explore-S1 --force
     Instruct(crate::goal_cmd::InstructArgs),
+    /// Self-instructed exploration in the simulator with the memory updated online: rounds
+    /// of instructions, hybrid goals, one episode row per goal (the expert walks until the
+    /// learned policy lands).
+    ///
+    /// Example: alldaynav explore --scene S1 --episodes 30 --run explore-S1
+    Explore(crate::goal_cmd::ExploreArgs),
     /// Ground an instruction to a goal image: memory first, the gallery when memory is
     /// sparse or the VLM unsure. Prints the goal and writes its image.
     ///
@@ -292,6 +298,11 @@ pub async fn run(cli: Cli) -> Result<()> {
         Command::Heldout(cmd) => crate::goal_cmd::heldout(cmd).await,
         Command::Gallery(cmd) => crate::goal_cmd::gallery(cmd, &uri).await,
         Command::Instruct(args) => crate::goal_cmd::instruct(args, &open(&uri).await?).await,
+        Command::Explore(args) => {
+            // Like `sim episodes`: creates the lake (or opens it) so a fresh folder works.
+            let lake = Lake::create(&uri, LakeOptions::from_env()).await?;
+            crate::goal_cmd::explore(args, &lake).await
+        }
         Command::Goal(args) => crate::goal_cmd::goal(args, &open(&uri).await?).await,
         Command::Bench(BenchCommand::MemoryLookup { sizes, queries, dir, json }) => {
             let cfg = alldaynav_jobs::memory_bench::LookupBenchConfig {

@@ -66,6 +66,27 @@ pub struct InstructArgs {
     pub force: bool,
 }
 
+/// Arguments of `alldaynav explore`.
+#[derive(Debug, clap::Args)]
+pub struct ExploreArgs {
+    #[arg(long, default_value = "S1")]
+    pub scene: String,
+    #[arg(long, default_value_t = 20)]
+    pub episodes: u32,
+    #[arg(long, default_value_t = 1)]
+    pub seed: u64,
+    #[arg(long, default_value = "explore")]
+    pub run: String,
+    #[arg(long, default_value = "scene-clip")]
+    pub embedder: String,
+    #[arg(long, default_value = "builtin")]
+    pub vlm: String,
+    /// A JSON file of `ExploreConfig` fields (unknown fields refused); the flags above
+    /// apply on top of it.
+    #[arg(long)]
+    pub config: Option<PathBuf>,
+}
+
 /// Arguments of `alldaynav goal`.
 #[derive(Debug, clap::Args)]
 pub struct GoalArgs {
@@ -135,6 +156,42 @@ pub async fn instruct(args: InstructArgs, lake: &Lake) -> Result<()> {
     for r in rows {
         println!("  {:<14} {}", r.category, r.text);
     }
+    Ok(())
+}
+
+pub async fn explore(args: ExploreArgs, lake: &Lake) -> Result<()> {
+    let mut config: alldaynav_jobs::explore::ExploreConfig = match &args.config {
+        Some(p) => serde_json::from_str(
+            &std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?,
+        )
+        .with_context(|| format!("{}: not an ExploreConfig", p.display()))?,
+        None => Default::default(),
+    };
+    config.scene = args.scene;
+    config.episodes = args.episodes;
+    config.seed = args.seed;
+    config.run_id = args.run;
+    let embedder = alldaynav_models::load_embedder(&args.embedder, &Device::Cpu)?;
+    let vlm = alldaynav_models::load_vlm(&args.vlm, &Device::Cpu)?;
+    let started = std::time::Instant::now();
+    let s = alldaynav_jobs::explore::ExploreJob {
+        config,
+        embedder: embedder.as_ref(),
+        vlm: vlm.as_ref(),
+    }
+    .run(lake)
+    .await?;
+    println!(
+        "{} episodes, {} frames in {:.0} s: {} self-instruction rounds; goals from exploration {}, memory {}, gallery {}; memory holds {} entries",
+        s.episodes,
+        s.frames,
+        started.elapsed().as_secs_f64(),
+        s.rounds,
+        s.exploration_goals,
+        s.memory_goals,
+        s.gallery_goals,
+        s.memory_entries
+    );
     Ok(())
 }
 

@@ -108,6 +108,11 @@ impl Simulator {
         &self.cfg
     }
 
+    /// Simulated time since the simulator was made (it runs on across episodes).
+    pub fn elapsed_micros(&self) -> i64 {
+        self.t_micros
+    }
+
     /// Mask of the cells in the plan's main connected component.
     pub fn reachable(&self) -> &[bool] {
         &self.main
