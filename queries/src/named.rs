@@ -32,6 +32,8 @@ const FILES: &[&str] = named!(
     "memory_replacements_per_entry",
     "memory_captions_containing",
     "memory_seen_between",
+    "self_instruction_rounds",
+    "goal_fallbacks",
 );
 
 fn header<'a>(sql: &'a str, key: &str) -> Option<&'a str> {

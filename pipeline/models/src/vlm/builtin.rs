@@ -380,8 +380,17 @@ impl BuiltinVlm {
         ] {
             push(&mut by_cat[4], t.to_string());
         }
-        if let Some(cat) = categories_seen.first() {
+        for cat in categories_seen.iter().take(4) {
             push(&mut by_cat[4], format!("the {cat} you saw first"));
+            push(&mut by_cat[4], format!("the {cat} you saw most recently"));
+        }
+        let mut rooms_seen: Vec<&'static str> = all.iter().flat_map(|f| f.rooms.clone()).collect();
+        rooms_seen.dedup();
+        for r in rooms_seen.iter().take(3) {
+            push(&mut by_cat[4], format!("the {r} you visited first"));
+        }
+        for n in [1, 2, 5, 10, 15, 20] {
+            push(&mut by_cat[4], format!("the place you visited {n} minutes ago"));
         }
         // Round-robin over the categories, so any n is spread evenly.
         let mut out = Vec::with_capacity(n);
