@@ -4,6 +4,7 @@
 //! is traceable (lineage) and replayable. This crate grows with the memory, self-instruction,
 //! reward, pretraining and CQL jobs.
 
+pub mod augment;
 pub mod embedder_calibration;
 pub mod embedder_train;
 pub mod explore;

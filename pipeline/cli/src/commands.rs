@@ -67,6 +67,22 @@ pub enum Command {
     ///
     /// Example: alldaynav explore --scene S1 --episodes 30 --run explore-S1
     Explore(crate::goal_cmd::ExploreArgs),
+    /// The pretraining image augmentations: with --show, writes a PNG grid (per frame: the
+    /// original, each augmentation alone, random combinations) of renders of a generated
+    /// training scene.
+    ///
+    /// Example: alldaynav augment --show --out out/augment.png
+    Augment {
+        #[arg(long)]
+        show: bool,
+        #[arg(long, default_value = "out/augment.png")]
+        out: PathBuf,
+        #[arg(long, default_value_t = 1)]
+        seed: u64,
+        /// Frames (rows of the grid).
+        #[arg(long, default_value_t = 3)]
+        frames: usize,
+    },
     /// Ground an instruction to a goal image: memory first, the gallery when memory is
     /// sparse or the VLM unsure. Prints the goal and writes its image.
     ///
@@ -295,6 +311,7 @@ pub async fn run(cli: Cli) -> Result<()> {
         }
         Command::Train(cmd) => crate::models_cmd::train(cmd),
         Command::Eval(cmd) => crate::models_cmd::eval(cmd, &uri).await,
+        Command::Augment { show, out, seed, frames } => augment_show(show, &out, seed, frames),
         Command::Heldout(cmd) => crate::goal_cmd::heldout(cmd).await,
         Command::Gallery(cmd) => crate::goal_cmd::gallery(cmd, &uri).await,
         Command::Instruct(args) => crate::goal_cmd::instruct(args, &open(&uri).await?).await,
@@ -596,4 +613,33 @@ async fn report(
     let parquet = out.join("parquet");
     lake.export_parquet(&parquet, snap).await?;
     Ok(alldaynav_queries::write_report(&parquet, out)?)
+}
+
+/// `alldaynav augment --show`.
+fn augment_show(show: bool, out: &Path, seed: u64, frames: usize) -> Result<()> {
+    use rand::SeedableRng;
+    anyhow::ensure!(show, "nothing to do: `alldaynav augment --show` writes the grid");
+    let sim = alldaynav_sim::Simulator::new(
+        alldaynav_sim::generate::training_scene(seed),
+        alldaynav_sim::SimConfig::default(),
+    )?;
+    let images: Vec<image::RgbImage> = (0..sim.scene().objects.len())
+        .filter_map(|k| sim.viewpoint(k))
+        .take(frames)
+        .map(|vp| sim.render_at([vp.x, vp.y, vp.yaw], false).0.to_image())
+        .collect();
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+    let cfg = alldaynav_jobs::augment::AugmentConfig::default();
+    let grid = alldaynav_jobs::augment::augment_grid(&images, &cfg, 3, &mut rng);
+    if let Some(dir) = out.parent().filter(|d| !d.as_os_str().is_empty()) {
+        std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+    }
+    grid.save(out).with_context(|| format!("writing {}", out.display()))?;
+    println!(
+        "{} frames x (original, {} augmentations alone, 3 combinations) -> {}",
+        images.len(),
+        alldaynav_jobs::augment::AugmentKind::ALL.len(),
+        out.display()
+    );
+    Ok(())
 }
