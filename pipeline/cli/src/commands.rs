@@ -170,6 +170,16 @@ pub enum BenchCommand {
         #[arg(long, default_value_t = 5)]
         rounds: usize,
     },
+    /// The tiny policy's control step with a full history window: one new frame encoded,
+    /// the backbone over goal, current and 64 pooled history frames (ms/step and Hz).
+    ///
+    /// Example: alldaynav bench policy-step --threads 1
+    PolicyStep {
+        #[arg(long, default_value_t = 1)]
+        threads: usize,
+        #[arg(long, default_value_t = 200)]
+        steps: usize,
+    },
     /// Image-text embedder throughput (images/s through the image tower; texts/s).
     ///
     /// Example: alldaynav bench embedder --batch 32 --threads 1
@@ -305,6 +315,9 @@ pub async fn run(cli: Cli) -> Result<()> {
         Command::Export(cmd) => crate::ingest_cmd::export(cmd, &uri).await,
         Command::Bench(BenchCommand::TrainStep { net, batch, threads, steps, rounds }) => {
             crate::bench_train::run(&net, batch, threads, steps, rounds)
+        }
+        Command::Bench(BenchCommand::PolicyStep { threads, steps }) => {
+            crate::models_cmd::bench_policy(threads, steps)
         }
         Command::Bench(BenchCommand::Embedder { embedder, batch, threads, rounds }) => {
             crate::models_cmd::bench(&embedder, batch, threads, rounds)

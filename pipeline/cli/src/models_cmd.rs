@@ -399,6 +399,49 @@ pub async fn eval(cmd: EvalCommand, uri: &str) -> Result<()> {
 }
 
 /// Images per second through the embedder's image tower, and texts per second.
+/// `alldaynav bench policy-step`.
+pub fn bench_policy(threads: usize, steps: usize) -> Result<()> {
+    use alldaynav_models::policy::{PolicyConfig, PolicySession, image_tensor, random_policy};
+    if crate::bench_train::reexec_with_threads(threads)? {
+        return Ok(());
+    }
+    let cfg = PolicyConfig::default();
+    let (vm, policy) = random_policy(&cfg, 1, &Device::Cpu)?;
+    let sim = alldaynav_sim::Simulator::new(
+        alldaynav_sim::scenes::load("S1")?,
+        alldaynav_sim::SimConfig::default(),
+    )?;
+    let mut rng = <rand_chacha::ChaCha8Rng as rand::SeedableRng>::seed_from_u64(5);
+    let frames: Vec<candle_core::Tensor> = (0..32)
+        .map(|_| {
+            let img = sim.render_at(sim.random_pose(&mut rng), false).0.to_image();
+            image_tensor(&img, &cfg, &Device::Cpu)
+        })
+        .collect::<candle_core::Result<_>>()?;
+    let mut session = PolicySession::new(&policy, &frames[0])?;
+    // Fill the history window first: the figure is for a full one.
+    for k in 0..cfg.history_window {
+        session.step(&frames[k % frames.len()])?;
+    }
+    let mut times = Vec::with_capacity(steps);
+    for k in 0..steps {
+        let t = Instant::now();
+        session.step(&frames[k % frames.len()])?;
+        times.push(t.elapsed().as_secs_f64() * 1e3);
+    }
+    times.sort_by(f64::total_cmp);
+    let (p50, p99) = (times[times.len() / 2], times[(times.len() * 99 / 100).min(times.len() - 1)]);
+    let params: usize = vm.all_vars().iter().map(|v| v.elem_count()).sum();
+    println!(
+        "tiny policy ({params} parameters), {threads} thread(s), history {} frames ({} tokens): \
+         p50 {p50:.2} ms/step ({:.0} Hz), p99 {p99:.2} ms",
+        session.history_len(),
+        2 * cfg.tokens_per_frame() + 4 * session.history_len() + 1,
+        1e3 / p50
+    );
+    Ok(())
+}
+
 pub fn bench(embedder: &str, batch: usize, threads: usize, rounds: usize) -> Result<()> {
     if crate::bench_train::reexec_with_threads(threads)? {
         return Ok(());

@@ -21,6 +21,7 @@ mod hf_folder;
 pub mod hf_siglip;
 pub mod image_prep;
 pub mod minilm;
+pub mod policy;
 pub mod qwen3_vl;
 pub mod scene_clip;
 pub mod tiny;

@@ -1,0 +1,580 @@
+//! The image-goal VLA navigation policy (DESIGN.md section 4, "Policy"; the paper's section
+//! on the VLA backbone), `tiny` configuration: sized for 2 CPU cores.
+//!
+//! Token layout, as the paper's: `[goal (64) ; current (64) ; history (4 per frame, up to 64
+//! frames) ; readout (1)]`. Each frame goes through two visual encoders, a semantic one (a
+//! patch MLP on the pixels) and a structural one (a patch MLP on the image's horizontal and
+//! vertical gradients: edges and layout, what the paper takes DINOv2 for), whose features are
+//! concatenated per patch and projected by a 2-layer MLP with GELU and LayerNorm into the
+//! model width. A history frame is its 8x8 token grid average-pooled to 2x2 (GAP per
+//! quadrant, 4 tokens). Every attention logit to a key from a frame `t - t'` steps old gets
+//! `exp(-lambda (t - t'))` added (1 for the goal, current and readout tokens). A transformer
+//! backbone runs over the sequence; the readout token's output goes through a 4-layer residual
+//! MLP head to 8 waypoints of (dx, dy, dtheta), squashed to [-1, 1] by tanh, and one stop
+//! logit.
+//!
+//! Stopping: the policy stops when its stop logit is positive (probability > 0.5); the
+//! waypoints are then not executed. Pretraining teaches it with a binary cross-entropy on the
+//! expert's stop at the goal.
+//!
+//! Caching ([`PolicySession`]): the goal's tokens are encoded once per episode, and each
+//! frame's 4 pooled tokens once when it is seen, so a control step encodes one new frame and
+//! runs the backbone; it never re-encodes the 64 frames of history.
+//!
+//! Parameter names follow the module tree (`semantic.fc1.weight`, `blocks.0.attn.qkv.weight`,
+//! `head.layers.2.weight`, ...), as a checkpoint would store them.
+
+use candle_core::{D, DType, Device, Module, Result, Tensor};
+use candle_nn::{LayerNorm, Linear, VarBuilder, layer_norm, linear};
+use serde::{Deserialize, Serialize};
+
+/// Every size of the policy.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct PolicyConfig {
+    pub image_width: usize,
+    pub image_height: usize,
+    /// Patches per side: grid x grid tokens per frame (the paper's 64 = 8 x 8).
+    pub grid: usize,
+    pub semantic_dim: usize,
+    pub structural_dim: usize,
+    pub d_model: usize,
+    pub layers: usize,
+    pub heads: usize,
+    pub mlp_ratio: usize,
+    /// History window in frames (the paper's 64).
+    pub history_window: usize,
+    /// Decay rate of the history attention bias, per step.
+    pub decay_lambda: f32,
+    pub head_hidden: usize,
+    /// Layers of the residual action head (the paper's 4).
+    pub head_layers: usize,
+    pub waypoints: usize,
+}
+
+impl Default for PolicyConfig {
+    /// The `tiny` configuration.
+    fn default() -> Self {
+        Self {
+            image_width: 128,
+            image_height: 96,
+            grid: 8,
+            semantic_dim: 96,
+            structural_dim: 32,
+            d_model: 64,
+            layers: 2,
+            heads: 4,
+            mlp_ratio: 2,
+            history_window: 64,
+            decay_lambda: 0.05,
+            head_hidden: 128,
+            head_layers: 4,
+            waypoints: 8,
+        }
+    }
+}
+
+impl PolicyConfig {
+    pub fn tokens_per_frame(&self) -> usize {
+        self.grid * self.grid
+    }
+    fn patch_h(&self) -> usize {
+        self.image_height / self.grid
+    }
+    fn patch_w(&self) -> usize {
+        self.image_width / self.grid
+    }
+}
+
+/// Splits [B, C, H, W] into grid x grid patches: [B, grid^2, C * ph * pw].
+fn patchify(x: &Tensor, grid: usize, ph: usize, pw: usize) -> Result<Tensor> {
+    let (b, c, _, _) = x.dims4()?;
+    x.reshape((b, c, grid, ph, grid, pw))?.permute((0, 2, 4, 1, 3, 5))?.reshape((
+        b,
+        grid * grid,
+        c * ph * pw,
+    ))
+}
+
+/// A patch encoder: patchify, then Linear-GELU-Linear per patch.
+#[derive(Debug, Clone)]
+struct PatchEncoder {
+    fc1: Linear,
+    fc2: Linear,
+}
+
+impl PatchEncoder {
+    fn new(input: usize, out: usize, vb: VarBuilder<'_>) -> Result<Self> {
+        Ok(Self { fc1: linear(input, out, vb.pp("fc1"))?, fc2: linear(out, out, vb.pp("fc2"))? })
+    }
+    fn forward(&self, patches: &Tensor) -> Result<Tensor> {
+        self.fc2.forward(&self.fc1.forward(patches)?.gelu()?)
+    }
+}
+
+/// One pre-norm transformer block with an additive per-key attention bias.
+#[derive(Debug, Clone)]
+struct Block {
+    ln1: LayerNorm,
+    qkv: Linear,
+    out: Linear,
+    ln2: LayerNorm,
+    fc1: Linear,
+    fc2: Linear,
+    heads: usize,
+}
+
+impl Block {
+    fn new(cfg: &PolicyConfig, vb: VarBuilder<'_>) -> Result<Self> {
+        let d = cfg.d_model;
+        Ok(Self {
+            ln1: layer_norm(d, 1e-5, vb.pp("ln1"))?,
+            qkv: linear(d, 3 * d, vb.pp("attn.qkv"))?,
+            out: linear(d, d, vb.pp("attn.out"))?,
+            ln2: layer_norm(d, 1e-5, vb.pp("ln2"))?,
+            fc1: linear(d, cfg.mlp_ratio * d, vb.pp("mlp.fc1"))?,
+            fc2: linear(cfg.mlp_ratio * d, d, vb.pp("mlp.fc2"))?,
+            heads: cfg.heads,
+        })
+    }
+
+    /// `x` [B, N, d]; `bias` [N] added to every query's logit for each key. With
+    /// `last_only`, only the last token's output is computed ([B, 1, d]): all the final block
+    /// needs, since the head reads the readout token alone (exactly the same numbers).
+    fn forward(&self, x: &Tensor, bias: &Tensor, last_only: bool) -> Result<Tensor> {
+        let (b, n, d) = x.dims3()?;
+        let hd = d / self.heads;
+        let h = self.ln1.forward(x)?;
+        let qkv =
+            self.qkv.forward(&h)?.reshape((b, n, 3, self.heads, hd))?.permute((2, 0, 3, 1, 4))?;
+        let (mut q, k, v) = (qkv.get(0)?, qkv.get(1)?.contiguous()?, qkv.get(2)?.contiguous()?);
+        let mut x = x.clone();
+        if last_only {
+            q = q.narrow(2, n - 1, 1)?;
+            x = x.narrow(1, n - 1, 1)?;
+        }
+        let nq = q.dim(2)?;
+        let logits = (q.contiguous()?.matmul(&k.t()?)? / (hd as f64).sqrt())?;
+        let logits = logits.broadcast_add(&bias.reshape((1, 1, 1, n))?)?;
+        let attn = candle_nn::ops::softmax_last_dim(&logits)?;
+        let y = attn.matmul(&v)?.permute((0, 2, 1, 3))?.reshape((b, nq, d))?;
+        let x = (x + self.out.forward(&y)?)?;
+        let h = self.fc2.forward(&self.fc1.forward(&self.ln2.forward(&x)?)?.gelu()?)?;
+        x + h
+    }
+}
+
+/// The 4-layer residual MLP action head.
+#[derive(Debug, Clone)]
+struct ActionHead {
+    input: Linear,
+    layers: Vec<Linear>,
+    output: Linear,
+}
+
+impl ActionHead {
+    fn new(cfg: &PolicyConfig, vb: VarBuilder<'_>) -> Result<Self> {
+        let hdim = cfg.head_hidden;
+        let input = linear(cfg.d_model, hdim, vb.pp("layers.0"))?;
+        let layers = (1..cfg.head_layers.max(2) - 1)
+            .map(|i| linear(hdim, hdim, vb.pp(format!("layers.{i}"))))
+            .collect::<Result<Vec<_>>>()?;
+        let output = linear(
+            hdim,
+            cfg.waypoints * 3 + 1,
+            vb.pp(format!("layers.{}", cfg.head_layers.max(2) - 1)),
+        )?;
+        Ok(Self { input, layers, output })
+    }
+    fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        let mut h = self.input.forward(x)?.gelu()?;
+        for l in &self.layers {
+            h = (&h + l.forward(&h)?.gelu()?)?;
+        }
+        self.output.forward(&h)
+    }
+}
+
+/// The policy's output for a batch.
+#[derive(Debug, Clone)]
+pub struct PolicyOutput {
+    /// [B, K, 3] in [-1, 1].
+    pub waypoints: Tensor,
+    /// [B]; stop when positive.
+    pub stop_logit: Tensor,
+}
+
+/// The VLA policy.
+#[derive(Debug, Clone)]
+pub struct VlaPolicy {
+    cfg: PolicyConfig,
+    semantic: PatchEncoder,
+    structural: PatchEncoder,
+    proj_fc1: Linear,
+    proj_fc2: Linear,
+    proj_ln: LayerNorm,
+    /// [grid^2, d]: where a patch is in the frame.
+    position: Tensor,
+    /// [4, d]: goal, current, history, readout.
+    token_type: Tensor,
+    /// [4, d]: which quadrant a pooled history token is.
+    quadrant: Tensor,
+    readout: Tensor,
+    blocks: Vec<Block>,
+    final_ln: LayerNorm,
+    head: ActionHead,
+}
+
+const GOAL: usize = 0;
+const CURRENT: usize = 1;
+const HISTORY: usize = 2;
+const READOUT: usize = 3;
+
+impl VlaPolicy {
+    pub fn new(cfg: &PolicyConfig, vb: VarBuilder<'_>) -> Result<Self> {
+        if !cfg.image_height.is_multiple_of(cfg.grid)
+            || !cfg.image_width.is_multiple_of(cfg.grid)
+            || !cfg.grid.is_multiple_of(2)
+            || !cfg.d_model.is_multiple_of(cfg.heads)
+        {
+            candle_core::bail!(
+                "policy config: image {}x{} must divide into a {} grid (even, for the 2x2 history pooling) and d_model {} into {} heads",
+                cfg.image_width,
+                cfg.image_height,
+                cfg.grid,
+                cfg.d_model,
+                cfg.heads
+            );
+        }
+        let patch = 3 * cfg.patch_h() * cfg.patch_w();
+        let d = cfg.d_model;
+        let init = candle_nn::Init::Randn { mean: 0.0, stdev: 0.02 };
+        Ok(Self {
+            semantic: PatchEncoder::new(patch, cfg.semantic_dim, vb.pp("semantic"))?,
+            // Horizontal and vertical gradients of the 3 channels.
+            structural: PatchEncoder::new(2 * patch, cfg.structural_dim, vb.pp("structural"))?,
+            proj_fc1: linear(cfg.semantic_dim + cfg.structural_dim, d, vb.pp("projector.fc1"))?,
+            proj_fc2: linear(d, d, vb.pp("projector.fc2"))?,
+            proj_ln: layer_norm(d, 1e-5, vb.pp("projector.ln"))?,
+            position: vb.get_with_hints((cfg.tokens_per_frame(), d), "position", init)?,
+            token_type: vb.get_with_hints((4, d), "token_type", init)?,
+            quadrant: vb.get_with_hints((4, d), "quadrant", init)?,
+            readout: vb.get_with_hints((1, d), "readout", init)?,
+            blocks: (0..cfg.layers)
+                .map(|i| Block::new(cfg, vb.pp(format!("blocks.{i}"))))
+                .collect::<Result<_>>()?,
+            final_ln: layer_norm(d, 1e-5, vb.pp("final_ln"))?,
+            head: ActionHead::new(cfg, vb.pp("head"))?,
+            cfg: cfg.clone(),
+        })
+    }
+
+    pub fn config(&self) -> &PolicyConfig {
+        &self.cfg
+    }
+
+    /// Frames [B, 3, H, W] in [0, 1] to their tokens [B, 64, d] (dual encoders and the
+    /// projector; no position or type yet).
+    pub fn encode_frames(&self, x: &Tensor) -> Result<Tensor> {
+        let (ph, pw, g) = (self.cfg.patch_h(), self.cfg.patch_w(), self.cfg.grid);
+        let sem = self.semantic.forward(&patchify(x, g, ph, pw)?)?;
+        let (_, _, h, w) = x.dims4()?;
+        // Forward differences, zero at the far edge, so the shape stays H x W.
+        let gx = (x.narrow(3, 1, w - 1)? - x.narrow(3, 0, w - 1)?)?.pad_with_zeros(3, 0, 1)?;
+        let gy = (x.narrow(2, 1, h - 1)? - x.narrow(2, 0, h - 1)?)?.pad_with_zeros(2, 0, 1)?;
+        let grads = Tensor::cat(&[gx, gy], 1)?;
+        let st = self.structural.forward(&patchify(&grads, g, ph, pw)?)?;
+        let z = Tensor::cat(&[sem, st], D::Minus1)?;
+        self.proj_ln.forward(&self.proj_fc2.forward(&self.proj_fc1.forward(&z)?.gelu()?)?)
+    }
+
+    /// GAP of a frame's token grid over its four quadrants: [B, 64, d] -> [B, 4, d].
+    pub fn pool_history(&self, tokens: &Tensor) -> Result<Tensor> {
+        let (b, _, d) = tokens.dims3()?;
+        let g = self.cfg.grid;
+        let half = g / 2;
+        let t = tokens.reshape((b, 2, half, 2, half, d))?;
+        t.mean(4)?.mean(2)?.reshape((b, 4, d))
+    }
+
+    fn typed(&self, tokens: &Tensor, kind: usize, with_position: bool) -> Result<Tensor> {
+        let mut t = tokens.broadcast_add(&self.token_type.get(kind)?)?;
+        if with_position {
+            t = t.broadcast_add(&self.position)?;
+        }
+        Ok(t)
+    }
+
+    /// The attention bias per key for `history_ages` (steps old, one per history frame).
+    pub fn key_bias(&self, history_ages: &[usize], device: &Device) -> Result<Tensor> {
+        let n_frame = self.cfg.tokens_per_frame();
+        let mut bias = vec![1.0f32; 2 * n_frame];
+        for age in history_ages {
+            let b = (-self.cfg.decay_lambda * *age as f32).exp();
+            bias.extend([b; 4]);
+        }
+        bias.push(1.0);
+        Tensor::from_vec(bias, 2 * n_frame + 4 * history_ages.len() + 1, device)
+    }
+
+    /// The backbone and head over encoded tokens. `goal`, `current` [B, 64, d]; `history`
+    /// [B, 4 * n, d] pooled tokens with `history_ages` (n of them, steps old).
+    pub fn forward_tokens(
+        &self,
+        goal: &Tensor,
+        current: &Tensor,
+        history: Option<&Tensor>,
+        history_ages: &[usize],
+    ) -> Result<PolicyOutput> {
+        let b = goal.dim(0)?;
+        let mut parts = vec![self.typed(goal, GOAL, true)?, self.typed(current, CURRENT, true)?];
+        if let Some(h) = history.filter(|_| !history_ages.is_empty()) {
+            let quad = self.quadrant.repeat((history_ages.len(), 1))?;
+            parts.push(self.typed(h, HISTORY, false)?.broadcast_add(&quad)?);
+        }
+        let readout = self.readout.broadcast_add(&self.token_type.get(READOUT)?)?;
+        parts.push(readout.unsqueeze(0)?.repeat((b, 1, 1))?);
+        let x = Tensor::cat(&parts, 1)?;
+        let bias = self.key_bias(history_ages, x.device())?;
+        let r = self.readout_output(x, &bias, true)?;
+        let out = self.head.forward(&r)?;
+        let k = self.cfg.waypoints;
+        Ok(PolicyOutput {
+            waypoints: out.narrow(1, 0, 3 * k)?.tanh()?.reshape((b, k, 3))?,
+            stop_logit: out.narrow(1, 3 * k, 1)?.squeeze(1)?,
+        })
+    }
+
+    /// The backbone over the sequence `x`, returning the readout token's final state. With
+    /// `last_only` the final block computes that token alone (the fast path); without it,
+    /// every token, as a plain transformer would.
+    fn readout_output(&self, mut x: Tensor, bias: &Tensor, last_only: bool) -> Result<Tensor> {
+        let last = self.blocks.len().saturating_sub(1);
+        for (i, blk) in self.blocks.iter().enumerate() {
+            x = blk.forward(&x, bias, last_only && i == last)?;
+        }
+        let n = x.dim(1)?;
+        self.final_ln.forward(&x.narrow(1, n - 1, 1)?.squeeze(1)?)
+    }
+
+    /// The whole forward from images: goal [B,3,H,W], current [B,3,H,W], history frames
+    /// [B, n, 3, H, W] (oldest first, the last one step before the current frame).
+    pub fn forward_images(
+        &self,
+        goal: &Tensor,
+        current: &Tensor,
+        history: Option<&Tensor>,
+    ) -> Result<PolicyOutput> {
+        let g = self.encode_frames(goal)?;
+        let c = self.encode_frames(current)?;
+        let Some(h) = history else { return self.forward_tokens(&g, &c, None, &[]) };
+        let (b, n, ch, hh, ww) = h.dims5()?;
+        let pooled =
+            self.pool_history(&self.encode_frames(&h.reshape((b * n, ch, hh, ww))?)?)?;
+        let pooled = pooled.reshape((b, n * 4, self.cfg.d_model))?;
+        let ages: Vec<usize> = (1..=n).rev().collect();
+        self.forward_tokens(&g, &c, Some(&pooled), &ages)
+    }
+}
+
+/// A policy with seeded random weights (tests, benchmarks, and the start of pretraining),
+/// with the `VarMap` that holds them.
+pub fn random_policy(
+    cfg: &PolicyConfig,
+    seed: u64,
+    device: &Device,
+) -> std::result::Result<(candle_nn::VarMap, VlaPolicy), crate::ModelError> {
+    let vm = candle_nn::VarMap::new();
+    let vb = VarBuilder::from_varmap(&vm, DType::F32, device);
+    let p = VlaPolicy::new(cfg, vb)?;
+    crate::tiny::randomise(&vm, seed, &[])?;
+    Ok((vm, p))
+}
+
+/// An RGB image as a [1, 3, H, W] tensor in [0, 1], resized to the policy's input size.
+pub fn image_tensor(img: &image::RgbImage, cfg: &PolicyConfig, device: &Device) -> Result<Tensor> {
+    let img =
+        if img.width() as usize != cfg.image_width || img.height() as usize != cfg.image_height {
+            image::imageops::resize(
+                img,
+                cfg.image_width as u32,
+                cfg.image_height as u32,
+                image::imageops::FilterType::Triangle,
+            )
+        } else {
+            img.clone()
+        };
+    let data: Vec<f32> = img.as_raw().iter().map(|v| *v as f32 / 255.0).collect();
+    Tensor::from_vec(data, (1, cfg.image_height, cfg.image_width, 3), device)?
+        .permute((0, 3, 1, 2))?
+        .contiguous()
+}
+
+/// One episode of control with caches: the goal encoded once, each seen frame pooled once.
+pub struct PolicySession<'a> {
+    policy: &'a VlaPolicy,
+    goal: Tensor,
+    /// Pooled tokens [1, 4, d] of past frames, oldest first, at most the window.
+    history: std::collections::VecDeque<Tensor>,
+}
+
+/// One control step's decision.
+#[derive(Debug, Clone, PartialEq)]
+pub struct PolicyDecision {
+    pub waypoints: Vec<[f32; 3]>,
+    pub stop: bool,
+    pub stop_probability: f32,
+}
+
+impl<'a> PolicySession<'a> {
+    pub fn new(policy: &'a VlaPolicy, goal: &Tensor) -> Result<Self> {
+        Ok(Self { policy, goal: policy.encode_frames(goal)?, history: Default::default() })
+    }
+
+    /// History frames the next step attends to.
+    pub fn history_len(&self) -> usize {
+        self.history.len()
+    }
+
+    /// Decides for the current frame [1, 3, H, W], then files it into the history.
+    pub fn step(&mut self, frame: &Tensor) -> Result<PolicyDecision> {
+        let p = self.policy;
+        let current = p.encode_frames(frame)?;
+        let n = self.history.len();
+        let hist = if n == 0 {
+            None
+        } else {
+            Some(Tensor::cat(&self.history.iter().collect::<Vec<_>>(), 1)?)
+        };
+        let ages: Vec<usize> = (1..=n).rev().collect();
+        let out = p.forward_tokens(&self.goal, &current, hist.as_ref(), &ages)?;
+        self.history.push_back(p.pool_history(&current)?);
+        while self.history.len() > p.cfg.history_window {
+            self.history.pop_front();
+        }
+        let w: Vec<Vec<f32>> = out.waypoints.squeeze(0)?.to_dtype(DType::F32)?.to_vec2()?;
+        let logit = out.stop_logit.squeeze(0)?.to_dtype(DType::F32)?.to_scalar::<f32>()?;
+        Ok(PolicyDecision {
+            waypoints: w.into_iter().map(|r| [r[0], r[1], r[2]]).collect(),
+            stop: logit > 0.0,
+            stop_probability: 1.0 / (1.0 + (-logit).exp()),
+        })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use candle_nn::VarMap;
+
+    fn policy(seed: u64) -> (VarMap, VlaPolicy) {
+        random_policy(&PolicyConfig::default(), seed, &Device::Cpu).unwrap()
+    }
+
+    fn frame(k: u32) -> Tensor {
+        let img = image::RgbImage::from_fn(128, 96, |x, y| {
+            image::Rgb([
+                ((x * 2 + k * 13) % 256) as u8,
+                ((y * 3 + k * 7) % 256) as u8,
+                ((x + y + k) % 256) as u8,
+            ])
+        });
+        image_tensor(&img, &PolicyConfig::default(), &Device::Cpu).unwrap()
+    }
+
+    fn max_diff(a: &Tensor, b: &Tensor) -> f32 {
+        (a - b)
+            .unwrap()
+            .abs()
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .max(0)
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap()
+    }
+
+    #[test]
+    fn shapes_ranges_and_token_layout() {
+        let (_, p) = policy(1);
+        let goal = Tensor::cat(&[frame(0), frame(1)], 0).unwrap();
+        let cur = Tensor::cat(&[frame(2), frame(3)], 0).unwrap();
+        let one = Tensor::cat(&[frame(4), frame(5), frame(6)], 0).unwrap();
+        let hist = Tensor::stack(&[one.clone(), one], 0).unwrap();
+        assert_eq!(p.encode_frames(&goal).unwrap().dims(), &[2, 64, 64]);
+        assert_eq!(p.pool_history(&p.encode_frames(&goal).unwrap()).unwrap().dims(), &[2, 4, 64]);
+        let out = p.forward_images(&goal, &cur, Some(&hist)).unwrap();
+        assert_eq!(out.waypoints.dims(), &[2, 8, 3]);
+        assert_eq!(out.stop_logit.dims(), &[2]);
+        let w: Vec<f32> = out.waypoints.flatten_all().unwrap().to_vec1().unwrap();
+        assert!(w.iter().all(|v| v.abs() <= 1.0 && v.is_finite()));
+        // 64 goal + 64 current + 4 per history frame + 1 readout, with the decay bias.
+        let bias: Vec<f32> = p.key_bias(&[3, 2, 1], &Device::Cpu).unwrap().to_vec1().unwrap();
+        assert_eq!(bias.len(), 64 + 64 + 12 + 1);
+        assert_eq!(bias[0], 1.0);
+        assert!(
+            bias[128] < bias[132] && bias[132] < bias[136] && bias[136] < 1.0,
+            "older frames weigh less"
+        );
+        assert!((bias[136] - (-0.05f32).exp()).abs() < 1e-6);
+    }
+
+    #[test]
+    fn cached_steps_equal_a_full_forward() {
+        let (_, p) = policy(2);
+        let goal = frame(9);
+        let mut s = PolicySession::new(&p, &goal).unwrap();
+        for k in 0..5 {
+            s.step(&frame(k)).unwrap();
+        }
+        let cached = s.step(&frame(5)).unwrap();
+        let hist =
+            Tensor::cat(&(0..5).map(frame).collect::<Vec<_>>(), 0).unwrap().unsqueeze(0).unwrap();
+        let full = p.forward_images(&goal, &frame(5), Some(&hist)).unwrap();
+        let w: Vec<Vec<f32>> = full.waypoints.squeeze(0).unwrap().to_vec2().unwrap();
+        for (a, b) in cached.waypoints.iter().zip(&w) {
+            for i in 0..3 {
+                assert!((a[i] - b[i]).abs() < 1e-5, "cached {a:?} vs full {b:?}");
+            }
+        }
+        // The window holds at most 64 frames.
+        for k in 0..70 {
+            s.step(&frame(k)).unwrap();
+        }
+        assert_eq!(s.history_len(), 64);
+        // Same seed, same policy.
+        let (_, q) = policy(2);
+        let again = q.forward_images(&goal, &frame(5), Some(&hist)).unwrap();
+        assert_eq!(max_diff(&full.waypoints, &again.waypoints), 0.0);
+    }
+
+    #[test]
+    fn the_readout_only_final_block_is_exact() {
+        let (_, p) = policy(4);
+        let x = Tensor::randn(0f32, 1.0, (2, 2 * 64 + 8 + 1, 64), &Device::Cpu).unwrap();
+        let bias = p.key_bias(&[2, 1], &Device::Cpu).unwrap();
+        let fast = p.readout_output(x.clone(), &bias, true).unwrap();
+        let full = p.readout_output(x, &bias, false).unwrap();
+        assert!(max_diff(&fast, &full) < 1e-5);
+    }
+
+    #[test]
+    fn stops_exactly_when_the_stop_logit_is_positive() {
+        let (vm, p) = policy(3);
+        let last = "head.layers.3.bias";
+        for (push, want) in [(50.0f32, true), (-50.0, false)] {
+            {
+                let data = vm.data().lock().unwrap();
+                let var = &data[last];
+                let mut b: Vec<f32> = var.as_tensor().to_vec1().unwrap();
+                *b.last_mut().unwrap() = push;
+                var.set(&Tensor::new(b, &Device::Cpu).unwrap()).unwrap();
+            }
+            let mut s = PolicySession::new(&p, &frame(1)).unwrap();
+            let d = s.step(&frame(2)).unwrap();
+            assert_eq!(d.stop, want);
+            assert_eq!(d.stop, d.stop_probability > 0.5);
+        }
+    }
+}
