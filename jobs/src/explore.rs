@@ -13,9 +13,7 @@
 use alldaynav_lake::{BufferedWriter, CommitPolicy, Lake, WriteContext};
 use alldaynav_models::ImageTextEmbedder;
 use alldaynav_models::vlm::Vlm;
-use alldaynav_schemas::{
-    Embedding, EpisodeRow, KeyframeRow, ObservationRow, RunRow, TimestampMicros,
-};
+use alldaynav_schemas::{EpisodeRow, ObservationRow, RunRow, TimestampMicros};
 use alldaynav_sim::env::{Environment, EpisodeSpec, GroundTruth, MAX_STEPS};
 use alldaynav_sim::expert::ExpertConfig;
 use alldaynav_sim::{SimConfig, Simulator};
@@ -27,9 +25,9 @@ use tracing::info;
 use crate::JobError;
 use crate::gallery::{default_gallery_dir, ensure_gallery, read_gallery};
 use crate::goal::{GoalConfig, GoalSource, HybridGoalRetriever, MemorySnapshot};
-use crate::memory::{Candidate, KeyframeSelector, MemoryConfig, MemoryUpdateJob};
+use crate::memory::{Candidate, KeyframeSelector, MemoryConfig, MemoryUpdateJob, keyframe_row};
 use crate::self_instruction::{SelfInstructionConfig, SelfInstructionJob};
-use crate::sim_episodes::frame_row;
+use crate::sim_episodes::{frame_row, outcome, sim_run_row};
 
 /// Every setting of an exploration run.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -104,16 +102,7 @@ impl ExploreJob<'_> {
             )));
         }
         lake.append(
-            &[RunRow {
-                run_id: cfg.run_id.clone(),
-                kind: "explore".into(),
-                started_at: TimestampMicros(0),
-                seed: cfg.seed as i64,
-                config_json: serde_json::to_string(cfg)?,
-                code_version: env!("CARGO_PKG_VERSION").into(),
-                scene: Some(sim.scene().name.clone()),
-                source: sim.source(),
-            }],
+            &[sim_run_row(&cfg.run_id, "explore", cfg.seed, serde_json::to_string(cfg)?, &sim)],
             &WriteContext::new("explore", &writer).with_params(cfg),
         )
         .await?;
@@ -228,14 +217,7 @@ impl ExploreJob<'_> {
                 start_x: start[0],
                 start_y: start[1],
                 start_yaw: start[2],
-                outcome: if success {
-                    "success"
-                } else if obs.step >= cfg.max_steps {
-                    "timeout"
-                } else {
-                    "stopped_short"
-                }
-                .into(),
+                outcome: outcome(success, obs.step, cfg.max_steps).into(),
                 success,
                 spl: Some(sim.spl()),
                 length: obs.step as i64,
@@ -279,15 +261,7 @@ impl ExploreJob<'_> {
                 .to_rgb8();
             let e = self.embedder.embed_images(&[&img])?.pop().unwrap_or_default();
             let Some(change) = selector.offer(o.step, &e) else { continue };
-            memory.keyframe(KeyframeRow {
-                keyframe_id: format!("kf-{}", o.obs_id),
-                run_id: o.run_id.clone(),
-                obs_id: o.obs_id.clone(),
-                step: o.step,
-                t: o.t,
-                change_score: change,
-                embedding: Embedding(e.clone()),
-            });
+            memory.keyframe(keyframe_row(&o, change, &e));
             let meta = match (o.pose_x, o.pose_y, o.pose_yaw) {
                 (Some(x), Some(y), Some(yaw)) => sim.render_at([x, y, yaw], true).1,
                 _ => None,

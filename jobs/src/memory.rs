@@ -116,6 +116,19 @@ impl KeyframeSelector {
     }
 }
 
+/// The `keyframes` row of a candidate frame.
+pub fn keyframe_row(o: &ObservationRow, change: f32, embedding: &[f32]) -> KeyframeRow {
+    KeyframeRow {
+        keyframe_id: format!("kf-{}", o.obs_id),
+        run_id: o.run_id.clone(),
+        obs_id: o.obs_id.clone(),
+        step: o.step,
+        t: o.t,
+        change_score: change,
+        embedding: Embedding(embedding.to_vec()),
+    }
+}
+
 /// A keyframe candidate for the memory update.
 #[derive(Debug, Clone)]
 pub struct Candidate {
@@ -705,15 +718,7 @@ impl MemoryBuildJob<'_> {
             }
             let Some(change) = selector.offer(o.step, &e) else { continue };
             summary.keyframes += 1;
-            update.keyframe(KeyframeRow {
-                keyframe_id: format!("kf-{}", o.obs_id),
-                run_id: o.run_id.clone(),
-                obs_id: o.obs_id.clone(),
-                step: o.step,
-                t: o.t,
-                change_score: change,
-                embedding: Embedding(e.clone()),
-            });
+            update.keyframe(keyframe_row(&o, change, &e));
             let meta = match (&sim, o.pose_x, o.pose_y, o.pose_yaw) {
                 (Some(s), Some(x), Some(y), Some(yaw)) => s.render_at([x, y, yaw], true).1,
                 _ => None,

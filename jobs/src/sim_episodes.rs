@@ -62,16 +62,7 @@ impl SimExpertEpisodesJob {
         let mut rng = ChaCha8Rng::seed_from_u64(cfg.seed);
         let writer = format!("{}/explorer", cfg.run_id);
         lake.append(
-            &[RunRow {
-                run_id: cfg.run_id.clone(),
-                kind: "sim_expert".into(),
-                started_at: TimestampMicros(0),
-                seed: cfg.seed as i64,
-                config_json: serde_json::to_string(cfg)?,
-                code_version: env!("CARGO_PKG_VERSION").into(),
-                scene: Some(sim.scene().name.clone()),
-                source: sim.source(),
-            }],
+            &[sim_run_row(&cfg.run_id, "sim_expert", cfg.seed, serde_json::to_string(cfg)?, &sim)],
             &WriteContext::new("sim_expert_episodes", &writer).with_params(cfg),
         )
         .await?;
@@ -152,14 +143,7 @@ impl SimExpertEpisodesJob {
                         start_x: start[0],
                         start_y: start[1],
                         start_yaw: start[2],
-                        outcome: if success {
-                            "success"
-                        } else if obs.step >= cfg.max_steps {
-                            "timeout"
-                        } else {
-                            "stopped_short"
-                        }
-                        .into(),
+                        outcome: outcome(success, obs.step, cfg.max_steps).into(),
                         success,
                         spl: Some(spl),
                         length: obs.step as i64,
@@ -177,6 +161,37 @@ impl SimExpertEpisodesJob {
         }
         summary.mean_spl = spl_sum / summary.episodes.max(1) as f32;
         Ok(summary)
+    }
+}
+
+/// The `runs` row of a simulator run.
+pub(crate) fn sim_run_row(
+    run_id: &str,
+    kind: &str,
+    seed: u64,
+    config_json: String,
+    sim: &Simulator,
+) -> RunRow {
+    RunRow {
+        run_id: run_id.into(),
+        kind: kind.into(),
+        started_at: TimestampMicros(0),
+        seed: seed as i64,
+        config_json,
+        code_version: env!("CARGO_PKG_VERSION").into(),
+        scene: Some(sim.scene().name.clone()),
+        source: sim.source(),
+    }
+}
+
+/// An episode's `outcome` column.
+pub(crate) fn outcome(success: bool, steps: u32, max_steps: u32) -> &'static str {
+    if success {
+        "success"
+    } else if steps >= max_steps {
+        "timeout"
+    } else {
+        "stopped_short"
     }
 }
 

@@ -8,8 +8,8 @@ use alldaynav_jobs::goal::{
     FallbackReason, GoalConfig, GoalSource, HybridGoalRetriever, MemorySnapshot,
 };
 use alldaynav_lake::{Lake, LakeOptions, Scan, WriteContext};
+use alldaynav_models::ModelError;
 use alldaynav_models::vlm::{MemoryChoice, Selection, Vlm, VlmFrame, VlmInstruction};
-use alldaynav_models::{MiniLm, ModelError};
 use alldaynav_schemas::{Embedding, InstructionRow, LineageRow, MemoryRow, TimestampMicros};
 use async_trait::async_trait;
 use rand::SeedableRng;
@@ -20,15 +20,6 @@ fn alldaynav(args: &[&str]) -> std::process::Output {
 
 fn text(o: &std::process::Output) -> String {
     format!("{}{}", String::from_utf8_lossy(&o.stdout), String::from_utf8_lossy(&o.stderr))
-}
-
-fn have_minilm() -> bool {
-    let ok = MiniLm::default_dir().join("model.safetensors").is_file();
-    if !ok {
-        assert!(!crate::required(), "all-MiniLM-L6-v2 missing: run scripts/setup.sh");
-        eprintln!("skipped: all-MiniLM-L6-v2 not fetched (scripts/setup.sh)");
-    }
-    ok
 }
 
 /// A selector that always answers entry 0 with a set confidence: the retriever's fallback
@@ -77,7 +68,7 @@ fn entry(i: usize) -> MemoryRow {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn hybrid_goal_falls_back_as_the_paper_says() {
-    if !have_minilm() {
+    if !crate::have_minilm() {
         return;
     }
     let tmp = tempfile::tempdir().unwrap();
@@ -144,7 +135,7 @@ async fn hybrid_goal_falls_back_as_the_paper_says() {
 
 #[test]
 fn self_instruction_goal_and_retrieval_eval_over_a_built_memory() {
-    if !have_minilm() {
+    if !crate::have_minilm() {
         return;
     }
     let tmp = tempfile::tempdir().unwrap();
@@ -240,7 +231,7 @@ fn self_instruction_goal_and_retrieval_eval_over_a_built_memory() {
 /// the memory growing online; the same seed gives the same lake content.
 #[test]
 fn explore_records_instructions_and_goals_deterministically() {
-    if !have_minilm() {
+    if !crate::have_minilm() {
         return;
     }
     let tmp = tempfile::tempdir().unwrap();

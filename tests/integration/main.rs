@@ -52,6 +52,16 @@ pub fn sim_expert_episodes(lake: &str, scene: &str, episodes: u32, seed: u64) {
     assert!(o.status.success(), "sim episodes: {}", String::from_utf8_lossy(&o.stderr));
 }
 
+/// MiniLM is fetched by scripts/setup.sh; without it the model tests skip (or fail under CI).
+pub fn have_minilm() -> bool {
+    let ok = alldaynav_models::MiniLm::default_dir().join("model.safetensors").is_file();
+    if !ok {
+        assert!(!required(), "all-MiniLM-L6-v2 missing: run scripts/setup.sh");
+        eprintln!("skipped: all-MiniLM-L6-v2 not fetched (scripts/setup.sh)");
+    }
+    ok
+}
+
 /// Whether a missing optional tool must fail the test (CI) rather than skip it.
 pub fn required() -> bool {
     std::env::var_os("CI").is_some() || std::env::var_os("ALLDAYNAV_REQUIRE_ALL").is_some()

@@ -3,7 +3,7 @@
 
 use std::process::Command;
 
-use alldaynav_models::{ImageTextEmbedder, MiniLm, SceneClipEmbedder, cosine};
+use alldaynav_models::{ImageTextEmbedder, SceneClipEmbedder, cosine};
 use alldaynav_sim::{SimConfig, Simulator};
 use image::RgbImage;
 use rand::SeedableRng;
@@ -16,19 +16,9 @@ fn stderr(o: &std::process::Output) -> String {
     String::from_utf8_lossy(&o.stderr).to_string()
 }
 
-/// MiniLM is fetched by scripts/setup.sh; without it these tests skip (or fail under CI).
-fn have_minilm() -> bool {
-    let ok = MiniLm::default_dir().join("model.safetensors").is_file();
-    if !ok {
-        assert!(!crate::required(), "all-MiniLM-L6-v2 missing: run scripts/setup.sh");
-        eprintln!("skipped: all-MiniLM-L6-v2 not fetched (scripts/setup.sh)");
-    }
-    ok
-}
-
 #[test]
 fn train_embedder_is_deterministic_and_loadable() {
-    if !have_minilm() {
+    if !crate::have_minilm() {
         return;
     }
     let tmp = tempfile::tempdir().unwrap();
@@ -84,7 +74,7 @@ fn render(sim: &Simulator, pose: [f32; 3]) -> RgbImage {
 /// views, and image similarity falls with distance from a goal view.
 #[test]
 fn shipped_scene_clip_grounds_captions_and_places() {
-    if !have_minilm() {
+    if !crate::have_minilm() {
         return;
     }
     let e = SceneClipEmbedder::load(&SceneClipEmbedder::default_dir(), &candle_core::Device::Cpu)
@@ -140,7 +130,7 @@ fn shipped_scene_clip_grounds_captions_and_places() {
 
 #[test]
 fn calibration_writes_its_report() {
-    if !have_minilm() {
+    if !crate::have_minilm() {
         return;
     }
     let tmp = tempfile::tempdir().unwrap();
@@ -188,7 +178,7 @@ fn bad_model_specs_are_clear_errors() {
 /// one decision row, entries carry captions, and the same input gives the same memory.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn memory_build_over_a_simulator_run() {
-    if !have_minilm() {
+    if !crate::have_minilm() {
         return;
     }
     let tmp = tempfile::tempdir().unwrap();
@@ -497,7 +487,7 @@ impl alldaynav_models::vlm::Vlm for FlakyVlm {
 /// when captions fail (each failed insert a `reject`, and later decisions never see it).
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn deferred_captions_decide_like_immediate_ones() {
-    if !have_minilm() {
+    if !crate::have_minilm() {
         return;
     }
     let tmp = tempfile::tempdir().unwrap();
