@@ -50,7 +50,8 @@ pub struct RoundTrigger {
 struct RoundParams<'a> {
     trigger: RoundTrigger,
     config: &'a SelfInstructionConfig,
-    writer: &'a str,
+    /// The VLM that wrote the round.
+    vlm: &'a str,
 }
 
 #[derive(Deserialize)]
@@ -169,7 +170,7 @@ impl SelfInstructionJob {
         let mut ctx = WriteContext::new(JOB, &writer).with_params(&RoundParams {
             trigger,
             config: &self.config,
-            writer: vlm.name(),
+            vlm: vlm.name(),
         });
         ctx.reads.push(format!("memory@{}", memory.version));
         lake.append(&rows, &ctx).await?;
