@@ -15,6 +15,7 @@ pub mod heldout;
 pub mod memory;
 pub mod memory_bench;
 pub mod memory_sheet;
+pub mod pretrain_data;
 mod progress;
 pub mod retrieval_eval;
 pub mod sample_lake;

@@ -8,6 +8,7 @@ mod goal;
 mod ingest;
 mod lake_api;
 mod models;
+mod pretrain;
 mod s3;
 mod sample;
 mod sim;

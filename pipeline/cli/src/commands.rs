@@ -67,6 +67,25 @@ pub enum Command {
     ///
     /// Example: alldaynav explore --scene S1 --episodes 30 --run explore-S1
     Explore(crate::goal_cmd::ExploreArgs),
+    /// Write the policy's pretraining data from generated scenes (never the evaluation
+    /// scenes): 80% expert episodes to goal views, 20% random walks with goal switching,
+    /// every step labelled with the expert's waypoints; tags the lake with the prefix.
+    ///
+    /// Example: alldaynav pretrain-data --scenes 4 --episodes 20 --prefix pretrain-small
+    PretrainData {
+        #[arg(long)]
+        scenes: Option<u64>,
+        /// Episodes per scene.
+        #[arg(long)]
+        episodes: Option<u32>,
+        #[arg(long)]
+        seed: Option<u64>,
+        #[arg(long)]
+        prefix: Option<String>,
+        /// A JSON file of `PretrainDataConfig` fields; the flags apply on top of it.
+        #[arg(long)]
+        config: Option<PathBuf>,
+    },
     /// The pretraining image augmentations: with --show, writes a PNG grid (per frame: the
     /// original, each augmentation alone, random combinations) of renders of a generated
     /// training scene.
@@ -324,6 +343,36 @@ pub async fn run(cli: Cli) -> Result<()> {
         }
         Command::Train(cmd) => crate::models_cmd::train(cmd),
         Command::Eval(cmd) => crate::models_cmd::eval(cmd, &uri).await,
+        Command::PretrainData { scenes, episodes, seed, prefix, config } => {
+            let mut cfg: alldaynav_jobs::pretrain_data::PretrainDataConfig = match &config {
+                Some(p) => serde_json::from_str(
+                    &std::fs::read_to_string(p)
+                        .with_context(|| format!("reading {}", p.display()))?,
+                )
+                .with_context(|| format!("{}: not a PretrainDataConfig", p.display()))?,
+                None => Default::default(),
+            };
+            cfg.scenes = scenes.unwrap_or(cfg.scenes);
+            cfg.episodes_per_scene = episodes.unwrap_or(cfg.episodes_per_scene);
+            cfg.seed = seed.unwrap_or(cfg.seed);
+            cfg.prefix = prefix.unwrap_or(cfg.prefix);
+            let lake = Lake::create(&uri, LakeOptions::from_env()).await?;
+            let t = std::time::Instant::now();
+            let s =
+                alldaynav_jobs::pretrain_data::PretrainDataJob { config: cfg }.run(&lake).await?;
+            println!(
+                "{} runs: {} expert episodes, {} random walks ({} goal switches), {} frames, {} labelled transitions in {:.0} s; lake tagged `{}`",
+                s.runs,
+                s.expert_episodes,
+                s.random_walks,
+                s.goal_switches,
+                s.frames,
+                s.transitions,
+                t.elapsed().as_secs_f64(),
+                s.tag
+            );
+            Ok(())
+        }
         Command::Augment { show, out, seed, frames } => augment_show(show, &out, seed, frames),
         Command::Heldout(cmd) => crate::goal_cmd::heldout(cmd).await,
         Command::Gallery(cmd) => crate::goal_cmd::gallery(cmd, &uri).await,
