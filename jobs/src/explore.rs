@@ -13,8 +13,8 @@
 use alldaynav_lake::{BufferedWriter, CommitPolicy, Lake, WriteContext};
 use alldaynav_models::ImageTextEmbedder;
 use alldaynav_models::vlm::Vlm;
-use alldaynav_schemas::{EpisodeRow, ObservationRow, RunRow, TimestampMicros};
-use alldaynav_sim::env::{Environment, EpisodeSpec, GroundTruth, MAX_STEPS};
+use alldaynav_schemas::{EpisodeRow, ObservationRow, RunRow};
+use alldaynav_sim::env::{Environment, EpisodeSpec, MAX_STEPS};
 use alldaynav_sim::expert::ExpertConfig;
 use alldaynav_sim::{SimConfig, Simulator};
 use rand::{Rng, SeedableRng};
@@ -27,7 +27,7 @@ use crate::gallery::{default_gallery_dir, ensure_gallery, read_gallery};
 use crate::goal::{GoalConfig, GoalSource, HybridGoalRetriever, MemorySnapshot};
 use crate::memory::{Candidate, KeyframeSelector, MemoryConfig, MemoryUpdateJob, keyframe_row};
 use crate::self_instruction::{SelfInstructionConfig, SelfInstructionJob};
-use crate::sim_episodes::{frame_row, outcome, sim_run_row};
+use crate::sim_episodes::{EpisodeGoal, EpisodeStart, episode_row, expert_walk, sim_run_row};
 
 /// Every setting of an exploration run.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -87,14 +87,13 @@ impl ExploreJob<'_> {
         let mut rng = ChaCha8Rng::seed_from_u64(cfg.seed);
         let writer = format!("{}/explorer", cfg.run_id);
         let esc = cfg.run_id.replace('\'', "''");
-        if lake.count_rows("runs", None).await? > 0
-            && !lake
-                .read::<RunRow>(
-                    None,
-                    &alldaynav_lake::Scan::default().filter(format!("run_id = '{esc}'")),
-                )
-                .await?
-                .is_empty()
+        if !lake
+            .read::<RunRow>(
+                None,
+                &alldaynav_lake::Scan::default().filter(format!("run_id = '{esc}'")),
+            )
+            .await?
+            .is_empty()
         {
             return Err(JobError::Config(format!(
                 "run `{}` is already in the lake; give another --run",
@@ -189,41 +188,31 @@ impl ExploreJob<'_> {
                 max_steps: cfg.max_steps,
             })?;
             let started = gap + obs.t_micros;
-            let mut frames = Vec::new();
-            loop {
-                frames.push(frame_row(&cfg.run_id, &episode_id, &obs, sim.true_pose(), gap)?);
-                let Some(action) = sim.expert_action(&expert) else { break };
-                let out = sim.step(&action)?;
-                obs = out.observation;
-                if out.done {
-                    frames.push(frame_row(&cfg.run_id, &episode_id, &obs, sim.true_pose(), gap)?);
-                    break;
-                }
-            }
+            let frames = expert_walk(&mut sim, &expert, &cfg.run_id, &episode_id, &mut obs, gap)?;
             summary.frames += frames.len() as u64;
-            let success = sim.success();
             let (goal_source, goal_id, confidence, fallback_reason) = row_goal;
-            let episode = EpisodeRow {
-                episode_id: episode_id.clone(),
-                run_id: cfg.run_id.clone(),
-                index: ep as i64,
-                scene: Some(sim.scene().name.clone()),
-                instruction_id: instruction.as_ref().map(|i| i.instruction_id.clone()),
-                instruction: instruction.as_ref().map(|i| i.text.clone()).unwrap_or_default(),
-                goal_source,
-                goal_id,
-                confidence,
-                fallback_reason,
-                start_x: start[0],
-                start_y: start[1],
-                start_yaw: start[2],
-                outcome: outcome(success, obs.step, cfg.max_steps).into(),
-                success,
-                spl: Some(sim.spl()),
-                length: obs.step as i64,
-                policy_version: 0,
-                started_at: TimestampMicros(started),
-            };
+            let episode = episode_row(
+                &sim,
+                EpisodeStart {
+                    run_id: &cfg.run_id,
+                    episode_id: &episode_id,
+                    index: ep,
+                    start,
+                    started_at: started,
+                },
+                EpisodeGoal {
+                    instruction_id: instruction.as_ref().map(|i| i.instruction_id.clone()),
+                    instruction: instruction.as_ref().map(|i| i.text.clone()).unwrap_or_default(),
+                    goal_source,
+                    goal_id,
+                    confidence,
+                    fallback_reason,
+                },
+                obs.step,
+                cfg.max_steps,
+                0,
+            );
+            let success = episode.success;
             // Frames and the episode first, so every memory decision refers to committed
             // observations.
             for f in &frames {

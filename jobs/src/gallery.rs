@@ -23,6 +23,7 @@ use serde::{Deserialize, Serialize};
 use tracing::info;
 
 use crate::JobError;
+use crate::files::{io_error, read_jsonl, write_jsonl};
 
 /// One gallery image as listed in `gallery.jsonl`.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -103,7 +104,7 @@ fn grade(img: &mut image::RgbImage, rng: &mut ChaCha8Rng) {
 
 /// Renders the gallery into `dir` (JPEGs and `gallery.jsonl`); deterministic per seed.
 pub fn build_gallery(dir: &Path, cfg: &GalleryBuildConfig) -> Result<Vec<GalleryItem>, JobError> {
-    std::fs::create_dir_all(dir).map_err(|e| io(dir, e))?;
+    std::fs::create_dir_all(dir).map_err(|e| io_error(dir, e))?;
     let mut rng = ChaCha8Rng::seed_from_u64(cfg.seed);
     let mut items = Vec::new();
     for cat in CATEGORIES {
@@ -152,7 +153,7 @@ pub fn build_gallery(dir: &Path, cfg: &GalleryBuildConfig) -> Result<Vec<Gallery
                 .encode_image(&img)
                 .map_err(|e| JobError::Image(e.to_string()))?;
             let path = dir.join(&file);
-            std::fs::write(&path, &jpeg).map_err(|e| io(&path, e))?;
+            std::fs::write(&path, &jpeg).map_err(|e| io_error(&path, e))?;
             let noun = if size == "medium" {
                 format!("{colour} {}", cat.name)
             } else {
@@ -173,34 +174,14 @@ pub fn build_gallery(dir: &Path, cfg: &GalleryBuildConfig) -> Result<Vec<Gallery
             });
         }
     }
-    let mut manifest = String::new();
-    for i in &items {
-        manifest.push_str(&serde_json::to_string(i)?);
-        manifest.push('\n');
-    }
-    let path = dir.join("gallery.jsonl");
-    std::fs::write(&path, manifest).map_err(|e| io(&path, e))?;
+    write_jsonl(&dir.join("gallery.jsonl"), &items)?;
     info!(images = items.len(), dir = %dir.display(), "gallery written");
     Ok(items)
 }
 
-fn io(path: &Path, source: std::io::Error) -> JobError {
-    JobError::Io { path: path.display().to_string(), source }
-}
-
 /// Reads `gallery.jsonl` of a gallery folder.
 pub fn read_gallery(dir: &Path) -> Result<Vec<GalleryItem>, JobError> {
-    let path = dir.join("gallery.jsonl");
-    let text = std::fs::read_to_string(&path).map_err(|e| io(&path, e))?;
-    text.lines()
-        .enumerate()
-        .filter(|(_, l)| !l.trim().is_empty())
-        .map(|(n, l)| {
-            serde_json::from_str(l).map_err(|e| {
-                JobError::Config(format!("{}:{}: not a gallery item: {e}", path.display(), n + 1))
-            })
-        })
-        .collect()
+    read_jsonl(&dir.join("gallery.jsonl"), "a gallery item")
 }
 
 /// The gallery folder shipped with the repository.
@@ -222,7 +203,7 @@ pub async fn load_gallery(
         let mut images = Vec::new();
         for item in chunk {
             let path = dir.join(&item.file);
-            let b = std::fs::read(&path).map_err(|e| io(&path, e))?;
+            let b = std::fs::read(&path).map_err(|e| io_error(&path, e))?;
             let img = image::load_from_memory(&b)
                 .map_err(|e| JobError::Image(format!("{}: {e}", path.display())))?
                 .to_rgb8();

@@ -23,6 +23,7 @@ use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
 use crate::JobError;
+use crate::files::{io_error, read_jsonl, write_jsonl};
 
 /// Minimum share of the frame a target object must cover for a view to count as showing it.
 pub const MIN_TARGET_SHARE: f32 = 0.01;
@@ -493,43 +494,20 @@ pub fn held_out_set(file: &SceneFile) -> Result<Vec<HeldOutInstruction>, JobErro
 
 /// Writes `DIR/<scene>.jsonl` for every evaluation scene (S1-S5, large, dynamic).
 pub fn write_held_out_sets(dir: &Path) -> Result<Vec<(String, usize)>, JobError> {
-    std::fs::create_dir_all(dir).map_err(|e| io(dir, e))?;
+    std::fs::create_dir_all(dir).map_err(|e| io_error(dir, e))?;
     let mut written = Vec::new();
     for name in alldaynav_sim::generate::eval_scene_names() {
         let file = alldaynav_sim::scenes::load(name)?;
         let set = held_out_set(&file)?;
-        let mut text = String::new();
-        for i in &set {
-            text.push_str(&serde_json::to_string(i)?);
-            text.push('\n');
-        }
-        let path = dir.join(format!("{name}.jsonl"));
-        std::fs::write(&path, text).map_err(|e| io(&path, e))?;
+        write_jsonl(&dir.join(format!("{name}.jsonl")), &set)?;
         written.push((name.to_string(), set.len()));
     }
     Ok(written)
 }
 
-fn io(path: &Path, source: std::io::Error) -> JobError {
-    JobError::Io { path: path.display().to_string(), source }
-}
-
 /// Reads a held-out file; a line that does not parse is an error naming the line.
 pub fn read_held_out(path: &Path) -> Result<Vec<HeldOutInstruction>, JobError> {
-    let text = std::fs::read_to_string(path).map_err(|e| io(path, e))?;
-    text.lines()
-        .enumerate()
-        .filter(|(_, l)| !l.trim().is_empty())
-        .map(|(n, l)| {
-            serde_json::from_str(l).map_err(|e| {
-                JobError::Config(format!(
-                    "{}:{}: not a held-out instruction: {e}",
-                    path.display(),
-                    n + 1
-                ))
-            })
-        })
-        .collect()
+    read_jsonl(path, "a held-out instruction")
 }
 
 /// Where the agent was when: the run's frames as (time, pose), sorted by time.

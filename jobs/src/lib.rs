@@ -9,6 +9,7 @@ pub mod embedder_calibration;
 pub mod embedder_train;
 pub mod explore;
 pub mod fast_mlp;
+mod files;
 pub mod gallery;
 pub mod goal;
 pub mod heldout;

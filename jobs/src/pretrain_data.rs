@@ -17,7 +17,7 @@
 //! The job ends by tagging the lake, so a pretraining run re-trains from that snapshot.
 
 use alldaynav_lake::{BufferedWriter, CommitPolicy, Lake, WriteContext};
-use alldaynav_schemas::{EpisodeRow, ObservationRow, TimestampMicros, TransitionRow, Waypoints};
+use alldaynav_schemas::{EpisodeRow, ObservationRow, TransitionRow, Waypoints};
 use alldaynav_sim::env::{Action, Environment, EpisodeSpec, GroundTruth, WAYPOINTS};
 use alldaynav_sim::expert::{ExpertConfig, expert_action};
 use alldaynav_sim::{SimConfig, Simulator};
@@ -27,7 +27,7 @@ use serde::{Deserialize, Serialize};
 use tracing::info;
 
 use crate::JobError;
-use crate::sim_episodes::{frame_row, outcome, sim_run_row};
+use crate::sim_episodes::{EpisodeGoal, EpisodeStart, episode_row, frame_row, sim_run_row};
 
 /// Every setting of the pretraining data.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -203,37 +203,33 @@ impl PretrainDataJob {
                 }
                 obs_w.push(lake, current).await?;
                 summary.frames += 1;
-                let success = sim.success();
                 if expert {
                     summary.expert_episodes += 1;
                 } else {
                     summary.random_walks += 1;
                 }
-                ep_w.push(
-                    lake,
-                    EpisodeRow {
-                        episode_id: episode_id.clone(),
-                        run_id: run_id.clone(),
-                        index: ep as i64,
-                        scene: Some(sim.scene().name.clone()),
+                let row = episode_row(
+                    &sim,
+                    EpisodeStart {
+                        run_id: &run_id,
+                        episode_id: &episode_id,
+                        index: ep,
+                        start,
+                        started_at: started,
+                    },
+                    EpisodeGoal {
                         instruction_id: None,
                         instruction: String::new(),
                         goal_source: if expert { "expert" } else { "random_walk" }.into(),
                         goal_id: sim.scene().objects[first_object].id.clone(),
                         confidence: None,
                         fallback_reason: None,
-                        start_x: start[0],
-                        start_y: start[1],
-                        start_yaw: start[2],
-                        outcome: outcome(success, obs.step, cfg.max_steps).into(),
-                        success,
-                        spl: Some(sim.spl()),
-                        length: obs.step as i64,
-                        policy_version: -1,
-                        started_at: TimestampMicros(started),
                     },
-                )
-                .await?;
+                    obs.step,
+                    cfg.max_steps,
+                    -1,
+                );
+                ep_w.push(lake, row).await?;
                 gap += 1_000_000;
                 bar.inc(1);
             }

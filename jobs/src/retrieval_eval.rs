@@ -24,6 +24,7 @@ use serde::{Deserialize, Serialize};
 use tracing::info;
 
 use crate::JobError;
+use crate::files::{io_error, write_text};
 use crate::gallery::read_gallery;
 use crate::goal::{GoalConfig, GoalSource, HybridGoalRetriever, MemorySnapshot};
 use crate::heldout::{
@@ -325,8 +326,14 @@ impl RetrievalEvalJob<'_> {
     ) -> Result<Vec<FallbackPoint>, JobError> {
         let cfg = &self.config;
         let mut sizes: Vec<(u64, u64)> = Vec::new();
+        // Versions oldest first, counted only until the largest size asked for is reached.
+        let largest = cfg.memory_sizes.iter().copied().max().unwrap_or(0) as u64;
         for v in lake.versions("memory").await? {
-            sizes.push((v.version, lake.count_rows("memory", Some(v.version)).await?));
+            let n = lake.count_rows("memory", Some(v.version)).await?;
+            sizes.push((v.version, n));
+            if n >= largest {
+                break;
+            }
         }
         let retriever =
             HybridGoalRetriever { lake, vlm: self.vlm, embedder: self.embedder, config: cfg.goal };
@@ -384,17 +391,11 @@ impl RetrievalEvalJob<'_> {
     }
 }
 
-fn write(path: &Path, text: &str) -> Result<(), JobError> {
-    std::fs::write(path, text)
-        .map_err(|e| JobError::Io { path: path.display().to_string(), source: e })
-}
-
 /// Writes `report.md`, `results.json`, `outcomes.csv`, `fallback_vs_memory.svg` and
 /// `reliability.svg` to `out`.
 pub fn write_retrieval_report(r: &RetrievalReport, out: &Path) -> Result<(), JobError> {
-    std::fs::create_dir_all(out)
-        .map_err(|e| JobError::Io { path: out.display().to_string(), source: e })?;
-    write(&out.join("results.json"), &serde_json::to_string_pretty(r)?)?;
+    std::fs::create_dir_all(out).map_err(|e| io_error(out, e))?;
+    write_text(&out.join("results.json"), &serde_json::to_string_pretty(r)?)?;
     let mut csv = String::from(
         "instruction_id,category,confidence,memory_correct,source,fallback_reason,hybrid_correct,text,memory_caption\n",
     );
@@ -413,8 +414,8 @@ pub fn write_retrieval_report(r: &RetrievalReport, out: &Path) -> Result<(), Job
             q(&o.memory_caption)
         ));
     }
-    write(&out.join("outcomes.csv"), &csv)?;
-    write(&out.join("report.md"), &retrieval_markdown(r))?;
+    write_text(&out.join("outcomes.csv"), &csv)?;
+    write_text(&out.join("report.md"), &retrieval_markdown(r))?;
     let fallback = LinePlot {
         title: format!("{}: gallery fallback against memory size", r.scene),
         x_label: "memory entries".into(),
@@ -455,8 +456,8 @@ pub fn write_retrieval_report(r: &RetrievalReport, out: &Path) -> Result<(), Job
             },
         ],
     };
-    write(&out.join("fallback_vs_memory.svg"), &fallback.to_svg())?;
-    write(
+    write_text(&out.join("fallback_vs_memory.svg"), &fallback.to_svg())?;
+    write_text(
         &out.join("reliability.svg"),
         &reliability_plot(&format!("{}: selector reliability", r.scene), &r.reliability).to_svg(),
     )?;

@@ -99,59 +99,37 @@ impl SimExpertEpisodesJob {
                 max_steps: cfg.max_steps,
             })?;
             let started = obs.t_micros;
-            loop {
-                let pose = sim.true_pose();
-                obs_writer
-                    .push(lake, frame_row(&cfg.run_id, &episode_id, &obs, pose, clock)?)
-                    .await?;
-                summary.frames += 1;
-                let Some(action) = sim.expert_action(&expert) else {
-                    break;
-                };
-                let out = sim.step(&action)?;
-                obs = out.observation;
-                if out.done {
-                    obs_writer
-                        .push(
-                            lake,
-                            frame_row(&cfg.run_id, &episode_id, &obs, sim.true_pose(), clock)?,
-                        )
-                        .await?;
-                    summary.frames += 1;
-                    break;
-                }
+            let frames = expert_walk(&mut sim, &expert, &cfg.run_id, &episode_id, &mut obs, clock)?;
+            summary.frames += frames.len() as u64;
+            for f in frames {
+                obs_writer.push(lake, f).await?;
             }
-            let success = sim.success();
-            let spl = sim.spl();
+            let row = episode_row(
+                &sim,
+                EpisodeStart {
+                    run_id: &cfg.run_id,
+                    episode_id: &episode_id,
+                    index: ep,
+                    start,
+                    started_at: clock + started,
+                },
+                EpisodeGoal {
+                    instruction_id: None,
+                    instruction: format!("go to the {}", object.describe()),
+                    goal_source: "viewpoint".into(),
+                    goal_id: object.id.clone(),
+                    confidence: None,
+                    fallback_reason: None,
+                },
+                obs.step,
+                cfg.max_steps,
+                0,
+            );
+            let (success, spl) = (row.success, row.spl.unwrap_or(0.0));
             summary.episodes += 1;
             summary.successes += u32::from(success);
             spl_sum += spl;
-            ep_writer
-                .push(
-                    lake,
-                    EpisodeRow {
-                        episode_id: episode_id.clone(),
-                        run_id: cfg.run_id.clone(),
-                        index: ep as i64,
-                        scene: Some(sim.scene().name.clone()),
-                        instruction_id: None,
-                        instruction: format!("go to the {}", object.describe()),
-                        goal_source: "viewpoint".into(),
-                        goal_id: object.id.clone(),
-                        confidence: None,
-                        fallback_reason: None,
-                        start_x: start[0],
-                        start_y: start[1],
-                        start_yaw: start[2],
-                        outcome: outcome(success, obs.step, cfg.max_steps).into(),
-                        success,
-                        spl: Some(spl),
-                        length: obs.step as i64,
-                        policy_version: 0,
-                        started_at: TimestampMicros(clock + started),
-                    },
-                )
-                .await?;
+            ep_writer.push(lake, row).await?;
             // The simulator's clock runs on across episodes; a 1 s gap separates them.
             clock += 1_000_000;
             // One commit per episode for each table.
@@ -184,8 +162,85 @@ pub(crate) fn sim_run_row(
     }
 }
 
+/// Walks the expert from the episode's current observation `obs` until it stops, fails or
+/// the episode ends: every frame as an observations row (times offset by `clock`). Leaves
+/// the last observation in `obs`.
+pub(crate) fn expert_walk(
+    sim: &mut Simulator,
+    expert: &ExpertConfig,
+    run_id: &str,
+    episode_id: &str,
+    obs: &mut alldaynav_sim::Observation,
+    clock: i64,
+) -> Result<Vec<ObservationRow>, JobError> {
+    let mut frames = vec![frame_row(run_id, episode_id, obs, sim.true_pose(), clock)?];
+    while let Some(action) = sim.expert_action(expert) {
+        let out = sim.step(&action)?;
+        *obs = out.observation;
+        if out.done {
+            frames.push(frame_row(run_id, episode_id, obs, sim.true_pose(), clock)?);
+            break;
+        }
+        frames.push(frame_row(run_id, episode_id, obs, sim.true_pose(), clock)?);
+    }
+    Ok(frames)
+}
+
+/// Where and when an episode began, for its `episodes` row.
+pub(crate) struct EpisodeStart<'a> {
+    pub run_id: &'a str,
+    pub episode_id: &'a str,
+    pub index: u32,
+    pub start: [f32; 3],
+    pub started_at: i64,
+}
+
+/// What an episode was asked to do, for its `episodes` row.
+pub(crate) struct EpisodeGoal {
+    pub instruction_id: Option<String>,
+    pub instruction: String,
+    pub goal_source: String,
+    pub goal_id: String,
+    pub confidence: Option<f32>,
+    pub fallback_reason: Option<String>,
+}
+
+/// The `episodes` row of a finished simulator episode: outcome, success and SPL from the
+/// simulator's ground truth.
+pub(crate) fn episode_row(
+    sim: &Simulator,
+    at: EpisodeStart<'_>,
+    goal: EpisodeGoal,
+    steps: u32,
+    max_steps: u32,
+    policy_version: i64,
+) -> EpisodeRow {
+    let success = sim.success();
+    EpisodeRow {
+        episode_id: at.episode_id.into(),
+        run_id: at.run_id.into(),
+        index: at.index as i64,
+        scene: Some(sim.scene().name.clone()),
+        instruction_id: goal.instruction_id,
+        instruction: goal.instruction,
+        goal_source: goal.goal_source,
+        goal_id: goal.goal_id,
+        confidence: goal.confidence,
+        fallback_reason: goal.fallback_reason,
+        start_x: at.start[0],
+        start_y: at.start[1],
+        start_yaw: at.start[2],
+        outcome: outcome(success, steps, max_steps).into(),
+        success,
+        spl: Some(sim.spl()),
+        length: steps as i64,
+        policy_version,
+        started_at: TimestampMicros(at.started_at),
+    }
+}
+
 /// An episode's `outcome` column.
-pub(crate) fn outcome(success: bool, steps: u32, max_steps: u32) -> &'static str {
+fn outcome(success: bool, steps: u32, max_steps: u32) -> &'static str {
     if success {
         "success"
     } else if steps >= max_steps {

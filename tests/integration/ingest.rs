@@ -357,27 +357,12 @@ async fn lerobot_export_reads_back_in_pyarrow() {
     let l = l.to_str().unwrap();
     crate::sim_expert_episodes(l, "S1", 3, 3);
     let out = tmp.path().join("lerobot");
-    let said = ok(&alldaynav(&[
-        "--lake",
-        l,
-        "export",
-        "lerobot",
-        "--run",
-        "sim-expert",
-        "--out",
-        out.to_str().unwrap(),
-    ]));
+    let export =
+        ["--lake", l, "export", "lerobot", "--run", "sim-expert", "--out", out.to_str().unwrap()];
+    let said = ok(&alldaynav(&export));
     assert!(said.contains("3 episodes, 89 frames"), "{said}");
-    let e = err(&alldaynav(&[
-        "--lake",
-        l,
-        "export",
-        "lerobot",
-        "--run",
-        "sim-expert",
-        "--out",
-        out.to_str().unwrap(),
-    ]));
+    // The same export again: refused, the folder is not overwritten.
+    let e = err(&alldaynav(&export));
     assert!(e.contains("already holds"), "{e}");
     let info: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(out.join("meta/info.json")).unwrap())
