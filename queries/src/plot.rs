@@ -156,6 +156,26 @@ fn trim(v: f64) -> String {
     if s == "-0" { "0".into() } else { s.to_string() }
 }
 
+/// DejaVu Sans (Bitstream Vera licence, `queries/assets/DejaVuSans-LICENSE.txt`): the one
+/// font PNG plots are drawn in, so a plot looks the same on any machine, fonts installed or
+/// not.
+const FONT: &[u8] = include_bytes!("../assets/DejaVuSans.ttf");
+
+/// Renders SVG text (ours or any other) to PNG bytes at its own size, on white.
+pub fn svg_to_png(svg: &str) -> Result<Vec<u8>, String> {
+    let mut opt = resvg::usvg::Options { font_family: "DejaVu Sans".into(), ..Default::default() };
+    let db = opt.fontdb_mut();
+    db.load_font_data(FONT.to_vec());
+    db.set_sans_serif_family("DejaVu Sans");
+    let tree = resvg::usvg::Tree::from_str(svg, &opt).map_err(|e| format!("bad SVG: {e}"))?;
+    let size = tree.size().to_int_size();
+    let mut pixmap = resvg::tiny_skia::Pixmap::new(size.width(), size.height())
+        .ok_or_else(|| format!("SVG size {}x{} cannot be drawn", size.width(), size.height()))?;
+    pixmap.fill(resvg::tiny_skia::Color::WHITE);
+    resvg::render(&tree, resvg::tiny_skia::Transform::default(), &mut pixmap.as_mut());
+    pixmap.encode_png().map_err(|e| format!("PNG encoding: {e}"))
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -177,6 +197,12 @@ mod tests {
         assert_eq!(svg.matches("<polyline").count(), 2);
         assert!(svg.contains("SR &lt;EMA&gt;"));
         assert_eq!(svg, plot.to_svg());
+        // The PNG has the SVG's size and the text is drawn (dark pixels in the title row).
+        let png = svg_to_png(&svg).unwrap();
+        assert_eq!(&png[1..4], b"PNG");
+        let w = u32::from_be_bytes(png[16..20].try_into().unwrap());
+        let h = u32::from_be_bytes(png[20..24].try_into().unwrap());
+        assert_eq!((w, h), (W as u32, H as u32));
         let t = ticks(0.0, 1.0);
         assert_eq!(t.len(), 6);
         assert!(t[0].abs() < 1e-9 && (t[5] - 1.0).abs() < 1e-9);

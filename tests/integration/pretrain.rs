@@ -86,3 +86,132 @@ fn pretraining_data_is_labelled_referential_and_deterministic() {
         assert!(goals.len() >= 2, "{}: one goal in a {}-step walk", e.episode_id, e.length);
     }
 }
+
+fn alldaynav(args: &[&str]) -> std::process::Output {
+    std::process::Command::new(env!("CARGO_BIN_EXE_alldaynav")).args(args).output().unwrap()
+}
+
+fn tensors(p: &std::path::Path) -> Vec<(String, Vec<f32>)> {
+    let t = candle_core::safetensors::load(p, &candle_core::Device::Cpu).unwrap();
+    let mut v: Vec<(String, Vec<f32>)> =
+        t.into_iter().map(|(k, x)| (k, x.flatten_all().unwrap().to_vec1().unwrap())).collect();
+    v.sort_by(|a, b| a.0.cmp(&b.0));
+    v
+}
+
+/// Pretraining from the tagged snapshot: checkpoints in the checkpoints table with the
+/// snapshot they came from, a loss curve, an interrupted run that resumes to exactly the
+/// weights of an uninterrupted one, and the checkpoint evaluated against the baselines with
+/// the same figures whatever the number of workers.
+#[test]
+fn pretraining_resumes_exactly_and_its_checkpoint_evaluates() {
+    let tmp = tempfile::tempdir().unwrap();
+    let lake = tmp.path().join("lake");
+    let lake = lake.to_str().unwrap();
+    // No pretraining data yet: the error says what to run.
+    let o = alldaynav(&["--lake", lake, "lake", "init"]);
+    assert!(o.status.success(), "{}", text(&o));
+    let o = alldaynav(&["--lake", lake, "pretrain", "--from", "0", "--steps", "1"]);
+    assert!(!o.status.success());
+    let o = alldaynav(&["--lake", lake, "pretrain", "--steps", "1"]);
+    assert!(!o.status.success() && text(&o).contains("pretrain"), "{}", text(&o));
+    let o = alldaynav(&["--lake", lake, "pretrain-data", "--scenes", "1", "--episodes", "6"]);
+    assert!(o.status.success(), "{}", text(&o));
+    let cfg = tmp.path().join("small.json");
+    std::fs::write(
+        &cfg,
+        r#"{"segments": 2, "segment_len": 3, "train_history": 8, "episodes_per_group": 3,
+            "steps_per_group": 2, "checkpoint_every": 3, "warmup_steps": 2}"#,
+    )
+    .unwrap();
+    let cfg = cfg.to_str().unwrap();
+    let base = ["--lake", lake, "pretrain", "--steps", "6", "--config", cfg, "--threads", "1"];
+    let o = alldaynav(&[&base[..], &["--run-id", "straight"]].concat());
+    assert!(o.status.success(), "{}", text(&o));
+    assert!(text(&o).contains("steps 0..6"), "{}", text(&o));
+    let o = alldaynav(&[&base[..], &["--run-id", "resumed", "--stop-after", "3"]].concat());
+    assert!(o.status.success() && text(&o).contains("steps 0..3"), "{}", text(&o));
+    let o = alldaynav(&[&base[..], &["--run-id", "resumed"]].concat());
+    assert!(o.status.success() && text(&o).contains("steps 3..6"), "{}", text(&o));
+    // A resume with another config is refused, naming the run.
+    let o = alldaynav(&[
+        "--lake",
+        lake,
+        "pretrain",
+        "--steps",
+        "9",
+        "--config",
+        cfg,
+        "--run-id",
+        "resumed",
+        "--threads",
+        "1",
+    ]);
+    assert!(!o.status.success() && text(&o).contains("another config"), "{}", text(&o));
+
+    let files = tmp.path().join("lake/checkpoints");
+    assert_eq!(
+        tensors(&files.join("straight-s000006.safetensors")),
+        tensors(&files.join("resumed-s000006.safetensors")),
+        "an interrupted and resumed run ends with the weights of an uninterrupted one"
+    );
+    for f in ["straight-loss.png", "straight-loss.svg", "straight-loss.csv"] {
+        assert!(files.join(f).is_file(), "{f}");
+    }
+    let csv = std::fs::read_to_string(files.join("resumed-loss.csv")).unwrap();
+    assert_eq!(csv.lines().count(), 7, "one loss row per step across the resume: {csv}");
+    let rt = tokio::runtime::Runtime::new().unwrap();
+    let rows: Vec<alldaynav_schemas::CheckpointRow> = rt.block_on(async {
+        let l = Lake::open(lake, LakeOptions::default()).await.unwrap();
+        l.read(None, &Scan::default().filter("run_id = 'straight'")).await.unwrap()
+    });
+    let mut steps: Vec<i64> = rows.iter().map(|r| r.train_step).collect();
+    steps.sort();
+    assert_eq!(steps, [3, 6]);
+    for r in &rows {
+        assert_eq!(r.kind, "policy");
+        assert!(r.path.starts_with("checkpoints/straight-s00000"), "{}", r.path);
+        assert!(r.trained_from.iter().any(|t| t.starts_with("transitions@")), "{r:?}");
+        let meta: serde_json::Value = serde_json::from_str(&r.metrics_json).unwrap();
+        assert_eq!(meta["from"], "pretrain");
+        assert_eq!(meta["config"]["segments"], 2);
+    }
+
+    // Evaluation with ground-truth goals: same figures with one worker or two.
+    let mut results = Vec::new();
+    for workers in ["2", "1"] {
+        let out = tmp.path().join(format!("eval-{workers}"));
+        let o = alldaynav(&[
+            "--lake",
+            lake,
+            "eval",
+            "policy",
+            "--checkpoint",
+            "straight-s000006",
+            "--scenes",
+            "S1",
+            "--episodes",
+            "2",
+            "--workers",
+            workers,
+            "--out",
+            out.to_str().unwrap(),
+        ]);
+        assert!(o.status.success(), "{}", text(&o));
+        assert!(text(&o).contains("heading_only"), "{}", text(&o));
+        let r: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(out.join("results.json")).unwrap())
+                .unwrap();
+        assert!(out.join("report.md").is_file());
+        results.push((r["scores"].clone(), r["episodes"].clone()));
+    }
+    assert_eq!(results[0], results[1]);
+    let evals: Vec<alldaynav_schemas::EvaluationRow> = rt.block_on(async {
+        let l = Lake::open(lake, LakeOptions::default()).await.unwrap();
+        l.read(None, &Scan::default()).await.unwrap()
+    });
+    assert_eq!(evals.len(), 2 * 2 * 3, "two runs of 2 episodes x 3 methods");
+    assert!(evals.iter().any(|e| e.checkpoint_id == "straight-s000006"));
+    let o = alldaynav(&["--lake", lake, "eval", "policy", "--checkpoint", "nope", "--no-lake"]);
+    assert!(!o.status.success() && text(&o).contains("neither a policy folder"), "{}", text(&o));
+}

@@ -86,6 +86,12 @@ pub enum Command {
         #[arg(long)]
         config: Option<PathBuf>,
     },
+    /// Pretrain the VLA policy on a pretraining data snapshot: waypoint MSE and stop BCE,
+    /// AdamW with a cosine schedule, batches streamed from the lake, checkpoints in the
+    /// checkpoints table (resumes from the run's last one), a loss curve PNG.
+    ///
+    /// Example: alldaynav pretrain --from pretrain --steps 3000
+    Pretrain(crate::policy_cmd::PretrainArgs),
     /// The pretraining image augmentations: with --show, writes a PNG grid (per frame: the
     /// original, each augmentation alone, random combinations) of renders of a generated
     /// training scene.
@@ -373,6 +379,7 @@ pub async fn run(cli: Cli) -> Result<()> {
             );
             Ok(())
         }
+        Command::Pretrain(args) => crate::policy_cmd::pretrain(args, &uri).await,
         Command::Augment { show, out, seed, frames } => augment_show(show, &out, seed, frames),
         Command::Heldout(cmd) => crate::goal_cmd::heldout(cmd).await,
         Command::Gallery(cmd) => crate::goal_cmd::gallery(cmd, &uri).await,

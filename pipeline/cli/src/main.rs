@@ -7,6 +7,7 @@ mod commands;
 mod goal_cmd;
 mod ingest_cmd;
 mod models_cmd;
+mod policy_cmd;
 mod sim_cmd;
 
 use std::process::ExitCode;

@@ -70,6 +70,12 @@ pub enum EvalCommand {
         #[arg(long, default_value = "builtin")]
         vlm: String,
     },
+    /// A navigation policy with ground-truth goal images on the evaluation scenes: SR (by
+    /// ground truth and by the reward model), SPL and episode length over fixed starts,
+    /// with the blind random and heading-only baselines; rows to the evaluations table.
+    ///
+    /// Example: alldaynav eval policy --episodes 100 --out out/policy-eval
+    Policy(crate::policy_cmd::EvalPolicyArgs),
     /// Fit the built-in selector's confidence calibration on generated training scenes and
     /// print its reliability table.
     ///
@@ -353,6 +359,7 @@ pub async fn eval(cmd: EvalCommand, uri: &str) -> Result<()> {
             let lake = crate::commands::open(uri).await?;
             crate::goal_cmd::eval_retrieval(&lake, scene, run, out, &embedder, &vlm).await
         }
+        EvalCommand::Policy(args) => crate::policy_cmd::eval_policy(args, uri).await,
         EvalCommand::Selector { out, scenes } => crate::goal_cmd::eval_selector(out, scenes),
         EvalCommand::Embedder { embedder, out, save_to_model, goals } => {
             let e = load_embedder(&embedder, &Device::Cpu)?;

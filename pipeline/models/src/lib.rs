@@ -22,6 +22,7 @@ pub mod hf_siglip;
 pub mod image_prep;
 pub mod minilm;
 pub mod policy;
+pub mod policy_paper;
 pub mod qwen3_vl;
 pub mod scene_clip;
 pub mod tiny;
@@ -101,6 +102,26 @@ pub fn load_embedder(
                 "embedder `{spec}`: use scene-clip, scene-clip:DIR, clip:DIR or siglip:DIR"
             )));
         }
+    })
+}
+
+/// A compute device from `cpu`, `cuda` or `cuda:N`. CUDA needs the `cuda` cargo feature
+/// (`cargo build --features cuda`) and a GPU; without the feature the error says so.
+pub fn device(spec: &str) -> Result<candle_core::Device, ModelError> {
+    let ordinal = match spec {
+        "cpu" => return Ok(candle_core::Device::Cpu),
+        "cuda" => 0,
+        s => match s.strip_prefix("cuda:").and_then(|n| n.parse::<usize>().ok()) {
+            Some(n) => n,
+            None => {
+                return Err(ModelError::Input(format!("device `{spec}`: use cpu, cuda or cuda:N")));
+            }
+        },
+    };
+    candle_core::Device::new_cuda(ordinal).map_err(|e| {
+        ModelError::Input(format!(
+            "device `{spec}`: {e} (CUDA needs a GPU and a build with `--features cuda`)"
+        ))
     })
 }
 

@@ -138,7 +138,7 @@ impl Block {
         })
     }
 
-    /// `x` [B, N, d]; `bias` [N] added to every query's logit for each key. With
+    /// `x` [B, N, d]; `bias` [N] (or [B, N]) added to every query's logit for each key. With
     /// `last_only`, only the last token's output is computed ([B, 1, d]): all the final block
     /// needs, since the head reads the readout token alone (exactly the same numbers).
     fn forward(&self, x: &Tensor, bias: &Tensor, last_only: bool) -> Result<Tensor> {
@@ -155,7 +155,9 @@ impl Block {
         }
         let nq = q.dim(2)?;
         let logits = (q.contiguous()?.matmul(&k.t()?)? / (hd as f64).sqrt())?;
-        let logits = logits.broadcast_add(&bias.reshape((1, 1, 1, n))?)?;
+        // One bias row for the batch ([N]) or one per sample ([B, N]).
+        let rows = if bias.rank() == 1 { 1 } else { bias.dim(0)? };
+        let logits = logits.broadcast_add(&bias.reshape((rows, 1, 1, n))?)?;
         let attn = candle_nn::ops::softmax_last_dim(&logits)?;
         let y = attn.matmul(&v)?.permute((0, 2, 1, 3))?.reshape((b, nq, d))?;
         let x = (x + self.out.forward(&y)?)?;
@@ -204,12 +206,73 @@ pub struct PolicyOutput {
     pub stop_logit: Tensor,
 }
 
-/// The VLA policy.
+/// The visual encoders of a policy: frames [B, 3, H, W] in [0, 1] to per-token features
+/// [B, grid^2, dim] (semantic and structural features concatenated), before the projector.
+pub trait FrameFeatures: Send + Sync + std::fmt::Debug {
+    fn features(&self, x: &Tensor) -> Result<Tensor>;
+    /// Width of the concatenated features.
+    fn dim(&self) -> usize;
+}
+
+/// The backbone: the token sequence [B, N, d] with a per-key attention bias ([N] or
+/// [B, N]) to the readout token's final state [B, d]. With `last_only` the final layer may
+/// compute the readout token alone (the same numbers, less work).
+pub trait Backbone: Send + Sync + std::fmt::Debug {
+    fn readout(&self, x: Tensor, bias: &Tensor, last_only: bool) -> Result<Tensor>;
+}
+
+/// The tiny semantic and structural encoders.
+#[derive(Debug, Clone)]
+struct TinyFeatures {
+    semantic: PatchEncoder,
+    structural: PatchEncoder,
+    grid: usize,
+    patch_h: usize,
+    patch_w: usize,
+    dim: usize,
+}
+
+impl FrameFeatures for TinyFeatures {
+    fn features(&self, x: &Tensor) -> Result<Tensor> {
+        let (ph, pw, g) = (self.patch_h, self.patch_w, self.grid);
+        let sem = self.semantic.forward(&patchify(x, g, ph, pw)?)?;
+        let (_, _, h, w) = x.dims4()?;
+        // Forward differences, zero at the far edge, so the shape stays H x W.
+        let gx = (x.narrow(3, 1, w - 1)? - x.narrow(3, 0, w - 1)?)?.pad_with_zeros(3, 0, 1)?;
+        let gy = (x.narrow(2, 1, h - 1)? - x.narrow(2, 0, h - 1)?)?.pad_with_zeros(2, 0, 1)?;
+        let grads = Tensor::cat(&[gx, gy], 1)?;
+        let st = self.structural.forward(&patchify(&grads, g, ph, pw)?)?;
+        Tensor::cat(&[sem, st], D::Minus1)
+    }
+    fn dim(&self) -> usize {
+        self.dim
+    }
+}
+
+/// The tiny pre-norm transformer.
+#[derive(Debug, Clone)]
+struct TinyBackbone {
+    blocks: Vec<Block>,
+    final_ln: LayerNorm,
+}
+
+impl Backbone for TinyBackbone {
+    fn readout(&self, mut x: Tensor, bias: &Tensor, last_only: bool) -> Result<Tensor> {
+        let last = self.blocks.len().saturating_sub(1);
+        for (i, blk) in self.blocks.iter().enumerate() {
+            x = blk.forward(&x, bias, last_only && i == last)?;
+        }
+        let n = x.dim(1)?;
+        self.final_ln.forward(&x.narrow(1, n - 1, 1)?.squeeze(1)?)
+    }
+}
+
+/// The VLA policy: encoders, projector, token layout, backbone and action head. The tiny
+/// and the paper configurations differ only in the encoders and the backbone.
 #[derive(Debug, Clone)]
 pub struct VlaPolicy {
     cfg: PolicyConfig,
-    semantic: PatchEncoder,
-    structural: PatchEncoder,
+    features: std::sync::Arc<dyn FrameFeatures>,
     proj_fc1: Linear,
     proj_fc2: Linear,
     proj_ln: LayerNorm,
@@ -220,10 +283,12 @@ pub struct VlaPolicy {
     /// [4, d]: which quadrant a pooled history token is.
     quadrant: Tensor,
     readout: Tensor,
-    blocks: Vec<Block>,
-    final_ln: LayerNorm,
+    backbone: std::sync::Arc<dyn Backbone>,
     head: ActionHead,
 }
+
+/// The attention bias of a padding key: `exp` of it underflows to exactly 0.
+pub const MASKED: f32 = -1.0e9;
 
 const GOAL: usize = 0;
 const CURRENT: usize = 1;
@@ -247,24 +312,46 @@ impl VlaPolicy {
             );
         }
         let patch = 3 * cfg.patch_h() * cfg.patch_w();
-        let d = cfg.d_model;
-        let init = candle_nn::Init::Randn { mean: 0.0, stdev: 0.02 };
-        Ok(Self {
+        let features = TinyFeatures {
             semantic: PatchEncoder::new(patch, cfg.semantic_dim, vb.pp("semantic"))?,
             // Horizontal and vertical gradients of the 3 channels.
             structural: PatchEncoder::new(2 * patch, cfg.structural_dim, vb.pp("structural"))?,
-            proj_fc1: linear(cfg.semantic_dim + cfg.structural_dim, d, vb.pp("projector.fc1"))?,
+            grid: cfg.grid,
+            patch_h: cfg.patch_h(),
+            patch_w: cfg.patch_w(),
+            dim: cfg.semantic_dim + cfg.structural_dim,
+        };
+        let backbone = TinyBackbone {
+            blocks: (0..cfg.layers)
+                .map(|i| Block::new(cfg, vb.pp(format!("blocks.{i}"))))
+                .collect::<Result<_>>()?,
+            final_ln: layer_norm(cfg.d_model, 1e-5, vb.pp("final_ln"))?,
+        };
+        Self::assemble(cfg, std::sync::Arc::new(features), std::sync::Arc::new(backbone), vb)
+    }
+
+    /// The parts every configuration shares around its encoders and backbone: projector,
+    /// position, token-type, quadrant and readout embeddings, and the action head. `cfg`
+    /// gives the token layout, `d_model`, the history window and the head.
+    pub fn assemble(
+        cfg: &PolicyConfig,
+        features: std::sync::Arc<dyn FrameFeatures>,
+        backbone: std::sync::Arc<dyn Backbone>,
+        vb: VarBuilder<'_>,
+    ) -> Result<Self> {
+        let d = cfg.d_model;
+        let init = candle_nn::Init::Randn { mean: 0.0, stdev: 0.02 };
+        Ok(Self {
+            proj_fc1: linear(features.dim(), d, vb.pp("projector.fc1"))?,
             proj_fc2: linear(d, d, vb.pp("projector.fc2"))?,
             proj_ln: layer_norm(d, 1e-5, vb.pp("projector.ln"))?,
             position: vb.get_with_hints((cfg.tokens_per_frame(), d), "position", init)?,
             token_type: vb.get_with_hints((4, d), "token_type", init)?,
             quadrant: vb.get_with_hints((4, d), "quadrant", init)?,
             readout: vb.get_with_hints((1, d), "readout", init)?,
-            blocks: (0..cfg.layers)
-                .map(|i| Block::new(cfg, vb.pp(format!("blocks.{i}"))))
-                .collect::<Result<_>>()?,
-            final_ln: layer_norm(d, 1e-5, vb.pp("final_ln"))?,
             head: ActionHead::new(cfg, vb.pp("head"))?,
+            features,
+            backbone,
             cfg: cfg.clone(),
         })
     }
@@ -273,18 +360,15 @@ impl VlaPolicy {
         &self.cfg
     }
 
+    /// The device the weights live on (frames must be put there).
+    pub fn device(&self) -> &Device {
+        self.position.device()
+    }
+
     /// Frames [B, 3, H, W] in [0, 1] to their tokens [B, 64, d] (dual encoders and the
     /// projector; no position or type yet).
     pub fn encode_frames(&self, x: &Tensor) -> Result<Tensor> {
-        let (ph, pw, g) = (self.cfg.patch_h(), self.cfg.patch_w(), self.cfg.grid);
-        let sem = self.semantic.forward(&patchify(x, g, ph, pw)?)?;
-        let (_, _, h, w) = x.dims4()?;
-        // Forward differences, zero at the far edge, so the shape stays H x W.
-        let gx = (x.narrow(3, 1, w - 1)? - x.narrow(3, 0, w - 1)?)?.pad_with_zeros(3, 0, 1)?;
-        let gy = (x.narrow(2, 1, h - 1)? - x.narrow(2, 0, h - 1)?)?.pad_with_zeros(2, 0, 1)?;
-        let grads = Tensor::cat(&[gx, gy], 1)?;
-        let st = self.structural.forward(&patchify(&grads, g, ph, pw)?)?;
-        let z = Tensor::cat(&[sem, st], D::Minus1)?;
+        let z = self.features.features(x)?;
         self.proj_ln.forward(&self.proj_fc2.forward(&self.proj_fc1.forward(&z)?.gelu()?)?)
     }
 
@@ -305,13 +389,17 @@ impl VlaPolicy {
         Ok(t)
     }
 
+    /// The history attention bias of a frame `age` steps old: `exp(-lambda age)`.
+    pub fn decay(&self, age: usize) -> f32 {
+        (-self.cfg.decay_lambda * age as f32).exp()
+    }
+
     /// The attention bias per key for `history_ages` (steps old, one per history frame).
     pub fn key_bias(&self, history_ages: &[usize], device: &Device) -> Result<Tensor> {
         let n_frame = self.cfg.tokens_per_frame();
         let mut bias = vec![1.0f32; 2 * n_frame];
         for age in history_ages {
-            let b = (-self.cfg.decay_lambda * *age as f32).exp();
-            bias.extend([b; 4]);
+            bias.extend([self.decay(*age); 4]);
         }
         bias.push(1.0);
         Tensor::from_vec(bias, 2 * n_frame + 4 * history_ages.len() + 1, device)
@@ -326,17 +414,49 @@ impl VlaPolicy {
         history: Option<&Tensor>,
         history_ages: &[usize],
     ) -> Result<PolicyOutput> {
+        let history = history.filter(|_| !history_ages.is_empty());
+        let bias = self.key_bias(history_ages, goal.device())?;
+        self.forward_sequence(goal, current, history, &bias)
+    }
+
+    /// The training path: a batch whose samples have different history lengths. `history` is
+    /// [B, 4 * n, d], padded at the front; `history_bias` [B, 4 * n] holds `exp(-lambda age)`
+    /// for a real key and [`MASKED`] for padding, which the softmax then gives exactly zero
+    /// weight, so a padded sample computes what [`Self::forward_tokens`] does without the pad.
+    pub fn forward_batch(
+        &self,
+        goal: &Tensor,
+        current: &Tensor,
+        history: Option<(&Tensor, &Tensor)>,
+    ) -> Result<PolicyOutput> {
+        let b = goal.dim(0)?;
+        let frame_keys =
+            Tensor::ones((b, 2 * self.cfg.tokens_per_frame()), DType::F32, goal.device())?;
+        let readout_key = Tensor::ones((b, 1), DType::F32, goal.device())?;
+        let (tokens, bias) = match history {
+            Some((h, hb)) => (Some(h), Tensor::cat(&[&frame_keys, hb, &readout_key], 1)?),
+            None => (None, Tensor::cat(&[&frame_keys, &readout_key], 1)?),
+        };
+        self.forward_sequence(goal, current, tokens, &bias)
+    }
+
+    fn forward_sequence(
+        &self,
+        goal: &Tensor,
+        current: &Tensor,
+        history: Option<&Tensor>,
+        bias: &Tensor,
+    ) -> Result<PolicyOutput> {
         let b = goal.dim(0)?;
         let mut parts = vec![self.typed(goal, GOAL, true)?, self.typed(current, CURRENT, true)?];
-        if let Some(h) = history.filter(|_| !history_ages.is_empty()) {
-            let quad = self.quadrant.repeat((history_ages.len(), 1))?;
+        if let Some(h) = history {
+            let quad = self.quadrant.repeat((h.dim(1)? / 4, 1))?;
             parts.push(self.typed(h, HISTORY, false)?.broadcast_add(&quad)?);
         }
         let readout = self.readout.broadcast_add(&self.token_type.get(READOUT)?)?;
         parts.push(readout.unsqueeze(0)?.repeat((b, 1, 1))?);
         let x = Tensor::cat(&parts, 1)?;
-        let bias = self.key_bias(history_ages, x.device())?;
-        let r = self.readout_output(x, &bias, true)?;
+        let r = self.readout_output(x, bias, true)?;
         let out = self.head.forward(&r)?;
         let k = self.cfg.waypoints;
         Ok(PolicyOutput {
@@ -348,13 +468,8 @@ impl VlaPolicy {
     /// The backbone over the sequence `x`, returning the readout token's final state. With
     /// `last_only` the final block computes that token alone (the fast path); without it,
     /// every token, as a plain transformer would.
-    fn readout_output(&self, mut x: Tensor, bias: &Tensor, last_only: bool) -> Result<Tensor> {
-        let last = self.blocks.len().saturating_sub(1);
-        for (i, blk) in self.blocks.iter().enumerate() {
-            x = blk.forward(&x, bias, last_only && i == last)?;
-        }
-        let n = x.dim(1)?;
-        self.final_ln.forward(&x.narrow(1, n - 1, 1)?.squeeze(1)?)
+    fn readout_output(&self, x: Tensor, bias: &Tensor, last_only: bool) -> Result<Tensor> {
+        self.backbone.readout(x, bias, last_only)
     }
 
     /// The whole forward from images: goal [B,3,H,W], current [B,3,H,W], history frames
@@ -389,6 +504,45 @@ pub fn random_policy(
     let p = VlaPolicy::new(cfg, vb)?;
     crate::tiny::randomise(&vm, seed, &[])?;
     Ok((vm, p))
+}
+
+/// The shipped pretrained tiny policy (`alldaynav pretrain --ship`).
+pub const SHIPPED_POLICY_DIR: &str = "data_samples/models/policy-tiny";
+
+/// Loads a policy folder: `config.json` (a [`PolicyConfig`]) and `model.safetensors`.
+pub fn load_policy_dir(
+    dir: &std::path::Path,
+    device: &Device,
+) -> std::result::Result<VlaPolicy, crate::ModelError> {
+    let folder = crate::HfFolder::open(
+        dir,
+        "pretrain one with `alldaynav pretrain --ship DIR` (the repository ships one in \
+         data_samples/models/policy-tiny)",
+    )?;
+    let cfg: PolicyConfig = folder.config()?;
+    load_policy_weights(&cfg, &dir.join("model.safetensors"), device)
+}
+
+/// Builds a policy of `cfg` from a safetensors file of its weights.
+pub fn load_policy_weights(
+    cfg: &PolicyConfig,
+    weights: &std::path::Path,
+    device: &Device,
+) -> std::result::Result<VlaPolicy, crate::ModelError> {
+    if !weights.is_file() {
+        return Err(crate::ModelError::Missing {
+            path: weights.display().to_string(),
+            what: "the policy weights".into(),
+            fix: "check the checkpoint path (checkpoints table) or pretrain with `alldaynav pretrain`".into(),
+        });
+    }
+    // Read, not memory-mapped (the workspace denies unsafe code).
+    let tensors = candle_core::safetensors::load(weights, device)?;
+    let vb = VarBuilder::from_tensors(tensors, DType::F32, device);
+    VlaPolicy::new(cfg, vb).map_err(|e| crate::ModelError::Invalid {
+        path: weights.display().to_string(),
+        reason: format!("weights do not match the policy config: {e}"),
+    })
 }
 
 /// An RGB image as a [1, 3, H, W] tensor in [0, 1], resized to the policy's input size.
@@ -557,6 +711,32 @@ mod tests {
         let fast = p.readout_output(x.clone(), &bias, true).unwrap();
         let full = p.readout_output(x, &bias, false).unwrap();
         assert!(max_diff(&fast, &full) < 1e-5);
+    }
+
+    #[test]
+    fn padded_batches_equal_unpadded_samples() {
+        let (_, p) = policy(5);
+        let d = 64;
+        let frames: Vec<Tensor> = (0..4).map(|k| p.encode_frames(&frame(k)).unwrap()).collect();
+        let pooled: Vec<Tensor> = frames.iter().map(|f| p.pool_history(f).unwrap()).collect();
+        // Sample 0 has two history frames, sample 1 none: padded to two.
+        let hist0 = Tensor::cat(&[&pooled[0], &pooled[1]], 1).unwrap();
+        let one = p.forward_tokens(&frames[3], &frames[2], Some(&hist0), &[2, 1]).unwrap();
+        let none = p.forward_tokens(&frames[3], &frames[1], None, &[]).unwrap();
+        let hist =
+            Tensor::cat(&[hist0, Tensor::zeros((1, 8, d), DType::F32, &Device::Cpu).unwrap()], 0)
+                .unwrap();
+        let mut bias = vec![p.decay(2); 4];
+        bias.extend([p.decay(1); 4]);
+        bias.extend([MASKED; 8]);
+        let bias = Tensor::from_vec(bias, (2, 8), &Device::Cpu).unwrap();
+        let goal = Tensor::cat(&[&frames[3], &frames[3]], 0).unwrap();
+        let cur = Tensor::cat(&[&frames[2], &frames[1]], 0).unwrap();
+        let batch = p.forward_batch(&goal, &cur, Some((&hist, &bias))).unwrap();
+        let both = Tensor::cat(&[one.waypoints, none.waypoints], 0).unwrap();
+        assert!(max_diff(&batch.waypoints, &both) < 1e-5);
+        let stops = Tensor::cat(&[one.stop_logit, none.stop_logit], 0).unwrap();
+        assert!(max_diff(&batch.stop_logit, &stops) < 1e-5);
     }
 
     #[test]

@@ -1,0 +1,458 @@
+//! `PolicyEvalJob` (`alldaynav eval policy`): a navigation policy on the evaluation scenes with
+//! **ground-truth goal images** (no memory, no retrieval): per scene `episodes` fixed
+//! (start, goal) pairs drawn from `seed`, the goal image rendered at an object's viewpoint,
+//! at most `max_steps` steps. Reported per scene and method: SR by ground truth (stopped within
+//! the success radius and facing the goal), SR by the reward model (stopped with
+//! `cos(e_frame, e_goal) >= success_similarity`), SPL, and mean episode length. Rows go to the
+//! `evaluations` table.
+//!
+//! Methods, all behind the same episode loop:
+//! - `policy`: the VLA policy with its caches ([`PolicySession`]), executing its first waypoint
+//!   and stopping when its stop logit is positive;
+//! - `random`: a random smooth walk (blind), stopping with probability `blind_stop_rate` a step;
+//! - `heading_only`: straight ahead, a random turn after a collision (blind), stopping like
+//!   `random`.
+//!
+//! Scenes and methods run on `workers` threads; every episode's randomness comes from
+//! (seed, scene, episode), so results do not depend on the number of workers.
+
+use std::collections::BTreeMap;
+use std::path::Path;
+use std::sync::Mutex;
+
+use alldaynav_lake::{Lake, WriteContext};
+use alldaynav_models::ImageTextEmbedder;
+use alldaynav_models::policy::{PolicySession, VlaPolicy, image_tensor};
+use alldaynav_schemas::{EvaluationRow, TimestampMicros};
+use alldaynav_sim::env::{Action, Environment, EpisodeSpec, GroundTruth, WAYPOINTS};
+use alldaynav_sim::{SimConfig, Simulator};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use serde::{Deserialize, Serialize};
+
+use crate::JobError;
+use crate::files::write_text;
+
+/// Every setting of the evaluation.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct PolicyEvalConfig {
+    pub scenes: Vec<String>,
+    pub episodes: u32,
+    /// The paper's 300-step cap.
+    pub max_steps: u32,
+    pub seed: u64,
+    /// Starts are at least this far (geodesic, metres) from the goal viewpoint: farther
+    /// than the success radius, so no episode starts solved.
+    pub min_start_distance_m: f32,
+    /// Reward-model success: stopped with cosine to the goal image at least this.
+    pub success_similarity: f32,
+    /// Per-step stop probability of the blind baselines (about one stop per expert episode).
+    pub blind_stop_rate: f32,
+    pub workers: usize,
+}
+
+impl Default for PolicyEvalConfig {
+    fn default() -> Self {
+        Self {
+            scenes: ["S1", "S2", "S3", "S4", "S5"].map(String::from).to_vec(),
+            episodes: 100,
+            max_steps: 300,
+            seed: 1,
+            min_start_distance_m: 1.5,
+            success_similarity: 0.75,
+            blind_stop_rate: 0.02,
+            workers: 2,
+        }
+    }
+}
+
+/// A controller under evaluation.
+#[derive(Clone, Copy)]
+pub enum Method<'a> {
+    Policy { policy: &'a VlaPolicy, checkpoint: &'a str },
+    Random,
+    HeadingOnly,
+}
+
+impl Method<'_> {
+    pub fn name(&self) -> &'static str {
+        match self {
+            Self::Policy { .. } => "policy",
+            Self::Random => "random",
+            Self::HeadingOnly => "heading_only",
+        }
+    }
+    fn checkpoint(&self) -> String {
+        match self {
+            Self::Policy { checkpoint, .. } => checkpoint.to_string(),
+            _ => "none".into(),
+        }
+    }
+}
+
+/// One evaluated episode.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct EpisodeOutcome {
+    pub scene: String,
+    pub method: String,
+    pub episode: u32,
+    pub success_gt: bool,
+    pub success_reward: bool,
+    pub stopped: bool,
+    pub spl: f32,
+    pub length: u32,
+    pub start_distance_m: f32,
+    pub final_distance_m: f32,
+}
+
+/// The figures of one scene and method.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct MethodScore {
+    pub scene: String,
+    pub method: String,
+    pub episodes: u32,
+    pub sr_gt: f32,
+    pub sr_reward: f32,
+    pub spl: f32,
+    pub mean_length: f32,
+    pub stop_rate: f32,
+}
+
+/// What the job measured.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct PolicyEvalReport {
+    pub config: PolicyEvalConfig,
+    pub checkpoint: String,
+    pub scores: Vec<MethodScore>,
+    pub episodes: Vec<EpisodeOutcome>,
+    pub seconds: f64,
+}
+
+/// The fixed episodes of a scene: (start, goal viewpoint).
+fn episode_specs(
+    sim: &mut Simulator,
+    cfg: &PolicyEvalConfig,
+    scene: &str,
+) -> Result<Vec<([f32; 3], [f32; 3])>, JobError> {
+    let mut rng = ChaCha8Rng::seed_from_u64(cfg.seed ^ fnv(scene));
+    let n_obj = sim.scene().objects.len();
+    let mut out = Vec::new();
+    for i in 0..cfg.episodes {
+        let mut tries = 0;
+        loop {
+            tries += 1;
+            if tries > 1000 {
+                return Err(JobError::Config(format!(
+                    "scene {scene}: no start {} m from a goal after 1000 draws",
+                    cfg.min_start_distance_m
+                )));
+            }
+            let k = rng.random_range(0..n_obj);
+            let Some(vp) = sim.viewpoint(k) else { continue };
+            let goal = [vp.x, vp.y, vp.yaw];
+            let start = sim.random_pose(&mut rng);
+            let spec = EpisodeSpec { start, goal: Some(goal), episode_index: i, max_steps: 1 };
+            if sim.reset(&spec).is_err() {
+                continue;
+            }
+            if sim.geodesic_to_goal().is_some_and(|d| d >= cfg.min_start_distance_m) {
+                out.push((start, goal));
+                break;
+            }
+        }
+    }
+    Ok(out)
+}
+
+fn fnv(s: &str) -> u64 {
+    s.bytes().fold(0xcbf2_9ce4_8422_2325u64, |h, b| (h ^ b as u64).wrapping_mul(0x100_0000_01b3))
+}
+
+/// The job.
+pub struct PolicyEvalJob<'a> {
+    pub config: PolicyEvalConfig,
+    pub methods: Vec<Method<'a>>,
+    /// For reward-model success; without one, `success_reward` is false throughout.
+    pub embedder: Option<&'a dyn ImageTextEmbedder>,
+}
+
+impl PolicyEvalJob<'_> {
+    /// Runs one episode of `method`.
+    fn episode(
+        &self,
+        sim: &mut Simulator,
+        method: Method<'_>,
+        scene: &str,
+        index: u32,
+        (start, goal): ([f32; 3], [f32; 3]),
+    ) -> Result<EpisodeOutcome, JobError> {
+        let cfg = &self.config;
+        let mut rng = ChaCha8Rng::seed_from_u64(cfg.seed ^ fnv(scene) ^ ((index as u64 + 1) << 32));
+        let spec =
+            EpisodeSpec { start, goal: Some(goal), episode_index: index, max_steps: cfg.max_steps };
+        let mut obs = sim.reset(&spec)?;
+        // The goal image is rendered in the episode's scene state (dynamic scenes move).
+        let goal_img = sim.render_at(goal, false).0.to_image();
+        let start_distance_m = sim.geodesic_to_goal().unwrap_or(f32::NAN);
+        let mut session = match method {
+            Method::Policy { policy, .. } => Some(PolicySession::new(
+                policy,
+                &image_tensor(&goal_img, policy.config(), policy.device())?,
+            )?),
+            _ => None,
+        };
+        let mut turn_left = 0u32;
+        let mut turn = 0f32;
+        let mut collided = false;
+        let stopped = loop {
+            let action = match (&mut session, method) {
+                (Some(s), Method::Policy { policy, .. }) => {
+                    let frame =
+                        image_tensor(&obs.frame.to_image(), policy.config(), policy.device())?;
+                    let d = s.step(&frame)?;
+                    if d.stop {
+                        Action::stop()
+                    } else {
+                        let mut w = [[0f32; 3]; WAYPOINTS];
+                        for (k, p) in d.waypoints.iter().take(WAYPOINTS).enumerate() {
+                            w[k] = *p;
+                        }
+                        Action { waypoints: w, stop: false }
+                    }
+                }
+                _ if rng.random::<f32>() < cfg.blind_stop_rate => Action::stop(),
+                (_, Method::Random) => {
+                    if obs.step % 5 == 0 {
+                        turn = rng.random_range(-0.7..0.7);
+                    }
+                    let forward: f32 = rng.random_range(0.2..1.0);
+                    Action { waypoints: [[forward, 0.0, turn]; WAYPOINTS], stop: false }
+                }
+                _ => {
+                    // heading_only: straight on; after a collision, turn one way for a while.
+                    if collided {
+                        turn_left = rng.random_range(2..6);
+                        turn = if rng.random::<bool>() { 1.0 } else { -1.0 };
+                    }
+                    if turn_left > 0 {
+                        turn_left -= 1;
+                        Action { waypoints: [[0.0, 0.0, turn]; WAYPOINTS], stop: false }
+                    } else {
+                        Action { waypoints: [[1.0, 0.0, 0.0]; WAYPOINTS], stop: false }
+                    }
+                }
+            };
+            let out = sim.step(&action)?;
+            collided = out.collision;
+            obs = out.observation;
+            if out.done {
+                break out.stopped;
+            }
+        };
+        let success_reward = match (stopped, self.embedder) {
+            (true, Some(e)) => {
+                let v = e.embed_images(&[&obs.frame.to_image(), &goal_img])?;
+                alldaynav_models::cosine(&v[0], &v[1]) >= cfg.success_similarity
+            }
+            _ => false,
+        };
+        Ok(EpisodeOutcome {
+            scene: scene.to_string(),
+            method: method.name().into(),
+            episode: index,
+            success_gt: sim.success(),
+            success_reward,
+            stopped,
+            spl: sim.spl(),
+            length: obs.step,
+            start_distance_m,
+            final_distance_m: sim.geodesic_to_goal().unwrap_or(f32::NAN),
+        })
+    }
+
+    /// Runs every scene and method, writes the rows when a lake is given, and returns the
+    /// report (episodes sorted by scene, method, episode).
+    pub async fn run(&self, lake: Option<&Lake>) -> Result<PolicyEvalReport, JobError> {
+        let cfg = &self.config;
+        let t0 = std::time::Instant::now();
+        let mut specs = BTreeMap::new();
+        for scene in &cfg.scenes {
+            let mut sim =
+                Simulator::new(alldaynav_sim::scenes::load(scene)?, SimConfig::default())?;
+            specs.insert(scene.clone(), episode_specs(&mut sim, cfg, scene)?);
+        }
+        // Work items: (scene, method, episode range), handed out to the workers.
+        let chunk = 10u32;
+        let mut items = Vec::new();
+        for scene in &cfg.scenes {
+            for (m, _) in self.methods.iter().enumerate() {
+                for lo in (0..cfg.episodes).step_by(chunk as usize) {
+                    items.push((scene.clone(), m, lo, (lo + chunk).min(cfg.episodes)));
+                }
+            }
+        }
+        let total = (cfg.scenes.len() * self.methods.len()) as u64 * cfg.episodes as u64;
+        let bar = crate::progress::bar(total, "policy evaluation (episodes)");
+        let queue = Mutex::new(items);
+        let results: Mutex<Vec<EpisodeOutcome>> = Mutex::new(Vec::new());
+        let first_error: Mutex<Option<JobError>> = Mutex::new(None);
+        std::thread::scope(|s| {
+            for _ in 0..cfg.workers.max(1) {
+                s.spawn(|| {
+                    let mut sims: BTreeMap<String, Simulator> = BTreeMap::new();
+                    loop {
+                        let Some((scene, m, lo, hi)) = queue.lock().ok().and_then(|mut q| q.pop())
+                        else {
+                            break;
+                        };
+                        let mut run = || -> Result<Vec<EpisodeOutcome>, JobError> {
+                            if !sims.contains_key(&scene) {
+                                let sim = Simulator::new(
+                                    alldaynav_sim::scenes::load(&scene)?,
+                                    SimConfig::default(),
+                                )?;
+                                sims.insert(scene.clone(), sim);
+                            }
+                            let sim = sims.get_mut(&scene).expect("inserted");
+                            (lo..hi)
+                                .map(|i| {
+                                    let out = self.episode(
+                                        sim,
+                                        self.methods[m],
+                                        &scene,
+                                        i,
+                                        specs[&scene][i as usize],
+                                    );
+                                    bar.inc(1);
+                                    out
+                                })
+                                .collect()
+                        };
+                        match run() {
+                            Ok(v) => results.lock().expect("results").extend(v),
+                            Err(e) => {
+                                first_error.lock().expect("error").get_or_insert(e);
+                                break;
+                            }
+                        }
+                    }
+                });
+            }
+        });
+        bar.finish_and_clear();
+        if let Some(e) = first_error.into_inner().expect("error") {
+            return Err(e);
+        }
+        let mut episodes = results.into_inner().expect("results");
+        let order = |m: &str| self.methods.iter().position(|x| x.name() == m).unwrap_or(usize::MAX);
+        episodes.sort_by(|a, b| {
+            (cfg.scenes.iter().position(|s| *s == a.scene), order(&a.method), a.episode).cmp(&(
+                cfg.scenes.iter().position(|s| *s == b.scene),
+                order(&b.method),
+                b.episode,
+            ))
+        });
+        let mut scores = Vec::new();
+        for scene in cfg.scenes.iter().map(String::as_str).chain(["all"]) {
+            for m in &self.methods {
+                let eps: Vec<&EpisodeOutcome> = episodes
+                    .iter()
+                    .filter(|e| (scene == "all" || e.scene == scene) && e.method == m.name())
+                    .collect();
+                let n = eps.len().max(1) as f32;
+                let share =
+                    |f: fn(&EpisodeOutcome) -> bool| eps.iter().filter(|e| f(e)).count() as f32 / n;
+                scores.push(MethodScore {
+                    scene: scene.to_string(),
+                    method: m.name().into(),
+                    episodes: eps.len() as u32,
+                    sr_gt: share(|e| e.success_gt),
+                    sr_reward: share(|e| e.success_reward),
+                    spl: eps.iter().map(|e| e.spl).sum::<f32>() / n,
+                    mean_length: eps.iter().map(|e| e.length as f32).sum::<f32>() / n,
+                    stop_rate: share(|e| e.stopped),
+                });
+            }
+        }
+        let checkpoint = self
+            .methods
+            .iter()
+            .find_map(|m| matches!(m, Method::Policy { .. }).then(|| m.checkpoint()))
+            .unwrap_or_else(|| "none".into());
+        if let Some(lake) = lake {
+            let now = alldaynav_lake::now_micros();
+            let rows: Vec<EvaluationRow> = episodes
+                .iter()
+                .map(|e| {
+                    let ckpt =
+                        if e.method == "policy" { checkpoint.clone() } else { "none".into() };
+                    EvaluationRow {
+                        evaluation_id: format!(
+                            "gt-goal-{}-{}-{}-{:03}",
+                            ckpt, e.method, e.scene, e.episode
+                        ),
+                        checkpoint_id: ckpt,
+                        method: format!("gt_goal:{}", e.method),
+                        scene: e.scene.clone(),
+                        instruction_id: format!("gt-goal-{}-{:03}", e.scene, e.episode),
+                        success_reward: e.success_reward,
+                        success_gt: e.success_gt,
+                        spl: e.spl,
+                        length: e.length as i64,
+                        created_at: TimestampMicros(now.0),
+                    }
+                })
+                .collect();
+            lake.append(&rows, &WriteContext::new("policy_eval", "eval").with_params(cfg)).await?;
+        }
+        Ok(PolicyEvalReport {
+            config: cfg.clone(),
+            checkpoint,
+            scores,
+            episodes,
+            seconds: t0.elapsed().as_secs_f64(),
+        })
+    }
+}
+
+/// `report.md`, `results.json` and `episodes.csv` in `out`.
+pub fn write_policy_eval_report(out: &Path, r: &PolicyEvalReport) -> Result<(), JobError> {
+    std::fs::create_dir_all(out).map_err(|e| crate::files::io_error(out, e))?;
+    let mut md = format!(
+        "# Policy evaluation with ground-truth goal images\n\nCheckpoint `{}`; {} episodes per scene from fixed starts (seed {}), at most {} steps, starts at least {} m from the goal; {:.0} s.\n\n| scene | method | SR (ground truth) | SR (reward model) | SPL | mean length | stop rate |\n|---|---|---|---|---|---|---|\n",
+        r.checkpoint,
+        r.config.episodes,
+        r.config.seed,
+        r.config.max_steps,
+        r.config.min_start_distance_m,
+        r.seconds
+    );
+    for s in &r.scores {
+        md.push_str(&format!(
+            "| {} | {} | {:.2} | {:.2} | {:.3} | {:.1} | {:.2} |\n",
+            s.scene, s.method, s.sr_gt, s.sr_reward, s.spl, s.mean_length, s.stop_rate
+        ));
+    }
+    write_text(&out.join("report.md"), &md)?;
+    write_text(&out.join("results.json"), &serde_json::to_string_pretty(r)?)?;
+    let mut csv = String::from(
+        "scene,method,episode,success_gt,success_reward,stopped,spl,length,start_distance_m,final_distance_m\n",
+    );
+    for e in &r.episodes {
+        csv.push_str(&format!(
+            "{},{},{},{},{},{},{},{},{},{}\n",
+            e.scene,
+            e.method,
+            e.episode,
+            e.success_gt,
+            e.success_reward,
+            e.stopped,
+            e.spl,
+            e.length,
+            e.start_distance_m,
+            e.final_distance_m
+        ));
+    }
+    write_text(&out.join("episodes.csv"), &csv)
+}

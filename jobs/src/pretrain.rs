@@ -1,0 +1,657 @@
+//! `PretrainJob` (`alldaynav pretrain`): supervised pretraining of the VLA policy on the
+//! pretraining data snapshot (DESIGN.md section 4, "Pretraining"; data from
+//! [`crate::pretrain_data`]), top to bottom:
+//!
+//! 1. Resolve the snapshot (`from`: a lake tag or version) and list its pretraining episodes.
+//! 2. The schedule is a pure function of the step, so a resumed run continues exactly: the
+//!    episodes are shuffled per pass (`seed`, pass), cut into groups of `episodes_per_group`,
+//!    and each group serves `steps_per_group` steps; step `s`'s samples, augmentations and
+//!    so on come from an RNG seeded with (`seed`, `s`).
+//! 3. A group is streamed from the lake when its first step comes: its observations and
+//!    transitions are read at the snapshot's versions (`episode_id IN (...)`), and the JPEGs
+//!    decoded. Only one group is in memory at a time.
+//! 4. A batch is `segments` segments of `segment_len` consecutive steps of one episode. The
+//!    frames of a segment, with up to `train_history` frames before it, are each augmented
+//!    once and encoded once; every sample of the segment takes its current frame's tokens and
+//!    its history's pooled tokens from them (padded and masked where an episode is younger
+//!    than the window), so the batch costs about one frame encoding per step, not 64. Goals
+//!    are augmented independently of current frames.
+//! 5. Loss: MSE between the predicted and the expert's 8 waypoints, plus `stop_weight` times a
+//!    binary cross-entropy on the stop logit (positives weighted `stop_pos_weight`, since an
+//!    episode stops once). AdamW with global-norm clipping, linear warm-up then cosine decay
+//!    to `min_lr_ratio`.
+//! 6. Every `checkpoint_every` steps and at the end: the weights and the optimiser state as
+//!    safetensors, a `checkpoints` row (`kind = policy`) with the snapshot's table versions in
+//!    `trained_from` and the resolved config, loss so far and lake version in `metrics_json`,
+//!    and `loss.csv` plus the loss curve (SVG and PNG) next to the files. A run resumes from
+//!    its last checkpoint row.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use alldaynav_lake::{AsOf, Lake, Scan, Snapshot, WriteContext};
+use alldaynav_models::policy::{MASKED, PolicyConfig, VlaPolicy};
+use alldaynav_queries::plot::{LinePlot, Series};
+use alldaynav_schemas::{CheckpointRow, EpisodeRow, ObservationRow, RunRow, TransitionRow};
+use candle_core::{DType, Device, Tensor};
+use candle_nn::{VarBuilder, VarMap};
+use image::RgbImage;
+use rand::seq::SliceRandom;
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use serde::{Deserialize, Serialize};
+use tracing::info;
+
+use crate::JobError;
+use crate::augment::{AugmentConfig, augment};
+use crate::files::{io_error, write_text};
+use crate::optim::{AdamWSettings, AdamWState};
+
+/// Every hyperparameter of pretraining, with the defaults that made the shipped checkpoint.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct PretrainConfig {
+    /// Root seed: initial weights, episode order, samples, augmentations.
+    pub seed: u64,
+    /// The lake snapshot to train from: a tag, or a lake version.
+    pub from: String,
+    /// Checkpoints and rows are under this run id.
+    pub run_id: String,
+    pub steps: u64,
+    /// Segments per batch, and consecutive steps per segment (batch = their product).
+    pub segments: usize,
+    pub segment_len: usize,
+    /// History frames each sample attends to (at most the policy's window).
+    pub train_history: usize,
+    pub episodes_per_group: usize,
+    pub steps_per_group: u64,
+    pub lr: f64,
+    pub warmup_steps: u64,
+    pub min_lr_ratio: f64,
+    pub optimiser: AdamWSettings,
+    pub stop_weight: f64,
+    pub stop_pos_weight: f64,
+    pub checkpoint_every: u64,
+    pub augment: AugmentConfig,
+    pub policy: PolicyConfig,
+}
+
+impl Default for PretrainConfig {
+    fn default() -> Self {
+        Self {
+            seed: 7,
+            from: "pretrain".into(),
+            run_id: "pretrain-policy".into(),
+            steps: 1200,
+            segments: 8,
+            segment_len: 8,
+            train_history: 64,
+            episodes_per_group: 32,
+            steps_per_group: 40,
+            lr: 1e-3,
+            warmup_steps: 100,
+            min_lr_ratio: 0.05,
+            optimiser: AdamWSettings::default(),
+            stop_weight: 1.0,
+            stop_pos_weight: 4.0,
+            checkpoint_every: 200,
+            augment: AugmentConfig::default(),
+            policy: PolicyConfig::default(),
+        }
+    }
+}
+
+/// One logged step.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct LossPoint {
+    pub step: u64,
+    pub loss: f32,
+    pub waypoint_mse: f32,
+    pub stop_bce: f32,
+    pub lr: f64,
+    pub grad_norm: f32,
+}
+
+/// What the job did.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct PretrainSummary {
+    pub run_id: String,
+    pub resumed_from_step: u64,
+    pub steps: u64,
+    pub samples: u64,
+    pub seconds: f64,
+    pub samples_per_second: f64,
+    pub final_loss: f32,
+    pub checkpoint: String,
+    pub checkpoint_path: PathBuf,
+    pub trained_from: Vec<String>,
+}
+
+/// The job. Files go to `files` (usually `<lake>/checkpoints`); rows name them by
+/// `path_prefix` + file name.
+pub struct PretrainJob {
+    pub config: PretrainConfig,
+    pub files: PathBuf,
+    pub path_prefix: String,
+    pub device: Device,
+    /// Stop (with a checkpoint) after this step, as if interrupted; the next run resumes.
+    pub stop_after: Option<u64>,
+}
+
+/// One episode of the group in memory.
+struct EpisodeData {
+    /// Frames by step.
+    frames: Vec<RgbImage>,
+    goals: BTreeMap<String, RgbImage>,
+    /// The label of the step from frame `t`: goal id, 24 waypoint floats, stop.
+    labels: Vec<Option<(String, Vec<f32>, bool)>>,
+}
+
+/// The learning rate at `step` (0-based): linear warm-up, then cosine to `min_lr_ratio`.
+pub fn lr_at(cfg: &PretrainConfig, step: u64) -> f64 {
+    if step < cfg.warmup_steps {
+        return cfg.lr * (step + 1) as f64 / cfg.warmup_steps as f64;
+    }
+    let span = cfg.steps.saturating_sub(cfg.warmup_steps).max(1) as f64;
+    let p = ((step - cfg.warmup_steps) as f64 / span).min(1.0);
+    let min = cfg.lr * cfg.min_lr_ratio;
+    min + (cfg.lr - min) * 0.5 * (1.0 + (std::f64::consts::PI * p).cos())
+}
+
+/// `log(1 + exp(x))`, stable for large |x|.
+fn softplus(x: &Tensor) -> candle_core::Result<Tensor> {
+    x.relu()? + (x.abs()?.neg()?.exp()? + 1.0)?.log()?
+}
+
+fn step_rng(seed: u64, step: u64) -> ChaCha8Rng {
+    ChaCha8Rng::seed_from_u64(seed ^ step.wrapping_mul(0x9E37_79B9_7F4A_7C15))
+}
+
+fn decode(row: &ObservationRow) -> Result<RgbImage, JobError> {
+    image::load_from_memory(&row.image)
+        .map(|i| i.to_rgb8())
+        .map_err(|e| JobError::Image(format!("observation {}: {e}", row.obs_id)))
+}
+
+fn quote_list(ids: &[String]) -> String {
+    ids.iter().map(|i| format!("'{}'", i.replace('\'', "''"))).collect::<Vec<_>>().join(", ")
+}
+
+impl PretrainJob {
+    fn check(&self) -> Result<(), JobError> {
+        let c = &self.config;
+        if c.segments == 0 || c.segment_len == 0 || c.episodes_per_group == 0 {
+            return Err(JobError::Config(
+                "pretrain: segments, segment_len and episodes_per_group must be at least 1".into(),
+            ));
+        }
+        if c.train_history > c.policy.history_window {
+            return Err(JobError::Config(format!(
+                "pretrain: train_history {} is more than the policy's window {}",
+                c.train_history, c.policy.history_window
+            )));
+        }
+        if c.steps_per_group == 0 || c.checkpoint_every == 0 || c.steps == 0 {
+            return Err(JobError::Config(
+                "pretrain: steps, steps_per_group and checkpoint_every must be at least 1".into(),
+            ));
+        }
+        Ok(())
+    }
+
+    /// The pretraining episodes of the snapshot, sorted by id.
+    async fn episodes(lake: &Lake, snap: &Snapshot) -> Result<Vec<String>, JobError> {
+        let runs: Vec<RunRow> = lake
+            .read(Some(snap.versions["runs"]), &Scan::default().filter("kind = 'pretrain'"))
+            .await?;
+        if runs.is_empty() {
+            return Err(JobError::Config(
+                "the snapshot has no pretraining runs (kind = pretrain): run `alldaynav pretrain-data` first".into(),
+            ));
+        }
+        let ids: Vec<String> = runs.into_iter().map(|r| r.run_id).collect();
+        let eps: Vec<EpisodeRow> = lake
+            .read(
+                Some(snap.versions["episodes"]),
+                &Scan::default().filter(format!("run_id IN ({})", quote_list(&ids))),
+            )
+            .await?;
+        let mut out: Vec<String> = eps.into_iter().map(|e| e.episode_id).collect();
+        out.sort();
+        Ok(out)
+    }
+
+    /// Streams one group of episodes from the snapshot.
+    async fn load_group(
+        lake: &Lake,
+        snap: &Snapshot,
+        ids: &[String],
+    ) -> Result<Vec<EpisodeData>, JobError> {
+        let filter = format!("episode_id IN ({})", quote_list(ids));
+        let obs: Vec<ObservationRow> = lake
+            .read(Some(snap.versions["observations"]), &Scan::default().filter(filter.clone()))
+            .await?;
+        let trs: Vec<TransitionRow> =
+            lake.read(Some(snap.versions["transitions"]), &Scan::default().filter(filter)).await?;
+        let mut by_ep: BTreeMap<String, EpisodeData> = ids
+            .iter()
+            .map(|i| {
+                (i.clone(), EpisodeData { frames: vec![], goals: BTreeMap::new(), labels: vec![] })
+            })
+            .collect();
+        let mut frames: BTreeMap<String, Vec<(i64, RgbImage)>> = BTreeMap::new();
+        for o in &obs {
+            let ep = o.episode_id.clone().unwrap_or_default();
+            let Some(e) = by_ep.get_mut(&ep) else { continue };
+            if o.step < 0 {
+                e.goals.insert(o.obs_id.clone(), decode(o)?);
+            } else {
+                frames.entry(ep).or_default().push((o.step, decode(o)?));
+            }
+        }
+        for (ep, mut f) in frames {
+            f.sort_by_key(|(s, _)| *s);
+            let e = by_ep.get_mut(&ep).expect("listed");
+            e.labels = vec![None; f.len()];
+            e.frames = f.into_iter().map(|(_, i)| i).collect();
+        }
+        for t in trs {
+            let Some(e) = by_ep.get_mut(&t.episode_id) else { continue };
+            let s = t.step as usize;
+            if s < e.labels.len() && e.goals.contains_key(&t.goal_id) {
+                e.labels[s] = Some((t.goal_id, t.action.0.to_vec(), t.stop));
+            }
+        }
+        Ok(by_ep.into_values().filter(|e| e.labels.iter().any(|l| l.is_some())).collect())
+    }
+
+    /// Which episodes group `g` holds (the order reshuffled each pass).
+    fn group_ids(&self, episodes: &[String], g: u64) -> Vec<String> {
+        let per = self.config.episodes_per_group.min(episodes.len()).max(1);
+        let groups = episodes.len().div_ceil(per) as u64;
+        let (pass, k) = (g / groups, (g % groups) as usize);
+        let mut order = episodes.to_vec();
+        order.shuffle(&mut ChaCha8Rng::seed_from_u64(self.config.seed ^ (pass + 1) << 20));
+        order.into_iter().skip(k * per).take(per).collect()
+    }
+
+    /// Loads the latest checkpoint of this run, if any: (row, loss history).
+    async fn resume_point(
+        &self,
+        lake: &Lake,
+    ) -> Result<Option<(CheckpointRow, Vec<LossPoint>)>, JobError> {
+        let rows: Vec<CheckpointRow> = lake
+            .read(
+                None,
+                &Scan::default().filter(format!(
+                    "run_id = '{}' AND kind = 'policy'",
+                    self.config.run_id.replace('\'', "''")
+                )),
+            )
+            .await?;
+        let Some(last) = rows.into_iter().max_by_key(|r| r.train_step) else { return Ok(None) };
+        let meta: serde_json::Value = serde_json::from_str(&last.metrics_json)?;
+        let cfg: PretrainConfig = serde_json::from_value(meta["config"].clone())?;
+        if cfg != self.config {
+            return Err(JobError::Config(format!(
+                "run `{}` has a checkpoint at step {} made with another config; resume with the same config or pick a new --run-id",
+                self.config.run_id, last.train_step
+            )));
+        }
+        let losses: Vec<LossPoint> = serde_json::from_value(meta["losses"].clone())?;
+        Ok(Some((last, losses)))
+    }
+
+    pub async fn run(&self, lake: &Lake) -> Result<PretrainSummary, JobError> {
+        self.check()?;
+        let cfg = &self.config;
+        let dev = &self.device;
+        let snap = lake.resolve(&AsOf::parse(&cfg.from)).await?;
+        let trained_from: Vec<String> = ["runs", "episodes", "observations", "transitions"]
+            .iter()
+            .map(|t| format!("{t}@{}", snap.versions[*t]))
+            .collect();
+        let episodes = Self::episodes(lake, &snap).await?;
+        std::fs::create_dir_all(&self.files).map_err(|e| io_error(&self.files, e))?;
+
+        let varmap = VarMap::new();
+        let policy =
+            VlaPolicy::new(&cfg.policy, VarBuilder::from_varmap(&varmap, DType::F32, dev))?;
+        alldaynav_models::tiny::randomise(&varmap, cfg.seed, &[])?;
+        let mut opt = AdamWState::new(&varmap, cfg.optimiser.clone())?;
+        let (mut start, mut losses, mut version) = (0u64, Vec::new(), 0i64);
+        if let Some((row, l)) = self.resume_point(lake).await? {
+            let model = self.resolve_path(&row.path);
+            let mut vm = varmap.clone();
+            vm.load(&model)?;
+            opt.load(&optimiser_path(&model))?;
+            (start, losses, version) = (row.train_step as u64, l, row.version);
+            info!(run = %cfg.run_id, step = start, "resuming pretraining");
+        }
+        if start >= cfg.steps {
+            info!(run = %cfg.run_id, "already trained to the last step");
+        }
+        let run_row = RunRow {
+            run_id: cfg.run_id.clone(),
+            kind: "train".into(),
+            started_at: alldaynav_lake::now_micros(),
+            seed: cfg.seed as i64,
+            config_json: serde_json::to_string(cfg)?,
+            code_version: env!("CARGO_PKG_VERSION").into(),
+            scene: None,
+            source: format!("lake:{}", cfg.from),
+        };
+        if start == 0 {
+            lake.append(
+                &[run_row],
+                &WriteContext::new("pretrain", &cfg.run_id).reading(&snap, &[]),
+            )
+            .await?;
+        }
+
+        let bar = crate::progress::bar(cfg.steps, "pretraining (steps)");
+        bar.set_position(start);
+        let t0 = Instant::now();
+        let mut group: Option<(u64, Vec<EpisodeData>)> = None;
+        let mut samples = 0u64;
+        let mut last = None;
+        let end = self.stop_after.map_or(cfg.steps, |s| s.clamp(start, cfg.steps));
+        for step in start..end {
+            let g = step / cfg.steps_per_group;
+            if group.as_ref().map(|(k, _)| *k) != Some(g) {
+                let ids = self.group_ids(&episodes, g);
+                group = Some((g, Self::load_group(lake, &snap, &ids).await?));
+            }
+            let data = &group.as_ref().expect("loaded").1;
+            if data.is_empty() {
+                return Err(JobError::Config(
+                    "a group of pretraining episodes has no labelled steps".into(),
+                ));
+            }
+            let mut rng = step_rng(cfg.seed, step);
+            let batch = self.batch(&policy, data, &mut rng)?;
+            let lr = lr_at(cfg, step);
+            let stats = opt.update(&batch.loss.backward()?, lr)?;
+            samples += batch.samples as u64;
+            let point = LossPoint {
+                step: step + 1,
+                loss: batch.loss.to_scalar::<f32>()?,
+                waypoint_mse: batch.mse,
+                stop_bce: batch.bce,
+                lr,
+                grad_norm: stats.grad_norm as f32,
+            };
+            losses.push(point);
+            bar.set_message(format!(
+                "loss {:.4} mse {:.4} stop {:.4}",
+                point.loss, point.waypoint_mse, point.stop_bce
+            ));
+            bar.inc(1);
+            if (step + 1) % cfg.checkpoint_every == 0 || step + 1 == end {
+                version += 1;
+                last = Some(
+                    self.checkpoint(
+                        lake,
+                        &snap,
+                        &varmap,
+                        &opt,
+                        &losses,
+                        step + 1,
+                        version,
+                        &trained_from,
+                    )
+                    .await?,
+                );
+            }
+        }
+        bar.finish_and_clear();
+        let seconds = t0.elapsed().as_secs_f64();
+        let (checkpoint, checkpoint_path) = match last {
+            Some(c) => c,
+            None => {
+                let row = self.resume_point(lake).await?.map(|(r, _)| r);
+                let row = row.ok_or_else(|| JobError::Config("no checkpoint written".into()))?;
+                let p = self.resolve_path(&row.path);
+                (row.checkpoint_id, p)
+            }
+        };
+        Ok(PretrainSummary {
+            run_id: cfg.run_id.clone(),
+            resumed_from_step: start,
+            steps: end,
+            samples,
+            seconds,
+            samples_per_second: samples as f64 / seconds.max(1e-9),
+            final_loss: losses.last().map(|l| l.loss).unwrap_or(f32::NAN),
+            checkpoint,
+            checkpoint_path,
+            trained_from,
+        })
+    }
+
+    fn resolve_path(&self, p: &str) -> PathBuf {
+        match p.strip_prefix(&self.path_prefix) {
+            Some(rest) if !self.path_prefix.is_empty() => self.files.join(rest),
+            _ => PathBuf::from(p),
+        }
+    }
+
+    #[allow(clippy::too_many_arguments)]
+    async fn checkpoint(
+        &self,
+        lake: &Lake,
+        snap: &Snapshot,
+        varmap: &VarMap,
+        opt: &AdamWState,
+        losses: &[LossPoint],
+        step: u64,
+        version: i64,
+        trained_from: &[String],
+    ) -> Result<(String, PathBuf), JobError> {
+        let cfg = &self.config;
+        let id = format!("{}-s{step:06}", cfg.run_id);
+        let file = format!("{id}.safetensors");
+        let path = self.files.join(&file);
+        varmap.save(&path)?;
+        opt.save(&optimiser_path(&path))?;
+        let recent = &losses[losses.len().saturating_sub(50)..];
+        let mean = recent.iter().map(|l| l.loss).sum::<f32>() / recent.len().max(1) as f32;
+        let metrics = serde_json::json!({
+            "loss_last_50": mean,
+            "lake_version": snap.lake_version,
+            "from": cfg.from,
+            "config": cfg,
+            "losses": losses,
+        });
+        let row = CheckpointRow {
+            checkpoint_id: id.clone(),
+            run_id: cfg.run_id.clone(),
+            kind: "policy".into(),
+            version,
+            path: format!("{}{file}", self.path_prefix),
+            trained_from: trained_from.to_vec(),
+            train_step: step as i64,
+            metrics_json: serde_json::to_string(&metrics)?,
+            created_at: alldaynav_lake::now_micros(),
+        };
+        write_loss_files(&self.files, &cfg.run_id, losses)?;
+        lake.append(
+            &[row],
+            &WriteContext::new("pretrain", &cfg.run_id)
+                .reading(snap, &["runs", "episodes", "observations", "transitions"])
+                .with_params(cfg),
+        )
+        .await?;
+        info!(checkpoint = %id, loss = mean, "policy checkpoint");
+        Ok((id, path))
+    }
+
+    /// One training batch and its loss.
+    fn batch(
+        &self,
+        policy: &VlaPolicy,
+        data: &[EpisodeData],
+        rng: &mut ChaCha8Rng,
+    ) -> Result<Batch, JobError> {
+        let cfg = &self.config;
+        let dev = &self.device;
+        let pc = &cfg.policy;
+        // Labelled steps of the group, to draw segment ends uniformly over samples.
+        let labelled: Vec<(usize, usize)> = data
+            .iter()
+            .enumerate()
+            .flat_map(|(e, d)| {
+                d.labels.iter().enumerate().filter(|(_, l)| l.is_some()).map(move |(t, _)| (e, t))
+            })
+            .collect();
+        // Frames a sample sees as its current frame are augmented and trained through; the
+        // frames before a segment only ever appear as history, so they are encoded without
+        // gradient (and, like every history frame at run time, not augmented).
+        let mut cur_imgs: Vec<RgbImage> = Vec::new();
+        let mut hist_imgs: Vec<RgbImage> = Vec::new();
+        let mut goal_imgs: Vec<RgbImage> = Vec::new();
+        // Per sample: current frame, history frames (frame, age), goal, label. A frame is
+        // `Ok(i)` for cur_imgs[i] and `Err(i)` for hist_imgs[i] until both lists are complete.
+        type Frame = std::result::Result<usize, usize>;
+        let mut samples: Vec<(usize, Vec<(Frame, usize)>, usize, Vec<f32>, bool)> = Vec::new();
+        for _ in 0..cfg.segments {
+            let (e, t_end) = labelled[rng.random_range(0..labelled.len())];
+            let ep = &data[e];
+            let p0 = (t_end + 1).saturating_sub(cfg.segment_len);
+            let f0 = p0.saturating_sub(cfg.train_history);
+            let (hbase, cbase) = (hist_imgs.len(), cur_imgs.len());
+            hist_imgs.extend(ep.frames[f0..p0].iter().cloned());
+            for f in p0..=t_end {
+                cur_imgs.push(augment(&ep.frames[f], &cfg.augment, rng).0);
+            }
+            let frame = |f: usize| if f < p0 { Err(hbase + f - f0) } else { Ok(cbase + f - p0) };
+            let mut goals: BTreeMap<&str, usize> = BTreeMap::new();
+            for p in p0..=t_end {
+                let Some((goal_id, action, stop)) = &ep.labels[p] else { continue };
+                let gi = match goals.get(goal_id.as_str()) {
+                    Some(i) => *i,
+                    None => {
+                        goal_imgs.push(augment(&ep.goals[goal_id], &cfg.augment, rng).0);
+                        goals.insert(goal_id, goal_imgs.len() - 1);
+                        goal_imgs.len() - 1
+                    }
+                };
+                let h0 = p.saturating_sub(cfg.train_history).max(f0);
+                let hist = (h0..p).map(|j| (frame(j), p - j)).collect();
+                samples.push((cbase + p - p0, hist, gi, action.clone(), *stop));
+            }
+        }
+        let to_tensor = |imgs: &[RgbImage]| -> Result<Tensor, JobError> {
+            let ts = imgs
+                .iter()
+                .map(|i| alldaynav_models::policy::image_tensor(i, pc, dev))
+                .collect::<candle_core::Result<Vec<_>>>()?;
+            Ok(Tensor::cat(&ts, 0)?)
+        };
+        let nc = cur_imgs.len();
+        let cur_enc = policy.encode_frames(&to_tensor(&cur_imgs)?)?;
+        let mut pooled = policy.pool_history(&cur_enc)?;
+        if !hist_imgs.is_empty() {
+            let h = policy.encode_frames(&to_tensor(&hist_imgs)?)?.detach();
+            pooled = Tensor::cat(&[pooled, policy.pool_history(&h)?], 0)?;
+        }
+        let index = |f: &Frame| match f {
+            Ok(i) => *i,
+            Err(i) => nc + *i,
+        };
+        let enc = cur_enc;
+        let genc = policy.encode_frames(&to_tensor(&goal_imgs)?)?;
+        let d = pc.d_model;
+        let idx = |v: Vec<u32>| Tensor::from_vec(v.clone(), v.len(), dev);
+        let b = samples.len();
+        let current = enc.index_select(&idx(samples.iter().map(|s| s.0 as u32).collect())?, 0)?;
+        let goal = genc.index_select(&idx(samples.iter().map(|s| s.2 as u32).collect())?, 0)?;
+        let hmax = samples.iter().map(|s| s.1.len()).max().unwrap_or(0);
+        let history = if hmax == 0 {
+            None
+        } else {
+            let mut hidx = Vec::with_capacity(b * hmax * 4);
+            let mut hbias = Vec::with_capacity(b * hmax * 4);
+            for s in &samples {
+                for _ in 0..hmax - s.1.len() {
+                    hidx.extend([0u32; 4]);
+                    hbias.extend([MASKED; 4]);
+                }
+                for (f, age) in &s.1 {
+                    let f = index(f);
+                    hidx.extend((0..4).map(|q| (f * 4 + q) as u32));
+                    hbias.extend([policy.decay(*age); 4]);
+                }
+            }
+            let flat = pooled.reshape((pooled.dim(0)? * 4, d))?;
+            let h = flat.index_select(&idx(hidx)?, 0)?.reshape((b, hmax * 4, d))?;
+            Some((h, Tensor::from_vec(hbias, (b, hmax * 4), dev)?))
+        };
+        let out = policy.forward_batch(&goal, &current, history.as_ref().map(|(h, m)| (h, m)))?;
+        let target: Vec<f32> = samples.iter().flat_map(|s| s.3.iter().copied()).collect();
+        let target = Tensor::from_vec(target, (b, pc.waypoints, 3), dev)?;
+        let mse = (&out.waypoints - &target)?.sqr()?.mean_all()?;
+        let y: Vec<f32> = samples.iter().map(|s| if s.4 { 1.0 } else { 0.0 }).collect();
+        let y = Tensor::from_vec(y, b, dev)?;
+        let z = &out.stop_logit;
+        // -[w y log s(z) + (1 - y) log(1 - s(z))] = w y softplus(-z) + (1 - y) softplus(z)
+        let bce = ((&y * cfg.stop_pos_weight)? * softplus(&z.neg()?)?)?
+            .add(&((1.0 - &y)? * softplus(z)?)?)?
+            .mean_all()?;
+        let loss = (&mse + (&bce * cfg.stop_weight)?)?;
+        Ok(Batch { mse: mse.to_scalar::<f32>()?, bce: bce.to_scalar::<f32>()?, loss, samples: b })
+    }
+}
+
+struct Batch {
+    loss: Tensor,
+    mse: f32,
+    bce: f32,
+    samples: usize,
+}
+
+/// The optimiser state next to a checkpoint: `<name>.optim.safetensors`.
+pub fn optimiser_path(model: &Path) -> PathBuf {
+    model.with_extension("optim.safetensors")
+}
+
+/// `<run>-loss.csv` and the loss curve as `<run>-loss.svg` and `.png`.
+fn write_loss_files(dir: &Path, run: &str, losses: &[LossPoint]) -> Result<(), JobError> {
+    let mut csv = String::from("step,loss,waypoint_mse,stop_bce,lr,grad_norm\n");
+    for l in losses {
+        csv.push_str(&format!(
+            "{},{},{},{},{},{}\n",
+            l.step, l.loss, l.waypoint_mse, l.stop_bce, l.lr, l.grad_norm
+        ));
+    }
+    write_text(&dir.join(format!("{run}-loss.csv")), &csv)?;
+    // A 25-step running mean keeps the curve readable.
+    let smooth = |f: fn(&LossPoint) -> f32| -> Vec<(f64, f64)> {
+        let w = 25usize;
+        (0..losses.len())
+            .map(|i| {
+                let s = &losses[i.saturating_sub(w - 1)..=i];
+                (losses[i].step as f64, s.iter().map(f).sum::<f32>() as f64 / s.len() as f64)
+            })
+            .collect()
+    };
+    let plot = LinePlot {
+        title: format!("{run}: pretraining loss (25-step mean)"),
+        x_label: "step".into(),
+        y_label: "loss".into(),
+        y_range: None,
+        series: vec![
+            Series { name: "total".into(), points: smooth(|l| l.loss) },
+            Series { name: "waypoint MSE".into(), points: smooth(|l| l.waypoint_mse) },
+            Series { name: "stop BCE".into(), points: smooth(|l| l.stop_bce) },
+        ],
+    };
+    let svg = plot.to_svg();
+    write_text(&dir.join(format!("{run}-loss.svg")), &svg)?;
+    let png = alldaynav_queries::plot::svg_to_png(&svg)
+        .map_err(|e| JobError::Image(format!("loss curve: {e}")))?;
+    let p = dir.join(format!("{run}-loss.png"));
+    std::fs::write(&p, png).map_err(|e| io_error(&p, e))?;
+    Ok(())
+}

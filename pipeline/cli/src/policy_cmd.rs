@@ -1,0 +1,231 @@
+//! `alldaynav pretrain` and `alldaynav eval policy`: the VLA policy's pretraining and its
+//! evaluation with ground-truth goal images.
+#![allow(clippy::print_stdout)] // commands print their results
+
+use std::path::PathBuf;
+
+use alldaynav_jobs::pretrain::{PretrainConfig, PretrainJob};
+use alldaynav_lake::{Lake, LakeOptions};
+use anyhow::{Context, Result, bail};
+use candle_core::Device;
+use clap::Args;
+
+/// `alldaynav pretrain`.
+#[derive(Debug, Args)]
+pub struct PretrainArgs {
+    /// The snapshot to train from: a lake tag (as `pretrain-data` writes) or a lake version.
+    #[arg(long)]
+    pub from: Option<String>,
+    #[arg(long)]
+    pub steps: Option<u64>,
+    #[arg(long)]
+    pub seed: Option<u64>,
+    /// Checkpoints are rows of this run; a run with checkpoints resumes from its last one.
+    #[arg(long)]
+    pub run_id: Option<String>,
+    /// A JSON file of `PretrainConfig` fields; the flags apply on top of it.
+    #[arg(long)]
+    pub config: Option<PathBuf>,
+    /// Where the safetensors, loss CSV and curves go (default: LAKE/checkpoints for a
+    /// folder lake; required for an s3:// lake).
+    #[arg(long)]
+    pub files: Option<PathBuf>,
+    /// Also copy the final weights, config.json and training.json into this folder (the
+    /// shipped checkpoint: data_samples/models/policy-tiny).
+    #[arg(long)]
+    pub ship: Option<PathBuf>,
+    /// Stop after this step (with a checkpoint), as if interrupted; running again resumes.
+    #[arg(long)]
+    pub stop_after: Option<u64>,
+    /// Compute threads (candle reads RAYON_NUM_THREADS once, so the command re-runs itself).
+    #[arg(long, default_value_t = 2)]
+    pub threads: usize,
+    /// cpu, cuda or cuda:N (CUDA needs a build with `--features cuda`).
+    #[arg(long, default_value = "cpu")]
+    pub device: String,
+}
+
+pub async fn pretrain(args: PretrainArgs, uri: &str) -> Result<()> {
+    if crate::bench_train::reexec_with_threads(args.threads)? {
+        return Ok(());
+    }
+    let mut cfg: PretrainConfig = match &args.config {
+        Some(p) => serde_json::from_str(
+            &std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?,
+        )
+        .with_context(|| format!("{}: not a PretrainConfig", p.display()))?,
+        None => Default::default(),
+    };
+    cfg.from = args.from.unwrap_or(cfg.from);
+    cfg.steps = args.steps.unwrap_or(cfg.steps);
+    cfg.seed = args.seed.unwrap_or(cfg.seed);
+    cfg.run_id = args.run_id.unwrap_or(cfg.run_id);
+    let (files, path_prefix) = match args.files {
+        Some(f) => (f, String::new()),
+        None if !uri.contains("://") => {
+            (PathBuf::from(uri).join("checkpoints"), "checkpoints/".into())
+        }
+        None => bail!("--files DIR is needed for a lake at {uri} (checkpoint files are local)"),
+    };
+    let lake = crate::commands::open(uri).await?;
+    let job = PretrainJob {
+        config: cfg.clone(),
+        files: files.clone(),
+        path_prefix,
+        device: alldaynav_models::device(&args.device)?,
+        stop_after: args.stop_after,
+    };
+    let s = job.run(&lake).await?;
+    println!(
+        "{}: steps {}..{} ({} samples) in {:.0} s, {:.1} samples/s; final loss {:.4}; checkpoint {} at {}; trained from {}",
+        s.run_id,
+        s.resumed_from_step,
+        s.steps,
+        s.samples,
+        s.seconds,
+        s.samples_per_second,
+        s.final_loss,
+        s.checkpoint,
+        s.checkpoint_path.display(),
+        s.trained_from.join(", ")
+    );
+    println!("loss curve: {}", files.join(format!("{}-loss.png", s.run_id)).display());
+    if let Some(dir) = args.ship {
+        std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
+        std::fs::copy(&s.checkpoint_path, dir.join("model.safetensors"))
+            .with_context(|| format!("copying {}", s.checkpoint_path.display()))?;
+        std::fs::write(dir.join("config.json"), serde_json::to_string_pretty(&cfg.policy)?)?;
+        let training = serde_json::json!({
+            "command": std::env::args().collect::<Vec<_>>().join(" "),
+            "config": cfg,
+            "summary": s,
+        });
+        std::fs::write(dir.join("training.json"), serde_json::to_string_pretty(&training)?)?;
+        for ext in ["png", "svg", "csv"] {
+            let from = files.join(format!("{}-loss.{ext}", s.run_id));
+            std::fs::copy(&from, dir.join(format!("loss.{ext}")))
+                .with_context(|| format!("copying {}", from.display()))?;
+        }
+        println!("shipped to {}", dir.display());
+    }
+    Ok(())
+}
+
+/// `alldaynav eval policy`.
+#[derive(Debug, Args)]
+pub struct EvalPolicyArgs {
+    /// A policy folder (config.json, model.safetensors) or a checkpoint id of the lake's
+    /// checkpoints table.
+    #[arg(long, default_value = alldaynav_models::policy::SHIPPED_POLICY_DIR)]
+    pub checkpoint: String,
+    /// Comma-separated scenes.
+    #[arg(long, default_value = "S1,S2,S3,S4,S5")]
+    pub scenes: String,
+    #[arg(long, default_value_t = 100)]
+    pub episodes: u32,
+    #[arg(long, default_value_t = 1)]
+    pub seed: u64,
+    /// Also run the blind random and heading-only baselines on the same episodes.
+    #[arg(long, default_value_t = true, action = clap::ArgAction::Set)]
+    pub baselines: bool,
+    /// Reward-model success needs the embedder (scene-clip by default).
+    #[arg(long, default_value = "scene-clip")]
+    pub embedder: String,
+    #[arg(long, default_value = "out/policy-eval")]
+    pub out: PathBuf,
+    /// Worker threads (each runs whole episodes) and compute threads per worker.
+    #[arg(long, default_value_t = 2)]
+    pub workers: usize,
+    #[arg(long, default_value_t = 1)]
+    pub threads: usize,
+    /// cpu, cuda or cuda:N (CUDA needs a build with `--features cuda`).
+    #[arg(long, default_value = "cpu")]
+    pub device: String,
+    /// Do not write rows to the lake.
+    #[arg(long)]
+    pub no_lake: bool,
+}
+
+/// Loads a policy from a folder or a checkpoints-table id.
+pub async fn load_policy(
+    spec: &str,
+    uri: &str,
+    device: &Device,
+) -> Result<(alldaynav_models::policy::VlaPolicy, String)> {
+    let dir = std::path::Path::new(spec);
+    if dir.is_dir() {
+        let p = alldaynav_models::policy::load_policy_dir(dir, device)?;
+        return Ok((p, spec.trim_end_matches('/').to_string()));
+    }
+    let lake = crate::commands::open(uri).await?;
+    let rows: Vec<alldaynav_schemas::CheckpointRow> = lake
+        .read(
+            None,
+            &alldaynav_lake::Scan::default().filter(format!(
+                "checkpoint_id = '{}' AND kind = 'policy'",
+                spec.replace('\'', "''")
+            )),
+        )
+        .await?;
+    let Some(row) = rows.into_iter().next() else {
+        bail!(
+            "--checkpoint {spec}: neither a policy folder nor a policy checkpoint id in the lake at {uri} (see `alldaynav sql \"SELECT checkpoint_id FROM checkpoints\"`)"
+        );
+    };
+    let meta: serde_json::Value = serde_json::from_str(&row.metrics_json)?;
+    let cfg: alldaynav_models::policy::PolicyConfig =
+        serde_json::from_value(meta["config"]["policy"].clone())
+            .with_context(|| format!("checkpoint {spec}: metrics_json has no config.policy"))?;
+    let path = if std::path::Path::new(&row.path).is_absolute() || uri.contains("://") {
+        PathBuf::from(&row.path)
+    } else {
+        PathBuf::from(uri).join(&row.path)
+    };
+    let p = alldaynav_models::policy::load_policy_weights(&cfg, &path, device)?;
+    Ok((p, row.checkpoint_id))
+}
+
+pub async fn eval_policy(args: EvalPolicyArgs, uri: &str) -> Result<()> {
+    use alldaynav_jobs::policy_eval::{
+        Method, PolicyEvalConfig, PolicyEvalJob, write_policy_eval_report,
+    };
+    if crate::bench_train::reexec_with_threads(args.threads)? {
+        return Ok(());
+    }
+    let (policy, checkpoint) =
+        load_policy(&args.checkpoint, uri, &alldaynav_models::device(&args.device)?).await?;
+    let embedder = alldaynav_models::load_embedder(&args.embedder, &Device::Cpu)?;
+    let mut methods = vec![Method::Policy { policy: &policy, checkpoint: &checkpoint }];
+    if args.baselines {
+        methods.extend([Method::Random, Method::HeadingOnly]);
+    }
+    let config = PolicyEvalConfig {
+        scenes: args
+            .scenes
+            .split(',')
+            .map(|s| s.trim().to_string())
+            .filter(|s| !s.is_empty())
+            .collect(),
+        episodes: args.episodes,
+        seed: args.seed,
+        workers: args.workers,
+        ..Default::default()
+    };
+    let job = PolicyEvalJob { config, methods, embedder: Some(embedder.as_ref()) };
+    let lake =
+        if args.no_lake { None } else { Some(Lake::create(uri, LakeOptions::from_env()).await?) };
+    let r = job.run(lake.as_ref()).await?;
+    write_policy_eval_report(&args.out, &r)?;
+    println!(
+        "{:<6} {:<13} {:>7} {:>9} {:>6} {:>7}",
+        "scene", "method", "SR(gt)", "SR(rwd)", "SPL", "length"
+    );
+    for s in &r.scores {
+        println!(
+            "{:<6} {:<13} {:>7.2} {:>9.2} {:>6.3} {:>7.1}",
+            s.scene, s.method, s.sr_gt, s.sr_reward, s.spl, s.mean_length
+        );
+    }
+    println!("{:.0} s; report in {}", r.seconds, args.out.display());
+    Ok(())
+}
