@@ -129,12 +129,15 @@ pub struct PolicyEvalReport {
     pub seconds: f64,
 }
 
-/// The fixed episodes of a scene: (start, goal viewpoint).
+/// An episode's start pose and goal viewpoint.
+type StartAndGoal = ([f32; 3], [f32; 3]);
+
+/// The fixed episodes of a scene.
 fn episode_specs(
     sim: &mut Simulator,
     cfg: &PolicyEvalConfig,
     scene: &str,
-) -> Result<Vec<([f32; 3], [f32; 3])>, JobError> {
+) -> Result<Vec<StartAndGoal>, JobError> {
     let mut rng = ChaCha8Rng::seed_from_u64(cfg.seed ^ fnv(scene));
     let n_obj = sim.scene().objects.len();
     let mut out = Vec::new();
@@ -185,7 +188,7 @@ impl PolicyEvalJob<'_> {
         method: Method<'_>,
         scene: &str,
         index: u32,
-        (start, goal): ([f32; 3], [f32; 3]),
+        (start, goal): StartAndGoal,
     ) -> Result<EpisodeOutcome, JobError> {
         let cfg = &self.config;
         let mut rng = ChaCha8Rng::seed_from_u64(cfg.seed ^ fnv(scene) ^ ((index as u64 + 1) << 32));
@@ -301,11 +304,8 @@ impl PolicyEvalJob<'_> {
             for _ in 0..cfg.workers.max(1) {
                 s.spawn(|| {
                     let mut sims: BTreeMap<String, Simulator> = BTreeMap::new();
-                    loop {
-                        let Some((scene, m, lo, hi)) = queue.lock().ok().and_then(|mut q| q.pop())
-                        else {
-                            break;
-                        };
+                    while let Some((scene, m, lo, hi)) = queue.lock().ok().and_then(|mut q| q.pop())
+                    {
                         let mut run = || -> Result<Vec<EpisodeOutcome>, JobError> {
                             if !sims.contains_key(&scene) {
                                 let sim = Simulator::new(

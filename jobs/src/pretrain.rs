@@ -75,6 +75,13 @@ pub struct PretrainConfig {
     pub checkpoint_every: u64,
     pub augment: AugmentConfig,
     pub policy: PolicyConfig,
+    /// Share of segments that end within `approach_steps` steps before an expert's stop
+    /// (the rest end anywhere): more of the close-in-and-stop behaviour that success needs.
+    pub approach_share: f64,
+    pub approach_steps: usize,
+    /// Start from these weights instead of random ones: a policy checkpoint id of the lake
+    /// or a safetensors path (fine-tuning, or a longer schedule after a short one).
+    pub init_from: Option<String>,
 }
 
 impl Default for PretrainConfig {
@@ -98,6 +105,9 @@ impl Default for PretrainConfig {
             checkpoint_every: 200,
             augment: AugmentConfig::default(),
             policy: PolicyConfig::default(),
+            init_from: None,
+            approach_share: 0.0,
+            approach_steps: 30,
         }
     }
 }
@@ -319,6 +329,11 @@ impl PretrainJob {
         let policy =
             VlaPolicy::new(&cfg.policy, VarBuilder::from_varmap(&varmap, DType::F32, dev))?;
         alldaynav_models::tiny::randomise(&varmap, cfg.seed, &[])?;
+        if let Some(init) = &cfg.init_from {
+            let path = self.init_path(lake, init).await?;
+            varmap.clone().load(&path)?;
+            info!(from = %path.display(), "initial weights");
+        }
         let mut opt = AdamWState::new(&varmap, cfg.optimiser.clone())?;
         let (mut start, mut losses, mut version) = (0u64, Vec::new(), 0i64);
         if let Some((row, l)) = self.resume_point(lake).await? {
@@ -430,6 +445,29 @@ impl PretrainJob {
         })
     }
 
+    /// The weights file of `init`: a policy checkpoint id of the lake, else a path.
+    async fn init_path(&self, lake: &Lake, init: &str) -> Result<PathBuf, JobError> {
+        let rows: Vec<CheckpointRow> = lake
+            .read(
+                None,
+                &Scan::default().filter(format!(
+                    "checkpoint_id = '{}' AND kind = 'policy'",
+                    init.replace('\'', "''")
+                )),
+            )
+            .await?;
+        let path = match rows.first() {
+            Some(r) => self.resolve_path(&r.path),
+            None => PathBuf::from(init),
+        };
+        if !path.is_file() {
+            return Err(JobError::Config(format!(
+                "init_from `{init}`: neither a policy checkpoint id of the lake nor a weights file"
+            )));
+        }
+        Ok(path)
+    }
+
     fn resolve_path(&self, p: &str) -> PathBuf {
         match p.strip_prefix(&self.path_prefix) {
             Some(rest) if !self.path_prefix.is_empty() => self.files.join(rest),
@@ -505,6 +543,18 @@ impl PretrainJob {
                 d.labels.iter().enumerate().filter(|(_, l)| l.is_some()).map(move |(t, _)| (e, t))
             })
             .collect();
+        // The last steps before an expert's stop: the goal is in view and the policy learns
+        // to close in and stop (what success is made of).
+        let approach: Vec<(usize, usize)> = data
+            .iter()
+            .enumerate()
+            .flat_map(|(e, d)| {
+                let stop = d.labels.iter().rposition(|l| l.as_ref().is_some_and(|l| l.2));
+                let from = stop.map_or(usize::MAX, |s| s.saturating_sub(cfg.approach_steps));
+                let to = stop.map_or(0, |s| s + 1);
+                (from..to).filter(move |t| d.labels[*t].is_some()).map(move |t| (e, t))
+            })
+            .collect();
         // Frames a sample sees as its current frame are augmented and trained through; the
         // frames before a segment only ever appear as history, so they are encoded without
         // gradient (and, like every history frame at run time, not augmented).
@@ -514,9 +564,22 @@ impl PretrainJob {
         // Per sample: current frame, history frames (frame, age), goal, label. A frame is
         // `Ok(i)` for cur_imgs[i] and `Err(i)` for hist_imgs[i] until both lists are complete.
         type Frame = std::result::Result<usize, usize>;
-        let mut samples: Vec<(usize, Vec<(Frame, usize)>, usize, Vec<f32>, bool)> = Vec::new();
+        struct Sample {
+            current: usize,
+            history: Vec<(Frame, usize)>,
+            goal: usize,
+            action: Vec<f32>,
+            stop: bool,
+        }
+        let mut samples: Vec<Sample> = Vec::new();
         for _ in 0..cfg.segments {
-            let (e, t_end) = labelled[rng.random_range(0..labelled.len())];
+            // Draw both numbers whatever the outcome, so the stream does not depend on it.
+            let (coin, k) = (rng.random::<f64>(), rng.random::<u64>() as usize);
+            let (e, t_end) = if coin < cfg.approach_share && !approach.is_empty() {
+                approach[k % approach.len()]
+            } else {
+                labelled[k % labelled.len()]
+            };
             let ep = &data[e];
             let p0 = (t_end + 1).saturating_sub(cfg.segment_len);
             let f0 = p0.saturating_sub(cfg.train_history);
@@ -539,7 +602,13 @@ impl PretrainJob {
                 };
                 let h0 = p.saturating_sub(cfg.train_history).max(f0);
                 let hist = (h0..p).map(|j| (frame(j), p - j)).collect();
-                samples.push((cbase + p - p0, hist, gi, action.clone(), *stop));
+                samples.push(Sample {
+                    current: cbase + p - p0,
+                    history: hist,
+                    goal: gi,
+                    action: action.clone(),
+                    stop: *stop,
+                });
             }
         }
         let to_tensor = |imgs: &[RgbImage]| -> Result<Tensor, JobError> {
@@ -565,20 +634,21 @@ impl PretrainJob {
         let d = pc.d_model;
         let idx = |v: Vec<u32>| Tensor::from_vec(v.clone(), v.len(), dev);
         let b = samples.len();
-        let current = enc.index_select(&idx(samples.iter().map(|s| s.0 as u32).collect())?, 0)?;
-        let goal = genc.index_select(&idx(samples.iter().map(|s| s.2 as u32).collect())?, 0)?;
-        let hmax = samples.iter().map(|s| s.1.len()).max().unwrap_or(0);
+        let current =
+            enc.index_select(&idx(samples.iter().map(|s| s.current as u32).collect())?, 0)?;
+        let goal = genc.index_select(&idx(samples.iter().map(|s| s.goal as u32).collect())?, 0)?;
+        let hmax = samples.iter().map(|s| s.history.len()).max().unwrap_or(0);
         let history = if hmax == 0 {
             None
         } else {
             let mut hidx = Vec::with_capacity(b * hmax * 4);
             let mut hbias = Vec::with_capacity(b * hmax * 4);
             for s in &samples {
-                for _ in 0..hmax - s.1.len() {
+                for _ in 0..hmax - s.history.len() {
                     hidx.extend([0u32; 4]);
                     hbias.extend([MASKED; 4]);
                 }
-                for (f, age) in &s.1 {
+                for (f, age) in &s.history {
                     let f = index(f);
                     hidx.extend((0..4).map(|q| (f * 4 + q) as u32));
                     hbias.extend([policy.decay(*age); 4]);
@@ -589,10 +659,10 @@ impl PretrainJob {
             Some((h, Tensor::from_vec(hbias, (b, hmax * 4), dev)?))
         };
         let out = policy.forward_batch(&goal, &current, history.as_ref().map(|(h, m)| (h, m)))?;
-        let target: Vec<f32> = samples.iter().flat_map(|s| s.3.iter().copied()).collect();
+        let target: Vec<f32> = samples.iter().flat_map(|s| s.action.iter().copied()).collect();
         let target = Tensor::from_vec(target, (b, pc.waypoints, 3), dev)?;
         let mse = (&out.waypoints - &target)?.sqr()?.mean_all()?;
-        let y: Vec<f32> = samples.iter().map(|s| if s.4 { 1.0 } else { 0.0 }).collect();
+        let y: Vec<f32> = samples.iter().map(|s| if s.stop { 1.0 } else { 0.0 }).collect();
         let y = Tensor::from_vec(y, b, dev)?;
         let z = &out.stop_logit;
         // -[w y log s(z) + (1 - y) log(1 - s(z))] = w y softplus(-z) + (1 - y) softplus(z)

@@ -121,7 +121,8 @@ fn pretraining_resumes_exactly_and_its_checkpoint_evaluates() {
     std::fs::write(
         &cfg,
         r#"{"segments": 2, "segment_len": 3, "train_history": 8, "episodes_per_group": 3,
-            "steps_per_group": 2, "checkpoint_every": 3, "warmup_steps": 2}"#,
+            "steps_per_group": 2, "checkpoint_every": 3, "warmup_steps": 2,
+            "approach_share": 0.5}"#,
     )
     .unwrap();
     let cfg = cfg.to_str().unwrap();
@@ -148,6 +149,40 @@ fn pretraining_resumes_exactly_and_its_checkpoint_evaluates() {
         "1",
     ]);
     assert!(!o.status.success() && text(&o).contains("another config"), "{}", text(&o));
+
+    // Fine-tuning from a checkpoint, with more segments near the expert's stop.
+    let o = alldaynav(&[
+        "--lake",
+        lake,
+        "pretrain",
+        "--steps",
+        "2",
+        "--config",
+        cfg,
+        "--run-id",
+        "tuned",
+        "--init-from",
+        "straight-s000006",
+        "--threads",
+        "1",
+    ]);
+    assert!(o.status.success(), "{}", text(&o));
+    let o = alldaynav(&[
+        "--lake",
+        lake,
+        "pretrain",
+        "--steps",
+        "2",
+        "--config",
+        cfg,
+        "--run-id",
+        "lost",
+        "--init-from",
+        "no-such-checkpoint",
+        "--threads",
+        "1",
+    ]);
+    assert!(!o.status.success() && text(&o).contains("no-such-checkpoint"), "{}", text(&o));
 
     let files = tmp.path().join("lake/checkpoints");
     assert_eq!(

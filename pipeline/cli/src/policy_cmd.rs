@@ -23,6 +23,9 @@ pub struct PretrainArgs {
     /// Checkpoints are rows of this run; a run with checkpoints resumes from its last one.
     #[arg(long)]
     pub run_id: Option<String>,
+    /// Start from these weights (a policy checkpoint id or a safetensors file).
+    #[arg(long)]
+    pub init_from: Option<String>,
     /// A JSON file of `PretrainConfig` fields; the flags apply on top of it.
     #[arg(long)]
     pub config: Option<PathBuf>,
@@ -60,6 +63,7 @@ pub async fn pretrain(args: PretrainArgs, uri: &str) -> Result<()> {
     cfg.steps = args.steps.unwrap_or(cfg.steps);
     cfg.seed = args.seed.unwrap_or(cfg.seed);
     cfg.run_id = args.run_id.unwrap_or(cfg.run_id);
+    cfg.init_from = args.init_from.or(cfg.init_from);
     let (files, path_prefix) = match args.files {
         Some(f) => (f, String::new()),
         None if !uri.contains("://") => {
