@@ -247,6 +247,16 @@ impl PolicyEvalJob<'_> {
                 }
             };
             let out = sim.step(&action)?;
+            tracing::trace!(
+                scene,
+                episode = index,
+                step = obs.step,
+                pose = ?sim.true_pose(),
+                first_waypoint = ?action.waypoints[0],
+                stop = action.stop,
+                collision = out.collision,
+                "eval step"
+            );
             collided = out.collision;
             obs = out.observation;
             if out.done {

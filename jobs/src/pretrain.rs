@@ -103,10 +103,12 @@ impl Default for PretrainConfig {
             stop_weight: 1.0,
             stop_pos_weight: 4.0,
             checkpoint_every: 200,
-            augment: AugmentConfig::default(),
+            // Each of the eight applied with probability 0.25 (0.5 leaves one frame in 256
+            // untouched, and training is slower to find the goal in what is left).
+            augment: AugmentConfig { probability: 0.25, ..Default::default() },
             policy: PolicyConfig::default(),
             init_from: None,
-            approach_share: 0.0,
+            approach_share: 0.25,
             approach_steps: 30,
         }
     }
@@ -282,7 +284,7 @@ impl PretrainJob {
         let groups = episodes.len().div_ceil(per) as u64;
         let (pass, k) = (g / groups, (g % groups) as usize);
         let mut order = episodes.to_vec();
-        order.shuffle(&mut ChaCha8Rng::seed_from_u64(self.config.seed ^ (pass + 1) << 20));
+        order.shuffle(&mut ChaCha8Rng::seed_from_u64(self.config.seed ^ ((pass + 1) << 20)));
         order.into_iter().skip(k * per).take(per).collect()
     }
 
@@ -357,7 +359,14 @@ impl PretrainJob {
             scene: None,
             source: format!("lake:{}", cfg.from),
         };
-        if start == 0 {
+        // One runs row per run, also when a run stopped before its first checkpoint.
+        let known: Vec<RunRow> = lake
+            .read(
+                None,
+                &Scan::default().filter(format!("run_id = '{}'", cfg.run_id.replace('\'', "''"))),
+            )
+            .await?;
+        if known.is_empty() {
             lake.append(
                 &[run_row],
                 &WriteContext::new("pretrain", &cfg.run_id).reading(&snap, &[]),
@@ -662,6 +671,12 @@ impl PretrainJob {
         let target: Vec<f32> = samples.iter().flat_map(|s| s.action.iter().copied()).collect();
         let target = Tensor::from_vec(target, (b, pc.waypoints, 3), dev)?;
         let mse = (&out.waypoints - &target)?.sqr()?.mean_all()?;
+        tracing::debug!(
+            pred_var = out.waypoints.flatten_to(0)?.var(0)?.mean_all()?.to_scalar::<f32>()?,
+            target_var = target.flatten_to(0)?.var(0)?.mean_all()?.to_scalar::<f32>()?,
+            current_var = current.flatten_to(0)?.var(0)?.mean_all()?.to_scalar::<f32>()?,
+            "batch spread across samples"
+        );
         let y: Vec<f32> = samples.iter().map(|s| if s.stop { 1.0 } else { 0.0 }).collect();
         let y = Tensor::from_vec(y, b, dev)?;
         let z = &out.stop_logit;

@@ -45,6 +45,10 @@ pub struct PretrainDataConfig {
     pub seed: u64,
     /// Runs are `<prefix>-<scene>`; the lake tag is `<prefix>`.
     pub prefix: String,
+    /// The expert moves only towards waypoints within this many degrees of its heading and
+    /// turns in place first otherwise (`null`: the holonomic expert, which also moves
+    /// sideways and backwards, towards path points the camera cannot see).
+    pub expert_face_within_deg: Option<f32>,
 }
 
 impl Default for PretrainDataConfig {
@@ -58,6 +62,7 @@ impl Default for PretrainDataConfig {
             max_steps: 150,
             seed: 3,
             prefix: "pretrain".into(),
+            expert_face_within_deg: Some(30.0),
         }
     }
 }
@@ -95,7 +100,8 @@ impl PretrainDataJob {
             .map(|f| alldaynav_sim::generate::fingerprint(&f))
             .collect();
         let mut rng = ChaCha8Rng::seed_from_u64(cfg.seed);
-        let expert_cfg = ExpertConfig::default();
+        let expert_cfg =
+            ExpertConfig { face_within_deg: cfg.expert_face_within_deg, ..Default::default() };
         let mut summary = PretrainDataSummary { tag: cfg.prefix.clone(), ..Default::default() };
         let bar = crate::progress::bar(
             cfg.scenes * cfg.episodes_per_scene as u64,

@@ -235,6 +235,10 @@ struct TinyFeatures {
 impl FrameFeatures for TinyFeatures {
     fn features(&self, x: &Tensor) -> Result<Tensor> {
         let (ph, pw, g) = (self.patch_h, self.patch_w, self.grid);
+        // Centred and scaled (about zero mean and unit spread for rendered frames): on raw
+        // [0, 1] pixels the first layer's output is mostly the frames' common mean colour,
+        // the features barely differ between frames and training settles on the mean action.
+        let x = &((x - 0.5)? * 4.0)?;
         let sem = self.semantic.forward(&patchify(x, g, ph, pw)?)?;
         let (_, _, h, w) = x.dims4()?;
         // Forward differences, zero at the far edge, so the shape stays H x W.

@@ -13,11 +13,16 @@ pub struct ExpertConfig {
     pub arrive_m: f32,
     /// Heading tolerance for stopping, degrees.
     pub stop_yaw_deg: f32,
+    /// `None`: holonomic, the expert moves towards the path in any direction of the body frame
+    /// while it turns. `Some(deg)`: it moves only towards a waypoint within `deg` of its
+    /// heading and otherwise turns in place towards it first, so it travels where its camera
+    /// looks (what a front-camera policy can learn to imitate).
+    pub face_within_deg: Option<f32>,
 }
 
 impl Default for ExpertConfig {
     fn default() -> Self {
-        Self { spacing_m: 0.22, arrive_m: 0.2, stop_yaw_deg: 10.0 }
+        Self { spacing_m: 0.22, arrive_m: 0.2, stop_yaw_deg: 10.0, face_within_deg: None }
     }
 }
 
@@ -77,18 +82,30 @@ pub fn expert_action(
     }
     let mut a = Action { waypoints: [[0.0; 3]; WAYPOINTS], stop: false };
     let (mut x, mut y, mut yaw) = (pose[0], pose[1], pose[2]);
+    // Index of the next path point to travel to (a turn in place does not advance it).
+    let mut p = 0;
     for k in 0..WAYPOINTS {
-        let target = points.get(k).copied().unwrap_or([x, y]);
+        let target = points.get(p).copied().unwrap_or([x, y]);
         let (dxw, dyw) = (target[0] - x, target[1] - y);
         let (c, s) = (yaw.cos(), yaw.sin());
         let (mut fx, mut fy) = (c * dxw + s * dyw, -s * dxw + c * dyw);
         let len = (fx * fx + fy * fy).sqrt();
+        if let Some(deg) = cfg.face_within_deg {
+            let bearing = fy.atan2(fx);
+            if len > 1e-4 && bearing.abs() > deg.to_radians() {
+                let turn = bearing.clamp(-MAX_TURN_RAD, MAX_TURN_RAD);
+                a.waypoints[k] = [0.0, 0.0, turn / MAX_TURN_RAD];
+                yaw = wrap(yaw + turn);
+                continue;
+            }
+        }
+        p += 1;
         if len > MAX_STEP_M {
             fx *= MAX_STEP_M / len;
             fy *= MAX_STEP_M / len;
         }
         // Face the direction of travel (towards the next point), or the goal heading at the end.
-        let heading = match points.get(k + 1) {
+        let heading = match points.get(p) {
             Some(n) => (n[1] - target[1]).atan2(n[0] - target[0]),
             None if len > 1e-4 => dyw.atan2(dxw),
             None => goal[2],

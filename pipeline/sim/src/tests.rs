@@ -347,6 +347,17 @@ fn the_step_cap_ends_an_episode() {
 
 #[test]
 fn the_expert_reaches_every_kind_of_goal() {
+    expert_reaches_goals(ExpertConfig::default(), 0.8);
+}
+
+/// The face-first expert moves only where it looks: a step that translates is within 30
+/// degrees of the heading; it still reaches every goal, with the detours of turning first.
+#[test]
+fn the_face_first_expert_travels_where_it_looks() {
+    expert_reaches_goals(ExpertConfig { face_within_deg: Some(30.0), ..Default::default() }, 0.6);
+}
+
+fn expert_reaches_goals(cfg: ExpertConfig, min_spl: f32) {
     for name in ["S1", "S2", "S3", "S4", "S5", "large"] {
         let mut s = sim(name);
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(17);
@@ -364,8 +375,17 @@ fn the_expert_reaches_every_kind_of_goal() {
             })
             .unwrap();
             loop {
-                let a = s.expert_action(&ExpertConfig::default()).unwrap();
+                let a = s.expert_action(&cfg).unwrap();
                 assert!(a.waypoints.iter().flatten().all(|v| (-1.0..=1.0).contains(v)), "{a:?}");
+                if let Some(deg) = cfg.face_within_deg {
+                    for w in &a.waypoints {
+                        let moves = w[0].abs() + w[1].abs() > 1e-6;
+                        assert!(
+                            !moves || w[1].atan2(w[0]).abs() <= deg.to_radians() + 1e-4,
+                            "{w:?}"
+                        );
+                    }
+                }
                 if s.step(&a).unwrap().done {
                     break;
                 }
@@ -376,7 +396,7 @@ fn the_expert_reaches_every_kind_of_goal() {
                 s.scene().objects[k].id
             );
             let spl = s.spl();
-            assert!(spl > 0.8 && spl <= 1.0, "{name}: spl {spl}");
+            assert!(spl > min_spl && spl <= 1.0, "{name}: spl {spl}");
         }
     }
 }
