@@ -151,37 +151,18 @@ fn pretraining_resumes_exactly_and_its_checkpoint_evaluates() {
     assert!(!o.status.success() && text(&o).contains("another config"), "{}", text(&o));
 
     // Fine-tuning from a checkpoint, with more segments near the expert's stop.
-    let o = alldaynav(&[
-        "--lake",
-        lake,
-        "pretrain",
-        "--steps",
-        "2",
-        "--config",
-        cfg,
-        "--run-id",
-        "tuned",
-        "--init-from",
-        "straight-s000006",
-        "--threads",
-        "1",
-    ]);
+    let finetune = |run: &str, init: &str| {
+        alldaynav(
+            &[
+                &base[..4],
+                &["2", "--config", cfg, "--threads", "1", "--run-id", run, "--init-from", init],
+            ]
+            .concat(),
+        )
+    };
+    let o = finetune("tuned", "straight-s000006");
     assert!(o.status.success(), "{}", text(&o));
-    let o = alldaynav(&[
-        "--lake",
-        lake,
-        "pretrain",
-        "--steps",
-        "2",
-        "--config",
-        cfg,
-        "--run-id",
-        "lost",
-        "--init-from",
-        "no-such-checkpoint",
-        "--threads",
-        "1",
-    ]);
+    let o = finetune("lost", "no-such-checkpoint");
     assert!(!o.status.success() && text(&o).contains("no-such-checkpoint"), "{}", text(&o));
 
     let files = tmp.path().join("lake/checkpoints");

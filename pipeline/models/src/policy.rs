@@ -621,7 +621,7 @@ impl<'a> PolicySession<'a> {
 }
 
 #[cfg(test)]
-mod tests {
+pub(crate) mod tests {
     use super::*;
     use candle_nn::VarMap;
 
@@ -640,7 +640,8 @@ mod tests {
         image_tensor(&img, &PolicyConfig::default(), &Device::Cpu).unwrap()
     }
 
-    fn max_diff(a: &Tensor, b: &Tensor) -> f32 {
+    /// Largest absolute difference of two tensors (also the paper policy's tests).
+    pub(crate) fn max_diff(a: &Tensor, b: &Tensor) -> f32 {
         (a - b)
             .unwrap()
             .abs()

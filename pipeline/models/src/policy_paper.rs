@@ -616,15 +616,7 @@ mod tests {
         let t = |k| image_tensor(&frame(k, 224), &cfg.layout(), &Device::Cpu).unwrap();
         let a = p.forward_images(&t(1), &t(2), None).unwrap();
         let b = loaded.forward_images(&t(1), &t(2), None).unwrap();
-        let diff = (a.waypoints - b.waypoints)
-            .unwrap()
-            .abs()
-            .unwrap()
-            .flatten_all()
-            .unwrap()
-            .max(0)
-            .unwrap();
-        assert_eq!(diff.to_scalar::<f32>().unwrap(), 0.0);
+        assert_eq!(crate::policy::tests::max_diff(&a.waypoints, &b.waypoints), 0.0);
         let missing = dir.path().join("nowhere");
         let Err(err) = load_paper_policy(&cfg, &missing, &d, &qwen, None, &Device::Cpu) else {
             panic!("a missing folder loads");
