@@ -269,12 +269,7 @@ fn no_viewpoint(sim: &Simulator, k: usize) -> JobError {
 }
 
 fn random_viewpoint(sim: &Simulator, rng: &mut ChaCha8Rng) -> [f32; 3] {
-    loop {
-        let k = rng.random_range(0..sim.scene().objects.len());
-        if let Some(vp) = sim.viewpoint(k) {
-            return [vp.x, vp.y, vp.yaw];
-        }
-    }
+    crate::sim_episodes::random_object_view(sim, rng).1
 }
 
 /// The viewpoint of the object of `category` nearest to `from` by geodesic distance.

@@ -139,7 +139,9 @@ fn episode_specs(
     scene: &str,
 ) -> Result<Vec<StartAndGoal>, JobError> {
     let mut rng = ChaCha8Rng::seed_from_u64(cfg.seed ^ fnv(scene));
-    let n_obj = sim.scene().objects.len();
+    if !(0..sim.scene().objects.len()).any(|k| sim.viewpoint(k).is_some()) {
+        return Err(JobError::Config(format!("scene {scene}: no object has a viewpoint")));
+    }
     let mut out = Vec::new();
     for i in 0..cfg.episodes {
         let mut tries = 0;
@@ -151,9 +153,7 @@ fn episode_specs(
                     cfg.min_start_distance_m
                 )));
             }
-            let k = rng.random_range(0..n_obj);
-            let Some(vp) = sim.viewpoint(k) else { continue };
-            let goal = [vp.x, vp.y, vp.yaw];
+            let (_, goal) = crate::sim_episodes::random_object_view(sim, &mut rng);
             let start = sim.random_pose(&mut rng);
             let spec = EpisodeSpec { start, goal: Some(goal), episode_index: i, max_steps: 1 };
             if sim.reset(&spec).is_err() {

@@ -27,7 +27,9 @@ use serde::{Deserialize, Serialize};
 use tracing::info;
 
 use crate::JobError;
-use crate::sim_episodes::{EpisodeGoal, EpisodeStart, episode_row, frame_row, sim_run_row};
+use crate::sim_episodes::{
+    EpisodeGoal, EpisodeStart, episode_row, frame_row, random_object_view, sim_run_row,
+};
 
 /// Every setting of the pretraining data.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -129,20 +131,13 @@ impl PretrainDataJob {
             let mut obs_w = BufferedWriter::<ObservationRow>::new(ctx(), policy);
             let mut tr_w = BufferedWriter::<TransitionRow>::new(ctx(), policy);
             let mut ep_w = BufferedWriter::<EpisodeRow>::new(ctx(), policy);
-            let n_obj = sim.scene().objects.len();
             let mut gap = 0i64;
             for ep in 0..cfg.episodes_per_scene {
                 let expert = rng.random::<f32>() < cfg.expert_share;
                 let episode_id = format!("{run_id}-ep{ep:04}");
                 let start = sim.random_pose(&mut rng);
                 let mut goal_k = 0usize;
-                let pick_goal = |rng: &mut ChaCha8Rng, sim: &Simulator| loop {
-                    let k = rng.random_range(0..n_obj);
-                    if let Some(vp) = sim.viewpoint(k) {
-                        return (k, [vp.x, vp.y, vp.yaw]);
-                    }
-                };
-                let (first_object, mut goal) = pick_goal(&mut rng, &sim);
+                let (first_object, mut goal) = random_object_view(&sim, &mut rng);
                 let mut obs = sim.reset(&EpisodeSpec {
                     start,
                     goal: Some(goal),
@@ -177,7 +172,7 @@ impl PretrainDataJob {
                     if !expert && obs.step > 0 && obs.step % cfg.goal_switch_every == 0 {
                         goal_k += 1;
                         summary.goal_switches += 1;
-                        goal = pick_goal(&mut rng, &sim).1;
+                        goal = random_object_view(&sim, &mut rng).1;
                         goal_id = format!("{episode_id}-goal{goal_k}");
                         obs_w.push(lake, goal_row(goal_k, goal, &sim, gap + obs.t_micros)?).await?;
                         field = sim.grid().distance_field([goal[0], goal[1]]);

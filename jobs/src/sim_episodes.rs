@@ -276,3 +276,14 @@ pub(crate) fn frame_row(
         collision: obs.collision,
     })
 }
+
+/// A uniformly drawn object that has a viewpoint, and that viewpoint (objects without one are
+/// drawn again).
+pub(crate) fn random_object_view(sim: &Simulator, rng: &mut impl rand::Rng) -> (usize, [f32; 3]) {
+    loop {
+        let k = rng.random_range(0..sim.scene().objects.len());
+        if let Some(vp) = sim.viewpoint(k) {
+            return (k, [vp.x, vp.y, vp.yaw]);
+        }
+    }
+}
