@@ -188,7 +188,8 @@ impl ExploreJob<'_> {
                 max_steps: cfg.max_steps,
             })?;
             let started = gap + obs.t_micros;
-            let frames = expert_walk(&mut sim, &expert, &cfg.run_id, &episode_id, &mut obs, gap)?;
+            let frames =
+                expert_walk(&mut sim, &expert, &cfg.run_id, &episode_id, &mut obs, gap)?.frames;
             summary.frames += frames.len() as u64;
             let (goal_source, goal_id, confidence, fallback_reason) = row_goal;
             let episode = episode_row(

@@ -247,7 +247,7 @@ impl PretrainDataJob {
 }
 
 /// A labelled step.
-fn transition(
+pub(crate) fn transition(
     from: &ObservationRow,
     to: &ObservationRow,
     goal_id: &str,

@@ -1,10 +1,13 @@
 //! `SimExpertEpisodesJob`: runs expert episodes in the built-in simulator and records every
-//! frame in `observations` and every episode in `episodes` (source `sim`), through buffered
+//! frame in `observations`, every step in `transitions` and every episode in `episodes`
+//! (source `sim`), through buffered
 //! writers that commit once per episode.
 
 use alldaynav_lake::{BufferedWriter, CommitPolicy, Lake, WriteContext};
-use alldaynav_schemas::{Embedding, EpisodeRow, ObservationRow, RunRow, TimestampMicros};
-use alldaynav_sim::env::{Environment, EpisodeSpec, GroundTruth, MAX_STEPS};
+use alldaynav_schemas::{
+    Embedding, EpisodeRow, ObservationRow, RunRow, TimestampMicros, TransitionRow,
+};
+use alldaynav_sim::env::{Action, Environment, EpisodeSpec, GroundTruth, MAX_STEPS};
 use alldaynav_sim::expert::ExpertConfig;
 use alldaynav_sim::{SimConfig, Simulator};
 use rand::{Rng, SeedableRng};
@@ -44,6 +47,7 @@ impl Default for SimExpertEpisodesConfig {
 pub struct SimEpisodesSummary {
     pub episodes: u32,
     pub frames: u64,
+    pub transitions: u64,
     pub successes: u32,
     pub mean_spl: f32,
 }
@@ -68,6 +72,10 @@ impl SimExpertEpisodesJob {
         .await?;
         let policy = CommitPolicy { max_rows: 1024, ..Default::default() };
         let mut obs_writer = BufferedWriter::<ObservationRow>::new(
+            WriteContext::new("sim_expert_episodes", &writer),
+            policy,
+        );
+        let mut tr_writer = BufferedWriter::<TransitionRow>::new(
             WriteContext::new("sim_expert_episodes", &writer),
             policy,
         );
@@ -99,11 +107,8 @@ impl SimExpertEpisodesJob {
                 max_steps: cfg.max_steps,
             })?;
             let started = obs.t_micros;
-            let frames = expert_walk(&mut sim, &expert, &cfg.run_id, &episode_id, &mut obs, clock)?;
-            summary.frames += frames.len() as u64;
-            for f in frames {
-                obs_writer.push(lake, f).await?;
-            }
+            let walk = expert_walk(&mut sim, &expert, &cfg.run_id, &episode_id, &mut obs, clock)?;
+            summary.frames += walk.frames.len() as u64;
             let row = episode_row(
                 &sim,
                 EpisodeStart {
@@ -126,6 +131,13 @@ impl SimExpertEpisodesJob {
                 0,
             );
             let (success, spl) = (row.success, row.spl.unwrap_or(0.0));
+            for t in walk.transitions(&object.id, success) {
+                tr_writer.push(lake, t).await?;
+            }
+            summary.transitions += walk.actions.len() as u64;
+            for f in walk.frames {
+                obs_writer.push(lake, f).await?;
+            }
             summary.episodes += 1;
             summary.successes += u32::from(success);
             spl_sum += spl;
@@ -134,6 +146,7 @@ impl SimExpertEpisodesJob {
             clock += 1_000_000;
             // One commit per episode for each table.
             obs_writer.flush(lake).await?;
+            tr_writer.flush(lake).await?;
             ep_writer.flush(lake).await?;
             info!(episode = ep, success, spl, steps = obs.step, "expert episode recorded");
         }
@@ -172,18 +185,54 @@ pub(crate) fn expert_walk(
     episode_id: &str,
     obs: &mut alldaynav_sim::Observation,
     clock: i64,
-) -> Result<Vec<ObservationRow>, JobError> {
-    let mut frames = vec![frame_row(run_id, episode_id, obs, sim.true_pose(), clock)?];
+) -> Result<ExpertWalk, JobError> {
+    let mut walk = ExpertWalk {
+        frames: vec![frame_row(run_id, episode_id, obs, sim.true_pose(), clock)?],
+        actions: Vec::new(),
+    };
     while let Some(action) = sim.expert_action(expert) {
         let out = sim.step(&action)?;
         *obs = out.observation;
+        walk.actions.push(action);
+        walk.frames.push(frame_row(run_id, episode_id, obs, sim.true_pose(), clock)?);
         if out.done {
-            frames.push(frame_row(run_id, episode_id, obs, sim.true_pose(), clock)?);
             break;
         }
-        frames.push(frame_row(run_id, episode_id, obs, sim.true_pose(), clock)?);
     }
-    Ok(frames)
+    Ok(walk)
+}
+
+/// An expert episode: its frames, and the action taken after each but the last.
+pub(crate) struct ExpertWalk {
+    pub frames: Vec<ObservationRow>,
+    /// `actions[i]` led from `frames[i]` to `frames[i + 1]`.
+    pub actions: Vec<Action>,
+}
+
+impl ExpertWalk {
+    /// One `transitions` row per step: the executed action, the collision it caused, and
+    /// `done` / `success` on the last. Rewards stay zero and `similarity` zero, as for the
+    /// pretraining labels: expert demonstrations, not RL experience (`policy_version = -1`).
+    pub(crate) fn transitions(&self, goal_id: &str, success: bool) -> Vec<TransitionRow> {
+        let n = self.actions.len();
+        self.actions
+            .iter()
+            .enumerate()
+            .map(|(i, a)| {
+                let last = i + 1 == n;
+                let mut t = crate::pretrain_data::transition(
+                    &self.frames[i],
+                    &self.frames[i + 1],
+                    goal_id,
+                    a,
+                    last,
+                    last && success,
+                );
+                t.collision = self.frames[i + 1].collision;
+                t
+            })
+            .collect()
+    }
 }
 
 /// Where and when an episode began, for its `episodes` row.

@@ -5,7 +5,7 @@ use std::path::Path;
 use std::process::Command;
 
 use alldaynav_lake::{Lake, LakeOptions, Scan};
-use alldaynav_schemas::ObservationRow;
+use alldaynav_schemas::{ObservationRow, TransitionRow};
 
 fn alldaynav(args: &[&str]) -> std::process::Output {
     Command::new(env!("CARGO_BIN_EXE_alldaynav")).args(args).output().unwrap()
@@ -29,6 +29,59 @@ async fn frames(lake: &str, run: &str) -> Vec<ObservationRow> {
     rows
 }
 
+async fn transitions(lake: &str, run: &str) -> Vec<TransitionRow> {
+    let lake = Lake::open(lake, LakeOptions::default()).await.unwrap();
+    let mut rows: Vec<TransitionRow> =
+        lake.read(None, &Scan::default().filter(format!("run_id = '{run}'"))).await.unwrap();
+    rows.sort_by(|a, b| a.transition_id.cmp(&b.transition_id));
+    rows
+}
+
+/// What a transition says, with NaN similarity made comparable.
+fn transition_key(t: &TransitionRow) -> String {
+    format!(
+        "{} {} {} {} {:?} {} {} {} {} {}",
+        t.transition_id,
+        t.episode_id,
+        t.obs_id,
+        t.next_obs_id,
+        t.action.0,
+        t.done,
+        t.collision,
+        t.reward,
+        t.reward_collision,
+        t.similarity.is_nan()
+    )
+}
+
+/// The action an ingest must derive for each frame of `frames` (a simulator run, in time
+/// order) from its `/cmd_vel`: waypoint k is the first waypoint of the source transition
+/// of the latest frame at or before `t + 0.2 k s` (zero for a frame without one), unless
+/// that frame is more than 0.5 s older.
+fn expected_actions(frames: &[ObservationRow], source: &[TransitionRow]) -> Vec<[f32; 24]> {
+    let first: std::collections::BTreeMap<&str, [f32; 3]> = source
+        .iter()
+        .map(|t| (t.obs_id.as_str(), [t.action.0[0], t.action.0[1], t.action.0[2]]))
+        .collect();
+    frames
+        .iter()
+        .map(|f| {
+            let mut a = [0.0f32; 24];
+            for k in 0..8 {
+                let at = f.t.0 + 200_000 * k as i64;
+                let j = frames.partition_point(|g| g.t.0 <= at);
+                let g = &frames[j - 1];
+                if at - g.t.0 <= 500_000
+                    && let Some(w) = first.get(g.obs_id.as_str())
+                {
+                    a[3 * k..3 * k + 3].copy_from_slice(w);
+                }
+            }
+            a
+        })
+        .collect()
+}
+
 async fn lake_version(lake: &str) -> u64 {
     Lake::open(lake, LakeOptions::default()).await.unwrap().snapshot().await.unwrap().lake_version
 }
@@ -45,6 +98,15 @@ async fn simulator_runs_round_trip_through_mcap() {
     crate::sim_expert_episodes(s, "S1", 2, 3);
     let original = frames(s, "sim-expert").await;
     assert!(original.len() > 20);
+    let source_transitions = transitions(s, "sim-expert").await;
+    assert_eq!(source_transitions.len(), original.len() - 2, "a transition per step");
+    let want_actions = expected_actions(&original, &source_transitions);
+    assert_eq!(
+        alldaynav_ingest::commands::MAX_STEP_M as f32,
+        alldaynav_sim::env::MAX_STEP_M,
+        "the ingest's action scale is the simulator's"
+    );
+    assert_eq!(alldaynav_ingest::commands::MAX_TURN_RAD as f32, alldaynav_sim::env::MAX_TURN_RAD);
 
     let cases: &[(&str, &[&str])] = &[
         ("ros2-zstd", &["--ros2"]),
@@ -92,6 +154,30 @@ async fn simulator_runs_round_trip_through_mcap() {
             assert_eq!(b.collision, a.collision && name.starts_with("ros2"), "{name}");
             let expected = if name.starts_with("ros2") { "odometry" } else { "pose_stamped" };
             assert_eq!(b.pose_source, expected);
+        }
+        // ROS 2 logs carry /cmd_vel: one transition per pair of consecutive frames whose
+        // action is the commands that followed (Foxglove has no command schema).
+        let trs = transitions(d, "robot").await;
+        if !name.starts_with("ros2") {
+            assert!(trs.is_empty(), "{name}");
+            continue;
+        }
+        assert!(said.contains(&format!("{} transitions", got.len() - 1)), "{name}: {said}");
+        assert_eq!(trs.len(), got.len() - 1, "{name}");
+        for (i, t) in trs.iter().enumerate() {
+            assert_eq!((&t.obs_id, &t.next_obs_id), (&got[i].obs_id, &got[i + 1].obs_id));
+            for (x, y) in t.action.0.iter().zip(&want_actions[i]) {
+                assert!(
+                    (x - y).abs() < 1e-5,
+                    "{name}: transition {i}: {:?} vs {:?}",
+                    t.action.0,
+                    want_actions[i]
+                );
+            }
+            assert_eq!(t.done, i + 2 == got.len());
+            assert_eq!(t.collision, got[i + 1].collision);
+            let r = -0.01 + if t.collision { -0.1 } else { 0.0 };
+            assert!((t.reward - r).abs() < 1e-6 && t.similarity.is_nan() && t.goal_id.is_empty());
         }
     }
 
@@ -305,7 +391,16 @@ async fn committed_sample_mcap_is_current() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn follow_ingests_a_growing_recording() {
     let tmp = tempfile::tempdir().unwrap();
-    let sample = crate::repo_root().join("data_samples/mcap/sim-s1-ros2.mcap");
+    // Unchunked, as a recorder that writes records straight out: each quarter of the file
+    // brings new messages (the committed sample is a single chunk).
+    let src = tmp.path().join("src");
+    crate::sim_expert_episodes(src.to_str().unwrap(), "S1", 3, 3);
+    let sample = tmp.path().join("live.mcap");
+    let export = ["export", "mcap", "--run", "sim-expert", "--ros2", "--layout", "unchunked"];
+    ok(&alldaynav(
+        &[&["--lake", src.to_str().unwrap()][..], &export, &["--out", sample.to_str().unwrap()]]
+            .concat(),
+    ));
     let bytes = std::fs::read(&sample).unwrap();
     let growing = tmp.path().join("growing.mcap");
     std::fs::write(&growing, &bytes[..bytes.len() / 4]).unwrap();
@@ -335,7 +430,12 @@ async fn follow_ingests_a_growing_recording() {
     let commits =
         lineage.iter().filter(|r| r.job == "ingest" && r.table_name == "observations").count();
     assert!(commits >= 2, "frames committed as they came ({commits} commits)");
+    let tr_commits =
+        lineage.iter().filter(|r| r.job == "ingest" && r.table_name == "transitions").count();
+    assert!(tr_commits >= 2, "transitions committed as they came ({tr_commits} commits)");
     let live = frames(l.to_str().unwrap(), "live").await;
+    let live_tr: Vec<String> =
+        transitions(l.to_str().unwrap(), "live").await.iter().map(transition_key).collect();
     let l2 = tmp.path().join("lake2");
     ok(&alldaynav(&[
         "--lake",
@@ -347,6 +447,10 @@ async fn follow_ingests_a_growing_recording() {
     ]));
     let whole = frames(l2.to_str().unwrap(), "live").await;
     assert_eq!(live, whole);
+    let whole_tr: Vec<String> =
+        transitions(l2.to_str().unwrap(), "live").await.iter().map(transition_key).collect();
+    assert_eq!(live_tr.len(), 88);
+    assert_eq!(live_tr, whole_tr);
 }
 
 /// `export lerobot`: the LeRobot v3.0 layout, read back by pyarrow.

@@ -24,6 +24,13 @@ pub struct IngestArgs {
     pub image_topic: Option<String>,
     #[arg(long)]
     pub pose_topic: Option<String>,
+    /// Velocity command topic (geometry_msgs/msg/Twist); its commands become the actions of
+    /// `transitions` rows between consecutive frames. Default: the only Twist topic.
+    #[arg(long)]
+    pub command_topic: Option<String>,
+    /// Seconds per action waypoint (the policy's control period).
+    #[arg(long, default_value_t = 0.2)]
+    pub command_period: f64,
     /// Nearest laser return (m) under which a frame counts as a collision.
     #[arg(long, default_value_t = 0.25)]
     pub collision_range: f32,
@@ -88,6 +95,8 @@ pub async fn ingest(args: IngestArgs, lake_uri: &str) -> Result<()> {
         run: args.run,
         image_topic: args.image_topic,
         pose_topic: args.pose_topic,
+        command_topic: args.command_topic,
+        command_period_s: args.command_period,
         collision_range_m: args.collision_range,
         allow_truncated: args.allow_truncated,
         ..Default::default()
@@ -118,6 +127,12 @@ pub async fn ingest(args: IngestArgs, lake_uri: &str) -> Result<()> {
         s.collisions,
         s.scan_topic.as_deref().unwrap_or("none"),
     );
+    if let Some(topic) = &s.command_topic {
+        println!(
+            "{} transitions with actions from {topic} ({} components clamped to the action range)",
+            s.transitions, s.actions_clamped
+        );
+    }
     for w in &s.warnings {
         println!("warning: {w}");
     }
@@ -143,7 +158,13 @@ pub async fn export(cmd: ExportCommand, lake_uri: &str) -> Result<()> {
                 split_every,
             };
             let s = job.run(&run, &out).await?;
-            println!("wrote {} frames and {} poses to {}", s.frames, s.poses, s.files.join(", "));
+            println!(
+                "wrote {} frames, {} poses and {} velocity commands to {}",
+                s.frames,
+                s.poses,
+                s.commands,
+                s.files.join(", ")
+            );
             Ok(())
         }
         ExportCommand::Lerobot { run, out } => {

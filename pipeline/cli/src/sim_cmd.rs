@@ -117,9 +117,10 @@ pub async fn run(cmd: SimCommand, lake_uri: &str) -> Result<()> {
             };
             let s = job.run(&lake).await?;
             println!(
-                "recorded {} episodes, {} frames, {} successes, mean SPL {:.3} in {}",
+                "recorded {} episodes, {} frames, {} transitions, {} successes, mean SPL {:.3} in {}",
                 s.episodes,
                 s.frames,
+                s.transitions,
                 s.successes,
                 s.mean_spl,
                 lake.uri()

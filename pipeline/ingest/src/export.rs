@@ -6,7 +6,7 @@ use std::collections::BTreeMap;
 use std::path::Path;
 
 use alldaynav_lake::{Lake, Scan};
-use alldaynav_schemas::{ObservationRow, RunRow};
+use alldaynav_schemas::{ObservationRow, RunRow, TransitionRow};
 use mcap::records::MessageHeader;
 use prost::Message;
 
@@ -19,7 +19,10 @@ pub enum ExportFlavour {
     /// `foxglove.CompressedImage` on /camera, `foxglove.PoseInFrame` on /pose (protobuf).
     Foxglove,
     /// `sensor_msgs/msg/CompressedImage` on /camera/image/compressed, `nav_msgs/msg/Odometry`
-    /// on /odom, and a `sensor_msgs/msg/LaserScan` on /scan marking the collisions (CDR).
+    /// on /odom, a `sensor_msgs/msg/LaserScan` on /scan marking the collisions, and, for a
+    /// run with transitions, `geometry_msgs/msg/Twist` on /cmd_vel: at each frame the
+    /// velocity that carries out its action's first waypoint over one control period (zero
+    /// where the frame has no transition) (CDR).
     Ros2,
 }
 
@@ -51,7 +54,13 @@ pub struct ExportSummary {
     pub files: Vec<String>,
     pub frames: usize,
     pub poses: usize,
+    /// Velocity commands written (ROS 2, runs with transitions).
+    pub commands: usize,
 }
+
+/// The control period the commands are written for (the default `--command-period` of an
+/// ingest, the simulator's 5 Hz).
+const COMMAND_PERIOD_S: f64 = 0.2;
 
 fn mcap_err(file: &Path, e: mcap::McapError) -> IngestError {
     IngestError::Mcap { file: file.display().to_string(), reason: e.to_string() }
@@ -74,6 +83,16 @@ impl McapExportJob<'_> {
             )));
         }
         obs.sort_by(|a, b| a.t.0.cmp(&b.t.0).then(a.obs_id.cmp(&b.obs_id)));
+        let transitions: Vec<TransitionRow> = match self.flavour {
+            ExportFlavour::Ros2 => self.lake.read(None, &by_run).await?,
+            // Foxglove has no velocity command schema.
+            ExportFlavour::Foxglove => Vec::new(),
+        };
+        let first_waypoint: BTreeMap<String, [f32; 3]> = transitions
+            .iter()
+            .map(|t| (t.obs_id.clone(), [t.action.0[0], t.action.0[1], t.action.0[2]]))
+            .collect();
+        let commands = (!first_waypoint.is_empty()).then_some(&first_waypoint);
         let chunks: Vec<&[ObservationRow]> = match self.split_every {
             Some(n) if n > 0 => obs.chunks(n).collect(),
             _ => vec![obs.as_slice()],
@@ -82,7 +101,7 @@ impl McapExportJob<'_> {
             std::fs::create_dir_all(dir)
                 .map_err(|e| IngestError::Io { path: dir.display().to_string(), source: e })?;
         }
-        let mut summary = ExportSummary { files: Vec::new(), frames: 0, poses: 0 };
+        let mut summary = ExportSummary { files: Vec::new(), frames: 0, poses: 0, commands: 0 };
         let split = chunks.len() > 1;
         for (k, part) in chunks.into_iter().enumerate() {
             let path = if split {
@@ -92,9 +111,10 @@ impl McapExportJob<'_> {
             } else {
                 out.to_path_buf()
             };
-            let (f, p) = self.write_file(&run, part, &path)?;
+            let (f, p, c) = self.write_file(&run, part, commands, &path)?;
             summary.frames += f;
             summary.poses += p;
+            summary.commands += c;
             summary.files.push(path.display().to_string());
         }
         Ok(summary)
@@ -104,8 +124,9 @@ impl McapExportJob<'_> {
         &self,
         run: &RunRow,
         obs: &[ObservationRow],
+        commands: Option<&BTreeMap<String, [f32; 3]>>,
         path: &Path,
-    ) -> Result<(usize, usize), IngestError> {
+    ) -> Result<(usize, usize, usize), IngestError> {
         let file = std::fs::File::create(path)
             .map_err(|e| IngestError::Io { path: path.display().to_string(), source: e })?;
         let mut opts = mcap::WriteOptions::new()
@@ -156,6 +177,11 @@ impl McapExportJob<'_> {
                 Some(channel("sensor_msgs/msg/LaserScan", "/scan")?),
             ),
         };
+        let cmd_ch = match commands {
+            Some(_) => Some(channel("geometry_msgs/msg/Twist", "/cmd_vel")?),
+            None => None,
+        };
+        let mut n_commands = 0;
         let mut seq = 0u32;
         let mut put = |w: &mut mcap::Writer<_>,
                        channel_id: u16,
@@ -235,6 +261,14 @@ impl McapExportJob<'_> {
                 .encode();
                 put(&mut w, scan, t_ns, &msg)?;
             }
+            if let (Some(ch), Some(cmds)) = (cmd_ch, commands) {
+                let twist =
+                    cmds.get(&o.obs_id).map_or(ros::Twist { vx: 0.0, vy: 0.0, wz: 0.0 }, |w| {
+                        crate::commands::twist_for(*w, COMMAND_PERIOD_S)
+                    });
+                put(&mut w, ch, t_ns, &twist.encode())?;
+                n_commands += 1;
+            }
         }
         let mut md = BTreeMap::new();
         md.insert("run".to_string(), run.run_id.clone());
@@ -245,6 +279,6 @@ impl McapExportJob<'_> {
         w.write_metadata(&mcap::records::Metadata { name: "alldaynav".into(), metadata: md })
             .map_err(|e| mcap_err(path, e))?;
         w.finish().map_err(|e| mcap_err(path, e))?;
-        Ok((obs.len(), poses))
+        Ok((obs.len(), poses, n_commands))
     }
 }

@@ -1,18 +1,21 @@
 //! The ingest job: a recording's frames become `observations` rows of a new run, each with
 //! the pose interpolated from the pose topic at its timestamp and a collision flag from the
-//! nearest laser return.
+//! nearest laser return; with a velocity command topic, consecutive frames become
+//! `transitions` rows whose action is the commands that followed the first (see
+//! [`crate::commands`]).
 
 use std::collections::BTreeMap;
 use std::path::PathBuf;
 
 use alldaynav_lake::{Lake, Scan, WriteContext};
-use alldaynav_schemas::{ObservationRow, RunRow, TimestampMicros};
+use alldaynav_schemas::{ObservationRow, RunRow, TimestampMicros, TransitionRow, Waypoints};
 use serde::{Deserialize, Serialize};
 
 use crate::IngestError;
+use crate::commands::{CommandTiming, action_at, horizon_covered};
 use crate::frames::{encode_raw, pose_at, probe};
-use crate::read::{Recording, TopicKind, read_all};
-use crate::ros::{self, Pose2};
+use crate::read::{GrowingFile, RawMessage, Recording, TopicKind, read_all};
+use crate::ros::{self, Pose2, Twist};
 
 /// Every ingest knob.
 #[derive(Debug, Clone, Serialize, Deserialize)]
@@ -24,6 +27,13 @@ pub struct IngestConfig {
     pub image_topic: Option<String>,
     /// Pose topic; default: the only odometry / pose topic (none: poses stay null).
     pub pose_topic: Option<String>,
+    /// Velocity command topic (`geometry_msgs/msg/Twist`); default: the only one (none: no
+    /// transitions, frames only).
+    pub command_topic: Option<String>,
+    /// One action waypoint per this many seconds (the policy's control period, 5 Hz).
+    pub command_period_s: f64,
+    /// A command older than this no longer moves the robot (a base controller's watchdog).
+    pub command_timeout_s: f64,
     /// A frame collides when the nearest laser return is closer than this (metres).
     pub collision_range_m: f32,
     /// Poses are interpolated between samples at most this far apart, and a frame further
@@ -39,6 +49,9 @@ impl Default for IngestConfig {
             run: None,
             image_topic: None,
             pose_topic: None,
+            command_topic: None,
+            command_period_s: 0.2,
+            command_timeout_s: 0.5,
             collision_range_m: 0.25,
             max_pose_gap_s: 0.5,
             allow_truncated: false,
@@ -64,6 +77,11 @@ pub struct IngestSummary {
     pub image_topic: String,
     pub pose_topic: Option<String>,
     pub scan_topic: Option<String>,
+    pub command_topic: Option<String>,
+    /// Transitions written (consecutive frames, with a command topic).
+    pub transitions: usize,
+    /// Action components beyond the normalised range, clamped to it.
+    pub actions_clamped: usize,
     pub poses_exact: usize,
     pub poses_interpolated: usize,
     pub poses_missing: usize,
@@ -78,6 +96,154 @@ pub struct IngestSummary {
 pub struct IngestJob<'a> {
     pub lake: &'a Lake,
     pub cfg: IngestConfig,
+}
+
+/// The topics an ingest reads.
+#[derive(Debug, Clone, PartialEq)]
+struct Topics {
+    image: String,
+    pose: Option<String>,
+    scan: Option<String>,
+    command: Option<String>,
+    /// `pose_source` of a frame whose pose came straight from a sample.
+    pose_source: &'static str,
+}
+
+impl Topics {
+    fn uses(&self, topic: &str) -> bool {
+        [Some(&self.image), self.pose.as_ref(), self.scan.as_ref(), self.command.as_ref()]
+            .into_iter()
+            .flatten()
+            .any(|t| t == topic)
+    }
+}
+
+/// What a frame's transition needs of it once it is a row.
+#[derive(Debug, Clone)]
+struct FrameRef {
+    obs_id: String,
+    t_ns: i64,
+    collision: bool,
+}
+
+/// Decoded messages, per topic, in arrival order until [`Decoded::sort`].
+#[derive(Default)]
+struct Decoded {
+    frames: BTreeMap<String, Vec<Frame>>,
+    poses: BTreeMap<String, Vec<(i64, Pose2)>>,
+    scans: BTreeMap<String, Vec<(i64, Option<f32>)>>,
+    commands: BTreeMap<String, Vec<(i64, Twist)>>,
+    counts: BTreeMap<String, TopicCounts>,
+}
+
+const NONE_POSES: &[(i64, Pose2)] = &[];
+
+impl Decoded {
+    /// Decodes `messages` of the topics `want` keeps; a message that does not decode is
+    /// counted under its topic with the reason.
+    fn decode(&mut self, rec: &Recording, messages: &[RawMessage], want: impl Fn(&str) -> bool) {
+        for m in messages {
+            let Some(info) = rec.topics.get(&m.topic) else { continue };
+            if !want(&m.topic) {
+                continue;
+            }
+            let (schema, encoding) = (info.schema.as_str(), info.message_encoding.as_str());
+            let topic = m.topic.clone();
+            let outcome: Result<(), String> = (|| {
+                match info.kind {
+                    TopicKind::RosCompressedImage => {
+                        let c = ros::CompressedImage::decode(&m.data).map_err(|e| e.to_string())?;
+                        let t = stamp_or(Some(c.header.stamp_ns), m.log_time_ns);
+                        self.frames.entry(topic).or_default().push(Frame::compressed(t, c.data)?);
+                    }
+                    TopicKind::RosImage => {
+                        let i = ros::Image::decode(&m.data).map_err(|e| e.to_string())?;
+                        let t = stamp_or(Some(i.header.stamp_ns), m.log_time_ns);
+                        let f = Frame::raw(t, i.width, i.height, &i.encoding, i.step, &i.data)?;
+                        self.frames.entry(topic).or_default().push(f);
+                    }
+                    TopicKind::FoxgloveCompressedImage | TopicKind::FoxgloveRawImage => {
+                        use crate::foxglove::FoxgloveImage;
+                        let image = crate::foxglove::decode_image(schema, encoding, &m.data)
+                            .map_err(|e| e.to_string())?;
+                        let f = match image {
+                            FoxgloveImage::Compressed { stamp_ns, data, .. } => {
+                                Frame::compressed(stamp_or(stamp_ns, m.log_time_ns), data)?
+                            }
+                            FoxgloveImage::Raw {
+                                stamp_ns,
+                                width,
+                                height,
+                                encoding,
+                                step,
+                                data,
+                            } => {
+                                let t = stamp_or(stamp_ns, m.log_time_ns);
+                                Frame::raw(t, width, height, &encoding, step, &data)?
+                            }
+                        };
+                        self.frames.entry(topic).or_default().push(f);
+                    }
+                    TopicKind::RosOdometry => {
+                        let o = ros::Odometry::decode(&m.data).map_err(|e| e.to_string())?;
+                        let t = stamp_or(Some(o.header.stamp_ns), m.log_time_ns);
+                        self.poses.entry(topic).or_default().push((t, o.pose));
+                    }
+                    TopicKind::RosPoseStamped => {
+                        let p = ros::PoseStamped::decode(&m.data).map_err(|e| e.to_string())?;
+                        let t = stamp_or(Some(p.header.stamp_ns), m.log_time_ns);
+                        self.poses.entry(topic).or_default().push((t, p.pose));
+                    }
+                    TopicKind::FoxglovePoseInFrame => {
+                        let (stamp, p) = crate::foxglove::decode_pose(encoding, &m.data)
+                            .map_err(|e| e.to_string())?;
+                        let t = stamp_or(stamp, m.log_time_ns);
+                        self.poses.entry(topic).or_default().push((t, p));
+                    }
+                    TopicKind::RosLaserScan => {
+                        let s = ros::LaserScan::decode(&m.data).map_err(|e| e.to_string())?;
+                        let t = stamp_or(Some(s.header.stamp_ns), m.log_time_ns);
+                        self.scans.entry(topic).or_default().push((t, s.nearest()));
+                    }
+                    TopicKind::RosTwist => {
+                        // A bare Twist has no header: the log time is its time.
+                        let c = ros::Twist::decode(&m.data).map_err(|e| e.to_string())?;
+                        self.commands.entry(topic).or_default().push((m.log_time_ns as i64, c));
+                    }
+                    TopicKind::Other => {}
+                }
+                Ok(())
+            })();
+            let counts = self.counts.entry(m.topic.clone()).or_default();
+            match outcome {
+                Ok(()) => counts.used += 1,
+                Err(reason) => {
+                    counts.skipped += 1;
+                    // One reason per kind of fault, not per byte offset.
+                    let key = reason.split(": at byte").next().unwrap_or(&reason).to_string();
+                    *counts.reasons.entry(key).or_default() += 1;
+                }
+            }
+        }
+    }
+
+    /// Time order (stable: messages of one time keep their order).
+    fn sort(&mut self) {
+        self.frames.values_mut().for_each(|v| v.sort_by_key(|f| f.t_ns));
+        self.poses.values_mut().for_each(|v| v.sort_by_key(|p| p.0));
+        self.scans.values_mut().for_each(|v| v.sort_by_key(|p| p.0));
+        self.commands.values_mut().for_each(|v| v.sort_by_key(|p| p.0));
+    }
+
+    fn poses_of(&self, topic: Option<&String>) -> &[(i64, Pose2)] {
+        topic.and_then(|t| self.poses.get(t)).map_or(NONE_POSES, |v| v.as_slice())
+    }
+    fn scans_of(&self, topic: Option<&String>) -> &[(i64, Option<f32>)] {
+        topic.and_then(|t| self.scans.get(t)).map_or(&[], |v| v.as_slice())
+    }
+    fn commands_of(&self, topic: Option<&String>) -> Option<&[(i64, Twist)]> {
+        topic.map(|t| self.commands.get(t).map_or(&[][..], |v| v.as_slice()))
+    }
 }
 
 struct Frame {
@@ -153,10 +319,21 @@ fn stamp_or(stamp_ns: Option<i64>, log_ns: u64) -> i64 {
 impl IngestJob<'_> {
     pub async fn run(&self, paths: &[PathBuf]) -> Result<IngestSummary, IngestError> {
         let rec = read_all(paths, self.cfg.allow_truncated)?;
-        let (summary, rows, _) = self.prepare(&rec)?;
+        let topics = self.topics(&rec)?;
+        let mut summary = self.summary(&rec, &topics);
+        let mut d = Decoded::default();
+        d.decode(&rec, &rec.messages, |t| topics.uses(t));
+        d.sort();
+        let frames = d.frames.remove(&topics.image).unwrap_or_default();
+        if frames.is_empty() {
+            return Err(no_frames(&topics, &d));
+        }
+        let (rows, refs) = self.observation_rows(&topics, &d, frames, 0, &mut summary);
+        let trs = self.transition_rows(&topics, &d, &refs, 0..refs.len() - 1, true, &mut summary);
+        finish_summary(&mut summary, &d, &topics, rows.len());
         self.refuse_existing(&summary.run_id).await?;
-        self.commit(&summary, &rows, true).await?;
-        tracing::info!(run = %summary.run_id, frames = summary.frames, "ingested");
+        self.commit(&summary, &rows, &trs, true).await?;
+        tracing::info!(run = %summary.run_id, frames = summary.frames, transitions = summary.transitions, "ingested");
         Ok(summary)
     }
 
@@ -172,94 +349,149 @@ impl IngestJob<'_> {
         Ok(())
     }
 
-    /// `--follow`: ingests a recording that is still being written. Every `poll` the file is
-    /// read again; frames up to the last pose sample (so their poses are final) are
-    /// committed, one commit per poll (the `runs` row comes with the first; a recording
-    /// without a pose topic commits when it ends). Ends when the file is complete (it ends
-    /// with the MCAP magic) or has not grown for `idle`. Each poll reads and decodes the whole
-    /// file again, which suits recordings of minutes; an hour-long log wants an incremental
-    /// reader that keeps its place (not built yet).
+    /// `--follow`: ingests a recording that is still being written. Every `poll` the bytes
+    /// appended since the last poll are read ([`GrowingFile`]: the reader keeps its place and
+    /// only new messages are decoded, so an hour-long recording costs what its new minutes
+    /// cost); frames up to the last pose sample (so their poses are final) are committed, and
+    /// the transitions whose next frame and 8 periods of commands have arrived, one commit
+    /// per poll (the `runs` row comes with the first; a recording without a pose topic
+    /// commits its frames when it ends). Ends when the file is complete (it ends with the
+    /// MCAP magic) or has not grown for `idle`.
     pub async fn follow(
         &self,
         path: &std::path::Path,
         poll: std::time::Duration,
         idle: std::time::Duration,
     ) -> Result<IngestSummary, IngestError> {
-        let mut committed = 0usize;
-        let mut last_len = None;
+        let mut file = GrowingFile::new(path);
+        let mut rec = Recording { files: vec![path.to_path_buf()], ..Default::default() };
+        let mut d = Decoded::default();
+        let mut committed: Vec<FrameRef> = Vec::new();
+        let mut transitions_to = 0usize;
+        let mut summary: Option<IngestSummary> = None;
         let mut last_change = std::time::Instant::now();
-        let mut checked = false;
         loop {
-            let bytes = std::fs::read(path)
-                .map_err(|e| IngestError::Io { path: path.display().to_string(), source: e })?;
-            let complete = bytes.ends_with(mcap::MAGIC);
-            if last_len != Some(bytes.len()) {
-                last_len = Some(bytes.len());
+            if file.poll(&mut rec)? > 0 {
                 last_change = std::time::Instant::now();
             }
-            let timed_out = last_change.elapsed() >= idle;
-            // A recorder that has just created the file may not have written the magic yet.
-            if bytes.len() < mcap::MAGIC.len() && !timed_out {
-                tokio::time::sleep(poll).await;
-                continue;
+            let last_poll = file.complete || last_change.elapsed() >= idle;
+            if last_poll {
+                file.finish(&mut rec)?;
             }
-            let mut rec = Recording::default();
-            // A file being written ends in a partial record: read what is whole.
-            crate::read::read_bytes(&bytes, &path.display().to_string(), true, &mut rec)?;
-            rec.files.push(path.to_path_buf());
-            rec.messages.sort_by_key(|m| m.log_time_ns);
-            let last_poll = complete || timed_out;
-            match self.prepare(&rec) {
-                Ok((mut summary, rows, last_pose)) => {
-                    if !checked {
-                        self.refuse_existing(&summary.run_id).await?;
-                        checked = true;
-                    }
-                    let ready = rows
-                        .iter()
-                        .take_while(|r| last_poll || last_pose.is_some_and(|p| r.t.0 * 1000 <= p))
-                        .count();
-                    if ready > committed {
-                        let batch = &rows[committed..ready];
-                        summary.frames = ready;
-                        self.commit(&summary, batch, committed == 0).await?;
-                        tracing::info!(run = %summary.run_id, frames = ready, "followed");
-                        committed = ready;
-                    }
-                    if last_poll {
-                        if !complete {
-                            summary.warnings.push(format!(
-                                "{} stopped growing for {} s before it was complete",
-                                path.display(),
-                                idle.as_secs()
-                            ));
-                        }
-                        summary.frames = committed;
-                        return Ok(summary);
-                    }
-                }
+            let fresh = std::mem::take(&mut rec.messages);
+            // Every topic an ingest can read: which ones are used may only be clear later.
+            d.decode(&rec, &fresh, |_| true);
+            d.sort();
+            let topics = match self.topics(&rec) {
+                Ok(t) => t,
                 Err(e) if last_poll => return Err(e),
-                // Not yet a camera topic or a decodable frame: the recording has just begun.
-                Err(_) => {}
+                // Not yet a camera topic: the recording has just begun.
+                Err(_) => {
+                    tokio::time::sleep(poll).await;
+                    continue;
+                }
+            };
+            let s = match &mut summary {
+                Some(s) if s.image_topic != topics.image => {
+                    return Err(IngestError::Topics(format!(
+                        "a second camera topic `{}` appeared after frames of `{}` were committed; name one with --image-topic",
+                        topics.image, s.image_topic
+                    )));
+                }
+                Some(s) => {
+                    s.pose_topic = topics.pose.clone();
+                    s.scan_topic = topics.scan.clone();
+                    s.command_topic = topics.command.clone();
+                    s
+                }
+                None => {
+                    let s = self.summary(&rec, &topics);
+                    self.refuse_existing(&s.run_id).await?;
+                    summary.insert(s)
+                }
+            };
+            // Frames of other camera topics are not kept.
+            d.frames.retain(|t, _| *t == topics.image);
+            let last_pose = d.poses_of(topics.pose.as_ref()).last().map(|p| p.0);
+            let pending = d.frames.entry(topics.image.clone()).or_default();
+            let ready = pending
+                .iter()
+                .take_while(|f| last_poll || last_pose.is_some_and(|p| f.t_ns <= p))
+                .count();
+            let frames: Vec<Frame> = pending.drain(..ready).collect();
+            let (rows, refs) = self.observation_rows(&topics, &d, frames, committed.len(), s);
+            committed.extend(refs);
+            // A transition waits for the frame after its next one (so `done` is known) and
+            // for the commands of its 8 waypoints; at the end, every pair is written.
+            let n = committed.len();
+            let last_cmd =
+                d.commands_of(topics.command.as_ref()).and_then(|c| c.last()).map(|c| c.0);
+            let timing = self.timing();
+            let upto = if last_poll {
+                n.saturating_sub(1)
+            } else {
+                let mut i = transitions_to;
+                while i + 2 < n && horizon_covered(committed[i].t_ns, last_cmd, timing) {
+                    i += 1;
+                }
+                i
+            };
+            let trs = if topics.command.is_some() && upto > transitions_to {
+                let range = transitions_to..upto;
+                transitions_to = upto;
+                self.transition_rows(&topics, &d, &committed, range, last_poll, s)
+            } else {
+                Vec::new()
+            };
+            if !rows.is_empty() || !trs.is_empty() {
+                s.frames = n;
+                let first = rows.len() == n;
+                self.commit(s, &rows, &trs, first).await?;
+                tracing::info!(run = %s.run_id, frames = n, transitions = s.transitions, "followed");
+            }
+            if last_poll {
+                let mut s = summary.take().unwrap_or_default();
+                if n == 0 {
+                    return Err(no_frames(&topics, &d));
+                }
+                s.warnings.extend(rec.warnings.iter().cloned());
+                if !file.complete {
+                    s.warnings.push(format!(
+                        "{} stopped growing for {} s before it was complete",
+                        path.display(),
+                        idle.as_secs()
+                    ));
+                }
+                finish_summary(&mut s, &d, &topics, n);
+                return Ok(s);
             }
             tokio::time::sleep(poll).await;
         }
     }
 
-    fn prepare(
-        &self,
-        rec: &Recording,
-    ) -> Result<(IngestSummary, Vec<ObservationRow>, Option<i64>), IngestError> {
-        let first = rec.files.first().cloned().unwrap_or_default();
-        let run_id = match &self.cfg.run {
+    fn timing(&self) -> CommandTiming {
+        CommandTiming {
+            period_ns: (self.cfg.command_period_s * 1e9).round() as i64,
+            timeout_ns: (self.cfg.command_timeout_s * 1e9).round() as i64,
+        }
+    }
+
+    fn run_id(&self, rec: &Recording) -> String {
+        match &self.cfg.run {
             Some(r) => r.clone(),
-            None => first
-                .file_stem()
+            None => rec
+                .files
+                .first()
+                .and_then(|f| f.file_stem())
                 .map(|s| s.to_string_lossy().to_string())
                 .unwrap_or_else(|| "ingest".into()),
-        };
+        }
+    }
+
+    /// The camera, pose, laser and command topics, named or found by schema.
+    fn topics(&self, rec: &Recording) -> Result<Topics, IngestError> {
         let files: Vec<String> = rec.files.iter().map(|f| f.display().to_string()).collect();
-        let image_topic = pick(rec, self.cfg.image_topic.as_deref(), "camera image", "--image-topic", TopicKind::is_image)?
+        let image = pick(rec, self.cfg.image_topic.as_deref(), "camera image", "--image-topic", TopicKind::is_image)?
             .ok_or_else(|| {
                 IngestError::Topics(format!(
                     "no camera image topic in {} (looked for sensor_msgs/msg/CompressedImage, sensor_msgs/msg/Image, foxglove.CompressedImage, foxglove.RawImage); topics found: {}",
@@ -267,21 +499,37 @@ impl IngestJob<'_> {
                     rec.topic_list()
                 ))
             })?;
-        let pose_topic =
+        let pose =
             pick(rec, self.cfg.pose_topic.as_deref(), "pose", "--pose-topic", TopicKind::is_pose)?;
-        let scan_topic =
+        let scan =
             pick(rec, None, "laser scan", "(one laser topic)", |k| k == TopicKind::RosLaserScan)?;
+        let command = pick(
+            rec,
+            self.cfg.command_topic.as_deref(),
+            "velocity command",
+            "--command-topic",
+            |k| k == TopicKind::RosTwist,
+        )?;
+        let pose_source = match pose.as_ref().and_then(|t| rec.topics.get(t)).map(|i| i.kind) {
+            Some(TopicKind::RosOdometry) => "odometry",
+            _ => "pose_stamped",
+        };
+        Ok(Topics { image, pose, scan, command, pose_source })
+    }
+
+    fn summary(&self, rec: &Recording, topics: &Topics) -> IngestSummary {
         let mut summary = IngestSummary {
-            run_id: run_id.clone(),
-            files: files.clone(),
-            image_topic: image_topic.clone(),
-            pose_topic: pose_topic.clone(),
-            scan_topic: scan_topic.clone(),
+            run_id: self.run_id(rec),
+            files: rec.files.iter().map(|f| f.display().to_string()).collect(),
+            image_topic: topics.image.clone(),
+            pose_topic: topics.pose.clone(),
+            scan_topic: topics.scan.clone(),
+            command_topic: topics.command.clone(),
             warnings: rec.warnings.clone(),
             scene: rec.metadata.get("alldaynav").and_then(|m| m.get("scene")).cloned(),
             ..Default::default()
         };
-        if pose_topic.is_none() {
+        if topics.pose.is_none() {
             let w = format!(
                 "no pose topic (nav_msgs/msg/Odometry, geometry_msgs/msg/PoseStamped, foxglove.PoseInFrame) in the recording; poses stay null. Topics: {}",
                 rec.topic_list()
@@ -289,138 +537,45 @@ impl IngestJob<'_> {
             tracing::warn!("{w}");
             summary.warnings.push(w);
         }
-        let mut frames: Vec<Frame> = Vec::new();
-        let mut poses: Vec<(i64, Pose2)> = Vec::new();
-        let mut scans: Vec<(i64, Option<f32>)> = Vec::new();
-        let kinds: BTreeMap<&str, (TopicKind, &str, &str)> = rec
-            .topics
-            .values()
-            .map(|i| (i.topic.as_str(), (i.kind, i.schema.as_str(), i.message_encoding.as_str())))
-            .collect();
-        for m in &rec.messages {
-            let Some(&(kind, schema, encoding)) = kinds.get(m.topic.as_str()) else { continue };
-            let used = Some(&m.topic) == Some(&image_topic)
-                || pose_topic.as_ref() == Some(&m.topic)
-                || scan_topic.as_ref() == Some(&m.topic);
-            if !used {
-                continue;
-            }
-            let counts = summary.topics.entry(m.topic.clone()).or_default();
-            let outcome: Result<(), String> = (|| {
-                match kind {
-                    TopicKind::RosCompressedImage => {
-                        let c = ros::CompressedImage::decode(&m.data).map_err(|e| e.to_string())?;
-                        let t = stamp_or(Some(c.header.stamp_ns), m.log_time_ns);
-                        frames.push(Frame::compressed(t, c.data)?);
-                    }
-                    TopicKind::RosImage => {
-                        let i = ros::Image::decode(&m.data).map_err(|e| e.to_string())?;
-                        let t = stamp_or(Some(i.header.stamp_ns), m.log_time_ns);
-                        frames.push(Frame::raw(
-                            t,
-                            i.width,
-                            i.height,
-                            &i.encoding,
-                            i.step,
-                            &i.data,
-                        )?);
-                    }
-                    TopicKind::FoxgloveCompressedImage | TopicKind::FoxgloveRawImage => {
-                        use crate::foxglove::FoxgloveImage;
-                        let image = crate::foxglove::decode_image(schema, encoding, &m.data)
-                            .map_err(|e| e.to_string())?;
-                        frames.push(match image {
-                            FoxgloveImage::Compressed { stamp_ns, data, .. } => {
-                                Frame::compressed(stamp_or(stamp_ns, m.log_time_ns), data)?
-                            }
-                            FoxgloveImage::Raw {
-                                stamp_ns,
-                                width,
-                                height,
-                                encoding,
-                                step,
-                                data,
-                            } => {
-                                let t = stamp_or(stamp_ns, m.log_time_ns);
-                                Frame::raw(t, width, height, &encoding, step, &data)?
-                            }
-                        });
-                    }
-                    TopicKind::RosOdometry => {
-                        let o = ros::Odometry::decode(&m.data).map_err(|e| e.to_string())?;
-                        poses.push((stamp_or(Some(o.header.stamp_ns), m.log_time_ns), o.pose));
-                    }
-                    TopicKind::RosPoseStamped => {
-                        let p = ros::PoseStamped::decode(&m.data).map_err(|e| e.to_string())?;
-                        poses.push((stamp_or(Some(p.header.stamp_ns), m.log_time_ns), p.pose));
-                    }
-                    TopicKind::FoxglovePoseInFrame => {
-                        let (stamp, p) = crate::foxglove::decode_pose(encoding, &m.data)
-                            .map_err(|e| e.to_string())?;
-                        poses.push((stamp_or(stamp, m.log_time_ns), p));
-                    }
-                    TopicKind::RosLaserScan => {
-                        let s = ros::LaserScan::decode(&m.data).map_err(|e| e.to_string())?;
-                        scans.push((stamp_or(Some(s.header.stamp_ns), m.log_time_ns), s.nearest()));
-                    }
-                    TopicKind::RosTwist | TopicKind::Other => {}
-                }
-                Ok(())
-            })();
-            match outcome {
-                Ok(()) => counts.used += 1,
-                Err(reason) => {
-                    counts.skipped += 1;
-                    // One reason per kind of fault, not per byte offset.
-                    let key = reason.split(": at byte").next().unwrap_or(&reason).to_string();
-                    *counts.reasons.entry(key).or_default() += 1;
-                }
-            }
-        }
-        for (topic, c) in &summary.topics {
-            if c.skipped > 0 {
-                let w = format!(
-                    "{topic}: {} of {} messages skipped ({:?})",
-                    c.skipped,
-                    c.skipped + c.used,
-                    c.reasons
-                );
-                tracing::warn!("{w}");
-                summary.warnings.push(w);
-            }
-        }
-        if frames.is_empty() {
-            return Err(IngestError::Topics(format!(
-                "image topic `{image_topic}` has no frame that decodes ({:?}); nothing was written",
-                summary.topics.get(&image_topic).map(|c| &c.reasons)
-            )));
-        }
-        frames.sort_by_key(|f| f.t_ns);
-        poses.sort_by_key(|p| p.0);
-        scans.sort_by_key(|s| s.0);
-        let pose_source = match pose_topic.as_deref().and_then(|t| kinds.get(t)).map(|k| k.0) {
-            Some(TopicKind::RosOdometry) => "odometry",
-            _ => "pose_stamped",
-        };
+        summary
+    }
+
+    /// `frames` (sorted) as rows numbered from `first`, with poses and collisions.
+    fn observation_rows(
+        &self,
+        topics: &Topics,
+        d: &Decoded,
+        frames: Vec<Frame>,
+        first: usize,
+        summary: &mut IngestSummary,
+    ) -> (Vec<ObservationRow>, Vec<FrameRef>) {
+        let run_id = summary.run_id.clone();
+        let poses = d.poses_of(topics.pose.as_ref());
+        let scans = d.scans_of(topics.scan.as_ref());
         let gap = (self.cfg.max_pose_gap_s * 1e9) as i64;
         let mut rows = Vec::with_capacity(frames.len());
-        for (i, f) in frames.into_iter().enumerate() {
-            let pose = pose_at(&poses, f.t_ns, gap);
+        let mut refs = Vec::with_capacity(frames.len());
+        for (k, f) in frames.into_iter().enumerate() {
+            let i = first + k;
+            let pose = pose_at(poses, f.t_ns, gap);
             match pose {
                 Some((_, true)) => summary.poses_exact += 1,
                 Some((_, false)) => summary.poses_interpolated += 1,
                 None => summary.poses_missing += 1,
             }
-            let k = scans.partition_point(|(ts, _)| *ts <= f.t_ns);
-            let collision = k
+            let j = scans.partition_point(|(ts, _)| *ts <= f.t_ns);
+            let collision = j
                 .checked_sub(1)
                 .map(|j| scans[j])
                 .filter(|(ts, _)| f.t_ns - ts <= gap)
                 .and_then(|(_, r)| r)
                 .is_some_and(|r| r < self.cfg.collision_range_m);
             summary.collisions += usize::from(collision);
+            let obs_id = format!("{run_id}-f{i:06}");
+            // The transition's timing keeps the nanoseconds the row's microseconds drop.
+            refs.push(FrameRef { obs_id: obs_id.clone(), t_ns: f.t_ns, collision });
             rows.push(ObservationRow {
-                obs_id: format!("{run_id}-f{i:06}"),
+                obs_id,
                 run_id: run_id.clone(),
                 episode_id: None,
                 step: i as i64,
@@ -429,7 +584,7 @@ impl IngestJob<'_> {
                 pose_y: pose.map(|(p, _)| p.y as f32),
                 pose_yaw: pose.map(|(p, _)| p.yaw as f32),
                 pose_source: match pose {
-                    Some((_, true)) => pose_source.into(),
+                    Some((_, true)) => topics.pose_source.into(),
                     Some((_, false)) => "interpolated".into(),
                     None => "none".into(),
                 },
@@ -441,21 +596,76 @@ impl IngestJob<'_> {
                 collision,
             });
         }
-        summary.frames = rows.len();
-        Ok((summary, rows, poses.last().map(|p| p.0)))
+        (rows, refs)
     }
 
-    /// Appends `rows`, then (with `with_run`) the `runs` row last.
+    /// The transitions from frame `i` to `i + 1` for `i` in `range` (none without a command
+    /// topic). The log is one episode (`episode_id` = the run); `done` on the pair that ends
+    /// it when `ends`. No goal was given, so `goal_id` is empty, `similarity` NaN and the
+    /// success and progress rewards zero; the step and collision rewards are the paper's.
+    fn transition_rows(
+        &self,
+        topics: &Topics,
+        d: &Decoded,
+        frames: &[FrameRef],
+        range: std::ops::Range<usize>,
+        ends: bool,
+        summary: &mut IngestSummary,
+    ) -> Vec<TransitionRow> {
+        let Some(commands) = d.commands_of(topics.command.as_ref()) else { return Vec::new() };
+        let timing = self.timing();
+        let run_id = summary.run_id.clone();
+        let mut out = Vec::with_capacity(range.len());
+        for i in range {
+            let (from, to) = (&frames[i], &frames[i + 1]);
+            let (action, clamped) = action_at(commands, from.t_ns, timing);
+            summary.actions_clamped += clamped;
+            let reward_step = -0.01;
+            let reward_collision = if to.collision { -0.1 } else { 0.0 };
+            out.push(TransitionRow {
+                transition_id: format!("{run_id}-t{i:06}"),
+                run_id: run_id.clone(),
+                episode_id: run_id.clone(),
+                step: i as i64,
+                obs_id: from.obs_id.clone(),
+                next_obs_id: to.obs_id.clone(),
+                goal_id: String::new(),
+                action: Waypoints(action),
+                stop: false,
+                reward: reward_step + reward_collision,
+                reward_success: 0.0,
+                reward_progress: 0.0,
+                reward_step,
+                reward_collision,
+                similarity: f32::NAN,
+                done: ends && i + 2 == frames.len(),
+                success: false,
+                collision: to.collision,
+                // Not a policy's action: what was recorded.
+                policy_version: -1,
+            });
+        }
+        summary.transitions += out.len();
+        out
+    }
+
+    /// Appends `rows`, then `transitions`, then (with `with_run`) the `runs` row last.
     async fn commit(
         &self,
         summary: &IngestSummary,
         rows: &[ObservationRow],
+        transitions: &[TransitionRow],
         with_run: bool,
     ) -> Result<(), IngestError> {
         let run_id = &summary.run_id;
         let ctx = WriteContext::new("ingest", format!("{run_id}/ingest")).with_params(&self.cfg);
-        self.lake.append(rows, &ctx).await?;
-        if with_run {
+        if !rows.is_empty() {
+            self.lake.append(rows, &ctx).await?;
+        }
+        if !transitions.is_empty() {
+            self.lake.append(transitions, &ctx).await?;
+        }
+        if with_run && let Some(first) = rows.first() {
             let config_json = serde_json::to_string(
                 &serde_json::json!({ "ingest": &self.cfg, "summary": summary }),
             )
@@ -465,7 +675,7 @@ impl IngestJob<'_> {
             let run = RunRow {
                 run_id: run_id.clone(),
                 kind: "ingest".into(),
-                started_at: rows[0].t,
+                started_at: first.t,
                 seed: 0,
                 config_json,
                 code_version: concat!("alldaynav-ingest ", env!("CARGO_PKG_VERSION")).into(),
@@ -475,5 +685,36 @@ impl IngestJob<'_> {
             self.lake.append(&[run], &ctx).await?;
         }
         Ok(())
+    }
+}
+
+fn no_frames(topics: &Topics, d: &Decoded) -> IngestError {
+    IngestError::Topics(format!(
+        "image topic `{}` has no frame that decodes ({:?}); nothing was written",
+        topics.image,
+        d.counts.get(&topics.image).map(|c| &c.reasons)
+    ))
+}
+
+/// Per-topic counts of the topics used, and a warning for each with skipped messages.
+fn finish_summary(summary: &mut IngestSummary, d: &Decoded, topics: &Topics, frames: usize) {
+    summary.frames = frames;
+    summary.topics = d
+        .counts
+        .iter()
+        .filter(|(t, _)| topics.uses(t))
+        .map(|(t, c)| (t.clone(), c.clone()))
+        .collect();
+    for (topic, c) in &summary.topics {
+        if c.skipped > 0 {
+            let w = format!(
+                "{topic}: {} of {} messages skipped ({:?})",
+                c.skipped,
+                c.skipped + c.used,
+                c.reasons
+            );
+            tracing::warn!("{w}");
+            summary.warnings.push(w);
+        }
     }
 }

@@ -1,15 +1,17 @@
 //! `alldaynav ingest`: robot logs (MCAP from ROS 2 or Foxglove) into lake runs, and `export
 //! mcap` back out. Decoders for ROS 2 CDR (`cdr`, `ros`) and the Foxglove schemas
-//! (`foxglove`), the MCAP reading and topic discovery (`read`), the ingest job
-//! (`ingest`) and the writer (`export`).
+//! (`foxglove`), the MCAP reading and topic discovery (`read`, also of a file still being
+//! written), velocity commands as actions (`commands`), the ingest job (`ingest`) and the
+//! writers (`export`, `lerobot`).
 //!
 //! An ingest is all or nothing: every file is read and every frame decoded before the first
-//! write; then the observations go in one commit and the `runs` row in a second, last, so a
-//! run that a crash cut between the two has no `runs` row and no job (`memory build`,
-//! queries by run) sees it; a re-ingest under the same name replaces nothing (the name is
+//! write; then the observations go in one commit, the transitions (from velocity commands,
+//! `commands`) in a second and the `runs` row in a third, last, so a run that a crash cut
+//! short has no `runs` row and no job (`memory build`, queries by run) sees it; a re-ingest under the same name replaces nothing (the name is
 //! refused while a `runs` row has it).
 
 pub mod cdr;
+pub mod commands;
 #[cfg(feature = "lake")]
 pub mod export;
 pub mod foxglove;
