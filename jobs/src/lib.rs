@@ -5,6 +5,7 @@
 //! reward, pretraining and CQL jobs.
 
 pub mod augment;
+pub mod cql;
 pub mod embedder_calibration;
 pub mod embedder_train;
 pub mod explore;
@@ -22,6 +23,7 @@ pub mod pretrain;
 pub mod pretrain_data;
 mod progress;
 pub mod retrieval_eval;
+pub mod reward;
 pub mod sample_lake;
 pub mod self_instruction;
 pub mod sim_episodes;

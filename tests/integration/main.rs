@@ -9,6 +9,7 @@ mod ingest;
 mod lake_api;
 mod models;
 mod pretrain;
+mod rl;
 mod s3;
 mod sample;
 mod sim;

@@ -92,6 +92,7 @@ pub enum Command {
     ///
     /// Example: alldaynav pretrain --from pretrain --steps 3000
     Pretrain(crate::policy_cmd::PretrainArgs),
+    Reward(crate::rl_cmd::RewardArgs),
     /// The pretraining image augmentations: with --show, writes a PNG grid (per frame: the
     /// original, each augmentation alone, random combinations) of renders of a generated
     /// training scene.
@@ -347,6 +348,9 @@ pub async fn run(cli: Cli) -> Result<()> {
         Command::Bench(BenchCommand::Embedder { embedder, batch, threads, rounds }) => {
             crate::models_cmd::bench(&embedder, batch, threads, rounds)
         }
+        Command::Train(crate::models_cmd::TrainCommand::Cql(args)) => {
+            crate::rl_cmd::train_cql(args, &uri).await
+        }
         Command::Train(cmd) => crate::models_cmd::train(cmd),
         Command::Eval(cmd) => crate::models_cmd::eval(cmd, &uri).await,
         Command::PretrainData { scenes, episodes, seed, prefix, config } => {
@@ -380,6 +384,7 @@ pub async fn run(cli: Cli) -> Result<()> {
             Ok(())
         }
         Command::Pretrain(args) => crate::policy_cmd::pretrain(args, &uri).await,
+        Command::Reward(args) => crate::rl_cmd::reward(args, &open(&uri).await?).await,
         Command::Augment { show, out, seed, frames } => augment_show(show, &out, seed, frames),
         Command::Heldout(cmd) => crate::goal_cmd::heldout(cmd).await,
         Command::Gallery(cmd) => crate::goal_cmd::gallery(cmd, &uri).await,

@@ -8,6 +8,7 @@ mod goal_cmd;
 mod ingest_cmd;
 mod models_cmd;
 mod policy_cmd;
+mod rl_cmd;
 mod sim_cmd;
 
 use std::process::ExitCode;

@@ -29,6 +29,13 @@ pub enum TrainCommand {
         #[arg(long)]
         quick: bool,
     },
+    /// Conservative Q-learning with behaviour cloning, offline, on exactly the transitions of
+    /// a lake snapshot (score them first with `alldaynav reward`); policy and critic
+    /// checkpoints go to the checkpoints table with the snapshot as lineage. The same seed
+    /// and snapshot give the same checkpoints.
+    ///
+    /// Example: alldaynav train cql --from scored --steps 200
+    Cql(crate::rl_cmd::CqlArgs),
 }
 
 #[derive(Debug, Subcommand)]
@@ -313,6 +320,8 @@ pub async fn memory(cmd: MemoryCommand, lake: &alldaynav_lake::Lake) -> Result<(
 
 pub fn train(cmd: TrainCommand) -> Result<()> {
     match cmd {
+        // Needs the lake and the runtime: `commands::run` sends it to `rl_cmd::train_cql`.
+        TrainCommand::Cql(_) => anyhow::bail!("`train cql` runs through rl_cmd::train_cql"),
         TrainCommand::Embedder { out, config, quick } => {
             let mut cfg: TrainEmbedderConfig = match &config {
                 Some(p) => serde_json::from_str(

@@ -204,6 +204,9 @@ pub struct PolicyOutput {
     pub waypoints: Tensor,
     /// [B]; stop when positive.
     pub stop_logit: Tensor,
+    /// [B, d]: the readout token's final state, what the action head reads (the CQL
+    /// critic's state features).
+    pub state: Tensor,
 }
 
 /// The visual encoders of a policy: frames [B, 3, H, W] in [0, 1] to per-token features
@@ -466,6 +469,7 @@ impl VlaPolicy {
         Ok(PolicyOutput {
             waypoints: out.narrow(1, 0, 3 * k)?.tanh()?.reshape((b, k, 3))?,
             stop_logit: out.narrow(1, 3 * k, 1)?.squeeze(1)?,
+            state: r,
         })
     }
 

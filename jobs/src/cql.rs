@@ -1,0 +1,853 @@
+//! `CqlJob`: conservative Q-learning with behaviour cloning on transitions of the lake
+//! (DESIGN.md section 4, "CQL"; the paper's optimiser), readable top to bottom as CORL's
+//! `cql.py` is.
+//!
+//! - **State** `s`: the policy's readout state (what its action head reads) for the goal
+//!   image, the current frame and the `history` frames before it; the critic sees it without
+//!   gradient. **Action** `a`: the 24 normalised waypoint floats and the stop decision as a
+//!   25th in [-1, 1] (+1 stop), so the critic can credit the stop that earns the success
+//!   reward.
+//! - **Critic** `Q(s, a)`: a `critic_layers`-layer ReLU MLP on `[s; a]`, with an EMA target
+//!   (`tau`). TD target `r + gamma (1 - done) Q_target(s', pi(s'))`.
+//! - **Conservative term** (CQL(H) with importance sampling, as CORL and d3rlpy do it):
+//!   `alpha * (logsumexp_j [Q(s, a_j) - log mu(a_j)] - log 2n - Q(s, a_data))` over `n`
+//!   uniform actions on [-1, 1]^25 (density 2^-25) and `n` policy actions `pi(s) + N(0,
+//!   sigma)` (clamped, Gaussian density), pushing Q down off the data and up on it.
+//! - **Policy loss**: `-Q(s, pi(s)) + bc_weight * BC`, BC the squared error to the data action
+//!   on transitions of successful episodes only (the paper's 0.1 * BC); only the policy's
+//!   parameters step on it.
+//!
+//! Batches come from the lake: the transitions of a snapshot (`from`, a tag or a lake
+//! version), a group of episodes at a time read by `episode_id IN (...)` with their frames
+//! and goal images, `batch` transitions drawn uniformly per step from the step's own RNG, so
+//! the same seed and snapshot give the same checkpoints. Rewards must be in the transitions
+//! (`alldaynav reward --run R` scores a run). Checkpoints: the policy (`kind = policy`) and
+//! the critic (`kind = critic`) as safetensors in the checkpoints table, with the snapshot's
+//! table versions as lineage and the resolved config and losses in `metrics_json`.
+
+use std::collections::{BTreeMap, BTreeSet};
+use std::path::PathBuf;
+use std::time::Instant;
+
+use alldaynav_lake::{AsOf, Lake, Scan, Snapshot, WriteContext};
+use alldaynav_models::policy::{MASKED, PolicyConfig, VlaPolicy, image_tensor};
+use alldaynav_schemas::{CheckpointRow, RunRow, TransitionRow};
+use candle_core::{D, DType, Device, Module, Tensor};
+use candle_nn::{Linear, VarBuilder, VarMap, linear};
+use image::RgbImage;
+use rand::seq::SliceRandom;
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use serde::{Deserialize, Serialize};
+use tracing::info;
+
+use crate::JobError;
+use crate::files::io_error;
+use crate::optim::{AdamWSettings, AdamWState};
+
+/// Every hyperparameter of a CQL run.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct CqlConfig {
+    /// Root seed: critic weights, episode order, batches, proposal actions.
+    pub seed: u64,
+    /// The lake snapshot to train on: a tag, or a lake version.
+    pub from: String,
+    /// Runs whose transitions to use (empty: every run with scored transitions).
+    pub runs: Vec<String>,
+    /// Checkpoints and rows are under this run id.
+    pub run_id: String,
+    /// Gradient steps (one critic and one policy update each).
+    pub steps: u64,
+    /// Transitions per batch.
+    pub batch: usize,
+    /// History frames before the current one that the policy attends to (at most its
+    /// window; fewer than the 64 it can take, to keep a step affordable on 2 cores).
+    pub history: usize,
+    pub gamma: f64,
+    /// Weight of the conservative term (the paper's 5.0).
+    pub alpha: f64,
+    /// EMA rate of the target critic.
+    pub tau: f64,
+    /// Proposal actions per kind (uniform, policy) for the logsumexp (CORL's 10).
+    pub proposal_actions: usize,
+    /// Std of the Gaussian around the policy's action for the policy proposal.
+    pub policy_noise: f64,
+    /// Weight of behaviour cloning in the policy loss (the paper's 0.1).
+    pub bc_weight: f64,
+    pub critic_hidden: usize,
+    pub critic_layers: usize,
+    pub critic_lr: f64,
+    pub policy_lr: f64,
+    pub optimiser: AdamWSettings,
+    pub episodes_per_group: usize,
+    pub steps_per_group: u64,
+    pub checkpoint_every: u64,
+    /// The policy to start from: a policy checkpoint id of the lake, a safetensors path, or
+    /// (null) the shipped pretrained tiny policy.
+    pub init_from: Option<String>,
+}
+
+impl Default for CqlConfig {
+    fn default() -> Self {
+        Self {
+            seed: 11,
+            from: "latest".into(),
+            runs: Vec::new(),
+            run_id: "cql".into(),
+            steps: 200,
+            batch: 32,
+            history: 8,
+            gamma: 0.99,
+            alpha: 5.0,
+            tau: 0.005,
+            proposal_actions: 10,
+            policy_noise: 0.1,
+            bc_weight: 0.1,
+            critic_hidden: 256,
+            critic_layers: 4,
+            critic_lr: 3e-4,
+            policy_lr: 1e-5,
+            optimiser: AdamWSettings::default(),
+            episodes_per_group: 32,
+            steps_per_group: 20,
+            checkpoint_every: 100,
+            init_from: None,
+        }
+    }
+}
+
+/// Action width: 24 waypoint floats and the stop.
+pub const ACTION_DIM: usize = 25;
+
+/// The critic: `layers` Linear layers, ReLU between, one output.
+#[derive(Debug, Clone)]
+pub struct Critic {
+    layers: Vec<Linear>,
+}
+
+impl Critic {
+    /// Parameter names `l0.weight`, `l0.bias`, ... (the fast MLP's and candle's).
+    pub fn new(
+        input: usize,
+        hidden: usize,
+        layers: usize,
+        vb: VarBuilder<'_>,
+    ) -> candle_core::Result<Self> {
+        let n = layers.max(2);
+        let layers = (0..n)
+            .map(|i| {
+                let (i_dim, o_dim) =
+                    (if i == 0 { input } else { hidden }, if i + 1 == n { 1 } else { hidden });
+                linear(i_dim, o_dim, vb.pp(format!("l{i}")))
+            })
+            .collect::<candle_core::Result<Vec<_>>>()?;
+        Ok(Self { layers })
+    }
+
+    /// Q for `state` [N, d] and `action` [N, 25]: [N].
+    pub fn q(&self, state: &Tensor, action: &Tensor) -> candle_core::Result<Tensor> {
+        let mut x = Tensor::cat(&[state, action], 1)?;
+        let last = self.layers.len() - 1;
+        for (i, l) in self.layers.iter().enumerate() {
+            x = l.forward(&x)?;
+            if i < last {
+                x = x.relu()?;
+            }
+        }
+        x.squeeze(1)
+    }
+}
+
+/// One loss record.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct CqlLoss {
+    pub step: u64,
+    pub critic: f32,
+    pub td: f32,
+    pub conservative: f32,
+    pub policy: f32,
+    pub bc: f32,
+    pub q_data: f32,
+}
+
+/// What a run did.
+#[derive(Debug, Clone, Serialize)]
+pub struct CqlSummary {
+    pub run_id: String,
+    pub steps: u64,
+    pub transitions: usize,
+    pub seconds: f64,
+    pub policy_checkpoint: String,
+    pub critic_checkpoint: String,
+    pub policy_path: PathBuf,
+    pub trained_from: Vec<String>,
+    pub last: Option<CqlLoss>,
+}
+
+/// `alldaynav train cql --from TAG|VERSION`.
+pub struct CqlJob {
+    pub config: CqlConfig,
+    /// Where checkpoint files go, and the prefix their `path` column gets.
+    pub files: PathBuf,
+    pub path_prefix: String,
+    /// The repository's shipped policy folder (the default start).
+    pub shipped_policy: PathBuf,
+    pub device: Device,
+}
+
+/// One episode of the current group: frames by step, goal images, its transitions.
+struct EpisodeData {
+    frames: BTreeMap<i64, RgbImage>,
+    transitions: Vec<TransitionRow>,
+    successful: bool,
+}
+
+fn quote_list<'s>(ids: impl IntoIterator<Item = &'s String>) -> String {
+    ids.into_iter().map(|i| format!("'{}'", i.replace('\'', "''"))).collect::<Vec<_>>().join(", ")
+}
+
+fn step_rng(seed: u64, step: u64) -> ChaCha8Rng {
+    ChaCha8Rng::seed_from_u64(seed ^ 0xC0_1E ^ step.wrapping_mul(0x9E37_79B9_7F4A_7C15))
+}
+
+/// The data action: 24 waypoint floats and the stop as +-1.
+fn data_action(t: &TransitionRow) -> [f32; ACTION_DIM] {
+    let mut a = [0.0; ACTION_DIM];
+    a[..24].copy_from_slice(&t.action.0);
+    a[24] = if t.stop { 1.0 } else { -1.0 };
+    a
+}
+
+impl CqlJob {
+    pub async fn run(&self, lake: &Lake) -> Result<CqlSummary, JobError> {
+        let cfg = &self.config;
+        let dev = &self.device;
+        if cfg.batch == 0
+            || cfg.steps == 0
+            || cfg.episodes_per_group == 0
+            || cfg.steps_per_group == 0
+        {
+            return Err(JobError::Config(
+                "cql: steps, batch, episodes_per_group and steps_per_group must be at least 1"
+                    .into(),
+            ));
+        }
+        let snap = lake.resolve(&AsOf::parse(&cfg.from)).await?;
+        let trained_from: Vec<String> =
+            ["runs", "episodes", "observations", "transitions", "memory", "gallery"]
+                .iter()
+                .map(|t| format!("{t}@{}", snap.versions[*t]))
+                .collect();
+        let transitions = self.transitions(lake, &snap).await?;
+        let mut episodes: Vec<String> = transitions
+            .iter()
+            .map(|t| t.episode_id.clone())
+            .collect::<BTreeSet<_>>()
+            .into_iter()
+            .collect();
+        episodes.sort();
+        std::fs::create_dir_all(&self.files).map_err(|e| io_error(&self.files, e))?;
+
+        // The policy, from the pretrained weights; the critic and its target from the seed.
+        let (policy_vars, policy) = self.load_policy(lake).await?;
+        if cfg.history > policy.config().history_window {
+            return Err(JobError::Config(format!(
+                "cql: history {} is more than the policy's window {}",
+                cfg.history,
+                policy.config().history_window
+            )));
+        }
+        let d = policy.config().d_model;
+        let critic_vars = VarMap::new();
+        let critic = Critic::new(
+            d + ACTION_DIM,
+            cfg.critic_hidden,
+            cfg.critic_layers,
+            VarBuilder::from_varmap(&critic_vars, DType::F32, dev),
+        )?;
+        alldaynav_models::tiny::randomise(&critic_vars, cfg.seed, &[])?;
+        let target_vars = VarMap::new();
+        let target = Critic::new(
+            d + ACTION_DIM,
+            cfg.critic_hidden,
+            cfg.critic_layers,
+            VarBuilder::from_varmap(&target_vars, DType::F32, dev),
+        )?;
+        copy_vars(&critic_vars, &target_vars, 1.0)?;
+        let mut critic_opt = AdamWState::new(&critic_vars, cfg.optimiser.clone())?;
+        let mut policy_opt = AdamWState::new(&policy_vars, cfg.optimiser.clone())?;
+
+        lake.append(
+            &[RunRow {
+                run_id: cfg.run_id.clone(),
+                kind: "train".into(),
+                started_at: alldaynav_lake::now_micros(),
+                seed: cfg.seed as i64,
+                config_json: serde_json::to_string(cfg)?,
+                code_version: env!("CARGO_PKG_VERSION").into(),
+                scene: None,
+                source: format!("lake:{}", cfg.from),
+            }],
+            &WriteContext::new("cql", &cfg.run_id).reading(&snap, &[]),
+        )
+        .await?;
+
+        let bar = crate::progress::bar(cfg.steps, "CQL (gradient steps)");
+        let t0 = Instant::now();
+        let mut losses: Vec<CqlLoss> = Vec::new();
+        let mut group: Option<(u64, Vec<EpisodeData>)> = None;
+        let mut last_ckpt = None;
+        for step in 0..cfg.steps {
+            let g = step / cfg.steps_per_group;
+            if group.as_ref().map(|(k, _)| *k) != Some(g) {
+                let ids = self.group_ids(&episodes, g);
+                group = Some((g, self.load_group(lake, &snap, &transitions, &ids).await?));
+            }
+            let data = &group.as_ref().expect("loaded").1;
+            let mut rng = step_rng(cfg.seed, step);
+            let batch = self.batch(&policy, data, &mut rng)?;
+
+            // Critic: TD error to the EMA target, plus the conservative term.
+            let s = batch.state.detach();
+            let q_data = critic.q(&s, &batch.action)?;
+            let q_next = target.q(&batch.next_state, &batch.next_action)?.detach();
+            let not_done = (1.0 - &batch.done)?;
+            let y = (&batch.reward + ((not_done * q_next)? * cfg.gamma)?)?;
+            let td = (&q_data - &y)?.sqr()?.mean_all()?;
+            let lse =
+                self.logsumexp_proposals(&critic, &s, &batch.policy_action.detach(), &mut rng)?;
+            let conservative = ((&lse - &q_data)?.mean_all()? * cfg.alpha)?;
+            let critic_loss = (&td + &conservative)?;
+            critic_opt.update(&critic_loss.backward()?, cfg.critic_lr)?;
+
+            // Policy: up the critic's hill, held near the successful data.
+            let q_pi = critic.q(&s, &batch.policy_action)?;
+            let err = (&batch.policy_action - &batch.action)?.sqr()?.mean(1)?;
+            let bc = (err * &batch.successful)?.sum_all()? / batch.n_successful.max(1.0);
+            let bc = bc?;
+            let policy_loss = ((q_pi.mean_all()?.neg()?) + (&bc * cfg.bc_weight)?)?;
+            policy_opt.update(&policy_loss.backward()?, cfg.policy_lr)?;
+            copy_vars(&critic_vars, &target_vars, cfg.tau)?;
+
+            let point = CqlLoss {
+                step: step + 1,
+                critic: critic_loss.to_scalar()?,
+                td: td.to_scalar()?,
+                conservative: conservative.to_scalar()?,
+                policy: policy_loss.to_scalar()?,
+                bc: bc.to_scalar()?,
+                q_data: q_data.mean_all()?.to_scalar()?,
+            };
+            losses.push(point);
+            bar.set_message(format!(
+                "td {:.3} cql {:.3} Q {:.2}",
+                point.td, point.conservative, point.q_data
+            ));
+            bar.inc(1);
+            if (step + 1) % cfg.checkpoint_every == 0 || step + 1 == cfg.steps {
+                last_ckpt = Some(
+                    self.checkpoint(
+                        lake,
+                        &snap,
+                        &policy_vars,
+                        &critic_vars,
+                        &losses,
+                        step + 1,
+                        &trained_from,
+                    )
+                    .await?,
+                );
+            }
+        }
+        bar.finish_and_clear();
+        let (policy_checkpoint, critic_checkpoint, policy_path) = last_ckpt.expect("steps >= 1");
+        Ok(CqlSummary {
+            run_id: cfg.run_id.clone(),
+            steps: cfg.steps,
+            transitions: transitions.len(),
+            seconds: t0.elapsed().as_secs_f64(),
+            policy_checkpoint,
+            critic_checkpoint,
+            policy_path,
+            trained_from,
+            last: losses.last().copied(),
+        })
+    }
+
+    /// The snapshot's transitions of the chosen runs, with a goal image; refused when none
+    /// carries a reward (they were never scored).
+    async fn transitions(
+        &self,
+        lake: &Lake,
+        snap: &Snapshot,
+    ) -> Result<Vec<TransitionRow>, JobError> {
+        let cfg = &self.config;
+        let mut filter = "goal_id <> ''".to_string();
+        if !cfg.runs.is_empty() {
+            filter = format!("{filter} AND run_id IN ({})", quote_list(&cfg.runs));
+        }
+        let mut trs: Vec<TransitionRow> =
+            lake.read(Some(snap.versions["transitions"]), &Scan::default().filter(filter)).await?;
+        trs.sort_by(|a, b| a.transition_id.cmp(&b.transition_id));
+        if trs.is_empty() {
+            return Err(JobError::Config(format!(
+                "the snapshot `{}` has no transitions with a goal image{}",
+                cfg.from,
+                if cfg.runs.is_empty() {
+                    String::new()
+                } else {
+                    format!(" in runs {}", cfg.runs.join(", "))
+                }
+            )));
+        }
+        if trs.iter().all(|t| t.reward == 0.0) {
+            let runs: BTreeSet<&str> = trs.iter().map(|t| t.run_id.as_str()).collect();
+            return Err(JobError::Config(format!(
+                "the transitions of {} carry no rewards: score them with `alldaynav reward --run R`, tag the lake, and train from that tag",
+                runs.into_iter().collect::<Vec<_>>().join(", ")
+            )));
+        }
+        Ok(trs)
+    }
+
+    async fn load_policy(&self, lake: &Lake) -> Result<(VarMap, VlaPolicy), JobError> {
+        let (cfg_path, weights) = match &self.config.init_from {
+            None => (
+                self.shipped_policy.join("config.json"),
+                self.shipped_policy.join("model.safetensors"),
+            ),
+            Some(id) => {
+                let rows: Vec<CheckpointRow> = lake
+                    .read(
+                        None,
+                        &Scan::default().filter(format!(
+                            "checkpoint_id = '{}' AND kind = 'policy'",
+                            id.replace('\'', "''")
+                        )),
+                    )
+                    .await?;
+                let w = match rows.first() {
+                    Some(r) => self.resolve_path(&r.path),
+                    None => PathBuf::from(id),
+                };
+                (w.with_file_name("config.json"), w)
+            }
+        };
+        if !weights.is_file() {
+            return Err(JobError::Config(format!(
+                "cql: no policy weights at {} (init_from: a policy checkpoint id of the lake, a safetensors path, or the shipped folder)",
+                weights.display()
+            )));
+        }
+        // A checkpoint of ours has no config.json beside it: the tiny default then.
+        let pc: PolicyConfig = match std::fs::read_to_string(&cfg_path) {
+            Ok(s) => serde_json::from_str(&s)?,
+            Err(_) => PolicyConfig::default(),
+        };
+        let vars = VarMap::new();
+        let policy = VlaPolicy::new(&pc, VarBuilder::from_varmap(&vars, DType::F32, &self.device))?;
+        vars.clone().load(&weights)?;
+        Ok((vars, policy))
+    }
+
+    fn resolve_path(&self, p: &str) -> PathBuf {
+        match p.strip_prefix(&self.path_prefix) {
+            Some(rest) if !self.path_prefix.is_empty() => self.files.join(rest),
+            _ => PathBuf::from(p),
+        }
+    }
+
+    /// Which episodes group `g` holds (the order reshuffled each pass).
+    fn group_ids(&self, episodes: &[String], g: u64) -> Vec<String> {
+        let per = self.config.episodes_per_group.min(episodes.len()).max(1);
+        let groups = episodes.len().div_ceil(per) as u64;
+        let (pass, k) = (g / groups, (g % groups) as usize);
+        let mut order = episodes.to_vec();
+        order.shuffle(&mut ChaCha8Rng::seed_from_u64(self.config.seed ^ ((pass + 1) << 24)));
+        order.into_iter().skip(k * per).take(per).collect()
+    }
+
+    /// A group's frames and goal images from the snapshot.
+    async fn load_group(
+        &self,
+        lake: &Lake,
+        snap: &Snapshot,
+        transitions: &[TransitionRow],
+        ids: &[String],
+    ) -> Result<Vec<EpisodeData>, JobError> {
+        let wanted: BTreeSet<&String> = ids.iter().collect();
+        let mut by_ep: BTreeMap<String, EpisodeData> = BTreeMap::new();
+        for t in transitions.iter().filter(|t| wanted.contains(&t.episode_id)) {
+            let e = by_ep.entry(t.episode_id.clone()).or_insert_with(|| EpisodeData {
+                frames: BTreeMap::new(),
+                transitions: Vec::new(),
+                successful: false,
+            });
+            e.successful |= t.success;
+            e.transitions.push(t.clone());
+        }
+        let obs_filter = format!("episode_id IN ({})", quote_list(ids));
+        let obs: Vec<alldaynav_schemas::ObservationRow> = lake
+            .read(Some(snap.versions["observations"]), &Scan::default().filter(obs_filter))
+            .await?;
+        let goals: BTreeSet<String> =
+            by_ep.values().flat_map(|e| e.transitions.iter().map(|t| t.goal_id.clone())).collect();
+        let mut images = crate::reward::images_by_id(lake, snap, &obs, &goals).await?;
+        for o in obs.into_iter().filter(|o| o.step >= 0) {
+            let Some(ep) = o.episode_id.as_ref().and_then(|e| by_ep.get_mut(e)) else { continue };
+            let img = image::load_from_memory(&o.image)
+                .map_err(|e| JobError::Image(format!("observation {}: {e}", o.obs_id)))?
+                .to_rgb8();
+            ep.frames.insert(o.step, img);
+        }
+        let mut out = Vec::new();
+        for (_, mut e) in by_ep {
+            e.transitions
+                .retain(|t| e.frames.contains_key(&t.step) && e.frames.contains_key(&(t.step + 1)));
+            for t in &e.transitions {
+                if let Some(img) = images.remove(&t.goal_id) {
+                    e.frames.insert(goal_key(&t.goal_id), img);
+                }
+            }
+            if !e.transitions.is_empty() {
+                out.push(e);
+            }
+        }
+        Ok(out)
+    }
+
+    /// Draws a batch and runs the policy on it: the states and actions of the losses.
+    fn batch(
+        &self,
+        policy: &VlaPolicy,
+        data: &[EpisodeData],
+        rng: &mut ChaCha8Rng,
+    ) -> Result<Batch, JobError> {
+        let cfg = &self.config;
+        let dev = &self.device;
+        let pc = policy.config();
+        let all: Vec<(usize, usize)> = data
+            .iter()
+            .enumerate()
+            .flat_map(|(e, d)| (0..d.transitions.len()).map(move |i| (e, i)))
+            .collect();
+        if all.is_empty() {
+            return Err(JobError::Config(
+                "cql: a group of episodes has no usable transitions".into(),
+            ));
+        }
+        let picks: Vec<(usize, usize)> =
+            (0..cfg.batch).map(|_| all[rng.random_range(0..all.len())]).collect();
+        // Frames to encode: each sample's goal, current and next frame, and the history of both.
+        let mut keys: Vec<(usize, i64)> = Vec::new();
+        let mut index: BTreeMap<(usize, i64), usize> = BTreeMap::new();
+        let mut slot = |k: (usize, i64), keys: &mut Vec<(usize, i64)>| -> usize {
+            *index.entry(k).or_insert_with(|| {
+                keys.push(k);
+                keys.len() - 1
+            })
+        };
+        struct Sample {
+            goal: usize,
+            current: usize,
+            next: usize,
+            history: Vec<(usize, usize)>,
+            next_history: Vec<(usize, usize)>,
+        }
+        let mut samples = Vec::with_capacity(picks.len());
+        let hist =
+            |e: usize,
+             step: i64,
+             keys: &mut Vec<(usize, i64)>,
+             slot: &mut dyn FnMut((usize, i64), &mut Vec<(usize, i64)>) -> usize| {
+                let from = (step - cfg.history as i64).max(0);
+                (from..step)
+                    .filter(|s| data[e].frames.contains_key(s))
+                    .map(|s| (slot((e, s), keys), (step - s) as usize))
+                    .collect::<Vec<_>>()
+            };
+        for &(e, i) in &picks {
+            let t = &data[e].transitions[i];
+            let goal = slot((e, goal_key(&t.goal_id)), &mut keys);
+            let current = slot((e, t.step), &mut keys);
+            let next = slot((e, t.step + 1), &mut keys);
+            let history = hist(e, t.step, &mut keys, &mut slot);
+            let next_history = hist(e, t.step + 1, &mut keys, &mut slot);
+            samples.push(Sample { goal, current, next, history, next_history });
+        }
+        let imgs = keys
+            .iter()
+            .map(|(e, s)| image_tensor(&data[*e].frames[s], pc, dev))
+            .collect::<candle_core::Result<Vec<_>>>()?;
+        let tokens = policy.encode_frames(&Tensor::cat(&imgs, 0)?)?;
+        let pooled = policy.pool_history(&tokens.detach())?;
+        let d = pc.d_model;
+        let pick = |ix: Vec<u32>, t: &Tensor| -> candle_core::Result<Tensor> {
+            let n = ix.len();
+            t.index_select(&Tensor::from_vec(ix, n, dev)?, 0)
+        };
+        let history =
+            |hs: Vec<&Vec<(usize, usize)>>| -> candle_core::Result<Option<(Tensor, Tensor)>> {
+                let hmax = hs.iter().map(|h| h.len()).max().unwrap_or(0);
+                if hmax == 0 {
+                    return Ok(None);
+                }
+                let b = hs.len();
+                let (mut hidx, mut hbias) =
+                    (Vec::with_capacity(b * hmax * 4), Vec::with_capacity(b * hmax * 4));
+                for h in hs {
+                    for _ in 0..hmax - h.len() {
+                        hidx.extend([0u32; 4]);
+                        hbias.extend([MASKED; 4]);
+                    }
+                    for (f, age) in h {
+                        hidx.extend((0..4).map(|q| (f * 4 + q) as u32));
+                        hbias.extend([policy.decay(*age); 4]);
+                    }
+                }
+                let flat = pooled.reshape((pooled.dim(0)? * 4, d))?;
+                let h = pick(hidx, &flat)?.reshape((b, hmax * 4, d))?;
+                Ok(Some((h, Tensor::from_vec(hbias, (b, hmax * 4), dev)?)))
+            };
+        let goal = pick(samples.iter().map(|s| s.goal as u32).collect(), &tokens)?;
+        let current = pick(samples.iter().map(|s| s.current as u32).collect(), &tokens)?;
+        let next = pick(samples.iter().map(|s| s.next as u32).collect(), &tokens)?.detach();
+        let h = history(samples.iter().map(|s| &s.history).collect())?;
+        let out = policy.forward_batch(&goal, &current, h.as_ref().map(|(a, b)| (a, b)))?;
+        let nh = history(samples.iter().map(|s| &s.next_history).collect())?;
+        let next_out =
+            policy.forward_batch(&goal.detach(), &next, nh.as_ref().map(|(a, b)| (a, b)))?;
+        let b = samples.len();
+        let as_action =
+            |o: &alldaynav_models::policy::PolicyOutput| -> candle_core::Result<Tensor> {
+                Tensor::cat(&[o.waypoints.reshape((b, 24))?, o.stop_logit.tanh()?.unsqueeze(1)?], 1)
+            };
+        let rows: Vec<&TransitionRow> =
+            picks.iter().map(|&(e, i)| &data[e].transitions[i]).collect();
+        let action: Vec<f32> = rows.iter().flat_map(|t| data_action(t)).collect();
+        let successful: Vec<f32> =
+            picks.iter().map(|&(e, _)| if data[e].successful { 1.0 } else { 0.0 }).collect();
+        let n_successful = successful.iter().sum::<f32>() as f64;
+        Ok(Batch {
+            state: out.state.clone(),
+            policy_action: as_action(&out)?,
+            next_state: next_out.state.detach(),
+            next_action: as_action(&next_out)?.detach(),
+            action: Tensor::from_vec(action, (b, ACTION_DIM), dev)?,
+            reward: Tensor::from_vec(rows.iter().map(|t| t.reward).collect::<Vec<_>>(), b, dev)?,
+            done: Tensor::from_vec(
+                rows.iter().map(|t| if t.done { 1.0f32 } else { 0.0 }).collect::<Vec<_>>(),
+                b,
+                dev,
+            )?,
+            successful: Tensor::from_vec(successful, b, dev)?,
+            n_successful,
+        })
+    }
+
+    /// `logsumexp_j [Q(s, a_j) - log mu(a_j)] - log 2n` over `n` uniform and `n` Gaussian
+    /// proposals around the policy's action: [B].
+    fn logsumexp_proposals(
+        &self,
+        critic: &Critic,
+        s: &Tensor,
+        pi: &Tensor,
+        rng: &mut ChaCha8Rng,
+    ) -> Result<Tensor, JobError> {
+        let cfg = &self.config;
+        let (b, d) = s.dims2()?;
+        let n = cfg.proposal_actions.max(1);
+        let dev = s.device();
+        let uniform: Vec<f32> =
+            (0..b * n * ACTION_DIM).map(|_| rng.random_range(-1.0f32..=1.0)).collect();
+        let noise: Vec<f32> = (0..b * n * ACTION_DIM).map(|_| standard_normal(rng)).collect();
+        let uniform = Tensor::from_vec(uniform, (b * n, ACTION_DIM), dev)?;
+        let noise = Tensor::from_vec(noise, (b, n, ACTION_DIM), dev)?;
+        let sigma = cfg.policy_noise;
+        let around = pi
+            .unsqueeze(1)?
+            .broadcast_add(&(&noise * sigma)?)?
+            .clamp(-1.0, 1.0)?
+            .reshape((b * n, ACTION_DIM))?;
+        let s_rep = s.unsqueeze(1)?.repeat((1, n, 1))?.reshape((b * n, d))?;
+        let q_u = critic.q(&s_rep, &uniform)?.reshape((b, n))?;
+        let q_p = critic.q(&s_rep, &around)?.reshape((b, n))?;
+        // log densities: uniform 2^-25; the Gaussian's at the drawn noise (the clamp ignored).
+        let log_u = -(ACTION_DIM as f64) * std::f64::consts::LN_2;
+        let log_p = ((noise.sqr()?.sum(D::Minus1)? * -0.5)?
+            - (ACTION_DIM as f64) * (sigma.ln() + 0.5 * (2.0 * std::f64::consts::PI).ln()))?;
+        let all = Tensor::cat(&[(q_u - log_u)?, (q_p - log_p)?], 1)?;
+        let m = all.max_keepdim(1)?.detach();
+        let lse = (all.broadcast_sub(&m)?.exp()?.sum(1)?.log()? + m.squeeze(1)?)?;
+        Ok((lse - ((2 * n) as f64).ln())?)
+    }
+
+    #[allow(clippy::too_many_arguments)]
+    async fn checkpoint(
+        &self,
+        lake: &Lake,
+        snap: &Snapshot,
+        policy: &VarMap,
+        critic: &VarMap,
+        losses: &[CqlLoss],
+        step: u64,
+        trained_from: &[String],
+    ) -> Result<(String, String, PathBuf), JobError> {
+        let cfg = &self.config;
+        let metrics = serde_json::to_string(&serde_json::json!({
+            "lake_version": snap.lake_version,
+            "from": cfg.from,
+            "config": cfg,
+            "losses": losses,
+        }))?;
+        let mut rows = Vec::new();
+        let mut out = Vec::new();
+        for (kind, vars) in [("policy", policy), ("critic", critic)] {
+            let id = if kind == "policy" {
+                format!("{}-s{step:06}", cfg.run_id)
+            } else {
+                format!("{}-critic-s{step:06}", cfg.run_id)
+            };
+            let file = format!("{id}.safetensors");
+            let path = self.files.join(&file);
+            vars.save(&path)?;
+            rows.push(CheckpointRow {
+                checkpoint_id: id.clone(),
+                run_id: cfg.run_id.clone(),
+                kind: kind.into(),
+                version: (step / cfg.checkpoint_every.max(1)) as i64,
+                path: format!("{}{file}", self.path_prefix),
+                trained_from: trained_from.to_vec(),
+                train_step: step as i64,
+                metrics_json: metrics.clone(),
+                created_at: alldaynav_lake::now_micros(),
+            });
+            out.push((id, path));
+        }
+        lake.append(
+            &rows,
+            &WriteContext::new("cql", &cfg.run_id)
+                .reading(
+                    snap,
+                    &["runs", "episodes", "observations", "transitions", "memory", "gallery"],
+                )
+                .with_params(cfg),
+        )
+        .await?;
+        info!(step, checkpoint = %out[0].0, "CQL checkpoints");
+        let (critic_id, _) = out.pop().expect("two");
+        let (policy_id, policy_path) = out.pop().expect("two");
+        Ok((policy_id, critic_id, policy_path))
+    }
+}
+
+/// A standard normal draw (Box-Muller).
+fn standard_normal(rng: &mut ChaCha8Rng) -> f32 {
+    let u1: f64 = rng.random_range(f64::EPSILON..1.0);
+    let u2: f64 = rng.random();
+    ((-2.0 * u1.ln()).sqrt() * (std::f64::consts::TAU * u2).cos()) as f32
+}
+
+/// Goal images live beside an episode's frames under negative keys (frames are steps >= 0).
+fn goal_key(goal_id: &str) -> i64 {
+    // A stable hash of the id, kept negative.
+    let h = goal_id
+        .bytes()
+        .fold(0xcbf2_9ce4_8422_2325u64, |h, b| (h ^ b as u64).wrapping_mul(0x100_0000_01b3));
+    -1 - (h >> 2) as i64
+}
+
+struct Batch {
+    /// [B, d] with gradient (the policy's readout).
+    state: Tensor,
+    /// [B, 25] with gradient.
+    policy_action: Tensor,
+    next_state: Tensor,
+    next_action: Tensor,
+    action: Tensor,
+    reward: Tensor,
+    done: Tensor,
+    successful: Tensor,
+    n_successful: f64,
+}
+
+/// `to = (1 - tau) to + tau from`, variable by variable (tau 1: a copy).
+fn copy_vars(from: &VarMap, to: &VarMap, tau: f64) -> Result<(), JobError> {
+    let src = from.data().lock().map_err(|_| JobError::Config("var map poisoned".into()))?;
+    let dst = to.data().lock().map_err(|_| JobError::Config("var map poisoned".into()))?;
+    for (name, v) in dst.iter() {
+        let s = src
+            .get(name)
+            .ok_or_else(|| JobError::Config(format!("critic parameter {name} missing")))?;
+        let next = if tau >= 1.0 {
+            s.as_tensor().clone()
+        } else {
+            ((v.as_tensor() * (1.0 - tau))? + (s.as_tensor() * tau)?)?
+        };
+        v.set(&next.detach())?;
+    }
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// With a constant critic `Q = c`, the importance-sampled logsumexp is exactly
+    /// `log(n e^(c + 25 ln 2) + sum_j e^(c - log p_j)) - log 2n`: at least
+    /// `c + 25 ln 2 - ln 2` (the uniform half alone), finite at 25 dimensions, and the same for
+    /// the same seed.
+    #[test]
+    fn logsumexp_proposals_is_finite_weighted_and_seeded() {
+        let dev = Device::Cpu;
+        let job = CqlJob {
+            config: CqlConfig { proposal_actions: 10, ..Default::default() },
+            files: PathBuf::new(),
+            path_prefix: String::new(),
+            shipped_policy: PathBuf::new(),
+            device: dev.clone(),
+        };
+        let vars = VarMap::new();
+        let critic =
+            Critic::new(4 + ACTION_DIM, 16, 3, VarBuilder::from_varmap(&vars, DType::F32, &dev))
+                .unwrap();
+        let c = 1.5f32;
+        for (name, v) in vars.data().lock().unwrap().iter() {
+            let z = v.as_tensor().zeros_like().unwrap();
+            let z = if name == "l2.bias" { (z + c as f64).unwrap() } else { z };
+            v.set(&z).unwrap();
+        }
+        let s = Tensor::zeros((2, 4), DType::F32, &dev).unwrap();
+        let pi = Tensor::zeros((2, ACTION_DIM), DType::F32, &dev).unwrap();
+        let mut rng = ChaCha8Rng::seed_from_u64(1);
+        let v: Vec<f32> =
+            job.logsumexp_proposals(&critic, &s, &pi, &mut rng).unwrap().to_vec1().unwrap();
+        let floor = c + (ACTION_DIM as f32 - 1.0) * std::f32::consts::LN_2;
+        assert!(v.iter().all(|x| x.is_finite() && *x >= floor - 1e-4), "{v:?} vs {floor}");
+        let mut rng = ChaCha8Rng::seed_from_u64(1);
+        let again: Vec<f32> =
+            job.logsumexp_proposals(&critic, &s, &pi, &mut rng).unwrap().to_vec1().unwrap();
+        assert_eq!(v, again);
+    }
+
+    #[test]
+    fn ema_moves_the_target_by_tau() {
+        let dev = Device::Cpu;
+        let (a, b) = (VarMap::new(), VarMap::new());
+        let _ = Critic::new(3, 4, 2, VarBuilder::from_varmap(&a, DType::F32, &dev)).unwrap();
+        let _ = Critic::new(3, 4, 2, VarBuilder::from_varmap(&b, DType::F32, &dev)).unwrap();
+        let get =
+            |m: &VarMap| m.data().lock().unwrap()["l0.bias"].as_tensor().to_vec1::<f32>().unwrap();
+        a.data().lock().unwrap()["l0.bias"]
+            .set(&Tensor::ones(4, DType::F32, &dev).unwrap())
+            .unwrap();
+        b.data().lock().unwrap()["l0.bias"]
+            .set(&Tensor::zeros(4, DType::F32, &dev).unwrap())
+            .unwrap();
+        copy_vars(&a, &b, 0.25).unwrap();
+        assert!(get(&b).iter().all(|x| (x - 0.25).abs() < 1e-6));
+        copy_vars(&a, &b, 1.0).unwrap();
+        assert_eq!(get(&a), get(&b));
+    }
+}

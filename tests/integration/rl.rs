@@ -1,0 +1,123 @@
+//! The reward job and offline CQL on a lake snapshot: every reward component stored and
+//! re-scoring stable, unscored data refused, the same seed and snapshot giving the same
+//! policy and critic checkpoints with the snapshot as their lineage.
+
+use alldaynav_lake::{Lake, LakeOptions, Scan};
+use alldaynav_schemas::{CheckpointRow, TransitionRow};
+
+fn run(args: &[&str]) -> std::process::Output {
+    std::process::Command::new(env!("CARGO_BIN_EXE_alldaynav")).args(args).output().unwrap()
+}
+
+fn ok(o: &std::process::Output) -> String {
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    String::from_utf8_lossy(&o.stdout).to_string()
+}
+
+async fn scored(lake: &str) -> Vec<TransitionRow> {
+    let l = Lake::open(lake, LakeOptions::default()).await.unwrap();
+    let mut t: Vec<TransitionRow> = l.read(None, &Scan::default()).await.unwrap();
+    t.sort_by(|a, b| a.transition_id.cmp(&b.transition_id));
+    t
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn rewards_are_stored_and_cql_trains_reproducibly_from_a_snapshot() {
+    let tmp = tempfile::tempdir().unwrap();
+    let lake = tmp.path().join("lake");
+    let l = lake.to_str().unwrap();
+    ok(&run(&["--lake", l, "pretrain-data", "--scenes", "1", "--episodes", "4", "--seed", "5"]));
+    let run_id = "pretrain-train-2000";
+    let shipped = crate::repo_root().join("data_samples/models/policy-tiny/model.safetensors");
+    let shipped = shipped.to_str().unwrap();
+    let cql = |run_id: &str| {
+        run(&[
+            "--lake",
+            l,
+            "train",
+            "cql",
+            "--from",
+            "scored",
+            "--steps",
+            "3",
+            "--run-id",
+            run_id,
+            "--init-from",
+            shipped,
+            "--threads",
+            "1",
+        ])
+    };
+
+    // Unscored transitions (the pretraining labels carry no reward) are refused.
+    ok(&run(&["--lake", l, "lake", "tag", "scored"]));
+    let e = String::from_utf8_lossy(&cql("c0").stderr).to_string();
+    assert!(e.contains("carry no rewards") && e.contains("alldaynav reward"), "{e}");
+
+    let said = ok(&run(&["--lake", l, "reward", "--run", run_id]));
+    assert!(said.contains("4 successful stops"), "{said}");
+    let first = scored(l).await;
+    for t in &first {
+        let sum = t.reward_success + t.reward_progress + t.reward_step + t.reward_collision;
+        assert!((t.reward - sum).abs() < 1e-5, "{t:?}");
+        assert_eq!(t.reward_step, -0.01);
+        assert_eq!(t.reward_collision, if t.collision { -0.1 } else { 0.0 });
+        assert!((-1.0..=1.0).contains(&t.similarity));
+        assert_eq!(t.success, t.stop && t.similarity >= 0.75);
+        assert_eq!(t.reward_success, if t.success { 10.0 } else { 0.0 });
+    }
+    // Progress pays at most once per threshold and goal.
+    let mut per_goal: std::collections::BTreeMap<(&str, &str), f32> = Default::default();
+    for t in &first {
+        *per_goal.entry((&t.episode_id, &t.goal_id)).or_default() += t.reward_progress;
+    }
+    assert!(per_goal.values().all(|p| *p <= 6.0 + 1e-6), "{per_goal:?}");
+    // Scoring again changes nothing.
+    ok(&run(&["--lake", l, "reward", "--run", run_id]));
+    let again = scored(l).await;
+    assert_eq!(first.len(), again.len());
+    for (a, b) in first.iter().zip(&again) {
+        assert_eq!(format!("{a:?}"), format!("{b:?}"));
+    }
+
+    // Offline CQL from the tagged snapshot, twice with the same seed: the same checkpoints.
+    ok(&run(&["--lake", l, "lake", "tag", "scored-2"]));
+    let mut said = Vec::new();
+    for id in ["c1", "c2"] {
+        let o = run(&[
+            "--lake",
+            l,
+            "train",
+            "cql",
+            "--from",
+            "scored-2",
+            "--steps",
+            "3",
+            "--run-id",
+            id,
+            "--init-from",
+            shipped,
+            "--threads",
+            "1",
+        ]);
+        said.push(ok(&o));
+    }
+    assert!(said[0].contains("3 CQL steps"), "{}", said[0]);
+    let ck = tmp.path().join("lake/checkpoints");
+    for kind in ["", "critic-"] {
+        let a = std::fs::read(ck.join(format!("c1-{kind}s000003.safetensors"))).unwrap();
+        let b = std::fs::read(ck.join(format!("c2-{kind}s000003.safetensors"))).unwrap();
+        assert!(a == b, "same seed and snapshot, same {kind}checkpoint");
+    }
+    let lk = Lake::open(l, LakeOptions::default()).await.unwrap();
+    let rows: Vec<CheckpointRow> =
+        lk.read(None, &Scan::default().filter("run_id = 'c1'")).await.unwrap();
+    let kinds: std::collections::BTreeSet<&str> = rows.iter().map(|r| r.kind.as_str()).collect();
+    assert_eq!(kinds, ["critic", "policy"].into_iter().collect());
+    let snap = lk.resolve(&alldaynav_lake::AsOf::parse("scored-2")).await.unwrap();
+    let want = format!("transitions@{}", snap.versions["transitions"]);
+    assert!(rows.iter().all(|r| r.trained_from.contains(&want)), "{:?}", rows[0].trained_from);
+    // A missing start policy is named.
+    let e = run(&["--lake", l, "train", "cql", "--from", "scored-2", "--init-from", "nope"]);
+    assert!(String::from_utf8_lossy(&e.stderr).contains("no policy weights at nope"));
+}
