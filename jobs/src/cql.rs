@@ -540,14 +540,7 @@ impl CqlJob {
         let picks: Vec<(usize, usize)> =
             (0..cfg.batch).map(|_| all[rng.random_range(0..all.len())]).collect();
         // Frames to encode: each sample's goal, current and next frame, and the history of both.
-        let mut keys: Vec<(usize, i64)> = Vec::new();
-        let mut index: BTreeMap<(usize, i64), usize> = BTreeMap::new();
-        let mut slot = |k: (usize, i64), keys: &mut Vec<(usize, i64)>| -> usize {
-            *index.entry(k).or_insert_with(|| {
-                keys.push(k);
-                keys.len() - 1
-            })
-        };
+        let mut slots = FrameSlots::default();
         struct Sample {
             goal: usize,
             current: usize,
@@ -556,26 +549,24 @@ impl CqlJob {
             next_history: Vec<(usize, usize)>,
         }
         let mut samples = Vec::with_capacity(picks.len());
-        let hist =
-            |e: usize,
-             step: i64,
-             keys: &mut Vec<(usize, i64)>,
-             slot: &mut dyn FnMut((usize, i64), &mut Vec<(usize, i64)>) -> usize| {
-                let from = (step - cfg.history as i64).max(0);
-                (from..step)
-                    .filter(|s| data[e].frames.contains_key(s))
-                    .map(|s| (slot((e, s), keys), (step - s) as usize))
-                    .collect::<Vec<_>>()
-            };
+        // (slot, age) of the history frames before `step` that the episode has.
+        let hist = |e: usize, step: i64, slots: &mut FrameSlots| {
+            let from = (step - cfg.history as i64).max(0);
+            (from..step)
+                .filter(|s| data[e].frames.contains_key(s))
+                .map(|s| (slots.slot((e, s)), (step - s) as usize))
+                .collect::<Vec<_>>()
+        };
         for &(e, i) in &picks {
             let t = &data[e].transitions[i];
-            let goal = slot((e, goal_key(&t.goal_id)), &mut keys);
-            let current = slot((e, t.step), &mut keys);
-            let next = slot((e, t.step + 1), &mut keys);
-            let history = hist(e, t.step, &mut keys, &mut slot);
-            let next_history = hist(e, t.step + 1, &mut keys, &mut slot);
+            let goal = slots.slot((e, goal_key(&t.goal_id)));
+            let current = slots.slot((e, t.step));
+            let next = slots.slot((e, t.step + 1));
+            let history = hist(e, t.step, &mut slots);
+            let next_history = hist(e, t.step + 1, &mut slots);
             samples.push(Sample { goal, current, next, history, next_history });
         }
+        let keys = slots.keys;
         let imgs = keys
             .iter()
             .map(|(e, s)| image_tensor(&data[*e].frames[s], pc, dev))
@@ -756,6 +747,23 @@ fn goal_key(goal_id: &str) -> i64 {
         .bytes()
         .fold(0xcbf2_9ce4_8422_2325u64, |h, b| (h ^ b as u64).wrapping_mul(0x100_0000_01b3));
     -1 - (h >> 2) as i64
+}
+
+/// The distinct frames of a batch, (episode, step key), each encoded once.
+#[derive(Default)]
+struct FrameSlots {
+    keys: Vec<(usize, i64)>,
+    index: BTreeMap<(usize, i64), usize>,
+}
+
+impl FrameSlots {
+    fn slot(&mut self, k: (usize, i64)) -> usize {
+        let keys = &mut self.keys;
+        *self.index.entry(k).or_insert_with(|| {
+            keys.push(k);
+            keys.len() - 1
+        })
+    }
 }
 
 struct Batch {

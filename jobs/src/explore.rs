@@ -4,17 +4,25 @@
 //! walk, then the episode's keyframes offered to the memory. Episode rows record the
 //! instruction, goal source, goal id, confidence and fallback reason.
 //!
-//! Until the learned policy exists (the policy and lifelong-loop issues) the simulator's
-//! expert walks to the goal: to the memory entry's pose for a memory goal, and for a gallery
-//! goal to the nearest (geodesic) object of the category the gallery image shows; an
-//! episode with no round yet (empty memory) walks to a random object (`goal_source =
-//! exploration`). The expert stands in for the policy only; grounding is the real thing.
+//! Who walks ([`Actor`]):
+//! - **the policy** (the paper's explorer): it gets the goal *image* (the memory entry's or
+//!   gallery item's image; for an episode with no round yet, the view of a random object,
+//!   stored as an observation `<episode>-goal`, step -1) and acts until it stops or the step
+//!   cap; every step is a `transitions` row whose rewards the reward model computes as the
+//!   episode goes (`reward::EpisodeReward`: the embedder's cosine of each new frame to the goal
+//!   image, the same numbers `alldaynav reward` gives), with `policy_version` the acting
+//!   checkpoint's;
+//! - **the simulator's expert** (`Actor::Expert`, to build a memory fast): to the memory
+//!   entry's pose for a memory goal, for a gallery goal to the nearest (geodesic) object of
+//!   the category the gallery image shows, and to a random object (`goal_source =
+//!   exploration`) with no round yet; it writes frames, not transitions.
 
 use alldaynav_lake::{BufferedWriter, CommitPolicy, Lake, WriteContext};
 use alldaynav_models::ImageTextEmbedder;
+use alldaynav_models::policy::{PolicySession, VlaPolicy, image_tensor};
 use alldaynav_models::vlm::Vlm;
-use alldaynav_schemas::{EpisodeRow, ObservationRow, RunRow};
-use alldaynav_sim::env::{Environment, EpisodeSpec, MAX_STEPS};
+use alldaynav_schemas::{EpisodeRow, ObservationRow, RunRow, TransitionRow};
+use alldaynav_sim::env::{Action, Environment, EpisodeSpec, GroundTruth, MAX_STEPS, WAYPOINTS};
 use alldaynav_sim::expert::ExpertConfig;
 use alldaynav_sim::{SimConfig, Simulator};
 use rand::{Rng, SeedableRng};
@@ -26,8 +34,11 @@ use crate::JobError;
 use crate::gallery::{default_gallery_dir, ensure_gallery, read_gallery};
 use crate::goal::{GoalConfig, GoalSource, HybridGoalRetriever, MemorySnapshot};
 use crate::memory::{Candidate, KeyframeSelector, MemoryConfig, MemoryUpdateJob, keyframe_row};
+use crate::reward::{EpisodeReward, RewardConfig};
 use crate::self_instruction::{SelfInstructionConfig, SelfInstructionJob};
-use crate::sim_episodes::{EpisodeGoal, EpisodeStart, episode_row, expert_walk, sim_run_row};
+use crate::sim_episodes::{
+    EpisodeGoal, EpisodeStart, episode_row, expert_walk, frame_row, sim_run_row,
+};
 
 /// Every setting of an exploration run.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -42,6 +53,8 @@ pub struct ExploreConfig {
     pub memory: MemoryConfig,
     pub instructions: SelfInstructionConfig,
     pub goal: GoalConfig,
+    /// The reward model of the policy's steps.
+    pub reward: RewardConfig,
 }
 
 impl Default for ExploreConfig {
@@ -56,6 +69,7 @@ impl Default for ExploreConfig {
             memory: MemoryConfig::default(),
             instructions: SelfInstructionConfig::default(),
             goal: GoalConfig::default(),
+            reward: RewardConfig::default(),
         }
     }
 }
@@ -70,6 +84,21 @@ pub struct ExploreSummary {
     pub memory_goals: u32,
     pub gallery_goals: u32,
     pub memory_entries: u64,
+    /// The policy's steps written as transitions, and its stops the reward model calls a
+    /// success.
+    pub transitions: u64,
+    pub reward_successes: u32,
+    /// Ground-truth successes (stopped at the goal pose).
+    pub successes: u32,
+}
+
+/// Who walks an episode.
+#[derive(Clone, Copy)]
+pub enum Actor<'a> {
+    /// The simulator's shortest-path expert (frames only).
+    Expert,
+    /// The VLA policy, `version` its checkpoint version (recorded in `policy_version`).
+    Policy { policy: &'a VlaPolicy, version: i64 },
 }
 
 /// The job.
@@ -77,6 +106,7 @@ pub struct ExploreJob<'a> {
     pub config: ExploreConfig,
     pub embedder: &'a dyn ImageTextEmbedder,
     pub vlm: &'a dyn Vlm,
+    pub actor: Actor<'a>,
 }
 
 impl ExploreJob<'_> {
@@ -116,6 +146,8 @@ impl ExploreJob<'_> {
             BufferedWriter::<ObservationRow>::new(WriteContext::new("explore", &writer), policy);
         let mut ep_writer =
             BufferedWriter::<EpisodeRow>::new(WriteContext::new("explore", &writer), policy);
+        let mut tr_writer =
+            BufferedWriter::<TransitionRow>::new(WriteContext::new("explore", &writer), policy);
         let mut memory = MemoryUpdateJob::new(
             lake,
             self.embedder,
@@ -188,10 +220,35 @@ impl ExploreJob<'_> {
                 max_steps: cfg.max_steps,
             })?;
             let started = gap + obs.t_micros;
-            let frames =
-                expert_walk(&mut sim, &expert, &cfg.run_id, &episode_id, &mut obs, gap)?.frames;
-            summary.frames += frames.len() as u64;
             let (goal_source, goal_id, confidence, fallback_reason) = row_goal;
+            let (frames, transitions) = match self.actor {
+                Actor::Expert => (
+                    expert_walk(&mut sim, &expert, &cfg.run_id, &episode_id, &mut obs, gap)?.frames,
+                    Vec::new(),
+                ),
+                Actor::Policy { policy, version } => {
+                    let (goal_img, goal_ref, goal_row) = self
+                        .goal_image(lake, &sim, &goal_source, &goal_id, goal_pose, &episode_id)
+                        .await?;
+                    let walk = PolicyWalk {
+                        policy,
+                        version,
+                        embedder: self.embedder,
+                        reward: &cfg.reward,
+                        run_id: &cfg.run_id,
+                        episode_id: &episode_id,
+                        goal_id: &goal_ref,
+                    };
+                    let (mut f, t) = walk.run(&mut sim, &goal_img, &mut obs, gap)?;
+                    summary.transitions += t.len() as u64;
+                    summary.reward_successes += t.iter().filter(|t| t.success).count() as u32;
+                    if let Some(g) = goal_row {
+                        f.insert(0, g);
+                    }
+                    (f, t)
+                }
+            };
+            summary.frames += frames.iter().filter(|f| f.step >= 0).count() as u64;
             let episode = episode_row(
                 &sim,
                 EpisodeStart {
@@ -214,12 +271,17 @@ impl ExploreJob<'_> {
                 0,
             );
             let success = episode.success;
-            // Frames and the episode first, so every memory decision refers to committed
-            // observations.
+            summary.successes += u32::from(success);
+            // Frames, transitions and the episode first, so every memory decision refers to
+            // committed observations.
             for f in &frames {
                 obs_writer.push(lake, f.clone()).await?;
             }
             obs_writer.flush(lake).await?;
+            for t in transitions {
+                tr_writer.push(lake, t).await?;
+            }
+            tr_writer.flush(lake).await?;
             ep_writer.push(lake, episode).await?;
             ep_writer.flush(lake).await?;
             self.offer_keyframes(&mut memory, &sim, frames).await?;
@@ -242,14 +304,12 @@ impl ExploreJob<'_> {
         frames: Vec<ObservationRow>,
     ) -> Result<(), JobError> {
         let mut selector = KeyframeSelector::new(&self.config.memory);
-        for o in frames {
+        // A rendered goal view (step -1) is not something the agent saw.
+        for o in frames.into_iter().filter(|o| o.step >= 0) {
             if o.step % self.config.memory.capture_every.max(1) != 0 {
                 continue;
             }
-            let img = image::load_from_memory(&o.image)
-                .map_err(|e| JobError::Image(format!("{}: {e}", o.obs_id)))?
-                .to_rgb8();
-            let e = self.embedder.embed_images(&[&img])?.pop().unwrap_or_default();
+            let e = self.embedder.embed_images(&[&decode_row(&o)?])?.pop().unwrap_or_default();
             let Some(change) = selector.offer(o.step, &e) else { continue };
             memory.keyframe(keyframe_row(&o, change, &e));
             let meta = match (o.pose_x, o.pose_y, o.pose_yaw) {
@@ -260,6 +320,119 @@ impl ExploreJob<'_> {
         }
         Ok(())
     }
+}
+
+impl ExploreJob<'_> {
+    /// The goal image the policy gets, the id its transitions name, and (for an exploration
+    /// goal, which has no image in the lake) the rendered view as an observation row.
+    async fn goal_image(
+        &self,
+        lake: &Lake,
+        sim: &Simulator,
+        source: &str,
+        goal_id: &str,
+        pose: [f32; 3],
+        episode_id: &str,
+    ) -> Result<(image::RgbImage, String, Option<ObservationRow>), JobError> {
+        if source == "exploration" {
+            let (frame, _) = sim.render_at(pose, false);
+            let obs = alldaynav_sim::env::Observation {
+                frame,
+                step: 0,
+                t_micros: sim.elapsed_micros(),
+                collision: false,
+            };
+            let mut row = frame_row(&self.config.run_id, episode_id, &obs, pose, 0)?;
+            row.obs_id = format!("{episode_id}-goal");
+            row.step = -1;
+            // The stored (JPEG) image, so a later scoring of the run sees the same goal.
+            let img = decode_row(&row)?;
+            return Ok((img, row.obs_id.clone(), Some(row)));
+        }
+        let snap = lake.snapshot().await?;
+        let wanted = std::collections::BTreeSet::from([goal_id.to_string()]);
+        let mut images = crate::reward::images_by_id(lake, &snap, &[], &wanted).await?;
+        let img = images.remove(goal_id).expect("images_by_id returns what is wanted");
+        Ok((img, goal_id.to_string(), None))
+    }
+}
+
+/// One episode walked by the policy towards a goal image.
+struct PolicyWalk<'a> {
+    policy: &'a VlaPolicy,
+    version: i64,
+    embedder: &'a dyn ImageTextEmbedder,
+    reward: &'a RewardConfig,
+    run_id: &'a str,
+    episode_id: &'a str,
+    goal_id: &'a str,
+}
+
+impl PolicyWalk<'_> {
+    /// Acts from `obs` until the policy stops or the episode ends: the frames (the first
+    /// included) and one transition per step with its rewards.
+    fn run(
+        &self,
+        sim: &mut Simulator,
+        goal: &image::RgbImage,
+        obs: &mut alldaynav_sim::Observation,
+        clock: i64,
+    ) -> Result<(Vec<ObservationRow>, Vec<TransitionRow>), JobError> {
+        let (p, dev) = (self.policy, self.policy.device());
+        let mut session = PolicySession::new(p, &image_tensor(goal, p.config(), dev)?)?;
+        let goal_e = self.embedder.embed_images(&[goal])?.pop().unwrap_or_default();
+        let mut reward = EpisodeReward::new(self.reward);
+        let mut frames =
+            vec![frame_row(self.run_id, self.episode_id, obs, sim.true_pose(), clock)?];
+        let mut transitions = Vec::new();
+        loop {
+            let d = session.step(&image_tensor(&obs.frame.to_image(), p.config(), dev)?)?;
+            let action = if d.stop {
+                Action::stop()
+            } else {
+                let mut w = [[0f32; 3]; WAYPOINTS];
+                for (k, q) in d.waypoints.iter().take(WAYPOINTS).enumerate() {
+                    w[k] = *q;
+                }
+                Action { waypoints: w, stop: false }
+            };
+            let out = sim.step(&action)?;
+            *obs = out.observation;
+            let next = frame_row(self.run_id, self.episode_id, obs, sim.true_pose(), clock)?;
+            // The reward model scores the frame as stored (JPEG), as `alldaynav reward` does.
+            let e = self.embedder.embed_images(&[&decode_row(&next)?])?.pop().unwrap_or_default();
+            let sim_t = alldaynav_models::cosine(&e, &goal_e);
+            let parts = reward.step(sim_t, action.stop, out.collision);
+            let last = frames.last().expect("the first frame");
+            let mut t = crate::pretrain_data::transition(
+                last,
+                &next,
+                self.goal_id,
+                &action,
+                out.done,
+                parts.succeeded,
+            );
+            t.similarity = sim_t;
+            t.reward_success = parts.success;
+            t.reward_progress = parts.progress;
+            t.reward_step = parts.step;
+            t.reward_collision = parts.collision;
+            t.reward = parts.total();
+            t.collision = out.collision;
+            t.policy_version = self.version;
+            transitions.push(t);
+            frames.push(next);
+            if out.done {
+                return Ok((frames, transitions));
+            }
+        }
+    }
+}
+
+fn decode_row(o: &ObservationRow) -> Result<image::RgbImage, JobError> {
+    image::load_from_memory(&o.image)
+        .map(|i| i.to_rgb8())
+        .map_err(|e| JobError::Image(format!("{}: {e}", o.obs_id)))
 }
 
 fn no_viewpoint(sim: &Simulator, k: usize) -> JobError {

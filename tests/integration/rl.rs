@@ -121,3 +121,52 @@ async fn rewards_are_stored_and_cql_trains_reproducibly_from_a_snapshot() {
     let e = run(&["--lake", l, "train", "cql", "--from", "scored-2", "--init-from", "nope"]);
     assert!(String::from_utf8_lossy(&e.stderr).contains("no policy weights at nope"));
 }
+
+/// The explorer with the policy walking: a transition per step with its rewards computed
+/// online, which the reward job, scoring the run again afterwards, reproduces exactly.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_policy_explores_and_its_online_rewards_match_the_reward_job() {
+    let tmp = tempfile::tempdir().unwrap();
+    let lake = tmp.path().join("lake");
+    let l = lake.to_str().unwrap();
+    let cfg = tmp.path().join("explore.json");
+    std::fs::write(&cfg, r#"{"max_steps": 25}"#).unwrap();
+    let policy = crate::repo_root().join("data_samples/models/policy-tiny");
+    let said = ok(&run(&[
+        "--lake",
+        l,
+        "explore",
+        "--scene",
+        "S1",
+        "--episodes",
+        "3",
+        "--run",
+        "ex",
+        "--config",
+        cfg.to_str().unwrap(),
+        "--policy",
+        policy.to_str().unwrap(),
+    ]));
+    assert!(said.contains("policy: ") && said.contains(" transitions"), "{said}");
+    let online = scored(l).await;
+    let lk = Lake::open(l, LakeOptions::default()).await.unwrap();
+    let obs: Vec<alldaynav_schemas::ObservationRow> =
+        lk.read(None, &Scan::default().filter("run_id = 'ex' AND step >= 0")).await.unwrap();
+    assert_eq!(online.len(), obs.len() - 3, "one transition per step of each episode");
+    for t in &online {
+        assert_eq!(t.policy_version, 0);
+        let sum = t.reward_success + t.reward_progress + t.reward_step + t.reward_collision;
+        assert!((t.reward - sum).abs() < 1e-5);
+        assert!(obs.iter().any(|o| o.obs_id == t.next_obs_id));
+    }
+    ok(&run(&["--lake", l, "reward", "--run", "ex"]));
+    let rescored = scored(l).await;
+    for (a, b) in online.iter().zip(&rescored) {
+        assert_eq!(a.transition_id, b.transition_id);
+        assert!((a.similarity - b.similarity).abs() < 1e-5, "{a:?} vs {b:?}");
+        assert_eq!(
+            (a.reward, a.reward_progress, a.success),
+            (b.reward, b.reward_progress, b.success)
+        );
+    }
+}

@@ -85,6 +85,11 @@ pub struct ExploreArgs {
     /// apply on top of it.
     #[arg(long)]
     pub config: Option<PathBuf>,
+    /// Let the policy walk (a policy folder such as data_samples/models/policy-tiny, or a
+    /// policy checkpoint id of the lake): it gets the goal image, and every step becomes a
+    /// transition with its rewards. Default: the simulator's expert walks (frames only).
+    #[arg(long)]
+    pub policy: Option<String>,
 }
 
 /// Arguments of `alldaynav goal`.
@@ -173,11 +178,24 @@ pub async fn explore(args: ExploreArgs, lake: &Lake) -> Result<()> {
     config.run_id = args.run;
     let embedder = alldaynav_models::load_embedder(&args.embedder, &Device::Cpu)?;
     let vlm = alldaynav_models::load_vlm(&args.vlm, &Device::Cpu)?;
+    let policy = match &args.policy {
+        Some(spec) => Some(crate::policy_cmd::load_policy(spec, lake.uri(), &Device::Cpu).await?),
+        None => None,
+    };
+    let actor = match &policy {
+        // A folder's weights are version 0; a checkpoint's version is its row's.
+        Some((p, id)) => alldaynav_jobs::explore::Actor::Policy {
+            policy: p,
+            version: crate::policy_cmd::checkpoint_version(lake, id).await?,
+        },
+        None => alldaynav_jobs::explore::Actor::Expert,
+    };
     let started = std::time::Instant::now();
     let s = alldaynav_jobs::explore::ExploreJob {
         config,
         embedder: embedder.as_ref(),
         vlm: vlm.as_ref(),
+        actor,
     }
     .run(lake)
     .await?;
@@ -192,6 +210,12 @@ pub async fn explore(args: ExploreArgs, lake: &Lake) -> Result<()> {
         s.gallery_goals,
         s.memory_entries
     );
+    if policy.is_some() {
+        println!(
+            "policy: {} transitions, {} ground-truth successes, {} successful stops by the reward model",
+            s.transitions, s.successes, s.reward_successes
+        );
+    }
     Ok(())
 }
 

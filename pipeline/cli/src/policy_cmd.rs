@@ -151,6 +151,20 @@ pub struct EvalPolicyArgs {
 }
 
 /// Loads a policy from a folder or a checkpoints-table id.
+/// The `version` of policy checkpoint `id` in the lake; 0 for weights from a folder.
+pub async fn checkpoint_version(lake: &alldaynav_lake::Lake, id: &str) -> Result<i64> {
+    let rows: Vec<alldaynav_schemas::CheckpointRow> = lake
+        .read(
+            None,
+            &alldaynav_lake::Scan::default().filter(format!(
+                "checkpoint_id = '{}' AND kind = 'policy'",
+                id.replace('\'', "''")
+            )),
+        )
+        .await?;
+    Ok(rows.first().map_or(0, |r| r.version))
+}
+
 pub async fn load_policy(
     spec: &str,
     uri: &str,

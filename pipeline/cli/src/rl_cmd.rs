@@ -1,5 +1,6 @@
 //! `alldaynav reward` (the reward model over a run's transitions) and `alldaynav train cql`
 //! (offline CQL + BC on a snapshot of the lake).
+#![allow(clippy::print_stdout)] // commands print their results
 
 use std::path::PathBuf;
 
