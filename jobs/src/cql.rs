@@ -35,7 +35,6 @@ use alldaynav_schemas::{CheckpointRow, RunRow, TransitionRow};
 use candle_core::{D, DType, Device, Module, Tensor};
 use candle_nn::{Linear, VarBuilder, VarMap, linear};
 use image::RgbImage;
-use rand::seq::SliceRandom;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
@@ -201,10 +200,6 @@ struct EpisodeData {
     frames: BTreeMap<i64, RgbImage>,
     transitions: Vec<TransitionRow>,
     successful: bool,
-}
-
-fn quote_list<'s>(ids: impl IntoIterator<Item = &'s String>) -> String {
-    ids.into_iter().map(|i| format!("'{}'", i.replace('\'', "''"))).collect::<Vec<_>>().join(", ")
 }
 
 fn step_rng(seed: u64, step: u64) -> ChaCha8Rng {
@@ -385,7 +380,7 @@ impl CqlJob {
         let cfg = &self.config;
         let mut filter = "goal_id <> ''".to_string();
         if !cfg.runs.is_empty() {
-            filter = format!("{filter} AND run_id IN ({})", quote_list(&cfg.runs));
+            filter = format!("{filter} AND run_id IN ({})", crate::sql_list(&cfg.runs));
         }
         let mut trs: Vec<TransitionRow> =
             lake.read(Some(snap.versions["transitions"]), &Scan::default().filter(filter)).await?;
@@ -452,20 +447,13 @@ impl CqlJob {
     }
 
     fn resolve_path(&self, p: &str) -> PathBuf {
-        match p.strip_prefix(&self.path_prefix) {
-            Some(rest) if !self.path_prefix.is_empty() => self.files.join(rest),
-            _ => PathBuf::from(p),
-        }
+        crate::pretrain::checkpoint_file(&self.files, &self.path_prefix, p)
     }
 
     /// Which episodes group `g` holds (the order reshuffled each pass).
     fn group_ids(&self, episodes: &[String], g: u64) -> Vec<String> {
-        let per = self.config.episodes_per_group.min(episodes.len()).max(1);
-        let groups = episodes.len().div_ceil(per) as u64;
-        let (pass, k) = (g / groups, (g % groups) as usize);
-        let mut order = episodes.to_vec();
-        order.shuffle(&mut ChaCha8Rng::seed_from_u64(self.config.seed ^ ((pass + 1) << 24)));
-        order.into_iter().skip(k * per).take(per).collect()
+        let (per, seed) = (self.config.episodes_per_group, self.config.seed);
+        crate::pretrain::episode_group(episodes, per, seed, 24, g)
     }
 
     /// A group's frames and goal images from the snapshot.
@@ -487,7 +475,7 @@ impl CqlJob {
             e.successful |= t.success;
             e.transitions.push(t.clone());
         }
-        let obs_filter = format!("episode_id IN ({})", quote_list(ids));
+        let obs_filter = format!("episode_id IN ({})", crate::sql_list(ids));
         let obs: Vec<alldaynav_schemas::ObservationRow> = lake
             .read(Some(snap.versions["observations"]), &Scan::default().filter(obs_filter))
             .await?;

@@ -430,9 +430,7 @@ impl PolicyWalk<'_> {
 }
 
 fn decode_row(o: &ObservationRow) -> Result<image::RgbImage, JobError> {
-    image::load_from_memory(&o.image)
-        .map(|i| i.to_rgb8())
-        .map_err(|e| JobError::Image(format!("{}: {e}", o.obs_id)))
+    crate::reward::decode(&o.image, &o.obs_id)
 }
 
 fn no_viewpoint(sim: &Simulator, k: usize) -> JobError {

@@ -36,6 +36,11 @@ pub use memory::{
 pub use sample_lake::{SampleLakeConfig, SampleLakeJob, SampleLakeSummary};
 pub use sim_episodes::{SimEpisodesSummary, SimExpertEpisodesConfig, SimExpertEpisodesJob};
 
+/// `'a', 'b', ...`: ids as a SQL list, quotes doubled.
+pub(crate) fn sql_list<'s>(ids: impl IntoIterator<Item = &'s String>) -> String {
+    ids.into_iter().map(|i| format!("'{}'", i.replace('\'', "''"))).collect::<Vec<_>>().join(", ")
+}
+
 /// The one error type of the jobs crate.
 #[derive(Debug, thiserror::Error)]
 pub enum JobError {

@@ -186,10 +186,6 @@ fn decode(row: &ObservationRow) -> Result<RgbImage, JobError> {
         .map_err(|e| JobError::Image(format!("observation {}: {e}", row.obs_id)))
 }
 
-fn quote_list(ids: &[String]) -> String {
-    ids.iter().map(|i| format!("'{}'", i.replace('\'', "''"))).collect::<Vec<_>>().join(", ")
-}
-
 impl PretrainJob {
     fn check(&self) -> Result<(), JobError> {
         let c = &self.config;
@@ -226,7 +222,7 @@ impl PretrainJob {
         let eps: Vec<EpisodeRow> = lake
             .read(
                 Some(snap.versions["episodes"]),
-                &Scan::default().filter(format!("run_id IN ({})", quote_list(&ids))),
+                &Scan::default().filter(format!("run_id IN ({})", crate::sql_list(&ids))),
             )
             .await?;
         let mut out: Vec<String> = eps.into_iter().map(|e| e.episode_id).collect();
@@ -240,7 +236,7 @@ impl PretrainJob {
         snap: &Snapshot,
         ids: &[String],
     ) -> Result<Vec<EpisodeData>, JobError> {
-        let filter = format!("episode_id IN ({})", quote_list(ids));
+        let filter = format!("episode_id IN ({})", crate::sql_list(ids));
         let obs: Vec<ObservationRow> = lake
             .read(Some(snap.versions["observations"]), &Scan::default().filter(filter.clone()))
             .await?;
@@ -280,12 +276,7 @@ impl PretrainJob {
 
     /// Which episodes group `g` holds (the order reshuffled each pass).
     fn group_ids(&self, episodes: &[String], g: u64) -> Vec<String> {
-        let per = self.config.episodes_per_group.min(episodes.len()).max(1);
-        let groups = episodes.len().div_ceil(per) as u64;
-        let (pass, k) = (g / groups, (g % groups) as usize);
-        let mut order = episodes.to_vec();
-        order.shuffle(&mut ChaCha8Rng::seed_from_u64(self.config.seed ^ ((pass + 1) << 20)));
-        order.into_iter().skip(k * per).take(per).collect()
+        episode_group(episodes, self.config.episodes_per_group, self.config.seed, 20, g)
     }
 
     /// Loads the latest checkpoint of this run, if any: (row, loss history).
@@ -478,10 +469,7 @@ impl PretrainJob {
     }
 
     fn resolve_path(&self, p: &str) -> PathBuf {
-        match p.strip_prefix(&self.path_prefix) {
-            Some(rest) if !self.path_prefix.is_empty() => self.files.join(rest),
-            _ => PathBuf::from(p),
-        }
+        checkpoint_file(&self.files, &self.path_prefix, p)
     }
 
     #[allow(clippy::too_many_arguments)]
@@ -694,6 +682,33 @@ struct Batch {
     mse: f32,
     bce: f32,
     samples: usize,
+}
+
+/// Which episodes group `g` of `per` holds: each pass over `episodes` (sorted) in its own
+/// shuffled order (seed `seed ^ ((pass + 1) << shift)`: each job its own `shift`), so the
+/// schedule is a pure function of the step.
+pub(crate) fn episode_group(
+    episodes: &[String],
+    per: usize,
+    seed: u64,
+    shift: u32,
+    g: u64,
+) -> Vec<String> {
+    let per = per.min(episodes.len()).max(1);
+    let groups = episodes.len().div_ceil(per) as u64;
+    let (pass, k) = (g / groups, (g % groups) as usize);
+    let mut order = episodes.to_vec();
+    order.shuffle(&mut ChaCha8Rng::seed_from_u64(seed ^ ((pass + 1) << shift)));
+    order.into_iter().skip(k * per).take(per).collect()
+}
+
+/// The local file of a checkpoint row's `path`: under `files` when it starts with the
+/// lake-relative `prefix`, else the path as written.
+pub(crate) fn checkpoint_file(files: &Path, prefix: &str, p: &str) -> PathBuf {
+    match p.strip_prefix(prefix) {
+        Some(rest) if !prefix.is_empty() => files.join(rest),
+        _ => PathBuf::from(p),
+    }
 }
 
 /// The optimiser state next to a checkpoint: `<name>.optim.safetensors`.

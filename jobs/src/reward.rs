@@ -124,11 +124,8 @@ pub struct RewardJob<'a> {
     pub embedder: &'a dyn ImageTextEmbedder,
 }
 
-fn quote_list<'s>(ids: impl IntoIterator<Item = &'s String>) -> String {
-    ids.into_iter().map(|i| format!("'{}'", i.replace('\'', "''"))).collect::<Vec<_>>().join(", ")
-}
-
-fn decode(bytes: &[u8], what: &str) -> Result<RgbImage, JobError> {
+/// Decodes stored image bytes; `what` names them in the error.
+pub(crate) fn decode(bytes: &[u8], what: &str) -> Result<RgbImage, JobError> {
     image::load_from_memory(bytes)
         .map(|i| i.to_rgb8())
         .map_err(|e| JobError::Image(format!("{what}: {e}")))
@@ -255,7 +252,7 @@ pub(crate) async fn images_by_id(
     }
     let missing: Vec<&String> = wanted.iter().filter(|w| !images.contains_key(*w)).collect();
     if !missing.is_empty() {
-        let list = quote_list(missing);
+        let list = crate::sql_list(missing);
         let mem: Vec<MemoryRow> = lake
             .read(
                 Some(snap.versions["memory"]),

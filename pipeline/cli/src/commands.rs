@@ -62,8 +62,8 @@ pub enum Command {
     /// Example: alldaynav instruct --run explore-S1 --force
     Instruct(crate::goal_cmd::InstructArgs),
     /// Self-instructed exploration in the simulator with the memory updated online: rounds
-    /// of instructions, hybrid goals, one episode row per goal (the expert walks until the
-    /// learned policy lands).
+    /// of instructions, hybrid goals, one episode row per goal; the expert walks, or with
+    /// --policy the policy does, writing a transition with its rewards per step.
     ///
     /// Example: alldaynav explore --scene S1 --episodes 30 --run explore-S1
     Explore(crate::goal_cmd::ExploreArgs),

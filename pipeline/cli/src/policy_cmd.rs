@@ -48,6 +48,18 @@ pub struct PretrainArgs {
     pub device: String,
 }
 
+/// Where a training command's checkpoint files go, and the prefix their rows' `path` gets:
+/// `--files DIR` as given, else `LAKE/checkpoints` (lake-relative) for a folder lake.
+pub fn checkpoint_files(files: Option<PathBuf>, uri: &str) -> Result<(PathBuf, String)> {
+    Ok(match files {
+        Some(f) => (f, String::new()),
+        None if !uri.contains("://") => {
+            (PathBuf::from(uri).join("checkpoints"), "checkpoints/".into())
+        }
+        None => bail!("--files DIR is needed for a lake at {uri} (checkpoint files are local)"),
+    })
+}
+
 pub async fn pretrain(args: PretrainArgs, uri: &str) -> Result<()> {
     if crate::bench_train::reexec_with_threads(args.threads)? {
         return Ok(());
@@ -64,13 +76,7 @@ pub async fn pretrain(args: PretrainArgs, uri: &str) -> Result<()> {
     cfg.seed = args.seed.unwrap_or(cfg.seed);
     cfg.run_id = args.run_id.unwrap_or(cfg.run_id);
     cfg.init_from = args.init_from.or(cfg.init_from);
-    let (files, path_prefix) = match args.files {
-        Some(f) => (f, String::new()),
-        None if !uri.contains("://") => {
-            (PathBuf::from(uri).join("checkpoints"), "checkpoints/".into())
-        }
-        None => bail!("--files DIR is needed for a lake at {uri} (checkpoint files are local)"),
-    };
+    let (files, path_prefix) = checkpoint_files(args.files, uri)?;
     let lake = crate::commands::open(uri).await?;
     let job = PretrainJob {
         config: cfg.clone(),

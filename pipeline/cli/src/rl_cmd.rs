@@ -98,15 +98,7 @@ pub async fn train_cql(args: CqlArgs, uri: &str) -> Result<()> {
     if !args.runs.is_empty() {
         cfg.runs = args.runs;
     }
-    let (files, path_prefix) = match args.files {
-        Some(f) => (f, String::new()),
-        None if !uri.contains("://") => {
-            (PathBuf::from(uri).join("checkpoints"), "checkpoints/".into())
-        }
-        None => {
-            anyhow::bail!("--files DIR is needed for a lake at {uri} (checkpoint files are local)")
-        }
-    };
+    let (files, path_prefix) = crate::policy_cmd::checkpoint_files(args.files, uri)?;
     let lake = crate::commands::open(uri).await?;
     let job = CqlJob {
         config: cfg,
