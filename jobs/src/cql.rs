@@ -72,7 +72,8 @@ pub struct CqlConfig {
     pub proposal_actions: usize,
     /// Std of the Gaussian around the policy's action for the policy proposal.
     pub policy_noise: f64,
-    /// Weight of behaviour cloning in the policy loss (the paper's 0.1).
+    /// Weight of behaviour cloning in the policy loss (the paper's 0.1; 0 is the "no BC"
+    /// ablation).
     pub bc_weight: f64,
     pub critic_hidden: usize,
     pub critic_layers: usize,

@@ -55,6 +55,9 @@ pub struct ExploreConfig {
     pub goal: GoalConfig,
     /// The reward model of the policy's steps.
     pub reward: RewardConfig,
+    /// `false` is the paper's "no self-instruction" ablation: no rounds are written and every
+    /// episode's goal is a random object's view (random goal sampling).
+    pub self_instruction: bool,
 }
 
 impl Default for ExploreConfig {
@@ -70,6 +73,7 @@ impl Default for ExploreConfig {
             instructions: SelfInstructionConfig::default(),
             goal: GoalConfig::default(),
             reward: RewardConfig::default(),
+            self_instruction: true,
         }
     }
 }
@@ -167,14 +171,15 @@ impl ExploreJob<'_> {
             sim.set_episode(ep)?;
             let episode_id = format!("{}-ep{ep:04}", cfg.run_id);
             let snapshot = MemorySnapshot::read(lake, None).await?;
-            if instructions.due(ep as u64, snapshot.entries.len() as u64) {
+            if cfg.self_instruction && instructions.due(ep as u64, snapshot.entries.len() as u64) {
                 instructions.run_round(lake, self.vlm, ep as u64).await?;
                 summary.rounds += 1;
             }
             let start = sim.random_pose(&mut rng);
             let now = gap + sim.elapsed_micros();
             // The instruction and its goal; before any round, a random object.
-            let instruction = instructions.sample(&mut rng).cloned();
+            let instruction =
+                if cfg.self_instruction { instructions.sample(&mut rng).cloned() } else { None };
             let (goal_pose, row_goal) = match &instruction {
                 None => {
                     summary.exploration_goals += 1;

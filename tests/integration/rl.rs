@@ -148,7 +148,8 @@ async fn the_policy_explores_and_its_online_rewards_match_the_reward_job() {
         policy.to_str().unwrap(),
     ]));
     assert!(said.contains("policy: ") && said.contains(" transitions"), "{said}");
-    let online = scored(l).await;
+    let online: Vec<TransitionRow> =
+        scored(l).await.into_iter().filter(|t| t.run_id == "ex").collect();
     let lk = Lake::open(l, LakeOptions::default()).await.unwrap();
     let obs: Vec<alldaynav_schemas::ObservationRow> =
         lk.read(None, &Scan::default().filter("run_id = 'ex' AND step >= 0")).await.unwrap();
@@ -159,8 +160,23 @@ async fn the_policy_explores_and_its_online_rewards_match_the_reward_job() {
         assert!((t.reward - sum).abs() < 1e-5);
         assert!(obs.iter().any(|o| o.obs_id == t.next_obs_id));
     }
+    // The "no self-instruction" ablation: no rounds, every goal a random object's view.
+    std::fs::write(&cfg, r#"{"max_steps": 25, "self_instruction": false}"#).unwrap();
+    let said = ok(&run(&[
+        "--lake",
+        l,
+        "explore",
+        "--episodes",
+        "3",
+        "--run",
+        "ex-no-si",
+        "--config",
+        cfg.to_str().unwrap(),
+    ]));
+    assert!(said.contains("0 self-instruction rounds; goals from exploration 3,"), "{said}");
     ok(&run(&["--lake", l, "reward", "--run", "ex"]));
-    let rescored = scored(l).await;
+    let rescored: Vec<TransitionRow> =
+        scored(l).await.into_iter().filter(|t| t.run_id == "ex").collect();
     for (a, b) in online.iter().zip(&rescored) {
         assert_eq!(a.transition_id, b.transition_id);
         assert!((a.similarity - b.similarity).abs() < 1e-5, "{a:?} vs {b:?}");
