@@ -43,6 +43,7 @@ use tracing::info;
 use crate::JobError;
 use crate::files::io_error;
 use crate::optim::{AdamWSettings, AdamWState};
+use crate::pretrain::optimiser_path;
 
 /// Every hyperparameter of a CQL run.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -175,6 +176,8 @@ pub struct CqlLoss {
 #[derive(Debug, Clone, Serialize)]
 pub struct CqlSummary {
     pub run_id: String,
+    pub resumed_from_step: u64,
+    /// The step the run reached.
     pub steps: u64,
     pub transitions: usize,
     pub seconds: f64,
@@ -194,6 +197,8 @@ pub struct CqlJob {
     /// The repository's shipped policy folder (the default start).
     pub shipped_policy: PathBuf,
     pub device: Device,
+    /// Stop (with a checkpoint) after this step, as if killed; the next run resumes.
+    pub stop_after: Option<u64>,
 }
 
 /// One episode of the current group: frames by step, goal images, its transitions.
@@ -274,27 +279,51 @@ impl CqlJob {
         let mut critic_opt = AdamWState::new(&critic_vars, cfg.optimiser.clone())?;
         let mut policy_opt = AdamWState::new(&policy_vars, cfg.optimiser.clone())?;
 
-        lake.append(
-            &[RunRow {
-                run_id: cfg.run_id.clone(),
-                kind: "train".into(),
-                started_at: alldaynav_lake::now_micros(),
-                seed: cfg.seed as i64,
-                config_json: serde_json::to_string(cfg)?,
-                code_version: env!("CARGO_PKG_VERSION").into(),
-                scene: None,
-                source: format!("lake:{}", cfg.from),
-            }],
-            &WriteContext::new("cql", &cfg.run_id).reading(&snap, &[]),
-        )
-        .await?;
+        // A run with checkpoints resumes from its last one: weights, target critic and both
+        // optimisers' moments, so it continues exactly as if never stopped.
+        let (mut start, mut version, mut losses) = (0u64, 0i64, Vec::<CqlLoss>::new());
+        if let Some((row, l)) = self.resume_point(lake).await? {
+            let policy_file = self.resolve_path(&row.path);
+            let critic_file =
+                self.files.join(format!("{}.safetensors", critic_id(cfg, row.train_step as u64)));
+            policy_vars.clone().load(&policy_file)?;
+            critic_vars.clone().load(&critic_file)?;
+            target_vars.clone().load(target_path(&critic_file))?;
+            policy_opt.load(&optimiser_path(&policy_file))?;
+            critic_opt.load(&optimiser_path(&critic_file))?;
+            (start, version, losses) = (row.train_step as u64, row.version, l);
+            info!(run = %cfg.run_id, step = start, "resuming CQL");
+        }
+        let known: Vec<RunRow> = lake
+            .read(
+                None,
+                &Scan::default().filter(format!("run_id = '{}'", cfg.run_id.replace('\'', "''"))),
+            )
+            .await?;
+        if known.is_empty() {
+            lake.append(
+                &[RunRow {
+                    run_id: cfg.run_id.clone(),
+                    kind: "train".into(),
+                    started_at: alldaynav_lake::now_micros(),
+                    seed: cfg.seed as i64,
+                    config_json: serde_json::to_string(cfg)?,
+                    code_version: env!("CARGO_PKG_VERSION").into(),
+                    scene: None,
+                    source: format!("lake:{}", cfg.from),
+                }],
+                &WriteContext::new("cql", &cfg.run_id).reading(&snap, &[]),
+            )
+            .await?;
+        }
 
+        let end = self.stop_after.map_or(cfg.steps, |s| s.clamp(start, cfg.steps));
         let bar = crate::progress::bar(cfg.steps, "CQL (gradient steps)");
+        bar.set_position(start);
         let t0 = Instant::now();
-        let mut losses: Vec<CqlLoss> = Vec::new();
         let mut group: Option<(u64, Vec<EpisodeData>)> = None;
         let mut last_ckpt = None;
-        for step in 0..cfg.steps {
+        for step in start..end {
             let g = step / cfg.steps_per_group;
             if group.as_ref().map(|(k, _)| *k) != Some(g) {
                 let ids = self.group_ids(&episodes, g);
@@ -341,26 +370,38 @@ impl CqlJob {
                 point.td, point.conservative, point.q_data
             ));
             bar.inc(1);
-            if (step + 1) % cfg.checkpoint_every == 0 || step + 1 == cfg.steps {
+            if (step + 1) % cfg.checkpoint_every == 0 || step + 1 == end {
+                version += 1;
+                let state = TrainState {
+                    policy: &policy_vars,
+                    critic: &critic_vars,
+                    target: &target_vars,
+                    policy_opt: &policy_opt,
+                    critic_opt: &critic_opt,
+                };
                 last_ckpt = Some(
-                    self.checkpoint(
-                        lake,
-                        &snap,
-                        &policy_vars,
-                        &critic_vars,
-                        &losses,
-                        step + 1,
-                        &trained_from,
-                    )
-                    .await?,
+                    self.checkpoint(lake, &snap, &state, &losses, step + 1, version, &trained_from)
+                        .await?,
                 );
             }
         }
         bar.finish_and_clear();
-        let (policy_checkpoint, critic_checkpoint, policy_path) = last_ckpt.expect("steps >= 1");
+        let (policy_checkpoint, critic_checkpoint, policy_path) = match last_ckpt {
+            Some(c) => c,
+            // Nothing left to train: the run's last checkpoint.
+            None => {
+                let (row, _) = self
+                    .resume_point(lake)
+                    .await?
+                    .ok_or_else(|| JobError::Config("cql: no checkpoint written".into()))?;
+                let path = self.resolve_path(&row.path);
+                (row.checkpoint_id, critic_id(cfg, row.train_step as u64), path)
+            }
+        };
         Ok(CqlSummary {
             run_id: cfg.run_id.clone(),
-            steps: cfg.steps,
+            resumed_from_step: start,
+            steps: end,
             transitions: transitions.len(),
             seconds: t0.elapsed().as_secs_f64(),
             policy_checkpoint,
@@ -663,15 +704,44 @@ impl CqlJob {
         Ok((lse - ((2 * n) as f64).ln())?)
     }
 
+    /// The run's latest policy checkpoint row and loss history; a run made with another
+    /// config is refused.
+    async fn resume_point(
+        &self,
+        lake: &Lake,
+    ) -> Result<Option<(CheckpointRow, Vec<CqlLoss>)>, JobError> {
+        let cfg = &self.config;
+        let rows: Vec<CheckpointRow> = lake
+            .read(
+                None,
+                &Scan::default().filter(format!(
+                    "run_id = '{}' AND kind = 'policy'",
+                    cfg.run_id.replace('\'', "''")
+                )),
+            )
+            .await?;
+        let Some(last) = rows.into_iter().max_by_key(|r| r.train_step) else { return Ok(None) };
+        let meta: serde_json::Value = serde_json::from_str(&last.metrics_json)?;
+        let made_with: CqlConfig = serde_json::from_value(meta["config"].clone())?;
+        if &made_with != cfg {
+            return Err(JobError::Config(format!(
+                "CQL run `{}` has a checkpoint at step {} made with another config; resume with the same config or pick a new --run-id",
+                cfg.run_id, last.train_step
+            )));
+        }
+        let losses: Vec<CqlLoss> = serde_json::from_value(meta["losses"].clone())?;
+        Ok(Some((last, losses)))
+    }
+
     #[allow(clippy::too_many_arguments)]
     async fn checkpoint(
         &self,
         lake: &Lake,
         snap: &Snapshot,
-        policy: &VarMap,
-        critic: &VarMap,
+        state: &TrainState<'_>,
         losses: &[CqlLoss],
         step: u64,
+        version: i64,
         trained_from: &[String],
     ) -> Result<(String, String, PathBuf), JobError> {
         let cfg = &self.config;
@@ -683,20 +753,26 @@ impl CqlJob {
         }))?;
         let mut rows = Vec::new();
         let mut out = Vec::new();
-        for (kind, vars) in [("policy", policy), ("critic", critic)] {
+        for (kind, vars, opt) in
+            [("policy", state.policy, state.policy_opt), ("critic", state.critic, state.critic_opt)]
+        {
             let id = if kind == "policy" {
                 format!("{}-s{step:06}", cfg.run_id)
             } else {
-                format!("{}-critic-s{step:06}", cfg.run_id)
+                critic_id(cfg, step)
             };
             let file = format!("{id}.safetensors");
             let path = self.files.join(&file);
             vars.save(&path)?;
+            opt.save(&optimiser_path(&path))?;
+            if kind == "critic" {
+                state.target.save(target_path(&path))?;
+            }
             rows.push(CheckpointRow {
                 checkpoint_id: id.clone(),
                 run_id: cfg.run_id.clone(),
                 kind: kind.into(),
-                version: (step / cfg.checkpoint_every.max(1)) as i64,
+                version,
                 path: format!("{}{file}", self.path_prefix),
                 trained_from: trained_from.to_vec(),
                 train_step: step as i64,
@@ -715,11 +791,67 @@ impl CqlJob {
                 .with_params(cfg),
         )
         .await?;
+        write_cql_curves(&self.files, &cfg.run_id, cfg.alpha, losses)?;
         info!(step, checkpoint = %out[0].0, "CQL checkpoints");
         let (critic_id, _) = out.pop().expect("two");
         let (policy_id, policy_path) = out.pop().expect("two");
         Ok((policy_id, critic_id, policy_path))
     }
+}
+
+/// What a checkpoint saves: both networks, the target critic and both optimisers.
+struct TrainState<'a> {
+    policy: &'a VarMap,
+    critic: &'a VarMap,
+    target: &'a VarMap,
+    policy_opt: &'a AdamWState,
+    critic_opt: &'a AdamWState,
+}
+
+fn critic_id(cfg: &CqlConfig, step: u64) -> String {
+    format!("{}-critic-s{step:06}", cfg.run_id)
+}
+
+/// The target critic beside a critic checkpoint: `<name>.target.safetensors`.
+fn target_path(critic: &std::path::Path) -> PathBuf {
+    critic.with_extension("target.safetensors")
+}
+
+/// `<run>-loss.csv` and the curves of the TD error, the conservative term, the policy loss
+/// and mean Q of the data as SVG and PNG.
+fn write_cql_curves(
+    dir: &std::path::Path,
+    run: &str,
+    alpha: f64,
+    losses: &[CqlLoss],
+) -> Result<(), JobError> {
+    use alldaynav_queries::plot::Series;
+    let mut csv = String::from("step,critic,td,conservative,policy,bc,q_data\n");
+    for l in losses {
+        csv.push_str(&format!(
+            "{},{},{},{},{},{},{}\n",
+            l.step, l.critic, l.td, l.conservative, l.policy, l.bc, l.q_data
+        ));
+    }
+    let series = |name: &str, f: &dyn Fn(&CqlLoss) -> f32| -> Series {
+        Series {
+            name: name.into(),
+            points: losses.iter().map(|l| (l.step as f64, f(l) as f64)).collect(),
+        }
+    };
+    crate::pretrain::write_curves(
+        dir,
+        run,
+        &format!("{run}: CQL losses (25-step mean)"),
+        &csv,
+        vec![
+            series("TD error", &|l| l.td),
+            // Divided by alpha: the logsumexp gap itself, on the scale of the others.
+            series("CQL gap (/ alpha)", &|l| l.conservative / alpha.max(1e-9) as f32),
+            series("policy loss", &|l| l.policy),
+            series("mean Q(data)", &|l| l.q_data),
+        ],
+    )
 }
 
 /// A standard normal draw (Box-Muller).
@@ -804,6 +936,7 @@ mod tests {
             path_prefix: String::new(),
             shipped_policy: PathBuf::new(),
             device: dev.clone(),
+            stop_after: None,
         };
         let vars = VarMap::new();
         let critic =

@@ -725,27 +725,51 @@ fn write_loss_files(dir: &Path, run: &str, losses: &[LossPoint]) -> Result<(), J
             l.step, l.loss, l.waypoint_mse, l.stop_bce, l.lr, l.grad_norm
         ));
     }
-    write_text(&dir.join(format!("{run}-loss.csv")), &csv)?;
-    // A 25-step running mean keeps the curve readable.
-    let smooth = |f: fn(&LossPoint) -> f32| -> Vec<(f64, f64)> {
-        let w = 25usize;
-        (0..losses.len())
+    let series = |name: &str, f: fn(&LossPoint) -> f32| -> Series {
+        let points = losses.iter().map(|l| (l.step as f64, f(l) as f64)).collect();
+        Series { name: name.into(), points }
+    };
+    write_curves(
+        dir,
+        run,
+        &format!("{run}: pretraining loss (25-step mean)"),
+        &csv,
+        vec![
+            series("total", |l| l.loss),
+            series("waypoint MSE", |l| l.waypoint_mse),
+            series("stop BCE", |l| l.stop_bce),
+        ],
+    )
+}
+
+/// `<run>-loss.csv` (`csv` as given) and `series` as `<run>-loss.svg` and `.png`, each
+/// smoothed by a 25-step running mean so the curve stays readable.
+pub(crate) fn write_curves(
+    dir: &Path,
+    run: &str,
+    title: &str,
+    csv: &str,
+    series: Vec<Series>,
+) -> Result<(), JobError> {
+    write_text(&dir.join(format!("{run}-loss.csv")), csv)?;
+    let w = 25usize;
+    let smooth = |pts: &[(f64, f64)]| -> Vec<(f64, f64)> {
+        (0..pts.len())
             .map(|i| {
-                let s = &losses[i.saturating_sub(w - 1)..=i];
-                (losses[i].step as f64, s.iter().map(f).sum::<f32>() as f64 / s.len() as f64)
+                let s = &pts[i.saturating_sub(w - 1)..=i];
+                (pts[i].0, s.iter().map(|p| p.1).sum::<f64>() / s.len() as f64)
             })
             .collect()
     };
     let plot = LinePlot {
-        title: format!("{run}: pretraining loss (25-step mean)"),
+        title: title.into(),
         x_label: "step".into(),
         y_label: "loss".into(),
         y_range: None,
-        series: vec![
-            Series { name: "total".into(), points: smooth(|l| l.loss) },
-            Series { name: "waypoint MSE".into(), points: smooth(|l| l.waypoint_mse) },
-            Series { name: "stop BCE".into(), points: smooth(|l| l.stop_bce) },
-        ],
+        series: series
+            .into_iter()
+            .map(|s| Series { points: smooth(&s.points), name: s.name })
+            .collect(),
     };
     let svg = plot.to_svg();
     write_text(&dir.join(format!("{run}-loss.svg")), &svg)?;

@@ -102,13 +102,47 @@ async fn rewards_are_stored_and_cql_trains_reproducibly_from_a_snapshot() {
         ]);
         said.push(ok(&o));
     }
-    assert!(said[0].contains("3 CQL steps"), "{}", said[0]);
+    assert!(said[0].contains("CQL steps 0..3"), "{}", said[0]);
     let ck = tmp.path().join("lake/checkpoints");
     for kind in ["", "critic-"] {
         let a = std::fs::read(ck.join(format!("c1-{kind}s000003.safetensors"))).unwrap();
         let b = std::fs::read(ck.join(format!("c2-{kind}s000003.safetensors"))).unwrap();
         assert!(a == b, "same seed and snapshot, same {kind}checkpoint");
     }
+    assert!(ck.join("c1-loss.png").is_file() && ck.join("c1-loss.csv").is_file());
+    // Stopped after one step (as if killed) and run again: it resumes from its checkpoint
+    // (weights, target critic, both optimisers) to exactly the uninterrupted result.
+    let resumable = |extra: &[&str]| {
+        let mut a = vec![
+            "--lake",
+            l,
+            "train",
+            "cql",
+            "--from",
+            "scored-2",
+            "--steps",
+            "3",
+            "--run-id",
+            "c3",
+            "--init-from",
+            shipped,
+            "--threads",
+            "1",
+        ];
+        a.extend_from_slice(extra);
+        run(&a)
+    };
+    ok(&resumable(&["--stop-after", "1"]));
+    let said = ok(&resumable(&[]));
+    assert!(said.contains("CQL steps 1..3"), "{said}");
+    for kind in ["", "critic-"] {
+        let a = std::fs::read(ck.join(format!("c1-{kind}s000003.safetensors"))).unwrap();
+        let b = std::fs::read(ck.join(format!("c3-{kind}s000003.safetensors"))).unwrap();
+        assert!(a == b, "a resumed run ends where an uninterrupted one does ({kind}checkpoint)");
+    }
+    // Another config under the same run id is refused, naming the run.
+    let e = resumable(&["--seed", "12"]);
+    assert!(String::from_utf8_lossy(&e.stderr).contains("CQL run `c3` has a checkpoint"));
     let lk = Lake::open(l, LakeOptions::default()).await.unwrap();
     let rows: Vec<CheckpointRow> =
         lk.read(None, &Scan::default().filter("run_id = 'c1'")).await.unwrap();

@@ -72,6 +72,9 @@ pub struct CqlArgs {
     /// Where the safetensors go (default LAKE/checkpoints for a folder lake).
     #[arg(long)]
     pub files: Option<PathBuf>,
+    /// Stop after this step (with a checkpoint), as if killed; running again resumes.
+    #[arg(long)]
+    pub stop_after: Option<u64>,
     #[arg(long, default_value_t = 2)]
     pub threads: usize,
     #[arg(long, default_value = "cpu")]
@@ -106,12 +109,14 @@ pub async fn train_cql(args: CqlArgs, uri: &str) -> Result<()> {
         path_prefix,
         shipped_policy: PathBuf::from(alldaynav_models::policy::SHIPPED_POLICY_DIR),
         device: alldaynav_models::device(&args.device)?,
+        stop_after: args.stop_after,
     };
     let s = job.run(&lake).await?;
     let last = s.last.expect("at least one step");
     println!(
-        "{}: {} CQL steps on {} transitions in {:.0} s; last: TD {:.4}, conservative {:.4}, policy {:.4}, BC {:.4}, mean Q(data) {:.3}; policy checkpoint {} ({}), critic checkpoint {}; trained from {}",
+        "{}: CQL steps {}..{} on {} transitions in {:.0} s; last: TD {:.4}, conservative {:.4}, policy {:.4}, BC {:.4}, mean Q(data) {:.3}; policy checkpoint {} ({}), critic checkpoint {}; trained from {}",
         s.run_id,
+        s.resumed_from_step,
         s.steps,
         s.transitions,
         s.seconds,
