@@ -276,7 +276,7 @@ pub(crate) async fn images_by_id(
     }
     if let Some(absent) = wanted.iter().find(|w| !images.contains_key(*w)) {
         return Err(JobError::Config(format!(
-            "image `{absent}` named by a transition is neither an observation, a memory entry nor a gallery item"
+            "image `{absent}` named by a transition is neither an observation, a memory entry nor a gallery item (the transitions of `alldaynav sim episodes` name their goal object, not an image: expert demonstrations, not scored)"
         )));
     }
     Ok(images)

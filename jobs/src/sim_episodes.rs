@@ -211,8 +211,9 @@ pub(crate) struct ExpertWalk {
 
 impl ExpertWalk {
     /// One `transitions` row per step: the executed action, the collision it caused, and
-    /// `done` / `success` on the last. Rewards stay zero and `similarity` zero, as for the
-    /// pretraining labels: expert demonstrations, not RL experience (`policy_version = -1`).
+    /// `done` / `success` on the last. `goal_id` names the goal object (there is no goal
+    /// image); rewards and `similarity` stay zero, as for the pretraining labels: expert
+    /// demonstrations, not RL experience (`policy_version = -1`).
     pub(crate) fn transitions(&self, goal_id: &str, success: bool) -> Vec<TransitionRow> {
         let n = self.actions.len();
         self.actions

@@ -454,7 +454,8 @@ impl IngestJob<'_> {
                 if n == 0 {
                     return Err(no_frames(&topics, &d));
                 }
-                s.warnings.extend(rec.warnings.iter().cloned());
+                // As of the end: the reader's warnings and whether a pose topic came.
+                s.warnings = self.summary(&rec, &topics).warnings;
                 if !file.complete {
                     s.warnings.push(format!(
                         "{} stopped growing for {} s before it was complete",
