@@ -373,6 +373,7 @@ impl CqlJob {
             if (step + 1) % cfg.checkpoint_every == 0 || step + 1 == end {
                 version += 1;
                 let state = TrainState {
+                    policy_config: policy.config(),
                     policy: &policy_vars,
                     critic: &critic_vars,
                     target: &target_vars,
@@ -448,12 +449,19 @@ impl CqlJob {
         Ok(trs)
     }
 
+    /// The start policy, trainable: weights and its config from the shipped folder, a
+    /// checkpoint row of the lake (config from its `metrics_json`), or a safetensors file
+    /// (config from a `config.json` beside it, else the tiny default).
     async fn load_policy(&self, lake: &Lake) -> Result<(VarMap, VlaPolicy), JobError> {
-        let (cfg_path, weights) = match &self.config.init_from {
-            None => (
-                self.shipped_policy.join("config.json"),
-                self.shipped_policy.join("model.safetensors"),
-            ),
+        let from_file = |w: PathBuf| -> Result<(PolicyConfig, PathBuf), JobError> {
+            let pc = match std::fs::read_to_string(w.with_file_name("config.json")) {
+                Ok(s) => serde_json::from_str(&s)?,
+                Err(_) => PolicyConfig::default(),
+            };
+            Ok((pc, w))
+        };
+        let (pc, weights) = match &self.config.init_from {
+            None => from_file(self.shipped_policy.join("model.safetensors"))?,
             Some(id) => {
                 let rows: Vec<CheckpointRow> = lake
                     .read(
@@ -464,11 +472,12 @@ impl CqlJob {
                         )),
                     )
                     .await?;
-                let w = match rows.first() {
-                    Some(r) => self.resolve_path(&r.path),
-                    None => PathBuf::from(id),
-                };
-                (w.with_file_name("config.json"), w)
+                match rows.first() {
+                    Some(r) => {
+                        (checkpoint_policy_config(&r.metrics_json)?, self.resolve_path(&r.path))
+                    }
+                    None => from_file(PathBuf::from(id))?,
+                }
             }
         };
         if !weights.is_file() {
@@ -477,11 +486,6 @@ impl CqlJob {
                 weights.display()
             )));
         }
-        // A checkpoint of ours has no config.json beside it: the tiny default then.
-        let pc: PolicyConfig = match std::fs::read_to_string(&cfg_path) {
-            Ok(s) => serde_json::from_str(&s)?,
-            Err(_) => PolicyConfig::default(),
-        };
         let vars = VarMap::new();
         let policy = VlaPolicy::new(&pc, VarBuilder::from_varmap(&vars, DType::F32, &self.device))?;
         vars.clone().load(&weights)?;
@@ -749,6 +753,8 @@ impl CqlJob {
             "lake_version": snap.lake_version,
             "from": cfg.from,
             "config": cfg,
+            // What a loader needs to rebuild the policy (see `checkpoint_policy_config`).
+            "policy": state.policy_config,
             "losses": losses,
         }))?;
         let mut rows = Vec::new();
@@ -799,8 +805,19 @@ impl CqlJob {
     }
 }
 
+/// The policy architecture of a policy checkpoint row: `metrics_json.policy` (CQL) or
+/// `metrics_json.config.policy` (pretraining).
+pub fn checkpoint_policy_config(metrics_json: &str) -> Result<PolicyConfig, JobError> {
+    let meta: serde_json::Value = serde_json::from_str(metrics_json)?;
+    let v = if meta["policy"].is_object() { &meta["policy"] } else { &meta["config"]["policy"] };
+    serde_json::from_value(v.clone()).map_err(|e| {
+        JobError::Config(format!("a policy checkpoint's metrics_json has no policy config: {e}"))
+    })
+}
+
 /// What a checkpoint saves: both networks, the target critic and both optimisers.
 struct TrainState<'a> {
+    policy_config: &'a PolicyConfig,
     policy: &'a VarMap,
     critic: &'a VarMap,
     target: &'a VarMap,

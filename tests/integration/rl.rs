@@ -151,6 +151,40 @@ async fn rewards_are_stored_and_cql_trains_reproducibly_from_a_snapshot() {
     let snap = lk.resolve(&alldaynav_lake::AsOf::parse("scored-2")).await.unwrap();
     let want = format!("transitions@{}", snap.versions["transitions"]);
     assert!(rows.iter().all(|r| r.trained_from.contains(&want)), "{:?}", rows[0].trained_from);
+    // The CQL policy checkpoint is a policy like any other: the explorer loads it by id
+    // (its architecture from the row's metrics), and CQL can start from it.
+    let cfg = tmp.path().join("explore.json");
+    std::fs::write(&cfg, r#"{"max_steps": 5}"#).unwrap();
+    let said = ok(&run(&[
+        "--lake",
+        l,
+        "explore",
+        "--episodes",
+        "1",
+        "--run",
+        "ex-cql",
+        "--policy",
+        "c1-s000003",
+        "--config",
+        cfg.to_str().unwrap(),
+    ]));
+    assert!(said.contains("policy: 5 transitions"), "{said}");
+    ok(&run(&[
+        "--lake",
+        l,
+        "train",
+        "cql",
+        "--from",
+        "scored-2",
+        "--steps",
+        "1",
+        "--run-id",
+        "c4",
+        "--init-from",
+        "c1-s000003",
+        "--threads",
+        "1",
+    ]));
     // A missing start policy is named.
     let e = run(&["--lake", l, "train", "cql", "--from", "scored-2", "--init-from", "nope"]);
     assert!(String::from_utf8_lossy(&e.stderr).contains("no policy weights at nope"));

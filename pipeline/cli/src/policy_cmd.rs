@@ -196,10 +196,8 @@ pub async fn load_policy(
             "--checkpoint {spec}: neither a policy folder nor a policy checkpoint id in the lake at {uri} (see `alldaynav sql \"SELECT checkpoint_id FROM checkpoints\"`)"
         );
     };
-    let meta: serde_json::Value = serde_json::from_str(&row.metrics_json)?;
-    let cfg: alldaynav_models::policy::PolicyConfig =
-        serde_json::from_value(meta["config"]["policy"].clone())
-            .with_context(|| format!("checkpoint {spec}: metrics_json has no config.policy"))?;
+    let cfg = alldaynav_jobs::cql::checkpoint_policy_config(&row.metrics_json)
+        .with_context(|| format!("checkpoint {spec}"))?;
     let path = if std::path::Path::new(&row.path).is_absolute() || uri.contains("://") {
         PathBuf::from(&row.path)
     } else {
