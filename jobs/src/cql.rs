@@ -71,7 +71,12 @@ pub struct CqlConfig {
     pub tau: f64,
     /// Proposal actions per kind (uniform, policy) for the logsumexp (CORL's 10).
     pub proposal_actions: usize,
-    /// Std of the Gaussian around the policy's action for the policy proposal.
+    /// Std of the Gaussian around the policy's action for the policy proposal. In 25
+    /// dimensions its importance weight `1 / p(a)` is `e^-22` at 0.1 (the policy's half of
+    /// the logsumexp then vanishes and only uniform actions are pushed down, so the actor
+    /// climbs an unpenalised Q: over 200 steps on pretraining data the TD error's running
+    /// mean rose from 3 to over 30) and about `2^25`, the uniform's, at 0.5, so both halves
+    /// count (the same run stayed under 6; BENCHMARKS.md).
     pub policy_noise: f64,
     /// Weight of behaviour cloning in the policy loss (the paper's 0.1; 0 is the "no BC"
     /// ablation).
@@ -103,7 +108,7 @@ impl Default for CqlConfig {
             alpha: 5.0,
             tau: 0.005,
             proposal_actions: 10,
-            policy_noise: 0.1,
+            policy_noise: 0.5,
             bc_weight: 0.1,
             critic_hidden: 256,
             critic_layers: 4,
