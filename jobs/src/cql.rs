@@ -444,12 +444,19 @@ impl CqlJob {
                 }
             )));
         }
-        if trs.iter().all(|t| t.reward == 0.0) {
+        // A run is scored when any of its transitions has a reward; without --runs, only
+        // scored runs are used (expert demonstrations and unscored data stay out).
+        let scored: BTreeSet<String> =
+            trs.iter().filter(|t| t.reward != 0.0).map(|t| t.run_id.clone()).collect();
+        if scored.is_empty() {
             let runs: BTreeSet<&str> = trs.iter().map(|t| t.run_id.as_str()).collect();
             return Err(JobError::Config(format!(
                 "the transitions of {} carry no rewards: score them with `alldaynav reward --run R`, tag the lake, and train from that tag",
                 runs.into_iter().collect::<Vec<_>>().join(", ")
             )));
+        }
+        if cfg.runs.is_empty() {
+            trs.retain(|t| scored.contains(&t.run_id));
         }
         Ok(trs)
     }

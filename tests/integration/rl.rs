@@ -80,6 +80,9 @@ async fn rewards_are_stored_and_cql_trains_reproducibly_from_a_snapshot() {
         assert_eq!(format!("{a:?}"), format!("{b:?}"));
     }
 
+    // An unscored run (expert demonstrations naming goal objects) in the same lake is left
+    // out when no --runs are given, and changes nothing.
+    crate::sim_expert_episodes(l, "S1", 1, 3);
     // Offline CQL from the tagged snapshot, twice with the same seed: the same checkpoints.
     ok(&run(&["--lake", l, "lake", "tag", "scored-2"]));
     let mut said = Vec::new();
