@@ -41,6 +41,7 @@ use serde::{Deserialize, Serialize};
 use tracing::info;
 
 use crate::JobError;
+use crate::checkpoints::checkpoint_policy_config;
 use crate::files::io_error;
 use crate::optim::{AdamWSettings, AdamWState};
 use crate::pretrain::optimiser_path;
@@ -474,23 +475,10 @@ impl CqlJob {
         };
         let (pc, weights) = match &self.config.init_from {
             None => from_file(self.shipped_policy.join("model.safetensors"))?,
-            Some(id) => {
-                let rows: Vec<CheckpointRow> = lake
-                    .read(
-                        None,
-                        &Scan::default().filter(format!(
-                            "checkpoint_id = '{}' AND kind = 'policy'",
-                            id.replace('\'', "''")
-                        )),
-                    )
-                    .await?;
-                match rows.first() {
-                    Some(r) => {
-                        (checkpoint_policy_config(&r.metrics_json)?, self.resolve_path(&r.path))
-                    }
-                    None => from_file(PathBuf::from(id))?,
-                }
-            }
+            Some(id) => match crate::checkpoints::policy_checkpoint(lake, id).await? {
+                Some(r) => (checkpoint_policy_config(&r.metrics_json)?, self.resolve_path(&r.path)),
+                None => from_file(PathBuf::from(id))?,
+            },
         };
         if !weights.is_file() {
             return Err(JobError::Config(format!(
@@ -505,7 +493,7 @@ impl CqlJob {
     }
 
     fn resolve_path(&self, p: &str) -> PathBuf {
-        crate::pretrain::checkpoint_file(&self.files, &self.path_prefix, p)
+        crate::checkpoints::checkpoint_file(&self.files, &self.path_prefix, p)
     }
 
     /// Which episodes group `g` holds (the order reshuffled each pass).
@@ -726,27 +714,7 @@ impl CqlJob {
         &self,
         lake: &Lake,
     ) -> Result<Option<(CheckpointRow, Vec<CqlLoss>)>, JobError> {
-        let cfg = &self.config;
-        let rows: Vec<CheckpointRow> = lake
-            .read(
-                None,
-                &Scan::default().filter(format!(
-                    "run_id = '{}' AND kind = 'policy'",
-                    cfg.run_id.replace('\'', "''")
-                )),
-            )
-            .await?;
-        let Some(last) = rows.into_iter().max_by_key(|r| r.train_step) else { return Ok(None) };
-        let meta: serde_json::Value = serde_json::from_str(&last.metrics_json)?;
-        let made_with: CqlConfig = serde_json::from_value(meta["config"].clone())?;
-        if &made_with != cfg {
-            return Err(JobError::Config(format!(
-                "CQL run `{}` has a checkpoint at step {} made with another config; resume with the same config or pick a new --run-id",
-                cfg.run_id, last.train_step
-            )));
-        }
-        let losses: Vec<CqlLoss> = serde_json::from_value(meta["losses"].clone())?;
-        Ok(Some((last, losses)))
+        crate::checkpoints::resume_point(lake, &self.config.run_id, &self.config, "CQL run").await
     }
 
     #[allow(clippy::too_many_arguments)]
@@ -815,16 +783,6 @@ impl CqlJob {
         let (policy_id, policy_path) = out.pop().expect("two");
         Ok((policy_id, critic_id, policy_path))
     }
-}
-
-/// The policy architecture of a policy checkpoint row: `metrics_json.policy` (CQL) or
-/// `metrics_json.config.policy` (pretraining).
-pub fn checkpoint_policy_config(metrics_json: &str) -> Result<PolicyConfig, JobError> {
-    let meta: serde_json::Value = serde_json::from_str(metrics_json)?;
-    let v = if meta["policy"].is_object() { &meta["policy"] } else { &meta["config"]["policy"] };
-    serde_json::from_value(v.clone()).map_err(|e| {
-        JobError::Config(format!("a policy checkpoint's metrics_json has no policy config: {e}"))
-    })
 }
 
 /// What a checkpoint saves: both networks, the target critic and both optimisers.

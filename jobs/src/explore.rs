@@ -417,12 +417,7 @@ impl PolicyWalk<'_> {
                 out.done,
                 parts.succeeded,
             );
-            t.similarity = sim_t;
-            t.reward_success = parts.success;
-            t.reward_progress = parts.progress;
-            t.reward_step = parts.step;
-            t.reward_collision = parts.collision;
-            t.reward = parts.total();
+            parts.record(&mut t, sim_t);
             t.collision = out.collision;
             t.policy_version = self.version;
             transitions.push(t);

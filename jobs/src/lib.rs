@@ -5,6 +5,7 @@
 //! reward, pretraining and CQL jobs.
 
 pub mod augment;
+pub mod checkpoints;
 pub mod cql;
 pub mod embedder_calibration;
 pub mod embedder_train;

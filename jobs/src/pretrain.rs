@@ -284,26 +284,7 @@ impl PretrainJob {
         &self,
         lake: &Lake,
     ) -> Result<Option<(CheckpointRow, Vec<LossPoint>)>, JobError> {
-        let rows: Vec<CheckpointRow> = lake
-            .read(
-                None,
-                &Scan::default().filter(format!(
-                    "run_id = '{}' AND kind = 'policy'",
-                    self.config.run_id.replace('\'', "''")
-                )),
-            )
-            .await?;
-        let Some(last) = rows.into_iter().max_by_key(|r| r.train_step) else { return Ok(None) };
-        let meta: serde_json::Value = serde_json::from_str(&last.metrics_json)?;
-        let cfg: PretrainConfig = serde_json::from_value(meta["config"].clone())?;
-        if cfg != self.config {
-            return Err(JobError::Config(format!(
-                "run `{}` has a checkpoint at step {} made with another config; resume with the same config or pick a new --run-id",
-                self.config.run_id, last.train_step
-            )));
-        }
-        let losses: Vec<LossPoint> = serde_json::from_value(meta["losses"].clone())?;
-        Ok(Some((last, losses)))
+        crate::checkpoints::resume_point(lake, &self.config.run_id, &self.config, "run").await
     }
 
     pub async fn run(&self, lake: &Lake) -> Result<PretrainSummary, JobError> {
@@ -447,16 +428,7 @@ impl PretrainJob {
 
     /// The weights file of `init`: a policy checkpoint id of the lake, else a path.
     async fn init_path(&self, lake: &Lake, init: &str) -> Result<PathBuf, JobError> {
-        let rows: Vec<CheckpointRow> = lake
-            .read(
-                None,
-                &Scan::default().filter(format!(
-                    "checkpoint_id = '{}' AND kind = 'policy'",
-                    init.replace('\'', "''")
-                )),
-            )
-            .await?;
-        let path = match rows.first() {
+        let path = match crate::checkpoints::policy_checkpoint(lake, init).await? {
             Some(r) => self.resolve_path(&r.path),
             None => PathBuf::from(init),
         };
@@ -469,7 +441,7 @@ impl PretrainJob {
     }
 
     fn resolve_path(&self, p: &str) -> PathBuf {
-        checkpoint_file(&self.files, &self.path_prefix, p)
+        crate::checkpoints::checkpoint_file(&self.files, &self.path_prefix, p)
     }
 
     #[allow(clippy::too_many_arguments)]
@@ -700,15 +672,6 @@ pub(crate) fn episode_group(
     let mut order = episodes.to_vec();
     order.shuffle(&mut ChaCha8Rng::seed_from_u64(seed ^ ((pass + 1) << shift)));
     order.into_iter().skip(k * per).take(per).collect()
-}
-
-/// The local file of a checkpoint row's `path`: under `files` when it starts with the
-/// lake-relative `prefix`, else the path as written.
-pub(crate) fn checkpoint_file(files: &Path, prefix: &str, p: &str) -> PathBuf {
-    match p.strip_prefix(prefix) {
-        Some(rest) if !prefix.is_empty() => files.join(rest),
-        _ => PathBuf::from(p),
-    }
 }
 
 /// The optimiser state next to a checkpoint: `<name>.optim.safetensors`.

@@ -69,6 +69,17 @@ impl RewardParts {
     pub fn total(&self) -> f32 {
         self.success + self.progress + self.step + self.collision
     }
+
+    /// Writes the step's similarity, every component, their sum and the verdict into `t`.
+    pub fn record(&self, t: &mut TransitionRow, similarity: f32) {
+        t.similarity = similarity;
+        t.reward_success = self.success;
+        t.reward_progress = self.progress;
+        t.reward_step = self.step;
+        t.reward_collision = self.collision;
+        t.reward = self.total();
+        t.success = self.succeeded;
+    }
 }
 
 /// The reward over one episode: remembers which progress thresholds were passed.
@@ -174,13 +185,7 @@ impl RewardJob<'_> {
                 }
                 let sim = cosine(&embeddings[&t.next_obs_id], &embeddings[&t.goal_id]);
                 let parts = reward.step(sim, t.stop, t.collision);
-                t.similarity = sim;
-                t.reward_success = parts.success;
-                t.reward_progress = parts.progress;
-                t.reward_step = parts.step;
-                t.reward_collision = parts.collision;
-                t.reward = parts.total();
-                t.success = parts.succeeded;
+                parts.record(&mut t, sim);
                 summary.successes += usize::from(parts.succeeded);
                 summary.total_reward += t.reward as f64;
                 sim_sum += sim as f64;

@@ -156,21 +156,13 @@ pub struct EvalPolicyArgs {
     pub no_lake: bool,
 }
 
-/// Loads a policy from a folder or a checkpoints-table id.
 /// The `version` of policy checkpoint `id` in the lake; 0 for weights from a folder.
 pub async fn checkpoint_version(lake: &alldaynav_lake::Lake, id: &str) -> Result<i64> {
-    let rows: Vec<alldaynav_schemas::CheckpointRow> = lake
-        .read(
-            None,
-            &alldaynav_lake::Scan::default().filter(format!(
-                "checkpoint_id = '{}' AND kind = 'policy'",
-                id.replace('\'', "''")
-            )),
-        )
-        .await?;
-    Ok(rows.first().map_or(0, |r| r.version))
+    let row = alldaynav_jobs::checkpoints::policy_checkpoint(lake, id).await?;
+    Ok(row.map_or(0, |r| r.version))
 }
 
+/// Loads a policy from a folder or a checkpoints-table id.
 pub async fn load_policy(
     spec: &str,
     uri: &str,
@@ -182,21 +174,12 @@ pub async fn load_policy(
         return Ok((p, spec.trim_end_matches('/').to_string()));
     }
     let lake = crate::commands::open(uri).await?;
-    let rows: Vec<alldaynav_schemas::CheckpointRow> = lake
-        .read(
-            None,
-            &alldaynav_lake::Scan::default().filter(format!(
-                "checkpoint_id = '{}' AND kind = 'policy'",
-                spec.replace('\'', "''")
-            )),
-        )
-        .await?;
-    let Some(row) = rows.into_iter().next() else {
+    let Some(row) = alldaynav_jobs::checkpoints::policy_checkpoint(&lake, spec).await? else {
         bail!(
             "--checkpoint {spec}: neither a policy folder nor a policy checkpoint id in the lake at {uri} (see `alldaynav sql \"SELECT checkpoint_id FROM checkpoints\"`)"
         );
     };
-    let cfg = alldaynav_jobs::cql::checkpoint_policy_config(&row.metrics_json)
+    let cfg = alldaynav_jobs::checkpoints::checkpoint_policy_config(&row.metrics_json)
         .with_context(|| format!("checkpoint {spec}"))?;
     let path = if std::path::Path::new(&row.path).is_absolute() || uri.contains("://") {
         PathBuf::from(&row.path)
