@@ -20,23 +20,28 @@ pub async fn policy_checkpoint(lake: &Lake, id: &str) -> Result<Option<Checkpoin
 
 /// The latest policy checkpoint of training run `run_id` with its loss history, when the
 /// run has one: where a stopped run resumes. A checkpoint made with another config than
-/// `config` is refused (`what` names the kind of run in the message).
+/// `config` is refused (`what` names the kind of run in the message); both configs pass
+/// through `normalise` first (which clears the fields a continuation may change).
 pub(crate) async fn resume_point<C, L>(
     lake: &Lake,
     run_id: &str,
     config: &C,
     what: &str,
+    normalise: impl Fn(&mut C),
 ) -> Result<Option<(CheckpointRow, Vec<L>)>, JobError>
 where
-    C: DeserializeOwned + PartialEq,
+    C: DeserializeOwned + PartialEq + Clone,
     L: DeserializeOwned,
 {
     let filter = format!("run_id = '{}' AND kind = 'policy'", run_id.replace('\'', "''"));
     let rows: Vec<CheckpointRow> = lake.read(None, &Scan::default().filter(filter)).await?;
     let Some(last) = rows.into_iter().max_by_key(|r| r.train_step) else { return Ok(None) };
     let meta: serde_json::Value = serde_json::from_str(&last.metrics_json)?;
-    let made_with: C = serde_json::from_value(meta["config"].clone())?;
-    if &made_with != config {
+    let mut made_with: C = serde_json::from_value(meta["config"].clone())?;
+    let mut wanted = config.clone();
+    normalise(&mut made_with);
+    normalise(&mut wanted);
+    if made_with != wanted {
         return Err(JobError::Config(format!(
             "{what} `{run_id}` has a checkpoint at step {} made with another config; resume with the same config or pick a new --run-id",
             last.train_step
@@ -44,6 +49,37 @@ where
     }
     let losses: Vec<L> = serde_json::from_value(meta["losses"].clone())?;
     Ok(Some((last, losses)))
+}
+
+/// The newest policy checkpoint of training run `run_id` (by step), if any.
+pub async fn latest_policy_checkpoint(
+    lake: &Lake,
+    run_id: &str,
+) -> Result<Option<CheckpointRow>, JobError> {
+    let filter = format!("run_id = '{}' AND kind = 'policy'", run_id.replace('\'', "''"));
+    let rows: Vec<CheckpointRow> = lake.read(None, &Scan::default().filter(filter)).await?;
+    Ok(rows.into_iter().max_by_key(|r| r.train_step))
+}
+
+/// The updates a lifelong optimiser round's checkpoint covers (`metrics_json.round.updates`;
+/// 0 for any other checkpoint).
+pub fn round_updates(metrics_json: &str) -> u64 {
+    serde_json::from_str::<serde_json::Value>(metrics_json)
+        .ok()
+        .and_then(|m| m["round"]["updates"].as_u64())
+        .unwrap_or(0)
+}
+
+/// Loads the policy of a checkpoint row; a relative `path` is under the folder lake `lake_dir`.
+pub fn load_checkpoint_policy(
+    row: &CheckpointRow,
+    lake_dir: &Path,
+    device: &candle_core::Device,
+) -> Result<alldaynav_models::policy::VlaPolicy, JobError> {
+    let cfg = checkpoint_policy_config(&row.metrics_json)?;
+    let p = Path::new(&row.path);
+    let path = if p.is_absolute() { p.to_path_buf() } else { lake_dir.join(p) };
+    Ok(alldaynav_models::policy::load_policy_weights(&cfg, &path, device)?)
 }
 
 /// The local file of a checkpoint row's `path`: under `files` when it starts with the

@@ -205,6 +205,25 @@ pub struct CqlJob {
     pub device: Device,
     /// Stop (with a checkpoint) after this step, as if killed; the next run resumes.
     pub stop_after: Option<u64>,
+    /// Set by the lifelong optimiser: this run is one round of an online run (see
+    /// [`OnlineRound`]).
+    pub round: Option<OnlineRound>,
+}
+
+/// One round of the lifelong optimiser: it continues the run's last checkpoint even though
+/// `steps` (the new total) and `from` (the round's snapshot) differ from the last round's,
+/// trains only on transitions of episodes up to `last_episode` (the data boundary the
+/// round was scheduled for), and records itself in the checkpoint's `metrics_json.round`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct OnlineRound {
+    /// The newest completed episode whose transitions the round may use (ids sort by index).
+    pub last_episode: String,
+    /// Updates owed for the data up to `last_episode` (one per `update_every` env steps):
+    /// the explorer in lock-step waits for a checkpoint with at least its own count.
+    pub updates: u64,
+    /// Environment steps (transitions) up to `last_episode`.
+    pub env_steps: u64,
 }
 
 /// One episode of the current group: frames by step, goal images, its transitions.
@@ -428,6 +447,9 @@ impl CqlJob {
     ) -> Result<Vec<TransitionRow>, JobError> {
         let cfg = &self.config;
         let mut filter = "goal_id <> ''".to_string();
+        if let Some(r) = &self.round {
+            filter = format!("{filter} AND episode_id <= '{}'", r.last_episode.replace('\'', "''"));
+        }
         if !cfg.runs.is_empty() {
             filter = format!("{filter} AND run_id IN ({})", crate::sql_list(&cfg.runs));
         }
@@ -527,7 +549,7 @@ impl CqlJob {
             .await?;
         let goals: BTreeSet<String> =
             by_ep.values().flat_map(|e| e.transitions.iter().map(|t| t.goal_id.clone())).collect();
-        let mut images = crate::reward::images_by_id(lake, snap, &obs, &goals).await?;
+        let images = crate::reward::images_by_id(lake, snap, &obs, &goals).await?;
         for o in obs.into_iter().filter(|o| o.step >= 0) {
             let Some(ep) = o.episode_id.as_ref().and_then(|e| by_ep.get_mut(e)) else { continue };
             let img = image::load_from_memory(&o.image)
@@ -539,9 +561,11 @@ impl CqlJob {
         for (_, mut e) in by_ep {
             e.transitions
                 .retain(|t| e.frames.contains_key(&t.step) && e.frames.contains_key(&(t.step + 1)));
+            // Episodes may share a goal (a gallery image, a memory entry): each gets a copy.
             for t in &e.transitions {
-                if let Some(img) = images.remove(&t.goal_id) {
-                    e.frames.insert(goal_key(&t.goal_id), img);
+                let key = goal_key(&t.goal_id);
+                if let (false, Some(img)) = (e.frames.contains_key(&key), images.get(&t.goal_id)) {
+                    e.frames.insert(key, img.clone());
                 }
             }
             if !e.transitions.is_empty() {
@@ -714,7 +738,22 @@ impl CqlJob {
         &self,
         lake: &Lake,
     ) -> Result<Option<(CheckpointRow, Vec<CqlLoss>)>, JobError> {
-        crate::checkpoints::resume_point(lake, &self.config.run_id, &self.config, "CQL run").await
+        // A lifelong round continues whatever the last round's total steps and snapshot.
+        let round = self.round.is_some();
+        let normalise = move |c: &mut CqlConfig| {
+            if round {
+                c.steps = 0;
+                c.from.clear();
+            }
+        };
+        crate::checkpoints::resume_point(
+            lake,
+            &self.config.run_id,
+            &self.config,
+            "CQL run",
+            normalise,
+        )
+        .await
     }
 
     #[allow(clippy::too_many_arguments)]
@@ -736,6 +775,7 @@ impl CqlJob {
             // What a loader needs to rebuild the policy (see `checkpoint_policy_config`).
             "policy": state.policy_config,
             "losses": losses,
+            "round": self.round,
         }))?;
         let mut rows = Vec::new();
         let mut out = Vec::new();
@@ -924,6 +964,7 @@ mod tests {
             shipped_policy: PathBuf::new(),
             device: dev.clone(),
             stop_after: None,
+            round: None,
         };
         let vars = VarMap::new();
         let critic =

@@ -17,7 +17,10 @@
 //!   the category the gallery image shows, and to a random object (`goal_source =
 //!   exploration`) with no round yet; it writes frames, not transitions.
 
-use alldaynav_lake::{BufferedWriter, CommitPolicy, Lake, WriteContext};
+use std::path::Path;
+use std::time::{Duration, Instant};
+
+use alldaynav_lake::{BufferedWriter, CommitPolicy, Lake, Scan, WriteContext};
 use alldaynav_models::ImageTextEmbedder;
 use alldaynav_models::policy::{PolicySession, VlaPolicy, image_tensor};
 use alldaynav_models::vlm::Vlm;
@@ -25,6 +28,7 @@ use alldaynav_schemas::{EpisodeRow, ObservationRow, RunRow, TransitionRow};
 use alldaynav_sim::env::{Action, Environment, EpisodeSpec, GroundTruth, MAX_STEPS, WAYPOINTS};
 use alldaynav_sim::expert::ExpertConfig;
 use alldaynav_sim::{SimConfig, Simulator};
+use arrow_array::cast::AsArray;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
@@ -103,6 +107,26 @@ pub enum Actor<'a> {
     Expert,
     /// The VLA policy, `version` its checkpoint version (recorded in `policy_version`).
     Policy { policy: &'a VlaPolicy, version: i64 },
+    /// The lifelong explorer: the policy the optimiser process publishes, taken up between
+    /// episodes.
+    Learning(Following<'a>),
+}
+
+/// Where the lifelong explorer gets its policy.
+#[derive(Clone, Copy)]
+pub struct Following<'a> {
+    /// The policy before the optimiser's first checkpoint (version 0).
+    pub initial: &'a VlaPolicy,
+    /// The optimiser's training run: its newest `kind = policy` checkpoint is the one to act
+    /// with.
+    pub optimiser_run: &'a str,
+    /// The folder lake's root (checkpoint paths are relative to it).
+    pub lake_dir: &'a Path,
+    /// Lock-step (deterministic) mode: before each episode wait for a checkpoint that owes
+    /// no update for the explorer's transitions so far (one per this many). `None` is the
+    /// paper's asynchronous mode: act with whatever checkpoint is newest.
+    pub lockstep_update_every: Option<u64>,
+    pub poll: Duration,
 }
 
 /// The job.
@@ -111,6 +135,28 @@ pub struct ExploreJob<'a> {
     pub embedder: &'a dyn ImageTextEmbedder,
     pub vlm: &'a dyn Vlm,
     pub actor: Actor<'a>,
+    /// Continue the run when the lake has it (with the same config, the episode target
+    /// aside): from the episode after the last one begun, the memory, the self-instruction
+    /// rounds and the clock as the lake has them. An episode cut off by a crash keeps what it
+    /// committed and gets no `episodes` row (its index is skipped).
+    pub resume: bool,
+    /// Begin no episode after this moment.
+    pub deadline: Option<Instant>,
+}
+
+/// Where a run continues: the next episode index, the run's clock and its transitions.
+struct ResumePoint {
+    first_episode: u32,
+    clock: i64,
+    transitions: u64,
+}
+
+/// Each episode's randomness comes from (seed, episode), so a resumed run draws what an
+/// uninterrupted one would.
+fn episode_rng(seed: u64, ep: u32) -> ChaCha8Rng {
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    rng.set_stream(ep as u64 + 1);
+    rng
 }
 
 impl ExploreJob<'_> {
@@ -118,27 +164,28 @@ impl ExploreJob<'_> {
         let cfg = &self.config;
         let file = alldaynav_sim::scenes::load(&cfg.scene)?;
         let mut sim = Simulator::new(file, cfg.sim)?;
-        let mut rng = ChaCha8Rng::seed_from_u64(cfg.seed);
         let writer = format!("{}/explorer", cfg.run_id);
-        let esc = cfg.run_id.replace('\'', "''");
-        if !lake
-            .read::<RunRow>(
-                None,
-                &alldaynav_lake::Scan::default().filter(format!("run_id = '{esc}'")),
-            )
-            .await?
-            .is_empty()
-        {
-            return Err(JobError::Config(format!(
-                "run `{}` is already in the lake; give another --run",
-                cfg.run_id
-            )));
-        }
-        lake.append(
-            &[sim_run_row(&cfg.run_id, "explore", cfg.seed, serde_json::to_string(cfg)?, &sim)],
-            &WriteContext::new("explore", &writer).with_params(cfg),
-        )
-        .await?;
+        let at = self.resume_point(lake).await?;
+        let ResumePoint { first_episode, clock, transitions: mut transitions_total } = match at {
+            Some(r) => {
+                info!(run = %cfg.run_id, episode = r.first_episode, "resuming exploration");
+                r
+            }
+            None => {
+                lake.append(
+                    &[sim_run_row(
+                        &cfg.run_id,
+                        "explore",
+                        cfg.seed,
+                        serde_json::to_string(cfg)?,
+                        &sim,
+                    )],
+                    &WriteContext::new("explore", &writer).with_params(cfg),
+                )
+                .await?;
+                ResumePoint { first_episode: 0, clock: 0, transitions: 0 }
+            }
+        };
         ensure_gallery(lake, self.embedder).await?;
         let gallery_category: std::collections::BTreeMap<String, String> =
             read_gallery(&default_gallery_dir())?
@@ -165,9 +212,25 @@ impl ExploreJob<'_> {
             HybridGoalRetriever { lake, vlm: self.vlm, embedder: self.embedder, config: cfg.goal };
         let expert = ExpertConfig::default();
         let mut summary = ExploreSummary::default();
-        let mut gap = 0i64;
-        let bar = crate::progress::bar(cfg.episodes as u64, "explore (episodes)");
-        for ep in 0..cfg.episodes {
+        let mut gap = clock;
+        let mut following: Option<(VlaPolicy, i64)> = None;
+        let todo = cfg.episodes.saturating_sub(first_episode);
+        let bar = crate::progress::bar(todo as u64, "explore (episodes)");
+        for ep in first_episode..cfg.episodes {
+            if self.deadline.is_some_and(|d| Instant::now() >= d) {
+                info!(episode = ep, "explore: deadline reached");
+                break;
+            }
+            if let Actor::Learning(f) = self.actor {
+                follow_checkpoint(lake, &f, transitions_total, &mut following).await?;
+            }
+            let (acting, version) = match (self.actor, &following) {
+                (Actor::Expert, _) => (None, 0),
+                (Actor::Policy { policy, version }, _) => (Some(policy), version),
+                (Actor::Learning(_), Some((p, v))) => (Some(p), *v),
+                (Actor::Learning(f), None) => (Some(f.initial), 0),
+            };
+            let mut rng = episode_rng(cfg.seed, ep);
             sim.set_episode(ep)?;
             let episode_id = format!("{}-ep{ep:04}", cfg.run_id);
             let snapshot = MemorySnapshot::read(lake, None).await?;
@@ -226,12 +289,12 @@ impl ExploreJob<'_> {
             })?;
             let started = gap + obs.t_micros;
             let (goal_source, goal_id, confidence, fallback_reason) = row_goal;
-            let (frames, transitions) = match self.actor {
-                Actor::Expert => (
+            let (frames, transitions) = match acting {
+                None => (
                     expert_walk(&mut sim, &expert, &cfg.run_id, &episode_id, &mut obs, gap)?.frames,
                     Vec::new(),
                 ),
-                Actor::Policy { policy, version } => {
+                Some(policy) => {
                     let (goal_img, goal_ref, goal_row) = self
                         .goal_image(lake, &sim, &goal_source, &goal_id, goal_pose, &episode_id)
                         .await?;
@@ -273,12 +336,14 @@ impl ExploreJob<'_> {
                 },
                 obs.step,
                 cfg.max_steps,
-                0,
+                version,
             );
             let success = episode.success;
             summary.successes += u32::from(success);
-            // Frames, transitions and the episode first, so every memory decision refers to
-            // committed observations.
+            transitions_total += transitions.len() as u64;
+            // Frames, transitions and the memory's decisions first (each decision refers to
+            // committed observations), the episode row last: it marks the episode complete,
+            // which is what the optimiser and a resumed explorer go by.
             for f in &frames {
                 obs_writer.push(lake, f.clone()).await?;
             }
@@ -287,18 +352,72 @@ impl ExploreJob<'_> {
                 tr_writer.push(lake, t).await?;
             }
             tr_writer.flush(lake).await?;
-            ep_writer.push(lake, episode).await?;
-            ep_writer.flush(lake).await?;
             self.offer_keyframes(&mut memory, &sim, frames).await?;
             memory.flush().await?;
+            ep_writer.push(lake, episode).await?;
+            ep_writer.flush(lake).await?;
             gap += 1_000_000;
+            summary.episodes += 1;
             bar.inc(1);
-            info!(episode = ep, success, "explore episode");
+            info!(episode = ep, success, policy_version = version, "explore episode");
         }
         bar.finish_and_clear();
-        summary.episodes = cfg.episodes;
         summary.memory_entries = lake.count_rows("memory", None).await?;
         Ok(summary)
+    }
+
+    /// Where an existing run continues, or `None` for a new run; a run that exists is
+    /// refused unless `resume` is set and it was made with the same config.
+    async fn resume_point(&self, lake: &Lake) -> Result<Option<ResumePoint>, JobError> {
+        let cfg = &self.config;
+        let esc = cfg.run_id.replace('\'', "''");
+        let runs: Vec<RunRow> =
+            lake.read(None, &Scan::default().filter(format!("run_id = '{esc}'"))).await?;
+        let Some(run) = runs.into_iter().next() else { return Ok(None) };
+        if !self.resume {
+            return Err(JobError::Config(format!(
+                "run `{}` is already in the lake; give another --run",
+                cfg.run_id
+            )));
+        }
+        let mut made_with: ExploreConfig = serde_json::from_str(&run.config_json)?;
+        made_with.episodes = cfg.episodes;
+        if &made_with != cfg {
+            return Err(JobError::Config(format!(
+                "run `{}` was made with another config; resume it with the same config or start a new run",
+                cfg.run_id
+            )));
+        }
+        // The next index is past every episode begun (an interrupted one has frames but no
+        // episode row), and the clock goes on from the run's last frame.
+        let filter = format!("run_id = '{esc}'");
+        let batches = lake
+            .scan(
+                "observations",
+                None,
+                &Scan::default().filter(filter.clone()).columns(&["episode_id", "t"]),
+            )
+            .await?;
+        let mut next = 0u32;
+        let mut clock = 0i64;
+        for b in &batches {
+            let ids = b.column(0).as_string::<i32>();
+            let ts = b.column(1).as_primitive::<arrow_array::types::TimestampMicrosecondType>();
+            for i in 0..b.num_rows() {
+                if let Some(k) =
+                    ids.value(i).rsplit("-ep").next().and_then(|k| k.parse::<u32>().ok())
+                {
+                    next = next.max(k + 1);
+                }
+                clock = clock.max(ts.value(i));
+            }
+        }
+        let episodes: Vec<EpisodeRow> =
+            lake.read(None, &Scan::default().filter(filter.clone())).await?;
+        next = next.max(episodes.iter().map(|e| e.index as u32 + 1).max().unwrap_or(0));
+        let transitions = lake.count_rows_where("transitions", None, &filter).await?;
+        // Frames are stamped `gap + simulated time`; a fresh simulator's time starts at 0.
+        Ok(Some(ResumePoint { first_episode: next, clock: clock + 1_000_000, transitions }))
     }
 
     /// The episode's keyframe candidates to the memory, as the memory build does.
@@ -363,20 +482,20 @@ impl ExploreJob<'_> {
 }
 
 /// One episode walked by the policy towards a goal image.
-struct PolicyWalk<'a> {
-    policy: &'a VlaPolicy,
-    version: i64,
-    embedder: &'a dyn ImageTextEmbedder,
-    reward: &'a RewardConfig,
-    run_id: &'a str,
-    episode_id: &'a str,
-    goal_id: &'a str,
+pub(crate) struct PolicyWalk<'a> {
+    pub policy: &'a VlaPolicy,
+    pub version: i64,
+    pub embedder: &'a dyn ImageTextEmbedder,
+    pub reward: &'a RewardConfig,
+    pub run_id: &'a str,
+    pub episode_id: &'a str,
+    pub goal_id: &'a str,
 }
 
 impl PolicyWalk<'_> {
     /// Acts from `obs` until the policy stops or the episode ends: the frames (the first
     /// included) and one transition per step with its rewards.
-    fn run(
+    pub(crate) fn run(
         &self,
         sim: &mut Simulator,
         goal: &image::RgbImage,
@@ -445,7 +564,11 @@ fn random_viewpoint(sim: &Simulator, rng: &mut ChaCha8Rng) -> [f32; 3] {
 }
 
 /// The viewpoint of the object of `category` nearest to `from` by geodesic distance.
-fn nearest_of_category(sim: &Simulator, category: &str, from: [f32; 3]) -> Option<[f32; 3]> {
+pub(crate) fn nearest_of_category(
+    sim: &Simulator,
+    category: &str,
+    from: [f32; 3],
+) -> Option<[f32; 3]> {
     let field = sim.grid().distance_field([from[0], from[1]]);
     sim.scene()
         .objects
@@ -460,4 +583,38 @@ fn nearest_of_category(sim: &Simulator, category: &str, from: [f32; 3]) -> Optio
         .filter(|(d, _)| d.is_finite())
         .min_by(|a, b| a.0.total_cmp(&b.0))
         .map(|(_, p)| p)
+}
+
+/// Before an episode of the lifelong explorer: the optimiser's newest policy checkpoint,
+/// loaded when it is newer than `current`; in lock-step mode first waits until that
+/// checkpoint covers every update owed for `transitions`.
+async fn follow_checkpoint(
+    lake: &Lake,
+    f: &Following<'_>,
+    transitions: u64,
+    current: &mut Option<(VlaPolicy, i64)>,
+) -> Result<(), JobError> {
+    let owed = f.lockstep_update_every.map_or(0, |u| transitions / u.max(1));
+    let mut waited = false;
+    let row = loop {
+        let row = crate::checkpoints::latest_policy_checkpoint(lake, f.optimiser_run).await?;
+        let covered =
+            row.as_ref().map_or(0, |r| crate::checkpoints::round_updates(&r.metrics_json));
+        if covered >= owed {
+            break row;
+        }
+        if !waited {
+            info!(owed, covered, "explore: waiting for the optimiser (lock-step)");
+            waited = true;
+        }
+        tokio::time::sleep(f.poll).await;
+    };
+    let Some(row) = row else { return Ok(()) };
+    if current.as_ref().is_some_and(|(_, v)| *v >= row.version) {
+        return Ok(());
+    }
+    let p = crate::checkpoints::load_checkpoint_policy(&row, f.lake_dir, f.initial.device())?;
+    info!(checkpoint = %row.checkpoint_id, version = row.version, "explore: acting with a new checkpoint");
+    *current = Some((p, row.version));
+    Ok(())
 }

@@ -284,7 +284,8 @@ impl PretrainJob {
         &self,
         lake: &Lake,
     ) -> Result<Option<(CheckpointRow, Vec<LossPoint>)>, JobError> {
-        crate::checkpoints::resume_point(lake, &self.config.run_id, &self.config, "run").await
+        crate::checkpoints::resume_point(lake, &self.config.run_id, &self.config, "run", |_| {})
+            .await
     }
 
     pub async fn run(&self, lake: &Lake) -> Result<PretrainSummary, JobError> {

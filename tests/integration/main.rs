@@ -7,6 +7,7 @@ mod export;
 mod goal;
 mod ingest;
 mod lake_api;
+mod lifelong;
 mod models;
 mod pretrain;
 mod rl;

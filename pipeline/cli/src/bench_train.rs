@@ -19,21 +19,33 @@ fn median(mut v: Vec<f64>) -> f64 {
 }
 
 /// Unless `RAYON_NUM_THREADS` is already `threads`, runs this same command again with it set
-/// (candle reads it once per process) and returns true once that child has finished.
+/// (candle reads it once per process). On Unix the process replaces itself (`exec`), so its
+/// pid stays the one a supervisor started and a `kill -9` reaches the worker itself; elsewhere
+/// it waits for a child and returns true once that has finished.
 pub fn reexec_with_threads(threads: usize) -> Result<bool> {
     if std::env::var("RAYON_NUM_THREADS").ok().and_then(|v| v.parse::<usize>().ok())
         == Some(threads)
     {
         return Ok(false);
     }
-    let status = Command::new(std::env::current_exe()?)
-        .args(std::env::args_os().skip(1))
-        .env("RAYON_NUM_THREADS", threads.to_string())
-        .status()?;
-    if !status.success() {
-        bail!("benchmark child failed");
+    let mut cmd = Command::new(std::env::current_exe()?);
+    cmd.args(std::env::args_os().skip(1)).env("RAYON_NUM_THREADS", threads.to_string());
+    #[cfg(unix)]
+    {
+        use std::os::unix::process::CommandExt;
+        // Returns only when the exec failed.
+        let e = cmd.exec();
+        Err(anyhow::Error::new(e).context("re-running the command with RAYON_NUM_THREADS set"))
     }
-    Ok(true)
+    #[cfg(not(unix))]
+    {
+        let status = cmd.status()?;
+        if !status.success() {
+            // The child has said why; this only carries its failure out.
+            bail!("the command, re-run with RAYON_NUM_THREADS={threads}, failed ({status})");
+        }
+        Ok(true)
+    }
 }
 
 /// Runs the benchmark. With `threads` different from `RAYON_NUM_THREADS`, re-runs itself with

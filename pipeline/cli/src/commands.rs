@@ -164,8 +164,16 @@ pub enum Command {
         #[arg(long)]
         as_of: Option<String>,
     },
-    /// The main job until the lifelong loop lands: build the sample lake, run the named
-    /// queries over it and export it to Parquet.
+    /// The lifelong loop (the main job): the explorer and the optimiser as two processes
+    /// sharing the lake, held-out evaluations of the current checkpoint as it runs, and a
+    /// report folder (tables and plots). A run already in the lake resumes.
+    ///
+    /// Example: alldaynav run --scene S1 --episodes 200
+    Run(crate::run_cmd::RunArgs),
+    /// The two processes of `run`, one at a time.
+    #[command(subcommand)]
+    Loop(crate::run_cmd::LoopCommand),
+    /// Build the sample lake, run the named queries over it and export it to Parquet.
     ///
     /// Example: alldaynav demo --out out/demo
     Demo {
@@ -384,6 +392,8 @@ pub async fn run(cli: Cli) -> Result<()> {
             Ok(())
         }
         Command::Pretrain(args) => crate::policy_cmd::pretrain(args, &uri).await,
+        Command::Run(args) => crate::run_cmd::run(args, &uri).await,
+        Command::Loop(cmd) => crate::run_cmd::loop_command(cmd, &uri).await,
         Command::Reward(args) => crate::rl_cmd::reward(args, &open(&uri).await?).await,
         Command::Augment { show, out, seed, frames } => augment_show(show, &out, seed, frames),
         Command::Heldout(cmd) => crate::goal_cmd::heldout(cmd).await,

@@ -196,6 +196,8 @@ pub async fn explore(args: ExploreArgs, lake: &Lake) -> Result<()> {
         embedder: embedder.as_ref(),
         vlm: vlm.as_ref(),
         actor,
+        resume: false,
+        deadline: None,
     }
     .run(lake)
     .await?;

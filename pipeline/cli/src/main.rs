@@ -9,6 +9,7 @@ mod ingest_cmd;
 mod models_cmd;
 mod policy_cmd;
 mod rl_cmd;
+mod run_cmd;
 mod sim_cmd;
 
 use std::process::ExitCode;

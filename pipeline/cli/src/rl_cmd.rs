@@ -110,6 +110,7 @@ pub async fn train_cql(args: CqlArgs, uri: &str) -> Result<()> {
         shipped_policy: PathBuf::from(alldaynav_models::policy::SHIPPED_POLICY_DIR),
         device: alldaynav_models::device(&args.device)?,
         stop_after: args.stop_after,
+        round: None,
     };
     let s = job.run(&lake).await?;
     let last = s.last.expect("at least one step");

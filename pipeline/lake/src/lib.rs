@@ -13,7 +13,9 @@
 //!
 //! **Crash safety.** Data is committed before its lineage row. A crash between the two leaves
 //! rows whose write id has no lineage row; [`Lake::open`] finds such commits and records them
-//! as job `unrecorded`, so nothing committed is ever invisible to lineage. What a crash can
+//! as job `unrecorded` (once the table has been quiet for [`RECOVERY_GRACE`], so a commit
+//! another live process is still recording is not mistaken for one), so nothing committed
+//! is ever invisible to lineage. What a crash can
 //! lose is only what a [`BufferedWriter`] had not yet flushed.
 
 mod error;
@@ -37,6 +39,10 @@ use lance::Dataset;
 use lancedb::Table;
 use serde::{Deserialize, Serialize};
 use tracing::{debug, info, warn};
+
+/// How long a table must have been left alone before [`Lake::open`] takes a commit of it
+/// without a lineage row for a crashed writer's.
+pub const RECOVERY_GRACE: Duration = Duration::from_secs(30);
 
 pub use error::{LakeError, Result};
 pub use export::ExportedTable;
@@ -250,8 +256,12 @@ impl Lake {
         for name in TABLE_NAMES {
             if !existing.contains(*name) {
                 let schema = stored_schema(schema_for(name, &schema_opts)?.as_ref());
-                db.create_empty_table(*name, schema).execute().await?;
-                info!(table = name, "created table");
+                match db.create_empty_table(*name, schema).execute().await {
+                    Ok(_) => info!(table = name, "created table"),
+                    // Another process creating the same lake at the same moment won.
+                    Err(lancedb::Error::TableAlreadyExists { .. }) => {}
+                    Err(e) => return Err(e.into()),
+                }
             }
         }
         Self::open_with(uri, db, opts.storage_options, schema_opts).await
@@ -416,7 +426,8 @@ impl Lake {
     }
 
     /// Finds commits whose rows have no lineage row (a crash between the data commit and its
-    /// lineage commit) and records them as job `unrecorded`.
+    /// lineage commit) and records them as job `unrecorded` (tables committed to within
+    /// [`RECOVERY_GRACE`] are left for a later open).
     async fn record_unrecorded_commits(&self) -> Result<()> {
         let lineage = self.read_lineage(None).await?;
         let mut recorded: BTreeMap<&str, u64> = BTreeMap::new();
@@ -434,6 +445,15 @@ impl Lake {
                 continue;
             }
             let ds = self.dataset(name, None).await?;
+            // Another process may be between a data commit and its lineage row right now
+            // (the explorer and optimiser share the lake): only a table left alone for
+            // RECOVERY_GRACE is taken to hold a crashed writer's commit; a later open
+            // records it.
+            let age = chrono::Utc::now() - ds.version().timestamp;
+            if age.to_std().unwrap_or_default() < RECOVERY_GRACE {
+                debug!(table = name, "newest commit is recent; recovery deferred");
+                continue;
+            }
             let mut scanner = ds.scan();
             scanner.project(&[WRITE_ID_COLUMN])?;
             let batches: Vec<RecordBatch> = scanner.try_into_stream().await?.try_collect().await?;
@@ -703,6 +723,17 @@ impl Lake {
     pub async fn count_rows(&self, table: &str, version: Option<u64>) -> Result<u64> {
         let ds = self.dataset(table, version).await?;
         Ok(ds.count_rows(None).await? as u64)
+    }
+
+    /// Rows of `table` (at `version`, else the latest) that match the SQL `filter`.
+    pub async fn count_rows_where(
+        &self,
+        table: &str,
+        version: Option<u64>,
+        filter: &str,
+    ) -> Result<u64> {
+        let ds = self.dataset(table, version).await?;
+        Ok(ds.count_rows(Some(filter.to_string())).await? as u64)
     }
 
     /// Every version of a table, oldest first.

@@ -1,0 +1,545 @@
+//! The lifelong loop of the paper's Algorithm 1: an **explorer** and an **optimiser**, two
+//! processes that share only the lake.
+//!
+//! - The explorer is [`ExploreJob`](crate::explore::ExploreJob) with
+//!   [`Actor::Learning`](crate::explore::Actor::Learning): self-instruction, hybrid goal, the
+//!   policy's walk with online rewards, observations, transitions and memory to the lake;
+//!   before each episode it takes up the optimiser's newest policy checkpoint.
+//! - The optimiser is [`OptimiserJob`]: it watches the explorer's completed episodes (an
+//!   episode is complete when its `episodes` row is in); each `update_every` environment
+//!   steps owe one update of `steps_per_update` CQL + BC gradient steps. A round pays what is
+//!   owed (at most `max_updates_per_round` updates; an optimiser that falls behind trains on
+//!   the newest data rather than queueing) as one [`CqlJob`] on the lake snapshot of that
+//!   moment, restricted to episodes up to the newest complete one, continuing the critic,
+//!   target, policy and both optimisers of its last checkpoint; the checkpoints it writes are
+//!   what the explorer picks up.
+//! - Both resume from the lake: killed at any moment and restarted, the explorer goes on from
+//!   the episode after the last one begun, the optimiser from its last checkpoint. Nothing
+//!   committed is lost; an episode cut off keeps its rows and gets no `episodes` row.
+//! - **Lock-step** (`lockstep: true`) makes a run deterministic: the explorer waits before an
+//!   episode until the optimiser has paid every update owed so far, so which checkpoint acts
+//!   in which episode no longer depends on timing. Asynchronous (the paper's) by default.
+//!
+//! [`write_lifelong_report`] turns a run's tables into the report folder.
+
+use std::path::{Path, PathBuf};
+use std::time::Duration;
+
+use alldaynav_lake::{Lake, Scan};
+use alldaynav_queries::plot::{LinePlot, Series};
+use alldaynav_schemas::EpisodeRow;
+use candle_core::Device;
+use serde::{Deserialize, Serialize};
+use tracing::info;
+
+use crate::JobError;
+use crate::cql::{CqlConfig, CqlJob, OnlineRound};
+use crate::explore::ExploreConfig;
+use crate::files::{io_error, write_text};
+use crate::nav_eval::NavScore;
+
+/// Every setting of a lifelong run: the loop's own, and the explorer's, optimiser's and
+/// evaluation's (their seeds and run ids are derived from this one's by [`Self::resolved`]).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct LifelongConfig {
+    /// The explorer's run id; the optimiser's checkpoints are run `<run_id>-optimiser`.
+    pub run_id: String,
+    pub scene: String,
+    /// The root seed.
+    pub seed: u64,
+    /// The explorer stops after this many episodes in all (resumed ones counted).
+    pub episodes: u32,
+    /// ... or once this many minutes have passed (whichever comes first).
+    pub minutes: Option<f64>,
+    /// One update is owed per this many environment steps (the paper's 100).
+    pub update_every: u64,
+    /// Gradient steps per update.
+    pub steps_per_update: u64,
+    /// Updates one optimiser round pays at most; the rest are dropped (logged).
+    pub max_updates_per_round: u64,
+    pub lockstep: bool,
+    /// How often the processes look at the lake, seconds.
+    pub poll_seconds: f64,
+    /// Held-out evaluation of the current checkpoint every this many minutes (0: only at the
+    /// start and the end).
+    pub eval_every_minutes: f64,
+    /// Held-out instructions per evaluation (the paper's 100).
+    pub eval_instructions: u32,
+    /// Rate of the online exponential moving averages of SR, SPL and length.
+    pub ema_rate: f64,
+    pub explore: ExploreConfig,
+    pub cql: CqlConfig,
+}
+
+impl Default for LifelongConfig {
+    fn default() -> Self {
+        Self {
+            run_id: "lifelong-S1".into(),
+            scene: "S1".into(),
+            seed: 1,
+            episodes: 200,
+            minutes: None,
+            update_every: 100,
+            steps_per_update: 20,
+            max_updates_per_round: 3,
+            lockstep: false,
+            poll_seconds: 1.0,
+            eval_every_minutes: 10.0,
+            eval_instructions: 100,
+            ema_rate: 0.05,
+            explore: ExploreConfig::default(),
+            cql: CqlConfig::default(),
+        }
+    }
+}
+
+impl LifelongConfig {
+    pub fn optimiser_run(&self) -> String {
+        format!("{}-optimiser", self.run_id)
+    }
+
+    /// The config with the parts' shared fields filled in from the loop's: scene, run ids,
+    /// seeds (derived from the root seed), the episode target, and the optimiser's data (the
+    /// explorer's run) and checkpoint rhythm (one per update).
+    pub fn resolved(&self) -> Self {
+        let mut c = self.clone();
+        c.explore.scene = c.scene.clone();
+        c.explore.run_id = c.run_id.clone();
+        c.explore.seed = c.seed;
+        c.explore.episodes = c.episodes;
+        c.cql.run_id = c.optimiser_run();
+        c.cql.runs = vec![c.run_id.clone()];
+        c.cql.seed = c.seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) ^ 0xC41;
+        c.cql.checkpoint_every = c.steps_per_update.max(1);
+        c.cql.steps = 0;
+        c.cql.from.clear();
+        c
+    }
+
+    pub fn check(&self) -> Result<(), JobError> {
+        if self.update_every == 0 || self.steps_per_update == 0 || self.max_updates_per_round == 0 {
+            return Err(JobError::Config(
+                "lifelong: update_every, steps_per_update and max_updates_per_round must be at least 1"
+                    .into(),
+            ));
+        }
+        if self.minutes.is_some_and(|m| m <= 0.0) || self.poll_seconds.is_nan() || self.poll_seconds <= 0.0 {
+            return Err(JobError::Config(
+                "lifelong: minutes and poll_seconds must be positive".into(),
+            ));
+        }
+        Ok(())
+    }
+
+    pub fn poll(&self) -> Duration {
+        Duration::from_secs_f64(self.poll_seconds)
+    }
+}
+
+/// The data boundary the explorer has reached: its newest complete episode and the updates
+/// owed for the steps up to it.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Boundary {
+    pub last_episode: String,
+    pub env_steps: u64,
+    pub updates: u64,
+}
+
+/// The explorer run's boundary in the lake as it is now (`None` before its first episode).
+pub async fn boundary(
+    lake: &Lake,
+    run_id: &str,
+    update_every: u64,
+) -> Result<Option<Boundary>, JobError> {
+    let esc = run_id.replace('\'', "''");
+    let eps = lake
+        .scan(
+            "episodes",
+            None,
+            &Scan::default().filter(format!("run_id = '{esc}'")).columns(&["episode_id"]),
+        )
+        .await?;
+    use arrow_array::cast::AsArray;
+    let last = eps
+        .iter()
+        .flat_map(|b| b.column(0).as_string::<i32>().iter().flatten().map(str::to_string))
+        .max();
+    let Some(last) = last else { return Ok(None) };
+    let filter = format!("run_id = '{esc}' AND episode_id <= '{}'", last.replace('\'', "''"));
+    let env_steps = lake.count_rows_where("transitions", None, &filter).await?;
+    Ok(Some(Boundary { last_episode: last, env_steps, updates: env_steps / update_every.max(1) }))
+}
+
+/// What an optimiser process did.
+#[derive(Debug, Clone, Default, Serialize)]
+pub struct OptimiserSummary {
+    pub rounds: u64,
+    pub updates_paid: u64,
+    pub updates_dropped: u64,
+    pub gradient_steps: u64,
+    pub last_checkpoint: Option<String>,
+}
+
+/// The optimiser process.
+pub struct OptimiserJob {
+    /// A resolved config ([`LifelongConfig::resolved`]).
+    pub config: LifelongConfig,
+    pub files: PathBuf,
+    pub path_prefix: String,
+    pub shipped_policy: PathBuf,
+    pub device: Device,
+    /// Stop once this file exists and nothing is owed.
+    pub stop_file: Option<PathBuf>,
+    /// Stop after this many rounds (tests).
+    pub max_rounds: Option<u64>,
+}
+
+impl OptimiserJob {
+    pub async fn run(&self, lake: &Lake) -> Result<OptimiserSummary, JobError> {
+        let cfg = &self.config;
+        cfg.check()?;
+        let run = cfg.optimiser_run();
+        let mut summary = OptimiserSummary::default();
+        loop {
+            let last = crate::checkpoints::latest_policy_checkpoint(lake, &run).await?;
+            let (paid, steps) = last.as_ref().map_or((0, 0), |r| {
+                (crate::checkpoints::round_updates(&r.metrics_json), r.train_step as u64)
+            });
+            let at = boundary(lake, &cfg.run_id, cfg.update_every).await?;
+            let owed = at.as_ref().map_or(0, |b| b.updates.saturating_sub(paid));
+            if owed == 0 {
+                let stop = self.stop_file.as_ref().is_some_and(|f| f.exists())
+                    || self.max_rounds.is_some_and(|m| summary.rounds >= m);
+                if stop {
+                    return Ok(summary);
+                }
+                tokio::time::sleep(cfg.poll()).await;
+                continue;
+            }
+            let b = at.expect("owed > 0 needs a boundary");
+            let pay = owed.min(cfg.max_updates_per_round);
+            if pay < owed {
+                info!(owed, pay, "optimiser: behind the explorer; dropping the oldest updates");
+            }
+            let snap = lake.snapshot().await?;
+            let mut cql = cfg.cql.clone();
+            cql.from = snap.lake_version.to_string();
+            cql.steps = steps + pay * cfg.steps_per_update;
+            let job = CqlJob {
+                config: cql,
+                files: self.files.clone(),
+                path_prefix: self.path_prefix.clone(),
+                shipped_policy: self.shipped_policy.clone(),
+                device: self.device.clone(),
+                stop_after: None,
+                round: Some(OnlineRound {
+                    last_episode: b.last_episode.clone(),
+                    updates: b.updates,
+                    env_steps: b.env_steps,
+                }),
+            };
+            let s = job.run(lake).await?;
+            info!(
+                round = summary.rounds,
+                episode = %b.last_episode,
+                steps = s.steps,
+                checkpoint = %s.policy_checkpoint,
+                "optimiser: published"
+            );
+            summary.rounds += 1;
+            summary.updates_paid += pay;
+            summary.updates_dropped += owed - pay;
+            summary.gradient_steps += s.steps - s.resumed_from_step;
+            summary.last_checkpoint = Some(s.policy_checkpoint);
+        }
+    }
+}
+
+/// One held-out evaluation during a run.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct EvalPoint {
+    pub minutes: f64,
+    /// Explorer episodes complete at the time.
+    pub episodes: u64,
+    pub policy_version: i64,
+    pub score: NavScore,
+}
+
+/// Online EMA of (success, SPL, length) over a run's episodes in index order.
+pub fn online_ema(episodes: &[EpisodeRow], rate: f64) -> Vec<(i64, f64, f64, f64)> {
+    let mut out = Vec::with_capacity(episodes.len());
+    let mut ema: Option<(f64, f64, f64)> = None;
+    for e in episodes {
+        let x = (f64::from(u8::from(e.success)), e.spl.unwrap_or(0.0) as f64, e.length as f64);
+        let v = match ema {
+            None => x,
+            Some(m) => {
+                (m.0 + rate * (x.0 - m.0), m.1 + rate * (x.1 - m.1), m.2 + rate * (x.2 - m.2))
+            }
+        };
+        ema = Some(v);
+        out.push((e.index, v.0, v.1, v.2));
+    }
+    out
+}
+
+/// A run's episodes in index order.
+pub async fn run_episodes(lake: &Lake, run_id: &str) -> Result<Vec<EpisodeRow>, JobError> {
+    let filter = format!("run_id = '{}'", run_id.replace('\'', "''"));
+    let mut eps: Vec<EpisodeRow> = lake.read(None, &Scan::default().filter(filter)).await?;
+    eps.sort_by_key(|e| e.index);
+    Ok(eps)
+}
+
+fn write_plot(dir: &Path, name: &str, plot: &LinePlot) -> Result<(), JobError> {
+    let svg = plot.to_svg();
+    write_text(&dir.join(format!("{name}.svg")), &svg)?;
+    let png = alldaynav_queries::plot::svg_to_png(&svg)
+        .map_err(|e| JobError::Image(format!("{name}: {e}")))?;
+    let path = dir.join(format!("{name}.png"));
+    std::fs::write(&path, png).map_err(|e| io_error(&path, e))
+}
+
+fn series(name: &str, points: Vec<(f64, f64)>) -> Series {
+    Series { name: name.into(), points }
+}
+
+/// The report folder of a run: `report.md`, `evaluations.csv`, `online.csv`, `memory.csv`,
+/// `config.json`, and plots (held-out SR, SPL and length over time; online EMAs; memory
+/// growth; exploration heatmaps at four stages).
+pub async fn write_lifelong_report(
+    lake: &Lake,
+    config: &LifelongConfig,
+    evals: &[EvalPoint],
+    wall_seconds: f64,
+    out: &Path,
+) -> Result<(), JobError> {
+    std::fs::create_dir_all(out).map_err(|e| io_error(out, e))?;
+    write_text(&out.join("config.json"), &serde_json::to_string_pretty(config)?)?;
+    let episodes = run_episodes(lake, &config.run_id).await?;
+    let ema = online_ema(&episodes, config.ema_rate);
+
+    // Held-out evaluations.
+    let mut csv = String::from(
+        "minutes,episodes,policy_version,checkpoint,instructions,sr_reward,sr_gt,sr_retrieval_aware,retrieval_accuracy,spl,mean_length,eval_seconds\n",
+    );
+    for e in evals {
+        let s = &e.score;
+        csv.push_str(&format!(
+            "{:.2},{},{},{},{},{:.4},{:.4},{:.4},{:.4},{:.4},{:.2},{:.1}\n",
+            e.minutes,
+            e.episodes,
+            e.policy_version,
+            s.checkpoint,
+            s.episodes,
+            s.sr_reward,
+            s.sr_gt,
+            s.sr_retrieval_aware,
+            s.retrieval_accuracy,
+            s.spl,
+            s.mean_length,
+            s.seconds
+        ));
+    }
+    write_text(&out.join("evaluations.csv"), &csv)?;
+    let pts = |f: &dyn Fn(&EvalPoint) -> f64| -> Vec<(f64, f64)> {
+        evals.iter().map(|e| (e.minutes, f(e))).collect()
+    };
+    write_plot(
+        out,
+        "heldout_sr",
+        &LinePlot {
+            title: format!("{}: held-out success rate", config.run_id),
+            x_label: "minutes".into(),
+            y_label: "SR".into(),
+            y_range: Some((0.0, 1.0)),
+            series: vec![
+                series("SR (reward model)", pts(&|e| e.score.sr_reward as f64)),
+                series("SR (ground truth)", pts(&|e| e.score.sr_gt as f64)),
+                series("SPL", pts(&|e| e.score.spl as f64)),
+            ],
+        },
+    )?;
+    write_plot(
+        out,
+        "heldout_length",
+        &LinePlot {
+            title: format!("{}: held-out episode length", config.run_id),
+            x_label: "minutes".into(),
+            y_label: "steps".into(),
+            y_range: None,
+            series: vec![series("mean length", pts(&|e| e.score.mean_length as f64))],
+        },
+    )?;
+
+    // Online EMAs.
+    let mut csv =
+        String::from("episode,success,spl,length,policy_version,ema_sr,ema_spl,ema_length\n");
+    for (e, m) in episodes.iter().zip(&ema) {
+        csv.push_str(&format!(
+            "{},{},{:.4},{},{},{:.4},{:.4},{:.2}\n",
+            e.index,
+            e.success,
+            e.spl.unwrap_or(0.0),
+            e.length,
+            e.policy_version,
+            m.1,
+            m.2,
+            m.3
+        ));
+    }
+    write_text(&out.join("online.csv"), &csv)?;
+    write_plot(
+        out,
+        "online_ema",
+        &LinePlot {
+            title: format!("{}: online EMA (rate {})", config.run_id, config.ema_rate),
+            x_label: "episode".into(),
+            y_label: "SR / SPL".into(),
+            y_range: Some((0.0, 1.0)),
+            series: vec![
+                series("SR", ema.iter().map(|m| (m.0 as f64, m.1)).collect()),
+                series("SPL", ema.iter().map(|m| (m.0 as f64, m.2)).collect()),
+            ],
+        },
+    )?;
+    write_plot(
+        out,
+        "online_length",
+        &LinePlot {
+            title: format!("{}: online EMA of episode length", config.run_id),
+            x_label: "episode".into(),
+            y_label: "steps".into(),
+            y_range: None,
+            series: vec![series("length", ema.iter().map(|m| (m.0 as f64, m.3)).collect())],
+        },
+    )?;
+
+    // Memory growth: entries at each memory commit of the run.
+    let growth = memory_growth(lake, &config.run_id).await?;
+    let mut csv = String::from("lake_version,memory_version,entries\n");
+    for (lv, mv, n) in &growth {
+        csv.push_str(&format!("{lv},{mv},{n}\n"));
+    }
+    write_text(&out.join("memory.csv"), &csv)?;
+    write_plot(
+        out,
+        "memory_growth",
+        &LinePlot {
+            title: format!("{}: memory entries", config.run_id),
+            x_label: "memory commit".into(),
+            y_label: "entries".into(),
+            y_range: None,
+            series: vec![series(
+                "entries",
+                growth.iter().enumerate().map(|(i, g)| (i as f64, g.2 as f64)).collect(),
+            )],
+        },
+    )?;
+
+    let stages =
+        crate::heatmap::write_stage_heatmaps(lake, &config.run_id, &config.scene, out).await?;
+    write_text(
+        &out.join("report.md"),
+        &report_markdown(config, evals, &episodes, &ema, &growth, &stages, wall_seconds),
+    )?;
+    Ok(())
+}
+
+/// (lake version, memory table version, entries) after each memory commit of the run's
+/// memory writer, at most 60 points (evenly spaced).
+async fn memory_growth(lake: &Lake, run_id: &str) -> Result<Vec<(u64, u64, u64)>, JobError> {
+    let writer = format!("{run_id}/memory");
+    let mut commits: Vec<(u64, u64)> = Vec::new();
+    let lineage = lake.read_lineage(None).await?;
+    for (k, l) in lineage.iter().enumerate() {
+        if l.table_name == "memory" && l.writer == writer {
+            commits.push((k as u64 + 1, l.table_version as u64));
+        }
+    }
+    let step = commits.len().div_ceil(60).max(1);
+    let mut out = Vec::new();
+    for (i, (lv, mv)) in commits.iter().enumerate() {
+        if i % step == 0 || i + 1 == commits.len() {
+            out.push((*lv, *mv, lake.count_rows("memory", Some(*mv)).await?));
+        }
+    }
+    Ok(out)
+}
+
+fn report_markdown(
+    config: &LifelongConfig,
+    evals: &[EvalPoint],
+    episodes: &[EpisodeRow],
+    ema: &[(i64, f64, f64, f64)],
+    growth: &[(u64, u64, u64)],
+    stages: &[(String, String, usize)],
+    wall_seconds: f64,
+) -> String {
+    let mut md = format!(
+        "# Lifelong run `{}` on {}\n\nSeed {}, {} episodes, {} mode, wall time {:.1} min. Config: `config.json`.\n\n",
+        config.run_id,
+        config.scene,
+        config.seed,
+        episodes.len(),
+        if config.lockstep { "lock-step" } else { "asynchronous" },
+        wall_seconds / 60.0
+    );
+    md.push_str("## Held-out evaluation\n\n");
+    md.push_str(
+        "| minutes | episodes | policy version | instructions | SR (reward) | SR (ground truth) | SR (retrieval-aware) | retrieval acc. | SPL | length |\n|---|---|---|---|---|---|---|---|---|---|\n",
+    );
+    for e in evals {
+        let s = &e.score;
+        md.push_str(&format!(
+            "| {:.1} | {} | {} | {} | {:.2} | {:.2} | {:.2} | {:.2} | {:.3} | {:.1} |\n",
+            e.minutes,
+            e.episodes,
+            e.policy_version,
+            s.episodes,
+            s.sr_reward,
+            s.sr_gt,
+            s.sr_retrieval_aware,
+            s.retrieval_accuracy,
+            s.spl,
+            s.mean_length
+        ));
+    }
+    md.push_str("\n![held-out SR](heldout_sr.png)\n![held-out length](heldout_length.png)\n\n");
+    md.push_str("## Online (explorer episodes)\n\n");
+    let n = episodes.len();
+    let succ = episodes.iter().filter(|e| e.success).count();
+    md.push_str(&format!(
+        "{succ} of {n} episodes reached their goal by ground truth; policy versions acted: {}.\n\n",
+        {
+            let mut v: Vec<i64> = episodes.iter().map(|e| e.policy_version).collect();
+            v.dedup();
+            v.sort();
+            v.dedup();
+            v.iter().map(|x| x.to_string()).collect::<Vec<_>>().join(", ")
+        }
+    ));
+    if let Some(last) = ema.last() {
+        md.push_str(&format!(
+            "Final EMA: SR {:.3}, SPL {:.3}, length {:.1}.\n\n",
+            last.1, last.2, last.3
+        ));
+    }
+    md.push_str("![online EMA](online_ema.png)\n![online length](online_length.png)\n\n");
+    md.push_str("## Memory\n\n");
+    if let Some(g) = growth.last() {
+        md.push_str(&format!("{} entries after {} sampled memory commits.\n\n", g.2, growth.len()));
+    }
+    md.push_str("![memory growth](memory_growth.png)\n\n## Exploration heatmaps\n\n");
+    md.push_str("| stage | episodes | frames |\n|---|---|---|\n");
+    for (k, (_, eps, frames)) in stages.iter().enumerate() {
+        md.push_str(&format!("| {} | {eps} | {frames} |\n", k + 1));
+    }
+    md.push('\n');
+    for (file, eps, _) in stages {
+        md.push_str(&format!("![{eps}]({file}) "));
+    }
+    md.push('\n');
+    md
+}

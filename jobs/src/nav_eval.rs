@@ -1,0 +1,243 @@
+//! `HeldOutNavJob`: a policy on a scene's held-out instructions, the whole way the paper
+//! evaluates (the lifelong loop's periodic evaluation):
+//! instruction -> hybrid goal (the run's memory as it is now, gallery fallback) -> goal image
+//! -> the policy from a fixed start -> scored.
+//!
+//! - **Starts** are fixed: instruction `i`'s start comes from (seed, scene, i) alone, so every
+//!   checkpoint is scored from the same places.
+//! - **SR by the reward model** (the paper's definition): stopped with the embedder's cosine
+//!   of the last frame to the goal image at least `success_similarity` (0.75).
+//! - **SR by ground truth**: stopped with the view in the instruction's goal region
+//!   ([`GroundTruthScorer::hit`]: the target object in view, or inside the target room).
+//! - **SPL**: ground-truth success times shortest / max(walked, shortest), the shortest path
+//!   being the geodesic from the start to the retrieved goal's viewpoint (the held-out
+//!   target itself may be a region with no single viewpoint).
+//! - **Retrieval**: whether the chosen goal itself is right by ground truth (memory entry's
+//!   pose, or the gallery image's category), for retrieval-aware SR.
+
+use std::collections::BTreeMap;
+
+use alldaynav_lake::{Lake, WriteContext};
+use alldaynav_models::ImageTextEmbedder;
+use alldaynav_models::policy::VlaPolicy;
+use alldaynav_models::vlm::Vlm;
+use alldaynav_schemas::EvaluationRow;
+use alldaynav_sim::env::{Environment, EpisodeSpec, GroundTruth};
+use alldaynav_sim::{SimConfig, Simulator};
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+use serde::{Deserialize, Serialize};
+use tracing::info;
+
+use crate::JobError;
+use crate::explore::{PolicyWalk, nearest_of_category};
+use crate::gallery::{default_gallery_dir, read_gallery};
+use crate::goal::{GoalConfig, GoalSource, HybridGoalRetriever, MemorySnapshot};
+use crate::heldout::{GroundTruthScorer, held_out_set};
+use crate::reward::RewardConfig;
+
+/// Every setting of a held-out evaluation.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct HeldOutNavConfig {
+    pub scene: String,
+    /// The run whose memory grounds the instructions (and whose trajectory anchors the
+    /// temporal ones).
+    pub memory_run: String,
+    /// Instructions evaluated (the first N of the scene's 100, in the set's order).
+    pub instructions: u32,
+    pub seed: u64,
+    /// The paper's 300-step cap.
+    pub max_steps: u32,
+    pub goal: GoalConfig,
+    pub reward: RewardConfig,
+}
+
+impl Default for HeldOutNavConfig {
+    fn default() -> Self {
+        Self {
+            scene: "S1".into(),
+            memory_run: "lifelong".into(),
+            instructions: 100,
+            seed: 7,
+            max_steps: 300,
+            goal: GoalConfig::default(),
+            reward: RewardConfig::default(),
+        }
+    }
+}
+
+/// One held-out episode.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct NavOutcome {
+    pub instruction_id: String,
+    pub category: String,
+    pub goal_source: String,
+    pub goal_id: String,
+    pub retrieval_correct: bool,
+    pub stopped: bool,
+    pub success_reward: bool,
+    pub success_gt: bool,
+    pub spl: f32,
+    pub length: u32,
+}
+
+/// The scores of one checkpoint.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct NavScore {
+    pub checkpoint: String,
+    pub episodes: usize,
+    pub sr_reward: f32,
+    pub sr_gt: f32,
+    /// Ground-truth success that also needed the retrieved goal to be right.
+    pub sr_retrieval_aware: f32,
+    pub retrieval_accuracy: f32,
+    pub spl: f32,
+    pub mean_length: f32,
+    pub seconds: f64,
+}
+
+impl NavScore {
+    fn of(checkpoint: &str, o: &[NavOutcome], seconds: f64) -> Self {
+        let n = o.len().max(1) as f32;
+        let share = |f: &dyn Fn(&NavOutcome) -> bool| o.iter().filter(|x| f(x)).count() as f32 / n;
+        Self {
+            checkpoint: checkpoint.to_string(),
+            episodes: o.len(),
+            sr_reward: share(&|x| x.success_reward),
+            sr_gt: share(&|x| x.success_gt),
+            sr_retrieval_aware: share(&|x| x.success_gt && x.retrieval_correct),
+            retrieval_accuracy: share(&|x| x.retrieval_correct),
+            spl: o.iter().map(|x| x.spl).sum::<f32>() / n,
+            mean_length: o.iter().map(|x| x.length as f32).sum::<f32>() / n,
+            seconds,
+        }
+    }
+}
+
+/// The job.
+pub struct HeldOutNavJob<'a> {
+    pub config: HeldOutNavConfig,
+    pub policy: &'a VlaPolicy,
+    /// The checkpoint id recorded with the rows.
+    pub checkpoint: String,
+    /// The `method` column of the rows (e.g. `lifelong`).
+    pub method: String,
+    pub embedder: &'a dyn ImageTextEmbedder,
+    pub vlm: &'a dyn Vlm,
+    /// Write one `evaluations` row per episode.
+    pub write: bool,
+}
+
+fn fnv(s: &str) -> u64 {
+    s.bytes().fold(0xcbf2_9ce4_8422_2325u64, |h, b| (h ^ b as u64).wrapping_mul(0x100_0000_01b3))
+}
+
+impl HeldOutNavJob<'_> {
+    pub async fn run(&self, lake: &Lake) -> Result<(NavScore, Vec<NavOutcome>), JobError> {
+        let cfg = &self.config;
+        let t0 = std::time::Instant::now();
+        let file = alldaynav_sim::scenes::load(&cfg.scene)?;
+        let set = held_out_set(&file)?;
+        // A run with no frames yet (the start of a lifelong run) has no trajectory: temporal
+        // instructions then have no right answer.
+        let (trajectory, last_episode) =
+            match crate::retrieval_eval::run_trajectory(lake, &cfg.memory_run).await {
+                Ok(t) => t,
+                Err(JobError::Config(_)) => (crate::heldout::Trajectory(Vec::new()), 0),
+                Err(e) => return Err(e),
+            };
+        let now = trajectory.end().unwrap_or(0);
+        let scorer = GroundTruthScorer::new(file.clone(), last_episode, trajectory, now)?;
+        let mut sim = Simulator::new(file, SimConfig::default())?;
+        sim.set_episode(last_episode)?;
+        let memory = MemorySnapshot::read(lake, None).await?;
+        let retriever =
+            HybridGoalRetriever { lake, vlm: self.vlm, embedder: self.embedder, config: cfg.goal };
+        let categories: BTreeMap<String, String> = read_gallery(&default_gallery_dir())?
+            .into_iter()
+            .map(|g| (g.gallery_id, g.category))
+            .collect();
+        let mut out = Vec::new();
+        for (i, ins) in set.iter().take(cfg.instructions as usize).enumerate() {
+            let mut rng = ChaCha8Rng::seed_from_u64(cfg.seed ^ fnv(&cfg.scene));
+            rng.set_stream(i as u64 + 1);
+            let start = sim.random_pose(&mut rng);
+            let g = retriever.choose(&ins.text, &memory, now, &mut rng).await?;
+            let (goal_pose, retrieval_correct) = match (g.source, g.pose) {
+                (GoalSource::Memory, Some(p)) => (Some(p), scorer.hit(&ins.target, p)),
+                _ => {
+                    let cat = categories.get(&g.goal_id).map(String::as_str).unwrap_or("");
+                    (nearest_of_category(&sim, cat, start), scorer.category_hit(&ins.target, cat))
+                }
+            };
+            let goal_pose = match goal_pose {
+                Some(p) => p,
+                None => crate::sim_episodes::random_object_view(&sim, &mut rng).1,
+            };
+            let goal_img = crate::reward::decode(&g.image, &g.goal_id)?;
+            let mut obs = sim.reset(&EpisodeSpec {
+                start,
+                goal: Some(goal_pose),
+                episode_index: last_episode,
+                max_steps: cfg.max_steps,
+            })?;
+            let episode_id = format!("heldout-{}", ins.instruction_id);
+            let walk = PolicyWalk {
+                policy: self.policy,
+                version: 0,
+                embedder: self.embedder,
+                reward: &cfg.reward,
+                run_id: "heldout",
+                episode_id: &episode_id,
+                goal_id: &g.goal_id,
+            };
+            let (_, transitions) = walk.run(&mut sim, &goal_img, &mut obs, 0)?;
+            let last = transitions.last();
+            let stopped = last.is_some_and(|t| t.stop);
+            let success_gt = stopped && scorer.hit(&ins.target, sim.true_pose());
+            let spl = match sim.shortest_path_length() {
+                Some(l) if success_gt => l / l.max(sim.path_length()).max(1e-6),
+                _ => 0.0,
+            };
+            out.push(NavOutcome {
+                instruction_id: ins.instruction_id.clone(),
+                category: ins.category.clone(),
+                goal_source: g.source.as_str().into(),
+                goal_id: g.goal_id.clone(),
+                retrieval_correct,
+                stopped,
+                success_reward: last.is_some_and(|t| t.success),
+                success_gt,
+                spl,
+                length: obs.step,
+            });
+        }
+        let score = NavScore::of(&self.checkpoint, &out, t0.elapsed().as_secs_f64());
+        info!(checkpoint = %self.checkpoint, sr_gt = score.sr_gt, sr_reward = score.sr_reward, "held-out evaluation");
+        if self.write && !out.is_empty() {
+            let at = alldaynav_lake::now_micros();
+            let rows: Vec<EvaluationRow> = out
+                .iter()
+                .map(|o| EvaluationRow {
+                    evaluation_id: format!(
+                        "{}-{}-{}-m{}",
+                        self.method, self.checkpoint, o.instruction_id, memory.version
+                    ),
+                    checkpoint_id: self.checkpoint.clone(),
+                    method: self.method.clone(),
+                    scene: cfg.scene.clone(),
+                    instruction_id: o.instruction_id.clone(),
+                    success_reward: o.success_reward,
+                    success_gt: o.success_gt,
+                    spl: o.spl,
+                    length: o.length as i64,
+                    created_at: at,
+                })
+                .collect();
+            lake.append(&rows, &WriteContext::new("heldout_nav_eval", "eval").with_params(cfg))
+                .await?;
+        }
+        Ok((score, out))
+    }
+}

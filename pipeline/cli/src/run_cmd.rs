@@ -1,0 +1,438 @@
+//! `alldaynav run` (the main job: the lifelong loop as two processes, held-out evaluations
+//! while it runs, and a report) and `alldaynav loop explorer|optimiser` (the two processes
+//! `run` starts; start them yourself to restart one, or to put them on other machines that
+//! see the same lake).
+#![allow(clippy::print_stdout)] // commands print their results
+
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::time::{Duration, Instant};
+
+use alldaynav_jobs::lifelong::{
+    EvalPoint, LifelongConfig, OptimiserJob, online_ema, run_episodes, write_lifelong_report,
+};
+use alldaynav_jobs::nav_eval::{HeldOutNavConfig, HeldOutNavJob};
+use alldaynav_lake::{Lake, LakeOptions};
+use alldaynav_models::policy::{SHIPPED_POLICY_DIR, VlaPolicy, load_policy_dir};
+use anyhow::{Context, Result, bail};
+use candle_core::Device;
+use clap::{Args, Subcommand};
+
+/// `alldaynav run`.
+#[derive(Debug, Args)]
+pub struct RunArgs {
+    #[arg(long, default_value = "S1")]
+    pub scene: String,
+    /// Stop after this many explorer episodes in all (a resumed run counts its earlier ones).
+    #[arg(long)]
+    pub episodes: Option<u32>,
+    /// ... or after this many minutes of this invocation (whichever comes first).
+    #[arg(long)]
+    pub minutes: Option<f64>,
+    #[arg(long)]
+    pub seed: Option<u64>,
+    /// The explorer's run id (default lifelong-SCENE); a run already in the lake resumes.
+    #[arg(long)]
+    pub run_id: Option<String>,
+    /// Deterministic mode: the explorer waits for each update the optimiser owes.
+    #[arg(long)]
+    pub lockstep: bool,
+    /// Held-out evaluation every this many minutes (besides the start and the end).
+    #[arg(long)]
+    pub eval_every: Option<f64>,
+    /// Held-out instructions per evaluation (the paper's 100).
+    #[arg(long)]
+    pub eval_instructions: Option<u32>,
+    /// A JSON file of `LifelongConfig` fields; the flags apply on top of it.
+    #[arg(long)]
+    pub config: Option<PathBuf>,
+    /// The report folder (default out/run/RUN_ID).
+    #[arg(long)]
+    pub out: Option<PathBuf>,
+    #[arg(long, default_value = "scene-clip")]
+    pub embedder: String,
+    #[arg(long, default_value = "builtin")]
+    pub vlm: String,
+}
+
+/// `alldaynav loop`.
+#[derive(Debug, Subcommand)]
+pub enum LoopCommand {
+    /// The explorer process: self-instruction, hybrid goals, the policy's episodes with
+    /// online rewards, the memory; takes up each new checkpoint of the optimiser. Resumes
+    /// the run when the lake has it.
+    Explorer(LoopArgs),
+    /// The optimiser process: one CQL + BC update per 100 new environment steps of the
+    /// explorer, trained on the lake's transitions, published as checkpoints. Resumes from
+    /// its last checkpoint.
+    Optimiser(LoopArgs),
+}
+
+#[derive(Debug, Args)]
+pub struct LoopArgs {
+    /// The run's config (`alldaynav run` writes the resolved one to OUT/config.json).
+    #[arg(long)]
+    pub config: PathBuf,
+    /// Explorer: begin no episode after this many minutes (default the config's).
+    #[arg(long)]
+    pub minutes: Option<f64>,
+    /// Optimiser: stop once this file exists and no update is owed.
+    #[arg(long)]
+    pub stop_file: Option<PathBuf>,
+    /// Optimiser: stop after this many rounds.
+    #[arg(long)]
+    pub max_rounds: Option<u64>,
+    #[arg(long, default_value = "scene-clip")]
+    pub embedder: String,
+    #[arg(long, default_value = "builtin")]
+    pub vlm: String,
+    /// Compute threads (candle reads RAYON_NUM_THREADS once, so the command re-runs itself).
+    #[arg(long, default_value_t = 1)]
+    pub threads: usize,
+}
+
+fn read_config(path: &Path) -> Result<LifelongConfig> {
+    serde_json::from_str(
+        &std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?,
+    )
+    .with_context(|| format!("{}: not a LifelongConfig", path.display()))
+}
+
+/// The shipped pretrained policy (the loop's start).
+fn shipped_policy() -> Result<VlaPolicy> {
+    let dir = alldaynav_models::repo_root().join(SHIPPED_POLICY_DIR);
+    load_policy_dir(&dir, &Device::Cpu)
+        .with_context(|| format!("the shipped policy at {}", dir.display()))
+}
+
+/// The lake folder of a local lake (checkpoint files live under it).
+fn lake_dir(uri: &str) -> Result<PathBuf> {
+    if uri.contains("://") {
+        bail!(
+            "the lifelong loop keeps checkpoint files beside the lake: use a local lake folder (--lake DIR), not {uri}"
+        );
+    }
+    Ok(PathBuf::from(uri))
+}
+
+pub async fn loop_command(cmd: LoopCommand, uri: &str) -> Result<()> {
+    let args = match &cmd {
+        LoopCommand::Explorer(a) | LoopCommand::Optimiser(a) => a,
+    };
+    if crate::bench_train::reexec_with_threads(args.threads)? {
+        return Ok(());
+    }
+    let config = read_config(&args.config)?.resolved();
+    config.check()?;
+    let dir = lake_dir(uri)?;
+    let lake = Lake::create(uri, LakeOptions::from_env()).await?;
+    match cmd {
+        LoopCommand::Explorer(args) => {
+            let embedder = alldaynav_models::load_embedder(&args.embedder, &Device::Cpu)?;
+            let vlm = alldaynav_models::load_vlm(&args.vlm, &Device::Cpu)?;
+            let initial = shipped_policy()?;
+            let optimiser_run = config.optimiser_run();
+            let minutes = args.minutes.or(config.minutes);
+            let job = alldaynav_jobs::explore::ExploreJob {
+                config: config.explore.clone(),
+                embedder: embedder.as_ref(),
+                vlm: vlm.as_ref(),
+                actor: alldaynav_jobs::explore::Actor::Learning(
+                    alldaynav_jobs::explore::Following {
+                        initial: &initial,
+                        optimiser_run: &optimiser_run,
+                        lake_dir: &dir,
+                        lockstep_update_every: config.lockstep.then_some(config.update_every),
+                        poll: config.poll(),
+                    },
+                ),
+                resume: true,
+                deadline: minutes.map(|m| Instant::now() + Duration::from_secs_f64(m * 60.0)),
+            };
+            let s = job.run(&lake).await?;
+            println!(
+                "explorer {}: {} episodes, {} transitions, {} ground-truth successes, {} successful stops by the reward model; memory {} entries",
+                config.run_id,
+                s.episodes,
+                s.transitions,
+                s.successes,
+                s.reward_successes,
+                s.memory_entries
+            );
+        }
+        LoopCommand::Optimiser(args) => {
+            let job = OptimiserJob {
+                config: config.clone(),
+                files: dir.join("checkpoints"),
+                path_prefix: "checkpoints/".into(),
+                shipped_policy: alldaynav_models::repo_root().join(SHIPPED_POLICY_DIR),
+                device: Device::Cpu,
+                stop_file: args.stop_file,
+                max_rounds: args.max_rounds,
+            };
+            let s = job.run(&lake).await?;
+            println!(
+                "optimiser {}: {} rounds, {} updates paid ({} dropped), {} gradient steps; last checkpoint {}",
+                config.optimiser_run(),
+                s.rounds,
+                s.updates_paid,
+                s.updates_dropped,
+                s.gradient_steps,
+                s.last_checkpoint.as_deref().unwrap_or("none")
+            );
+        }
+    }
+    Ok(())
+}
+
+/// A child process of `run`, its log file, and what it is.
+struct Worker {
+    name: &'static str,
+    child: Child,
+    log: PathBuf,
+}
+
+fn spawn(name: &'static str, uri: &str, extra: &[String], out: &Path) -> Result<Worker> {
+    let log = out.join(format!("{name}.log"));
+    let file =
+        std::fs::File::create(&log).with_context(|| format!("creating {}", log.display()))?;
+    let mut cmd = Command::new(std::env::current_exe()?);
+    cmd.arg("--lake").arg(uri).arg("loop").arg(name).args(extra);
+    cmd.env("RAYON_NUM_THREADS", "1")
+        .env(
+            "ALLDAYNAV_LOG",
+            std::env::var("ALLDAYNAV_LOG").unwrap_or_else(|_| "warn,alldaynav=info".into()),
+        )
+        .stdin(Stdio::null())
+        .stdout(file.try_clone()?)
+        .stderr(file);
+    let child = cmd.spawn().with_context(|| format!("starting the {name} process"))?;
+    Ok(Worker { name, child, log })
+}
+
+fn tail(path: &Path) -> String {
+    let s = std::fs::read_to_string(path).unwrap_or_default();
+    let lines: Vec<&str> = s.lines().collect();
+    lines[lines.len().saturating_sub(5)..].join("\n")
+}
+
+/// The evaluator of `run`: the current checkpoint on the held-out instructions.
+struct Evaluator {
+    config: LifelongConfig,
+    embedder: Box<dyn alldaynav_models::ImageTextEmbedder>,
+    vlm: Box<dyn alldaynav_models::vlm::Vlm>,
+    shipped: VlaPolicy,
+    dir: PathBuf,
+    t0: Instant,
+}
+
+impl Evaluator {
+    async fn evaluate(&self, lake: &Lake) -> Result<EvalPoint> {
+        let row = alldaynav_jobs::checkpoints::latest_policy_checkpoint(
+            lake,
+            &self.config.optimiser_run(),
+        )
+        .await?;
+        let loaded;
+        let (policy, checkpoint, version) = match &row {
+            Some(r) => {
+                loaded = alldaynav_jobs::checkpoints::load_checkpoint_policy(
+                    r,
+                    &self.dir,
+                    &Device::Cpu,
+                )?;
+                (&loaded, r.checkpoint_id.clone(), r.version)
+            }
+            None => (&self.shipped, "pretrained".to_string(), 0),
+        };
+        let minutes = self.t0.elapsed().as_secs_f64() / 60.0;
+        let episodes = run_episodes(lake, &self.config.run_id).await?.len() as u64;
+        let job = HeldOutNavJob {
+            config: HeldOutNavConfig {
+                scene: self.config.scene.clone(),
+                memory_run: self.config.run_id.clone(),
+                instructions: self.config.eval_instructions,
+                seed: self.config.seed,
+                max_steps: self.config.explore.max_steps,
+                goal: self.config.explore.goal,
+                reward: self.config.explore.reward.clone(),
+            },
+            policy,
+            checkpoint,
+            method: "lifelong".into(),
+            embedder: self.embedder.as_ref(),
+            vlm: self.vlm.as_ref(),
+            write: true,
+        };
+        let (score, _) = job.run(lake).await?;
+        Ok(EvalPoint { minutes, episodes, policy_version: version, score })
+    }
+}
+
+pub async fn run(args: RunArgs, uri: &str) -> Result<()> {
+    let mut config = match &args.config {
+        Some(p) => read_config(p)?,
+        None => LifelongConfig::default(),
+    };
+    config.scene = args.scene.clone();
+    config.run_id = args.run_id.clone().unwrap_or_else(|| format!("lifelong-{}", args.scene));
+    config.seed = args.seed.unwrap_or(config.seed);
+    config.episodes =
+        args.episodes.unwrap_or(if args.minutes.is_some() { u32::MAX } else { config.episodes });
+    config.minutes = args.minutes.or(config.minutes);
+    config.lockstep |= args.lockstep;
+    config.eval_every_minutes = args.eval_every.unwrap_or(config.eval_every_minutes);
+    config.eval_instructions = args.eval_instructions.unwrap_or(config.eval_instructions);
+    let config = config.resolved();
+    config.check()?;
+    let dir = lake_dir(uri)?;
+    let out = args.out.clone().unwrap_or_else(|| PathBuf::from("out/run").join(&config.run_id));
+    std::fs::create_dir_all(&out).with_context(|| format!("creating {}", out.display()))?;
+    let config_path = out.join("config.json");
+    std::fs::write(&config_path, serde_json::to_string_pretty(&config)?)?;
+    let stop_file = out.join("optimiser.stop");
+    let _ = std::fs::remove_file(&stop_file);
+    let lake = Lake::create(uri, LakeOptions::from_env()).await?;
+    alldaynav_jobs::gallery::ensure_gallery(
+        &lake,
+        alldaynav_models::load_embedder(&args.embedder, &Device::Cpu)?.as_ref(),
+    )
+    .await?;
+
+    let t0 = Instant::now();
+    let evaluator = Evaluator {
+        config: config.clone(),
+        embedder: alldaynav_models::load_embedder(&args.embedder, &Device::Cpu)?,
+        vlm: alldaynav_models::load_vlm(&args.vlm, &Device::Cpu)?,
+        shipped: shipped_policy()?,
+        dir: dir.clone(),
+        t0,
+    };
+    let mut evals = Vec::new();
+    // The start: the current checkpoint (pretrained on a new run) before anything runs.
+    let e = evaluator.evaluate(&lake).await?;
+    print_eval(&e);
+    evals.push(e);
+
+    let cfg_arg = config_path.to_string_lossy().to_string();
+    let mut explorer_args = vec!["--config".to_string(), cfg_arg.clone()];
+    if let Some(m) = config.minutes {
+        explorer_args.extend(["--minutes".into(), format!("{m}")]);
+    }
+    let mut workers = [
+        spawn("explorer", uri, &explorer_args, &out)?,
+        spawn(
+            "optimiser",
+            uri,
+            &["--config".into(), cfg_arg, "--stop-file".into(), stop_file.display().to_string()],
+            &out,
+        )?,
+    ];
+    println!(
+        "{}: explorer and optimiser started (logs {} and {}); report in {}",
+        config.run_id,
+        workers[0].log.display(),
+        workers[1].log.display(),
+        out.display()
+    );
+    let target = if config.episodes == u32::MAX { 0 } else { config.episodes as u64 };
+    let bar = alldaynav_jobs::progress::bar(target, "lifelong (episodes)");
+    let mut next_eval = config.eval_every_minutes;
+    let mut explorer_done = false;
+    let outcome: Result<()> = loop {
+        tokio::time::sleep(Duration::from_secs(2)).await;
+        let eps = run_episodes(&lake, &config.run_id).await?;
+        if let Some(m) = online_ema(&eps, config.ema_rate).last() {
+            bar.set_position(eps.len() as u64);
+            bar.set_message(format!(
+                "EMA SR {:.2} SPL {:.2} len {:.0}; policy v{}",
+                m.1,
+                m.2,
+                m.3,
+                eps.last().map_or(0, |e| e.policy_version)
+            ));
+        }
+        let mut failed = None;
+        for w in workers.iter_mut() {
+            if let Some(status) = w.child.try_wait()? {
+                if !status.success() {
+                    failed = Some(format!(
+                        "the {} process failed ({status}); its log {} ends:\n{}",
+                        w.name,
+                        w.log.display(),
+                        tail(&w.log)
+                    ));
+                } else if w.name == "explorer" && !explorer_done {
+                    explorer_done = true;
+                    // The optimiser pays what is still owed, then stops.
+                    std::fs::write(&stop_file, b"explorer finished\n")?;
+                }
+            }
+        }
+        if let Some(msg) = failed {
+            std::fs::write(&stop_file, b"stopping\n")?;
+            for w in workers.iter_mut() {
+                let _ = w.child.kill();
+                let _ = w.child.wait();
+            }
+            break Err(anyhow::anyhow!(
+                "{msg}\nwhat was committed stays in the lake; run the same command again to resume"
+            ));
+        }
+        if workers.iter_mut().all(|w| matches!(w.child.try_wait(), Ok(Some(_)))) {
+            break Ok(());
+        }
+        if config.eval_every_minutes > 0.0
+            && t0.elapsed().as_secs_f64() / 60.0 >= next_eval
+            && !explorer_done
+        {
+            bar.suspend(|| ());
+            let e = evaluator.evaluate(&lake).await?;
+            bar.println(eval_line(&e));
+            evals.push(e);
+            next_eval += config.eval_every_minutes;
+        }
+    };
+    bar.finish_and_clear();
+    outcome?;
+    let e = evaluator.evaluate(&lake).await?;
+    print_eval(&e);
+    evals.push(e);
+    let wall = t0.elapsed().as_secs_f64();
+    write_lifelong_report(&lake, &config, &evals, wall, &out).await?;
+    let (first, last) = (&evals[0].score, &evals[evals.len() - 1].score);
+    println!(
+        "{}: {:.1} min; held-out SR (ground truth) {:.2} -> {:.2}, SR (reward) {:.2} -> {:.2}, SPL {:.3} -> {:.3}, length {:.0} -> {:.0}; report {}",
+        config.run_id,
+        wall / 60.0,
+        first.sr_gt,
+        last.sr_gt,
+        first.sr_reward,
+        last.sr_reward,
+        first.spl,
+        last.spl,
+        first.mean_length,
+        last.mean_length,
+        out.join("report.md").display()
+    );
+    Ok(())
+}
+
+fn eval_line(e: &EvalPoint) -> String {
+    format!(
+        "held-out at {:.1} min ({} episodes, policy v{}, {} instructions): SR gt {:.2}, SR reward {:.2}, SPL {:.3}, length {:.1} ({:.0} s)",
+        e.minutes,
+        e.episodes,
+        e.policy_version,
+        e.score.episodes,
+        e.score.sr_gt,
+        e.score.sr_reward,
+        e.score.spl,
+        e.score.mean_length,
+        e.score.seconds
+    )
+}
+
+fn print_eval(e: &EvalPoint) {
+    println!("{}", eval_line(e));
+}

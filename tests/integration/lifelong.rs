@@ -1,0 +1,280 @@
+//! The lifelong loop: the explorer and optimiser processes killed with SIGKILL mid-run and
+//! restarted lose nothing committed and carry on from the lake; two lock-step runs with the
+//! same seed write the same lake content; `alldaynav run` writes its report.
+
+use std::path::Path;
+use std::process::{Child, Command, Stdio};
+use std::time::{Duration, Instant};
+
+use alldaynav_lake::{Lake, LakeOptions, Scan};
+use alldaynav_schemas::{
+    CheckpointRow, EpisodeRow, EvaluationRow, InstructionRow, KeyframeRow, MemoryEventRow,
+    MemoryRow, ObservationRow, RunRow, TransitionRow,
+};
+
+/// A loop small enough for a test: 25-step episodes, an update per 20 steps of 2 gradient
+/// steps on batches of 4.
+const CONFIG: &str = r#"{
+  "run_id": "ll", "scene": "S1", "seed": 3, "episodes": 6,
+  "update_every": 20, "steps_per_update": 2, "max_updates_per_round": 2,
+  "poll_seconds": 0.2, "eval_every_minutes": 0, "eval_instructions": 2,
+  "explore": {"max_steps": 25},
+  "cql": {"batch": 4, "history": 2, "episodes_per_group": 4, "steps_per_group": 2,
+          "critic_hidden": 32}
+}"#;
+
+fn spawn(lake: &str, args: &[&str], log: &Path) -> Child {
+    let f = std::fs::File::create(log).unwrap();
+    Command::new(env!("CARGO_BIN_EXE_alldaynav"))
+        .args(["--lake", lake, "loop"])
+        .args(args)
+        .env("ALLDAYNAV_LOG", "info")
+        .stdout(f.try_clone().unwrap())
+        .stderr(f)
+        .stdin(Stdio::null())
+        .spawn()
+        .unwrap()
+}
+
+async fn open(lake: &str) -> Lake {
+    Lake::open(lake, LakeOptions::default()).await.unwrap()
+}
+
+async fn rows<R: alldaynav_schemas::LakeRow>(lake: &str) -> Vec<R> {
+    open(lake).await.read(None, &Scan::default()).await.unwrap()
+}
+
+/// Waits (at most 240 s) until `cond` holds on the lake; fails when a process has died.
+async fn wait_for(
+    lake: &str,
+    what: &str,
+    procs: &mut [(&mut Child, &Path)],
+    cond: impl AsyncFn(&Lake) -> bool,
+) {
+    let t = Instant::now();
+    loop {
+        for (c, log) in procs.iter_mut() {
+            if let Some(s) = c.try_wait().unwrap() {
+                panic!(
+                    "{} exited ({s}):\n{}",
+                    log.display(),
+                    std::fs::read_to_string(log).unwrap_or_default()
+                );
+            }
+        }
+        if let Ok(l) = Lake::open(lake, LakeOptions::default()).await
+            && cond(&l).await
+        {
+            return;
+        }
+        assert!(t.elapsed() < Duration::from_secs(240), "timed out waiting for {what}");
+        tokio::time::sleep(Duration::from_millis(200)).await;
+    }
+}
+
+fn finish(mut c: Child, log: &Path) {
+    let status = c.wait().unwrap();
+    assert!(status.success(), "{}", std::fs::read_to_string(log).unwrap_or_default());
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn explorer_and_optimiser_survive_kill_9_and_resume_from_the_lake() {
+    let tmp = tempfile::tempdir().unwrap();
+    let lake = tmp.path().join("lake");
+    let l = lake.to_str().unwrap();
+    let cfg = tmp.path().join("config.json");
+    std::fs::write(&cfg, CONFIG.replace(r#""episodes": 6"#, r#""episodes": 10"#)).unwrap();
+    let cfg = cfg.to_str().unwrap();
+    let stop = tmp.path().join("stop");
+    let stop = stop.to_str().unwrap();
+    let (elog, olog) = (tmp.path().join("explorer.log"), tmp.path().join("optimiser.log"));
+    let explorer = || spawn(l, &["explorer", "--config", cfg], &elog);
+    let optimiser = || spawn(l, &["optimiser", "--config", cfg, "--stop-file", stop], &olog);
+
+    let mut e = explorer();
+    let mut o = optimiser();
+    // Kill the explorer once two episodes are in (most likely in the middle of the third),
+    // then the optimiser once it has published.
+    wait_for(l, "two episodes", &mut [(&mut e, &elog), (&mut o, &olog)], async |lk| {
+        lk.count_rows_where("episodes", None, "run_id = 'll'").await.unwrap_or(0) >= 2
+    })
+    .await;
+    e.kill().unwrap();
+    e.wait().unwrap();
+    wait_for(l, "a checkpoint", &mut [(&mut o, &olog)], async |lk| {
+        lk.count_rows_where("checkpoints", None, "kind = 'policy'").await.unwrap_or(0) >= 1
+    })
+    .await;
+    o.kill().unwrap();
+    o.wait().unwrap();
+
+    let obs_before: Vec<ObservationRow> = rows(l).await;
+    let tr_before: Vec<TransitionRow> = rows(l).await;
+    let ep_before: Vec<EpisodeRow> = rows(l).await;
+    let ev_before: Vec<MemoryEventRow> = rows(l).await;
+    let ck_before: Vec<CheckpointRow> = rows(l).await;
+    assert!(!ck_before.is_empty() && ep_before.len() >= 2);
+
+    // Restart both; the explorer runs to the episode target, then the optimiser pays what
+    // is owed and stops.
+    let e = explorer();
+    let o = optimiser();
+    finish(e, &elog);
+    std::fs::write(stop, "done").unwrap();
+    finish(o, &olog);
+
+    let obs: Vec<ObservationRow> = rows(l).await;
+    let tr: Vec<TransitionRow> = rows(l).await;
+    let eps: Vec<EpisodeRow> = rows(l).await;
+    let evs: Vec<MemoryEventRow> = rows(l).await;
+    let cks: Vec<CheckpointRow> = rows(l).await;
+    // Nothing committed before the kills is lost or changed, and nothing is written twice.
+    for (what, before, after) in [
+        ("observations", ids(&obs_before, |o| o.obs_id.clone()), ids(&obs, |o| o.obs_id.clone())),
+        ("transitions", ids(&tr_before, |t| format!("{t:?}")), ids(&tr, |t| format!("{t:?}"))),
+        ("episodes", ids(&ep_before, |e| format!("{e:?}")), ids(&eps, |e| format!("{e:?}"))),
+        ("memory_events", ids(&ev_before, |e| format!("{e:?}")), ids(&evs, |e| format!("{e:?}"))),
+        (
+            "checkpoints",
+            ids(&ck_before, |c| c.checkpoint_id.clone()),
+            ids(&cks, |c| c.checkpoint_id.clone()),
+        ),
+    ] {
+        assert!(before.is_subset(&after), "{what}: rows committed before the kill are gone");
+    }
+    assert_eq!(ids(&obs, |o| o.obs_id.clone()).len(), obs.len(), "an observation twice");
+    assert_eq!(ids(&tr, |t| t.transition_id.clone()).len(), tr.len(), "a transition twice");
+    // The explorer went on past every episode begun; the run reached its target.
+    let idx: std::collections::BTreeSet<i64> = eps.iter().map(|e| e.index).collect();
+    assert_eq!(idx.len(), eps.len());
+    assert!(eps.iter().any(|e| e.index == 9), "{idx:?}");
+    let begun_before = obs_before
+        .iter()
+        .filter(|o| o.run_id == "ll")
+        .filter_map(|o| o.episode_id.as_deref()?.rsplit("-ep").next()?.parse::<i64>().ok())
+        .max()
+        .unwrap();
+    let resumed_at = *idx.iter().find(|i| !ep_before.iter().any(|e| e.index == **i)).unwrap();
+    let new_eps: Vec<i64> = idx.iter().copied().filter(|i| *i >= resumed_at).collect();
+    assert_eq!(new_eps, (resumed_at..10).collect::<Vec<_>>(), "{idx:?}");
+    assert_eq!(resumed_at, begun_before + 1, "resumed after the last episode begun");
+    // The optimiser continued its run: steps and versions go up one update at a time, and
+    // later episodes acted with its checkpoints.
+    let mut pol: Vec<&CheckpointRow> = cks.iter().filter(|c| c.kind == "policy").collect();
+    pol.sort_by_key(|c| c.train_step);
+    for (k, c) in pol.iter().enumerate() {
+        assert_eq!(
+            c.version,
+            k as i64 + 1,
+            "{:?}",
+            pol.iter().map(|c| c.version).collect::<Vec<_>>()
+        );
+        assert_eq!(c.train_step, 2 * (k as i64 + 1));
+        assert_eq!(c.run_id, "ll-optimiser");
+    }
+    assert!(eps.iter().any(|e| e.policy_version > 0), "no episode acted with a checkpoint");
+    for t in tr.iter().filter(|t| t.run_id == "ll") {
+        let e = eps.iter().find(|e| e.episode_id == t.episode_id);
+        if let Some(e) = e {
+            assert_eq!(t.policy_version, e.policy_version);
+        }
+    }
+    // Every update owed for the data was paid or, when behind, recorded as dropped.
+    let last = pol.last().unwrap();
+    let meta: serde_json::Value = serde_json::from_str(&last.metrics_json).unwrap();
+    let steps_total = tr.iter().filter(|t| t.run_id == "ll").count() as u64;
+    assert_eq!(meta["round"]["updates"].as_u64().unwrap(), steps_total / 20, "{}", meta["round"]);
+}
+
+fn ids<R>(rows: &[R], key: impl Fn(&R) -> String) -> std::collections::BTreeSet<String> {
+    rows.iter().map(key).collect()
+}
+
+/// A table's rows as sorted text, with the wall-clock columns blanked.
+async fn content(lake: &str) -> Vec<String> {
+    let mut out = Vec::new();
+    fn sorted<R>(v: Vec<R>, f: impl Fn(R) -> String) -> Vec<String> {
+        let mut s: Vec<String> = v.into_iter().map(f).collect();
+        s.sort();
+        s
+    }
+    out.extend(sorted(rows::<ObservationRow>(lake).await, |r| format!("{r:?}")));
+    out.extend(sorted(rows::<TransitionRow>(lake).await, |r| format!("{r:?}")));
+    out.extend(sorted(rows::<EpisodeRow>(lake).await, |r| format!("{r:?}")));
+    out.extend(sorted(rows::<KeyframeRow>(lake).await, |r| format!("{r:?}")));
+    out.extend(sorted(rows::<MemoryRow>(lake).await, |r| format!("{r:?}")));
+    out.extend(sorted(rows::<MemoryEventRow>(lake).await, |r| format!("{r:?}")));
+    out.extend(sorted(rows::<InstructionRow>(lake).await, |mut r| {
+        r.created_at = alldaynav_schemas::TimestampMicros(0);
+        format!("{r:?}")
+    }));
+    out.extend(sorted(rows::<RunRow>(lake).await, |mut r| {
+        r.started_at = alldaynav_schemas::TimestampMicros(0);
+        format!("{r:?}")
+    }));
+    out.extend(sorted(rows::<EvaluationRow>(lake).await, |mut r| {
+        r.created_at = alldaynav_schemas::TimestampMicros(0);
+        format!("{r:?}")
+    }));
+    out.extend(sorted(rows::<CheckpointRow>(lake).await, |mut r| {
+        r.created_at = alldaynav_schemas::TimestampMicros(0);
+        // The snapshot a round read is named by lake version, which counts commits of
+        // every writer (the evaluator's included); the table versions it read stay.
+        let mut m: serde_json::Value = serde_json::from_str(&r.metrics_json).unwrap();
+        m["lake_version"] = serde_json::Value::Null;
+        m["from"] = serde_json::Value::Null;
+        m["config"]["from"] = serde_json::Value::Null;
+        r.metrics_json = m.to_string();
+        format!("{r:?}")
+    }));
+    out
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn two_lockstep_runs_with_one_seed_write_the_same_lake_and_a_report() {
+    let tmp = tempfile::tempdir().unwrap();
+    let cfg = tmp.path().join("config.json");
+    std::fs::write(&cfg, CONFIG.replace(r#""episodes": 6"#, r#""episodes": 4"#)).unwrap();
+    let mut lakes = Vec::new();
+    for k in 0..2 {
+        let lake = tmp.path().join(format!("lake{k}"));
+        let out = tmp.path().join(format!("report{k}"));
+        let o = Command::new(env!("CARGO_BIN_EXE_alldaynav"))
+            .args(["--lake", lake.to_str().unwrap(), "run", "--scene", "S1", "--run-id", "ll"])
+            .args(["--lockstep", "--config", cfg.to_str().unwrap()])
+            .args(["--out", out.to_str().unwrap()])
+            .output()
+            .unwrap();
+        let said = String::from_utf8_lossy(&o.stdout).to_string();
+        assert!(o.status.success(), "{said}\n{}", String::from_utf8_lossy(&o.stderr));
+        assert!(said.contains("held-out SR (ground truth)"), "{said}");
+        for f in [
+            "report.md",
+            "config.json",
+            "evaluations.csv",
+            "online.csv",
+            "memory.csv",
+            "heldout_sr.png",
+            "online_ema.png",
+            "memory_growth.png",
+            "heatmap_stage1.png",
+            "heatmap_stage4.png",
+        ] {
+            assert!(out.join(f).is_file(), "{f} missing from the report");
+        }
+        let md = std::fs::read_to_string(out.join("report.md")).unwrap();
+        assert!(md.contains("## Held-out evaluation") && md.contains("| 2 |"), "{md}");
+        lakes.push(lake);
+    }
+    let (a, b) =
+        (content(lakes[0].to_str().unwrap()).await, content(lakes[1].to_str().unwrap()).await);
+    assert_eq!(a.len(), b.len());
+    for (x, y) in a.iter().zip(&b) {
+        assert_eq!(x, y);
+    }
+    // Lock-step: every episode after an update acted with the checkpoint that paid it.
+    let eps: Vec<EpisodeRow> = rows(lakes[0].to_str().unwrap()).await;
+    assert!(eps.iter().any(|e| e.policy_version > 0));
+    let evals: Vec<EvaluationRow> = rows(lakes[0].to_str().unwrap()).await;
+    assert_eq!(evals.len(), 4, "two instructions at the start and at the end");
+}
