@@ -1,8 +1,13 @@
 #!/usr/bin/env bash
-# The main command of the README: set-up, build, then the main job on the embedded default
-# (a local lake folder ./lake). Extra arguments go to `alldaynav demo`.
+# The main command of the README: set-up, build, then the main job on the embedded default (a
+# local lake folder ./lake, the built-in simulator): a short lifelong run on S1 with its
+# report in out/run/lifelong-S1. Arguments replace the defaults and go to `alldaynav run`
+# (e.g. `scripts/run-main.sh --scene S1 --minutes 60`); a run already in the lake resumes.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 source scripts/setup.sh
 cargo build --profile tuned -p alldaynav
-exec "$CARGO_TARGET_DIR/tuned/alldaynav" --lake "${ALLDAYNAV_LAKE:-./lake}" demo "$@"
+if [ $# -eq 0 ]; then
+    set -- --scene S1 --episodes 30 --eval-instructions 20
+fi
+exec "$CARGO_TARGET_DIR/tuned/alldaynav" --lake "${ALLDAYNAV_LAKE:-./lake}" run "$@"

@@ -15,7 +15,13 @@
 //! - **the simulator's expert** (`Actor::Expert`, to build a memory fast): to the memory
 //!   entry's pose for a memory goal, for a gallery goal to the nearest (geodesic) object of
 //!   the category the gallery image shows, and to a random object (`goal_source =
-//!   exploration`) with no round yet; it writes frames, not transitions.
+//!   exploration`) with no round yet; it writes frames, not transitions;
+//! - **the lifelong explorer** (`Actor::Learning`, [`crate::lifelong`]): the policy, taking
+//!   up the optimiser process's newest checkpoint before each episode (in lock-step mode
+//!   waiting for it). With `resume` a run in the lake continues where it stopped.
+//!
+//! Per episode the frames, transitions and memory decisions are committed first and the
+//! `episodes` row last, so a complete episode is one with a row.
 
 use std::path::Path;
 use std::time::{Duration, Instant};
@@ -222,6 +228,14 @@ impl ExploreJob<'_> {
                 break;
             }
             if let Actor::Learning(f) = self.actor {
+                // The optimiser finds its data boundary by episode id, which sorts by index
+                // up to 9,999 (`-ep%04d`).
+                if ep >= 10_000 {
+                    info!(
+                        "explore: a lifelong run holds at most 10,000 episodes; start a new run id"
+                    );
+                    break;
+                }
                 follow_checkpoint(lake, &f, transitions_total, &mut following).await?;
             }
             let (acting, version) = match (self.actor, &following) {

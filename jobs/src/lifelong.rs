@@ -124,7 +124,10 @@ impl LifelongConfig {
                     .into(),
             ));
         }
-        if self.minutes.is_some_and(|m| m <= 0.0) || self.poll_seconds.is_nan() || self.poll_seconds <= 0.0 {
+        if self.minutes.is_some_and(|m| m <= 0.0)
+            || self.poll_seconds.is_nan()
+            || self.poll_seconds <= 0.0
+        {
             return Err(JobError::Config(
                 "lifelong: minutes and poll_seconds must be positive".into(),
             ));
@@ -313,6 +316,7 @@ pub async fn write_lifelong_report(
     config: &LifelongConfig,
     evals: &[EvalPoint],
     wall_seconds: f64,
+    tag: Option<&str>,
     out: &Path,
 ) -> Result<(), JobError> {
     std::fs::create_dir_all(out).map_err(|e| io_error(out, e))?;
@@ -442,7 +446,14 @@ pub async fn write_lifelong_report(
         crate::heatmap::write_stage_heatmaps(lake, &config.run_id, &config.scene, out).await?;
     write_text(
         &out.join("report.md"),
-        &report_markdown(config, evals, &episodes, &ema, &growth, &stages, wall_seconds),
+        &report_markdown(
+            evals,
+            &episodes,
+            &ema,
+            &growth,
+            &stages,
+            report_header(config, episodes.len(), wall_seconds, tag),
+        ),
     )?;
     Ok(())
 }
@@ -468,24 +479,39 @@ async fn memory_growth(lake: &Lake, run_id: &str) -> Result<Vec<(u64, u64, u64)>
     Ok(out)
 }
 
-fn report_markdown(
+fn report_header(
     config: &LifelongConfig,
-    evals: &[EvalPoint],
-    episodes: &[EpisodeRow],
-    ema: &[(i64, f64, f64, f64)],
-    growth: &[(u64, u64, u64)],
-    stages: &[(String, String, usize)],
+    episodes: usize,
     wall_seconds: f64,
+    tag: Option<&str>,
 ) -> String {
     let mut md = format!(
         "# Lifelong run `{}` on {}\n\nSeed {}, {} episodes, {} mode, wall time {:.1} min. Config: `config.json`.\n\n",
         config.run_id,
         config.scene,
         config.seed,
-        episodes.len(),
+        episodes,
         if config.lockstep { "lock-step" } else { "asynchronous" },
         wall_seconds / 60.0
     );
+    if let Some(t) = tag {
+        md.push_str(&format!(
+            "The lake is tagged `{t}` at the end of the run: `alldaynav train cql --from {t} --runs {}` re-trains offline on exactly its transitions.\n\n",
+            config.run_id
+        ));
+    }
+    md
+}
+
+fn report_markdown(
+    evals: &[EvalPoint],
+    episodes: &[EpisodeRow],
+    ema: &[(i64, f64, f64, f64)],
+    growth: &[(u64, u64, u64)],
+    stages: &[(String, String, usize)],
+    header: String,
+) -> String {
+    let mut md = header;
     md.push_str("## Held-out evaluation\n\n");
     md.push_str(
         "| minutes | episodes | policy version | instructions | SR (reward) | SR (ground truth) | SR (retrieval-aware) | retrieval acc. | SPL | length |\n|---|---|---|---|---|---|---|---|---|---|\n",

@@ -184,6 +184,28 @@ async fn explorer_and_optimiser_survive_kill_9_and_resume_from_the_lake() {
     let meta: serde_json::Value = serde_json::from_str(&last.metrics_json).unwrap();
     let steps_total = tr.iter().filter(|t| t.run_id == "ll").count() as u64;
     assert_eq!(meta["round"]["updates"].as_u64().unwrap(), steps_total / 20, "{}", meta["round"]);
+
+    // Any checkpoint on the held-out instructions, grounded in the run's memory.
+    let o = Command::new(env!("CARGO_BIN_EXE_alldaynav"))
+        .args(["--lake", l, "eval", "heldout", "--run", "ll", "--instructions", "2"])
+        .args(["--checkpoint", &last.checkpoint_id])
+        .output()
+        .unwrap();
+    let said = String::from_utf8_lossy(&o.stdout);
+    assert!(o.status.success(), "{said}{}", String::from_utf8_lossy(&o.stderr));
+    assert!(said.contains("(2 instructions, memory of ll): SR (reward)"), "{said}");
+    let evals: Vec<EvaluationRow> = rows(l).await;
+    assert_eq!(evals.iter().filter(|e| e.checkpoint_id == last.checkpoint_id).count(), 2);
+
+    // A restart with another config is refused, naming the run.
+    let other = tmp.path().join("other.json");
+    std::fs::write(&other, CONFIG.replace(r#""max_steps": 25"#, r#""max_steps": 30"#)).unwrap();
+    let o = Command::new(env!("CARGO_BIN_EXE_alldaynav"))
+        .args(["--lake", l, "loop", "explorer", "--config", other.to_str().unwrap()])
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(!o.status.success() && err.contains("run `ll` was made with another config"), "{err}");
 }
 
 fn ids<R>(rows: &[R], key: impl Fn(&R) -> String) -> std::collections::BTreeSet<String> {

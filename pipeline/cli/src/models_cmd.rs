@@ -77,6 +77,13 @@ pub enum EvalCommand {
         #[arg(long, default_value = "builtin")]
         vlm: String,
     },
+    /// A policy on a scene's held-out instructions the whole way: the hybrid goal from a
+    /// run's memory (gallery fallback), the goal image, the policy from fixed starts; SR by
+    /// the reward model and by ground truth, retrieval-aware SR, SPL and length; rows to the
+    /// evaluations table (method `heldout`).
+    ///
+    /// Example: alldaynav eval heldout --scene S1 --run lifelong-S1 --checkpoint lifelong-S1-optimiser-s000060
+    Heldout(crate::run_cmd::EvalHeldOutArgs),
     /// A navigation policy with ground-truth goal images on the evaluation scenes: SR (by
     /// ground truth and by the reward model), SPL and episode length over fixed starts,
     /// with the blind random and heading-only baselines; rows to the evaluations table.
@@ -369,6 +376,7 @@ pub async fn eval(cmd: EvalCommand, uri: &str) -> Result<()> {
             crate::goal_cmd::eval_retrieval(&lake, scene, run, out, &embedder, &vlm).await
         }
         EvalCommand::Policy(args) => crate::policy_cmd::eval_policy(args, uri).await,
+        EvalCommand::Heldout(args) => crate::run_cmd::eval_heldout(args, uri).await,
         EvalCommand::Selector { out, scenes } => crate::goal_cmd::eval_selector(out, scenes),
         EvalCommand::Embedder { embedder, out, save_to_model, goals } => {
             let e = load_embedder(&embedder, &Device::Cpu)?;

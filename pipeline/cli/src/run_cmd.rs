@@ -395,14 +395,20 @@ pub async fn run(args: RunArgs, uri: &str) -> Result<()> {
     };
     bar.finish_and_clear();
     outcome?;
+    // The snapshot the run's data ends at, to re-train from (`train cql --from TAG`).
+    let n = run_episodes(&lake, &config.run_id).await?.len();
+    let tag = format!("{}-ep{n:04}", config.run_id);
+    if !lake.tags().await?.iter().any(|t| t.name == tag) {
+        lake.tag(&tag).await?;
+    }
     let e = evaluator.evaluate(&lake).await?;
     print_eval(&e);
     evals.push(e);
     let wall = t0.elapsed().as_secs_f64();
-    write_lifelong_report(&lake, &config, &evals, wall, &out).await?;
+    write_lifelong_report(&lake, &config, &evals, wall, Some(&tag), &out).await?;
     let (first, last) = (&evals[0].score, &evals[evals.len() - 1].score);
     println!(
-        "{}: {:.1} min; held-out SR (ground truth) {:.2} -> {:.2}, SR (reward) {:.2} -> {:.2}, SPL {:.3} -> {:.3}, length {:.0} -> {:.0}; report {}",
+        "{}: {:.1} min; held-out SR (ground truth) {:.2} -> {:.2}, SR (reward) {:.2} -> {:.2}, SPL {:.3} -> {:.3}, length {:.0} -> {:.0}; lake tagged {tag}; report {}",
         config.run_id,
         wall / 60.0,
         first.sr_gt,
@@ -435,4 +441,91 @@ fn eval_line(e: &EvalPoint) -> String {
 
 fn print_eval(e: &EvalPoint) {
     println!("{}", eval_line(e));
+}
+
+/// `alldaynav eval heldout`.
+#[derive(Debug, Args)]
+pub struct EvalHeldOutArgs {
+    #[arg(long, default_value = "S1")]
+    pub scene: String,
+    /// The run whose memory grounds the instructions.
+    #[arg(long)]
+    pub run: String,
+    /// A policy folder or a policy checkpoint id of the lake.
+    #[arg(long, default_value = SHIPPED_POLICY_DIR)]
+    pub checkpoint: String,
+    /// Held-out instructions (the first N of the scene's 100).
+    #[arg(long, default_value_t = 100)]
+    pub instructions: u32,
+    #[arg(long, default_value_t = 1)]
+    pub seed: u64,
+    #[arg(long, default_value = "scene-clip")]
+    pub embedder: String,
+    #[arg(long, default_value = "builtin")]
+    pub vlm: String,
+    /// Also write `outcomes.csv` and `score.json` here.
+    #[arg(long)]
+    pub out: Option<PathBuf>,
+}
+
+pub async fn eval_heldout(args: EvalHeldOutArgs, uri: &str) -> Result<()> {
+    let (policy, checkpoint) =
+        crate::policy_cmd::load_policy(&args.checkpoint, uri, &Device::Cpu).await?;
+    let lake = crate::commands::open(uri).await?;
+    let embedder = alldaynav_models::load_embedder(&args.embedder, &Device::Cpu)?;
+    let vlm = alldaynav_models::load_vlm(&args.vlm, &Device::Cpu)?;
+    let job = HeldOutNavJob {
+        config: HeldOutNavConfig {
+            scene: args.scene.clone(),
+            memory_run: args.run.clone(),
+            instructions: args.instructions,
+            seed: args.seed,
+            ..Default::default()
+        },
+        policy: &policy,
+        checkpoint,
+        method: "heldout".into(),
+        embedder: embedder.as_ref(),
+        vlm: vlm.as_ref(),
+        write: true,
+    };
+    let (s, outcomes) = job.run(&lake).await?;
+    if let Some(dir) = &args.out {
+        std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+        let mut csv = String::from(
+            "instruction_id,category,goal_source,goal_id,retrieval_correct,stopped,success_reward,success_gt,spl,length\n",
+        );
+        for o in &outcomes {
+            csv.push_str(&format!(
+                "{},{},{},{},{},{},{},{},{:.4},{}\n",
+                o.instruction_id,
+                o.category,
+                o.goal_source,
+                o.goal_id,
+                o.retrieval_correct,
+                o.stopped,
+                o.success_reward,
+                o.success_gt,
+                o.spl,
+                o.length
+            ));
+        }
+        std::fs::write(dir.join("outcomes.csv"), csv)?;
+        std::fs::write(dir.join("score.json"), serde_json::to_string_pretty(&s)?)?;
+    }
+    println!(
+        "{} on {} ({} instructions, memory of {}): SR (reward) {:.2}, SR (ground truth) {:.2}, retrieval-aware SR {:.2}, retrieval accuracy {:.2}, SPL {:.3}, length {:.1} in {:.0} s",
+        s.checkpoint,
+        args.scene,
+        s.episodes,
+        args.run,
+        s.sr_reward,
+        s.sr_gt,
+        s.sr_retrieval_aware,
+        s.retrieval_accuracy,
+        s.spl,
+        s.mean_length,
+        s.seconds
+    );
+    Ok(())
 }
