@@ -377,22 +377,54 @@ pub async fn write_lifelong_report(
         },
     )?;
 
-    // Online EMAs.
-    let mut csv =
-        String::from("episode,success,spl,length,policy_version,ema_sr,ema_spl,ema_length\n");
+    // Online EMAs, with what the reward model saw per episode (collisions, reward per step):
+    // the dense part of the signal, which moves before success does.
+    let steps = episode_step_stats(lake, &config.run_id).await?;
+    let mut csv = String::from(
+        "episode,success,spl,length,policy_version,collision_rate,reward_per_step,stops,ema_sr,ema_spl,ema_length\n",
+    );
+    let mut coll_ema: Vec<(f64, f64)> = Vec::new();
+    let mut reward_ema: Vec<(f64, f64)> = Vec::new();
     for (e, m) in episodes.iter().zip(&ema) {
+        let st = steps.get(&e.episode_id).copied().unwrap_or_default();
+        let n = st.steps.max(1) as f64;
+        let (c, r) = (st.collisions as f64 / n, st.reward / n);
+        let rate = config.ema_rate;
+        let next = |v: &Vec<(f64, f64)>, x: f64| v.last().map_or(x, |p| p.1 + rate * (x - p.1));
+        coll_ema.push((e.index as f64, next(&coll_ema, c)));
+        reward_ema.push((e.index as f64, next(&reward_ema, r)));
         csv.push_str(&format!(
-            "{},{},{:.4},{},{},{:.4},{:.4},{:.2}\n",
+            "{},{},{:.4},{},{},{:.4},{:.5},{},{:.4},{:.4},{:.2}\n",
             e.index,
             e.success,
             e.spl.unwrap_or(0.0),
             e.length,
             e.policy_version,
+            c,
+            r,
+            st.stops,
             m.1,
             m.2,
             m.3
         ));
     }
+    write_plot(
+        out,
+        "online_collisions",
+        &LinePlot {
+            title: format!("{}: online EMA of collisions and reward per step", config.run_id),
+            x_label: "episode".into(),
+            y_label: "per step".into(),
+            y_range: None,
+            series: vec![
+                series("collision rate", coll_ema),
+                series(
+                    "reward per step x10",
+                    reward_ema.iter().map(|p| (p.0, p.1 * 10.0)).collect(),
+                ),
+            ],
+        },
+    )?;
     write_text(&out.join("online.csv"), &csv)?;
     write_plot(
         out,
@@ -456,6 +488,45 @@ pub async fn write_lifelong_report(
         ),
     )?;
     Ok(())
+}
+
+/// Per episode: steps, collisions, stops and summed reward of its transitions.
+#[derive(Debug, Clone, Copy, Default)]
+struct StepStats {
+    steps: u64,
+    collisions: u64,
+    stops: u64,
+    reward: f64,
+}
+
+async fn episode_step_stats(
+    lake: &Lake,
+    run_id: &str,
+) -> Result<std::collections::BTreeMap<String, StepStats>, JobError> {
+    use arrow_array::cast::AsArray;
+    let batches = lake
+        .scan(
+            "transitions",
+            None,
+            &Scan::default()
+                .filter(format!("run_id = '{}'", run_id.replace('\'', "''")))
+                .columns(&["episode_id", "collision", "stop", "reward"]),
+        )
+        .await?;
+    let mut out: std::collections::BTreeMap<String, StepStats> = Default::default();
+    for b in &batches {
+        let ids = b.column(0).as_string::<i32>();
+        let (coll, stop) = (b.column(1).as_boolean(), b.column(2).as_boolean());
+        let reward = b.column(3).as_primitive::<arrow_array::types::Float32Type>();
+        for i in 0..b.num_rows() {
+            let s = out.entry(ids.value(i).to_string()).or_default();
+            s.steps += 1;
+            s.collisions += u64::from(coll.value(i));
+            s.stops += u64::from(stop.value(i));
+            s.reward += reward.value(i) as f64;
+        }
+    }
+    Ok(out)
 }
 
 /// (lake version, memory table version, entries) after each memory commit of the run's
@@ -536,15 +607,13 @@ fn report_markdown(
     md.push_str("## Online (explorer episodes)\n\n");
     let n = episodes.len();
     let succ = episodes.iter().filter(|e| e.success).count();
+    let versions: std::collections::BTreeSet<i64> =
+        episodes.iter().map(|e| e.policy_version).collect();
     md.push_str(&format!(
-        "{succ} of {n} episodes reached their goal by ground truth; policy versions acted: {}.\n\n",
-        {
-            let mut v: Vec<i64> = episodes.iter().map(|e| e.policy_version).collect();
-            v.dedup();
-            v.sort();
-            v.dedup();
-            v.iter().map(|x| x.to_string()).collect::<Vec<_>>().join(", ")
-        }
+        "{succ} of {n} episodes reached their goal by ground truth; {} policy versions acted ({} to {}). Per-episode collision rate, reward per step and stops: `online.csv`.\n\n",
+        versions.len(),
+        versions.first().copied().unwrap_or(0),
+        versions.last().copied().unwrap_or(0),
     ));
     if let Some(last) = ema.last() {
         md.push_str(&format!(
@@ -552,7 +621,9 @@ fn report_markdown(
             last.1, last.2, last.3
         ));
     }
-    md.push_str("![online EMA](online_ema.png)\n![online length](online_length.png)\n\n");
+    md.push_str(
+        "![online EMA](online_ema.png)\n![online length](online_length.png)\n![online collisions](online_collisions.png)\n\n",
+    );
     md.push_str("## Memory\n\n");
     if let Some(g) = growth.last() {
         md.push_str(&format!("{} entries after {} sampled memory commits.\n\n", g.2, growth.len()));

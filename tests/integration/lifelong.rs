@@ -278,6 +278,7 @@ async fn two_lockstep_runs_with_one_seed_write_the_same_lake_and_a_report() {
             "memory.csv",
             "heldout_sr.png",
             "online_ema.png",
+            "online_collisions.png",
             "memory_growth.png",
             "heatmap_stage1.png",
             "heatmap_stage4.png",

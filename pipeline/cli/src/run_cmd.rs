@@ -386,9 +386,13 @@ pub async fn run(args: RunArgs, uri: &str) -> Result<()> {
             && t0.elapsed().as_secs_f64() / 60.0 >= next_eval
             && !explorer_done
         {
-            bar.suspend(|| ());
             let e = evaluator.evaluate(&lake).await?;
-            bar.println(eval_line(&e));
+            // A hidden bar (no terminal) prints nothing, so say it plainly then.
+            if bar.is_hidden() {
+                print_eval(&e);
+            } else {
+                bar.println(eval_line(&e));
+            }
             evals.push(e);
             next_eval += config.eval_every_minutes;
         }
