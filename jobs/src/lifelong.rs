@@ -418,10 +418,7 @@ pub async fn write_lifelong_report(
             y_range: None,
             series: vec![
                 series("collision rate", coll_ema),
-                series(
-                    "reward per step x10",
-                    reward_ema.iter().map(|p| (p.0, p.1 * 10.0)).collect(),
-                ),
+                series("10 x reward", reward_ema.iter().map(|p| (p.0, p.1 * 10.0)).collect()),
             ],
         },
     )?;
