@@ -33,9 +33,7 @@ where
     C: DeserializeOwned + PartialEq + Clone,
     L: DeserializeOwned,
 {
-    let filter = format!("run_id = '{}' AND kind = 'policy'", run_id.replace('\'', "''"));
-    let rows: Vec<CheckpointRow> = lake.read(None, &Scan::default().filter(filter)).await?;
-    let Some(last) = rows.into_iter().max_by_key(|r| r.train_step) else { return Ok(None) };
+    let Some(last) = latest_policy_checkpoint(lake, run_id).await? else { return Ok(None) };
     let meta: serde_json::Value = serde_json::from_str(&last.metrics_json)?;
     let mut made_with: C = serde_json::from_value(meta["config"].clone())?;
     let mut wanted = config.clone();
@@ -51,14 +49,34 @@ where
     Ok(Some((last, losses)))
 }
 
-/// The newest policy checkpoint of training run `run_id` (by step), if any.
+/// The newest policy checkpoint of training run `run_id` (by step), if any. Only ids and
+/// steps are scanned and one row is read whole: every row's `metrics_json` carries the loss
+/// history, and the lifelong processes ask this every episode and every poll.
 pub async fn latest_policy_checkpoint(
     lake: &Lake,
     run_id: &str,
 ) -> Result<Option<CheckpointRow>, JobError> {
+    use arrow_array::cast::AsArray;
     let filter = format!("run_id = '{}' AND kind = 'policy'", run_id.replace('\'', "''"));
-    let rows: Vec<CheckpointRow> = lake.read(None, &Scan::default().filter(filter)).await?;
-    Ok(rows.into_iter().max_by_key(|r| r.train_step))
+    let batches = lake
+        .scan(
+            "checkpoints",
+            None,
+            &Scan::default().filter(filter.clone()).columns(&["checkpoint_id", "train_step"]),
+        )
+        .await?;
+    let newest = batches
+        .iter()
+        .flat_map(|b| {
+            let ids = b.column(0).as_string::<i32>();
+            let steps = b.column(1).as_primitive::<arrow_array::types::Int64Type>();
+            (0..b.num_rows()).map(move |i| (steps.value(i), ids.value(i).to_string()))
+        })
+        .max();
+    let Some((_, id)) = newest else { return Ok(None) };
+    let one = format!("{filter} AND checkpoint_id = '{}'", id.replace('\'', "''"));
+    let rows: Vec<CheckpointRow> = lake.read(None, &Scan::default().filter(one)).await?;
+    Ok(rows.into_iter().next())
 }
 
 /// The updates a lifelong optimiser round's checkpoint covers (`metrics_json.round.updates`;

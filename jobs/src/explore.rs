@@ -418,9 +418,7 @@ impl ExploreJob<'_> {
             let ids = b.column(0).as_string::<i32>();
             let ts = b.column(1).as_primitive::<arrow_array::types::TimestampMicrosecondType>();
             for i in 0..b.num_rows() {
-                if let Some(k) =
-                    ids.value(i).rsplit("-ep").next().and_then(|k| k.parse::<u32>().ok())
-                {
+                if let Some(k) = crate::sim_episodes::episode_index(ids.value(i)) {
                     next = next.max(k + 1);
                 }
                 clock = clock.max(ts.value(i));

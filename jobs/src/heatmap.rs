@@ -40,7 +40,7 @@ pub async fn write_stage_heatmaps(
         let (x, y) =
             (b.column(1).as_primitive::<Float32Type>(), b.column(2).as_primitive::<Float32Type>());
         for i in 0..b.num_rows() {
-            let ep = ids.value(i).rsplit("-ep").next().and_then(|k| k.parse::<u32>().ok());
+            let ep = crate::sim_episodes::episode_index(ids.value(i));
             if let Some(ep) = ep {
                 points.push((ep, x.value(i), y.value(i)));
             }

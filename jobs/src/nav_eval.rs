@@ -34,6 +34,7 @@ use crate::explore::{PolicyWalk, nearest_of_category};
 use crate::gallery::{default_gallery_dir, read_gallery};
 use crate::goal::{GoalConfig, GoalSource, HybridGoalRetriever, MemorySnapshot};
 use crate::heldout::{GroundTruthScorer, held_out_set};
+use crate::policy_eval::fnv;
 use crate::reward::RewardConfig;
 
 /// Every setting of a held-out evaluation.
@@ -127,10 +128,6 @@ pub struct HeldOutNavJob<'a> {
     pub vlm: &'a dyn Vlm,
     /// Write one `evaluations` row per episode.
     pub write: bool,
-}
-
-fn fnv(s: &str) -> u64 {
-    s.bytes().fold(0xcbf2_9ce4_8422_2325u64, |h, b| (h ^ b as u64).wrapping_mul(0x100_0000_01b3))
 }
 
 impl HeldOutNavJob<'_> {

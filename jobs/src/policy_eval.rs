@@ -168,7 +168,8 @@ fn episode_specs(
     Ok(out)
 }
 
-fn fnv(s: &str) -> u64 {
+/// FNV-1a of a name (per-scene seeds).
+pub(crate) fn fnv(s: &str) -> u64 {
     s.bytes().fold(0xcbf2_9ce4_8422_2325u64, |h, b| (h ^ b as u64).wrapping_mul(0x100_0000_01b3))
 }
 

@@ -293,12 +293,6 @@ pub async fn run(args: RunArgs, uri: &str) -> Result<()> {
     let stop_file = out.join("optimiser.stop");
     let _ = std::fs::remove_file(&stop_file);
     let lake = Lake::create(uri, LakeOptions::from_env()).await?;
-    alldaynav_jobs::gallery::ensure_gallery(
-        &lake,
-        alldaynav_models::load_embedder(&args.embedder, &Device::Cpu)?.as_ref(),
-    )
-    .await?;
-
     let t0 = Instant::now();
     let evaluator = Evaluator {
         config: config.clone(),
@@ -308,6 +302,7 @@ pub async fn run(args: RunArgs, uri: &str) -> Result<()> {
         dir: dir.clone(),
         t0,
     };
+    alldaynav_jobs::gallery::ensure_gallery(&lake, evaluator.embedder.as_ref()).await?;
     let mut evals = Vec::new();
     // The start: the current checkpoint (pretrained on a new run) before anything runs.
     let e = evaluator.evaluate(&lake).await?;
