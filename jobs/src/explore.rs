@@ -366,7 +366,7 @@ impl ExploreJob<'_> {
                 tr_writer.push(lake, t).await?;
             }
             tr_writer.flush(lake).await?;
-            self.offer_keyframes(&mut memory, &sim, frames).await?;
+            offer_keyframes(&mut memory, &cfg.memory, self.embedder, Some(&sim), frames).await?;
             memory.flush().await?;
             ep_writer.push(lake, episode).await?;
             ep_writer.flush(lake).await?;
@@ -431,31 +431,6 @@ impl ExploreJob<'_> {
         // Frames are stamped `gap + simulated time`; a fresh simulator's time starts at 0.
         Ok(Some(ResumePoint { first_episode: next, clock: clock + 1_000_000, transitions }))
     }
-
-    /// The episode's keyframe candidates to the memory, as the memory build does.
-    async fn offer_keyframes(
-        &self,
-        memory: &mut MemoryUpdateJob<'_>,
-        sim: &Simulator,
-        frames: Vec<ObservationRow>,
-    ) -> Result<(), JobError> {
-        let mut selector = KeyframeSelector::new(&self.config.memory);
-        // A rendered goal view (step -1) is not something the agent saw.
-        for o in frames.into_iter().filter(|o| o.step >= 0) {
-            if o.step % self.config.memory.capture_every.max(1) != 0 {
-                continue;
-            }
-            let e = self.embedder.embed_images(&[&decode_row(&o)?])?.pop().unwrap_or_default();
-            let Some(change) = selector.offer(o.step, &e) else { continue };
-            memory.keyframe(keyframe_row(&o, change, &e));
-            let meta = match (o.pose_x, o.pose_y, o.pose_yaw) {
-                (Some(x), Some(y), Some(yaw)) => sim.render_at([x, y, yaw], true).1,
-                _ => None,
-            };
-            memory.offer(Candidate { obs: o, embedding: e, meta }).await?;
-        }
-        Ok(())
-    }
 }
 
 impl ExploreJob<'_> {
@@ -493,8 +468,37 @@ impl ExploreJob<'_> {
     }
 }
 
-/// One episode walked by the policy towards a goal image.
-pub(crate) struct PolicyWalk<'a> {
+/// An episode's keyframe candidates to the memory, as the memory build does: every
+/// `capture_every`-th frame whose embedding changed enough. `sim` gives the built-in VLM the
+/// render metadata of each frame's pose (simulator frames only).
+pub async fn offer_keyframes(
+    memory: &mut MemoryUpdateJob<'_>,
+    cfg: &MemoryConfig,
+    embedder: &dyn ImageTextEmbedder,
+    sim: Option<&Simulator>,
+    frames: Vec<ObservationRow>,
+) -> Result<(), JobError> {
+    let mut selector = KeyframeSelector::new(cfg);
+    // A rendered goal view (step -1) is not something the agent saw.
+    for o in frames.into_iter().filter(|o| o.step >= 0) {
+        if o.step % cfg.capture_every.max(1) != 0 {
+            continue;
+        }
+        let e = embedder.embed_images(&[&decode_row(&o)?])?.pop().unwrap_or_default();
+        let Some(change) = selector.offer(o.step, &e) else { continue };
+        memory.keyframe(keyframe_row(&o, change, &e));
+        let meta = match (sim, o.pose_x, o.pose_y, o.pose_yaw) {
+            (Some(sim), Some(x), Some(y), Some(yaw)) => sim.render_at([x, y, yaw], true).1,
+            _ => None,
+        };
+        memory.offer(Candidate { obs: o, embedding: e, meta }).await?;
+    }
+    Ok(())
+}
+
+/// One episode walked by the policy towards a goal image: the lifelong explorer's walk in the
+/// simulator, and the robot bridge's over its [`Environment`].
+pub struct PolicyWalk<'a> {
     pub policy: &'a VlaPolicy,
     pub version: i64,
     pub embedder: &'a dyn ImageTextEmbedder,
@@ -505,8 +509,7 @@ pub(crate) struct PolicyWalk<'a> {
 }
 
 impl PolicyWalk<'_> {
-    /// Acts from `obs` until the policy stops or the episode ends: the frames (the first
-    /// included) and one transition per step with its rewards.
+    /// [`Self::run_env`] in the simulator, frames stamped with the true pose.
     pub(crate) fn run(
         &self,
         sim: &mut Simulator,
@@ -514,12 +517,27 @@ impl PolicyWalk<'_> {
         obs: &mut alldaynav_sim::Observation,
         clock: i64,
     ) -> Result<(Vec<ObservationRow>, Vec<TransitionRow>), JobError> {
+        let (run_id, episode_id) = (self.run_id, self.episode_id);
+        self.run_env(sim, goal, obs, &mut |sim: &Simulator, o| {
+            frame_row(run_id, episode_id, o, sim.true_pose(), clock)
+        })
+    }
+
+    /// Acts from `obs` until the policy stops or the episode ends: the frames (the first
+    /// included, each made by `row`) and one transition per observed step with its rewards. A
+    /// step the environment ended without an outcome is no transition.
+    pub fn run_env<E: Environment + ?Sized>(
+        &self,
+        env: &mut E,
+        goal: &image::RgbImage,
+        obs: &mut alldaynav_sim::Observation,
+        row: &mut dyn FnMut(&E, &alldaynav_sim::Observation) -> Result<ObservationRow, JobError>,
+    ) -> Result<(Vec<ObservationRow>, Vec<TransitionRow>), JobError> {
         let (p, dev) = (self.policy, self.policy.device());
         let mut session = PolicySession::new(p, &image_tensor(goal, p.config(), dev)?)?;
         let goal_e = self.embedder.embed_images(&[goal])?.pop().unwrap_or_default();
         let mut reward = EpisodeReward::new(self.reward);
-        let mut frames =
-            vec![frame_row(self.run_id, self.episode_id, obs, sim.true_pose(), clock)?];
+        let mut frames = vec![row(env, obs)?];
         let mut transitions = Vec::new();
         loop {
             let d = session.step(&image_tensor(&obs.frame.to_image(), p.config(), dev)?)?;
@@ -532,9 +550,12 @@ impl PolicyWalk<'_> {
                 }
                 Action { waypoints: w, stop: false }
             };
-            let out = sim.step(&action)?;
+            let out = env.step(&action)?;
+            if out.ended_without_outcome {
+                return Ok((frames, transitions));
+            }
             *obs = out.observation;
-            let next = frame_row(self.run_id, self.episode_id, obs, sim.true_pose(), clock)?;
+            let next = row(env, obs)?;
             // The reward model scores the frame as stored (JPEG), as `alldaynav reward` does.
             let e = self.embedder.embed_images(&[&decode_row(&next)?])?.pop().unwrap_or_default();
             let sim_t = alldaynav_models::cosine(&e, &goal_e);
@@ -600,7 +621,7 @@ pub(crate) fn nearest_of_category(
 /// Before an episode of the lifelong explorer: the optimiser's newest policy checkpoint,
 /// loaded when it is newer than `current`; in lock-step mode first waits until that
 /// checkpoint covers every update owed for `transitions`.
-async fn follow_checkpoint(
+pub async fn follow_checkpoint(
     lake: &Lake,
     f: &Following<'_>,
     transitions: u64,

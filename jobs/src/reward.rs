@@ -136,7 +136,7 @@ pub struct RewardJob<'a> {
 }
 
 /// Decodes stored image bytes; `what` names them in the error.
-pub(crate) fn decode(bytes: &[u8], what: &str) -> Result<RgbImage, JobError> {
+pub fn decode(bytes: &[u8], what: &str) -> Result<RgbImage, JobError> {
     image::load_from_memory(bytes)
         .map(|i| i.to_rgb8())
         .map_err(|e| JobError::Image(format!("{what}: {e}")))

@@ -258,7 +258,7 @@ pub(crate) struct EpisodeGoal {
 /// The `episodes` row of a finished simulator episode: outcome, success and SPL from the
 /// simulator's ground truth.
 /// The index in an episode id `<run>-epNNNN`.
-pub(crate) fn episode_index(episode_id: &str) -> Option<u32> {
+pub fn episode_index(episode_id: &str) -> Option<u32> {
     episode_id.rsplit("-ep").next()?.parse().ok()
 }
 

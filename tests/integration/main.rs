@@ -2,6 +2,7 @@
 #![allow(clippy::print_stderr)] // tests say on stderr why an optional check was skipped
 
 mod bad_input;
+mod bridge;
 mod cli;
 mod export;
 mod goal;

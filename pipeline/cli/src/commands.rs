@@ -37,6 +37,14 @@ pub enum Command {
     /// Benchmarks that print figures (see BENCHMARKS.md).
     #[command(subcommand)]
     Bench(BenchCommand),
+    /// The robot bridge: an HTTP and WebSocket server where robots stream frames and get
+    /// waypoints back, every episode written to the lake (docs/bridge/).
+    ///
+    /// Example: ALLDAYNAV_BRIDGE_TOKEN=$(openssl rand -hex 32) alldaynav serve --lake data/lake
+    Serve(crate::bridge_cmd::ServeArgs),
+    /// Robot-side clients of a bridge server: drive the simulator, or replay a recording.
+    #[command(subcommand)]
+    Bridge(crate::bridge_cmd::BridgeCommand),
     /// The self-evolving memory: build it from a recorded run.
     #[command(subcommand)]
     Memory(crate::models_cmd::MemoryCommand),
@@ -256,6 +264,24 @@ pub enum BenchCommand {
         #[arg(long, default_value_t = 96)]
         height: u32,
     },
+    /// The bridge on loopback: N robot sessions streaming frames at a fixed rate; latency per
+    /// frame (p50, p99) and the server's CPU use. Runs its own server with a scratch lake.
+    ///
+    /// Example: alldaynav bench bridge --sessions 1,4,8 --hz 5 --seconds 20
+    Bridge {
+        #[arg(long, value_delimiter = ',', default_value = "1,4,8")]
+        sessions: Vec<usize>,
+        #[arg(long, default_value_t = 5.0)]
+        hz: f64,
+        #[arg(long, default_value_t = 20.0)]
+        seconds: f64,
+        /// Over the WebSocket instead of HTTP requests.
+        #[arg(long)]
+        ws: bool,
+        /// Also write the figures as JSON here.
+        #[arg(long)]
+        out: Option<PathBuf>,
+    },
 }
 
 #[derive(Debug, Subcommand)]
@@ -440,6 +466,11 @@ pub async fn run(cli: Cli) -> Result<()> {
             }
             Ok(())
         }
+        Command::Bench(BenchCommand::Bridge { sessions, hz, seconds, ws, out }) => {
+            crate::bridge_cmd::bench(sessions, hz, seconds, ws, out).await
+        }
+        Command::Serve(args) => crate::bridge_cmd::serve(args, &uri).await,
+        Command::Bridge(cmd) => crate::bridge_cmd::bridge(cmd, &uri).await,
         Command::Bench(BenchCommand::Render { scene, frames, width, height }) => {
             crate::sim_cmd::bench_render(&scene, frames, width, height)
         }

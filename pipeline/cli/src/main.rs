@@ -3,6 +3,7 @@
 //! non-zero exit code.
 
 mod bench_train;
+mod bridge_cmd;
 mod commands;
 mod goal_cmd;
 mod ingest_cmd;

@@ -90,6 +90,10 @@ pub struct StepOutcome {
     /// The agent stopped or the step cap was reached.
     pub done: bool,
     pub stopped: bool,
+    /// The environment ended the episode before this step's result was observed (a robot
+    /// that ended the episode or went silent): `observation` is the last one seen again, and
+    /// the step is no transition. Always `false` in the simulator.
+    pub ended_without_outcome: bool,
     pub timing: StepTiming,
 }
 

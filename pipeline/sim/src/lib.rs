@@ -37,6 +37,9 @@ pub enum SimError {
     BadPose { x: f32, y: f32, reason: String },
     #[error("the episode is over (stopped or at its step cap); call reset")]
     EpisodeOver,
+    /// An environment outside the process (the robot bridge) failed or went away.
+    #[error("environment `{env}`: {reason}")]
+    Remote { env: String, reason: String },
 }
 
 #[cfg(test)]

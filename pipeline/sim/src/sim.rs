@@ -262,6 +262,7 @@ impl Environment for Simulator {
             collision,
             done,
             stopped: self.stopped,
+            ended_without_outcome: false,
             timing: StepTiming { motion_micros, render_micros },
         })
     }
