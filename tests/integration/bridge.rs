@@ -256,6 +256,25 @@ async fn bad_input_gets_4xx_and_a_silent_robot_holds_up_no_one() {
     assert_eq!(call(&http, post.clone(), &frames_url, t, frame(&good)).await.0, 409);
     let end_url = u(&format!("/v1/sessions/{a}/end"));
     assert_eq!(call(&http, post.clone(), &end_url, t, Some("{}".into())).await.0, 409);
+    // The server's own instructions need a memory and a round first.
+    let own = Some(r#"{"text":null}"#.to_string());
+    let (s, b) =
+        call(&http, post.clone(), &u(&format!("/v1/sessions/{a}/instruction")), t, own).await;
+    assert_eq!(s, 409, "{b}");
+    // Over the WebSocket the same mistakes are `error` messages, and the socket stays open.
+    let ws_session = BridgeClient::new(&server.url, TOKEN).unwrap().open("w1").await.unwrap();
+    let mut ws = Link::Ws(Box::new(
+        BridgeClient::new(&server.url, TOKEN)
+            .unwrap()
+            .websocket(&ws_session.session_id)
+            .await
+            .unwrap(),
+    ));
+    match ws.frame(good.clone()).await {
+        Err(alldaynav_bridge::BridgeError::Server { status: 409, .. }) => {}
+        other => panic!("a frame before an instruction over the WebSocket: {other:?}"),
+    }
+    assert!(ws.instruction(Some("go to the lamp")).await.is_ok());
     // Frames that are not base64, not JPEG, cut short, or too big.
     let mut m = good.clone();
     m.jpeg_b64 = "***".into();
