@@ -467,3 +467,104 @@ pub fn write_policy_eval_report(out: &Path, r: &PolicyEvalReport) -> Result<(), 
     }
     write_text(&out.join("episodes.csv"), &csv)
 }
+
+#[cfg(test)]
+mod probe {
+    use super::*;
+    use alldaynav_sim::expert::ExpertConfig;
+
+    /// Pearson correlation.
+    fn corr(a: &[f32], b: &[f32]) -> f32 {
+        let n = a.len() as f32;
+        let (ma, mb) = (a.iter().sum::<f32>() / n, b.iter().sum::<f32>() / n);
+        let cov: f32 = a.iter().zip(b).map(|(x, y)| (x - ma) * (y - mb)).sum();
+        let va: f32 = a.iter().map(|x| (x - ma) * (x - ma)).sum();
+        let vb: f32 = b.iter().map(|y| (y - mb) * (y - mb)).sum();
+        cov / (va.sqrt() * vb.sqrt()).max(1e-12)
+    }
+
+    fn std(a: &[f32]) -> f32 {
+        let n = a.len() as f32;
+        let m = a.iter().sum::<f32>() / n;
+        (a.iter().map(|x| (x - m) * (x - m)).sum::<f32>() / n).sqrt()
+    }
+
+    /// Does the shipped policy use its goal? At the first step of fixed episodes (no
+    /// history): its total turn (sum of the 8 dtheta) with the true goal, with another
+    /// episode's goal, and the expert's; its stop probability with the true goal and with the
+    /// current frame as the goal (a policy that matches goals should stop there).
+    /// `cargo test --profile tuned -p alldaynav-jobs probe_goal_use -- --ignored --nocapture`
+    #[test]
+    #[ignore = "a diagnostic of the shipped policy; prints figures"]
+    #[allow(clippy::print_stdout)] // a diagnostic run by hand with --nocapture
+    fn probe_goal_use() {
+        let dir = alldaynav_models::repo_root().join(alldaynav_models::policy::SHIPPED_POLICY_DIR);
+        let p = alldaynav_models::policy::load_policy_dir(&dir, &candle_core::Device::Cpu).unwrap();
+        let expert = ExpertConfig { face_within_deg: Some(30.0), ..Default::default() };
+        let cfg = PolicyEvalConfig { episodes: 60, ..Default::default() };
+        let scenes: Vec<(String, alldaynav_sim::SceneFile)> = vec![
+            ("train-2000".into(), alldaynav_sim::generate::training_scene(2000)),
+            ("train-2001".into(), alldaynav_sim::generate::training_scene(2001)),
+            ("S1".into(), alldaynav_sim::scenes::load("S1").unwrap()),
+            ("S3".into(), alldaynav_sim::scenes::load("S3").unwrap()),
+        ];
+        for (name, file) in scenes {
+            let mut sim = Simulator::new(file, SimConfig::default()).unwrap();
+            let specs = episode_specs(&mut sim, &cfg, &name).unwrap();
+            let step = |goal: &image::RgbImage, frame: &image::RgbImage| {
+                let t = |i: &image::RgbImage| image_tensor(i, p.config(), p.device()).unwrap();
+                let mut s = PolicySession::new(&p, &t(goal)).unwrap();
+                s.step(&t(frame)).unwrap()
+            };
+            let (mut own, mut other, mut exp, mut own_dx, mut exp_dx) =
+                (vec![], vec![], vec![], vec![], vec![]);
+            let (mut stop_own, mut stop_self) = (vec![], vec![]);
+            for (i, &(start, goal)) in specs.iter().enumerate() {
+                let (_, other_goal) = specs[(i + 1) % specs.len()];
+                let spec =
+                    EpisodeSpec { start, goal: Some(goal), episode_index: 0, max_steps: 300 };
+                let obs = sim.reset(&spec).unwrap();
+                let Some(e) = sim.expert_action(&expert) else { continue };
+                let frame = obs.frame.to_image();
+                let g = sim.render_at(goal, false).0.to_image();
+                let g2 = sim.render_at(other_goal, false).0.to_image();
+                let a = step(&g, &frame);
+                let b = step(&g2, &frame);
+                let c = step(&frame, &frame);
+                let turn = |w: &[[f32; 3]]| w.iter().map(|q| q[2]).sum::<f32>();
+                own.push(turn(&a.waypoints));
+                other.push(turn(&b.waypoints));
+                exp.push(turn(&e.waypoints));
+                own_dx.push(a.waypoints.iter().map(|q| q[0]).sum::<f32>());
+                exp_dx.push(e.waypoints.iter().map(|q| q[0]).sum::<f32>());
+                stop_own.push(a.stop_probability);
+                stop_self.push(c.stop_probability);
+            }
+            let diff: Vec<f32> = own.iter().zip(&other).map(|(a, b)| a - b).collect();
+            let agree = own
+                .iter()
+                .zip(&exp)
+                .filter(|(_, e)| e.abs() > 0.5)
+                .map(|(a, e)| f32::from(a.signum() == e.signum()))
+                .collect::<Vec<_>>();
+            let mean = |v: &[f32]| v.iter().sum::<f32>() / v.len().max(1) as f32;
+            println!(
+                "{name}: n={} | turn: std policy {:.3}, expert {:.3}; corr(policy, expert) {:.2}; \
+                 sign agreement where the expert turns {:.2} (n={}) | goal swap: std of the turn \
+                 change {:.3}, corr(own, other goal) {:.2} | forward: corr {:.2} | stop p: true \
+                 goal {:.4}, goal = current frame {:.4}",
+                own.len(),
+                std(&own),
+                std(&exp),
+                corr(&own, &exp),
+                mean(&agree),
+                agree.len(),
+                std(&diff),
+                corr(&own, &other),
+                corr(&own_dx, &exp_dx),
+                mean(&stop_own),
+                mean(&stop_self),
+            );
+        }
+    }
+}
