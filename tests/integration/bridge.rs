@@ -332,7 +332,30 @@ async fn bad_input_gets_4xx_and_a_silent_robot_holds_up_no_one() {
     let (s, _) = call(&http, Method::DELETE, &u(&format!("/v1/sessions/{a}")), t, None).await;
     assert_eq!(s, 204);
     assert_eq!(call(&http, Method::DELETE, &u(&format!("/v1/sessions/{a}")), t, None).await.0, 404);
+    // A server stopped mid-episode commits that episode and stops at once.
+    let (_, m) =
+        call(&http, post.clone(), &u("/v1/sessions"), t, Some(r#"{"robot_id":"mid"}"#.into()))
+            .await;
+    let mid = m["session_id"].as_str().unwrap().to_string();
+    let mid_ins = Some(r#"{"text":"go to the armchair"}"#.to_string());
+    assert_eq!(
+        call(&http, post.clone(), &u(&format!("/v1/sessions/{mid}/instruction")), t, mid_ins)
+            .await
+            .0,
+        200
+    );
+    for k in 0..2 {
+        let f = frame_message(&jpeg(32, 24), 10 + k, None, false);
+        assert_eq!(
+            call(&http, post.clone(), &u(&format!("/v1/sessions/{mid}/frames")), t, frame(&f))
+                .await
+                .0,
+            200
+        );
+    }
+    let t0 = Instant::now();
     server.stop().await;
+    assert!(t0.elapsed() < Duration::from_secs(10), "shutdown took {:?}", t0.elapsed());
 
     let lake = Lake::open(dir.path().to_str().unwrap(), LakeOptions::default()).await.unwrap();
     let episodes: Vec<EpisodeRow> = rows(&lake, "run_id = 'bridge'").await;
@@ -340,6 +363,8 @@ async fn bad_input_gets_4xx_and_a_silent_robot_holds_up_no_one() {
     assert_eq!(silent.len(), 1);
     assert_eq!((silent[0].outcome.as_str(), silent[0].length), ("timeout", 0));
     assert!(episodes.iter().any(|e| e.instruction == "go to the bed"));
+    let cut: Vec<_> = episodes.iter().filter(|e| e.instruction == "go to the armchair").collect();
+    assert_eq!((cut.len(), cut[0].outcome.as_str(), cut[0].length), (1, "interrupted", 1));
     assert!(
         episodes.iter().any(|e| e.instruction == "find the lamp"),
         "the Python client's episode"

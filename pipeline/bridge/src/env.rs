@@ -259,9 +259,12 @@ impl Environment for BridgeEnvironment<'_> {
                     self.deferred = Some(r);
                     return self.ended_here(EndCause::EndedByRobot);
                 }
-                Ok(Request::Close) | Err(RecvTimeoutError::Disconnected) => {
+                Ok(r @ Request::Close) => {
+                    // The agent ends the session after committing the episode.
+                    self.deferred = Some(r);
                     return self.ended_here(EndCause::Closed);
                 }
+                Err(RecvTimeoutError::Disconnected) => return self.ended_here(EndCause::Closed),
                 Err(RecvTimeoutError::Timeout) => return self.ended_here(EndCause::Timeout),
             }
         }

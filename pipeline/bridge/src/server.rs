@@ -105,6 +105,7 @@ impl Bridge {
             policy_version: opts.policy_version,
             config: cfg,
             next_episode: AtomicU32::new(next),
+            started_micros: alldaynav_lake::now_micros().0,
             runtime: tokio::runtime::Handle::current(),
         });
         let (memory_tx, memory_rx) = std::sync::mpsc::channel();
@@ -235,7 +236,9 @@ impl Bridge {
     fn close(&self, id: &str) -> Result<(), ApiError> {
         let s = self.sessions.lock().expect("sessions lock").remove(id);
         let s = s.ok_or_else(|| unknown_session(id))?;
-        let _ = s.tx.send(Request::Close);
+        // Never block the async thread: with a full queue, dropping the last sender closes
+        // the session as soon as the requests already queued are served.
+        let _ = s.tx.try_send(Request::Close);
         Ok(())
     }
 

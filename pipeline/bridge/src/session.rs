@@ -47,6 +47,8 @@ pub(crate) struct Shared {
     pub config: ServeConfig,
     /// The next episode index of the run (the run's episodes are numbered across sessions).
     pub next_episode: AtomicU32,
+    /// When this server started: session ids restart with each server, so commits name both.
+    pub started_micros: i64,
     pub runtime: tokio::runtime::Handle,
 }
 
@@ -350,7 +352,11 @@ fn walk_episode(
     // Frames and transitions first, the episode row last (it marks the episode complete
     // for the optimiser); the session and robot go into every commit's lineage params.
     let writer = format!("{}/{}", cfg.run_id, info.session_id);
-    let params = serde_json::json!({ "session": info.session_id, "robot": info.robot_id });
+    let params = serde_json::json!({
+        "session": info.session_id,
+        "robot": info.robot_id,
+        "server_started_micros": shared.started_micros,
+    });
     let ctx = WriteContext::new("bridge", &writer).with_params(&params);
     shared.runtime.block_on(async {
         shared.lake.append(&frames, &ctx).await?;
