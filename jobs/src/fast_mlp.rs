@@ -250,6 +250,180 @@ mod openblas {
     }
 }
 
+/// The step's element-wise passes, compiled a second time for AVX2 and chosen at run time
+/// (the build targets baseline x86-64, whose SSE2 does 4 lanes where AVX2 does 8). Both
+/// versions run the same scalar code: no sum is reordered and nothing is contracted into an
+/// FMA, so they give bit-identical results.
+mod elementwise {
+    /// AdamW constants of one step.
+    #[derive(Clone, Copy)]
+    pub(super) struct AdamStep {
+        pub b1: f32,
+        pub b2: f32,
+        pub one_b1: f32,
+        pub one_b2: f32,
+        pub scale_m: f32,
+        pub scale_v: f32,
+        pub decay: f32,
+        pub lr: f32,
+        pub eps: f32,
+    }
+
+    #[inline(always)]
+    fn adamw_body(theta: &mut [f32], g: &[f32], m: &mut [f32], v: &mut [f32], c: AdamStep) {
+        for (((t, g), m), v) in theta.iter_mut().zip(g).zip(m.iter_mut()).zip(v.iter_mut()) {
+            *m = *m * c.b1 + g * c.one_b1;
+            *v = *v * c.b2 + (g * g) * c.one_b2;
+            let adjusted = (*m * c.scale_m) / ((*v * c.scale_v).sqrt() + c.eps);
+            *t = *t * c.decay - adjusted * c.lr;
+        }
+    }
+
+    #[inline(always)]
+    fn relu_body(x: &mut [f32]) {
+        for v in x.iter_mut() {
+            *v = v.max(0.0);
+        }
+    }
+
+    /// Zeroes `delta` where the activation is not positive (the ReLU's backward).
+    #[inline(always)]
+    fn relu_mask_body(delta: &mut [f32], act: &[f32]) {
+        for (d, a) in delta.iter_mut().zip(act) {
+            *d = if *a <= 0.0 { 0.0 } else { *d };
+        }
+    }
+
+    /// Column sums of `delta` [rows, cols] into `gb` [cols], row by row (the same order as
+    /// the plain loop).
+    #[inline(always)]
+    fn column_sums_body(gb: &mut [f32], delta: &[f32]) {
+        gb.fill(0.0);
+        for row in delta.chunks_exact(gb.len()) {
+            for (g, d) in gb.iter_mut().zip(row) {
+                *g += d;
+            }
+        }
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    mod avx2 {
+        use super::*;
+
+        #[target_feature(enable = "avx2")]
+        pub(super) fn adamw(t: &mut [f32], g: &[f32], m: &mut [f32], v: &mut [f32], c: AdamStep) {
+            adamw_body(t, g, m, v, c)
+        }
+
+        #[target_feature(enable = "avx2")]
+        pub(super) fn relu(x: &mut [f32]) {
+            relu_body(x)
+        }
+
+        #[target_feature(enable = "avx2")]
+        pub(super) fn relu_mask(delta: &mut [f32], act: &[f32]) {
+            relu_mask_body(delta, act)
+        }
+
+        #[target_feature(enable = "avx2")]
+        pub(super) fn column_sums(gb: &mut [f32], delta: &[f32]) {
+            column_sums_body(gb, delta)
+        }
+    }
+
+    fn have_avx2() -> bool {
+        #[cfg(target_arch = "x86_64")]
+        return std::arch::is_x86_feature_detected!("avx2");
+        #[cfg(not(target_arch = "x86_64"))]
+        return false;
+    }
+
+    // SAFETY (every `unsafe` below): the AVX2 version runs only after the CPU said it has
+    // AVX2; the functions touch nothing but their slices.
+    #[allow(unsafe_code)]
+    pub(super) fn adamw(t: &mut [f32], g: &[f32], m: &mut [f32], v: &mut [f32], c: AdamStep) {
+        #[cfg(target_arch = "x86_64")]
+        if have_avx2() {
+            return unsafe { avx2::adamw(t, g, m, v, c) };
+        }
+        adamw_body(t, g, m, v, c)
+    }
+
+    #[allow(unsafe_code)]
+    pub(super) fn relu(x: &mut [f32]) {
+        #[cfg(target_arch = "x86_64")]
+        if have_avx2() {
+            return unsafe { avx2::relu(x) };
+        }
+        relu_body(x)
+    }
+
+    #[allow(unsafe_code)]
+    pub(super) fn relu_mask(delta: &mut [f32], act: &[f32]) {
+        #[cfg(target_arch = "x86_64")]
+        if have_avx2() {
+            return unsafe { avx2::relu_mask(delta, act) };
+        }
+        relu_mask_body(delta, act)
+    }
+
+    #[allow(unsafe_code)]
+    pub(super) fn column_sums(gb: &mut [f32], delta: &[f32]) {
+        #[cfg(target_arch = "x86_64")]
+        if have_avx2() {
+            return unsafe { avx2::column_sums(gb, delta) };
+        }
+        column_sums_body(gb, delta)
+    }
+
+    #[cfg(test)]
+    mod tests {
+        use super::*;
+
+        /// The dispatched (AVX2 where the CPU has it) and the plain passes agree bit for bit.
+        #[test]
+        fn dispatched_passes_equal_the_plain_ones() {
+            let n = 1031; // not a multiple of any vector width
+            let data = |seed: u32| -> Vec<f32> {
+                (0..n as u32)
+                    .map(|i| ((i.wrapping_mul(2654435761) ^ seed) % 2001) as f32 / 1000.0 - 1.0)
+                    .collect()
+            };
+            let c = AdamStep {
+                b1: 0.9,
+                b2: 0.999,
+                one_b1: 0.1,
+                one_b2: 0.001,
+                scale_m: 1.7,
+                scale_v: 2.3,
+                decay: 0.9999,
+                lr: 3e-4,
+                eps: 1e-8,
+            };
+            let (g, act) = (data(1), data(2));
+            let (mut t1, mut m1, mut v1) =
+                (data(3), data(4), data(5).iter().map(|x| x.abs()).collect::<Vec<_>>());
+            let (mut t2, mut m2, mut v2) = (t1.clone(), m1.clone(), v1.clone());
+            adamw(&mut t1, &g, &mut m1, &mut v1, c);
+            adamw_body(&mut t2, &g, &mut m2, &mut v2, c);
+            assert_eq!((t1, m1, v1), (t2, m2, v2));
+            let (mut x1, mut x2) = (data(6), data(6));
+            relu(&mut x1);
+            relu_body(&mut x2);
+            assert_eq!(x1, x2);
+            let (mut d1, mut d2) = (data(7), data(7));
+            relu_mask(&mut d1, &act);
+            relu_mask_body(&mut d2, &act);
+            assert_eq!(d1, d2);
+            let delta = data(8)[..1000].to_vec();
+            let (mut s1, mut s2) = (vec![0.0; 40], vec![0.0; 40]);
+            column_sums(&mut s1, &delta);
+            column_sums_body(&mut s2, &delta);
+            assert_eq!(s1, s2);
+        }
+    }
+}
+
 impl FastMlp {
     /// A trainer for layer sizes `sizes` (input first) at a fixed batch size, with the given
     /// initial weights ([out, in] row-major) and biases per layer.
@@ -382,9 +556,7 @@ impl FastMlp {
                 self.threads,
             );
             if l + 1 < n_layers {
-                for v in out.iter_mut() {
-                    *v = v.max(0.0);
-                }
+                elementwise::relu(out);
             }
         }
         &self.acts[n_layers]
@@ -424,12 +596,7 @@ impl FastMlp {
                     (input, 1),
                     self.threads,
                 );
-                layer.gb.fill(0.0);
-                for row in delta.chunks_exact(output) {
-                    for (g, d) in layer.gb.iter_mut().zip(row) {
-                        *g += d;
-                    }
-                }
+                elementwise::column_sums(&mut layer.gb, delta);
             }
             if l > 0 {
                 // delta_prev[B, i] = delta[B, o] * W[o, i], masked by the ReLU of layer l-1.
@@ -448,11 +615,7 @@ impl FastMlp {
                     (input, 1),
                     self.threads,
                 );
-                for (d, a) in prev.iter_mut().zip(&self.acts[l]) {
-                    if *a <= 0.0 {
-                        *d = 0.0;
-                    }
-                }
+                elementwise::relu_mask(prev, &self.acts[l]);
             }
         }
         self.adamw();
@@ -469,18 +632,20 @@ impl FastMlp {
         let scale_m = (1.0 / (1.0 - c.beta1.powi(self.step_t))) as f32;
         let scale_v = (1.0 / (1.0 - c.beta2.powi(self.step_t))) as f32;
         let decay = (1.0 - c.lr * c.weight_decay) as f32;
-        let (lr, eps) = (c.lr as f32, c.eps as f32);
-        let update = |theta: &mut [f32], g: &[f32], m: &mut [f32], v: &mut [f32]| {
-            for (((t, g), m), v) in theta.iter_mut().zip(g).zip(m.iter_mut()).zip(v.iter_mut()) {
-                *m = *m * b1 + g * one_b1;
-                *v = *v * b2 + (g * g) * one_b2;
-                let adjusted = (*m * scale_m) / ((*v * scale_v).sqrt() + eps);
-                *t = *t * decay - adjusted * lr;
-            }
+        let k = elementwise::AdamStep {
+            b1,
+            b2,
+            one_b1,
+            one_b2,
+            scale_m,
+            scale_v,
+            decay,
+            lr: c.lr as f32,
+            eps: c.eps as f32,
         };
         for layer in &mut self.layers {
-            update(&mut layer.w, &layer.gw, &mut layer.mw, &mut layer.vw);
-            update(&mut layer.b, &layer.gb, &mut layer.mb, &mut layer.vb);
+            elementwise::adamw(&mut layer.w, &layer.gw, &mut layer.mw, &mut layer.vw, k);
+            elementwise::adamw(&mut layer.b, &layer.gb, &mut layer.mb, &mut layer.vb, k);
         }
     }
 }
