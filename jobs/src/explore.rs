@@ -402,31 +402,8 @@ impl ExploreJob<'_> {
                 cfg.run_id
             )));
         }
-        // The next index is past every episode begun (an interrupted one has frames but no
-        // episode row), and the clock goes on from the run's last frame.
+        let (next, clock) = episodes_begun(lake, &cfg.run_id).await?;
         let filter = format!("run_id = '{esc}'");
-        let batches = lake
-            .scan(
-                "observations",
-                None,
-                &Scan::default().filter(filter.clone()).columns(&["episode_id", "t"]),
-            )
-            .await?;
-        let mut next = 0u32;
-        let mut clock = 0i64;
-        for b in &batches {
-            let ids = b.column(0).as_string::<i32>();
-            let ts = b.column(1).as_primitive::<arrow_array::types::TimestampMicrosecondType>();
-            for i in 0..b.num_rows() {
-                if let Some(k) = crate::sim_episodes::episode_index(ids.value(i)) {
-                    next = next.max(k + 1);
-                }
-                clock = clock.max(ts.value(i));
-            }
-        }
-        let episodes: Vec<EpisodeRow> =
-            lake.read(None, &Scan::default().filter(filter.clone())).await?;
-        next = next.max(episodes.iter().map(|e| e.index as u32 + 1).max().unwrap_or(0));
         let transitions = lake.count_rows_where("transitions", None, &filter).await?;
         // Frames are stamped `gap + simulated time`; a fresh simulator's time starts at 0.
         Ok(Some(ResumePoint { first_episode: next, clock: clock + 1_000_000, transitions }))
@@ -466,6 +443,34 @@ impl ExploreJob<'_> {
         let img = images.remove(goal_id).expect("images_by_id returns what is wanted");
         Ok((img, goal_id.to_string(), None))
     }
+}
+
+/// Where a run's episodes stand in the lake: the index after every episode begun (one cut
+/// off by a crash has frames but no `episodes` row) and the time of the run's last frame.
+pub async fn episodes_begun(lake: &Lake, run_id: &str) -> Result<(u32, i64), JobError> {
+    let filter = format!("run_id = '{}'", run_id.replace('\'', "''"));
+    let batches = lake
+        .scan(
+            "observations",
+            None,
+            &Scan::default().filter(filter.clone()).columns(&["episode_id", "t"]),
+        )
+        .await?;
+    let mut next = 0u32;
+    let mut clock = 0i64;
+    for b in &batches {
+        let ids = b.column(0).as_string::<i32>();
+        let ts = b.column(1).as_primitive::<arrow_array::types::TimestampMicrosecondType>();
+        for i in 0..b.num_rows() {
+            if let Some(k) = crate::sim_episodes::episode_index(ids.value(i)) {
+                next = next.max(k + 1);
+            }
+            clock = clock.max(ts.value(i));
+        }
+    }
+    let episodes: Vec<EpisodeRow> = lake.read(None, &Scan::default().filter(filter)).await?;
+    next = next.max(episodes.iter().map(|e| e.index as u32 + 1).max().unwrap_or(0));
+    Ok((next, clock))
 }
 
 /// An episode's keyframe candidates to the memory, as the memory build does: every

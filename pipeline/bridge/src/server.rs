@@ -20,7 +20,7 @@ use alldaynav_lake::{Lake, Scan, WriteContext};
 use alldaynav_models::ImageTextEmbedder;
 use alldaynav_models::policy::VlaPolicy;
 use alldaynav_models::vlm::Vlm;
-use alldaynav_schemas::{EpisodeRow, RunRow};
+use alldaynav_schemas::RunRow;
 use axum::Router;
 use axum::body::Bytes;
 use axum::extract::rejection::BytesRejection;
@@ -292,9 +292,8 @@ impl Bridge {
 
 /// The episode index a run continues from (0 for a new run, which is recorded).
 async fn continue_run(lake: &Lake, cfg: &ServeConfig) -> Result<u32, BridgeError> {
-    let esc = cfg.run_id.replace('\'', "''");
-    let filter = format!("run_id = '{esc}'");
-    let runs: Vec<RunRow> = lake.read(None, &Scan::default().filter(filter.clone())).await?;
+    let filter = format!("run_id = '{}'", cfg.run_id.replace('\'', "''"));
+    let runs: Vec<RunRow> = lake.read(None, &Scan::default().filter(filter)).await?;
     if let Some(run) = runs.first() {
         if run.kind != "bridge" {
             return Err(BridgeError::Config(format!(
@@ -302,21 +301,8 @@ async fn continue_run(lake: &Lake, cfg: &ServeConfig) -> Result<u32, BridgeError
                 cfg.run_id, run.kind
             )));
         }
-        let episodes: Vec<EpisodeRow> =
-            lake.read(None, &Scan::default().filter(filter.clone())).await?;
-        let mut next = episodes.iter().map(|e| e.index as u32 + 1).max().unwrap_or(0);
         // An episode cut off by a crash has frames and no row: its index is not reused.
-        let batches = lake
-            .scan("observations", None, &Scan::default().filter(filter).columns(&["episode_id"]))
-            .await?;
-        use arrow_array::cast::AsArray;
-        for b in &batches {
-            for id in b.column(0).as_string::<i32>().iter().flatten() {
-                if let Some(k) = alldaynav_jobs::sim_episodes::episode_index(id) {
-                    next = next.max(k + 1);
-                }
-            }
-        }
+        let (next, _) = alldaynav_jobs::explore::episodes_begun(lake, &cfg.run_id).await?;
         return Ok(next);
     }
     let row = RunRow {

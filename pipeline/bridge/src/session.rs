@@ -286,7 +286,7 @@ fn walk_episode(
         first,
     );
     let start = env.first_odometry();
-    let index = crate::session::episode_index(&g.episode_id);
+    let index = episode_index(&g.episode_id);
     let mut obs = env.reset(&EpisodeSpec {
         start: start.unwrap_or([0.0; 3]),
         goal: None,

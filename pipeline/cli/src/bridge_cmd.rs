@@ -347,10 +347,11 @@ pub async fn bench(
         .spawn()
         .context("starting the bridge server")?;
     let result = bench_against(&child, &addr_file, &token, &sessions, hz, seconds, ws).await;
+    // SIGTERM, so the server stops as it would for an operator; elsewhere, kill it.
     #[cfg(unix)]
-    {
-        let _ = std::process::Command::new("kill").arg(child.id().to_string()).status();
-    }
+    let _ = std::process::Command::new("kill").arg(child.id().to_string()).status();
+    #[cfg(not(unix))]
+    let _ = child.kill();
     let _ = child.wait();
     let reports =
         result.with_context(|| format!("server log: {}", dir.join("server.log").display()))?;
