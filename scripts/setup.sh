@@ -1,16 +1,17 @@
 #!/usr/bin/env bash
 # Installs everything AllDayNav-rs needs on a fresh Debian machine with a Rust toolchain:
-# protoc (lance's build), OpenBLAS (the fast train step), the Python tools the tests use (moto's S3 server, DuckDB and
+# protoc (lance's build), BLIS (the fast train step), the Python tools the tests use (moto's S3 server, DuckDB and
 # pyarrow to read the Parquet export, numpy for the MiniLM reference), and all-MiniLM-L6-v2. Idempotent; sourced by run-main.sh and test.sh.
 set -euo pipefail
 
 log() { printf '[setup] %s\n' "$*" >&2; }
 
-# protoc for lance's build; OpenBLAS for the fast MLP train step (jobs crate, feature
-# `openblas`, on by default).
+# protoc for lance's build; BLIS, its OpenMP build, for the fast MLP train step (jobs crate,
+# feature `blis`, on by default; the OpenMP build reuses its threads where the pthread one
+# starts them per call, 0.41 against 0.67 ms for a 256^3 product on two threads here).
 APT=()
 command -v protoc >/dev/null 2>&1 || APT+=(protobuf-compiler)
-ldconfig -p 2>/dev/null | grep -q 'libopenblas\.so ' || [ -e /usr/lib/x86_64-linux-gnu/libopenblas.so ] || APT+=(libopenblas-dev)
+[ -e /usr/lib/x86_64-linux-gnu/blis-openmp/libblis.so ] || APT+=(libblis-openmp-dev)
 if [ ${#APT[@]} -gt 0 ]; then
     log "installing Debian packages: ${APT[*]}"
     SUDO=""; [ "$(id -u)" -ne 0 ] && SUDO="sudo"

@@ -31,9 +31,10 @@ use std::time::Instant;
 
 use alldaynav_lake::{AsOf, Lake, Scan, Snapshot, WriteContext};
 use alldaynav_models::policy::{MASKED, PolicyConfig, VlaPolicy, image_tensor};
+use alldaynav_models::trainable::{Linear, linear};
 use alldaynav_schemas::{CheckpointRow, RunRow, TransitionRow};
 use candle_core::{D, DType, Device, Module, Tensor};
-use candle_nn::{Linear, VarBuilder, VarMap, linear};
+use candle_nn::{VarBuilder, VarMap};
 use image::RgbImage;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -247,6 +248,7 @@ fn data_action(t: &TransitionRow) -> [f32; ACTION_DIM] {
 
 impl CqlJob {
     pub async fn run(&self, lake: &Lake) -> Result<CqlSummary, JobError> {
+        crate::allocator::keep_freed_memory();
         let cfg = &self.config;
         let dev = &self.device;
         if cfg.batch == 0

@@ -220,6 +220,7 @@ pub fn recall_at(
 
 impl TrainEmbedderJob {
     pub fn run(&self, minilm: &MiniLm) -> Result<TrainEmbedderSummary, JobError> {
+        crate::allocator::keep_freed_memory();
         let cfg = &self.cfg;
         let dev = Device::Cpu;
         if cfg.model.text_dim != minilm.hidden_size() {

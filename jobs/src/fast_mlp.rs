@@ -16,6 +16,8 @@ use candle_core::{DType, Device, Tensor};
 use candle_nn::VarMap;
 
 use crate::JobError;
+pub use alldaynav_models::blas::MatmulKernel;
+use alldaynav_models::blas::matmul;
 
 /// AdamW hyper-parameters (candle's `ParamsAdamW` defaults).
 #[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
@@ -70,184 +72,6 @@ pub struct FastMlp {
     step_t: i32,
     threads: usize,
     kernel: MatmulKernel,
-}
-
-/// A raw matmul on row-major buffers: dst[m x n] = (accumulate ? dst : 0) + A * B, where A is
-/// m x k and B is k x n, each given with (row stride, column stride). With the `openblas`
-/// feature the product runs in OpenBLAS's sgemm (about twice the `gemm` crate's speed on this
-/// machine's 256-wide products), otherwise in the `gemm` crate.
-#[allow(clippy::too_many_arguments)]
-fn matmul(
-    kernel: MatmulKernel,
-    m: usize,
-    n: usize,
-    k: usize,
-    dst: &mut [f32],
-    accumulate: bool,
-    a: &[f32],
-    a_strides: (usize, usize),
-    b: &[f32],
-    b_strides: (usize, usize),
-    threads: usize,
-) {
-    // The slices must cover every element the strides reach.
-    let last =
-        |rows: usize, cols: usize, (rs, cs): (usize, usize)| (rows - 1) * rs + (cols - 1) * cs;
-    assert!(
-        dst.len() >= m * n && a.len() > last(m, k, a_strides) && b.len() > last(k, n, b_strides)
-    );
-    match kernel {
-        #[cfg(feature = "openblas")]
-        MatmulKernel::OpenBlas => {
-            openblas::sgemm(m, n, k, dst, accumulate, a, a_strides, b, b_strides, threads)
-        }
-        MatmulKernel::GemmCrate => {
-            gemm_crate(m, n, k, dst, accumulate, a, a_strides, b, b_strides, threads)
-        }
-    }
-}
-
-/// Which matmul kernel the fast path uses.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum MatmulKernel {
-    /// OpenBLAS sgemm (feature `openblas`, the default): the fastest here.
-    #[cfg(feature = "openblas")]
-    OpenBlas,
-    /// The `gemm` crate, candle's own kernel: bit-for-bit closest to plain candle.
-    GemmCrate,
-}
-
-impl Default for MatmulKernel {
-    fn default() -> Self {
-        #[cfg(feature = "openblas")]
-        return MatmulKernel::OpenBlas;
-        #[cfg(not(feature = "openblas"))]
-        return MatmulKernel::GemmCrate;
-    }
-}
-
-#[allow(unsafe_code)]
-#[allow(clippy::too_many_arguments)]
-fn gemm_crate(
-    m: usize,
-    n: usize,
-    k: usize,
-    dst: &mut [f32],
-    accumulate: bool,
-    a: &[f32],
-    a_strides: (usize, usize),
-    b: &[f32],
-    b_strides: (usize, usize),
-    threads: usize,
-) {
-    let par = if threads > 1 { gemm::Parallelism::Rayon(threads) } else { gemm::Parallelism::None };
-    // SAFETY: `matmul` asserted that every index these strides reach lies inside the three
-    // slices; `dst` is borrowed mutably, so it does not alias `a` or `b`.
-    unsafe {
-        gemm::gemm(
-            m,
-            n,
-            k,
-            dst.as_mut_ptr(),
-            1,
-            n as isize,
-            accumulate,
-            a.as_ptr(),
-            a_strides.1 as isize,
-            a_strides.0 as isize,
-            b.as_ptr(),
-            b_strides.1 as isize,
-            b_strides.0 as isize,
-            1.0,
-            1.0,
-            false,
-            false,
-            false,
-            par,
-        );
-    }
-}
-
-#[cfg(feature = "openblas")]
-#[allow(unsafe_code)]
-mod openblas {
-    use std::os::raw::c_int;
-
-    const ROW_MAJOR: c_int = 101;
-    const NO_TRANS: c_int = 111;
-    const TRANS: c_int = 112;
-
-    #[link(name = "openblas")]
-    unsafe extern "C" {
-        fn cblas_sgemm(
-            order: c_int,
-            trans_a: c_int,
-            trans_b: c_int,
-            m: c_int,
-            n: c_int,
-            k: c_int,
-            alpha: f32,
-            a: *const f32,
-            lda: c_int,
-            b: *const f32,
-            ldb: c_int,
-            beta: f32,
-            c: *mut f32,
-            ldc: c_int,
-        );
-        fn openblas_set_num_threads(n: c_int);
-    }
-
-    /// (transpose flag, leading dimension) of a `rows x cols` view with the given strides.
-    /// BLAS wants ld >= cols (no transpose) or >= rows (transposed), also for one-row or
-    /// one-column views whose other stride is irrelevant.
-    fn layout(rows: usize, cols: usize, (rs, cs): (usize, usize)) -> (c_int, c_int) {
-        if cs == 1 && (rows == 1 || rs >= cols) {
-            (NO_TRANS, rs.max(cols) as c_int)
-        } else {
-            (TRANS, cs.max(rows) as c_int)
-        }
-    }
-
-    #[allow(clippy::too_many_arguments)]
-    pub(super) fn sgemm(
-        m: usize,
-        n: usize,
-        k: usize,
-        dst: &mut [f32],
-        accumulate: bool,
-        a: &[f32],
-        a_strides: (usize, usize),
-        b: &[f32],
-        b_strides: (usize, usize),
-        threads: usize,
-    ) {
-        assert!(a_strides.0 == 1 || a_strides.1 == 1, "A must be row- or column-major");
-        assert!(b_strides.0 == 1 || b_strides.1 == 1, "B must be row- or column-major");
-        let (ta, lda) = layout(m, k, a_strides);
-        let (tb, ldb) = layout(k, n, b_strides);
-        // SAFETY: the caller asserted the slices cover every element reached with these leading
-        // dimensions; OpenBLAS reads `a`, `b` and writes only `dst` (m x n, ldc = n).
-        unsafe {
-            openblas_set_num_threads(threads as c_int);
-            cblas_sgemm(
-                ROW_MAJOR,
-                ta,
-                tb,
-                m as c_int,
-                n as c_int,
-                k as c_int,
-                1.0,
-                a.as_ptr(),
-                lda,
-                b.as_ptr(),
-                ldb,
-                if accumulate { 1.0 } else { 0.0 },
-                dst.as_mut_ptr(),
-                n as c_int,
-            );
-        }
-    }
 }
 
 /// The step's element-wise passes, compiled a second time for AVX2 and chosen at run time
@@ -577,6 +401,7 @@ impl FastMlp {
             *d = e * scale;
         }
         let loss = (loss / out.len() as f64) as f32;
+        let k = self.next_adam_step();
         for l in (0..n_layers).rev() {
             let (input, output) = (self.layers[l].input, self.layers[l].output);
             {
@@ -617,13 +442,16 @@ impl FastMlp {
                 );
                 elementwise::relu_mask(prev, &self.acts[l]);
             }
+            // Layer l's update as soon as nothing reads its old weights, while its gradient
+            // is still in cache (a separate pass after the backward ran at a third of the
+            // speed on two threads). Same arithmetic, same order per parameter.
+            self.layers[l].adamw(k);
         }
-        self.adamw();
         loss
     }
 
-    /// Fused AdamW, the same arithmetic as `candle_nn::AdamW::step`.
-    fn adamw(&mut self) {
+    /// Advances the step count and returns that step's AdamW constants.
+    fn next_adam_step(&mut self) -> elementwise::AdamStep {
         self.step_t += 1;
         let c = self.adam;
         let (b1, b2) = (c.beta1 as f32, c.beta2 as f32);
@@ -632,7 +460,7 @@ impl FastMlp {
         let scale_m = (1.0 / (1.0 - c.beta1.powi(self.step_t))) as f32;
         let scale_v = (1.0 / (1.0 - c.beta2.powi(self.step_t))) as f32;
         let decay = (1.0 - c.lr * c.weight_decay) as f32;
-        let k = elementwise::AdamStep {
+        elementwise::AdamStep {
             b1,
             b2,
             one_b1,
@@ -642,11 +470,15 @@ impl FastMlp {
             decay,
             lr: c.lr as f32,
             eps: c.eps as f32,
-        };
-        for layer in &mut self.layers {
-            elementwise::adamw(&mut layer.w, &layer.gw, &mut layer.mw, &mut layer.vw, k);
-            elementwise::adamw(&mut layer.b, &layer.gb, &mut layer.mb, &mut layer.vb, k);
         }
+    }
+}
+
+impl Layer {
+    /// Fused AdamW, the same arithmetic as `candle_nn::AdamW::step`.
+    fn adamw(&mut self, k: elementwise::AdamStep) {
+        elementwise::adamw(&mut self.w, &self.gw, &mut self.mw, &mut self.vw, k);
+        elementwise::adamw(&mut self.b, &self.gb, &mut self.mb, &mut self.vb, k);
     }
 }
 
@@ -825,6 +657,16 @@ mod tests {
         }
     }
 
+    /// BLIS, like OpenBLAS, sums in its own order: the same bounds.
+    #[cfg(feature = "blis")]
+    #[test]
+    fn blis_kernel_agrees_with_plain_candle() {
+        for threads in [1, 2] {
+            let (dl, dp) = compare(MatmulKernel::Blis, threads);
+            assert!(dl <= 1e-5 && dp <= 5e-4, "threads {threads}: loss {dl}, params {dp}");
+        }
+    }
+
     #[test]
     fn round_trips_through_a_varmap() {
         let sizes = [4, 3, 1];
@@ -856,31 +698,69 @@ mod profile {
     #[ignore = "a profiling aid that prints timings; run it with --ignored --nocapture"]
     #[allow(clippy::print_stdout)]
     fn profile_matmuls() {
-        let time =
-            |name: &str, m: usize, n: usize, k: usize, a_s: (usize, usize), b_s: (usize, usize)| {
-                let a = vec![0.5f32; m * k + 8];
-                let b = vec![0.25f32; k * n + 8];
-                let mut d = vec![0.0f32; m * n];
-                for _ in 0..20 {
-                    matmul(MatmulKernel::default(), m, n, k, &mut d, false, &a, a_s, &b, b_s, 1);
-                }
-                let t = std::time::Instant::now();
-                let reps = 200;
-                for _ in 0..reps {
-                    matmul(MatmulKernel::default(), m, n, k, &mut d, false, &a, a_s, &b, b_s, 1);
-                }
-                let dt = t.elapsed().as_secs_f64() / reps as f64;
-                println!(
-                    "{name:<28} {m}x{n}x{k}: {:.3} ms, {:.1} GFLOP/s",
-                    dt * 1e3,
-                    2.0 * (m * n * k) as f64 / dt / 1e9
-                );
-            };
+        // FAST_MLP_THREADS=2 for two threads.
+        let threads: usize =
+            std::env::var("FAST_MLP_THREADS").ok().and_then(|t| t.parse().ok()).unwrap_or(1);
+        println!("kernel {:?}, {threads} thread(s)", MatmulKernel::default());
+        let time = |name: &str,
+                    m: usize,
+                    n: usize,
+                    k: usize,
+                    a_s: (usize, usize),
+                    b_s: (usize, usize)| {
+            let a = vec![0.5f32; m * k + 8];
+            let b = vec![0.25f32; k * n + 8];
+            let mut d = vec![0.0f32; m * n];
+            for _ in 0..20 {
+                matmul(MatmulKernel::default(), m, n, k, &mut d, false, &a, a_s, &b, b_s, threads);
+            }
+            let t = std::time::Instant::now();
+            let reps = 200;
+            for _ in 0..reps {
+                matmul(MatmulKernel::default(), m, n, k, &mut d, false, &a, a_s, &b, b_s, threads);
+            }
+            let dt = t.elapsed().as_secs_f64() / reps as f64;
+            println!(
+                "{name:<28} {m}x{n}x{k}: {:.3} ms, {:.1} GFLOP/s",
+                dt * 1e3,
+                2.0 * (m * n * k) as f64 / dt / 1e9
+            );
+        };
         time("fwd x*W^T (W row-major)", 256, 256, 256, (256, 1), (1, 256));
         time("fwd x*W (W col-major)", 256, 256, 256, (256, 1), (256, 1));
         time("gW = d^T * a", 256, 256, 256, (1, 256), (256, 1));
         time("dprev = d * W", 256, 256, 256, (256, 1), (256, 1));
         time("fwd l0 280", 256, 256, 280, (280, 1), (1, 280));
         time("gW l0", 256, 280, 256, (1, 256), (280, 1));
+        time("fwd l3 (256 -> 1)", 256, 1, 256, (256, 1), (1, 256));
+        time("gW l3", 1, 256, 256, (1, 1), (256, 1));
+        time("dprev l3", 256, 256, 1, (1, 1), (256, 1));
+        // The whole step, for the share the products leave to the element-wise passes.
+        let sizes = CRITIC_SIZES;
+        let mut fast = FastMlp::new(
+            &sizes,
+            256,
+            seeded_parameters(&sizes, 0),
+            AdamWConfig::default(),
+            threads,
+        )
+        .unwrap();
+        let (x, y) = (vec![0.1f32; 256 * sizes[0]], vec![0.5f32; 256]);
+        for _ in 0..20 {
+            fast.train_step(&x, &y);
+        }
+        let t = std::time::Instant::now();
+        for _ in 0..200 {
+            fast.train_step(&x, &y);
+        }
+        println!("whole train step: {:.3} ms", t.elapsed().as_secs_f64() / 200.0 * 1e3);
+        let t = std::time::Instant::now();
+        for _ in 0..200 {
+            let k = fast.next_adam_step();
+            for layer in &mut fast.layers {
+                layer.adamw(k);
+            }
+        }
+        println!("AdamW alone: {:.3} ms", t.elapsed().as_secs_f64() / 200.0 * 1e3);
     }
 }

@@ -4,6 +4,7 @@
 //! is traceable (lineage) and replayable. This crate grows with the memory, self-instruction,
 //! reward, pretraining and CQL jobs.
 
+pub mod allocator;
 pub mod augment;
 pub mod checkpoints;
 pub mod cql;

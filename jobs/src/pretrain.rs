@@ -290,6 +290,7 @@ impl PretrainJob {
 
     pub async fn run(&self, lake: &Lake) -> Result<PretrainSummary, JobError> {
         self.check()?;
+        crate::allocator::keep_freed_memory();
         let cfg = &self.config;
         let dev = &self.device;
         let snap = lake.resolve(&AsOf::parse(&cfg.from)).await?;
@@ -369,13 +370,13 @@ impl PretrainJob {
             let mut rng = step_rng(cfg.seed, step);
             let batch = self.batch(&policy, data, &mut rng)?;
             let lr = lr_at(cfg, step);
-            let stats = opt.update(&batch.loss.backward()?, lr)?;
+            let stats = opt.update(&batch.loss.loss.backward()?, lr)?;
             samples += batch.samples as u64;
             let point = LossPoint {
                 step: step + 1,
-                loss: batch.loss.to_scalar::<f32>()?,
-                waypoint_mse: batch.mse,
-                stop_bce: batch.bce,
+                loss: batch.loss.loss.to_scalar::<f32>()?,
+                waypoint_mse: batch.loss.mse,
+                stop_bce: batch.loss.bce,
                 lr,
                 grad_norm: stats.grad_norm as f32,
             };
@@ -531,17 +532,7 @@ impl PretrainJob {
         let mut cur_imgs: Vec<RgbImage> = Vec::new();
         let mut hist_imgs: Vec<RgbImage> = Vec::new();
         let mut goal_imgs: Vec<RgbImage> = Vec::new();
-        // Per sample: current frame, history frames (frame, age), goal, label. A frame is
-        // `Ok(i)` for cur_imgs[i] and `Err(i)` for hist_imgs[i] until both lists are complete.
-        type Frame = std::result::Result<usize, usize>;
-        struct Sample {
-            current: usize,
-            history: Vec<(Frame, usize)>,
-            goal: usize,
-            action: Vec<f32>,
-            stop: bool,
-        }
-        let mut samples: Vec<Sample> = Vec::new();
+        let mut samples: Vec<SampleRef> = Vec::new();
         for _ in 0..cfg.segments {
             // Draw both numbers whatever the outcome, so the stream does not depend on it.
             let (coin, k) = (rng.random::<f64>(), rng.random::<u64>() as usize);
@@ -558,7 +549,13 @@ impl PretrainJob {
             for f in p0..=t_end {
                 cur_imgs.push(augment(&ep.frames[f], &cfg.augment, rng).0);
             }
-            let frame = |f: usize| if f < p0 { Err(hbase + f - f0) } else { Ok(cbase + f - p0) };
+            let frame = |f: usize| {
+                if f < p0 {
+                    FrameRef::HistoryOnly(hbase + f - f0)
+                } else {
+                    FrameRef::Current(cbase + f - p0)
+                }
+            };
             let mut goals: BTreeMap<&str, usize> = BTreeMap::new();
             for p in p0..=t_end {
                 let Some((goal_id, action, stop)) = &ep.labels[p] else { continue };
@@ -572,7 +569,7 @@ impl PretrainJob {
                 };
                 let h0 = p.saturating_sub(cfg.train_history).max(f0);
                 let hist = (h0..p).map(|j| (frame(j), p - j)).collect();
-                samples.push(Sample {
+                samples.push(SampleRef {
                     current: cbase + p - p0,
                     history: hist,
                     goal: gi,
@@ -588,73 +585,126 @@ impl PretrainJob {
                 .collect::<candle_core::Result<Vec<_>>>()?;
             Ok(Tensor::cat(&ts, 0)?)
         };
-        let nc = cur_imgs.len();
-        let cur_enc = policy.encode_frames(&to_tensor(&cur_imgs)?)?;
-        let mut pooled = policy.pool_history(&cur_enc)?;
-        if !hist_imgs.is_empty() {
-            let h = policy.encode_frames(&to_tensor(&hist_imgs)?)?.detach();
-            pooled = Tensor::cat(&[pooled, policy.pool_history(&h)?], 0)?;
-        }
-        let index = |f: &Frame| match f {
-            Ok(i) => *i,
-            Err(i) => nc + *i,
-        };
-        let enc = cur_enc;
-        let genc = policy.encode_frames(&to_tensor(&goal_imgs)?)?;
-        let d = pc.d_model;
-        let idx = |v: Vec<u32>| Tensor::from_vec(v.clone(), v.len(), dev);
-        let b = samples.len();
-        let current =
-            enc.index_select(&idx(samples.iter().map(|s| s.current as u32).collect())?, 0)?;
-        let goal = genc.index_select(&idx(samples.iter().map(|s| s.goal as u32).collect())?, 0)?;
-        let hmax = samples.iter().map(|s| s.history.len()).max().unwrap_or(0);
-        let history = if hmax == 0 {
-            None
-        } else {
-            let mut hidx = Vec::with_capacity(b * hmax * 4);
-            let mut hbias = Vec::with_capacity(b * hmax * 4);
-            for s in &samples {
-                for _ in 0..hmax - s.history.len() {
-                    hidx.extend([0u32; 4]);
-                    hbias.extend([MASKED; 4]);
-                }
-                for (f, age) in &s.history {
-                    let f = index(f);
-                    hidx.extend((0..4).map(|q| (f * 4 + q) as u32));
-                    hbias.extend([policy.decay(*age); 4]);
-                }
-            }
-            let flat = pooled.reshape((pooled.dim(0)? * 4, d))?;
-            let h = flat.index_select(&idx(hidx)?, 0)?.reshape((b, hmax * 4, d))?;
-            Some((h, Tensor::from_vec(hbias, (b, hmax * 4), dev)?))
-        };
-        let out = policy.forward_batch(&goal, &current, history.as_ref().map(|(h, m)| (h, m)))?;
-        let target: Vec<f32> = samples.iter().flat_map(|s| s.action.iter().copied()).collect();
-        let target = Tensor::from_vec(target, (b, pc.waypoints, 3), dev)?;
-        let mse = (&out.waypoints - &target)?.sqr()?.mean_all()?;
-        tracing::debug!(
-            pred_var = out.waypoints.flatten_to(0)?.var(0)?.mean_all()?.to_scalar::<f32>()?,
-            target_var = target.flatten_to(0)?.var(0)?.mean_all()?.to_scalar::<f32>()?,
-            current_var = current.flatten_to(0)?.var(0)?.mean_all()?.to_scalar::<f32>()?,
-            "batch spread across samples"
-        );
-        let y: Vec<f32> = samples.iter().map(|s| if s.stop { 1.0 } else { 0.0 }).collect();
-        let y = Tensor::from_vec(y, b, dev)?;
-        let z = &out.stop_logit;
-        // -[w y log s(z) + (1 - y) log(1 - s(z))] = w y softplus(-z) + (1 - y) softplus(z)
-        let bce = ((&y * cfg.stop_pos_weight)? * softplus(&z.neg()?)?)?
-            .add(&((1.0 - &y)? * softplus(z)?)?)?
-            .mean_all()?;
-        let loss = (&mse + (&bce * cfg.stop_weight)?)?;
-        Ok(Batch { mse: mse.to_scalar::<f32>()?, bce: bce.to_scalar::<f32>()?, loss, samples: b })
+        let history_only = if hist_imgs.is_empty() { None } else { Some(to_tensor(&hist_imgs)?) };
+        let loss = batch_loss(
+            policy,
+            cfg,
+            &to_tensor(&cur_imgs)?,
+            history_only.as_ref(),
+            &to_tensor(&goal_imgs)?,
+            &samples,
+        )?;
+        Ok(Batch { samples: samples.len(), loss })
     }
 }
 
 struct Batch {
-    loss: Tensor,
-    mse: f32,
-    bce: f32,
+    loss: BatchLoss,
     samples: usize,
+}
+
+/// Where a sample's frame is in a batch: among the frames some sample sees as its current
+/// frame (encoded with gradient), or among those only ever seen as history (without).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum FrameRef {
+    Current(usize),
+    HistoryOnly(usize),
+}
+
+/// One labelled sample of a batch: its current frame, its history frames (oldest first, with
+/// their age in steps), its goal image and the expert's label.
+#[derive(Debug, Clone)]
+pub struct SampleRef {
+    pub current: usize,
+    pub history: Vec<(FrameRef, usize)>,
+    pub goal: usize,
+    /// The 8 waypoints' (dx, dy, dtheta), normalised.
+    pub action: Vec<f32>,
+    pub stop: bool,
+}
+
+/// A batch's loss and its parts.
+pub struct BatchLoss {
+    /// Waypoint MSE + `stop_weight` * stop BCE, to back-propagate.
+    pub loss: Tensor,
+    pub mse: f32,
+    pub bce: f32,
+}
+
+/// The pretraining loss of one batch (what `alldaynav pretrain` steps on, and what `alldaynav
+/// bench train-step --net policy` times): frames [N, 3, H, W] in [0, 1] seen as some sample's
+/// current frame (`current`, encoded with gradient), frames only ever seen as history
+/// (`history_only`, encoded without gradient) and goal images (`goals`, with gradient); every
+/// frame is encoded once however many samples see it. Waypoint MSE plus a BCE on the stop with
+/// positives weighted by `stop_pos_weight`.
+pub fn batch_loss(
+    policy: &VlaPolicy,
+    cfg: &PretrainConfig,
+    current: &Tensor,
+    history_only: Option<&Tensor>,
+    goals: &Tensor,
+    samples: &[SampleRef],
+) -> Result<BatchLoss, JobError> {
+    let pc = policy.config();
+    let dev = current.device();
+    let nc = current.dim(0)?;
+    let cur_enc = policy.encode_frames(current)?;
+    let mut pooled = policy.pool_history(&cur_enc)?;
+    if let Some(h) = history_only {
+        let h = policy.encode_frames(h)?.detach();
+        pooled = Tensor::cat(&[pooled, policy.pool_history(&h)?], 0)?;
+    }
+    let index = |f: &FrameRef| match f {
+        FrameRef::Current(i) => *i,
+        FrameRef::HistoryOnly(i) => nc + *i,
+    };
+    let enc = cur_enc;
+    let genc = policy.encode_frames(goals)?;
+    let d = pc.d_model;
+    let idx = |v: Vec<u32>| Tensor::from_vec(v.clone(), v.len(), dev);
+    let b = samples.len();
+    let current = enc.index_select(&idx(samples.iter().map(|s| s.current as u32).collect())?, 0)?;
+    let goal = genc.index_select(&idx(samples.iter().map(|s| s.goal as u32).collect())?, 0)?;
+    let hmax = samples.iter().map(|s| s.history.len()).max().unwrap_or(0);
+    let history = if hmax == 0 {
+        None
+    } else {
+        let mut hidx = Vec::with_capacity(b * hmax * 4);
+        let mut hbias = Vec::with_capacity(b * hmax * 4);
+        for s in samples {
+            for _ in 0..hmax - s.history.len() {
+                hidx.extend([0u32; 4]);
+                hbias.extend([MASKED; 4]);
+            }
+            for (f, age) in &s.history {
+                let f = index(f);
+                hidx.extend((0..4).map(|q| (f * 4 + q) as u32));
+                hbias.extend([policy.decay(*age); 4]);
+            }
+        }
+        let flat = pooled.reshape((pooled.dim(0)? * 4, d))?;
+        let h = flat.index_select(&idx(hidx)?, 0)?.reshape((b, hmax * 4, d))?;
+        Some((h, Tensor::from_vec(hbias, (b, hmax * 4), dev)?))
+    };
+    let out = policy.forward_batch(&goal, &current, history.as_ref().map(|(h, m)| (h, m)))?;
+    let target: Vec<f32> = samples.iter().flat_map(|s| s.action.iter().copied()).collect();
+    let target = Tensor::from_vec(target, (b, pc.waypoints, 3), dev)?;
+    let mse = (&out.waypoints - &target)?.sqr()?.mean_all()?;
+    tracing::debug!(
+        pred_var = out.waypoints.flatten_to(0)?.var(0)?.mean_all()?.to_scalar::<f32>()?,
+        target_var = target.flatten_to(0)?.var(0)?.mean_all()?.to_scalar::<f32>()?,
+        current_var = current.flatten_to(0)?.var(0)?.mean_all()?.to_scalar::<f32>()?,
+        "batch spread across samples"
+    );
+    let y: Vec<f32> = samples.iter().map(|s| if s.stop { 1.0 } else { 0.0 }).collect();
+    let y = Tensor::from_vec(y, b, dev)?;
+    let z = &out.stop_logit;
+    // -[w y log s(z) + (1 - y) log(1 - s(z))] = w y softplus(-z) + (1 - y) softplus(z)
+    let bce = ((&y * cfg.stop_pos_weight)? * softplus(&z.neg()?)?)?
+        .add(&((1.0 - &y)? * softplus(z)?)?)?
+        .mean_all()?;
+    let loss = (&mse + (&bce * cfg.stop_weight)?)?;
+    Ok(BatchLoss { mse: mse.to_scalar::<f32>()?, bce: bce.to_scalar::<f32>()?, loss })
 }
 
 /// Which episodes group `g` of `per` holds: each pass over `episodes` (sorted) in its own

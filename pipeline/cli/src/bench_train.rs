@@ -1,5 +1,6 @@
-//! `alldaynav bench train-step`: our MLP train step (plain candle and the fast path) against
-//! the same step in JAX/XLA, alternating in one run.
+//! `alldaynav bench train-step`: our train steps against the same steps in JAX/XLA,
+//! alternating in one run: the critic MLP (plain candle and the fast path) and the tiny
+//! policy's pretraining step.
 #![allow(clippy::print_stdout)] // a benchmark prints its figures
 
 use std::io::{BufRead, BufReader, Write};
@@ -9,6 +10,9 @@ use std::time::Instant;
 use alldaynav_jobs::fast_mlp::{
     AdamWConfig, CRITIC_SIZES, CandleMlp, FastMlp, seeded_parameters, train_step_flops,
 };
+use alldaynav_jobs::optim::AdamWState;
+use alldaynav_jobs::pretrain::{FrameRef, PretrainConfig, SampleRef, batch_loss};
+use alldaynav_models::policy::{PolicyConfig, random_policy};
 use anyhow::{Context, Result, bail};
 use candle_core::{Device, Tensor};
 use rand::{Rng, SeedableRng};
@@ -48,17 +52,85 @@ pub fn reexec_with_threads(threads: usize) -> Result<bool> {
     }
 }
 
-/// Runs the benchmark. With `threads` different from `RAYON_NUM_THREADS`, re-runs itself with
-/// that variable set, since candle reads it once per process.
-pub fn run(net: &str, batch: usize, threads: usize, steps: usize, rounds: usize) -> Result<()> {
-    if net != "critic" {
-        bail!(
-            "--net {net}: only `critic` exists yet (the tiny policy lands with the policy issue)"
-        );
+/// The JAX peer process: started once, then asked for timed rounds on stdin.
+struct Peer {
+    child: std::process::Child,
+    input: std::process::ChildStdin,
+    output: BufReader<std::process::ChildStdout>,
+    version: String,
+}
+
+impl Peer {
+    /// Starts `scripts/bench/jax_train_step.py` with `args`, pinned to as many cores as we use,
+    /// and waits for its first (compiled) step.
+    fn start(threads: usize, args: &[String]) -> Result<Self> {
+        let root = alldaynav_models::repo_root();
+        let _ = Command::new("bash").arg(root.join("scripts/bench/setup.sh")).status();
+        let cpus = (0..threads).map(|c| c.to_string()).collect::<Vec<_>>().join(",");
+        let mut child = Command::new("taskset")
+            .args(["-c", &cpus, "python3"])
+            .arg(root.join("scripts/bench/jax_train_step.py"))
+            .args(["--threads", &threads.to_string()])
+            .args(args)
+            .stdin(Stdio::piped())
+            .stdout(Stdio::piped())
+            .stderr(Stdio::inherit())
+            .spawn()
+            .context(
+                "cannot start the JAX peer (python3 with jax and optax; see scripts/bench/setup.sh)",
+            )?;
+        let input = child.stdin.take().context("peer stdin")?;
+        let mut output = BufReader::new(child.stdout.take().context("peer stdout")?);
+        let mut line = String::new();
+        output.read_line(&mut line)?;
+        let ready: serde_json::Value = serde_json::from_str(&line)
+            .with_context(|| format!("JAX peer did not start: {line}"))?;
+        let version = ready["jax"].as_str().unwrap_or("?").to_string();
+        Ok(Self { child, input, output, version })
+    }
+
+    /// Milliseconds per step over `steps` steps.
+    fn round(&mut self, steps: usize) -> Result<f64> {
+        writeln!(self.input, "run {steps}")?;
+        let mut line = String::new();
+        self.output.read_line(&mut line)?;
+        let v: serde_json::Value =
+            serde_json::from_str(&line).with_context(|| format!("JAX peer: {line}"))?;
+        v["ms_per_step"].as_f64().context("ms_per_step")
+    }
+
+    fn stop(mut self) {
+        let _ = writeln!(self.input, "quit");
+        let _ = self.child.wait();
+    }
+}
+
+/// Runs the benchmark of `net` (`critic` or `policy`). With `threads` different from
+/// `RAYON_NUM_THREADS`, re-runs itself with that variable set, since candle reads it once per
+/// process. `batch` and `steps` default per net (critic: 256 and 200; policy: pretraining's
+/// 8 segments x 8 steps and 4).
+pub fn run(
+    net: &str,
+    batch: Option<usize>,
+    threads: usize,
+    steps: Option<usize>,
+    rounds: usize,
+) -> Result<()> {
+    if !matches!(net, "critic" | "policy") {
+        bail!("--net {net}: the nets are `critic` and `policy`");
     }
     if reexec_with_threads(threads)? {
         return Ok(());
     }
+    // As the training jobs run (the peer is a separate process, with its own allocator).
+    alldaynav_jobs::allocator::keep_freed_memory();
+    match net {
+        "critic" => run_critic(batch.unwrap_or(256), threads, steps.unwrap_or(200), rounds),
+        _ => run_policy(batch, threads, steps.unwrap_or(4), rounds),
+    }
+}
+
+fn run_critic(batch: usize, threads: usize, steps: usize, rounds: usize) -> Result<()> {
     let sizes = CRITIC_SIZES;
     let flops = train_step_flops(&sizes, batch);
     let init = seeded_parameters(&sizes, 0);
@@ -70,37 +142,9 @@ pub fn run(net: &str, batch: usize, threads: usize, steps: usize, rounds: usize)
     let mut plain = CandleMlp::new(&sizes, &init, AdamWConfig::default(), "l")?;
     let mut fast = FastMlp::new(&sizes, batch, init, AdamWConfig::default(), threads)?;
 
-    // The JAX peer, pinned to as many cores as we use.
-    let root = alldaynav_models::repo_root();
-    let setup = root.join("scripts/bench/setup.sh");
-    let _ = Command::new("bash").arg(&setup).status();
-    let cpus = (0..threads).map(|c| c.to_string()).collect::<Vec<_>>().join(",");
     let sizes_arg = sizes.iter().map(|s| s.to_string()).collect::<Vec<_>>().join(",");
-    let mut peer = Command::new("taskset")
-        .args(["-c", &cpus, "python3"])
-        .arg(root.join("scripts/bench/jax_train_step.py"))
-        .args([
-            "--threads",
-            &threads.to_string(),
-            "--batch",
-            &batch.to_string(),
-            "--sizes",
-            &sizes_arg,
-        ])
-        .stdin(Stdio::piped())
-        .stdout(Stdio::piped())
-        .stderr(Stdio::inherit())
-        .spawn()
-        .context(
-            "cannot start the JAX peer (python3 with jax and optax; see scripts/bench/setup.sh)",
-        )?;
-    let mut peer_in = peer.stdin.take().context("peer stdin")?;
-    let mut peer_out = BufReader::new(peer.stdout.take().context("peer stdout")?);
-    let mut line = String::new();
-    peer_out.read_line(&mut line)?;
-    let ready: serde_json::Value =
-        serde_json::from_str(&line).with_context(|| format!("JAX peer did not start: {line}"))?;
-
+    let mut peer =
+        Peer::start(threads, &["--batch".into(), batch.to_string(), "--sizes".into(), sizes_arg])?;
     // Warm-up.
     for _ in 0..20 {
         plain.train_step(&xt, &yt)?;
@@ -118,22 +162,17 @@ pub fn run(net: &str, batch: usize, threads: usize, steps: usize, rounds: usize)
             std::hint::black_box(fast.train_step(&x, &y));
         }
         t_fast.push(t0.elapsed().as_secs_f64() * 1e3 / steps as f64);
-        writeln!(peer_in, "run {steps}")?;
-        line.clear();
-        peer_out.read_line(&mut line)?;
-        let v: serde_json::Value =
-            serde_json::from_str(&line).with_context(|| format!("JAX peer: {line}"))?;
-        t_jax.push(v["ms_per_step"].as_f64().context("ms_per_step")?);
+        t_jax.push(peer.round(steps)?);
     }
-    let _ = writeln!(peer_in, "quit");
-    let _ = peer.wait();
+    let version = peer.version.clone();
+    peer.stop();
     let (p, f, j) = (median(t_plain), median(t_fast), median(t_jax));
     let gf = |ms: f64| flops / (ms * 1e-3) / 1e9;
     println!(
         "critic MLP {sizes:?}, batch {batch}, AdamW, {threads} thread(s), {:.1} MFLOP/step; median of {rounds} rounds of {steps} steps, alternating",
         flops / 1e6
     );
-    println!("JAX peer: {}", ready["jax"].as_str().unwrap_or("?"));
+    println!("JAX peer: {version}");
     println!("{:<22} {:>9} {:>9}", "", "ms/step", "GFLOP/s");
     println!("{:<22} {:>9.3} {:>9.1}", "candle (plain)", p, gf(p));
     println!("{:<22} {:>9.3} {:>9.1}", "ours (fast path)", f, gf(f));
@@ -143,5 +182,135 @@ pub fn run(net: &str, batch: usize, threads: usize, steps: usize, rounds: usize)
         j / f,
         p / f
     );
+    Ok(())
+}
+
+/// Matrix-product FLOPs of one frame through the encoders and the projector.
+fn encode_flops(pc: &PolicyConfig) -> f64 {
+    let patch = (3 * pc.patch_h() * pc.patch_w()) as f64;
+    let (sd, st, d) = (pc.semantic_dim as f64, pc.structural_dim as f64, pc.d_model as f64);
+    let per_token = patch * sd + sd * sd + 2.0 * patch * st + st * st + (sd + st) * d + d * d;
+    2.0 * pc.tokens_per_frame() as f64 * per_token
+}
+
+/// Matrix-product FLOPs of one sample through the backbone (the last block for the readout
+/// token alone, as ours computes it) and the head, with `keys` tokens in its sequence.
+fn backbone_flops(pc: &PolicyConfig, keys: usize) -> f64 {
+    let (n, d, r) = (keys as f64, pc.d_model as f64, pc.mlp_ratio as f64);
+    let full = n * (3.0 * d * d + 2.0 * n * d + d * d + 2.0 * r * d * d);
+    let last = n * 3.0 * d * d + 2.0 * n * d + d * d + 2.0 * r * d * d;
+    let h = pc.head_hidden as f64;
+    let head =
+        d * h + (pc.head_layers.max(2) - 2) as f64 * h * h + h * (3 * pc.waypoints + 1) as f64;
+    2.0 * ((pc.layers.saturating_sub(1)) as f64 * full + last + head)
+}
+
+/// The tiny policy's pretraining step, `batch_loss` and AdamW exactly as `alldaynav pretrain`
+/// runs them, on random frames in pretraining's batch layout: `batch / segment_len` segments of
+/// `segment_len` consecutive samples of one episode, each sample seeing the `train_history`
+/// frames before it (the segment's earlier current frames with gradient, the frames before the
+/// segment without). Image decoding and augmentation, which the job does per step, are not
+/// timed; the JAX peer runs the same net, batch layout, loss and optimiser.
+fn run_policy(batch: Option<usize>, threads: usize, steps: usize, rounds: usize) -> Result<()> {
+    let cfg = PretrainConfig::default();
+    let pc = cfg.policy.clone();
+    let (len, hist) = (cfg.segment_len, cfg.train_history);
+    let batch = batch.unwrap_or(cfg.segments * len);
+    if batch == 0 || !batch.is_multiple_of(len) {
+        bail!("--batch {batch}: the policy's batch is whole segments of {len} samples");
+    }
+    let segments = batch / len;
+    let dev = Device::Cpu;
+    let (varmap, policy) = random_policy(&pc, 5, &dev)?;
+    let mut opt = AdamWState::new(&varmap, cfg.optimiser.clone())?;
+    let frames = |n: usize, seed: u64| -> Result<Tensor> {
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+        let px = n * 3 * pc.image_height * pc.image_width;
+        let v: Vec<f32> = (0..px).map(|_| rng.random::<f32>()).collect();
+        Ok(Tensor::from_vec(v, (n, 3, pc.image_height, pc.image_width), &dev)?)
+    };
+    let current = frames(segments * len, 1)?;
+    let history_only = frames(segments * hist, 2)?;
+    let goals = frames(segments, 3)?;
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(4);
+    let mut samples = Vec::new();
+    for s in 0..segments {
+        for j in 0..len {
+            // Frame f of the segment: f < hist before the segment, then its current frames.
+            let frame = |f: usize| {
+                if f < hist {
+                    FrameRef::HistoryOnly(s * hist + f)
+                } else {
+                    FrameRef::Current(s * len + f - hist)
+                }
+            };
+            samples.push(SampleRef {
+                current: s * len + j,
+                history: (j..hist + j).map(|f| (frame(f), hist + j - f)).collect(),
+                goal: s,
+                action: (0..3 * pc.waypoints).map(|_| rng.random_range(-1.0..1.0f32)).collect(),
+                stop: j + 1 == len && s % 2 == 0,
+            });
+        }
+    }
+    let step = |opt: &mut AdamWState| -> Result<f32> {
+        let l = batch_loss(&policy, &cfg, &current, Some(&history_only), &goals, &samples)?;
+        opt.update(&l.loss.backward()?, cfg.lr)?;
+        Ok(l.mse)
+    };
+    // Trained through: current frames and goals 3x a forward, history-only frames 1x; the
+    // backbone and head 3x per sample.
+    let keys = 2 * pc.tokens_per_frame() + 4 * hist + 1;
+    let flops = 3.0 * (segments * (len + 1)) as f64 * encode_flops(&pc)
+        + (segments * hist) as f64 * encode_flops(&pc)
+        + 3.0 * batch as f64 * backbone_flops(&pc, keys);
+
+    let mut peer = Peer::start(
+        threads,
+        &[
+            "--net".into(),
+            "policy".into(),
+            "--segments".into(),
+            segments.to_string(),
+            "--segment-len".into(),
+            len.to_string(),
+            "--history".into(),
+            hist.to_string(),
+            "--policy-config".into(),
+            serde_json::to_string(&pc)?,
+            "--stop-pos-weight".into(),
+            cfg.stop_pos_weight.to_string(),
+            "--stop-weight".into(),
+            cfg.stop_weight.to_string(),
+        ],
+    )?;
+    for _ in 0..2 {
+        step(&mut opt)?;
+    }
+    let (mut t_ours, mut t_jax) = (Vec::new(), Vec::new());
+    for _ in 0..rounds {
+        let t0 = Instant::now();
+        for _ in 0..steps {
+            std::hint::black_box(step(&mut opt)?);
+        }
+        t_ours.push(t0.elapsed().as_secs_f64() * 1e3 / steps as f64);
+        t_jax.push(peer.round(steps)?);
+    }
+    let version = peer.version.clone();
+    peer.stop();
+    let (o, j) = (median(t_ours), median(t_jax));
+    let gf = |ms: f64| flops / (ms * 1e-3) / 1e9;
+    println!(
+        "tiny policy pretraining step: {segments} segments x {len} samples, {hist} history frames each ({keys} tokens), {} frames encoded ({} without gradient), {threads} thread(s), {:.2} GFLOP/step; median of {rounds} rounds of {steps} steps, alternating",
+        segments * (len + hist + 1),
+        segments * hist,
+        flops / 1e9
+    );
+    println!("JAX peer: {version}");
+    println!("{:<22} {:>9} {:>9} {:>10}", "", "ms/step", "GFLOP/s", "samples/s");
+    for (name, ms) in [("ours (candle)", o), ("JAX/XLA", j)] {
+        println!("{name:<22} {ms:>9.1} {:>9.1} {:>10.1}", gf(ms), batch as f64 / (ms * 1e-3));
+    }
+    println!("ratio JAX/ours {:.2} (>= 1 means ours is faster)", j / o);
     Ok(())
 }

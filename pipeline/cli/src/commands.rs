@@ -200,15 +200,17 @@ pub enum BenchCommand {
     ///
     /// Example: alldaynav bench train-step --net critic --batch 256 --threads 1
     TrainStep {
+        /// `critic` (the CQL critic MLP) or `policy` (the tiny policy's pretraining step).
         #[arg(long, default_value = "critic")]
         net: String,
-        #[arg(long, default_value_t = 256)]
-        batch: usize,
+        /// Samples per step (critic: 256; policy: pretraining's 8 segments x 8 steps).
+        #[arg(long)]
+        batch: Option<usize>,
         #[arg(long, default_value_t = 1)]
         threads: usize,
-        /// Steps per timed round.
-        #[arg(long, default_value_t = 200)]
-        steps: usize,
+        /// Steps per timed round (critic: 200; policy: 4).
+        #[arg(long)]
+        steps: Option<usize>,
         #[arg(long, default_value_t = 5)]
         rounds: usize,
     },

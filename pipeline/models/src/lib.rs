@@ -14,6 +14,7 @@
 //! [`tiny`] writes random-weight checkpoints of every real architecture, so tests load them
 //! through the same code as the real weights.
 
+pub mod blas;
 pub mod embedder;
 mod error;
 pub mod hf_clip;
@@ -26,6 +27,7 @@ pub mod policy_paper;
 pub mod qwen3_vl;
 pub mod scene_clip;
 pub mod tiny;
+pub mod trainable;
 pub mod vlm;
 
 pub use embedder::{ImageTextEmbedder, cosine, l2_normalise};

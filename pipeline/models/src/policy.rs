@@ -25,7 +25,11 @@
 //! `head.layers.2.weight`, ...), as a checkpoint would store them.
 
 use candle_core::{D, DType, Device, Module, Result, Tensor};
-use candle_nn::{LayerNorm, Linear, VarBuilder, layer_norm, linear};
+use candle_nn::VarBuilder;
+
+use crate::trainable::{
+    LayerNorm, Linear, batched_matmul, gelu, layer_norm, linear, softmax_with_key_bias,
+};
 use serde::{Deserialize, Serialize};
 
 /// Every size of the policy.
@@ -78,10 +82,10 @@ impl PolicyConfig {
     pub fn tokens_per_frame(&self) -> usize {
         self.grid * self.grid
     }
-    fn patch_h(&self) -> usize {
+    pub fn patch_h(&self) -> usize {
         self.image_height / self.grid
     }
-    fn patch_w(&self) -> usize {
+    pub fn patch_w(&self) -> usize {
         self.image_width / self.grid
     }
 }
@@ -108,7 +112,7 @@ impl PatchEncoder {
         Ok(Self { fc1: linear(input, out, vb.pp("fc1"))?, fc2: linear(out, out, vb.pp("fc2"))? })
     }
     fn forward(&self, patches: &Tensor) -> Result<Tensor> {
-        self.fc2.forward(&self.fc1.forward(patches)?.gelu()?)
+        self.fc2.forward(&gelu(&self.fc1.forward(patches)?)?)
     }
 }
 
@@ -154,14 +158,13 @@ impl Block {
             x = x.narrow(1, n - 1, 1)?;
         }
         let nq = q.dim(2)?;
-        let logits = (q.contiguous()?.matmul(&k.t()?)? / (hd as f64).sqrt())?;
+        // Scaled before the product: q is 1/N the size of the logits.
+        let logits = batched_matmul(&(q.contiguous()? / (hd as f64).sqrt())?, &k.t()?)?;
         // One bias row for the batch ([N]) or one per sample ([B, N]).
-        let rows = if bias.rank() == 1 { 1 } else { bias.dim(0)? };
-        let logits = logits.broadcast_add(&bias.reshape((rows, 1, 1, n))?)?;
-        let attn = candle_nn::ops::softmax_last_dim(&logits)?;
-        let y = attn.matmul(&v)?.permute((0, 2, 1, 3))?.reshape((b, nq, d))?;
+        let attn = softmax_with_key_bias(&logits, bias)?;
+        let y = batched_matmul(&attn, &v)?.permute((0, 2, 1, 3))?.reshape((b, nq, d))?;
         let x = (x + self.out.forward(&y)?)?;
-        let h = self.fc2.forward(&self.fc1.forward(&self.ln2.forward(&x)?)?.gelu()?)?;
+        let h = self.fc2.forward(&gelu(&self.fc1.forward(&self.ln2.forward(&x)?)?)?)?;
         x + h
     }
 }
@@ -189,9 +192,9 @@ impl ActionHead {
         Ok(Self { input, layers, output })
     }
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        let mut h = self.input.forward(x)?.gelu()?;
+        let mut h = gelu(&self.input.forward(x)?)?;
         for l in &self.layers {
-            h = (&h + l.forward(&h)?.gelu()?)?;
+            h = (&h + gelu(&l.forward(&h)?)?)?;
         }
         self.output.forward(&h)
     }
@@ -235,20 +238,117 @@ struct TinyFeatures {
     dim: usize,
 }
 
-impl FrameFeatures for TinyFeatures {
-    fn features(&self, x: &Tensor) -> Result<Tensor> {
+impl TinyFeatures {
+    /// The encoders' inputs: the centred pixels and their horizontal and vertical forward
+    /// differences (zero at the far edge), each patchified. Centred and scaled, about zero
+    /// mean and unit spread for rendered frames: on raw [0, 1] pixels the first layer's
+    /// output is mostly the frames' common mean colour, the features barely differ between
+    /// frames and training settles on the mean action.
+    fn inputs(&self, x: &Tensor) -> Result<(Tensor, Tensor)> {
         let (ph, pw, g) = (self.patch_h, self.patch_w, self.grid);
-        // Centred and scaled (about zero mean and unit spread for rendered frames): on raw
-        // [0, 1] pixels the first layer's output is mostly the frames' common mean colour,
-        // the features barely differ between frames and training settles on the mean action.
+        if !x.track_op() && x.device().is_cpu() && x.dtype() == DType::F32 {
+            return patch_inputs(x, g, ph, pw);
+        }
         let x = &((x - 0.5)? * 4.0)?;
-        let sem = self.semantic.forward(&patchify(x, g, ph, pw)?)?;
         let (_, _, h, w) = x.dims4()?;
-        // Forward differences, zero at the far edge, so the shape stays H x W.
         let gx = (x.narrow(3, 1, w - 1)? - x.narrow(3, 0, w - 1)?)?.pad_with_zeros(3, 0, 1)?;
         let gy = (x.narrow(2, 1, h - 1)? - x.narrow(2, 0, h - 1)?)?.pad_with_zeros(2, 0, 1)?;
         let grads = Tensor::cat(&[gx, gy], 1)?;
-        let st = self.structural.forward(&patchify(&grads, g, ph, pw)?)?;
+        Ok((patchify(x, g, ph, pw)?, patchify(&grads, g, ph, pw)?))
+    }
+}
+
+/// [`TinyFeatures::inputs`] for frames that take no gradient, in one pass over the pixels per
+/// output instead of about ten tensor passes (a pretraining step encodes 584 frames).
+fn patch_inputs(x: &Tensor, g: usize, ph: usize, pw: usize) -> Result<(Tensor, Tensor)> {
+    let x = x.contiguous()?;
+    let op = |gradients| PatchInputs { grid: g, ph, pw, gradients };
+    Ok((x.apply_op1_no_bwd(&op(false))?, x.apply_op1_no_bwd(&op(true))?))
+}
+
+/// Frames [B, C, H, W] to patches [B, grid^2, C ph pw] of centred pixels, or [B, grid^2,
+/// 2 C ph pw] of their horizontal then vertical forward differences, in `patchify`'s order.
+struct PatchInputs {
+    grid: usize,
+    ph: usize,
+    pw: usize,
+    gradients: bool,
+}
+
+impl candle_core::CustomOp1 for PatchInputs {
+    fn name(&self) -> &'static str {
+        "patch-inputs"
+    }
+
+    fn cpu_fwd(
+        &self,
+        storage: &candle_core::CpuStorage,
+        layout: &candle_core::Layout,
+    ) -> Result<(candle_core::CpuStorage, candle_core::Shape)> {
+        use rayon::prelude::*;
+        let candle_core::CpuStorage::F32(px) = storage else {
+            candle_core::bail!("patch-inputs: f32 frames only")
+        };
+        let Some((o1, o2)) = layout.contiguous_offsets() else {
+            candle_core::bail!("patch-inputs: contiguous frames only")
+        };
+        let px = &px[o1..o2];
+        let (b, c, h, w) = layout.shape().dims4()?;
+        let (g, ph, pw) = (self.grid, self.ph, self.pw);
+        let patch = c * ph * pw;
+        let width = if self.gradients { 2 * patch } else { patch };
+        let frame_out = g * g * width;
+        let centred = |v: f32| (v - 0.5) * 4.0;
+        let mut out = vec![0f32; b * frame_out];
+        out.par_chunks_mut(frame_out).zip(px.par_chunks(c * h * w)).for_each(|(out, frame)| {
+            // Whole rows at a time (vectorised), then copied into the patches in runs of pw.
+            let (mut cur, mut next) = (vec![0f32; w], vec![0f32; w]);
+            let (mut dx, mut dy) = (vec![0f32; w], vec![0f32; w]);
+            let put = |out: &mut [f32], y: usize, offset: usize, row: &[f32]| {
+                for gx in 0..g {
+                    let at = ((y / ph) * g + gx) * width + offset + (y % ph) * pw;
+                    out[at..at + pw].copy_from_slice(&row[gx * pw..(gx + 1) * pw]);
+                }
+            };
+            for ci in 0..c {
+                let plane = &frame[ci * h * w..(ci + 1) * h * w];
+                for (o, v) in cur.iter_mut().zip(&plane[..w]) {
+                    *o = centred(*v);
+                }
+                for y in 0..h {
+                    if !self.gradients {
+                        put(out, y, ci * ph * pw, &cur);
+                    } else {
+                        for xx in 0..w - 1 {
+                            dx[xx] = cur[xx + 1] - cur[xx];
+                        }
+                        dx[w - 1] = 0.0;
+                        put(out, y, ci * ph * pw, &dx);
+                    }
+                    if y + 1 < h {
+                        for (o, v) in next.iter_mut().zip(&plane[(y + 1) * w..(y + 2) * w]) {
+                            *o = centred(*v);
+                        }
+                    }
+                    if self.gradients {
+                        for xx in 0..w {
+                            dy[xx] = if y + 1 < h { next[xx] - cur[xx] } else { 0.0 };
+                        }
+                        put(out, y, (c + ci) * ph * pw, &dy);
+                    }
+                    std::mem::swap(&mut cur, &mut next);
+                }
+            }
+        });
+        Ok((candle_core::CpuStorage::F32(out), candle_core::Shape::from((b, g * g, width))))
+    }
+}
+
+impl FrameFeatures for TinyFeatures {
+    fn features(&self, x: &Tensor) -> Result<Tensor> {
+        let (pixels, grads) = self.inputs(x)?;
+        let sem = self.semantic.forward(&pixels)?;
+        let st = self.structural.forward(&grads)?;
         Tensor::cat(&[sem, st], D::Minus1)
     }
     fn dim(&self) -> usize {
@@ -376,7 +476,7 @@ impl VlaPolicy {
     /// projector; no position or type yet).
     pub fn encode_frames(&self, x: &Tensor) -> Result<Tensor> {
         let z = self.features.features(x)?;
-        self.proj_ln.forward(&self.proj_fc2.forward(&self.proj_fc1.forward(&z)?.gelu()?)?)
+        self.proj_ln.forward(&self.proj_fc2.forward(&gelu(&self.proj_fc1.forward(&z)?)?)?)
     }
 
     /// GAP of a frame's token grid over its four quadrants: [B, 64, d] -> [B, 4, d].
@@ -656,6 +756,64 @@ pub(crate) mod tests {
             .unwrap()
             .to_scalar::<f32>()
             .unwrap()
+    }
+
+    /// Every parameter of the policy learns: a loss on the waypoints and the stop reaches each
+    /// one with a non-zero gradient. (With candle-nn's fused LayerNorm and softmax, which
+    /// record no backward op, only the action head's did; `trainable`.)
+    #[test]
+    fn every_parameter_gets_a_gradient() {
+        let (vm, p) = policy(3);
+        let goal = Tensor::cat(&[frame(0), frame(1)], 0).unwrap();
+        let cur = Tensor::cat(&[frame(2), frame(3)], 0).unwrap();
+        let one = Tensor::cat(&[frame(4), frame(5)], 0).unwrap();
+        let hist = Tensor::stack(&[one.clone(), one], 0).unwrap();
+        let out = p.forward_images(&goal, &cur, Some(&hist)).unwrap();
+        let target = Tensor::full(0.3f32, (2, 8, 3), &Device::Cpu).unwrap();
+        let loss = ((&out.waypoints - &target).unwrap().sqr().unwrap().sum_all().unwrap()
+            + out.stop_logit.sum_all().unwrap())
+        .unwrap();
+        let grads = loss.backward().unwrap();
+        let data = vm.data().lock().unwrap();
+        let mut names: Vec<&String> = data.keys().collect();
+        names.sort();
+        assert!(names.len() > 30, "{} parameters", names.len());
+        for name in names {
+            let g = grads.get(data[name].as_tensor());
+            let norm = g.map(|g| g.sqr().unwrap().sum_all().unwrap().to_scalar::<f32>().unwrap());
+            assert!(norm.is_some_and(|n| n > 0.0 && n.is_finite()), "{name}: gradient {norm:?}");
+        }
+    }
+
+    /// The one-pass encoder inputs equal the tensor-op ones.
+    #[test]
+    fn fused_encoder_inputs_equal_the_tensor_ops() {
+        let x = Tensor::cat(&[frame(7), frame(8)], 0).unwrap();
+        let f = TinyFeatures {
+            semantic: PatchEncoder::new(
+                576,
+                4,
+                VarBuilder::zeros(DType::F32, &Device::Cpu).pp("s"),
+            )
+            .unwrap(),
+            structural: PatchEncoder::new(
+                1152,
+                4,
+                VarBuilder::zeros(DType::F32, &Device::Cpu).pp("t"),
+            )
+            .unwrap(),
+            grid: 8,
+            patch_h: 12,
+            patch_w: 16,
+            dim: 8,
+        };
+        let (a, b) = f.inputs(&x).unwrap();
+        // A tensor that tracks an op takes the tensor-op path.
+        let v = candle_core::Var::from_tensor(&x).unwrap();
+        let (c, d) = f.inputs(&(v.as_tensor() * 1.0).unwrap()).unwrap();
+        assert_eq!(a.dims(), &[2, 64, 576]);
+        assert_eq!(b.dims(), &[2, 64, 1152]);
+        assert!(max_diff(&a, &c) < 1e-6 && max_diff(&b, &d) < 1e-6);
     }
 
     #[test]

@@ -24,7 +24,9 @@ use std::path::Path;
 use std::sync::Arc;
 
 use candle_core::{D, DType, Device, Module, Result, Tensor};
-use candle_nn::{Linear, RmsNorm, VarBuilder, VarMap, linear, linear_no_bias, rms_norm};
+use candle_nn::{Linear, VarBuilder, VarMap, linear, linear_no_bias};
+
+use crate::trainable::{RmsNorm, rms_norm, softmax_last_dim};
 use candle_transformers::models::{dinov2, siglip};
 use serde::{Deserialize, Serialize};
 
@@ -299,7 +301,7 @@ impl Qwen2Layer {
         }
         let nq = q.dim(2)?;
         let logits = (q.contiguous()?.matmul(&k.t()?)? / (hd as f64).sqrt())?;
-        let attn = candle_nn::ops::softmax_last_dim(&logits.broadcast_add(&mask)?)?;
+        let attn = softmax_last_dim(&logits.broadcast_add(&mask)?)?;
         let y = attn.matmul(&v)?.transpose(1, 2)?.reshape((b, nq, self.heads * hd))?;
         let x = (x + self.o_proj.forward(&y)?)?;
         let h = self.post_attention_layernorm.forward(&x)?;

@@ -1,0 +1,653 @@
+//! Normalisations and softmax that training can back-propagate through.
+//!
+//! candle-nn 0.11's `LayerNorm` and `RmsNorm` take a fused kernel on contiguous input, and
+//! `ops::softmax_last_dim` is one too; all three apply it with `apply_op*_no_bwd`, which records
+//! no backward op. Gradients then stop there without an error: whatever lies before such a
+//! layer never trains. The tiny policy was pretrained that way until 2026-12-15 (only its
+//! action head learned; issue 7). These compose the same arithmetic from differentiable tensor
+//! ops, with the same parameter names (`weight`, `bias`), so checkpoints load unchanged.
+
+use candle_core::{
+    CpuStorage, CustomOp1, CustomOp2, D, DType, Layout, Module, Result, Shape, Tensor,
+};
+use candle_nn::{Init, VarBuilder};
+use rayon::prelude::*;
+
+/// LayerNorm over the last dimension: `(x - mean) / sqrt(var + eps) * weight + bias`.
+#[derive(Debug, Clone)]
+pub struct LayerNorm {
+    weight: Tensor,
+    bias: Tensor,
+    eps: f64,
+}
+
+/// A LayerNorm of width `size` under `vb` (`weight` starts at 1, `bias` at 0, as candle-nn's).
+pub fn layer_norm(size: usize, eps: f64, vb: VarBuilder<'_>) -> Result<LayerNorm> {
+    Ok(LayerNorm {
+        weight: vb.get_with_hints(size, "weight", Init::Const(1.0))?,
+        bias: vb.get_with_hints(size, "bias", Init::Const(0.0))?,
+        eps,
+    })
+}
+
+impl Module for LayerNorm {
+    fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        let d = x.dim(D::Minus1)? as f64;
+        let centred = x.broadcast_sub(&(x.sum_keepdim(D::Minus1)? / d)?)?;
+        let var = (centred.sqr()?.sum_keepdim(D::Minus1)? / d)?;
+        centred
+            .broadcast_div(&(var + self.eps)?.sqrt()?)?
+            .broadcast_mul(&self.weight)?
+            .broadcast_add(&self.bias)
+    }
+}
+
+/// RMSNorm over the last dimension: `x / sqrt(mean(x^2) + eps) * weight` (Qwen2's).
+#[derive(Debug, Clone)]
+pub struct RmsNorm {
+    weight: Tensor,
+    eps: f64,
+}
+
+/// An RMSNorm of width `size` under `vb` (`weight` starts at 1).
+pub fn rms_norm(size: usize, eps: f64, vb: VarBuilder<'_>) -> Result<RmsNorm> {
+    Ok(RmsNorm { weight: vb.get_with_hints(size, "weight", Init::Const(1.0))?, eps })
+}
+
+impl Module for RmsNorm {
+    fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        let d = x.dim(D::Minus1)? as f64;
+        let ms = (x.sqr()?.sum_keepdim(D::Minus1)? / d)?;
+        x.broadcast_div(&(ms + self.eps)?.sqrt()?)?.broadcast_mul(&self.weight)
+    }
+}
+
+/// Softmax over the last dimension (the max subtracted first), differentiable. On the CPU in
+/// f32 it is one fused pass forward and one backward (`dx = y (g - sum(g y))`), where the
+/// composed form takes five tensor passes forward and about ten back: the tiny policy's
+/// attention is its largest tensor (150 MB a pretraining step). Elsewhere, the composed form.
+pub fn softmax_last_dim(x: &Tensor) -> Result<Tensor> {
+    if x.device().is_cpu() && x.dtype() == DType::F32 && x.rank() > 0 {
+        x.contiguous()?.apply_op1(FusedSoftmax { key_bias: false })
+    } else {
+        candle_nn::ops::softmax(x, D::Minus1)
+    }
+}
+
+/// GELU, tanh approximation (candle's `gelu`), whose backward on the CPU in f32 is one pass
+/// computing the tanh once, where candle's composes about twelve tensor ops with a `powf` and a
+/// second `tanh`. The forward is candle's own formula.
+pub fn gelu(x: &Tensor) -> Result<Tensor> {
+    if x.device().is_cpu() && x.dtype() == DType::F32 {
+        x.contiguous()?.apply_op1(Gelu)
+    } else {
+        x.gelu()
+    }
+}
+
+const SQRT_TWO_OVER_PI: f32 = 0.797_884_6;
+
+/// `tanh(u) = 1 - 2 / (e^(2u) + 1)` through `exp`, about six times libm's `tanhf` here; within
+/// 1e-7 of it in absolute terms, which is all GELU's `0.5 x (1 + tanh)` can see.
+fn tanh(u: f32) -> f32 {
+    1.0 - 2.0 / ((2.0 * u).exp() + 1.0)
+}
+
+struct Gelu;
+
+impl CustomOp1 for Gelu {
+    fn name(&self) -> &'static str {
+        "fused-gelu"
+    }
+
+    fn cpu_fwd(&self, storage: &CpuStorage, layout: &Layout) -> Result<(CpuStorage, Shape)> {
+        let op = CustomOp1::name(self);
+        let (x, _) = rows(f32_storage(storage, op)?, layout, op)?;
+        let mut y = vec![0f32; x.len()];
+        y.par_chunks_mut(4096).zip(x.par_chunks(4096)).for_each(|(y, x)| {
+            for (y, &v) in y.iter_mut().zip(x) {
+                *y = 0.5 * v * (1.0 + tanh(SQRT_TWO_OVER_PI * v * (1.0 + 0.044715 * v * v)));
+            }
+        });
+        Ok((CpuStorage::F32(y), layout.shape().clone()))
+    }
+
+    fn bwd(&self, arg: &Tensor, _res: &Tensor, grad_res: &Tensor) -> Result<Option<Tensor>> {
+        Ok(Some(arg.apply_op2_no_bwd(&grad_res.contiguous()?, &GeluBackward)?))
+    }
+}
+
+/// `g * gelu'(x)`: with `u = sqrt(2/pi) (x + 0.044715 x^3)` and `t = tanh(u)`,
+/// `gelu'(x) = 0.5 (1 + t) + 0.5 x (1 - t^2) sqrt(2/pi) (1 + 3 * 0.044715 x^2)`.
+struct GeluBackward;
+
+impl CustomOp2 for GeluBackward {
+    fn name(&self) -> &'static str {
+        "fused-gelu-backward"
+    }
+
+    fn cpu_fwd(
+        &self,
+        x: &CpuStorage,
+        x_layout: &Layout,
+        g: &CpuStorage,
+        g_layout: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let op = CustomOp2::name(self);
+        let (x, _) = rows(f32_storage(x, op)?, x_layout, op)?;
+        let (g, _) = rows(f32_storage(g, op)?, g_layout, op)?;
+        if x.len() != g.len() {
+            candle_core::bail!("{op}: {} inputs against {} gradients", x.len(), g.len())
+        }
+        let mut dx = vec![0f32; x.len()];
+        dx.par_chunks_mut(4096).zip(x.par_chunks(4096).zip(g.par_chunks(4096))).for_each(
+            |(dx, (x, g))| {
+                for ((dx, &v), &g) in dx.iter_mut().zip(x).zip(g) {
+                    let t = tanh(SQRT_TWO_OVER_PI * v * (1.0 + 0.044715 * v * v));
+                    let du = SQRT_TWO_OVER_PI * (1.0 + 3.0 * 0.044715 * v * v);
+                    *dx = g * (0.5 * (1.0 + t) + 0.5 * v * (1.0 - t * t) * du);
+                }
+            },
+        );
+        Ok((CpuStorage::F32(dx), x_layout.shape().clone()))
+    }
+}
+
+/// A dense layer `y = x W^T + b` on `x` [..., in], with candle-nn's layout ([out, in]), names
+/// (`weight`, `bias`) and initialisation, whose products (forward, and both gradients in the
+/// backward) run in [`crate::blas::matmul`] on the CPU in f32; elsewhere, candle's matmul.
+#[derive(Debug, Clone)]
+pub struct Linear {
+    weight: Tensor,
+    bias: Option<Tensor>,
+}
+
+/// A [`Linear`] from `in_dim` to `out_dim` under `vb`, initialised as `candle_nn::linear`.
+pub fn linear(in_dim: usize, out_dim: usize, vb: VarBuilder<'_>) -> Result<Linear> {
+    let weight =
+        vb.get_with_hints((out_dim, in_dim), "weight", candle_nn::init::DEFAULT_KAIMING_NORMAL)?;
+    let bound = 1.0 / (in_dim as f64).sqrt();
+    let bias = vb.get_with_hints(out_dim, "bias", Init::Uniform { lo: -bound, up: bound })?;
+    Ok(Linear { weight, bias: Some(bias) })
+}
+
+impl Linear {
+    pub fn weight(&self) -> &Tensor {
+        &self.weight
+    }
+}
+
+impl Module for Linear {
+    fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        let dims = x.dims().to_vec();
+        let Some((&in_dim, lead)) = dims.split_last() else {
+            candle_core::bail!("linear: a scalar input")
+        };
+        let x2 = x.reshape((x.elem_count() / in_dim.max(1), in_dim))?;
+        let fused =
+            x.device().is_cpu() && x.dtype() == DType::F32 && self.weight.dtype() == DType::F32;
+        let y = if fused {
+            x2.contiguous()?.apply_op2(&self.weight, Product { ta: false, tb: true })?
+        } else {
+            x2.matmul(&self.weight.t()?)?
+        };
+        let y = match &self.bias {
+            Some(b) => y.broadcast_add(b)?,
+            None => y,
+        };
+        let mut out = lead.to_vec();
+        out.push(self.weight.dim(0)?);
+        y.reshape(out)
+    }
+}
+
+/// `op(a) op(b)` of two row-major matrices, `op` a transpose where the flag says so. Only the
+/// layer's own product (`x W^T`) has a backward; its gradients are products without one.
+#[derive(Debug, Clone, Copy)]
+struct Product {
+    ta: bool,
+    tb: bool,
+}
+
+impl CustomOp2 for Product {
+    fn name(&self) -> &'static str {
+        "blas-product"
+    }
+
+    fn cpu_fwd(
+        &self,
+        a: &CpuStorage,
+        a_layout: &Layout,
+        b: &CpuStorage,
+        b_layout: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let op = CustomOp2::name(self);
+        let (a, _) = rows(f32_storage(a, op)?, a_layout, op)?;
+        let (b, _) = rows(f32_storage(b, op)?, b_layout, op)?;
+        let ((ra, ca), (rb, cb)) = (a_layout.shape().dims2()?, b_layout.shape().dims2()?);
+        // op(a) is m x k and op(b) k x n, as row-major views of the stored matrices.
+        let (m, k, a_strides) = if self.ta { (ca, ra, (1, ca)) } else { (ra, ca, (ca, 1)) };
+        let (k2, n, b_strides) = if self.tb { (cb, rb, (1, cb)) } else { (rb, cb, (cb, 1)) };
+        if k != k2 {
+            candle_core::bail!("{op}: inner sizes {k} and {k2} differ")
+        }
+        let mut dst = vec![0f32; m * n];
+        if m > 0 && n > 0 && k > 0 {
+            crate::blas::matmul(
+                crate::blas::MatmulKernel::default(),
+                m,
+                n,
+                k,
+                &mut dst,
+                false,
+                a,
+                a_strides,
+                b,
+                b_strides,
+                crate::blas::threads(),
+            );
+        }
+        Ok((CpuStorage::F32(dst), Shape::from((m, n))))
+    }
+
+    fn bwd(
+        &self,
+        a: &Tensor,
+        b: &Tensor,
+        _res: &Tensor,
+        grad: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>)> {
+        if self.ta || !self.tb {
+            candle_core::bail!("blas-product: only x W^T has a backward")
+        }
+        let grad = grad.contiguous()?;
+        // y = x W^T: dx = g W, dW = g^T x.
+        let dx = grad.apply_op2_no_bwd(&b.contiguous()?, &Product { ta: false, tb: false })?;
+        let dw = grad.apply_op2_no_bwd(&a.contiguous()?, &Product { ta: true, tb: false })?;
+        Ok((Some(dx), Some(dw)))
+    }
+}
+
+/// `a.matmul(b)` for [..., m, k] x [..., k, n] with the same batch dimensions (the attention's
+/// products), each matrix of the batch in [`crate::blas::matmul`] on one thread, the batch
+/// spread over candle's threads; the backward's two products likewise. Elsewhere (another
+/// device or dtype, rank 2, broadcast batches), candle's matmul.
+pub fn batched_matmul(a: &Tensor, b: &Tensor) -> Result<Tensor> {
+    let (ad, bd) = (a.dims(), b.dims());
+    let fused = a.device().is_cpu()
+        && a.dtype() == DType::F32
+        && b.dtype() == DType::F32
+        && ad.len() >= 3
+        && ad.len() == bd.len()
+        && ad[..ad.len() - 2] == bd[..bd.len() - 2];
+    if !fused {
+        return a.matmul(b);
+    }
+    a.apply_op2(b, BatchedProduct)
+}
+
+/// The strides of a [..., r, c] layout as (batch stride, row stride, column stride), where the
+/// batch dimensions flatten into one; `None` where they do not.
+fn batch_strides(layout: &Layout) -> Option<(usize, usize, usize)> {
+    let (dims, strides) = (layout.dims(), layout.stride());
+    let r = dims.len();
+    let batch = &dims[..r - 2];
+    for i in 0..batch.len().saturating_sub(1) {
+        if batch[i + 1] > 1 && strides[i] != strides[i + 1] * batch[i + 1] {
+            return None;
+        }
+    }
+    let bs = if batch.is_empty() { 0 } else { strides[batch.len() - 1] };
+    Some((bs, strides[r - 2], strides[r - 1]))
+}
+
+struct BatchedProduct;
+
+impl CustomOp2 for BatchedProduct {
+    fn name(&self) -> &'static str {
+        "blas-batched-product"
+    }
+
+    fn cpu_fwd(
+        &self,
+        a: &CpuStorage,
+        a_layout: &Layout,
+        b: &CpuStorage,
+        b_layout: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let op = CustomOp2::name(self);
+        let (a, b) = (f32_storage(a, op)?, f32_storage(b, op)?);
+        let (ad, bd) = (a_layout.dims(), b_layout.dims());
+        let r = ad.len();
+        let (m, k, k2, n) = (ad[r - 2], ad[r - 1], bd[r - 2], bd[r - 1]);
+        if k != k2 {
+            candle_core::bail!("{op}: inner sizes {k} and {k2} differ")
+        }
+        let (Some((abs, ars, acs)), Some((bbs, brs, bcs))) =
+            (batch_strides(a_layout), batch_strides(b_layout))
+        else {
+            candle_core::bail!("{op}: batch dimensions that do not flatten")
+        };
+        let batch: usize = ad[..r - 2].iter().product();
+        let (ao, bo) = (a_layout.start_offset(), b_layout.start_offset());
+        let mut dst = vec![0f32; batch * m * n];
+        if m * n > 0 && k > 0 {
+            dst.par_chunks_mut(m * n).enumerate().for_each(|(i, c)| {
+                crate::blas::matmul(
+                    crate::blas::MatmulKernel::default(),
+                    m,
+                    n,
+                    k,
+                    c,
+                    false,
+                    &a[ao + i * abs..],
+                    (ars, acs),
+                    &b[bo + i * bbs..],
+                    (brs, bcs),
+                    1,
+                );
+            });
+        }
+        let mut shape = ad[..r - 2].to_vec();
+        shape.extend([m, n]);
+        Ok((CpuStorage::F32(dst), Shape::from(shape)))
+    }
+
+    fn bwd(
+        &self,
+        a: &Tensor,
+        b: &Tensor,
+        _res: &Tensor,
+        grad: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>)> {
+        let r = a.rank();
+        // c = a b: da = g b^T, db = a^T g.
+        let da = grad.apply_op2_no_bwd(&b.transpose(r - 2, r - 1)?, &BatchedProduct)?;
+        let db = a.transpose(r - 2, r - 1)?.apply_op2_no_bwd(grad, &BatchedProduct)?;
+        Ok((Some(da), Some(db)))
+    }
+}
+
+/// `softmax(x + bias)` over the last dimension of attention logits `x` [B, H, Q, N], with an
+/// additive per-key `bias` of [N] or [B, N] that takes no gradient (the policy's history decay
+/// and padding mask). On the CPU in f32 the add is fused into the softmax, so the 150 MB
+/// logits pass through one graph node instead of two; elsewhere, the composed form.
+pub fn softmax_with_key_bias(x: &Tensor, bias: &Tensor) -> Result<Tensor> {
+    let (b, _, _, n) = x.dims4()?;
+    let rows = if bias.rank() == 1 { 1 } else { bias.dim(0)? };
+    if bias.elem_count() != rows * n || (rows != 1 && rows != b) {
+        candle_core::bail!("key bias {:?} does not fit logits {:?}", bias.dims(), x.dims())
+    }
+    if x.device().is_cpu() && x.dtype() == DType::F32 && bias.dtype() == DType::F32 {
+        x.contiguous()?.apply_op2(&bias.detach().contiguous()?, FusedSoftmax { key_bias: true })
+    } else {
+        softmax_last_dim(&x.broadcast_add(&bias.reshape((rows, 1, 1, n))?)?)
+    }
+}
+
+/// Rows of the last dimension of a contiguous layout, or an error naming the op.
+fn rows<'a>(s: &'a [f32], layout: &Layout, op: &str) -> Result<(&'a [f32], usize)> {
+    let Some((o1, o2)) = layout.contiguous_offsets() else {
+        candle_core::bail!("{op}: the input must be contiguous")
+    };
+    Ok((&s[o1..o2], layout.dims().last().copied().unwrap_or(1).max(1)))
+}
+
+fn f32_storage<'a>(s: &'a CpuStorage, op: &str) -> Result<&'a [f32]> {
+    match s {
+        CpuStorage::F32(v) => Ok(v),
+        _ => candle_core::bail!("{op}: f32 only"),
+    }
+}
+
+/// The fused softmax, optionally of `x + bias` with one bias row per batch element.
+struct FusedSoftmax {
+    key_bias: bool,
+}
+
+impl FusedSoftmax {
+    /// Softmax of every row of `src` (width `d`), plus `bias` row `r / rows_per_bias` if any.
+    fn rows(src: &[f32], d: usize, bias: Option<(&[f32], usize)>) -> Vec<f32> {
+        let mut dst = vec![0f32; src.len()];
+        dst.par_chunks_mut(d).zip(src.par_chunks(d)).enumerate().for_each(|(r, (y, x))| {
+            let b = bias.map(|(b, per)| &b[(r / per) * d..(r / per + 1) * d]);
+            for (i, y) in y.iter_mut().enumerate() {
+                *y = x[i] + b.map_or(0.0, |b| b[i]);
+            }
+            let max = y.iter().copied().fold(f32::NEG_INFINITY, f32::max);
+            let mut sum = 0f32;
+            for y in y.iter_mut() {
+                *y = (*y - max).exp();
+                sum += *y;
+            }
+            for y in y.iter_mut() {
+                *y /= sum;
+            }
+        });
+        dst
+    }
+}
+
+impl CustomOp1 for FusedSoftmax {
+    fn name(&self) -> &'static str {
+        "fused-softmax-last-dim"
+    }
+
+    fn cpu_fwd(&self, storage: &CpuStorage, layout: &Layout) -> Result<(CpuStorage, Shape)> {
+        let op = CustomOp1::name(self);
+        let (src, d) = rows(f32_storage(storage, op)?, layout, op)?;
+        Ok((CpuStorage::F32(Self::rows(src, d, None)), layout.shape().clone()))
+    }
+
+    fn bwd(&self, _arg: &Tensor, res: &Tensor, grad_res: &Tensor) -> Result<Option<Tensor>> {
+        Ok(Some(res.apply_op2_no_bwd(&grad_res.contiguous()?, &FusedSoftmaxBackward)?))
+    }
+}
+
+impl CustomOp2 for FusedSoftmax {
+    fn name(&self) -> &'static str {
+        "fused-softmax-with-key-bias"
+    }
+
+    fn cpu_fwd(
+        &self,
+        x: &CpuStorage,
+        x_layout: &Layout,
+        bias: &CpuStorage,
+        bias_layout: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        debug_assert!(self.key_bias);
+        let op = CustomOp2::name(self);
+        let (src, d) = rows(f32_storage(x, op)?, x_layout, op)?;
+        let (bias, _) = rows(f32_storage(bias, op)?, bias_layout, op)?;
+        // One bias row for every batch element: rows of x per bias row.
+        let per = src.len() / d / (bias.len() / d).max(1);
+        Ok((CpuStorage::F32(Self::rows(src, d, Some((bias, per)))), x_layout.shape().clone()))
+    }
+
+    fn bwd(
+        &self,
+        _x: &Tensor,
+        _bias: &Tensor,
+        res: &Tensor,
+        grad_res: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>)> {
+        let dx = res.apply_op2_no_bwd(&grad_res.contiguous()?, &FusedSoftmaxBackward)?;
+        Ok((Some(dx), None))
+    }
+}
+
+/// `dx = y (g - sum(g y))` per row, from the softmax's output `y` and its gradient `g`.
+struct FusedSoftmaxBackward;
+
+impl CustomOp2 for FusedSoftmaxBackward {
+    fn name(&self) -> &'static str {
+        "fused-softmax-last-dim-backward"
+    }
+
+    fn cpu_fwd(
+        &self,
+        y: &CpuStorage,
+        y_layout: &Layout,
+        g: &CpuStorage,
+        g_layout: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let (y, d) = rows(f32_storage(y, self.name())?, y_layout, self.name())?;
+        let (g, _) = rows(f32_storage(g, self.name())?, g_layout, self.name())?;
+        if y.len() != g.len() {
+            candle_core::bail!("{}: {} values against {} gradients", self.name(), y.len(), g.len())
+        }
+        let mut dx = vec![0f32; y.len()];
+        dx.par_chunks_mut(d).zip(y.par_chunks(d).zip(g.par_chunks(d))).for_each(|(dx, (y, g))| {
+            let dot: f32 = y.iter().zip(g).map(|(y, g)| y * g).sum();
+            for ((dx, y), g) in dx.iter_mut().zip(y).zip(g) {
+                *dx = y * (g - dot);
+            }
+        });
+        Ok((CpuStorage::F32(dx), y_layout.shape().clone()))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use candle_core::{DType, Device, Var};
+    use candle_nn::VarMap;
+
+    fn input() -> Var {
+        let v: Vec<f32> = (0..2 * 3 * 8).map(|i| ((i * 37) % 23) as f32 / 7.0 - 1.5).collect();
+        Var::from_vec(v, (2, 3, 8), &Device::Cpu).unwrap()
+    }
+
+    fn max_diff(a: &Tensor, b: &Tensor) -> f32 {
+        (a - b).unwrap().abs().unwrap().flatten_all().unwrap().max(0).unwrap().to_scalar().unwrap()
+    }
+
+    /// The fused softmax's gradient is the composed softmax's.
+    #[test]
+    fn fused_softmax_backward_matches_the_composed_one() {
+        let x = input();
+        let w = Tensor::arange(0f32, 48.0, &Device::Cpu).unwrap().reshape((2, 3, 8)).unwrap();
+        let loss = |y: Tensor| (y * &w).unwrap().sqr().unwrap().sum_all().unwrap();
+        let g_fused = loss(softmax_last_dim(&x).unwrap()).backward().unwrap();
+        let g_plain = loss(candle_nn::ops::softmax(&x, D::Minus1).unwrap()).backward().unwrap();
+        let (a, b) = (g_fused.get(x.as_tensor()).unwrap(), g_plain.get(x.as_tensor()).unwrap());
+        assert!(max_diff(a, b) < 1e-4, "{}", max_diff(a, b));
+        // A non-contiguous input goes through a copy first.
+        let t = x.as_tensor().transpose(1, 2).unwrap();
+        let d = max_diff(
+            &softmax_last_dim(&t).unwrap(),
+            &candle_nn::ops::softmax(&t, D::Minus1).unwrap(),
+        );
+        assert!(d < 1e-6, "{d}");
+    }
+
+    /// The fused bias add equals the composed one, forward and backward, for one bias row and
+    /// for one per batch element.
+    #[test]
+    fn fused_key_bias_matches_the_composed_softmax() {
+        let v: Vec<f32> = (0..2 * 2 * 3 * 5).map(|i| ((i * 13) % 17) as f32 / 5.0 - 1.5).collect();
+        let x = Var::from_vec(v, (2, 2, 3, 5), &Device::Cpu).unwrap();
+        let w = Tensor::arange(0f32, 60.0, &Device::Cpu).unwrap().reshape((2, 2, 3, 5)).unwrap();
+        let loss = |y: Tensor| (y * &w).unwrap().sqr().unwrap().sum_all().unwrap();
+        let one = Tensor::new(&[0.5f32, -1.0, 2.0, 0.0, -1e9], &Device::Cpu).unwrap();
+        let per = Tensor::new(
+            &[[0.5f32, -1.0, 2.0, 0.0, -1e9], [1.0, 1.0, -3.0, 0.2, 0.1]],
+            &Device::Cpu,
+        )
+        .unwrap();
+        for bias in [one, per] {
+            let rows = if bias.rank() == 1 { 1 } else { 2 };
+            let fused = softmax_with_key_bias(&x, &bias).unwrap();
+            let plain = candle_nn::ops::softmax(
+                &x.broadcast_add(&bias.reshape((rows, 1, 1, 5)).unwrap()).unwrap(),
+                D::Minus1,
+            )
+            .unwrap();
+            assert!(max_diff(&fused, &plain) < 1e-6);
+            let (gf, gp) = (loss(fused).backward().unwrap(), loss(plain).backward().unwrap());
+            let d = max_diff(gf.get(x.as_tensor()).unwrap(), gp.get(x.as_tensor()).unwrap());
+            assert!(d < 1e-3, "{d}");
+        }
+    }
+
+    /// The batched BLAS product is candle's matmul, forward and both gradients, also on a
+    /// transposed view.
+    #[test]
+    fn batched_product_matches_candle() {
+        let av: Vec<f32> = (0..2 * 3 * 4 * 5).map(|i| ((i * 7) % 11) as f32 / 3.0 - 1.0).collect();
+        let bv: Vec<f32> = (0..2 * 3 * 6 * 5).map(|i| ((i * 5) % 13) as f32 / 4.0 - 1.0).collect();
+        let a = Var::from_vec(av, (2, 3, 4, 5), &Device::Cpu).unwrap();
+        let b = Var::from_vec(bv, (2, 3, 6, 5), &Device::Cpu).unwrap();
+        let bt = b.as_tensor().t().unwrap(); // [2, 3, 5, 6], strided
+        let w = Tensor::arange(0f32, 144.0, &Device::Cpu).unwrap().reshape((2, 3, 4, 6)).unwrap();
+        let (ya, yb) = (batched_matmul(&a, &bt).unwrap(), a.as_tensor().matmul(&bt).unwrap());
+        assert!(max_diff(&ya, &yb) < 1e-5);
+        let ga = (ya * &w).unwrap().sum_all().unwrap().backward().unwrap();
+        let gb = (yb * &w).unwrap().sum_all().unwrap().backward().unwrap();
+        for t in [a.as_tensor(), b.as_tensor()] {
+            let d = max_diff(ga.get(t).unwrap(), gb.get(t).unwrap());
+            assert!(d < 1e-3, "{d}");
+        }
+    }
+
+    /// The fused GELU is candle's, forward and backward.
+    #[test]
+    fn fused_gelu_matches_candle() {
+        let x = input();
+        let w = Tensor::arange(0f32, 48.0, &Device::Cpu).unwrap().reshape((2, 3, 8)).unwrap();
+        let (a, b) = (gelu(&x).unwrap(), x.as_tensor().gelu().unwrap());
+        assert!(max_diff(&a, &b) < 1e-6, "{}", max_diff(&a, &b));
+        let ga = (a * &w).unwrap().sum_all().unwrap().backward().unwrap();
+        let gb = (b * &w).unwrap().sum_all().unwrap().backward().unwrap();
+        let d = max_diff(ga.get(x.as_tensor()).unwrap(), gb.get(x.as_tensor()).unwrap());
+        assert!(d < 1e-4, "{d}");
+    }
+
+    /// The BLAS layer computes candle-nn's Linear, forward and both gradients.
+    #[test]
+    fn blas_linear_matches_candle_nn() {
+        let vm = VarMap::new();
+        let vb = VarBuilder::from_varmap(&vm, DType::F32, &Device::Cpu);
+        let ours = linear(8, 5, vb.pp("fc")).unwrap();
+        let theirs = candle_nn::Linear::new(ours.weight.clone(), ours.bias.clone());
+        let x = input();
+        let w = Tensor::arange(0f32, 30.0, &Device::Cpu).unwrap().reshape((2, 3, 5)).unwrap();
+        let (ya, yb) = (ours.forward(&x).unwrap(), theirs.forward(&x).unwrap());
+        assert_eq!(ya.dims(), &[2, 3, 5]);
+        assert!(max_diff(&ya, &yb) < 1e-5);
+        let ga = (ya * &w).unwrap().sum_all().unwrap().backward().unwrap();
+        let gb = (yb * &w).unwrap().sum_all().unwrap().backward().unwrap();
+        for t in [x.as_tensor(), &ours.weight, ours.bias.as_ref().unwrap()] {
+            let d = max_diff(ga.get(t).unwrap(), gb.get(t).unwrap());
+            assert!(d < 1e-4, "{d}");
+        }
+    }
+
+    /// The same numbers as candle-nn's fused kernels, and a gradient where those give none.
+    #[test]
+    fn match_candle_nn_and_carry_gradients() {
+        let vm = VarMap::new();
+        let vb = VarBuilder::from_varmap(&vm, DType::F32, &Device::Cpu);
+        let ours = layer_norm(8, 1e-5, vb.pp("ln")).unwrap();
+        let theirs = candle_nn::layer_norm(8, 1e-5, vb.pp("ln")).unwrap();
+        let ours_rms = rms_norm(8, 1e-6, vb.pp("rms")).unwrap();
+        let theirs_rms = candle_nn::rms_norm(8, 1e-6, vb.pp("rms")).unwrap();
+        let x = input();
+        let pairs = [
+            (ours.forward(&x).unwrap(), theirs.forward(&x).unwrap()),
+            (ours_rms.forward(&x).unwrap(), theirs_rms.forward(&x).unwrap()),
+            (softmax_last_dim(&x).unwrap(), candle_nn::ops::softmax_last_dim(&x).unwrap()),
+        ];
+        let weights = Tensor::arange(0f32, 48.0, &Device::Cpu).unwrap().reshape((2, 3, 8)).unwrap();
+        for (i, (a, b)) in pairs.iter().enumerate() {
+            assert!(max_diff(a, b) < 1e-5, "op {i}: {}", max_diff(a, b));
+            // A weighted sum, so the gradient of a normalised row is not identically zero.
+            let ga = (a * &weights).unwrap().sum_all().unwrap().backward().unwrap();
+            let g = ga.get(x.as_tensor()).expect("ours passes a gradient to its input");
+            assert!(g.abs().unwrap().sum_all().unwrap().to_scalar::<f32>().unwrap() > 1e-3);
+            let gb = (b * &weights).unwrap().sum_all().unwrap().backward().unwrap();
+            assert!(gb.get(x.as_tensor()).is_none(), "candle-nn's fused op {i} now has a backward");
+        }
+    }
+}
