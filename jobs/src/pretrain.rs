@@ -658,12 +658,12 @@ pub fn batch_loss(
         FrameRef::Current(i) => *i,
         FrameRef::HistoryOnly(i) => nc + *i,
     };
-    let enc = cur_enc;
     let genc = policy.encode_frames(goals)?;
     let d = pc.d_model;
     let idx = |v: Vec<u32>| Tensor::from_vec(v.clone(), v.len(), dev);
     let b = samples.len();
-    let current = enc.index_select(&idx(samples.iter().map(|s| s.current as u32).collect())?, 0)?;
+    let current =
+        cur_enc.index_select(&idx(samples.iter().map(|s| s.current as u32).collect())?, 0)?;
     let goal = genc.index_select(&idx(samples.iter().map(|s| s.goal as u32).collect())?, 0)?;
     let hmax = samples.iter().map(|s| s.history.len()).max().unwrap_or(0);
     let history = if hmax == 0 {

@@ -286,13 +286,9 @@ impl candle_core::CustomOp1 for PatchInputs {
         layout: &candle_core::Layout,
     ) -> Result<(candle_core::CpuStorage, candle_core::Shape)> {
         use rayon::prelude::*;
-        let candle_core::CpuStorage::F32(px) = storage else {
-            candle_core::bail!("patch-inputs: f32 frames only")
-        };
-        let Some((o1, o2)) = layout.contiguous_offsets() else {
-            candle_core::bail!("patch-inputs: contiguous frames only")
-        };
-        let px = &px[o1..o2];
+        let op = candle_core::CustomOp1::name(self);
+        let (px, _) =
+            crate::trainable::rows(crate::trainable::f32_storage(storage, op)?, layout, op)?;
         let (b, c, h, w) = layout.shape().dims4()?;
         let (g, ph, pw) = (self.grid, self.ph, self.pw);
         let patch = c * ph * pw;

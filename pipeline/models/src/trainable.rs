@@ -73,7 +73,7 @@ impl Module for RmsNorm {
 /// attention is its largest tensor (150 MB a pretraining step). Elsewhere, the composed form.
 pub fn softmax_last_dim(x: &Tensor) -> Result<Tensor> {
     if x.device().is_cpu() && x.dtype() == DType::F32 && x.rank() > 0 {
-        x.contiguous()?.apply_op1(FusedSoftmax { key_bias: false })
+        x.contiguous()?.apply_op1(FusedSoftmax)
     } else {
         candle_nn::ops::softmax(x, D::Minus1)
     }
@@ -174,12 +174,6 @@ pub fn linear(in_dim: usize, out_dim: usize, vb: VarBuilder<'_>) -> Result<Linea
     let bound = 1.0 / (in_dim as f64).sqrt();
     let bias = vb.get_with_hints(out_dim, "bias", Init::Uniform { lo: -bound, up: bound })?;
     Ok(Linear { weight, bias: Some(bias) })
-}
-
-impl Linear {
-    pub fn weight(&self) -> &Tensor {
-        &self.weight
-    }
 }
 
 impl Module for Linear {
@@ -384,31 +378,30 @@ pub fn softmax_with_key_bias(x: &Tensor, bias: &Tensor) -> Result<Tensor> {
         candle_core::bail!("key bias {:?} does not fit logits {:?}", bias.dims(), x.dims())
     }
     if x.device().is_cpu() && x.dtype() == DType::F32 && bias.dtype() == DType::F32 {
-        x.contiguous()?.apply_op2(&bias.detach().contiguous()?, FusedSoftmax { key_bias: true })
+        x.contiguous()?.apply_op2(&bias.detach().contiguous()?, FusedSoftmax)
     } else {
         softmax_last_dim(&x.broadcast_add(&bias.reshape((rows, 1, 1, n))?)?)
     }
 }
 
 /// Rows of the last dimension of a contiguous layout, or an error naming the op.
-fn rows<'a>(s: &'a [f32], layout: &Layout, op: &str) -> Result<(&'a [f32], usize)> {
+pub(crate) fn rows<'a>(s: &'a [f32], layout: &Layout, op: &str) -> Result<(&'a [f32], usize)> {
     let Some((o1, o2)) = layout.contiguous_offsets() else {
         candle_core::bail!("{op}: the input must be contiguous")
     };
     Ok((&s[o1..o2], layout.dims().last().copied().unwrap_or(1).max(1)))
 }
 
-fn f32_storage<'a>(s: &'a CpuStorage, op: &str) -> Result<&'a [f32]> {
+pub(crate) fn f32_storage<'a>(s: &'a CpuStorage, op: &str) -> Result<&'a [f32]> {
     match s {
         CpuStorage::F32(v) => Ok(v),
         _ => candle_core::bail!("{op}: f32 only"),
     }
 }
 
-/// The fused softmax, optionally of `x + bias` with one bias row per batch element.
-struct FusedSoftmax {
-    key_bias: bool,
-}
+/// The fused softmax: of `x` as a `CustomOp1`, of `x + bias` (one bias row per batch
+/// element) as a `CustomOp2`.
+struct FusedSoftmax;
 
 impl FusedSoftmax {
     /// Softmax of every row of `src` (width `d`), plus `bias` row `r / rows_per_bias` if any.
@@ -461,7 +454,6 @@ impl CustomOp2 for FusedSoftmax {
         bias: &CpuStorage,
         bias_layout: &Layout,
     ) -> Result<(CpuStorage, Shape)> {
-        debug_assert!(self.key_bias);
         let op = CustomOp2::name(self);
         let (src, d) = rows(f32_storage(x, op)?, x_layout, op)?;
         let (bias, _) = rows(f32_storage(bias, op)?, bias_layout, op)?;
