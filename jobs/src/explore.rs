@@ -266,7 +266,14 @@ impl ExploreJob<'_> {
                     ([vp.x, vp.y, vp.yaw], ("exploration".to_string(), id, None, None))
                 }
                 Some(ins) => {
-                    let g = retriever.choose(&ins.text, &snapshot, now, &mut rng).await?;
+                    // Without cross-episode memory the episode's memory is empty when its
+                    // goal is chosen, so grounding falls back to the gallery.
+                    let grounding = if cfg.memory.clear_each_episode {
+                        &MemorySnapshot { version: snapshot.version, entries: Vec::new() }
+                    } else {
+                        &snapshot
+                    };
+                    let g = retriever.choose(&ins.text, grounding, now, &mut rng).await?;
                     let pose = match g.source {
                         GoalSource::Memory => {
                             summary.memory_goals += 1;

@@ -22,11 +22,15 @@ pub struct GoalConfig {
     pub min_confidence: f32,
     /// Memory size at which the sparse-memory fallback stops: `max(0, 1 - |M| / this)`.
     pub sparse_memory_size: f32,
+    /// `Some(k)`: the VLM chooses among the `k` entries whose caption embeddings are nearest
+    /// to the instruction's text embedding, not among the whole memory (the ReMEmbR-style
+    /// baseline's retrieval). `None`: the whole memory (ours).
+    pub caption_top_k: Option<usize>,
 }
 
 impl Default for GoalConfig {
     fn default() -> Self {
-        Self { min_confidence: 0.6, sparse_memory_size: 20.0 }
+        Self { min_confidence: 0.6, sparse_memory_size: 20.0, caption_top_k: None }
     }
 }
 
@@ -148,9 +152,24 @@ impl HybridGoalRetriever<'_> {
                 .gallery_goal(instruction, memory, None, None, FallbackReason::SparseMemory)
                 .await;
         }
-        let sel = self.vlm.select(instruction, &memory.choices(), now_micros).await?;
-        let entry = memory.entries.get(sel.index).ok_or_else(|| {
-            JobError::Config(format!("the VLM chose entry {} of a memory of {n}", sel.index))
+        let candidates = match self.config.caption_top_k {
+            Some(k) => self.caption_top_k(instruction, memory, k)?,
+            None => (0..n).collect(),
+        };
+        let choices: Vec<MemoryChoice> = candidates
+            .iter()
+            .map(|&i| {
+                let e = &memory.entries[i];
+                MemoryChoice { caption: e.caption.clone(), timestamp_micros: e.timestamp.0 }
+            })
+            .collect();
+        let sel = self.vlm.select(instruction, &choices, now_micros).await?;
+        let entry = candidates.get(sel.index).map(|&i| &memory.entries[i]).ok_or_else(|| {
+            JobError::Config(format!(
+                "the VLM chose entry {} of {} offered",
+                sel.index,
+                candidates.len()
+            ))
         })?;
         if sel.confidence < self.config.min_confidence {
             return self
@@ -181,6 +200,28 @@ impl HybridGoalRetriever<'_> {
             image: entry.image.clone(),
             image_format: entry.image_format.clone(),
         })
+    }
+
+    /// Indices of the `k` entries whose caption embedding is nearest the instruction's text
+    /// embedding, nearest first (ties by entry id, so the order is the content's).
+    fn caption_top_k(
+        &self,
+        instruction: &str,
+        memory: &MemorySnapshot,
+        k: usize,
+    ) -> Result<Vec<usize>, JobError> {
+        let q = self.embedder.embed_texts(&[instruction])?.remove(0);
+        let mut scored: Vec<(f32, usize)> = memory
+            .entries
+            .iter()
+            .enumerate()
+            .map(|(i, e)| (e.caption_embedding.0.iter().zip(&q).map(|(a, b)| a * b).sum(), i))
+            .collect();
+        scored.sort_by(|a, b| {
+            b.0.total_cmp(&a.0)
+                .then_with(|| memory.entries[a.1].entry_id.cmp(&memory.entries[b.1].entry_id))
+        });
+        Ok(scored.into_iter().take(k.max(1)).map(|(_, i)| i).collect())
     }
 
     async fn gallery_goal(

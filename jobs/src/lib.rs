@@ -23,6 +23,7 @@ pub mod memory_bench;
 pub mod memory_sheet;
 pub mod nav_eval;
 pub mod optim;
+pub mod paper_suite;
 pub mod policy_eval;
 pub mod pretrain;
 pub mod pretrain_data;

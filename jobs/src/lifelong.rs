@@ -45,6 +45,13 @@ use crate::nav_eval::NavScore;
 pub struct LifelongConfig {
     /// The explorer's run id; the optimiser's checkpoints are run `<run_id>-optimiser`.
     pub run_id: String,
+    /// The `method` column of the run's held-out `evaluations` rows (`bench-paper` names
+    /// its methods and ablations here).
+    pub method: String,
+    /// `false` runs the explorer alone: the pretrained policy walks every episode and no
+    /// optimiser trains it (the "no online learning" baseline). Memory, self-instruction and
+    /// rewards run as usual.
+    pub learn: bool,
     pub scene: String,
     /// The root seed.
     pub seed: u64,
@@ -76,6 +83,8 @@ impl Default for LifelongConfig {
     fn default() -> Self {
         Self {
             run_id: "lifelong-S1".into(),
+            method: "lifelong".into(),
+            learn: true,
             scene: "S1".into(),
             seed: 1,
             episodes: 200,
@@ -260,7 +269,7 @@ impl OptimiserJob {
 }
 
 /// One held-out evaluation during a run.
-#[derive(Debug, Clone, PartialEq, Serialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct EvalPoint {
     pub minutes: f64,
     /// Explorer episodes complete at the time.

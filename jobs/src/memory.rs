@@ -36,6 +36,10 @@ pub struct MemoryConfig {
     pub duplicate_threshold: f32,
     /// The "no cross-episode memory" ablation: memory starts empty each episode.
     pub clear_each_episode: bool,
+    /// `false` inserts every candidate, with no duplicate search and no replacement (the
+    /// ReMEmbR-style baseline's memory, with `change_threshold` below 0 so that every sampled
+    /// frame is a candidate).
+    pub dedup: bool,
     /// Use the ANN index for the nearest-entry search when the table has one.
     pub use_index: bool,
     /// Build the ANN index once the memory has this many entries (0: never); exact search
@@ -56,6 +60,7 @@ impl Default for MemoryConfig {
             change_threshold: 0.15,
             duplicate_threshold: 0.7,
             clear_each_episode: false,
+            dedup: true,
             use_index: true,
             index_min_entries: 10_000,
             commit_every: 64,
@@ -410,7 +415,9 @@ impl<'a> MemoryUpdateJob<'a> {
             Item::Candidate(c) => c.clone(),
         };
         let obs = &c.obs;
-        match self.nearest(&c.embedding).await? {
+        // Without dedup (the ReMEmbR-style baseline) every candidate is a new entry.
+        let nearest = if self.cfg.dedup { self.nearest(&c.embedding).await? } else { None };
+        match nearest {
             Some(m) if m.similarity > self.cfg.duplicate_threshold => {
                 if !m.captioned {
                     return Ok(None);

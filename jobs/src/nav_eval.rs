@@ -52,6 +52,9 @@ pub struct HeldOutNavConfig {
     pub max_steps: u32,
     pub goal: GoalConfig,
     pub reward: RewardConfig,
+    /// `false` for the "no cross-episode memory" ablation: an evaluation episode starts with
+    /// an empty memory like any other, so every goal comes from the gallery.
+    pub cross_episode_memory: bool,
 }
 
 impl Default for HeldOutNavConfig {
@@ -64,6 +67,7 @@ impl Default for HeldOutNavConfig {
             max_steps: 300,
             goal: GoalConfig::default(),
             reward: RewardConfig::default(),
+            cross_episode_memory: true,
         }
     }
 }
@@ -84,7 +88,7 @@ pub struct NavOutcome {
 }
 
 /// The scores of one checkpoint.
-#[derive(Debug, Clone, PartialEq, Serialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct NavScore {
     pub checkpoint: String,
     pub episodes: usize,
@@ -148,7 +152,10 @@ impl HeldOutNavJob<'_> {
         let scorer = GroundTruthScorer::new(file.clone(), last_episode, trajectory, now)?;
         let mut sim = Simulator::new(file, SimConfig::default())?;
         sim.set_episode(last_episode)?;
-        let memory = MemorySnapshot::read(lake, None).await?;
+        let mut memory = MemorySnapshot::read(lake, None).await?;
+        if !cfg.cross_episode_memory {
+            memory.entries.clear();
+        }
         let retriever =
             HybridGoalRetriever { lake, vlm: self.vlm, embedder: self.embedder, config: cfg.goal };
         let categories: BTreeMap<String, String> = read_gallery(&default_gallery_dir())?

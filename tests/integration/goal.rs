@@ -131,6 +131,54 @@ async fn hybrid_goal_falls_back_as_the_paper_says() {
         assert_eq!(g.fallback_reason, Some(FallbackReason::LowConfidence));
         assert_eq!((g.confidence, g.memory_choice.as_deref()), (Some(0.5), Some("m-000")));
     }
+
+    // ReMEmbR-style retrieval: the VLM is offered only the 3 entries whose caption embedding
+    // is nearest the instruction's, nearest first (this selector takes the last offered).
+    let q = embedder.embed_texts(&["go to the sink"]).unwrap().remove(0);
+    let mut order: Vec<usize> = (0..20).collect();
+    // Entry i's caption embedding is the unit vector e_i, so its score is q[i].
+    order.sort_by(|&a, &b| q[b].total_cmp(&q[a]).then(a.cmp(&b)));
+    let last = LastOffered;
+    let top3 = HybridGoalRetriever {
+        lake: &lake,
+        vlm: &last,
+        embedder: embedder.as_ref(),
+        config: GoalConfig { caption_top_k: Some(3), ..config },
+    };
+    let g = top3.choose("go to the sink", &memory, 0, &mut rng).await.unwrap();
+    assert_eq!(g.source, GoalSource::Memory);
+    assert_eq!(g.goal_id, format!("m-{:03}", order[2]));
+    let all = HybridGoalRetriever { lake: &lake, vlm: &last, embedder: embedder.as_ref(), config };
+    let g = all.choose("go to the sink", &memory, 0, &mut rng).await.unwrap();
+    assert_eq!(g.goal_id, "m-019", "without top-k every entry is offered, in table order");
+}
+
+/// A selector that takes the last entry it is offered, confidently.
+struct LastOffered;
+
+#[async_trait]
+impl Vlm for LastOffered {
+    fn name(&self) -> &str {
+        "last-offered"
+    }
+    async fn caption(&self, _: &VlmFrame) -> Result<String, ModelError> {
+        Ok("a room".into())
+    }
+    async fn generate_instructions(
+        &self,
+        _: &[String],
+        _: usize,
+    ) -> Result<Vec<VlmInstruction>, ModelError> {
+        Ok(Vec::new())
+    }
+    async fn select(
+        &self,
+        _: &str,
+        choices: &[MemoryChoice],
+        _: i64,
+    ) -> Result<Selection, ModelError> {
+        Ok(Selection { index: choices.len() - 1, confidence: 0.9 })
+    }
 }
 
 #[test]

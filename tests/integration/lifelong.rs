@@ -301,3 +301,55 @@ async fn two_lockstep_runs_with_one_seed_write_the_same_lake_and_a_report() {
     let evals: Vec<EvaluationRow> = rows(lakes[0].to_str().unwrap()).await;
     assert_eq!(evals.len(), 4, "two instructions at the start and at the end");
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn bench_paper_runs_each_method_on_its_own_lake_and_reports_them() {
+    let tmp = tempfile::tempdir().unwrap();
+    let cfg = tmp.path().join("config.json");
+    std::fs::write(&cfg, CONFIG).unwrap();
+    let root = tmp.path().join("paper");
+    let page = tmp.path().join("docs").join("results.md");
+    let suite = || {
+        Command::new(env!("CARGO_BIN_EXE_alldaynav"))
+            .args(["bench-paper", "--scenes", "S1", "--methods", "pretrained,no-bc"])
+            .args(["--episodes", "2", "--lockstep", "--config", cfg.to_str().unwrap()])
+            .args(["--root", root.to_str().unwrap(), "--results", page.to_str().unwrap()])
+            .output()
+            .unwrap()
+    };
+    let o = suite();
+    let said = String::from_utf8_lossy(&o.stdout).to_string();
+    assert!(o.status.success(), "{said}\n{}", String::from_utf8_lossy(&o.stderr));
+    for (method, learns) in [("pretrained", false), ("no-bc", true)] {
+        let lake = root.join("lakes").join(format!("paper-{method}-S1"));
+        let lake = lake.to_str().unwrap();
+        let evals: Vec<EvaluationRow> = rows(lake).await;
+        assert_eq!(evals.len(), 4, "{method}: two instructions at the start and at the end");
+        assert!(evals.iter().all(|e| e.method == method), "{method}");
+        let eps: Vec<EpisodeRow> = rows(lake).await;
+        assert_eq!(eps.len(), 2, "{method}");
+        let checkpoints: Vec<CheckpointRow> = rows(lake).await;
+        let trained = checkpoints.iter().any(|c| c.run_id.ends_with("-optimiser"));
+        assert_eq!(trained, learns, "{method}: optimiser checkpoints");
+        if !learns {
+            assert!(eps.iter().all(|e| e.policy_version == 0));
+        }
+        assert!(
+            root.join("runs").join(format!("paper-{method}-S1")).join("suite_run.json").is_file()
+        );
+    }
+    let md = std::fs::read_to_string(root.join("report.md")).unwrap();
+    assert!(
+        md.contains("| pretrained | baseline |") && md.contains("| no-bc | ablation |"),
+        "{md}"
+    );
+    assert!(md.contains("## Final performance") && md.contains("![S1](curve_S1.png)"), "{md}");
+    let doc = std::fs::read_to_string(&page).unwrap();
+    assert!(doc.contains("![S1](results/curve_S1.png)"));
+    assert!(page.parent().unwrap().join("results").join("curve_S1.png").is_file());
+    // Again: the recorded runs are kept, not run again.
+    let o = suite();
+    let said = String::from_utf8_lossy(&o.stdout).to_string();
+    assert!(o.status.success(), "{said}");
+    assert_eq!(said.matches("done before, kept").count(), 2, "{said}");
+}

@@ -245,6 +245,37 @@ async fn memory_build_over_a_simulator_run() {
     assert_eq!(memories[0], memories[1], "same episodes, same memory, whatever the batch size");
     assert_eq!(decisions[0], decisions[1], "same decisions, whatever the batch size");
 
+    // The ReMEmbR-style memory: every sampled frame a candidate and every candidate an entry.
+    {
+        let lake_dir = tmp.path().join("c");
+        let lake = lake_dir.to_str().unwrap();
+        crate::sim_expert_episodes(lake, "S1", 3, 4);
+        let cfg = tmp.path().join("store-all.json");
+        std::fs::write(&cfg, r#"{"dedup": false, "change_threshold": -1.0}"#).unwrap();
+        let o = alldaynav(&[
+            "--lake",
+            lake,
+            "memory",
+            "build",
+            "--run",
+            "sim-expert",
+            "--config",
+            cfg.to_str().unwrap(),
+        ]);
+        assert!(o.status.success(), "{}", stderr(&o));
+        let lake =
+            alldaynav_lake::Lake::open(lake, alldaynav_lake::LakeOptions::default()).await.unwrap();
+        let scan = alldaynav_lake::Scan::default();
+        let keyframes: Vec<alldaynav_schemas::KeyframeRow> = lake.read(None, &scan).await.unwrap();
+        let events: Vec<alldaynav_schemas::MemoryEventRow> = lake.read(None, &scan).await.unwrap();
+        let memory: Vec<alldaynav_schemas::MemoryRow> = lake.read(None, &scan).await.unwrap();
+        assert_eq!(events.len(), keyframes.len());
+        assert!(events.iter().all(|e| e.kind == "insert" && e.similarity.is_none()));
+        assert_eq!(memory.len(), events.len());
+        assert!(memory.len() > memories[0].len(), "{} vs {}", memory.len(), memories[0].len());
+        assert!(memory.iter().all(|m| !m.caption.is_empty() && m.revision == 0));
+    }
+
     // Replay from the observation log alone, whole and up to an earlier lake version.
     let lake_a = tmp.path().join("a");
     let la = lake_a.to_str().unwrap();

@@ -181,6 +181,12 @@ pub enum Command {
     /// The two processes of `run`, one at a time.
     #[command(subcommand)]
     Loop(crate::run_cmd::LoopCommand),
+    /// The paper's evaluation on our scenes: every method, ablation and baseline as a
+    /// lifelong run per scene (a lake each), scored on the held-out instructions as it runs;
+    /// one report of tables and learning curves generated from the runs.
+    ///
+    /// Example: alldaynav bench-paper --episodes 30 --results docs/results.md
+    BenchPaper(crate::paper_cmd::BenchPaperArgs),
     /// Build the sample lake, run the named queries over it and export it to Parquet.
     ///
     /// Example: alldaynav demo --out out/demo
@@ -422,6 +428,7 @@ pub async fn run(cli: Cli) -> Result<()> {
         Command::Pretrain(args) => crate::policy_cmd::pretrain(args, &uri).await,
         Command::Run(args) => crate::run_cmd::run(args, &uri).await,
         Command::Loop(cmd) => crate::run_cmd::loop_command(cmd, &uri).await,
+        Command::BenchPaper(args) => crate::paper_cmd::bench_paper(args).await,
         Command::Reward(args) => crate::rl_cmd::reward(args, &open(&uri).await?).await,
         Command::Augment { show, out, seed, frames } => augment_show(show, &out, seed, frames),
         Command::Heldout(cmd) => crate::goal_cmd::heldout(cmd).await,

@@ -142,7 +142,8 @@ pub async fn loop_command(cmd: LoopCommand, uri: &str) -> Result<()> {
                         initial: &initial,
                         optimiser_run: &optimiser_run,
                         lake_dir: &dir,
-                        lockstep_update_every: config.lockstep.then_some(config.update_every),
+                        lockstep_update_every: (config.lockstep && config.learn)
+                            .then_some(config.update_every),
                         poll: config.poll(),
                     },
                 ),
@@ -256,10 +257,11 @@ impl Evaluator {
                 max_steps: self.config.explore.max_steps,
                 goal: self.config.explore.goal,
                 reward: self.config.explore.reward.clone(),
+                cross_episode_memory: !self.config.explore.memory.clear_each_episode,
             },
             policy,
             checkpoint,
-            method: "lifelong".into(),
+            method: self.config.method.clone(),
             embedder: self.embedder.as_ref(),
             vlm: self.vlm.as_ref(),
             write: true,
@@ -284,9 +286,49 @@ pub async fn run(args: RunArgs, uri: &str) -> Result<()> {
     config.eval_every_minutes = args.eval_every.unwrap_or(config.eval_every_minutes);
     config.eval_instructions = args.eval_instructions.unwrap_or(config.eval_instructions);
     let config = config.resolved();
+    let out = args.out.clone().unwrap_or_else(|| PathBuf::from("out/run").join(&config.run_id));
+    let r = run_lifelong(&config, uri, &args.embedder, &args.vlm, &out).await?;
+    let (first, last) = (&r.evals[0].score, &r.evals[r.evals.len() - 1].score);
+    println!(
+        "{}: {:.1} min; held-out SR (ground truth) {:.2} -> {:.2}, SR (reward) {:.2} -> {:.2}, SPL {:.3} -> {:.3}, length {:.0} -> {:.0}; lake tagged {}; report {}",
+        config.run_id,
+        r.wall_seconds / 60.0,
+        first.sr_gt,
+        last.sr_gt,
+        first.sr_reward,
+        last.sr_reward,
+        first.spl,
+        last.spl,
+        first.mean_length,
+        last.mean_length,
+        r.tag,
+        out.join("report.md").display()
+    );
+    Ok(())
+}
+
+/// What a lifelong run did: its held-out evaluations (the first before anything ran, the
+/// last at the end), its wall time and the lake tag its data ends at.
+pub struct LifelongOutcome {
+    pub evals: Vec<EvalPoint>,
+    pub wall_seconds: f64,
+    pub tag: String,
+}
+
+/// A lifelong run with a resolved `config` on the lake at `uri`: the explorer and (when the
+/// config learns) the optimiser as child processes, held-out evaluations as it runs, and the
+/// report in `out`.
+pub async fn run_lifelong(
+    config: &LifelongConfig,
+    uri: &str,
+    embedder: &str,
+    vlm: &str,
+    out: &Path,
+) -> Result<LifelongOutcome> {
+    let config = config.clone();
     config.check()?;
     let dir = lake_dir(uri)?;
-    let out = args.out.clone().unwrap_or_else(|| PathBuf::from("out/run").join(&config.run_id));
+    let out = out.to_path_buf();
     std::fs::create_dir_all(&out).with_context(|| format!("creating {}", out.display()))?;
     let config_path = out.join("config.json");
     std::fs::write(&config_path, serde_json::to_string_pretty(&config)?)?;
@@ -296,8 +338,8 @@ pub async fn run(args: RunArgs, uri: &str) -> Result<()> {
     let t0 = Instant::now();
     let evaluator = Evaluator {
         config: config.clone(),
-        embedder: alldaynav_models::load_embedder(&args.embedder, &Device::Cpu)?,
-        vlm: alldaynav_models::load_vlm(&args.vlm, &Device::Cpu)?,
+        embedder: alldaynav_models::load_embedder(embedder, &Device::Cpu)?,
+        vlm: alldaynav_models::load_vlm(vlm, &Device::Cpu)?,
         shipped: shipped_policy()?,
         dir: dir.clone(),
         t0,
@@ -314,20 +356,22 @@ pub async fn run(args: RunArgs, uri: &str) -> Result<()> {
     if let Some(m) = config.minutes {
         explorer_args.extend(["--minutes".into(), format!("{m}")]);
     }
-    let mut workers = [
-        spawn("explorer", uri, &explorer_args, &out)?,
-        spawn(
+    explorer_args.extend(["--embedder".into(), embedder.into(), "--vlm".into(), vlm.into()]);
+    let mut workers = vec![spawn("explorer", uri, &explorer_args, &out)?];
+    if config.learn {
+        workers.push(spawn(
             "optimiser",
             uri,
             &["--config".into(), cfg_arg, "--stop-file".into(), stop_file.display().to_string()],
             &out,
-        )?,
-    ];
+        )?);
+    }
+    let logs: Vec<String> = workers.iter().map(|w| w.log.display().to_string()).collect();
     println!(
-        "{}: explorer and optimiser started (logs {} and {}); report in {}",
+        "{}: {} started (logs {}); report in {}",
         config.run_id,
-        workers[0].log.display(),
-        workers[1].log.display(),
+        if config.learn { "explorer and optimiser" } else { "explorer (no online learning)" },
+        logs.join(" and "),
         out.display()
     );
     let target = if config.episodes == u32::MAX { 0 } else { config.episodes as u64 };
@@ -405,22 +449,7 @@ pub async fn run(args: RunArgs, uri: &str) -> Result<()> {
     evals.push(e);
     let wall = t0.elapsed().as_secs_f64();
     write_lifelong_report(&lake, &config, &evals, wall, Some(&tag), &out).await?;
-    let (first, last) = (&evals[0].score, &evals[evals.len() - 1].score);
-    println!(
-        "{}: {:.1} min; held-out SR (ground truth) {:.2} -> {:.2}, SR (reward) {:.2} -> {:.2}, SPL {:.3} -> {:.3}, length {:.0} -> {:.0}; lake tagged {tag}; report {}",
-        config.run_id,
-        wall / 60.0,
-        first.sr_gt,
-        last.sr_gt,
-        first.sr_reward,
-        last.sr_reward,
-        first.spl,
-        last.spl,
-        first.mean_length,
-        last.mean_length,
-        out.join("report.md").display()
-    );
-    Ok(())
+    Ok(LifelongOutcome { evals, wall_seconds: wall, tag })
 }
 
 fn eval_line(e: &EvalPoint) -> String {

@@ -1,0 +1,481 @@
+//! The paper's evaluation on our scenes (`alldaynav bench-paper`): every method and ablation
+//! as a lifelong run per scene, each scored on the scene's held-out instructions as it runs
+//! ([`crate::nav_eval::HeldOutNavJob`]), and one report of tables and curves generated from
+//! the runs, so that no figure is typed by hand.
+//!
+//! What each method changes in a [`LifelongConfig`] is [`PaperMethod::configure`], the whole
+//! of it; everything else (budget, seeds, evaluation protocol) is the same for all of them.
+//! The runs themselves are started by the CLI (they are processes); this module holds the
+//! methods, the record of a finished run ([`SuiteRun`], saved next to its report so that an
+//! interrupted suite resumes) and the report.
+
+use std::collections::BTreeMap;
+use std::path::Path;
+
+use alldaynav_queries::plot::{LinePlot, Series};
+use serde::{Deserialize, Serialize};
+
+use crate::JobError;
+use crate::files::{io_error, write_text};
+use crate::lifelong::{EvalPoint, LifelongConfig};
+
+/// A method of the suite: ours, an ablation of ours, or a baseline.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum PaperMethod {
+    /// AllDayNav as configured: curated cross-episode memory, self-instruction, CQL + BC.
+    Alldaynav,
+    /// Ablation: memory starts empty each episode (dedup within the episode only; goals are
+    /// grounded in an empty memory, so they come from the gallery).
+    NoMemory,
+    /// Ablation: no self-instruction; each episode's goal is a random object's view.
+    NoSelfInstruction,
+    /// Ablation: CQL without the behaviour-cloning term (`bc_weight` 0).
+    NoBc,
+    /// Baseline: the pretrained policy with no online learning (the explorer alone).
+    Pretrained,
+    /// Baseline: a ReMEmbR-style memory (every sampled frame captioned and stored, no dedup
+    /// or replacement; the VLM chooses among the top 5 entries by caption embedding) with
+    /// our RL.
+    Remembr,
+}
+
+impl PaperMethod {
+    pub const ALL: [Self; 6] = [
+        Self::Alldaynav,
+        Self::NoMemory,
+        Self::NoSelfInstruction,
+        Self::NoBc,
+        Self::Pretrained,
+        Self::Remembr,
+    ];
+
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::Alldaynav => "alldaynav",
+            Self::NoMemory => "no-memory",
+            Self::NoSelfInstruction => "no-self-instruction",
+            Self::NoBc => "no-bc",
+            Self::Pretrained => "pretrained",
+            Self::Remembr => "remembr",
+        }
+    }
+
+    pub fn from_name(name: &str) -> Option<Self> {
+        Self::ALL.into_iter().find(|m| m.name() == name)
+    }
+
+    /// ours | ablation | baseline
+    pub fn kind(self) -> &'static str {
+        match self {
+            Self::Alldaynav => "ours",
+            Self::NoMemory | Self::NoSelfInstruction | Self::NoBc => "ablation",
+            Self::Pretrained | Self::Remembr => "baseline",
+        }
+    }
+
+    pub fn description(self) -> &'static str {
+        match self {
+            Self::Alldaynav => "curated cross-episode memory, self-instruction, CQL + BC",
+            Self::NoMemory => "memory emptied each episode (goals from the gallery)",
+            Self::NoSelfInstruction => "random goal sampling instead of self-instruction",
+            Self::NoBc => "CQL without behaviour cloning",
+            Self::Pretrained => "pretrained policy, no online learning",
+            Self::Remembr => "every captioned frame stored, top-5 caption retrieval, our RL",
+        }
+    }
+
+    /// The lifelong config of this method on `scene`, from the suite's `base`: run id
+    /// `paper-<method>-<scene>`, the method's changes, then resolved.
+    pub fn configure(self, base: &LifelongConfig, scene: &str) -> LifelongConfig {
+        let mut c = base.clone();
+        c.scene = scene.to_string();
+        c.run_id = format!("paper-{}-{scene}", self.name());
+        c.method = self.name().to_string();
+        match self {
+            Self::Alldaynav => {}
+            Self::NoMemory => c.explore.memory.clear_each_episode = true,
+            Self::NoSelfInstruction => c.explore.self_instruction = false,
+            Self::NoBc => c.cql.bc_weight = 0.0,
+            Self::Pretrained => c.learn = false,
+            Self::Remembr => {
+                c.explore.memory.dedup = false;
+                // Every sampled frame is a candidate (1 - cos is never below -1).
+                c.explore.memory.change_threshold = -1.0;
+                c.explore.goal.caption_top_k = Some(5);
+            }
+        }
+        c.resolved()
+    }
+}
+
+/// A finished run of the suite.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct SuiteRun {
+    pub method: PaperMethod,
+    pub scene: String,
+    pub run_id: String,
+    pub wall_seconds: f64,
+    /// The lake tag the run's data ends at.
+    pub tag: String,
+    /// Held-out evaluations in time order: before anything ran, while it ran, at the end.
+    pub evals: Vec<EvalPoint>,
+}
+
+impl SuiteRun {
+    pub fn first(&self) -> Option<&EvalPoint> {
+        self.evals.first()
+    }
+
+    pub fn last(&self) -> Option<&EvalPoint> {
+        self.evals.last()
+    }
+}
+
+/// What the report says about how it was made.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct SuiteSetup {
+    /// The command line that made it.
+    pub command: String,
+    pub scenes: Vec<String>,
+    pub methods: Vec<PaperMethod>,
+    /// The resolved base config every method started from (before its changes).
+    pub base: LifelongConfig,
+    pub wall_seconds: f64,
+    /// The machine, in words (CPU model and threads).
+    pub machine: String,
+}
+
+fn mean(xs: impl IntoIterator<Item = f64>) -> f64 {
+    let (s, n) = xs.into_iter().fold((0.0, 0usize), |(s, n), x| (s + x, n + 1));
+    if n == 0 { f64::NAN } else { s / n as f64 }
+}
+
+fn fmt(x: f64, digits: usize) -> String {
+    if x.is_nan() { "-".into() } else { format!("{x:.digits$}") }
+}
+
+/// Writes the suite's report to `out`: `report.md`, `runs.csv` (every held-out evaluation of
+/// every run), a learning-curve plot per scene (SVG and PNG) and `setup.json`. Returns the
+/// markdown, whose image links are relative to `out`.
+pub fn write_suite_report(
+    runs: &[SuiteRun],
+    setup: &SuiteSetup,
+    out: &Path,
+) -> Result<String, JobError> {
+    std::fs::create_dir_all(out).map_err(|e| io_error(out, e))?;
+    write_text(&out.join("setup.json"), &serde_json::to_string_pretty(setup)?)?;
+    let mut csv = String::from(
+        "method,kind,scene,run_id,minutes,episodes,policy_version,checkpoint,instructions,sr_gt,sr_reward,sr_retrieval_aware,retrieval_accuracy,spl,mean_length\n",
+    );
+    for r in runs {
+        for e in &r.evals {
+            let s = &e.score;
+            csv.push_str(&format!(
+                "{},{},{},{},{:.2},{},{},{},{},{:.4},{:.4},{:.4},{:.4},{:.4},{:.2}\n",
+                r.method.name(),
+                r.method.kind(),
+                r.scene,
+                r.run_id,
+                e.minutes,
+                e.episodes,
+                e.policy_version,
+                s.checkpoint,
+                s.episodes,
+                s.sr_gt,
+                s.sr_reward,
+                s.sr_retrieval_aware,
+                s.retrieval_accuracy,
+                s.spl,
+                s.mean_length
+            ));
+        }
+    }
+    write_text(&out.join("runs.csv"), &csv)?;
+
+    let by: BTreeMap<(PaperMethod, &str), &SuiteRun> =
+        runs.iter().map(|r| ((r.method, r.scene.as_str()), r)).collect();
+    let last = |m: PaperMethod, s: &str| by.get(&(m, s)).and_then(|r| r.last());
+    let over_scenes = |m: PaperMethod, f: &dyn Fn(&EvalPoint) -> f64| {
+        mean(setup.scenes.iter().filter_map(|s| last(m, s)).map(f))
+    };
+
+    let mut md = String::new();
+    md.push_str("# Results: the paper's evaluation on our scenes\n\n");
+    md.push_str(
+        "Generated by `alldaynav bench-paper` from the runs below; do not edit by hand, run the \
+         command again.\n\n",
+    );
+    md.push_str(&format!("- Command: `{}`\n", setup.command));
+    md.push_str(&format!("- Machine: {}\n", setup.machine));
+    md.push_str(&format!(
+        "- Wall time of the suite: {:.1} min ({} runs)\n",
+        setup.wall_seconds / 60.0,
+        runs.len()
+    ));
+    let b = &setup.base;
+    md.push_str(&format!(
+        "- Budget per run: {}{}; one CQL + BC update of {} gradient steps per {} environment \
+         steps; {} mode\n",
+        if b.episodes == u32::MAX {
+            "no episode limit".into()
+        } else {
+            format!("{} episodes", b.episodes)
+        },
+        b.minutes.map_or(String::new(), |m| format!(", at most {m} min")),
+        b.steps_per_update,
+        b.update_every,
+        if b.lockstep { "lock-step (deterministic)" } else { "asynchronous (the paper's)" }
+    ));
+    md.push_str(&format!(
+        "- Held-out protocol: the first {} of each scene's 100 held-out instructions, fixed \
+         starts, {}-step cap; evaluated before the run, every {} min and at the end. SR (gt): \
+         stopped with the goal region in view by ground truth; SR (reward): stopped with \
+         the embedder's similarity to the goal image >= {} (the paper's definition); SPL from \
+         the ground-truth successes.\n\n",
+        b.eval_instructions,
+        b.explore.max_steps,
+        b.eval_every_minutes,
+        b.explore.reward.success_similarity
+    ));
+
+    md.push_str("## Methods\n\n| method | kind | what changes |\n|---|---|---|\n");
+    for m in &setup.methods {
+        md.push_str(&format!("| {} | {} | {} |\n", m.name(), m.kind(), m.description()));
+    }
+
+    md.push_str("\n## Final performance (last held-out evaluation of each run)\n\n");
+    md.push_str("SR by ground truth per scene, then means over the scenes.\n\n| method |");
+    for s in &setup.scenes {
+        md.push_str(&format!(" {s} |"));
+    }
+    md.push_str(" mean SR (gt) | mean SR (reward) | mean SPL | mean length |\n|---|");
+    md.push_str(&"---|".repeat(setup.scenes.len() + 4));
+    md.push('\n');
+    for &m in &setup.methods {
+        md.push_str(&format!("| {} |", m.name()));
+        for s in &setup.scenes {
+            md.push_str(&format!(
+                " {} |",
+                last(m, s).map_or("-".into(), |e| fmt(e.score.sr_gt as f64, 2))
+            ));
+        }
+        md.push_str(&format!(
+            " {} | {} | {} | {} |\n",
+            fmt(over_scenes(m, &|e| e.score.sr_gt as f64), 3),
+            fmt(over_scenes(m, &|e| e.score.sr_reward as f64), 3),
+            fmt(over_scenes(m, &|e| e.score.spl as f64), 3),
+            fmt(over_scenes(m, &|e| e.score.mean_length as f64), 1)
+        ));
+    }
+
+    md.push_str("\n## Start against end (means over the scenes)\n\n");
+    md.push_str(
+        "| method | SR (gt) start | SR (gt) end | SR (reward) start | SR (reward) end | policy versions | episodes |\n|---|---|---|---|---|---|---|\n",
+    );
+    for &m in &setup.methods {
+        let at = |f: &dyn Fn(&SuiteRun) -> Option<f64>| {
+            mean(setup.scenes.iter().filter_map(|s| by.get(&(m, s.as_str()))).filter_map(|r| f(r)))
+        };
+        md.push_str(&format!(
+            "| {} | {} | {} | {} | {} | {} | {} |\n",
+            m.name(),
+            fmt(at(&|r| r.first().map(|e| e.score.sr_gt as f64)), 3),
+            fmt(at(&|r| r.last().map(|e| e.score.sr_gt as f64)), 3),
+            fmt(at(&|r| r.first().map(|e| e.score.sr_reward as f64)), 3),
+            fmt(at(&|r| r.last().map(|e| e.score.sr_reward as f64)), 3),
+            fmt(at(&|r| r.last().map(|e| e.policy_version as f64)), 1),
+            fmt(at(&|r| r.last().map(|e| e.episodes as f64)), 1),
+        ));
+    }
+
+    md.push_str("\n## Retrieval-aware success (means over the scenes, last evaluation)\n\n");
+    md.push_str(
+        "Retrieval-aware SR also needs the retrieved goal to be right by ground truth.\n\n| method | SR (gt) | retrieval-aware SR | retrieval accuracy |\n|---|---|---|---|\n",
+    );
+    for &m in &setup.methods {
+        md.push_str(&format!(
+            "| {} | {} | {} | {} |\n",
+            m.name(),
+            fmt(over_scenes(m, &|e| e.score.sr_gt as f64), 3),
+            fmt(over_scenes(m, &|e| e.score.sr_retrieval_aware as f64), 3),
+            fmt(over_scenes(m, &|e| e.score.retrieval_accuracy as f64), 3)
+        ));
+    }
+
+    md.push_str("\n## Learning curves (held-out SR by ground truth against minutes)\n\n");
+    for s in &setup.scenes {
+        let series: Vec<Series> = setup
+            .methods
+            .iter()
+            .filter_map(|&m| by.get(&(m, s.as_str())))
+            .map(|r| Series {
+                name: r.method.name().into(),
+                points: r.evals.iter().map(|e| (e.minutes, e.score.sr_gt as f64)).collect(),
+            })
+            .collect();
+        if series.is_empty() {
+            continue;
+        }
+        let plot = LinePlot {
+            title: format!("{s}: held-out SR (ground truth)"),
+            x_label: "minutes".into(),
+            y_label: "SR".into(),
+            y_range: Some((0.0, 1.0)),
+            series,
+        };
+        let name = format!("curve_{s}");
+        let svg = plot.to_svg();
+        write_text(&out.join(format!("{name}.svg")), &svg)?;
+        let png = alldaynav_queries::plot::svg_to_png(&svg)
+            .map_err(|e| JobError::Image(format!("{name}: {e}")))?;
+        let path = out.join(format!("{name}.png"));
+        std::fs::write(&path, png).map_err(|e| io_error(&path, e))?;
+        md.push_str(&format!("![{s}]({name}.png)\n\n"));
+    }
+
+    md.push_str("## Every run\n\n");
+    md.push_str(
+        "| method | scene | episodes | policy version | SR (gt) | SR (reward) | retrieval-aware SR | retrieval accuracy | SPL | length | wall (min) | lake tag |\n|---|---|---|---|---|---|---|---|---|---|---|---|\n",
+    );
+    for &m in &setup.methods {
+        for s in &setup.scenes {
+            let Some(r) = by.get(&(m, s.as_str())) else { continue };
+            let Some(e) = r.last() else { continue };
+            let x = &e.score;
+            md.push_str(&format!(
+                "| {} | {} | {} | {} | {:.2} | {:.2} | {:.2} | {:.2} | {:.3} | {:.1} | {:.1} | `{}` |\n",
+                m.name(),
+                s,
+                e.episodes,
+                e.policy_version,
+                x.sr_gt,
+                x.sr_reward,
+                x.sr_retrieval_aware,
+                x.retrieval_accuracy,
+                x.spl,
+                x.mean_length,
+                r.wall_seconds / 60.0,
+                r.tag
+            ));
+        }
+    }
+    md.push_str(
+        "\nEach run's own report (held-out and online curves, memory growth, exploration \
+         heatmaps) is in `runs/<run_id>/` of the suite's folder, and its lake in \
+         `lakes/<run_id>/`; `runs.csv` has every evaluation.\n",
+    );
+    write_text(&out.join("report.md"), &md)?;
+    Ok(md)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::nav_eval::NavScore;
+
+    fn point(minutes: f64, sr: f32) -> EvalPoint {
+        EvalPoint {
+            minutes,
+            episodes: (minutes * 3.0) as u64,
+            policy_version: minutes as i64,
+            score: NavScore {
+                checkpoint: format!("c{minutes}"),
+                episodes: 10,
+                sr_reward: sr / 2.0,
+                sr_gt: sr,
+                sr_retrieval_aware: sr / 4.0,
+                retrieval_accuracy: 0.5,
+                spl: sr / 3.0,
+                mean_length: 100.0,
+                seconds: 1.0,
+            },
+        }
+    }
+
+    #[test]
+    fn every_method_changes_only_what_it_names() {
+        let base = LifelongConfig::default();
+        let ours = PaperMethod::Alldaynav.configure(&base, "S2");
+        assert_eq!(ours.run_id, "paper-alldaynav-S2");
+        assert_eq!(ours.explore.scene, "S2");
+        for m in PaperMethod::ALL {
+            assert_eq!(PaperMethod::from_name(m.name()), Some(m));
+            let mut c = m.configure(&base, "S2");
+            assert_eq!(c.method, m.name());
+            // Undo the method's change: what is left must be ours.
+            match m {
+                PaperMethod::Alldaynav => {}
+                PaperMethod::NoMemory => {
+                    assert!(c.explore.memory.clear_each_episode);
+                    c.explore.memory.clear_each_episode = false;
+                }
+                PaperMethod::NoSelfInstruction => {
+                    assert!(!c.explore.self_instruction);
+                    c.explore.self_instruction = true;
+                }
+                PaperMethod::NoBc => {
+                    assert_eq!(c.cql.bc_weight, 0.0);
+                    c.cql.bc_weight = ours.cql.bc_weight;
+                }
+                PaperMethod::Pretrained => {
+                    assert!(!c.learn);
+                    c.learn = true;
+                }
+                PaperMethod::Remembr => {
+                    assert!(!c.explore.memory.dedup);
+                    assert_eq!(c.explore.goal.caption_top_k, Some(5));
+                    c.explore.memory = ours.explore.memory.clone();
+                    c.explore.goal = ours.explore.goal;
+                }
+            }
+            c.run_id = ours.run_id.clone();
+            c.explore.run_id = ours.explore.run_id.clone();
+            c.cql.run_id = ours.cql.run_id.clone();
+            c.cql.runs = ours.cql.runs.clone();
+            c.method = ours.method.clone();
+            assert_eq!(c, ours, "{}", m.name());
+        }
+        assert!(ours.cql.bc_weight > 0.0 && ours.learn && ours.explore.self_instruction);
+    }
+
+    #[test]
+    fn the_report_is_computed_from_the_runs() {
+        let runs: Vec<SuiteRun> =
+            [(PaperMethod::Alldaynav, 0.2f32, 0.6f32), (PaperMethod::NoBc, 0.1, 0.3)]
+                .iter()
+                .flat_map(|&(m, a, b)| {
+                    ["S1", "S2"].map(|s| SuiteRun {
+                        method: m,
+                        scene: s.into(),
+                        run_id: format!("paper-{}-{s}", m.name()),
+                        wall_seconds: 60.0,
+                        tag: "t".into(),
+                        evals: vec![point(0.0, a), point(5.0, if s == "S1" { b } else { a })],
+                    })
+                })
+                .collect();
+        let setup = SuiteSetup {
+            command: "alldaynav bench-paper".into(),
+            scenes: vec!["S1".into(), "S2".into()],
+            methods: vec![PaperMethod::Alldaynav, PaperMethod::NoBc],
+            base: LifelongConfig::default(),
+            wall_seconds: 240.0,
+            machine: "test".into(),
+        };
+        let dir = tempfile::tempdir().unwrap();
+        let md = write_suite_report(&runs, &setup, dir.path()).unwrap();
+        // Ours: S1 ends at 0.6, S2 at 0.2, mean 0.4; no-bc: 0.3 and 0.1, mean 0.2.
+        assert!(md.contains("| alldaynav | 0.60 | 0.20 | 0.400 | 0.200 | 0.133 | 100.0 |"), "{md}");
+        assert!(md.contains("| no-bc | 0.30 | 0.10 | 0.200 | 0.100 | 0.067 | 100.0 |"), "{md}");
+        // Start 0.2 on both scenes, end mean 0.4.
+        assert!(md.contains("| alldaynav | 0.200 | 0.400 | 0.100 | 0.200 | 5.0 | 15.0 |"), "{md}");
+        assert!(md.contains("| alldaynav | 0.400 | 0.100 | 0.500 |"), "{md}");
+        assert!(md.contains("4.0 min (4 runs)"));
+        for f in ["report.md", "runs.csv", "setup.json", "curve_S1.png", "curve_S2.svg"] {
+            assert!(dir.path().join(f).exists(), "{f}");
+        }
+        let csv = std::fs::read_to_string(dir.path().join("runs.csv")).unwrap();
+        assert_eq!(csv.lines().count(), 1 + 8);
+    }
+}
