@@ -94,6 +94,32 @@ pub struct CqlConfig {
     /// The policy to start from: a policy checkpoint id of the lake, a safetensors path, or
     /// (null) the shipped pretrained tiny policy.
     pub init_from: Option<String>,
+    /// `cql` (ours) or `sac` (the SERL-style baseline; see [`Learner`]).
+    pub learner: Learner,
+    /// Share of each batch drawn from transitions of successful episodes (SERL's half; 0:
+    /// uniform over the group). Falls back to uniform while no episode has succeeded.
+    pub success_share: f64,
+    /// SAC: learning rate of the actor's log std and of the temperature.
+    pub sac_lr: f64,
+    /// SAC: the actor's initial std around the policy's action, and the initial temperature.
+    pub sac_init_std: f64,
+    pub sac_init_temperature: f64,
+}
+
+/// The off-policy learner of a run.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Learner {
+    /// Conservative Q-learning with behaviour cloning (the paper's).
+    Cql,
+    /// SAC as SERL runs it: twin critics and their EMA targets, the TD target
+    /// `r + gamma (1 - done) (min_k Q'_k(s', a') - temperature log pi(a'|s'))`, a Gaussian
+    /// actor around the policy's action with a learned per-dimension log std, the actor loss
+    /// `temperature log pi(a|s) - min_k Q_k(s, a)` (reparameterised), the temperature tuned
+    /// to an entropy of -25; no conservative term and no BC (`alpha` and `bc_weight` unused).
+    /// Actions are clamped to [-1, 1] rather than tanh-squashed, since the policy's own
+    /// output is already bounded.
+    Sac,
 }
 
 impl Default for CqlConfig {
@@ -121,6 +147,11 @@ impl Default for CqlConfig {
             steps_per_group: 20,
             checkpoint_every: 100,
             init_from: None,
+            learner: Learner::Cql,
+            success_share: 0.0,
+            sac_lr: 3e-4,
+            sac_init_std: 0.3,
+            sac_init_temperature: 0.1,
         }
     }
 }
@@ -177,6 +208,9 @@ pub struct CqlLoss {
     pub policy: f32,
     pub bc: f32,
     pub q_data: f32,
+    /// SAC's temperature (0 for CQL).
+    #[serde(default)]
+    pub temperature: f32,
 }
 
 /// What a run did.
@@ -288,23 +322,27 @@ impl CqlJob {
         }
         let d = policy.config().d_model;
         let critic_vars = VarMap::new();
-        let critic = Critic::new(
-            d + ACTION_DIM,
-            cfg.critic_hidden,
-            cfg.critic_layers,
-            VarBuilder::from_varmap(&critic_vars, DType::F32, dev),
-        )?;
+        let new_critic = |vars: &VarMap, prefix: Option<&str>| {
+            let vb = VarBuilder::from_varmap(vars, DType::F32, dev);
+            let vb = match prefix {
+                Some(p) => vb.pp(p),
+                None => vb,
+            };
+            Critic::new(d + ACTION_DIM, cfg.critic_hidden, cfg.critic_layers, vb)
+        };
+        let critic = new_critic(&critic_vars, None)?;
+        // SAC's second critic lives in the same maps under `q2` (after the first by name, so
+        // the first's initial weights are CQL's).
+        let sac_mode = cfg.learner == Learner::Sac;
+        let critic2 = sac_mode.then(|| new_critic(&critic_vars, Some("q2"))).transpose()?;
         alldaynav_models::tiny::randomise(&critic_vars, cfg.seed, &[])?;
         let target_vars = VarMap::new();
-        let target = Critic::new(
-            d + ACTION_DIM,
-            cfg.critic_hidden,
-            cfg.critic_layers,
-            VarBuilder::from_varmap(&target_vars, DType::F32, dev),
-        )?;
+        let target = new_critic(&target_vars, None)?;
+        let target2 = sac_mode.then(|| new_critic(&target_vars, Some("q2"))).transpose()?;
         copy_vars(&critic_vars, &target_vars, 1.0)?;
         let mut critic_opt = AdamWState::new(&critic_vars, cfg.optimiser.clone())?;
         let mut policy_opt = AdamWState::new(&policy_vars, cfg.optimiser.clone())?;
+        let mut sac = sac_mode.then(|| SacActor::new(cfg, dev)).transpose()?;
 
         // A run with checkpoints resumes from its last one: weights, target critic and both
         // optimisers' moments, so it continues exactly as if never stopped.
@@ -318,6 +356,11 @@ impl CqlJob {
             target_vars.clone().load(target_path(&critic_file))?;
             policy_opt.load(&optimiser_path(&policy_file))?;
             critic_opt.load(&optimiser_path(&critic_file))?;
+            if let Some(a) = &mut sac {
+                let file = sac_path(&critic_file);
+                a.vars.load(&file)?;
+                a.opt.load(&optimiser_path(&file))?;
+            }
             (start, version, losses) = (row.train_step as u64, row.version, l);
             info!(run = %cfg.run_id, step = start, "resuming CQL");
         }
@@ -360,37 +403,59 @@ impl CqlJob {
             let mut rng = step_rng(cfg.seed, step);
             let batch = self.batch(&policy, data, &mut rng)?;
 
-            // Critic: TD error to the EMA target, plus the conservative term.
             let s = batch.state.detach();
-            let q_data = critic.q(&s, &batch.action)?;
-            let q_next = target.q(&batch.next_state, &batch.next_action)?.detach();
             let not_done = (1.0 - &batch.done)?;
-            let y = (&batch.reward + ((not_done * q_next)? * cfg.gamma)?)?;
-            let td = (&q_data - &y)?.sqr()?.mean_all()?;
-            let lse =
-                self.logsumexp_proposals(&critic, &s, &batch.policy_action.detach(), &mut rng)?;
-            let conservative = ((&lse - &q_data)?.mean_all()? * cfg.alpha)?;
-            let critic_loss = (&td + &conservative)?;
-            critic_opt.update(&critic_loss.backward()?, cfg.critic_lr)?;
+            let point = match (&mut sac, &critic2, &target2) {
+                (Some(actor), Some(critic2), Some(target2)) => {
+                    let twins = SacCritics { critic: &critic, critic2, target: &target, target2 };
+                    let p = actor.step(
+                        cfg,
+                        &twins,
+                        &batch,
+                        &s,
+                        &not_done,
+                        &mut rng,
+                        (&mut critic_opt, &mut policy_opt),
+                    )?;
+                    CqlLoss { step: step + 1, ..p }
+                }
+                _ => {
+                    // Critic: TD error to the EMA target, plus the conservative term.
+                    let q_data = critic.q(&s, &batch.action)?;
+                    let q_next = target.q(&batch.next_state, &batch.next_action)?.detach();
+                    let y = (&batch.reward + ((&not_done * q_next)? * cfg.gamma)?)?;
+                    let td = (&q_data - &y)?.sqr()?.mean_all()?;
+                    let lse = self.logsumexp_proposals(
+                        &critic,
+                        &s,
+                        &batch.policy_action.detach(),
+                        &mut rng,
+                    )?;
+                    let conservative = ((&lse - &q_data)?.mean_all()? * cfg.alpha)?;
+                    let critic_loss = (&td + &conservative)?;
+                    critic_opt.update(&critic_loss.backward()?, cfg.critic_lr)?;
 
-            // Policy: up the critic's hill, held near the successful data.
-            let q_pi = critic.q(&s, &batch.policy_action)?;
-            let err = (&batch.policy_action - &batch.action)?.sqr()?.mean(1)?;
-            let bc = (err * &batch.successful)?.sum_all()? / batch.n_successful.max(1.0);
-            let bc = bc?;
-            let policy_loss = ((q_pi.mean_all()?.neg()?) + (&bc * cfg.bc_weight)?)?;
-            policy_opt.update(&policy_loss.backward()?, cfg.policy_lr)?;
+                    // Policy: up the critic's hill, held near the successful data.
+                    let q_pi = critic.q(&s, &batch.policy_action)?;
+                    let err = (&batch.policy_action - &batch.action)?.sqr()?.mean(1)?;
+                    let bc = (err * &batch.successful)?.sum_all()? / batch.n_successful.max(1.0);
+                    let bc = bc?;
+                    let policy_loss = ((q_pi.mean_all()?.neg()?) + (&bc * cfg.bc_weight)?)?;
+                    policy_opt.update(&policy_loss.backward()?, cfg.policy_lr)?;
+                    CqlLoss {
+                        step: step + 1,
+                        critic: critic_loss.to_scalar()?,
+                        td: td.to_scalar()?,
+                        conservative: conservative.to_scalar()?,
+                        policy: policy_loss.to_scalar()?,
+                        bc: bc.to_scalar()?,
+                        q_data: q_data.mean_all()?.to_scalar()?,
+                        temperature: 0.0,
+                    }
+                }
+            };
             copy_vars(&critic_vars, &target_vars, cfg.tau)?;
 
-            let point = CqlLoss {
-                step: step + 1,
-                critic: critic_loss.to_scalar()?,
-                td: td.to_scalar()?,
-                conservative: conservative.to_scalar()?,
-                policy: policy_loss.to_scalar()?,
-                bc: bc.to_scalar()?,
-                q_data: q_data.mean_all()?.to_scalar()?,
-            };
             losses.push(point);
             bar.set_message(format!(
                 "td {:.3} cql {:.3} Q {:.2}",
@@ -406,6 +471,7 @@ impl CqlJob {
                     target: &target_vars,
                     policy_opt: &policy_opt,
                     critic_opt: &critic_opt,
+                    sac: sac.as_ref().map(|a| (&a.vars, &a.opt)),
                 };
                 last_ckpt = Some(
                     self.checkpoint(lake, &snap, &state, &losses, step + 1, version, &trained_from)
@@ -597,8 +663,21 @@ impl CqlJob {
                 "cql: a group of episodes has no usable transitions".into(),
             ));
         }
-        let picks: Vec<(usize, usize)> =
-            (0..cfg.batch).map(|_| all[rng.random_range(0..all.len())]).collect();
+        // SERL's batches: a share from the agent's own successful episodes (while it has
+        // any), the rest uniform.
+        let succeeded: Vec<(usize, usize)> =
+            all.iter().copied().filter(|&(e, _)| data[e].successful).collect();
+        let n_succeeded = if succeeded.is_empty() {
+            0
+        } else {
+            ((cfg.batch as f64 * cfg.success_share).round() as usize).min(cfg.batch)
+        };
+        let picks: Vec<(usize, usize)> = (0..cfg.batch)
+            .map(|k| {
+                let from = if k < n_succeeded { &succeeded } else { &all };
+                from[rng.random_range(0..from.len())]
+            })
+            .collect();
         // Frames to encode: each sample's goal, current and next frame, and the history of both.
         let mut slots = FrameSlots::default();
         struct Sample {
@@ -795,6 +874,11 @@ impl CqlJob {
             opt.save(&optimiser_path(&path))?;
             if kind == "critic" {
                 state.target.save(target_path(&path))?;
+                if let Some((vars, opt)) = state.sac {
+                    let file = sac_path(&path);
+                    vars.save(&file)?;
+                    opt.save(&optimiser_path(&file))?;
+                }
             }
             rows.push(CheckpointRow {
                 checkpoint_id: id.clone(),
@@ -835,6 +919,127 @@ struct TrainState<'a> {
     target: &'a VarMap,
     policy_opt: &'a AdamWState,
     critic_opt: &'a AdamWState,
+    /// SAC's actor std and temperature, and their optimiser.
+    sac: Option<(&'a VarMap, &'a AdamWState)>,
+}
+
+/// SAC's actor parameters beside a critic checkpoint: `<name>.sac.safetensors`.
+fn sac_path(critic: &std::path::Path) -> PathBuf {
+    critic.with_extension("sac.safetensors")
+}
+
+/// SAC's two critics and their targets.
+struct SacCritics<'a> {
+    critic: &'a Critic,
+    critic2: &'a Critic,
+    target: &'a Critic,
+    target2: &'a Critic,
+}
+
+/// What SAC adds to the policy: a per-dimension log std of the Gaussian around its action
+/// and the log temperature, with their own optimiser (no weight decay).
+struct SacActor {
+    vars: VarMap,
+    log_std: Tensor,
+    log_temperature: Tensor,
+    opt: AdamWState,
+}
+
+/// `log N(mu + std * eps; mu, std)` summed over the action: [B] from `eps` [B, 25].
+fn gaussian_log_prob(eps: &Tensor, log_std: &Tensor) -> candle_core::Result<Tensor> {
+    let k = eps.dim(1)? as f64;
+    let quad = (eps.sqr()?.sum(1)? * -0.5)?;
+    quad.broadcast_sub(&log_std.sum_all()?)? - 0.5 * k * (2.0 * std::f64::consts::PI).ln()
+}
+
+impl SacActor {
+    fn new(cfg: &CqlConfig, dev: &Device) -> Result<Self, JobError> {
+        let vars = VarMap::new();
+        let log_std = vars.get(
+            ACTION_DIM,
+            "log_std",
+            candle_nn::Init::Const(cfg.sac_init_std.ln()),
+            DType::F32,
+            dev,
+        )?;
+        let log_temperature = vars.get(
+            1,
+            "log_temperature",
+            candle_nn::Init::Const(cfg.sac_init_temperature.ln()),
+            DType::F32,
+            dev,
+        )?;
+        let opt =
+            AdamWState::new(&vars, AdamWSettings { weight_decay: 0.0, ..cfg.optimiser.clone() })?;
+        Ok(Self { vars, log_std, log_temperature, opt })
+    }
+
+    fn noise(rng: &mut ChaCha8Rng, b: usize, dev: &Device) -> candle_core::Result<Tensor> {
+        let v: Vec<f32> = (0..b * ACTION_DIM).map(|_| standard_normal(rng)).collect();
+        Tensor::from_vec(v, (b, ACTION_DIM), dev)
+    }
+
+    /// One SAC step: the twin critics on the soft TD target, then the actor (the policy and
+    /// the log std) and the temperature on one backward pass. `s` is the detached state.
+    #[allow(clippy::too_many_arguments)]
+    fn step(
+        &mut self,
+        cfg: &CqlConfig,
+        q: &SacCritics<'_>,
+        batch: &Batch,
+        s: &Tensor,
+        not_done: &Tensor,
+        rng: &mut ChaCha8Rng,
+        (critic_opt, policy_opt): (&mut AdamWState, &mut AdamWState),
+    ) -> Result<CqlLoss, JobError> {
+        let dev = s.device();
+        let b = s.dim(0)?;
+        let log_std = self.log_std.clamp(-5f32, 1f32)?;
+        let std = log_std.exp()?;
+        let temperature = self.log_temperature.exp()?.detach();
+
+        // Critics: soft TD target from the targets' minimum at a sampled next action.
+        let eps_next = Self::noise(rng, b, dev)?;
+        let a_next =
+            (&batch.next_action + eps_next.broadcast_mul(&std.detach())?)?.clamp(-1f32, 1f32)?;
+        let logp_next = gaussian_log_prob(&eps_next, &log_std.detach())?;
+        let q_next = q
+            .target
+            .q(&batch.next_state, &a_next)?
+            .minimum(&q.target2.q(&batch.next_state, &a_next)?)?;
+        let soft = (q_next - logp_next.broadcast_mul(&temperature)?)?.detach();
+        let y = (&batch.reward + ((not_done * soft)? * cfg.gamma)?)?;
+        let q1 = q.critic.q(s, &batch.action)?;
+        let q2 = q.critic2.q(s, &batch.action)?;
+        let td = ((&q1 - &y)?.sqr()?.mean_all()? + (&q2 - &y)?.sqr()?.mean_all()?)?;
+        critic_opt.update(&td.backward()?, cfg.critic_lr)?;
+
+        // Actor and temperature (the critics' gradients from this pass are not applied).
+        let eps = Self::noise(rng, b, dev)?;
+        let a_pi = (&batch.policy_action + eps.broadcast_mul(&std)?)?.clamp(-1f32, 1f32)?;
+        let logp = gaussian_log_prob(&eps, &log_std)?;
+        let q_pi = q.critic.q(s, &a_pi)?.minimum(&q.critic2.q(s, &a_pi)?)?;
+        let actor = (logp.broadcast_mul(&temperature)? - q_pi)?.mean_all()?;
+        let target_entropy = -(ACTION_DIM as f64);
+        let temperature_loss = self
+            .log_temperature
+            .broadcast_mul(&(logp.detach() + target_entropy)?)?
+            .neg()?
+            .mean_all()?;
+        let grads = (&actor + &temperature_loss)?.backward()?;
+        policy_opt.update(&grads, cfg.policy_lr)?;
+        self.opt.update(&grads, cfg.sac_lr)?;
+        Ok(CqlLoss {
+            step: 0,
+            critic: td.to_scalar()?,
+            td: td.to_scalar()?,
+            conservative: 0.0,
+            policy: actor.to_scalar()?,
+            bc: 0.0,
+            q_data: q1.mean_all()?.to_scalar()?,
+            temperature: temperature.squeeze(0)?.to_scalar()?,
+        })
+    }
 }
 
 fn critic_id(cfg: &CqlConfig, step: u64) -> String {

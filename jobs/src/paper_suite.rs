@@ -38,16 +38,21 @@ pub enum PaperMethod {
     /// or replacement; the VLM chooses among the top 5 entries by caption embedding) with
     /// our RL.
     Remembr,
+    /// Baseline: an RL learner in the style of SERL in place of CQL + BC: SAC with twin
+    /// critics and a learned temperature, half of each batch from the agent's own
+    /// successful episodes ([`crate::cql::Learner::Sac`]).
+    Serl,
 }
 
 impl PaperMethod {
-    pub const ALL: [Self; 6] = [
+    pub const ALL: [Self; 7] = [
         Self::Alldaynav,
         Self::NoMemory,
         Self::NoSelfInstruction,
         Self::NoBc,
         Self::Pretrained,
         Self::Remembr,
+        Self::Serl,
     ];
 
     pub fn name(self) -> &'static str {
@@ -58,6 +63,7 @@ impl PaperMethod {
             Self::NoBc => "no-bc",
             Self::Pretrained => "pretrained",
             Self::Remembr => "remembr",
+            Self::Serl => "serl",
         }
     }
 
@@ -70,7 +76,7 @@ impl PaperMethod {
         match self {
             Self::Alldaynav => "ours",
             Self::NoMemory | Self::NoSelfInstruction | Self::NoBc => "ablation",
-            Self::Pretrained | Self::Remembr => "baseline",
+            Self::Pretrained | Self::Remembr | Self::Serl => "baseline",
         }
     }
 
@@ -82,6 +88,7 @@ impl PaperMethod {
             Self::NoBc => "CQL without behaviour cloning",
             Self::Pretrained => "pretrained policy, no online learning",
             Self::Remembr => "every captioned frame stored, top-5 caption retrieval, our RL",
+            Self::Serl => "SAC (twin critics, learned temperature), half of each batch successful",
         }
     }
 
@@ -103,6 +110,10 @@ impl PaperMethod {
                 // Every sampled frame is a candidate (1 - cos is never below -1).
                 c.explore.memory.change_threshold = -1.0;
                 c.explore.goal.caption_top_k = Some(5);
+            }
+            Self::Serl => {
+                c.cql.learner = crate::cql::Learner::Sac;
+                c.cql.success_share = 0.5;
             }
         }
         c.resolved()
@@ -427,6 +438,12 @@ mod tests {
                     assert_eq!(c.explore.goal.caption_top_k, Some(5));
                     c.explore.memory = ours.explore.memory.clone();
                     c.explore.goal = ours.explore.goal;
+                }
+                PaperMethod::Serl => {
+                    assert_eq!(c.cql.learner, crate::cql::Learner::Sac);
+                    assert_eq!(c.cql.success_share, 0.5);
+                    c.cql.learner = ours.cql.learner;
+                    c.cql.success_share = ours.cql.success_share;
                 }
             }
             c.run_id = ours.run_id.clone();

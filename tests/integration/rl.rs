@@ -188,6 +188,52 @@ async fn rewards_are_stored_and_cql_trains_reproducibly_from_a_snapshot() {
         "--threads",
         "1",
     ]));
+    // The SERL-style learner (SAC, half of each batch from successful episodes) on the same
+    // snapshot: its own checkpoints (twin critics, the actor's std and temperature beside
+    // them), and a resumed run ends where an uninterrupted one does.
+    let sac_cfg = tmp.path().join("sac.json");
+    std::fs::write(&sac_cfg, r#"{"learner": "sac", "success_share": 0.5}"#).unwrap();
+    let sac = |id: &str, extra: &[&str]| {
+        let mut a = vec![
+            "--lake",
+            l,
+            "train",
+            "cql",
+            "--from",
+            "scored-2",
+            "--steps",
+            "3",
+            "--run-id",
+            id,
+            "--init-from",
+            shipped,
+            "--threads",
+            "1",
+            "--config",
+            sac_cfg.to_str().unwrap(),
+        ];
+        a.extend_from_slice(extra);
+        ok(&run(&a))
+    };
+    sac("sac1", &[]);
+    sac("sac2", &["--stop-after", "1"]);
+    assert!(sac("sac2", &[]).contains("CQL steps 1..3"));
+    for file in ["s000003", "critic-s000003", "critic-s000003.sac", "critic-s000003.target"] {
+        let a = std::fs::read(ck.join(format!("sac1-{file}.safetensors"))).unwrap();
+        let b = std::fs::read(ck.join(format!("sac2-{file}.safetensors"))).unwrap();
+        assert!(a == b, "SAC resumed and uninterrupted differ in {file}");
+    }
+    let cql_policy = std::fs::read(ck.join("c1-s000003.safetensors")).unwrap();
+    assert!(cql_policy != std::fs::read(ck.join("sac1-s000003.safetensors")).unwrap());
+    let sac_rows: Vec<CheckpointRow> =
+        lk.read(None, &Scan::default().filter("run_id = 'sac1'")).await.unwrap();
+    let losses =
+        &serde_json::from_str::<serde_json::Value>(&sac_rows[0].metrics_json).unwrap()["losses"];
+    let temperatures: Vec<f64> =
+        losses.as_array().unwrap().iter().map(|p| p["temperature"].as_f64().unwrap()).collect();
+    assert_eq!(temperatures.len(), 3);
+    assert!(temperatures.iter().all(|t| *t > 0.0 && t.is_finite()), "{temperatures:?}");
+    assert!(losses[0]["conservative"].as_f64() == Some(0.0));
     // A missing start policy is named.
     let e = run(&["--lake", l, "train", "cql", "--from", "scored-2", "--init-from", "nope"]);
     assert!(String::from_utf8_lossy(&e.stderr).contains("no policy weights at nope"));
