@@ -44,6 +44,7 @@ use crate::JobError;
 use crate::gallery::{default_gallery_dir, ensure_gallery, read_gallery};
 use crate::goal::{GoalConfig, GoalSource, HybridGoalRetriever, MemorySnapshot};
 use crate::memory::{Candidate, KeyframeSelector, MemoryConfig, MemoryUpdateJob, keyframe_row};
+use crate::object_map::{ObjectMap, ObjectMapConfig};
 use crate::reward::{EpisodeReward, RewardConfig};
 use crate::self_instruction::{SelfInstructionConfig, SelfInstructionJob};
 use crate::sim_episodes::{
@@ -68,6 +69,10 @@ pub struct ExploreConfig {
     /// `false` is the paper's "no self-instruction" ablation: no rounds are written and every
     /// episode's goal is a random object's view (random goal sampling).
     pub self_instruction: bool,
+    /// The explicit-map baseline: instructions are grounded in an object map of the run's
+    /// frames ([`crate::object_map`]) instead of the memory (which is still built, for the
+    /// self-instruction rounds).
+    pub object_map: Option<ObjectMapConfig>,
 }
 
 impl Default for ExploreConfig {
@@ -84,6 +89,7 @@ impl Default for ExploreConfig {
             goal: GoalConfig::default(),
             reward: RewardConfig::default(),
             self_instruction: true,
+            object_map: None,
         }
     }
 }
@@ -216,6 +222,12 @@ impl ExploreJob<'_> {
             SelfInstructionJob::resume(lake, &cfg.run_id, cfg.instructions).await?;
         let retriever =
             HybridGoalRetriever { lake, vlm: self.vlm, embedder: self.embedder, config: cfg.goal };
+        // The explicit-map baseline's map, rebuilt from the run's frames so far (a resumed
+        // run continues with the same map).
+        let mut object_map = match cfg.object_map {
+            Some(c) => Some(ObjectMap::from_run(lake, &cfg.run_id, &sim, c).await?),
+            None => None,
+        };
         let expert = ExpertConfig::default();
         let mut summary = ExploreSummary::default();
         let mut gap = clock;
@@ -273,13 +285,21 @@ impl ExploreJob<'_> {
                     } else {
                         &snapshot
                     };
-                    let g = retriever.choose(&ins.text, grounding, now, &mut rng).await?;
+                    let g = match &mut object_map {
+                        Some(m) => {
+                            // The draw the hybrid retriever makes, so the RNG stream is the same.
+                            let _: f32 = rng.random();
+                            m.choose(lake, self.embedder, &ins.text).await?
+                        }
+                        None => retriever.choose(&ins.text, grounding, now, &mut rng).await?,
+                    };
                     let pose = match g.source {
-                        GoalSource::Memory => {
+                        GoalSource::Memory | GoalSource::Map => {
                             summary.memory_goals += 1;
                             g.pose.ok_or_else(|| {
                                 JobError::Config(format!(
-                                    "memory entry `{}` has no pose",
+                                    "{} goal `{}` has no pose",
+                                    g.source.as_str(),
                                     g.goal_id
                                 ))
                             })?
@@ -373,6 +393,9 @@ impl ExploreJob<'_> {
                 tr_writer.push(lake, t).await?;
             }
             tr_writer.flush(lake).await?;
+            if let Some(m) = &mut object_map {
+                m.observe_frames(&sim, &frames);
+            }
             offer_keyframes(&mut memory, &cfg.memory, self.embedder, Some(&sim), frames).await?;
             memory.flush().await?;
             ep_writer.push(lake, episode).await?;

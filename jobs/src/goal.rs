@@ -86,6 +86,8 @@ impl MemorySnapshot {
 pub enum GoalSource {
     Memory,
     Gallery,
+    /// The explicit-map baseline's object map ([`crate::object_map`]).
+    Map,
 }
 
 impl GoalSource {
@@ -93,6 +95,7 @@ impl GoalSource {
         match self {
             Self::Memory => "memory",
             Self::Gallery => "gallery",
+            Self::Map => "map",
         }
     }
 }

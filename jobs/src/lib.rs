@@ -22,6 +22,7 @@ pub mod memory;
 pub mod memory_bench;
 pub mod memory_sheet;
 pub mod nav_eval;
+pub mod object_map;
 pub mod optim;
 pub mod paper_suite;
 pub mod policy_eval;

@@ -34,6 +34,7 @@ use crate::explore::{PolicyWalk, nearest_of_category};
 use crate::gallery::{default_gallery_dir, read_gallery};
 use crate::goal::{GoalConfig, GoalSource, HybridGoalRetriever, MemorySnapshot};
 use crate::heldout::{GroundTruthScorer, held_out_set};
+use crate::object_map::{ObjectMap, ObjectMapConfig};
 use crate::policy_eval::fnv;
 use crate::reward::RewardConfig;
 
@@ -55,6 +56,9 @@ pub struct HeldOutNavConfig {
     /// `false` for the "no cross-episode memory" ablation: an evaluation episode starts with
     /// an empty memory like any other, so every goal comes from the gallery.
     pub cross_episode_memory: bool,
+    /// The explicit-map baseline: goals from the object map of `memory_run`'s frames
+    /// instead of the memory.
+    pub object_map: Option<ObjectMapConfig>,
 }
 
 impl Default for HeldOutNavConfig {
@@ -68,6 +72,7 @@ impl Default for HeldOutNavConfig {
             goal: GoalConfig::default(),
             reward: RewardConfig::default(),
             cross_episode_memory: true,
+            object_map: None,
         }
     }
 }
@@ -162,14 +167,27 @@ impl HeldOutNavJob<'_> {
             .into_iter()
             .map(|g| (g.gallery_id, g.category))
             .collect();
+        let mut object_map = match cfg.object_map {
+            Some(c) => Some(ObjectMap::from_run(lake, &cfg.memory_run, &sim, c).await?),
+            None => None,
+        };
         let mut out = Vec::new();
         for (i, ins) in set.iter().take(cfg.instructions as usize).enumerate() {
             let mut rng = ChaCha8Rng::seed_from_u64(cfg.seed ^ fnv(&cfg.scene));
             rng.set_stream(i as u64 + 1);
             let start = sim.random_pose(&mut rng);
-            let g = retriever.choose(&ins.text, &memory, now, &mut rng).await?;
+            let g = match &mut object_map {
+                Some(m) => {
+                    // The same RNG draw as the hybrid retriever's, so starts stay aligned.
+                    let _: f32 = rand::Rng::random(&mut rng);
+                    m.choose(lake, self.embedder, &ins.text).await?
+                }
+                None => retriever.choose(&ins.text, &memory, now, &mut rng).await?,
+            };
             let (goal_pose, retrieval_correct) = match (g.source, g.pose) {
-                (GoalSource::Memory, Some(p)) => (Some(p), scorer.hit(&ins.target, p)),
+                (GoalSource::Memory | GoalSource::Map, Some(p)) => {
+                    (Some(p), scorer.hit(&ins.target, p))
+                }
                 _ => {
                     let cat = categories.get(&g.goal_id).map(String::as_str).unwrap_or("");
                     (nearest_of_category(&sim, cat, start), scorer.category_hit(&ins.target, cat))

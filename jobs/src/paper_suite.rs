@@ -42,10 +42,14 @@ pub enum PaperMethod {
     /// critics and a learned temperature, half of each batch from the agent's own
     /// successful episodes ([`crate::cql::Learner::Sac`]).
     Serl,
+    /// Baseline: an explicit-map memory (an occupancy grid and an object map built from the
+    /// agent's frames; goals chosen by matching the instruction to the mapped objects'
+    /// labels, [`crate::object_map`]) with our RL.
+    Map,
 }
 
 impl PaperMethod {
-    pub const ALL: [Self; 7] = [
+    pub const ALL: [Self; 8] = [
         Self::Alldaynav,
         Self::NoMemory,
         Self::NoSelfInstruction,
@@ -53,6 +57,7 @@ impl PaperMethod {
         Self::Pretrained,
         Self::Remembr,
         Self::Serl,
+        Self::Map,
     ];
 
     pub fn name(self) -> &'static str {
@@ -64,6 +69,7 @@ impl PaperMethod {
             Self::Pretrained => "pretrained",
             Self::Remembr => "remembr",
             Self::Serl => "serl",
+            Self::Map => "map",
         }
     }
 
@@ -76,7 +82,7 @@ impl PaperMethod {
         match self {
             Self::Alldaynav => "ours",
             Self::NoMemory | Self::NoSelfInstruction | Self::NoBc => "ablation",
-            Self::Pretrained | Self::Remembr | Self::Serl => "baseline",
+            Self::Pretrained | Self::Remembr | Self::Serl | Self::Map => "baseline",
         }
     }
 
@@ -89,6 +95,7 @@ impl PaperMethod {
             Self::Pretrained => "pretrained policy, no online learning",
             Self::Remembr => "every captioned frame stored, top-5 caption retrieval, our RL",
             Self::Serl => "SAC (twin critics, learned temperature), half of each batch successful",
+            Self::Map => "occupancy and object map, instruction matched to object labels, our RL",
         }
     }
 
@@ -114,6 +121,9 @@ impl PaperMethod {
             Self::Serl => {
                 c.cql.learner = crate::cql::Learner::Sac;
                 c.cql.success_share = 0.5;
+            }
+            Self::Map => {
+                c.explore.object_map = Some(crate::object_map::ObjectMapConfig::default());
             }
         }
         c.resolved()
@@ -444,6 +454,10 @@ mod tests {
                     assert_eq!(c.cql.success_share, 0.5);
                     c.cql.learner = ours.cql.learner;
                     c.cql.success_share = ours.cql.success_share;
+                }
+                PaperMethod::Map => {
+                    assert!(c.explore.object_map.is_some());
+                    c.explore.object_map = None;
                 }
             }
             c.run_id = ours.run_id.clone();

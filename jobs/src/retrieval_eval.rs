@@ -252,6 +252,8 @@ impl RetrievalEvalJob<'_> {
             let goal = retriever.choose(&h.text, &memory, now, &mut rng).await?;
             let hybrid_correct = match goal.source {
                 GoalSource::Memory => memory_correct,
+                // The hybrid retriever never answers from the object map.
+                GoalSource::Map => false,
                 GoalSource::Gallery => gallery_category
                     .get(&goal.goal_id)
                     .is_some_and(|c| scorer.category_hit(&h.target, c)),
@@ -365,7 +367,9 @@ impl RetrievalEvalJob<'_> {
                     None => {}
                 }
                 let hit = match goal.source {
-                    GoalSource::Memory => goal.pose.is_some_and(|p| scorer.hit(&h.target, p)),
+                    GoalSource::Memory | GoalSource::Map => {
+                        goal.pose.is_some_and(|p| scorer.hit(&h.target, p))
+                    }
                     GoalSource::Gallery => gallery_category
                         .get(&goal.goal_id)
                         .is_some_and(|c| scorer.category_hit(&h.target, c)),

@@ -278,6 +278,21 @@ pub(crate) async fn images_by_id(
             let img = decode(&g.image, &format!("gallery item {}", g.gallery_id))?;
             images.insert(g.gallery_id, img);
         }
+        // An earlier frame of the run as the goal (the explicit-map baseline's best views).
+        let still: Vec<&String> = wanted.iter().filter(|w| !images.contains_key(*w)).collect();
+        if !still.is_empty() {
+            let list = crate::sql_list(still);
+            let frames: Vec<ObservationRow> = lake
+                .read(
+                    Some(snap.versions["observations"]),
+                    &Scan::default().filter(format!("obs_id IN ({list})")),
+                )
+                .await?;
+            for o in frames {
+                let img = decode(&o.image, &format!("observation {}", o.obs_id))?;
+                images.insert(o.obs_id, img);
+            }
+        }
     }
     if let Some(absent) = wanted.iter().find(|w| !images.contains_key(*w)) {
         return Err(JobError::Config(format!(

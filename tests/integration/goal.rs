@@ -340,3 +340,62 @@ fn explore_records_instructions_and_goals_deterministically() {
     let rounds: std::collections::BTreeSet<i64> = ins.iter().map(|i| i.round).collect();
     assert!(rounds.len() >= 2, "rounds {rounds:?}");
 }
+
+/// The explicit-map baseline: the explorer grounds instructions in an object map of its own
+/// frames (goal = the best view of the matched object), never in the memory; the map the
+/// held-out evaluation rebuilds from the lake names the same views.
+#[test]
+fn the_map_baseline_grounds_instructions_in_its_object_map() {
+    if !crate::have_minilm() {
+        return;
+    }
+    let tmp = tempfile::tempdir().unwrap();
+    let lake = tmp.path().join("lake");
+    let lake = lake.to_str().unwrap();
+    let cfg = tmp.path().join("map.json");
+    std::fs::write(&cfg, r#"{"object_map": {}}"#).unwrap();
+    let o = alldaynav(&[
+        "--lake",
+        lake,
+        "explore",
+        "--scene",
+        "S1",
+        "--episodes",
+        "12",
+        "--seed",
+        "4",
+        "--run",
+        "m",
+        "--config",
+        cfg.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", text(&o));
+    let rt = tokio::runtime::Runtime::new().unwrap();
+    rt.block_on(async {
+        let l = Lake::open(lake, LakeOptions::default()).await.unwrap();
+        let eps: Vec<alldaynav_schemas::EpisodeRow> = l.read(None, &Scan::default()).await.unwrap();
+        let obs: Vec<alldaynav_schemas::ObservationRow> =
+            l.read(None, &Scan::default()).await.unwrap();
+        assert!(eps.iter().all(|e| e.goal_source != "memory"), "the map replaces the memory");
+        let map_goals: Vec<_> = eps.iter().filter(|e| e.goal_source == "map").collect();
+        assert!(
+            !map_goals.is_empty(),
+            "{:?}",
+            eps.iter().map(|e| &e.goal_source).collect::<Vec<_>>()
+        );
+        for e in &map_goals {
+            let view = obs.iter().find(|o| o.obs_id == e.goal_id).expect("the goal is a frame");
+            assert!(view.step >= 0 && view.episode_id.as_deref() < Some(e.episode_id.as_str()));
+            assert!(e.confidence.unwrap() >= 0.3, "{e:?}");
+        }
+        let file = alldaynav_sim::scenes::load("S1").unwrap();
+        let sim = alldaynav_sim::Simulator::new(file, alldaynav_sim::SimConfig::default()).unwrap();
+        let cfg = alldaynav_jobs::object_map::ObjectMapConfig::default();
+        let map =
+            alldaynav_jobs::object_map::ObjectMap::from_run(&l, "m", &sim, cfg).await.unwrap();
+        assert!(map.objects.len() >= 3 && !map.occupancy.is_empty());
+        for o in map.objects.values() {
+            assert!(obs.iter().any(|f| f.obs_id == o.view_obs_id), "{o:?}");
+        }
+    });
+}

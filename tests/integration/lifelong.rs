@@ -311,7 +311,7 @@ async fn bench_paper_runs_each_method_on_its_own_lake_and_reports_them() {
     let page = tmp.path().join("docs").join("results.md");
     let suite = || {
         Command::new(env!("CARGO_BIN_EXE_alldaynav"))
-            .args(["bench-paper", "--scenes", "S1", "--methods", "pretrained,no-bc"])
+            .args(["bench-paper", "--scenes", "S1", "--methods", "pretrained,map"])
             .args(["--episodes", "2", "--lockstep", "--config", cfg.to_str().unwrap()])
             .args(["--root", root.to_str().unwrap(), "--results", page.to_str().unwrap()])
             .output()
@@ -320,7 +320,7 @@ async fn bench_paper_runs_each_method_on_its_own_lake_and_reports_them() {
     let o = suite();
     let said = String::from_utf8_lossy(&o.stdout).to_string();
     assert!(o.status.success(), "{said}\n{}", String::from_utf8_lossy(&o.stderr));
-    for (method, learns) in [("pretrained", false), ("no-bc", true)] {
+    for (method, learns) in [("pretrained", false), ("map", true)] {
         let lake = root.join("lakes").join(format!("paper-{method}-S1"));
         let lake = lake.to_str().unwrap();
         let evals: Vec<EvaluationRow> = rows(lake).await;
@@ -340,7 +340,7 @@ async fn bench_paper_runs_each_method_on_its_own_lake_and_reports_them() {
     }
     let md = std::fs::read_to_string(root.join("report.md")).unwrap();
     assert!(
-        md.contains("| pretrained | baseline |") && md.contains("| no-bc | ablation |"),
+        md.contains("| pretrained | baseline |") && md.contains("| map | baseline |"),
         "{md}"
     );
     assert!(md.contains("## Final performance") && md.contains("![S1](curve_S1.png)"), "{md}");

@@ -258,6 +258,7 @@ impl Evaluator {
                 goal: self.config.explore.goal,
                 reward: self.config.explore.reward.clone(),
                 cross_episode_memory: !self.config.explore.memory.clear_each_episode,
+                object_map: self.config.explore.object_map,
             },
             policy,
             checkpoint,
