@@ -73,6 +73,9 @@ pub struct LifelongConfig {
     pub eval_every_minutes: f64,
     /// Held-out instructions per evaluation (the paper's 100).
     pub eval_instructions: u32,
+    /// Also evaluate once the explorer has completed each of these numbers of episodes
+    /// (`bench-paper` puts points either side of the dynamic scene's change here).
+    pub eval_at_episodes: Vec<u64>,
     /// Rate of the online exponential moving averages of SR, SPL and length.
     pub ema_rate: f64,
     pub explore: ExploreConfig,
@@ -96,6 +99,7 @@ impl Default for LifelongConfig {
             poll_seconds: 1.0,
             eval_every_minutes: 10.0,
             eval_instructions: 100,
+            eval_at_episodes: Vec::new(),
             ema_rate: 0.05,
             explore: ExploreConfig::default(),
             cql: CqlConfig::default(),
@@ -266,6 +270,15 @@ impl OptimiserJob {
             summary.last_checkpoint = Some(s.policy_checkpoint);
         }
     }
+}
+
+/// Whether an evaluation is due now that `completed` episodes are complete, given the
+/// points still ahead (`eval_at_episodes`, sorted); points reached are dropped, so several
+/// passed at once make one evaluation.
+pub fn episode_point_due(ahead: &mut Vec<u64>, completed: u64) -> bool {
+    let due = ahead.first().is_some_and(|&n| completed >= n);
+    ahead.retain(|&n| n > completed);
+    due
 }
 
 /// One held-out evaluation during a run.
@@ -645,4 +658,23 @@ fn report_markdown(
     }
     md.push('\n');
     md
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn episode_points_fire_once_each_and_merge_when_passed_together() {
+        let mut ahead = vec![29, 31];
+        assert!(!episode_point_due(&mut ahead, 28));
+        assert!(episode_point_due(&mut ahead, 29));
+        assert!(!episode_point_due(&mut ahead, 29), "once");
+        assert!(!episode_point_due(&mut ahead, 30));
+        assert!(episode_point_due(&mut ahead, 33));
+        assert!(ahead.is_empty());
+        let mut both = vec![2, 3];
+        assert!(episode_point_due(&mut both, 5), "both passed: one evaluation");
+        assert!(both.is_empty());
+    }
 }

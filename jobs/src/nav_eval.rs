@@ -105,10 +105,14 @@ pub struct NavScore {
     pub spl: f32,
     pub mean_length: f32,
     pub seconds: f64,
+    /// The episode whose scene state was scored (the run's latest; in the dynamic scene,
+    /// whether its change had happened).
+    #[serde(default)]
+    pub scene_episode: u32,
 }
 
 impl NavScore {
-    fn of(checkpoint: &str, o: &[NavOutcome], seconds: f64) -> Self {
+    fn of(checkpoint: &str, o: &[NavOutcome], seconds: f64, scene_episode: u32) -> Self {
         let n = o.len().max(1) as f32;
         let share = |f: &dyn Fn(&NavOutcome) -> bool| o.iter().filter(|x| f(x)).count() as f32 / n;
         Self {
@@ -121,6 +125,7 @@ impl NavScore {
             spl: o.iter().map(|x| x.spl).sum::<f32>() / n,
             mean_length: o.iter().map(|x| x.length as f32).sum::<f32>() / n,
             seconds,
+            scene_episode,
         }
     }
 }
@@ -235,7 +240,7 @@ impl HeldOutNavJob<'_> {
                 length: obs.step,
             });
         }
-        let score = NavScore::of(&self.checkpoint, &out, t0.elapsed().as_secs_f64());
+        let score = NavScore::of(&self.checkpoint, &out, t0.elapsed().as_secs_f64(), last_episode);
         info!(checkpoint = %self.checkpoint, sr_gt = score.sr_gt, sr_reward = score.sr_reward, "held-out evaluation");
         if self.write && !out.is_empty() {
             let at = alldaynav_lake::now_micros();

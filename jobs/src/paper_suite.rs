@@ -165,6 +165,20 @@ pub struct SuiteSetup {
     pub wall_seconds: f64,
     /// The machine, in words (CPU model and threads).
     pub machine: String,
+    /// Scenes that change during a run (the dynamic scene), and the first episode changed.
+    pub scene_changes: BTreeMap<String, u32>,
+}
+
+/// The first episode a scene's events change (none for a static scene).
+pub fn first_change(file: &alldaynav_sim::scene::SceneFile) -> Option<u32> {
+    file.events.iter().map(|e| e.after_episode).min()
+}
+
+/// Extra evaluation points of a run on a scene that changes at episode `change`: once the
+/// episode before it is complete (the scene still as it was) and once the first changed one
+/// is (right after); the run's last evaluation is the recovered one.
+pub fn change_eval_points(change: u32) -> Vec<u64> {
+    vec![u64::from(change.saturating_sub(1)), u64::from(change) + 1]
 }
 
 fn mean(xs: impl IntoIterator<Item = f64>) -> f64 {
@@ -355,6 +369,38 @@ pub fn write_suite_report(
         md.push_str(&format!("![{s}]({name}.png)\n\n"));
     }
 
+    for (scene, &change) in &setup.scene_changes {
+        md.push_str(&format!(
+            "## {scene}: before the change, right after it, recovered\n\n\
+             The scene changes from episode {change} on. SR by ground truth (and SR by the \
+             reward model) of the last evaluation scored before the change, the first scored \
+             after it and the run's last; in brackets the episode whose scene was scored.\n\n\
+             | method | before | right after | recovered |\n|---|---|---|---|\n"
+        ));
+        let cell = |e: Option<&EvalPoint>| {
+            e.map_or("not reached".into(), |e| {
+                format!(
+                    "{:.2} ({:.2}) [ep {}]",
+                    e.score.sr_gt, e.score.sr_reward, e.score.scene_episode
+                )
+            })
+        };
+        for &m in &setup.methods {
+            let Some(r) = by.get(&(m, scene.as_str())) else { continue };
+            let before = r.evals.iter().rev().find(|e| e.score.scene_episode < change);
+            let after = r.evals.iter().find(|e| e.score.scene_episode >= change);
+            let end = r.last().filter(|e| e.score.scene_episode >= change);
+            md.push_str(&format!(
+                "| {} | {} | {} | {} |\n",
+                m.name(),
+                cell(before),
+                cell(after),
+                cell(end)
+            ));
+        }
+        md.push('\n');
+    }
+
     md.push_str("## Every run\n\n");
     md.push_str(
         "| method | scene | episodes | policy version | SR (gt) | SR (reward) | retrieval-aware SR | retrieval accuracy | SPL | length | wall (min) | lake tag |\n|---|---|---|---|---|---|---|---|---|---|---|---|\n",
@@ -410,6 +456,7 @@ mod tests {
                 spl: sr / 3.0,
                 mean_length: 100.0,
                 seconds: 1.0,
+                scene_episode: minutes as u32,
             },
         }
     }
@@ -493,6 +540,7 @@ mod tests {
             base: LifelongConfig::default(),
             wall_seconds: 240.0,
             machine: "test".into(),
+            scene_changes: BTreeMap::from([("S2".to_string(), 3)]),
         };
         let dir = tempfile::tempdir().unwrap();
         let md = write_suite_report(&runs, &setup, dir.path()).unwrap();
@@ -503,6 +551,13 @@ mod tests {
         assert!(md.contains("| alldaynav | 0.200 | 0.400 | 0.100 | 0.200 | 5.0 | 15.0 |"), "{md}");
         assert!(md.contains("| alldaynav | 0.400 | 0.100 | 0.500 |"), "{md}");
         assert!(md.contains("4.0 min (4 runs)"));
+        // S2 "changes" at episode 3 here: scored at episodes 0 and 5 (the test's minutes).
+        assert!(
+            md.contains(
+                "| alldaynav | 0.20 (0.10) [ep 0] | 0.20 (0.10) [ep 5] | 0.20 (0.10) [ep 5] |"
+            ),
+            "{md}"
+        );
         for f in ["report.md", "runs.csv", "setup.json", "curve_S1.png", "curve_S2.svg"] {
             assert!(dir.path().join(f).exists(), "{f}");
         }

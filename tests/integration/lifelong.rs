@@ -307,6 +307,15 @@ async fn bench_paper_runs_each_method_on_its_own_lake_and_reports_them() {
     let tmp = tempfile::tempdir().unwrap();
     let cfg = tmp.path().join("config.json");
     std::fs::write(&cfg, CONFIG).unwrap();
+    // An extra evaluation once the first episode is complete (as for the dynamic scene).
+    std::fs::write(
+        &cfg,
+        CONFIG.replace(
+            r#""eval_instructions": 2,"#,
+            r#""eval_instructions": 2, "eval_at_episodes": [1],"#,
+        ),
+    )
+    .unwrap();
     let root = tmp.path().join("paper");
     let page = tmp.path().join("docs").join("results.md");
     let suite = || {
@@ -324,7 +333,11 @@ async fn bench_paper_runs_each_method_on_its_own_lake_and_reports_them() {
         let lake = root.join("lakes").join(format!("paper-{method}-S1"));
         let lake = lake.to_str().unwrap();
         let evals: Vec<EvaluationRow> = rows(lake).await;
-        assert_eq!(evals.len(), 4, "{method}: two instructions at the start and at the end");
+        assert_eq!(
+            evals.len(),
+            6,
+            "{method}: two instructions at the start, after episode 1, at the end"
+        );
         assert!(evals.iter().all(|e| e.method == method), "{method}");
         let eps: Vec<EpisodeRow> = rows(lake).await;
         assert_eq!(eps.len(), 2, "{method}");
@@ -339,10 +352,7 @@ async fn bench_paper_runs_each_method_on_its_own_lake_and_reports_them() {
         );
     }
     let md = std::fs::read_to_string(root.join("report.md")).unwrap();
-    assert!(
-        md.contains("| pretrained | baseline |") && md.contains("| map | baseline |"),
-        "{md}"
-    );
+    assert!(md.contains("| pretrained | baseline |") && md.contains("| map | baseline |"), "{md}");
     assert!(md.contains("## Final performance") && md.contains("![S1](curve_S1.png)"), "{md}");
     let doc = std::fs::read_to_string(&page).unwrap();
     assert!(doc.contains("![S1](results/curve_S1.png)"));

@@ -109,8 +109,18 @@ pub async fn bench_paper(args: BenchPaperArgs) -> Result<()> {
             })
             .collect::<Result<_>>()?
     };
+    let mut scene_changes = std::collections::BTreeMap::new();
     for s in &args.scenes {
-        alldaynav_sim::scenes::load(s).with_context(|| format!("scene `{s}`"))?;
+        let file = alldaynav_sim::scenes::load(s).with_context(|| format!("scene `{s}`"))?;
+        if let Some(c) = alldaynav_jobs::paper_suite::first_change(&file) {
+            scene_changes.insert(s.clone(), c);
+            if u64::from(c) + 1 >= u64::from(args.episodes) {
+                println!(
+                    "note: {s} changes at episode {c}; with --episodes {} no run sees it recover (give more)",
+                    args.episodes
+                );
+            }
+        }
     }
     if args.scenes.is_empty() {
         bail!("--scenes is empty");
@@ -119,7 +129,10 @@ pub async fn bench_paper(args: BenchPaperArgs) -> Result<()> {
     let total = methods.len() * args.scenes.len();
     for &m in &methods {
         for scene in &args.scenes {
-            let config = m.configure(&base, scene);
+            let mut config = m.configure(&base, scene);
+            if let Some(&c) = scene_changes.get(scene) {
+                config.eval_at_episodes = alldaynav_jobs::paper_suite::change_eval_points(c);
+            }
             let out = args.root.join("runs").join(&config.run_id);
             let record = out.join("suite_run.json");
             if record.exists() {
@@ -178,6 +191,7 @@ pub async fn bench_paper(args: BenchPaperArgs) -> Result<()> {
         base: base.resolved(),
         wall_seconds: t0.elapsed().as_secs_f64(),
         machine: machine(),
+        scene_changes,
     };
     let md = write_suite_report(&runs, &setup, &args.root)?;
     println!("report: {}", args.root.join("report.md").display());

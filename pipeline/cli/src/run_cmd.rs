@@ -378,6 +378,8 @@ pub async fn run_lifelong(
     let target = if config.episodes == u32::MAX { 0 } else { config.episodes as u64 };
     let bar = alldaynav_jobs::progress::bar(target, "lifelong (episodes)");
     let mut next_eval = config.eval_every_minutes;
+    let mut at_episodes = config.eval_at_episodes.clone();
+    at_episodes.sort_unstable();
     let mut explorer_done = false;
     let outcome: Result<()> = loop {
         tokio::time::sleep(Duration::from_secs(2)).await;
@@ -422,8 +424,10 @@ pub async fn run_lifelong(
         if workers.iter_mut().all(|w| matches!(w.child.try_wait(), Ok(Some(_)))) {
             break Ok(());
         }
-        if config.eval_every_minutes > 0.0
-            && t0.elapsed().as_secs_f64() / 60.0 >= next_eval
+        let episode_point =
+            alldaynav_jobs::lifelong::episode_point_due(&mut at_episodes, eps.len() as u64);
+        if (episode_point
+            || config.eval_every_minutes > 0.0 && t0.elapsed().as_secs_f64() / 60.0 >= next_eval)
             && !explorer_done
         {
             let e = evaluator.evaluate(&lake).await?;
@@ -434,7 +438,9 @@ pub async fn run_lifelong(
                 bar.println(eval_line(&e));
             }
             evals.push(e);
-            next_eval += config.eval_every_minutes;
+            if !episode_point {
+                next_eval += config.eval_every_minutes;
+            }
         }
     };
     bar.finish_and_clear();
