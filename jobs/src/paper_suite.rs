@@ -165,8 +165,21 @@ pub struct SuiteSetup {
     pub wall_seconds: f64,
     /// The machine, in words (CPU model and threads).
     pub machine: String,
+    /// The policy every run starts from, in words (folder, size and FNV-1a hash of its
+    /// weights), so a report says which checkpoint it measured.
+    pub start_policy: String,
     /// Scenes that change during a run (the dynamic scene), and the first episode changed.
     pub scene_changes: BTreeMap<String, u32>,
+}
+
+/// `DIR (N bytes of weights, FNV-1a 0x...)` for a policy folder.
+pub fn describe_policy(dir: &Path) -> Result<String, JobError> {
+    let path = dir.join("model.safetensors");
+    let bytes = std::fs::read(&path).map_err(|e| io_error(&path, e))?;
+    let h = bytes
+        .iter()
+        .fold(0xcbf2_9ce4_8422_2325u64, |h, &b| (h ^ u64::from(b)).wrapping_mul(0x100_0000_01b3));
+    Ok(format!("{} ({} bytes of weights, FNV-1a {h:#018x})", dir.display(), bytes.len()))
 }
 
 /// The first episode a scene's events change (none for a static scene).
@@ -243,6 +256,7 @@ pub fn write_suite_report(
     );
     md.push_str(&format!("- Command: `{}`\n", setup.command));
     md.push_str(&format!("- Machine: {}\n", setup.machine));
+    md.push_str(&format!("- Every run starts from: {}\n", setup.start_policy));
     md.push_str(&format!(
         "- Wall time of the suite: {:.1} min ({} runs)\n",
         setup.wall_seconds / 60.0,
@@ -540,6 +554,7 @@ mod tests {
             base: LifelongConfig::default(),
             wall_seconds: 240.0,
             machine: "test".into(),
+            start_policy: "p".into(),
             scene_changes: BTreeMap::from([("S2".to_string(), 3)]),
         };
         let dir = tempfile::tempdir().unwrap();

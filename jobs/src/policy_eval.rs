@@ -498,7 +498,11 @@ mod probe {
     #[ignore = "a diagnostic of the shipped policy; prints figures"]
     #[allow(clippy::print_stdout)] // a diagnostic run by hand with --nocapture
     fn probe_goal_use() {
-        let dir = alldaynav_models::repo_root().join(alldaynav_models::policy::SHIPPED_POLICY_DIR);
+        // ALLDAYNAV_PROBE_POLICY: another policy folder (a candidate checkpoint) to probe.
+        let dir = std::env::var_os("ALLDAYNAV_PROBE_POLICY").map_or_else(
+            || alldaynav_models::repo_root().join(alldaynav_models::policy::SHIPPED_POLICY_DIR),
+            std::path::PathBuf::from,
+        );
         let p = alldaynav_models::policy::load_policy_dir(&dir, &candle_core::Device::Cpu).unwrap();
         let expert = ExpertConfig { face_within_deg: Some(30.0), ..Default::default() };
         let cfg = PolicyEvalConfig { episodes: 60, ..Default::default() };

@@ -191,6 +191,15 @@ pub async fn bench_paper(args: BenchPaperArgs) -> Result<()> {
         base: base.resolved(),
         wall_seconds: t0.elapsed().as_secs_f64(),
         machine: machine(),
+        start_policy: {
+            let shipped = alldaynav_jobs::paper_suite::describe_policy(
+                &alldaynav_models::repo_root().join(alldaynav_models::policy::SHIPPED_POLICY_DIR),
+            )?;
+            match &base.cql.init_from {
+                Some(x) => format!("{shipped}; the optimisers start from {x}"),
+                None => shipped,
+            }
+        },
         scene_changes,
     };
     let md = write_suite_report(&runs, &setup, &args.root)?;
