@@ -22,9 +22,9 @@ fn text(o: &std::process::Output) -> String {
     format!("{}{}", String::from_utf8_lossy(&o.stdout), String::from_utf8_lossy(&o.stderr))
 }
 
-/// A selector that always answers entry 0 with a set confidence: the retriever's fallback
-/// rules are what is under test here, not the selector.
-struct FixedSelector(f32);
+/// A selector that always answers the first (or the last) entry it is offered with a set
+/// confidence: the retriever's fallback rules are what is under test here, not the selector.
+struct FixedSelector(f32, bool);
 
 #[async_trait]
 impl Vlm for FixedSelector {
@@ -41,8 +41,14 @@ impl Vlm for FixedSelector {
     ) -> Result<Vec<VlmInstruction>, ModelError> {
         Ok(Vec::new())
     }
-    async fn select(&self, _: &str, _: &[MemoryChoice], _: i64) -> Result<Selection, ModelError> {
-        Ok(Selection { index: 0, confidence: self.0 })
+    async fn select(
+        &self,
+        _: &str,
+        choices: &[MemoryChoice],
+        _: i64,
+    ) -> Result<Selection, ModelError> {
+        let index = if self.1 { choices.len() - 1 } else { 0 };
+        Ok(Selection { index, confidence: self.0 })
     }
 }
 
@@ -82,7 +88,7 @@ async fn hybrid_goal_falls_back_as_the_paper_says() {
     load_gallery(&lake, &default_gallery_dir(), embedder.as_ref()).await.unwrap();
     assert_eq!(loaded as u64, lake.count_rows("gallery", None).await.unwrap());
 
-    let (sure, unsure) = (FixedSelector(0.9), FixedSelector(0.5));
+    let (sure, unsure) = (FixedSelector(0.9, false), FixedSelector(0.5, false));
     let config = GoalConfig::default();
     let r_sure =
         HybridGoalRetriever { lake: &lake, vlm: &sure, embedder: embedder.as_ref(), config };
@@ -138,7 +144,7 @@ async fn hybrid_goal_falls_back_as_the_paper_says() {
     let mut order: Vec<usize> = (0..20).collect();
     // Entry i's caption embedding is the unit vector e_i, so its score is q[i].
     order.sort_by(|&a, &b| q[b].total_cmp(&q[a]).then(a.cmp(&b)));
-    let last = LastOffered;
+    let last = FixedSelector(0.9, true);
     let top3 = HybridGoalRetriever {
         lake: &lake,
         vlm: &last,
@@ -151,34 +157,6 @@ async fn hybrid_goal_falls_back_as_the_paper_says() {
     let all = HybridGoalRetriever { lake: &lake, vlm: &last, embedder: embedder.as_ref(), config };
     let g = all.choose("go to the sink", &memory, 0, &mut rng).await.unwrap();
     assert_eq!(g.goal_id, "m-019", "without top-k every entry is offered, in table order");
-}
-
-/// A selector that takes the last entry it is offered, confidently.
-struct LastOffered;
-
-#[async_trait]
-impl Vlm for LastOffered {
-    fn name(&self) -> &str {
-        "last-offered"
-    }
-    async fn caption(&self, _: &VlmFrame) -> Result<String, ModelError> {
-        Ok("a room".into())
-    }
-    async fn generate_instructions(
-        &self,
-        _: &[String],
-        _: usize,
-    ) -> Result<Vec<VlmInstruction>, ModelError> {
-        Ok(Vec::new())
-    }
-    async fn select(
-        &self,
-        _: &str,
-        choices: &[MemoryChoice],
-        _: i64,
-    ) -> Result<Selection, ModelError> {
-        Ok(Selection { index: choices.len() - 1, confidence: 0.9 })
-    }
 }
 
 #[test]
