@@ -16,6 +16,9 @@
 //! - **Policy loss**: `-Q(s, pi(s)) + bc_weight * BC`, BC the squared error to the data action
 //!   on transitions of successful episodes only (the paper's 0.1 * BC); only the policy's
 //!   parameters step on it.
+//! - **`learner: sac`** swaps the two losses above for SERL's SAC (the `serl` baseline of
+//!   `bench-paper`; [`Learner::Sac`] says what it computes), on the same batches, states and
+//!   checkpoints.
 //!
 //! Batches come from the lake: the transitions of a snapshot (`from`, a tag or a lake
 //! version), a group of episodes at a time read by `episode_id IN (...)` with their frames
