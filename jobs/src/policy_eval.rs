@@ -489,6 +489,78 @@ mod probe {
         (a.iter().map(|x| (x - m) * (x - m)).sum::<f32>() / n).sqrt()
     }
 
+    /// Can the tiny policy learn to match its goal at all? From random weights, its stop
+    /// head alone is trained (BCE, AdamW) to fire when the goal image is the current frame
+    /// and not when it is another view of the same scene, with no history; then scored on
+    /// views it never saw. A net that cannot learn this cannot learn to stop at goals.
+    /// `cargo test --profile tuned -p alldaynav-jobs probe_goal_matching -- --ignored --nocapture`
+    #[test]
+    #[ignore = "a diagnostic of the architecture; prints figures"]
+    #[allow(clippy::print_stdout)] // a diagnostic run by hand with --nocapture
+    fn probe_goal_matching_is_learnable() {
+        use crate::optim::{AdamWSettings, AdamWState};
+        use candle_core::{DType, Tensor};
+        use candle_nn::{VarBuilder, VarMap};
+        use rand::{Rng, SeedableRng};
+        let dev = candle_core::Device::Cpu;
+        let cfg = alldaynav_models::policy::PolicyConfig::default();
+        let sim =
+            Simulator::new(alldaynav_sim::generate::training_scene(2000), SimConfig::default())
+                .unwrap();
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(5);
+        let frames: Vec<Tensor> = (0..160)
+            .map(|_| {
+                let img = sim.render_at(sim.random_pose(&mut rng), false).0.to_image();
+                image_tensor(&img, &cfg, &dev).unwrap()
+            })
+            .collect();
+        let (train, test) = frames.split_at(120);
+        let vars = VarMap::new();
+        let p = VlaPolicy::new(&cfg, VarBuilder::from_varmap(&vars, DType::F32, &dev)).unwrap();
+        alldaynav_models::tiny::randomise(&vars, 7, &[]).unwrap();
+        let mut opt = AdamWState::new(&vars, AdamWSettings::default()).unwrap();
+        let batch = |set: &[Tensor], n: usize, rng: &mut rand_chacha::ChaCha8Rng| {
+            let (mut g, mut c, mut y) = (vec![], vec![], vec![]);
+            for k in 0..n {
+                let a = rng.random_range(0..set.len());
+                let b =
+                    if k % 2 == 0 { a } else { (a + rng.random_range(1..set.len())) % set.len() };
+                g.push(set[a].clone());
+                c.push(set[b].clone());
+                y.push(if a == b { 1.0f32 } else { 0.0 });
+            }
+            let enc = |v: Vec<Tensor>| p.encode_frames(&Tensor::cat(&v, 0).unwrap()).unwrap();
+            (enc(g), enc(c), Tensor::from_vec(y, n, &dev).unwrap())
+        };
+        let accuracy = |logits: &Tensor, y: &Tensor| {
+            let l: Vec<f32> = logits.to_vec1().unwrap();
+            let y: Vec<f32> = y.to_vec1().unwrap();
+            l.iter().zip(&y).filter(|(l, y)| (**l > 0.0) == (**y > 0.5)).count() as f32
+                / y.len() as f32
+        };
+        for step in 0..=300 {
+            let (g, c, y) = batch(train, 32, &mut rng);
+            let out = p.forward_batch(&g, &c, None).unwrap();
+            let z = &out.stop_logit;
+            // BCE with logits: softplus(z) - y z.
+            let sp = (z.relu().unwrap()
+                + (z.abs().unwrap().neg().unwrap().exp().unwrap() + 1.0).unwrap().log().unwrap())
+            .unwrap();
+            let loss = (sp - (z * &y).unwrap()).unwrap().mean_all().unwrap();
+            if step % 50 == 0 {
+                let (tg, tc, ty) = batch(test, 64, &mut rng);
+                let t = p.forward_batch(&tg, &tc, None).unwrap();
+                println!(
+                    "step {step}: train BCE {:.3}, accuracy {:.2}; unseen views: accuracy {:.2}",
+                    loss.to_scalar::<f32>().unwrap(),
+                    accuracy(z, &y),
+                    accuracy(&t.stop_logit, &ty)
+                );
+            }
+            opt.update(&loss.backward().unwrap(), 1e-3).unwrap();
+        }
+    }
+
     /// Does the shipped policy use its goal? At the first step of fixed episodes (no
     /// history): its total turn (sum of the 8 dtheta) with the true goal, with another
     /// episode's goal, and the expert's; its stop probability with the true goal and with the
