@@ -172,14 +172,14 @@ pub struct SuiteSetup {
     pub scene_changes: BTreeMap<String, u32>,
 }
 
-/// `DIR (N bytes of weights, FNV-1a 0x...)` for a policy folder.
-pub fn describe_policy(dir: &Path) -> Result<String, JobError> {
+/// `NAME (N bytes of weights, FNV-1a 0x...)` for the policy folder `dir`.
+pub fn describe_policy(dir: &Path, name: &str) -> Result<String, JobError> {
     let path = dir.join("model.safetensors");
     let bytes = std::fs::read(&path).map_err(|e| io_error(&path, e))?;
     let h = bytes
         .iter()
         .fold(0xcbf2_9ce4_8422_2325u64, |h, &b| (h ^ u64::from(b)).wrapping_mul(0x100_0000_01b3));
-    Ok(format!("{} ({} bytes of weights, FNV-1a {h:#018x})", dir.display(), bytes.len()))
+    Ok(format!("{name} ({} bytes of weights, FNV-1a {h:#018x})", bytes.len()))
 }
 
 /// The first episode a scene's events change (none for a static scene).
@@ -193,6 +193,9 @@ pub fn first_change(file: &alldaynav_sim::scene::SceneFile) -> Option<u32> {
 pub fn change_eval_points(change: u32) -> Vec<u64> {
     vec![u64::from(change.saturating_sub(1)), u64::from(change) + 1]
 }
+
+/// One figure of an evaluation, as a plot's y value.
+type Measure = fn(&EvalPoint) -> f64;
 
 fn mean(xs: impl IntoIterator<Item = f64>) -> f64 {
     let (s, n) = xs.into_iter().fold((0.0, 0usize), |(s, n), x| (s + x, n + 1));
@@ -258,9 +261,11 @@ pub fn write_suite_report(
     md.push_str(&format!("- Machine: {}\n", setup.machine));
     md.push_str(&format!("- Every run starts from: {}\n", setup.start_policy));
     md.push_str(&format!(
-        "- Wall time of the suite: {:.1} min ({} runs)\n",
+        "- Wall time: {:.1} min for this invocation; the {} runs took {:.1} min between them \
+         (runs recorded by an earlier invocation are kept, not run again)\n",
         setup.wall_seconds / 60.0,
-        runs.len()
+        runs.len(),
+        runs.iter().map(|r| r.wall_seconds).sum::<f64>() / 60.0
     ));
     let b = &setup.base;
     md.push_str(&format!(
@@ -278,13 +283,17 @@ pub fn write_suite_report(
     ));
     md.push_str(&format!(
         "- Held-out protocol: the first {} of each scene's 100 held-out instructions, fixed \
-         starts, {}-step cap; evaluated before the run, every {} min and at the end. SR (gt): \
+         starts, {}-step cap; evaluated before the run{} at the end. SR (gt): \
          stopped with the goal region in view by ground truth; SR (reward): stopped with \
          the embedder's similarity to the goal image >= {} (the paper's definition); SPL from \
          the ground-truth successes.\n\n",
         b.eval_instructions,
         b.explore.max_steps,
-        b.eval_every_minutes,
+        if b.eval_every_minutes > 0.0 {
+            format!(", every {} min and", b.eval_every_minutes)
+        } else {
+            " and".to_string()
+        },
         b.explore.reward.success_similarity
     ));
 
@@ -352,35 +361,43 @@ pub fn write_suite_report(
         ));
     }
 
-    md.push_str("\n## Learning curves (held-out SR by ground truth against minutes)\n\n");
+    md.push_str(
+        "\n## Learning curves (held-out SR by ground truth, and retrieval accuracy, against minutes)\n\n",
+    );
     for s in &setup.scenes {
-        let series: Vec<Series> = setup
-            .methods
-            .iter()
-            .filter_map(|&m| by.get(&(m, s.as_str())))
-            .map(|r| Series {
-                name: r.method.name().into(),
-                points: r.evals.iter().map(|e| (e.minutes, e.score.sr_gt as f64)).collect(),
-            })
-            .collect();
-        if series.is_empty() {
-            continue;
+        let curves: [(&str, &str, Measure); 2] = [
+            ("curve", "held-out SR (ground truth)", |e| e.score.sr_gt as f64),
+            ("retrieval", "retrieval accuracy", |e| e.score.retrieval_accuracy as f64),
+        ];
+        for (prefix, what, value) in curves {
+            let series: Vec<Series> = setup
+                .methods
+                .iter()
+                .filter_map(|&m| by.get(&(m, s.as_str())))
+                .map(|r| Series {
+                    name: r.method.name().into(),
+                    points: r.evals.iter().map(|e| (e.minutes, value(e))).collect(),
+                })
+                .collect();
+            if series.is_empty() {
+                continue;
+            }
+            let plot = LinePlot {
+                title: format!("{s}: {what}"),
+                x_label: "minutes".into(),
+                y_label: what.into(),
+                y_range: Some((0.0, 1.0)),
+                series,
+            };
+            let name = format!("{prefix}_{s}");
+            let svg = plot.to_svg();
+            write_text(&out.join(format!("{name}.svg")), &svg)?;
+            let png = alldaynav_queries::plot::svg_to_png(&svg)
+                .map_err(|e| JobError::Image(format!("{name}: {e}")))?;
+            let path = out.join(format!("{name}.png"));
+            std::fs::write(&path, png).map_err(|e| io_error(&path, e))?;
+            md.push_str(&format!("![{s}: {what}]({name}.png)\n\n"));
         }
-        let plot = LinePlot {
-            title: format!("{s}: held-out SR (ground truth)"),
-            x_label: "minutes".into(),
-            y_label: "SR".into(),
-            y_range: Some((0.0, 1.0)),
-            series,
-        };
-        let name = format!("curve_{s}");
-        let svg = plot.to_svg();
-        write_text(&out.join(format!("{name}.svg")), &svg)?;
-        let png = alldaynav_queries::plot::svg_to_png(&svg)
-            .map_err(|e| JobError::Image(format!("{name}: {e}")))?;
-        let path = out.join(format!("{name}.png"));
-        std::fs::write(&path, png).map_err(|e| io_error(&path, e))?;
-        md.push_str(&format!("![{s}]({name}.png)\n\n"));
     }
 
     for (scene, &change) in &setup.scene_changes {
@@ -565,7 +582,7 @@ mod tests {
         // Start 0.2 on both scenes, end mean 0.4.
         assert!(md.contains("| alldaynav | 0.200 | 0.400 | 0.100 | 0.200 | 5.0 | 15.0 |"), "{md}");
         assert!(md.contains("| alldaynav | 0.400 | 0.100 | 0.500 |"), "{md}");
-        assert!(md.contains("4.0 min (4 runs)"));
+        assert!(md.contains("4.0 min for this invocation; the 4 runs took 4.0 min"), "{md}");
         // S2 "changes" at episode 3 here: scored at episodes 0 and 5 (the test's minutes).
         assert!(
             md.contains(
@@ -573,7 +590,14 @@ mod tests {
             ),
             "{md}"
         );
-        for f in ["report.md", "runs.csv", "setup.json", "curve_S1.png", "curve_S2.svg"] {
+        for f in [
+            "report.md",
+            "runs.csv",
+            "setup.json",
+            "curve_S1.png",
+            "curve_S2.svg",
+            "retrieval_S1.png",
+        ] {
             assert!(dir.path().join(f).exists(), "{f}");
         }
         let csv = std::fs::read_to_string(dir.path().join("runs.csv")).unwrap();

@@ -353,10 +353,17 @@ async fn bench_paper_runs_each_method_on_its_own_lake_and_reports_them() {
     }
     let md = std::fs::read_to_string(root.join("report.md")).unwrap();
     assert!(md.contains("| pretrained | baseline |") && md.contains("| map | baseline |"), "{md}");
-    assert!(md.contains("## Final performance") && md.contains("![S1](curve_S1.png)"), "{md}");
+    assert!(
+        md.contains("## Final performance")
+            && md.contains("(curve_S1.png)")
+            && md.contains("(retrieval_S1.png)"),
+        "{md}"
+    );
     let doc = std::fs::read_to_string(&page).unwrap();
-    assert!(doc.contains("![S1](results/curve_S1.png)"));
-    assert!(page.parent().unwrap().join("results").join("curve_S1.png").is_file());
+    assert!(doc.contains("](results/curve_S1.png)") && doc.contains("](results/retrieval_S1.png)"));
+    for f in ["curve_S1.png", "retrieval_S1.svg"] {
+        assert!(page.parent().unwrap().join("results").join(f).is_file(), "{f}");
+    }
     // Again: the recorded runs are kept, not run again.
     let o = suite();
     let said = String::from_utf8_lossy(&o.stdout).to_string();

@@ -185,15 +185,21 @@ pub async fn bench_paper(args: BenchPaperArgs) -> Result<()> {
         }
     }
     let setup = SuiteSetup {
-        command: std::env::args().collect::<Vec<_>>().join(" "),
+        // The program's name, not the path it ran from.
+        command: std::iter::once("alldaynav".to_string())
+            .chain(std::env::args().skip(1))
+            .collect::<Vec<_>>()
+            .join(" "),
         scenes: args.scenes.clone(),
         methods,
         base: base.resolved(),
         wall_seconds: t0.elapsed().as_secs_f64(),
         machine: machine(),
         start_policy: {
+            let dir = alldaynav_models::policy::SHIPPED_POLICY_DIR;
             let shipped = alldaynav_jobs::paper_suite::describe_policy(
-                &alldaynav_models::repo_root().join(alldaynav_models::policy::SHIPPED_POLICY_DIR),
+                &alldaynav_models::repo_root().join(dir),
+                dir,
             )?;
             match &base.cql.init_from {
                 Some(x) => format!("{shipped}; the optimisers start from {x}"),
@@ -208,8 +214,10 @@ pub async fn bench_paper(args: BenchPaperArgs) -> Result<()> {
         let dir = page.parent().unwrap_or(Path::new(".")).join("results");
         std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
         for s in &setup.scenes {
-            for ext in ["png", "svg"] {
-                let name = format!("curve_{s}.{ext}");
+            for (prefix, ext) in
+                [("curve", "png"), ("curve", "svg"), ("retrieval", "png"), ("retrieval", "svg")]
+            {
+                let name = format!("{prefix}_{s}.{ext}");
                 let from = args.root.join(&name);
                 if from.exists() {
                     std::fs::copy(&from, dir.join(&name))
@@ -217,8 +225,12 @@ pub async fn bench_paper(args: BenchPaperArgs) -> Result<()> {
                 }
             }
         }
-        std::fs::write(page, md.replace("](curve_", "](results/curve_"))
-            .with_context(|| format!("writing {}", page.display()))?;
+        std::fs::write(
+            page,
+            md.replace("](curve_", "](results/curve_")
+                .replace("](retrieval_", "](results/retrieval_"),
+        )
+        .with_context(|| format!("writing {}", page.display()))?;
         println!("page: {}", page.display());
     }
     Ok(())
