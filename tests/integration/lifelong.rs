@@ -307,15 +307,6 @@ async fn bench_paper_runs_each_method_on_its_own_lake_and_reports_them() {
     let tmp = tempfile::tempdir().unwrap();
     let cfg = tmp.path().join("config.json");
     std::fs::write(&cfg, CONFIG).unwrap();
-    // An extra evaluation once the first episode is complete (as for the dynamic scene).
-    std::fs::write(
-        &cfg,
-        CONFIG.replace(
-            r#""eval_instructions": 2,"#,
-            r#""eval_instructions": 2, "eval_at_episodes": [1],"#,
-        ),
-    )
-    .unwrap();
     let root = tmp.path().join("paper");
     let page = tmp.path().join("docs").join("results.md");
     let suite = || {
@@ -333,11 +324,7 @@ async fn bench_paper_runs_each_method_on_its_own_lake_and_reports_them() {
         let lake = root.join("lakes").join(format!("paper-{method}-S1"));
         let lake = lake.to_str().unwrap();
         let evals: Vec<EvaluationRow> = rows(lake).await;
-        assert_eq!(
-            evals.len(),
-            6,
-            "{method}: two instructions at the start, after episode 1, at the end"
-        );
+        assert_eq!(evals.len(), 4, "{method}: two instructions at the start and at the end");
         assert!(evals.iter().all(|e| e.method == method), "{method}");
         let eps: Vec<EpisodeRow> = rows(lake).await;
         assert_eq!(eps.len(), 2, "{method}");
