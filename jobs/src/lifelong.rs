@@ -317,7 +317,8 @@ pub async fn run_episodes(lake: &Lake, run_id: &str) -> Result<Vec<EpisodeRow>, 
     Ok(eps)
 }
 
-fn write_plot(dir: &Path, name: &str, plot: &LinePlot) -> Result<(), JobError> {
+/// `NAME.svg` and `NAME.png` of `plot` in `dir`.
+pub(crate) fn write_plot(dir: &Path, name: &str, plot: &LinePlot) -> Result<(), JobError> {
     let svg = plot.to_svg();
     write_text(&dir.join(format!("{name}.svg")), &svg)?;
     let png = alldaynav_queries::plot::svg_to_png(&svg)

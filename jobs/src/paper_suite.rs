@@ -390,12 +390,7 @@ pub fn write_suite_report(
                 series,
             };
             let name = format!("{prefix}_{s}");
-            let svg = plot.to_svg();
-            write_text(&out.join(format!("{name}.svg")), &svg)?;
-            let png = alldaynav_queries::plot::svg_to_png(&svg)
-                .map_err(|e| JobError::Image(format!("{name}: {e}")))?;
-            let path = out.join(format!("{name}.png"));
-            std::fs::write(&path, png).map_err(|e| io_error(&path, e))?;
+            crate::lifelong::write_plot(out, &name, &plot)?;
             md.push_str(&format!("![{s}: {what}]({name}.png)\n\n"));
         }
     }
