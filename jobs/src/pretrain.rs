@@ -79,6 +79,14 @@ pub struct PretrainConfig {
     /// (the rest end anywhere): more of the close-in-and-stop behaviour that success needs.
     pub approach_share: f64,
     pub approach_steps: usize,
+    /// Goal-matching pairs per segment (0: none). Each pair adds two stop-only samples at the
+    /// segment's last step, trained by the stop BCE alone (no waypoint label): one whose goal
+    /// is a view from at most 2 steps away in the same episode, independently augmented
+    /// (labelled stop), and one whose goal is a view at least `match_negative_gap` steps
+    /// away (labelled go on). The expert's own stops are about 2% of the samples, too few to
+    /// teach "this is the goal"; these pairs are a balanced, label-free signal for it.
+    pub goal_match_pairs: usize,
+    pub match_negative_gap: usize,
     /// Start from these weights instead of random ones: a policy checkpoint id of the lake
     /// or a safetensors path (fine-tuning, or a longer schedule after a short one).
     pub init_from: Option<String>,
@@ -110,6 +118,8 @@ impl Default for PretrainConfig {
             init_from: None,
             approach_share: 0.25,
             approach_steps: 30,
+            goal_match_pairs: 0,
+            match_negative_gap: 12,
         }
     }
 }
@@ -174,6 +184,21 @@ pub fn lr_at(cfg: &PretrainConfig, step: u64) -> f64 {
 /// `log(1 + exp(x))`, stable for large |x|.
 fn softplus(x: &Tensor) -> candle_core::Result<Tensor> {
     x.relu()? + (x.abs()?.neg()?.exp()? + 1.0)?.log()?
+}
+
+/// The two goal views of a goal-matching pair for a sample at frame `t` of an episode of
+/// `frames` frames: one at most 2 steps away (the same place), and one at least `gap` steps
+/// away if the episode has one (`None` otherwise).
+fn match_views(
+    frames: usize,
+    t: usize,
+    gap: usize,
+    rng: &mut ChaCha8Rng,
+) -> (usize, Option<usize>) {
+    let near = (t + rng.random_range(0..5usize)).saturating_sub(2).min(frames - 1);
+    let far: Vec<usize> = (0..frames).filter(|f| f.abs_diff(t) >= gap.max(3)).collect();
+    let pick = rng.random_range(0..far.len().max(1));
+    (near, far.get(pick).copied())
 }
 
 fn step_rng(seed: u64, step: u64) -> ChaCha8Rng {
@@ -573,9 +598,32 @@ impl PretrainJob {
                     current: cbase + p - p0,
                     history: hist,
                     goal: gi,
-                    action: action.clone(),
+                    action: Some(action.clone()),
                     stop: *stop,
                 });
+            }
+            let Some(last) = samples.last().cloned() else { continue };
+            for _ in 0..cfg.goal_match_pairs {
+                let (near, far) = match_views(ep.frames.len(), t_end, cfg.match_negative_gap, rng);
+                for (f, stop) in [(Some(near), true), (far, false)] {
+                    // Without a far view (a short episode) the negative is another
+                    // episode's frame.
+                    let img = match f {
+                        Some(f) => &ep.frames[f],
+                        None => {
+                            let o = &data
+                                [(e + 1 + rng.random_range(0..data.len().max(2) - 1)) % data.len()];
+                            &o.frames[rng.random_range(0..o.frames.len())]
+                        }
+                    };
+                    goal_imgs.push(augment(img, &cfg.augment, rng).0);
+                    samples.push(SampleRef {
+                        goal: goal_imgs.len() - 1,
+                        action: None,
+                        stop,
+                        ..last.clone()
+                    });
+                }
             }
         }
         let to_tensor = |imgs: &[RgbImage]| -> Result<Tensor, JobError> {
@@ -618,8 +666,8 @@ pub struct SampleRef {
     pub current: usize,
     pub history: Vec<(FrameRef, usize)>,
     pub goal: usize,
-    /// The 8 waypoints' (dx, dy, dtheta), normalised.
-    pub action: Vec<f32>,
+    /// The 8 waypoints' (dx, dy, dtheta), normalised; none for a stop-only sample.
+    pub action: Option<Vec<f32>>,
     pub stop: bool,
 }
 
@@ -687,11 +735,20 @@ pub fn batch_loss(
         Some((h, Tensor::from_vec(hbias, (b, hmax * 4), dev)?))
     };
     let out = policy.forward_batch(&goal, &current, history.as_ref().map(|(h, m)| (h, m)))?;
-    let target: Vec<f32> = samples.iter().flat_map(|s| s.action.iter().copied()).collect();
-    let target = Tensor::from_vec(target, (b, pc.waypoints, 3), dev)?;
-    let mse = (&out.waypoints - &target)?.sqr()?.mean_all()?;
+    // The waypoint MSE over the samples with a waypoint label.
+    let labelled: Vec<u32> =
+        (0..b as u32).filter(|i| samples[*i as usize].action.is_some()).collect();
+    let waypoints = if labelled.len() == b {
+        out.waypoints.clone()
+    } else {
+        out.waypoints.index_select(&idx(labelled.clone())?, 0)?
+    };
+    let target: Vec<f32> =
+        samples.iter().filter_map(|s| s.action.as_ref()).flatten().copied().collect();
+    let target = Tensor::from_vec(target, (labelled.len(), pc.waypoints, 3), dev)?;
+    let mse = (&waypoints - &target)?.sqr()?.mean_all()?;
     tracing::debug!(
-        pred_var = out.waypoints.flatten_to(0)?.var(0)?.mean_all()?.to_scalar::<f32>()?,
+        pred_var = waypoints.flatten_to(0)?.var(0)?.mean_all()?.to_scalar::<f32>()?,
         target_var = target.flatten_to(0)?.var(0)?.mean_all()?.to_scalar::<f32>()?,
         current_var = current.flatten_to(0)?.var(0)?.mean_all()?.to_scalar::<f32>()?,
         "batch spread across samples"
@@ -792,4 +849,65 @@ pub(crate) fn write_curves(
     let p = dir.join(format!("{run}-loss.png"));
     std::fs::write(&p, png).map_err(|e| io_error(&p, e))?;
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn goal_match_views_are_near_and_far() {
+        let mut rng = ChaCha8Rng::seed_from_u64(1);
+        for t in [0, 5, 39] {
+            for _ in 0..50 {
+                let (near, far) = match_views(40, t, 12, &mut rng);
+                assert!(near.abs_diff(t) <= 2 && near < 40, "{t} {near}");
+                assert!(far.unwrap().abs_diff(t) >= 12, "{t} {far:?}");
+            }
+        }
+        // An episode too short for a far view has none (the job takes another episode's).
+        assert_eq!(match_views(6, 3, 12, &mut rng).1, None);
+    }
+
+    /// Stop-only samples add to the stop BCE and leave the waypoint MSE to the labelled ones.
+    #[test]
+    fn stop_only_samples_train_the_stop_alone() {
+        let dev = Device::Cpu;
+        let pc = PolicyConfig {
+            image_width: 32,
+            image_height: 24,
+            grid: 4,
+            semantic_dim: 8,
+            structural_dim: 4,
+            d_model: 16,
+            layers: 1,
+            heads: 2,
+            head_hidden: 16,
+            history_window: 8,
+            ..Default::default()
+        };
+        let cfg = PretrainConfig { policy: pc.clone(), ..Default::default() };
+        let vars = VarMap::new();
+        let p = VlaPolicy::new(&pc, VarBuilder::from_varmap(&vars, DType::F32, &dev)).unwrap();
+        let frames = Tensor::rand(0f32, 1.0, (3, 3, 24, 32), &dev).unwrap();
+        let action = |k: f32| Some(vec![k; 3 * pc.waypoints]);
+        let sample = |cur, goal, action, stop| SampleRef {
+            current: cur,
+            history: vec![(FrameRef::Current(0), 1)],
+            goal,
+            action,
+            stop,
+        };
+        let labelled = vec![sample(1, 0, action(0.2), false), sample(2, 1, action(-0.3), true)];
+        let mut all = labelled.clone();
+        all.extend([sample(1, 2, None, true), sample(2, 0, None, false)]);
+        let a = batch_loss(&p, &cfg, &frames, None, &frames, &labelled).unwrap();
+        let b = batch_loss(&p, &cfg, &frames, None, &frames, &all).unwrap();
+        assert!((a.mse - b.mse).abs() < 1e-6, "{} {}", a.mse, b.mse);
+        assert!((a.bce - b.bce).abs() > 1e-6, "the stop-only samples count in the BCE");
+        // Their gradient reaches the encoders through the goal image.
+        let grads = b.loss.backward().unwrap();
+        let g = vars.data().lock().unwrap()["semantic.fc1.weight"].as_tensor().clone();
+        assert!(grads.get(&g).is_some());
+    }
 }

@@ -162,6 +162,18 @@ fn pretraining_resumes_exactly_and_its_checkpoint_evaluates() {
     };
     let o = finetune("tuned", "straight-s000006");
     assert!(o.status.success(), "{}", text(&o));
+    // ... and with goal-matching pairs (stop-only samples).
+    let matching = tmp.path().join("matching.json");
+    let small = std::fs::read_to_string(cfg).unwrap();
+    std::fs::write(&matching, small.replace('}', r#", "goal_match_pairs": 2}"#)).unwrap();
+    let o = alldaynav(
+        &[
+            &base[..4],
+            &["2", "--config", matching.to_str().unwrap(), "--threads", "1", "--run-id", "matched"],
+        ]
+        .concat(),
+    );
+    assert!(o.status.success(), "{}", text(&o));
     let o = finetune("lost", "no-such-checkpoint");
     assert!(!o.status.success() && text(&o).contains("no-such-checkpoint"), "{}", text(&o));
 

@@ -248,7 +248,9 @@ fn run_policy(batch: Option<usize>, threads: usize, steps: usize, rounds: usize)
                 current: s * len + j,
                 history: (j..hist + j).map(|f| (frame(f), hist + j - f)).collect(),
                 goal: s,
-                action: (0..3 * pc.waypoints).map(|_| rng.random_range(-1.0..1.0f32)).collect(),
+                action: Some(
+                    (0..3 * pc.waypoints).map(|_| rng.random_range(-1.0..1.0f32)).collect(),
+                ),
                 stop: j + 1 == len && s % 2 == 0,
             });
         }
