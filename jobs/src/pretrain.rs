@@ -582,6 +582,7 @@ impl PretrainJob {
                 }
             };
             let mut goals: BTreeMap<&str, usize> = BTreeMap::new();
+            let segment_start = samples.len();
             for p in p0..=t_end {
                 let Some((goal_id, action, stop)) = &ep.labels[p] else { continue };
                 let gi = match goals.get(goal_id.as_str()) {
@@ -602,7 +603,8 @@ impl PretrainJob {
                     stop: *stop,
                 });
             }
-            let Some(last) = samples.last().cloned() else { continue };
+            // The pairs share the segment's last labelled sample's current frame and history.
+            let Some(last) = samples[segment_start..].last().cloned() else { continue };
             for _ in 0..cfg.goal_match_pairs {
                 let (near, far) = match_views(ep.frames.len(), t_end, cfg.match_negative_gap, rng);
                 for (f, stop) in [(Some(near), true), (far, false)] {
