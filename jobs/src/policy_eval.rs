@@ -489,6 +489,35 @@ mod probe {
         (a.iter().map(|x| (x - m) * (x - m)).sum::<f32>() / n).sqrt()
     }
 
+    /// What the learnability probes start from: a generated training scene, their RNG, and a
+    /// tiny policy with seeded random weights and its optimiser.
+    struct Fresh {
+        dev: candle_core::Device,
+        cfg: alldaynav_models::policy::PolicyConfig,
+        sim: Simulator,
+        rng: rand_chacha::ChaCha8Rng,
+        vars: candle_nn::VarMap,
+        p: VlaPolicy,
+        opt: crate::optim::AdamWState,
+    }
+
+    fn fresh() -> Fresh {
+        use candle_nn::{VarBuilder, VarMap};
+        use rand::SeedableRng;
+        let dev = candle_core::Device::Cpu;
+        let cfg = alldaynav_models::policy::PolicyConfig::default();
+        let sim =
+            Simulator::new(alldaynav_sim::generate::training_scene(2000), SimConfig::default())
+                .unwrap();
+        let vars = VarMap::new();
+        let vb = VarBuilder::from_varmap(&vars, candle_core::DType::F32, &dev);
+        let p = VlaPolicy::new(&cfg, vb).unwrap();
+        alldaynav_models::tiny::randomise(&vars, 7, &[]).unwrap();
+        let opt = crate::optim::AdamWState::new(&vars, Default::default()).unwrap();
+        let rng = rand_chacha::ChaCha8Rng::seed_from_u64(5);
+        Fresh { dev, cfg, sim, rng, vars, p, opt }
+    }
+
     /// Can the tiny policy learn to match its goal at all? From random weights, its stop
     /// head alone is trained (BCE, AdamW) to fire when the goal image is the current frame
     /// and not when it is another view of the same scene, with no history; then scored on
@@ -498,16 +527,9 @@ mod probe {
     #[ignore = "a diagnostic of the architecture; prints figures"]
     #[allow(clippy::print_stdout)] // a diagnostic run by hand with --nocapture
     fn probe_goal_matching_is_learnable() {
-        use crate::optim::{AdamWSettings, AdamWState};
-        use candle_core::{DType, Tensor};
-        use candle_nn::{VarBuilder, VarMap};
-        use rand::{Rng, SeedableRng};
-        let dev = candle_core::Device::Cpu;
-        let cfg = alldaynav_models::policy::PolicyConfig::default();
-        let sim =
-            Simulator::new(alldaynav_sim::generate::training_scene(2000), SimConfig::default())
-                .unwrap();
-        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(5);
+        use candle_core::Tensor;
+        use rand::Rng;
+        let Fresh { dev, cfg, sim, mut rng, vars: _vars, p, mut opt } = fresh();
         let frames: Vec<Tensor> = (0..160)
             .map(|_| {
                 let img = sim.render_at(sim.random_pose(&mut rng), false).0.to_image();
@@ -515,10 +537,6 @@ mod probe {
             })
             .collect();
         let (train, test) = frames.split_at(120);
-        let vars = VarMap::new();
-        let p = VlaPolicy::new(&cfg, VarBuilder::from_varmap(&vars, DType::F32, &dev)).unwrap();
-        alldaynav_models::tiny::randomise(&vars, 7, &[]).unwrap();
-        let mut opt = AdamWState::new(&vars, AdamWSettings::default()).unwrap();
         let batch = |set: &[Tensor], n: usize, rng: &mut rand_chacha::ChaCha8Rng| {
             let (mut g, mut c, mut y) = (vec![], vec![], vec![]);
             for k in 0..n {
@@ -561,10 +579,77 @@ mod probe {
         }
     }
 
+    /// Can the tiny policy learn to turn towards its goal at all? From random weights, the
+    /// first waypoint's turn alone is trained (MSE, AdamW) on pairs of views from the same
+    /// place: the current view and the view turned by `d` (uniform in +-30 degrees, one
+    /// control step's most), labelled `d / 30 degrees`; then its correlation with the label
+    /// on places it never saw. The simplest steering there is: the goal is in view, shifted.
+    /// `ALLDAYNAV_PROBE_STEPS` (default 250) sets the steps; with `ALLDAYNAV_PROBE_SINCOS` set,
+    /// the position embeddings start as fixed 2D sine-cosine codes at the tokens' scale
+    /// instead of small random ones (does the net fail to learn where things are?).
+    /// `cargo test --profile tuned --workspace --lib probe_steering -- --ignored --nocapture`
+    #[test]
+    #[ignore = "a diagnostic of the architecture; prints figures"]
+    #[allow(clippy::print_stdout)] // a diagnostic run by hand with --nocapture
+    fn probe_steering_is_learnable() {
+        use alldaynav_sim::env::MAX_TURN_RAD;
+        use candle_core::{IndexOp, Tensor};
+        use rand::Rng;
+        let Fresh { dev, cfg, sim, mut rng, vars, p, mut opt } = fresh();
+        let poses: Vec<[f32; 3]> = (0..400).map(|_| sim.random_pose(&mut rng)).collect();
+        let (train, test) = poses.split_at(300);
+        if std::env::var_os("ALLDAYNAV_PROBE_SINCOS").is_some() {
+            let pos = alldaynav_models::policy::sincos_position(cfg.grid, cfg.d_model);
+            let t = Tensor::from_vec(pos, (cfg.tokens_per_frame(), cfg.d_model), &dev).unwrap();
+            vars.data().lock().unwrap()["position"].set(&t).unwrap();
+        }
+        let view = |pose: [f32; 3]| {
+            image_tensor(&sim.render_at(pose, false).0.to_image(), &cfg, &dev).unwrap()
+        };
+        let batch = |set: &[[f32; 3]], n: usize, rng: &mut rand_chacha::ChaCha8Rng| {
+            let (mut g, mut c, mut y) = (vec![], vec![], vec![]);
+            for _ in 0..n {
+                let pose = set[rng.random_range(0..set.len())];
+                let d = rng.random_range(-1.0f32..1.0);
+                c.push(view(pose));
+                g.push(view([pose[0], pose[1], pose[2] + d * MAX_TURN_RAD]));
+                y.push(d);
+            }
+            let enc = |v: Vec<Tensor>| p.encode_frames(&Tensor::cat(&v, 0).unwrap()).unwrap();
+            (enc(g), enc(c), y)
+        };
+        let steps: usize =
+            std::env::var("ALLDAYNAV_PROBE_STEPS").ok().and_then(|s| s.parse().ok()).unwrap_or(250);
+        for step in 0..=steps {
+            let (g, c, y) = batch(train, 32, &mut rng);
+            let out = p.forward_batch(&g, &c, None).unwrap();
+            let turn = out.waypoints.i((.., 0, 2)).unwrap();
+            let target = Tensor::from_vec(y.clone(), y.len(), &dev).unwrap();
+            let loss = (turn.clone() - target).unwrap().sqr().unwrap().mean_all().unwrap();
+            if step % 50 == 0 || step == steps {
+                let (tg, tc, ty) = batch(test, 64, &mut rng);
+                let t = p.forward_batch(&tg, &tc, None).unwrap();
+                let tt: Vec<f32> = t.waypoints.i((.., 0, 2)).unwrap().to_vec1().unwrap();
+                let tr: Vec<f32> = turn.to_vec1().unwrap();
+                println!(
+                    "step {step}: train MSE {:.3} (label variance 0.333), corr {:.2}; unseen \
+                     places: corr {:.2}, std {:.3}",
+                    loss.to_scalar::<f32>().unwrap(),
+                    corr(&tr, &y),
+                    corr(&tt, &ty),
+                    std(&tt)
+                );
+            }
+            opt.update(&loss.backward().unwrap(), 1e-3).unwrap();
+        }
+    }
+
     /// Does the shipped policy use its goal? At the first step of fixed episodes (no
     /// history): its total turn (sum of the 8 dtheta) with the true goal, with another
     /// episode's goal, and the expert's; its stop probability with the true goal and with the
-    /// current frame as the goal (a policy that matches goals should stop there).
+    /// current frame as the goal (a policy that matches goals should stop there); and its turn
+    /// with a near goal, the view the expert has 10 steps later (a hindsight goal, mostly in
+    /// sight: the expert's turn towards it is its turn towards the true goal).
     /// `cargo test --profile tuned -p alldaynav-jobs probe_goal_use -- --ignored --nocapture`
     #[test]
     #[ignore = "a diagnostic of the shipped policy; prints figures"]
@@ -595,6 +680,7 @@ mod probe {
             let (mut own, mut other, mut exp, mut own_dx, mut exp_dx) =
                 (vec![], vec![], vec![], vec![], vec![]);
             let (mut stop_own, mut stop_self) = (vec![], vec![]);
+            let (mut near, mut near_exp) = (vec![], vec![]);
             for (i, &(start, goal)) in specs.iter().enumerate() {
                 let (_, other_goal) = specs[(i + 1) % specs.len()];
                 let spec =
@@ -615,7 +701,22 @@ mod probe {
                 exp_dx.push(e.waypoints.iter().map(|q| q[0]).sum::<f32>());
                 stop_own.push(a.stop_probability);
                 stop_self.push(c.stop_probability);
+                let mut ahead = None;
+                for _ in 0..10 {
+                    let Some(a) = sim.expert_action(&expert).filter(|a| !a.stop) else { break };
+                    ahead = Some(sim.step(&a).unwrap().observation.frame.to_image());
+                }
+                if let Some(g) = ahead {
+                    near.push(turn(&step(&g, &frame).waypoints));
+                    near_exp.push(turn(&e.waypoints));
+                }
             }
+            let near_agree = near
+                .iter()
+                .zip(&near_exp)
+                .filter(|(_, e)| e.abs() > 0.5)
+                .map(|(a, e)| f32::from(a.signum() == e.signum()))
+                .collect::<Vec<_>>();
             let diff: Vec<f32> = own.iter().zip(&other).map(|(a, b)| a - b).collect();
             let agree = own
                 .iter()
@@ -628,7 +729,8 @@ mod probe {
                 "{name}: n={} | turn: std policy {:.3}, expert {:.3}; corr(policy, expert) {:.2}; \
                  sign agreement where the expert turns {:.2} (n={}) | goal swap: std of the turn \
                  change {:.3}, corr(own, other goal) {:.2} | forward: corr {:.2} | stop p: true \
-                 goal {:.4}, goal = current frame {:.4}",
+                 goal {:.4}, goal = current frame {:.4} | near goal (n={}): std policy {:.3}, \
+                 corr(policy, expert) {:.2}, sign agreement {:.2} (n={})",
                 own.len(),
                 std(&own),
                 std(&exp),
@@ -640,6 +742,11 @@ mod probe {
                 corr(&own_dx, &exp_dx),
                 mean(&stop_own),
                 mean(&stop_self),
+                near.len(),
+                std(&near),
+                corr(&near, &near_exp),
+                mean(&near_agree),
+                near_agree.len(),
             );
         }
     }

@@ -15,7 +15,10 @@
 //!    once and encoded once; every sample of the segment takes its current frame's tokens and
 //!    its history's pooled tokens from them (padded and masked where an episode is younger
 //!    than the window), so the batch costs about one frame encoding per step, not 64. Goals
-//!    are augmented independently of current frames.
+//!    are augmented independently of current frames. With `hindsight_share`, a share of the
+//!    expert segments take as goal a frame the expert saw a few steps later instead of its
+//!    real goal (hindsight relabelling); with `goal_match_pairs`, each segment adds stop-only
+//!    samples whose goal is the current view or a far one.
 //! 5. Loss: MSE between the predicted and the expert's 8 waypoints, plus `stop_weight` times a
 //!    binary cross-entropy on the stop logit (positives weighted `stop_pos_weight`, since an
 //!    episode stops once). AdamW with global-norm clipping, linear warm-up then cosine decay
@@ -87,6 +90,17 @@ pub struct PretrainConfig {
     /// teach "this is the goal"; these pairs are a balanced, label-free signal for it.
     pub goal_match_pairs: usize,
     pub match_negative_gap: usize,
+    /// Share of segments from expert episodes whose goal is relabelled in hindsight (0:
+    /// none): the goal becomes the frame the expert saw `hindsight_min_steps` to
+    /// `hindsight_max_steps` steps after the segment's last step (the last frame if the
+    /// episode ends sooner), the waypoint labels stay. A prefix of a shortest path is a
+    /// shortest path, so the labels are the expert's for that goal too; and with a goal a few
+    /// metres ahead, mostly in view, where to turn is in the two images (GNM and ViNT train
+    /// on such goals only). The expert's real goals are often out of sight from a random
+    /// start, where the best a policy that sees only images can do is the mean turn.
+    pub hindsight_share: f64,
+    pub hindsight_min_steps: usize,
+    pub hindsight_max_steps: usize,
     /// Start from these weights instead of random ones: a policy checkpoint id of the lake
     /// or a safetensors path (fine-tuning, or a longer schedule after a short one).
     pub init_from: Option<String>,
@@ -120,6 +134,9 @@ impl Default for PretrainConfig {
             approach_steps: 30,
             goal_match_pairs: 0,
             match_negative_gap: 12,
+            hindsight_share: 0.0,
+            hindsight_min_steps: 4,
+            hindsight_max_steps: 24,
         }
     }
 }
@@ -166,6 +183,8 @@ struct EpisodeData {
     /// Frames by step.
     frames: Vec<RgbImage>,
     goals: BTreeMap<String, RgbImage>,
+    /// An expert episode (`goal_source = expert`): its executed motion is its labels.
+    expert: bool,
     /// The label of the step from frame `t`: goal id, 24 waypoint floats, stop.
     labels: Vec<Option<(String, Vec<f32>, bool)>>,
 }
@@ -201,6 +220,31 @@ fn match_views(
     (near, far.get(pick).copied())
 }
 
+/// The hindsight goal of a segment ending at frame `t` of an episode of `frames` frames: a
+/// frame `min..=max` steps later, the last frame if the episode ends sooner.
+fn hindsight_frame(frames: usize, t: usize, min: usize, max: usize, rng: &mut ChaCha8Rng) -> usize {
+    let k = rng.random_range(min..=max.max(min));
+    (t + k).min(frames - 1)
+}
+
+/// The frame whose view replaces the real goal of a segment ending at frame `t`, if the
+/// segment is relabelled in hindsight: with probability `hindsight_share`, and only in
+/// expert episodes (a random walk's labels are not the motion it executed). Draws nothing
+/// when hindsight is off, so a run without it draws what it did before.
+fn segment_hindsight_goal(
+    cfg: &PretrainConfig,
+    expert: bool,
+    frames: usize,
+    t: usize,
+    rng: &mut ChaCha8Rng,
+) -> Option<usize> {
+    if cfg.hindsight_share <= 0.0 || rng.random::<f64>() >= cfg.hindsight_share {
+        return None;
+    }
+    let g = hindsight_frame(frames, t, cfg.hindsight_min_steps, cfg.hindsight_max_steps, rng);
+    expert.then_some(g)
+}
+
 fn step_rng(seed: u64, step: u64) -> ChaCha8Rng {
     ChaCha8Rng::seed_from_u64(seed ^ step.wrapping_mul(0x9E37_79B9_7F4A_7C15))
 }
@@ -223,6 +267,15 @@ impl PretrainJob {
             return Err(JobError::Config(format!(
                 "pretrain: train_history {} is more than the policy's window {}",
                 c.train_history, c.policy.history_window
+            )));
+        }
+        if !(0.0..=1.0).contains(&c.hindsight_share)
+            || c.hindsight_min_steps == 0
+            || c.hindsight_max_steps < c.hindsight_min_steps
+        {
+            return Err(JobError::Config(format!(
+                "pretrain: hindsight_share {} must be in [0, 1] and 1 <= hindsight_min_steps {} <= hindsight_max_steps {}",
+                c.hindsight_share, c.hindsight_min_steps, c.hindsight_max_steps
             )));
         }
         if c.steps_per_group == 0 || c.checkpoint_every == 0 || c.steps == 0 {
@@ -265,14 +318,28 @@ impl PretrainJob {
         let obs: Vec<ObservationRow> = lake
             .read(Some(snap.versions["observations"]), &Scan::default().filter(filter.clone()))
             .await?;
-        let trs: Vec<TransitionRow> =
-            lake.read(Some(snap.versions["transitions"]), &Scan::default().filter(filter)).await?;
+        let trs: Vec<TransitionRow> = lake
+            .read(Some(snap.versions["transitions"]), &Scan::default().filter(filter.clone()))
+            .await?;
         let mut by_ep: BTreeMap<String, EpisodeData> = ids
             .iter()
             .map(|i| {
-                (i.clone(), EpisodeData { frames: vec![], goals: BTreeMap::new(), labels: vec![] })
+                let e = EpisodeData {
+                    frames: vec![],
+                    goals: BTreeMap::new(),
+                    expert: false,
+                    labels: vec![],
+                };
+                (i.clone(), e)
             })
             .collect();
+        let rows: Vec<EpisodeRow> =
+            lake.read(Some(snap.versions["episodes"]), &Scan::default().filter(filter)).await?;
+        for r in rows {
+            if let Some(e) = by_ep.get_mut(&r.episode_id) {
+                e.expert = r.goal_source == "expert";
+            }
+        }
         let mut frames: BTreeMap<String, Vec<(i64, RgbImage)>> = BTreeMap::new();
         for o in &obs {
             let ep = o.episode_id.clone().unwrap_or_default();
@@ -582,11 +649,16 @@ impl PretrainJob {
                 }
             };
             let mut goals: BTreeMap<&str, usize> = BTreeMap::new();
+            let hindsight = segment_hindsight_goal(cfg, ep.expert, ep.frames.len(), t_end, rng)
+                .map(|g| {
+                    goal_imgs.push(augment(&ep.frames[g], &cfg.augment, rng).0);
+                    goal_imgs.len() - 1
+                });
             let segment_start = samples.len();
             for p in p0..=t_end {
                 let Some((goal_id, action, stop)) = &ep.labels[p] else { continue };
-                let gi = match goals.get(goal_id.as_str()) {
-                    Some(i) => *i,
+                let gi = match hindsight.or_else(|| goals.get(goal_id.as_str()).copied()) {
+                    Some(i) => i,
                     None => {
                         goal_imgs.push(augment(&ep.goals[goal_id], &cfg.augment, rng).0);
                         goals.insert(goal_id, goal_imgs.len() - 1);
@@ -869,6 +941,33 @@ mod tests {
         }
         // An episode too short for a far view has none (the job takes another episode's).
         assert_eq!(match_views(6, 3, 12, &mut rng).1, None);
+    }
+
+    #[test]
+    fn hindsight_goals_are_later_frames() {
+        let mut rng = ChaCha8Rng::seed_from_u64(2);
+        for _ in 0..200 {
+            let g = hindsight_frame(100, 10, 4, 24, &mut rng);
+            assert!((14..=34).contains(&g), "{g}");
+            // Near the end: the last frame, never one at or before the segment's end.
+            let g = hindsight_frame(20, 17, 4, 24, &mut rng);
+            assert_eq!(g, 19);
+        }
+        assert_eq!(hindsight_frame(50, 3, 1, 1, &mut rng), 4);
+
+        let off = PretrainConfig::default();
+        let on = PretrainConfig { hindsight_share: 1.0, ..Default::default() };
+        let mut a = ChaCha8Rng::seed_from_u64(3);
+        assert_eq!(segment_hindsight_goal(&off, true, 100, 10, &mut a), None);
+        assert_eq!(a.random::<u64>(), ChaCha8Rng::seed_from_u64(3).random::<u64>(), "no draw");
+        assert_eq!(segment_hindsight_goal(&on, false, 100, 10, &mut rng), None, "random walk");
+        let g = segment_hindsight_goal(&on, true, 100, 10, &mut rng).unwrap();
+        assert!((14..=34).contains(&g), "{g}");
+        let half = PretrainConfig { hindsight_share: 0.5, ..Default::default() };
+        let n = (0..1000)
+            .filter(|_| segment_hindsight_goal(&half, true, 100, 10, &mut rng).is_some())
+            .count();
+        assert!((430..570).contains(&n), "{n} of 1000 segments relabelled");
     }
 
     /// Stop-only samples add to the stop BCE and leave the waypoint MSE to the labelled ones.

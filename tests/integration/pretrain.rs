@@ -162,10 +162,14 @@ fn pretraining_resumes_exactly_and_its_checkpoint_evaluates() {
     };
     let o = finetune("tuned", "straight-s000006");
     assert!(o.status.success(), "{}", text(&o));
-    // ... and with goal-matching pairs (stop-only samples).
+    // ... and with goal-matching pairs (stop-only samples) and hindsight goals.
     let matching = tmp.path().join("matching.json");
     let small = std::fs::read_to_string(cfg).unwrap();
-    std::fs::write(&matching, small.replace('}', r#", "goal_match_pairs": 2}"#)).unwrap();
+    std::fs::write(
+        &matching,
+        small.replace('}', r#", "goal_match_pairs": 2, "hindsight_share": 0.5}"#),
+    )
+    .unwrap();
     let o = alldaynav(
         &[
             &base[..4],

@@ -90,6 +90,32 @@ impl PolicyConfig {
     }
 }
 
+/// Fixed 2D sine-cosine position codes for a grid x grid token layout, [grid^2 * d] row-major
+/// (MAE's): the first half of the width codes the column, the second the row, each as sines
+/// and cosines at `d / 4` frequencies. Every entry is in [-1, 1], the scale of the
+/// layer-normed tokens they are added to, so where a patch is weighs as much as what it shows.
+pub fn sincos_position(grid: usize, d: usize) -> Vec<f32> {
+    let quarter = (d / 4).max(1);
+    let mut out = vec![0f32; grid * grid * d];
+    for r in 0..grid {
+        for c in 0..grid {
+            let row = &mut out[(r * grid + c) * d..(r * grid + c + 1) * d];
+            for (axis, pos) in [(0, c), (1, r)] {
+                for k in 0..quarter {
+                    let freq = 1.0 / 100f32.powf(k as f32 / quarter as f32);
+                    let a = pos as f32 * freq;
+                    let at = axis * 2 * quarter + 2 * k;
+                    if at + 1 < d {
+                        row[at] = a.sin();
+                        row[at + 1] = a.cos();
+                    }
+                }
+            }
+        }
+    }
+    out
+}
+
 /// Splits [B, C, H, W] into grid x grid patches: [B, grid^2, C * ph * pw].
 fn patchify(x: &Tensor, grid: usize, ph: usize, pw: usize) -> Result<Tensor> {
     let (b, c, _, _) = x.dims4()?;
@@ -778,6 +804,78 @@ pub(crate) mod tests {
             let g = grads.get(data[name].as_tensor());
             let norm = g.map(|g| g.sqr().unwrap().sum_all().unwrap().to_scalar::<f32>().unwrap());
             assert!(norm.is_some_and(|n| n > 0.0 && n.is_finite()), "{name}: gradient {norm:?}");
+        }
+    }
+
+    /// The backward of the whole policy is the derivative of its forward: for each kind of
+    /// parameter, the gradient's dot product with a random direction equals the central
+    /// finite difference of the loss along it (the fused and BLAS ops are each checked
+    /// against candle in `trainable`; this checks how they are wired together).
+    #[test]
+    fn gradients_match_finite_differences() {
+        let (vm, p) = policy(4);
+        let goal = Tensor::cat(&[frame(0), frame(1)], 0).unwrap();
+        let cur = Tensor::cat(&[frame(2), frame(3)], 0).unwrap();
+        let one = Tensor::cat(&[frame(4), frame(5)], 0).unwrap();
+        let hist = Tensor::stack(&[one.clone(), one], 0).unwrap();
+        let target = Tensor::rand(-0.5f32, 0.5, (2, 8, 3), &Device::Cpu).unwrap();
+        let loss = || {
+            let out = p.forward_images(&goal, &cur, Some(&hist)).unwrap();
+            ((&out.waypoints - &target).unwrap().sqr().unwrap().sum_all().unwrap()
+                + out.stop_logit.sum_all().unwrap())
+            .unwrap()
+        };
+        let grads = loss().backward().unwrap();
+        let data = vm.data().lock().unwrap().clone();
+        for name in [
+            "position",
+            "token_type",
+            "readout",
+            "semantic.fc1.weight",
+            "structural.fc2.weight",
+            "projector.fc1.weight",
+            "projector.ln.weight",
+            "blocks.0.attn.qkv.weight",
+            // The query rows alone: near-uniform attention at initialisation makes their
+            // share of the whole matrix's derivative small, so a broken path through the
+            // attention logits would hide in it.
+            "blocks.0.attn.qkv.weight:q",
+            "blocks.1.attn.qkv.weight:q",
+            "blocks.0.attn.out.weight",
+            "blocks.1.attn.qkv.weight",
+            "blocks.1.mlp.fc1.weight",
+            "final_ln.bias",
+            "head.layers.0.weight",
+        ] {
+            let (key, queries_only) =
+                name.split_once(':').map_or((name, false), |(k, _)| (k, true));
+            let var = &data[key];
+            let w0 = var.as_tensor().copy().unwrap();
+            let mut dir = w0.randn_like(0.0, 1.0).unwrap();
+            if queries_only {
+                let d = p.config().d_model;
+                let q = dir.narrow(0, 0, d).unwrap();
+                dir = Tensor::cat(
+                    &[q, Tensor::zeros((2 * d, d), DType::F32, &Device::Cpu).unwrap()],
+                    0,
+                )
+                .unwrap();
+            }
+            let analytic = (grads.get(var.as_tensor()).unwrap() * &dir)
+                .unwrap()
+                .sum_all()
+                .unwrap()
+                .to_scalar::<f32>()
+                .unwrap();
+            let eps = 1e-3;
+            let at = |s: f64| {
+                var.set(&(&w0 + (&dir * s).unwrap()).unwrap()).unwrap();
+                loss().to_scalar::<f32>().unwrap() as f64
+            };
+            let numeric = (at(eps) - at(-eps)) / (2.0 * eps);
+            var.set(&w0).unwrap();
+            let err = (numeric - analytic as f64).abs() / numeric.abs().max(1e-2);
+            assert!(err < 0.05, "{name}: analytic {analytic}, numeric {numeric}");
         }
     }
 
