@@ -584,7 +584,8 @@ mod probe {
     /// place: the current view and the view turned by `d` (uniform in +-30 degrees, one
     /// control step's most), labelled `d / 30 degrees`; then its correlation with the label
     /// on places it never saw. The simplest steering there is: the goal is in view, shifted.
-    /// `ALLDAYNAV_PROBE_STEPS` (default 250) sets the steps; with `ALLDAYNAV_PROBE_SINCOS` set,
+    /// `ALLDAYNAV_PROBE_STEPS` (default 250) sets the steps, `ALLDAYNAV_PROBE_LR` the
+    /// learning rate (default 1e-3, constant); with `ALLDAYNAV_PROBE_SINCOS` set,
     /// the position embeddings start as fixed 2D sine-cosine codes at the tokens' scale
     /// instead of small random ones (does the net fail to learn where things are?).
     /// `cargo test --profile tuned --workspace --lib probe_steering -- --ignored --nocapture`
@@ -620,6 +621,8 @@ mod probe {
         };
         let steps: usize =
             std::env::var("ALLDAYNAV_PROBE_STEPS").ok().and_then(|s| s.parse().ok()).unwrap_or(250);
+        let lr: f64 =
+            std::env::var("ALLDAYNAV_PROBE_LR").ok().and_then(|s| s.parse().ok()).unwrap_or(1e-3);
         for step in 0..=steps {
             let (g, c, y) = batch(train, 32, &mut rng);
             let out = p.forward_batch(&g, &c, None).unwrap();
@@ -640,7 +643,7 @@ mod probe {
                     std(&tt)
                 );
             }
-            opt.update(&loss.backward().unwrap(), 1e-3).unwrap();
+            opt.update(&loss.backward().unwrap(), lr).unwrap();
         }
     }
 
