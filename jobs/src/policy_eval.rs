@@ -714,19 +714,17 @@ mod probe {
                     near_exp.push(turn(&e.waypoints));
                 }
             }
-            let near_agree = near
-                .iter()
-                .zip(&near_exp)
-                .filter(|(_, e)| e.abs() > 0.5)
-                .map(|(a, e)| f32::from(a.signum() == e.signum()))
-                .collect::<Vec<_>>();
+            // 1 where the policy turns the expert's way, over the steps where the expert turns.
+            let agreement = |policy: &[f32], expert: &[f32]| {
+                policy
+                    .iter()
+                    .zip(expert)
+                    .filter(|(_, e)| e.abs() > 0.5)
+                    .map(|(a, e)| f32::from(a.signum() == e.signum()))
+                    .collect::<Vec<_>>()
+            };
+            let (agree, near_agree) = (agreement(&own, &exp), agreement(&near, &near_exp));
             let diff: Vec<f32> = own.iter().zip(&other).map(|(a, b)| a - b).collect();
-            let agree = own
-                .iter()
-                .zip(&exp)
-                .filter(|(_, e)| e.abs() > 0.5)
-                .map(|(a, e)| f32::from(a.signum() == e.signum()))
-                .collect::<Vec<_>>();
             let mean = |v: &[f32]| v.iter().sum::<f32>() / v.len().max(1) as f32;
             println!(
                 "{name}: n={} | turn: std policy {:.3}, expert {:.3}; corr(policy, expert) {:.2}; \
