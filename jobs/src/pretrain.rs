@@ -29,7 +29,7 @@
 //!    and `loss.csv` plus the loss curve (SVG and PNG) next to the files. A run resumes from
 //!    its last checkpoint row.
 
-use std::collections::BTreeMap;
+use std::collections::{BTreeMap, BTreeSet};
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
@@ -286,8 +286,12 @@ impl PretrainJob {
         Ok(())
     }
 
-    /// The pretraining episodes of the snapshot, sorted by id.
-    async fn episodes(lake: &Lake, snap: &Snapshot) -> Result<Vec<String>, JobError> {
+    /// The pretraining episodes of the snapshot, sorted by id, and which of them are expert
+    /// episodes (`goal_source = expert`).
+    async fn episodes(
+        lake: &Lake,
+        snap: &Snapshot,
+    ) -> Result<(Vec<String>, BTreeSet<String>), JobError> {
         let runs: Vec<RunRow> = lake
             .read(Some(snap.versions["runs"]), &Scan::default().filter("kind = 'pretrain'"))
             .await?;
@@ -303,9 +307,14 @@ impl PretrainJob {
                 &Scan::default().filter(format!("run_id IN ({})", crate::sql_list(&ids))),
             )
             .await?;
+        let experts = eps
+            .iter()
+            .filter(|e| e.goal_source == "expert")
+            .map(|e| e.episode_id.clone())
+            .collect();
         let mut out: Vec<String> = eps.into_iter().map(|e| e.episode_id).collect();
         out.sort();
-        Ok(out)
+        Ok((out, experts))
     }
 
     /// Streams one group of episodes from the snapshot.
@@ -313,33 +322,26 @@ impl PretrainJob {
         lake: &Lake,
         snap: &Snapshot,
         ids: &[String],
+        experts: &BTreeSet<String>,
     ) -> Result<Vec<EpisodeData>, JobError> {
         let filter = format!("episode_id IN ({})", crate::sql_list(ids));
         let obs: Vec<ObservationRow> = lake
             .read(Some(snap.versions["observations"]), &Scan::default().filter(filter.clone()))
             .await?;
-        let trs: Vec<TransitionRow> = lake
-            .read(Some(snap.versions["transitions"]), &Scan::default().filter(filter.clone()))
-            .await?;
+        let trs: Vec<TransitionRow> =
+            lake.read(Some(snap.versions["transitions"]), &Scan::default().filter(filter)).await?;
         let mut by_ep: BTreeMap<String, EpisodeData> = ids
             .iter()
             .map(|i| {
                 let e = EpisodeData {
                     frames: vec![],
                     goals: BTreeMap::new(),
-                    expert: false,
+                    expert: experts.contains(i),
                     labels: vec![],
                 };
                 (i.clone(), e)
             })
             .collect();
-        let rows: Vec<EpisodeRow> =
-            lake.read(Some(snap.versions["episodes"]), &Scan::default().filter(filter)).await?;
-        for r in rows {
-            if let Some(e) = by_ep.get_mut(&r.episode_id) {
-                e.expert = r.goal_source == "expert";
-            }
-        }
         let mut frames: BTreeMap<String, Vec<(i64, RgbImage)>> = BTreeMap::new();
         for o in &obs {
             let ep = o.episode_id.clone().unwrap_or_default();
@@ -390,7 +392,7 @@ impl PretrainJob {
             .iter()
             .map(|t| format!("{t}@{}", snap.versions[*t]))
             .collect();
-        let episodes = Self::episodes(lake, &snap).await?;
+        let (episodes, experts) = Self::episodes(lake, &snap).await?;
         std::fs::create_dir_all(&self.files).map_err(|e| io_error(&self.files, e))?;
 
         let varmap = VarMap::new();
@@ -451,7 +453,7 @@ impl PretrainJob {
             let g = step / cfg.steps_per_group;
             if group.as_ref().map(|(k, _)| *k) != Some(g) {
                 let ids = self.group_ids(&episodes, g);
-                group = Some((g, Self::load_group(lake, &snap, &ids).await?));
+                group = Some((g, Self::load_group(lake, &snap, &ids, &experts).await?));
             }
             let data = &group.as_ref().expect("loaded").1;
             if data.is_empty() {

@@ -780,16 +780,21 @@ pub(crate) mod tests {
             .unwrap()
     }
 
+    /// Goal, current and history frames (two frames old) of a batch of two samples.
+    fn two_samples() -> (Tensor, Tensor, Tensor) {
+        let goal = Tensor::cat(&[frame(0), frame(1)], 0).unwrap();
+        let cur = Tensor::cat(&[frame(2), frame(3)], 0).unwrap();
+        let one = Tensor::cat(&[frame(4), frame(5)], 0).unwrap();
+        (goal, cur, Tensor::stack(&[one.clone(), one], 0).unwrap())
+    }
+
     /// Every parameter of the policy learns: a loss on the waypoints and the stop reaches each
     /// one with a non-zero gradient. (With candle-nn's fused LayerNorm and softmax, which
     /// record no backward op, only the action head's did; `trainable`.)
     #[test]
     fn every_parameter_gets_a_gradient() {
         let (vm, p) = policy(3);
-        let goal = Tensor::cat(&[frame(0), frame(1)], 0).unwrap();
-        let cur = Tensor::cat(&[frame(2), frame(3)], 0).unwrap();
-        let one = Tensor::cat(&[frame(4), frame(5)], 0).unwrap();
-        let hist = Tensor::stack(&[one.clone(), one], 0).unwrap();
+        let (goal, cur, hist) = two_samples();
         let out = p.forward_images(&goal, &cur, Some(&hist)).unwrap();
         let target = Tensor::full(0.3f32, (2, 8, 3), &Device::Cpu).unwrap();
         let loss = ((&out.waypoints - &target).unwrap().sqr().unwrap().sum_all().unwrap()
@@ -814,10 +819,7 @@ pub(crate) mod tests {
     #[test]
     fn gradients_match_finite_differences() {
         let (vm, p) = policy(4);
-        let goal = Tensor::cat(&[frame(0), frame(1)], 0).unwrap();
-        let cur = Tensor::cat(&[frame(2), frame(3)], 0).unwrap();
-        let one = Tensor::cat(&[frame(4), frame(5)], 0).unwrap();
-        let hist = Tensor::stack(&[one.clone(), one], 0).unwrap();
+        let (goal, cur, hist) = two_samples();
         let target = Tensor::rand(-0.5f32, 0.5, (2, 8, 3), &Device::Cpu).unwrap();
         let loss = || {
             let out = p.forward_images(&goal, &cur, Some(&hist)).unwrap();
