@@ -501,6 +501,7 @@ mod probe {
         opt: crate::optim::AdamWState,
     }
 
+    #[allow(clippy::print_stdout)] // says where the weights came from, in a diagnostic
     fn fresh() -> Fresh {
         use candle_nn::{VarBuilder, VarMap};
         use rand::SeedableRng;
@@ -513,6 +514,12 @@ mod probe {
         let vb = VarBuilder::from_varmap(&vars, candle_core::DType::F32, &dev);
         let p = VlaPolicy::new(&cfg, vb).unwrap();
         alldaynav_models::tiny::randomise(&vars, 7, &[]).unwrap();
+        // ALLDAYNAV_PROBE_INIT: start from a checkpoint's weights instead (parameters it
+        // lacks keep their seeded values), to tell a hard task from a bad starting point.
+        if let Some(init) = std::env::var_os("ALLDAYNAV_PROBE_INIT") {
+            let kept = crate::pretrain::init_weights(&vars, std::path::Path::new(&init)).unwrap();
+            println!("initial weights from {}; seeded: {kept:?}", init.to_string_lossy());
+        }
         let opt = crate::optim::AdamWState::new(&vars, Default::default()).unwrap();
         let rng = rand_chacha::ChaCha8Rng::seed_from_u64(5);
         Fresh { dev, cfg, sim, rng, vars, p, opt }

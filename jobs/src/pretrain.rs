@@ -401,8 +401,8 @@ impl PretrainJob {
         alldaynav_models::tiny::randomise(&varmap, cfg.seed, &[])?;
         if let Some(init) = &cfg.init_from {
             let path = self.init_path(lake, init).await?;
-            varmap.clone().load(&path)?;
-            info!(from = %path.display(), "initial weights");
+            let fresh = init_weights(&varmap, &path)?;
+            info!(from = %path.display(), kept_seeded = ?fresh, "initial weights");
         }
         let mut opt = AdamWState::new(&varmap, cfg.optimiser.clone())?;
         let (mut start, mut losses, mut version) = (0u64, Vec::new(), 0i64);
@@ -927,6 +927,38 @@ pub(crate) fn write_curves(
     Ok(())
 }
 
+/// Loads `init_from`'s weights into `varmap`. A parameter the file lacks keeps its seeded
+/// initialisation (a checkpoint from before a module was added, such as the goal-correlation
+/// readout, starts the rest of the net); its names are returned, sorted. A shape mismatch, or
+/// a file that holds none of the policy's parameters, is an error naming the file.
+pub(crate) fn init_weights(varmap: &VarMap, path: &Path) -> Result<Vec<String>, JobError> {
+    let tensors = candle_core::safetensors::load(path, &Device::Cpu)?;
+    let vars = varmap.data().lock().map_err(|_| JobError::Config("poisoned varmap".into()))?;
+    let mut missing = Vec::new();
+    for (name, var) in vars.iter() {
+        match tensors.get(name) {
+            Some(t) => var.set(&t.to_device(var.device())?).map_err(|e| {
+                JobError::Config(format!(
+                    "init_from `{}`: `{name}` has shape {:?}, the policy {:?} ({e}); is it a \
+                     checkpoint of this policy config?",
+                    path.display(),
+                    t.dims(),
+                    var.dims()
+                ))
+            })?,
+            None => missing.push(name.clone()),
+        }
+    }
+    if missing.len() == vars.len() {
+        return Err(JobError::Config(format!(
+            "init_from `{}` holds none of the policy's parameters; point it at a policy checkpoint",
+            path.display()
+        )));
+    }
+    missing.sort();
+    Ok(missing)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -970,6 +1002,77 @@ mod tests {
             .filter(|_| segment_hindsight_goal(&half, true, 100, 10, &mut rng).is_some())
             .count();
         assert!((430..570).contains(&n), "{n} of 1000 segments relabelled");
+    }
+
+    /// `init_from` a checkpoint without the goal-correlation layer: the rest loads, the layer
+    /// keeps its seeded values and is named; a wrong shape or a foreign file is an error.
+    #[test]
+    fn init_weights_loads_what_the_file_has() {
+        let dev = Device::Cpu;
+        let small = PolicyConfig {
+            image_width: 32,
+            image_height: 24,
+            grid: 4,
+            semantic_dim: 8,
+            structural_dim: 4,
+            d_model: 16,
+            layers: 1,
+            heads: 2,
+            head_hidden: 16,
+            history_window: 8,
+            ..Default::default()
+        };
+        let dir = tempfile::tempdir().unwrap();
+        let save = |cfg: &PolicyConfig, name: &str| {
+            let (vm, _) = alldaynav_models::policy::random_policy(cfg, 3, &dev).unwrap();
+            let path = dir.path().join(name);
+            vm.save(&path).unwrap();
+            (vm, path)
+        };
+        let (old_vm, old) = save(&PolicyConfig { goal_correlation: false, ..small.clone() }, "old");
+        let (vm, _) = alldaynav_models::policy::random_policy(&small, 9, &dev).unwrap();
+        let seeded =
+            vm.data().lock().unwrap()["correlation.fc1.weight"].as_tensor().copy().unwrap();
+        let kept = init_weights(&vm, &old).unwrap();
+        assert_eq!(
+            kept,
+            [
+                "correlation.fc1.bias",
+                "correlation.fc1.weight",
+                "correlation.fc2.bias",
+                "correlation.fc2.weight"
+            ]
+        );
+        let data = vm.data().lock().unwrap();
+        let same = |n: &str, a: &VarMap| {
+            let x = a.data().lock().unwrap()[n].as_tensor().clone();
+            (&x - data[n].as_tensor())
+                .unwrap()
+                .abs()
+                .unwrap()
+                .max_all()
+                .unwrap()
+                .to_scalar::<f32>()
+                .unwrap()
+        };
+        assert_eq!(same("head.layers.0.weight", &old_vm), 0.0, "loaded from the file");
+        let diff = (&seeded - data["correlation.fc1.weight"].as_tensor()).unwrap();
+        assert_eq!(diff.abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap(), 0.0);
+        drop(data);
+        let (_, wide) = save(&PolicyConfig { d_model: 32, heads: 2, ..small.clone() }, "wide");
+        let e = init_weights(&vm, &wide).unwrap_err().to_string();
+        assert!(e.contains("shape") && e.contains("wide"), "{e}");
+        let foreign = dir.path().join("foreign");
+        candle_core::safetensors::save(
+            &std::collections::HashMap::from([(
+                "x".to_string(),
+                Tensor::zeros(2, DType::F32, &dev).unwrap(),
+            )]),
+            &foreign,
+        )
+        .unwrap();
+        let e = init_weights(&vm, &foreign).unwrap_err().to_string();
+        assert!(e.contains("none of the policy's parameters"), "{e}");
     }
 
     /// Stop-only samples add to the stop BCE and leave the waypoint MSE to the labelled ones.

@@ -229,6 +229,10 @@ pub enum BenchCommand {
         threads: usize,
         #[arg(long, default_value_t = 200)]
         steps: usize,
+        /// With the goal-correlation readout (the tiny default) or without (the shipped
+        /// checkpoint's layout).
+        #[arg(long, default_value_t = true, action = clap::ArgAction::Set)]
+        goal_correlation: bool,
     },
     /// Image-text embedder throughput (images/s through the image tower; texts/s).
     ///
@@ -384,8 +388,8 @@ pub async fn run(cli: Cli) -> Result<()> {
         Command::Bench(BenchCommand::TrainStep { net, batch, threads, steps, rounds }) => {
             crate::bench_train::run(&net, batch, threads, steps, rounds)
         }
-        Command::Bench(BenchCommand::PolicyStep { threads, steps }) => {
-            crate::models_cmd::bench_policy(threads, steps)
+        Command::Bench(BenchCommand::PolicyStep { threads, steps, goal_correlation }) => {
+            crate::models_cmd::bench_policy(threads, steps, goal_correlation)
         }
         Command::Bench(BenchCommand::Embedder { embedder, batch, threads, rounds }) => {
             crate::models_cmd::bench(&embedder, batch, threads, rounds)

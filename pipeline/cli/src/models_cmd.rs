@@ -424,13 +424,17 @@ pub async fn eval(cmd: EvalCommand, uri: &str) -> Result<()> {
 
 /// Images per second through the embedder's image tower, and texts per second.
 /// `alldaynav bench policy-step`.
-pub fn bench_policy(threads: usize, steps: usize) -> Result<()> {
-    use alldaynav_models::policy::{PolicyConfig, PolicySession, image_tensor, random_policy};
+pub fn bench_policy(threads: usize, steps: usize, goal_correlation: bool) -> Result<()> {
+    use alldaynav_models::policy::{
+        PolicyConfig, PolicySession, frozen_policy, image_tensor, random_policy,
+    };
     if crate::bench_train::reexec_with_threads(threads)? {
         return Ok(());
     }
-    let cfg = PolicyConfig::default();
-    let (vm, policy) = random_policy(&cfg, 1, &Device::Cpu)?;
+    let cfg = PolicyConfig { goal_correlation, ..PolicyConfig::default() };
+    let (vm, _) = random_policy(&cfg, 1, &Device::Cpu)?;
+    // As a loaded checkpoint runs: plain weights, no step recording a backward graph.
+    let policy = frozen_policy(&cfg, &vm, &Device::Cpu)?;
     let sim = alldaynav_sim::Simulator::new(
         alldaynav_sim::scenes::load("S1")?,
         alldaynav_sim::SimConfig::default(),
@@ -457,8 +461,8 @@ pub fn bench_policy(threads: usize, steps: usize) -> Result<()> {
     let (p50, p99) = (times[times.len() / 2], times[(times.len() * 99 / 100).min(times.len() - 1)]);
     let params: usize = vm.all_vars().iter().map(|v| v.elem_count()).sum();
     println!(
-        "tiny policy ({params} parameters), {threads} thread(s), history {} frames ({} tokens): \
-         p50 {p50:.2} ms/step ({:.0} Hz), p99 {p99:.2} ms",
+        "tiny policy ({params} parameters, goal correlation {goal_correlation}), {threads} \
+         thread(s), history {} frames ({} tokens): p50 {p50:.2} ms/step ({:.0} Hz), p99 {p99:.2} ms",
         session.history_len(),
         2 * cfg.tokens_per_frame() + 4 * session.history_len() + 1,
         1e3 / p50

@@ -11,7 +11,9 @@
 //! `exp(-lambda (t - t'))` added (1 for the goal, current and readout tokens). A transformer
 //! backbone runs over the sequence; the readout token's output goes through a 4-layer residual
 //! MLP head to 8 waypoints of (dx, dy, dtheta), squashed to [-1, 1] by tanh, and one stop
-//! logit.
+//! logit. With `goal_correlation` (the default since 2026-12-16) the readout token starts
+//! from a correlation layer over the goal and current tokens ([`GoalCorrelation`]): where the
+//! goal's content sits in the current view, which the transformer alone did not learn.
 //!
 //! Stopping: the policy stops when its stop logit is positive (probability > 0.5); the
 //! waypoints are then not executed. Pretraining teaches it with a binary cross-entropy on the
@@ -54,6 +56,12 @@ pub struct PolicyConfig {
     /// Layers of the residual action head (the paper's 4).
     pub head_layers: usize,
     pub waypoints: usize,
+    /// The goal-correlation readout ([`GoalCorrelation`]): the readout token starts from how
+    /// the current frame's tokens match the goal's, shift by shift. On in the `tiny` default;
+    /// a config that does not name it reads as `false`, so the checkpoints (lake rows and
+    /// `config.json` files) written before it existed load as the nets they are.
+    #[serde(default = "absent_is_off")]
+    pub goal_correlation: bool,
 }
 
 impl Default for PolicyConfig {
@@ -74,8 +82,13 @@ impl Default for PolicyConfig {
             head_hidden: 128,
             head_layers: 4,
             waypoints: 8,
+            goal_correlation: true,
         }
     }
+}
+
+fn absent_is_off() -> bool {
+    false
 }
 
 impl PolicyConfig {
@@ -192,6 +205,78 @@ impl Block {
         let x = (x + self.out.forward(&y)?)?;
         let h = self.fc2.forward(&gelu(&self.fc1.forward(&self.ln2.forward(&x)?)?)?)?;
         x + h
+    }
+}
+
+/// The goal-correlation readout, a correlation layer as in optical-flow networks (FlowNet's
+/// cost volume): the cosine similarity of every current token to every goal token, each frame's
+/// tokens centred on their mean first (what all patches share says nothing about where),
+/// summarised as (a) the mean similarity at each 2D shift of the token grid, (2g-1)^2 values,
+/// and (b) each current token's soft maximum over the goal's tokens, g^2 values. A 2-layer MLP
+/// maps them to the readout token's start. Why: a transformer over patch tokens with learned
+/// positions has to discover this correspondence itself, and in the tiny configuration it
+/// does not (`probe_steering_is_learnable`: the turn output collapses to a constant); the
+/// shift profile says outright where the goal's content sits in the current view.
+#[derive(Debug, Clone)]
+struct GoalCorrelation {
+    fc1: Linear,
+    fc2: Linear,
+    /// [g^4, (2g-1)^2]: averages the similarity matrix's entries per 2D shift.
+    shifts: Tensor,
+}
+
+/// Temperature of the soft maximum over goal tokens (similarities are in [-1, 1]).
+const MATCH_TEMPERATURE: f64 = 0.1;
+
+impl GoalCorrelation {
+    fn width(grid: usize) -> usize {
+        (2 * grid - 1).pow(2) + grid * grid
+    }
+
+    fn new(cfg: &PolicyConfig, vb: VarBuilder<'_>) -> Result<Self> {
+        let g = cfg.grid;
+        let (n, span) = (g * g, 2 * g - 1);
+        let mut counts = vec![0f32; span * span];
+        let shift = |i: usize, j: usize| (j / g + g - 1 - i / g) * span + (j % g + g - 1 - i % g);
+        for i in 0..n {
+            for j in 0..n {
+                counts[shift(i, j)] += 1.0;
+            }
+        }
+        let mut w = vec![0f32; n * n * span * span];
+        for i in 0..n {
+            for j in 0..n {
+                let k = shift(i, j);
+                w[(i * n + j) * span * span + k] = 1.0 / counts[k];
+            }
+        }
+        let d = cfg.d_model;
+        Ok(Self {
+            fc1: linear(Self::width(g), d, vb.pp("fc1"))?,
+            fc2: linear(d, d, vb.pp("fc2"))?,
+            shifts: Tensor::from_vec(w, (n * n, span * span), vb.device())?,
+        })
+    }
+
+    /// `goal`, `current` [B, g^2, d] (projected tokens, no position) to [B, (2g-1)^2 + g^2]:
+    /// the shift profile, row-major over (goal row - current row, goal column - current
+    /// column) from -(g-1) to g-1 each, then each current token's best match.
+    fn features(&self, goal: &Tensor, current: &Tensor) -> Result<Tensor> {
+        let unit = |t: &Tensor| -> Result<Tensor> {
+            let c = t.broadcast_sub(&t.mean_keepdim(1)?)?;
+            c.broadcast_div(&(c.sqr()?.sum_keepdim(2)? + 1e-6)?.sqrt()?)
+        };
+        let (b, n, _) = current.dims3()?;
+        let sim = batched_matmul(&unit(current)?, &unit(goal)?.t()?.contiguous()?)?;
+        let profile = sim.reshape((b, n * n))?.matmul(&self.shifts)?;
+        let best = ((sim / MATCH_TEMPERATURE)?.exp()?.sum(2)?.log()? * MATCH_TEMPERATURE)?;
+        Tensor::cat(&[profile, best], 1)
+    }
+
+    /// `goal`, `current` [B, g^2, d] to the readout's start [B, d].
+    fn forward(&self, goal: &Tensor, current: &Tensor) -> Result<Tensor> {
+        let z = self.features(goal, current)?;
+        self.fc2.forward(&gelu(&self.fc1.forward(&z)?)?)
     }
 }
 
@@ -414,6 +499,7 @@ pub struct VlaPolicy {
     readout: Tensor,
     backbone: std::sync::Arc<dyn Backbone>,
     head: ActionHead,
+    correlation: Option<GoalCorrelation>,
 }
 
 /// The attention bias of a padding key: `exp` of it underflows to exactly 0.
@@ -479,6 +565,10 @@ impl VlaPolicy {
             quadrant: vb.get_with_hints((4, d), "quadrant", init)?,
             readout: vb.get_with_hints((1, d), "readout", init)?,
             head: ActionHead::new(cfg, vb.pp("head"))?,
+            correlation: match cfg.goal_correlation {
+                true => Some(GoalCorrelation::new(cfg, vb.pp("correlation"))?),
+                false => None,
+            },
             features,
             backbone,
             cfg: cfg.clone(),
@@ -583,7 +673,11 @@ impl VlaPolicy {
             parts.push(self.typed(h, HISTORY, false)?.broadcast_add(&quad)?);
         }
         let readout = self.readout.broadcast_add(&self.token_type.get(READOUT)?)?;
-        parts.push(readout.unsqueeze(0)?.repeat((b, 1, 1))?);
+        let mut readout = readout.unsqueeze(0)?.repeat((b, 1, 1))?;
+        if let Some(corr) = &self.correlation {
+            readout = (readout + corr.forward(goal, current)?.unsqueeze(1)?)?;
+        }
+        parts.push(readout);
         let x = Tensor::cat(&parts, 1)?;
         let r = self.readout_output(x, bias, true)?;
         let out = self.head.forward(&r)?;
@@ -634,6 +728,23 @@ pub fn random_policy(
     let p = VlaPolicy::new(cfg, vb)?;
     crate::tiny::randomise(&vm, seed, &[])?;
     Ok((vm, p))
+}
+
+/// The policy of `cfg` over plain copies of `vm`'s weights, as a checkpoint loaded from disk
+/// runs: its steps record no backward graph (a variable's would, and the patch inputs would
+/// take their differentiable path).
+pub fn frozen_policy(
+    cfg: &PolicyConfig,
+    vm: &candle_nn::VarMap,
+    device: &Device,
+) -> std::result::Result<VlaPolicy, crate::ModelError> {
+    let data = vm.data().lock().map_err(|_| crate::ModelError::Invalid {
+        path: "varmap".into(),
+        reason: "poisoned lock".into(),
+    })?;
+    let weights: std::collections::HashMap<String, Tensor> =
+        data.iter().map(|(k, v)| (k.clone(), v.as_tensor().detach())).collect();
+    Ok(VlaPolicy::new(cfg, VarBuilder::from_tensors(weights, DType::F32, device))?)
 }
 
 /// The shipped pretrained tiny policy (`alldaynav pretrain --ship`).
@@ -816,6 +927,77 @@ pub(crate) mod tests {
     /// parameter, the gradient's dot product with a random direction equals the central
     /// finite difference of the loss along it (the fused and BLAS ops are each checked
     /// against candle in `trainable`; this checks how they are wired together).
+    /// The shift profile peaks at the shift that maps the current tokens onto the goal's, and
+    /// a token's best match is highest where its content is in the goal.
+    #[test]
+    fn goal_correlation_finds_the_shift() {
+        let (vm, p) = policy(5);
+        let _ = vm;
+        let corr = p.correlation.as_ref().expect("on in the default config");
+        let g = p.config().grid;
+        let d = p.config().d_model;
+        let goal = Tensor::randn(0f32, 1.0, (1, g * g, d), &Device::Cpu).unwrap();
+        let fill = Tensor::randn(0f32, 1.0, (1, g * g, d), &Device::Cpu).unwrap();
+        // The current view shows the goal's content 2 columns to the left and 1 row up:
+        // current (r, c) = goal (r + 1, c + 2) where that exists, fresh tokens elsewhere.
+        let mut rows = Vec::new();
+        for i in 0..g * g {
+            let (r, c) = (i / g, i % g);
+            let src = if r + 1 < g && c + 2 < g {
+                goal.get(0).unwrap().get((r + 1) * g + c + 2)
+            } else {
+                fill.get(0).unwrap().get(i)
+            };
+            rows.push(src.unwrap());
+        }
+        let current = Tensor::stack(&rows, 0).unwrap().unsqueeze(0).unwrap();
+        let z: Vec<f32> =
+            corr.features(&goal, &current).unwrap().squeeze(0).unwrap().to_vec1().unwrap();
+        let span = 2 * g - 1;
+        assert_eq!(z.len(), span * span + g * g);
+        let (peak, _) =
+            z[..span * span].iter().enumerate().max_by(|a, b| a.1.total_cmp(b.1)).unwrap();
+        assert_eq!((peak / span, peak % span), (g, g + 1), "shift (+1 row, +2 columns)");
+        assert!(
+            z[g * span + g + 1] > 0.5,
+            "mean similarity at the true shift {}",
+            z[g * span + g + 1]
+        );
+        // Best match: ~1 (the temperature's soft maximum) for copied tokens, lower for fresh.
+        let best = &z[span * span..];
+        let (copied, fresh): (Vec<_>, Vec<_>) =
+            (0..g * g).partition(|i| i / g + 1 < g && i % g + 2 < g);
+        let lo = copied.iter().map(|&i| best[i]).fold(f32::INFINITY, f32::min);
+        let hi = fresh.iter().map(|&i| best[i]).fold(f32::NEG_INFINITY, f32::max);
+        assert!(lo > hi, "copied tokens' best match {lo} above fresh tokens' {hi}");
+    }
+
+    /// The frozen copy computes what the trainable policy does, without tracking gradients.
+    #[test]
+    fn frozen_policy_matches_its_variables() {
+        let (vm, p) = policy(6);
+        let frozen = frozen_policy(p.config(), &vm, &Device::Cpu).unwrap();
+        let (goal, cur, hist) = two_samples();
+        let a = p.forward_images(&goal, &cur, Some(&hist)).unwrap();
+        let b = frozen.forward_images(&goal, &cur, Some(&hist)).unwrap();
+        assert!(a.waypoints.track_op() && !b.waypoints.track_op());
+        assert!(max_diff(&a.waypoints, &b.waypoints) < 1e-5);
+        assert!(max_diff(&a.stop_logit, &b.stop_logit) < 1e-5);
+    }
+
+    /// A config that does not name `goal_correlation` (one written before it) reads as off,
+    /// so the checkpoints of that time load; the default has it on.
+    #[test]
+    fn goal_correlation_absent_reads_as_off() {
+        let mut v = serde_json::to_value(PolicyConfig::default()).unwrap();
+        assert_eq!(v["goal_correlation"], serde_json::json!(true));
+        v.as_object_mut().unwrap().remove("goal_correlation");
+        let old: PolicyConfig = serde_json::from_value(v).unwrap();
+        assert!(!old.goal_correlation);
+        let (_, p) = random_policy(&old, 1, &Device::Cpu).unwrap();
+        assert!(p.correlation.is_none());
+    }
+
     #[test]
     fn gradients_match_finite_differences() {
         let (vm, p) = policy(4);
@@ -848,6 +1030,8 @@ pub(crate) mod tests {
             "blocks.1.mlp.fc1.weight",
             "final_ln.bias",
             "head.layers.0.weight",
+            "correlation.fc1.weight",
+            "correlation.fc2.bias",
         ] {
             let (key, queries_only) =
                 name.split_once(':').map_or((name, false), |(k, _)| (k, true));
