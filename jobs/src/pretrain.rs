@@ -1004,12 +1004,9 @@ mod tests {
         assert!((430..570).contains(&n), "{n} of 1000 segments relabelled");
     }
 
-    /// `init_from` a checkpoint without the goal-correlation layer: the rest loads, the layer
-    /// keeps its seeded values and is named; a wrong shape or a foreign file is an error.
-    #[test]
-    fn init_weights_loads_what_the_file_has() {
-        let dev = Device::Cpu;
-        let small = PolicyConfig {
+    /// A policy small enough for unit tests of training steps.
+    fn small_policy() -> PolicyConfig {
+        PolicyConfig {
             image_width: 32,
             image_height: 24,
             grid: 4,
@@ -1021,7 +1018,15 @@ mod tests {
             head_hidden: 16,
             history_window: 8,
             ..Default::default()
-        };
+        }
+    }
+
+    /// `init_from` a checkpoint without the goal-correlation layer: the rest loads, the layer
+    /// keeps its seeded values and is named; a wrong shape or a foreign file is an error.
+    #[test]
+    fn init_weights_loads_what_the_file_has() {
+        let dev = Device::Cpu;
+        let small = small_policy();
         let dir = tempfile::tempdir().unwrap();
         let save = |cfg: &PolicyConfig, name: &str| {
             let (vm, _) = alldaynav_models::policy::random_policy(cfg, 3, &dev).unwrap();
@@ -1043,22 +1048,13 @@ mod tests {
                 "correlation.fc2.weight"
             ]
         );
-        let data = vm.data().lock().unwrap();
-        let same = |n: &str, a: &VarMap| {
-            let x = a.data().lock().unwrap()[n].as_tensor().clone();
-            (&x - data[n].as_tensor())
-                .unwrap()
-                .abs()
-                .unwrap()
-                .max_all()
-                .unwrap()
-                .to_scalar::<f32>()
-                .unwrap()
+        let now = |n: &str| vm.data().lock().unwrap()[n].as_tensor().clone();
+        let file_head = old_vm.data().lock().unwrap()["head.layers.0.weight"].as_tensor().clone();
+        let equal = |a: &Tensor, b: &Tensor| {
+            (a - b).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap() == 0.0
         };
-        assert_eq!(same("head.layers.0.weight", &old_vm), 0.0, "loaded from the file");
-        let diff = (&seeded - data["correlation.fc1.weight"].as_tensor()).unwrap();
-        assert_eq!(diff.abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap(), 0.0);
-        drop(data);
+        assert!(equal(&now("head.layers.0.weight"), &file_head), "loaded from the file");
+        assert!(equal(&now("correlation.fc1.weight"), &seeded), "kept its seeded values");
         let (_, wide) = save(&PolicyConfig { d_model: 32, heads: 2, ..small.clone() }, "wide");
         let e = init_weights(&vm, &wide).unwrap_err().to_string();
         assert!(e.contains("shape") && e.contains("wide"), "{e}");
@@ -1079,19 +1075,7 @@ mod tests {
     #[test]
     fn stop_only_samples_train_the_stop_alone() {
         let dev = Device::Cpu;
-        let pc = PolicyConfig {
-            image_width: 32,
-            image_height: 24,
-            grid: 4,
-            semantic_dim: 8,
-            structural_dim: 4,
-            d_model: 16,
-            layers: 1,
-            heads: 2,
-            head_hidden: 16,
-            history_window: 8,
-            ..Default::default()
-        };
+        let pc = small_policy();
         let cfg = PretrainConfig { policy: pc.clone(), ..Default::default() };
         let vars = VarMap::new();
         let p = VlaPolicy::new(&pc, VarBuilder::from_varmap(&vars, DType::F32, &dev)).unwrap();
