@@ -422,8 +422,7 @@ pub async fn eval(cmd: EvalCommand, uri: &str) -> Result<()> {
     }
 }
 
-/// Images per second through the embedder's image tower, and texts per second.
-/// `alldaynav bench policy-step`.
+/// `alldaynav bench policy-step`: the tiny policy's control step with a full history window.
 pub fn bench_policy(threads: usize, steps: usize, goal_correlation: bool) -> Result<()> {
     use alldaynav_models::policy::{
         PolicyConfig, PolicySession, frozen_policy, image_tensor, random_policy,
@@ -470,6 +469,8 @@ pub fn bench_policy(threads: usize, steps: usize, goal_correlation: bool) -> Res
     Ok(())
 }
 
+/// `alldaynav bench embedder`: images per second through the embedder's image tower, and
+/// texts per second.
 pub fn bench(embedder: &str, batch: usize, threads: usize, rounds: usize) -> Result<()> {
     if crate::bench_train::reexec_with_threads(threads)? {
         return Ok(());

@@ -236,18 +236,13 @@ impl GoalCorrelation {
     fn new(cfg: &PolicyConfig, vb: VarBuilder<'_>) -> Result<Self> {
         let g = cfg.grid;
         let (n, span) = (g * g, 2 * g - 1);
-        let mut counts = vec![0f32; span * span];
-        let shift = |i: usize, j: usize| (j / g + g - 1 - i / g) * span + (j % g + g - 1 - i % g);
-        for i in 0..n {
-            for j in 0..n {
-                counts[shift(i, j)] += 1.0;
-            }
-        }
         let mut w = vec![0f32; n * n * span * span];
         for i in 0..n {
             for j in 0..n {
-                let k = shift(i, j);
-                w[(i * n + j) * span * span + k] = 1.0 / counts[k];
+                let (dr, dc) = (j / g + g - 1 - i / g, j % g + g - 1 - i % g);
+                // Pairs at a shift (dr, dc) of the grid: (g - |dr|)(g - |dc|).
+                let pairs = (g - dr.abs_diff(g - 1)) * (g - dc.abs_diff(g - 1));
+                w[(i * n + j) * span * span + dr * span + dc] = 1.0 / pairs as f32;
             }
         }
         let d = cfg.d_model;
@@ -565,10 +560,10 @@ impl VlaPolicy {
             quadrant: vb.get_with_hints((4, d), "quadrant", init)?,
             readout: vb.get_with_hints((1, d), "readout", init)?,
             head: ActionHead::new(cfg, vb.pp("head"))?,
-            correlation: match cfg.goal_correlation {
-                true => Some(GoalCorrelation::new(cfg, vb.pp("correlation"))?),
-                false => None,
-            },
+            correlation: cfg
+                .goal_correlation
+                .then(|| GoalCorrelation::new(cfg, vb.pp("correlation")))
+                .transpose()?,
             features,
             backbone,
             cfg: cfg.clone(),
