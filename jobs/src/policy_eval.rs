@@ -45,6 +45,10 @@ pub struct PolicyEvalConfig {
     /// Starts are at least this far (geodesic, metres) from the goal viewpoint: farther
     /// than the success radius, so no episode starts solved.
     pub min_start_distance_m: f32,
+    /// And at most this far (`None`, the paper's protocol: anywhere in the scene). A band
+    /// such as 1.5-3 m asks only for the last approach, which tells "cannot find the goal"
+    /// from "cannot walk to what it sees".
+    pub max_start_distance_m: Option<f32>,
     /// Reward-model success: stopped with cosine to the goal image at least this.
     pub success_similarity: f32,
     /// Per-step stop probability of the blind baselines (about one stop per expert episode).
@@ -60,6 +64,7 @@ impl Default for PolicyEvalConfig {
             max_steps: 300,
             seed: 1,
             min_start_distance_m: 1.5,
+            max_start_distance_m: None,
             success_similarity: 0.75,
             blind_stop_rate: 0.02,
             workers: 2,
@@ -104,6 +109,29 @@ pub struct EpisodeOutcome {
     pub length: u32,
     pub start_distance_m: f32,
     pub final_distance_m: f32,
+    /// The goal object covers at least [`IN_VIEW_MIN_PIXEL_SHARE`] of the first frame (by
+    /// ground truth), so the first move could be read off the image.
+    pub goal_in_view_at_start: bool,
+}
+
+/// The smallest share of the frame's pixels an object covers to count as in view.
+pub const IN_VIEW_MIN_PIXEL_SHARE: f32 = 0.005;
+
+/// Start-distance bands of [`StartBreakdown`], metres (lower bounds; the last is open).
+pub const START_BANDS_M: [f32; 3] = [0.0, 3.0, 6.0];
+
+/// Where a method fails: its episodes grouped by what the start offered.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct StartBreakdown {
+    pub method: String,
+    /// `goal in view` / `goal not in view` at the start, or a start-distance band
+    /// (`start 3-6 m`).
+    pub group: String,
+    pub episodes: u32,
+    pub sr_gt: f32,
+    pub stop_rate: f32,
+    pub mean_start_distance_m: f32,
+    pub mean_final_distance_m: f32,
 }
 
 /// The figures of one scene and method.
@@ -125,12 +153,55 @@ pub struct PolicyEvalReport {
     pub config: PolicyEvalConfig,
     pub checkpoint: String,
     pub scores: Vec<MethodScore>,
+    /// Every method's episodes over all scenes, by start (see [`start_breakdown`]).
+    pub breakdown: Vec<StartBreakdown>,
     pub episodes: Vec<EpisodeOutcome>,
     pub seconds: f64,
 }
 
-/// An episode's start pose and goal viewpoint.
-type StartAndGoal = ([f32; 3], [f32; 3]);
+/// Every method's episodes (in `methods` order) grouped by whether the goal was in view at
+/// the start and by start-distance band; empty groups are left out.
+pub fn start_breakdown(methods: &[&str], episodes: &[EpisodeOutcome]) -> Vec<StartBreakdown> {
+    let band = |d: f32| START_BANDS_M.iter().rposition(|lo| d >= *lo).unwrap_or(0);
+    let band_name = |b: usize| match START_BANDS_M.get(b + 1) {
+        Some(hi) => format!("start {}-{} m", START_BANDS_M[b], hi),
+        None => format!("start >= {} m", START_BANDS_M[b]),
+    };
+    let mut out = Vec::new();
+    for m in methods {
+        let mine: Vec<&EpisodeOutcome> = episodes.iter().filter(|e| e.method == *m).collect();
+        let mut groups: Vec<(String, Vec<&EpisodeOutcome>)> = [true, false]
+            .iter()
+            .map(|v| {
+                let name = if *v { "goal in view" } else { "goal not in view" };
+                (
+                    name.into(),
+                    mine.iter().copied().filter(|e| e.goal_in_view_at_start == *v).collect(),
+                )
+            })
+            .collect();
+        groups.extend((0..START_BANDS_M.len()).map(|b| {
+            (band_name(b), mine.iter().copied().filter(|e| band(e.start_distance_m) == b).collect())
+        }));
+        for (group, eps) in groups.into_iter().filter(|(_, e)| !e.is_empty()) {
+            let n = eps.len() as f32;
+            let mean = |f: fn(&EpisodeOutcome) -> f32| eps.iter().map(|e| f(e)).sum::<f32>() / n;
+            out.push(StartBreakdown {
+                method: m.to_string(),
+                group,
+                episodes: eps.len() as u32,
+                sr_gt: eps.iter().filter(|e| e.success_gt).count() as f32 / n,
+                stop_rate: eps.iter().filter(|e| e.stopped).count() as f32 / n,
+                mean_start_distance_m: mean(|e| e.start_distance_m),
+                mean_final_distance_m: mean(|e| e.final_distance_m),
+            });
+        }
+    }
+    out
+}
+
+/// An episode's start pose, goal viewpoint and goal object (index into the scene's objects).
+type StartAndGoal = ([f32; 3], [f32; 3], usize);
 
 /// The fixed episodes of a scene.
 fn episode_specs(
@@ -142,25 +213,37 @@ fn episode_specs(
     if !(0..sim.scene().objects.len()).any(|k| sim.viewpoint(k).is_some()) {
         return Err(JobError::Config(format!("scene {scene}: no object has a viewpoint")));
     }
+    let max = cfg.max_start_distance_m.unwrap_or(f32::INFINITY);
+    if max <= cfg.min_start_distance_m {
+        return Err(JobError::Config(format!(
+            "max_start_distance_m {max} is not above min_start_distance_m {}; widen the band",
+            cfg.min_start_distance_m
+        )));
+    }
+    let band = if max.is_finite() {
+        format!("{}-{max} m", cfg.min_start_distance_m)
+    } else {
+        format!("{} m", cfg.min_start_distance_m)
+    };
     let mut out = Vec::new();
     for i in 0..cfg.episodes {
         let mut tries = 0;
         loop {
             tries += 1;
-            if tries > 1000 {
+            // A narrow band rejects most uniform starts; 20,000 draws cost milliseconds.
+            if tries > 20_000 {
                 return Err(JobError::Config(format!(
-                    "scene {scene}: no start {} m from a goal after 1000 draws",
-                    cfg.min_start_distance_m
+                    "scene {scene}: no start {band} from a goal after 20000 draws; widen the band"
                 )));
             }
-            let (_, goal) = crate::sim_episodes::random_object_view(sim, &mut rng);
+            let (object, goal) = crate::sim_episodes::random_object_view(sim, &mut rng);
             let start = sim.random_pose(&mut rng);
             let spec = EpisodeSpec { start, goal: Some(goal), episode_index: i, max_steps: 1 };
             if sim.reset(&spec).is_err() {
                 continue;
             }
-            if sim.geodesic_to_goal().is_some_and(|d| d >= cfg.min_start_distance_m) {
-                out.push((start, goal));
+            if sim.geodesic_to_goal().is_some_and(|d| d >= cfg.min_start_distance_m && d <= max) {
+                out.push((start, goal, object));
                 break;
             }
         }
@@ -189,7 +272,7 @@ impl PolicyEvalJob<'_> {
         method: Method<'_>,
         scene: &str,
         index: u32,
-        (start, goal): StartAndGoal,
+        (start, goal, object): StartAndGoal,
     ) -> Result<EpisodeOutcome, JobError> {
         let cfg = &self.config;
         let mut rng = ChaCha8Rng::seed_from_u64(cfg.seed ^ fnv(scene) ^ ((index as u64 + 1) << 32));
@@ -199,6 +282,13 @@ impl PolicyEvalJob<'_> {
         // The goal image is rendered in the episode's scene state (dynamic scenes move).
         let goal_img = sim.render_at(goal, false).0.to_image();
         let start_distance_m = sim.geodesic_to_goal().unwrap_or(f32::NAN);
+        let goal_in_view_at_start = {
+            let id = &sim.scene().objects[object].id;
+            let meta = sim.render_at(start, true).1;
+            meta.is_some_and(|m| {
+                m.objects.iter().any(|o| o.id == *id && o.pixel_share >= IN_VIEW_MIN_PIXEL_SHARE)
+            })
+        };
         let mut session = match method {
             Method::Policy { policy, .. } => Some(PolicySession::new(
                 policy,
@@ -282,6 +372,7 @@ impl PolicyEvalJob<'_> {
             length: obs.step,
             start_distance_m,
             final_distance_m: sim.geodesic_to_goal().unwrap_or(f32::NAN),
+            goal_in_view_at_start,
         })
     }
 
@@ -417,10 +508,12 @@ impl PolicyEvalJob<'_> {
                 .collect();
             lake.append(&rows, &WriteContext::new("policy_eval", "eval").with_params(cfg)).await?;
         }
+        let names: Vec<&str> = self.methods.iter().map(|m| m.name()).collect();
         Ok(PolicyEvalReport {
             config: cfg.clone(),
             checkpoint,
             scores,
+            breakdown: start_breakdown(&names, &episodes),
             episodes,
             seconds: t0.elapsed().as_secs_f64(),
         })
@@ -430,14 +523,13 @@ impl PolicyEvalJob<'_> {
 /// `report.md`, `results.json` and `episodes.csv` in `out`.
 pub fn write_policy_eval_report(out: &Path, r: &PolicyEvalReport) -> Result<(), JobError> {
     std::fs::create_dir_all(out).map_err(|e| crate::files::io_error(out, e))?;
+    let band = match r.config.max_start_distance_m {
+        Some(max) => format!("{}-{max} m", r.config.min_start_distance_m),
+        None => format!("at least {} m", r.config.min_start_distance_m),
+    };
     let mut md = format!(
-        "# Policy evaluation with ground-truth goal images\n\nCheckpoint `{}`; {} episodes per scene from fixed starts (seed {}), at most {} steps, starts at least {} m from the goal; {:.0} s.\n\n| scene | method | SR (ground truth) | SR (reward model) | SPL | mean length | stop rate |\n|---|---|---|---|---|---|---|\n",
-        r.checkpoint,
-        r.config.episodes,
-        r.config.seed,
-        r.config.max_steps,
-        r.config.min_start_distance_m,
-        r.seconds
+        "# Policy evaluation with ground-truth goal images\n\nCheckpoint `{}`; {} episodes per scene from fixed starts (seed {}), at most {} steps, starts {band} from the goal (geodesic); {:.0} s.\n\n| scene | method | SR (ground truth) | SR (reward model) | SPL | mean length | stop rate |\n|---|---|---|---|---|---|---|\n",
+        r.checkpoint, r.config.episodes, r.config.seed, r.config.max_steps, r.seconds
     );
     for s in &r.scores {
         md.push_str(&format!(
@@ -445,14 +537,30 @@ pub fn write_policy_eval_report(out: &Path, r: &PolicyEvalReport) -> Result<(), 
             s.scene, s.method, s.sr_gt, s.sr_reward, s.spl, s.mean_length, s.stop_rate
         ));
     }
+    md.push_str(&format!(
+        "\n## By start (all scenes)\n\nIn view: the goal object covers at least {:.1}% of the first frame.\n\n| method | start | episodes | SR (ground truth) | stop rate | mean start distance (m) | mean final distance (m) |\n|---|---|---|---|---|---|---|\n",
+        IN_VIEW_MIN_PIXEL_SHARE * 100.0
+    ));
+    for b in &r.breakdown {
+        md.push_str(&format!(
+            "| {} | {} | {} | {:.2} | {:.2} | {:.2} | {:.2} |\n",
+            b.method,
+            b.group,
+            b.episodes,
+            b.sr_gt,
+            b.stop_rate,
+            b.mean_start_distance_m,
+            b.mean_final_distance_m
+        ));
+    }
     write_text(&out.join("report.md"), &md)?;
     write_text(&out.join("results.json"), &serde_json::to_string_pretty(r)?)?;
     let mut csv = String::from(
-        "scene,method,episode,success_gt,success_reward,stopped,spl,length,start_distance_m,final_distance_m\n",
+        "scene,method,episode,success_gt,success_reward,stopped,spl,length,start_distance_m,final_distance_m,goal_in_view_at_start\n",
     );
     for e in &r.episodes {
         csv.push_str(&format!(
-            "{},{},{},{},{},{},{},{},{},{}\n",
+            "{},{},{},{},{},{},{},{},{},{},{}\n",
             e.scene,
             e.method,
             e.episode,
@@ -462,10 +570,88 @@ pub fn write_policy_eval_report(out: &Path, r: &PolicyEvalReport) -> Result<(), 
             e.spl,
             e.length,
             e.start_distance_m,
-            e.final_distance_m
+            e.final_distance_m,
+            e.goal_in_view_at_start
         ));
     }
     write_text(&out.join("episodes.csv"), &csv)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn outcome(method: &str, start: f32, in_view: bool, success: bool) -> EpisodeOutcome {
+        EpisodeOutcome {
+            scene: "S1".into(),
+            method: method.into(),
+            episode: 0,
+            success_gt: success,
+            success_reward: false,
+            stopped: success,
+            spl: 0.0,
+            length: 10,
+            start_distance_m: start,
+            final_distance_m: if success { 0.5 } else { start },
+            goal_in_view_at_start: in_view,
+        }
+    }
+
+    #[test]
+    fn start_breakdown_groups_by_view_and_band() {
+        let eps = [
+            outcome("policy", 2.0, true, true),
+            outcome("policy", 2.5, false, false),
+            outcome("policy", 7.0, false, false),
+            outcome("random", 4.0, true, false),
+        ];
+        let b = start_breakdown(&["policy", "random"], &eps);
+        let row = |m: &str, g: &str| {
+            b.iter().find(|r| r.method == m && r.group == g).unwrap_or_else(|| panic!("{m} {g}"))
+        };
+        assert_eq!(row("policy", "goal in view").episodes, 1);
+        assert_eq!(row("policy", "goal in view").sr_gt, 1.0);
+        assert_eq!(row("policy", "goal not in view").episodes, 2);
+        assert_eq!(row("policy", "goal not in view").sr_gt, 0.0);
+        let near = row("policy", "start 0-3 m");
+        assert_eq!((near.episodes, near.sr_gt, near.stop_rate), (2, 0.5, 0.5));
+        assert!((near.mean_start_distance_m - 2.25).abs() < 1e-6);
+        assert!((near.mean_final_distance_m - 1.5).abs() < 1e-6);
+        assert_eq!(row("policy", "start >= 6 m").episodes, 1);
+        assert_eq!(row("random", "start 3-6 m").episodes, 1);
+        // Empty groups are left out; methods keep their order.
+        assert!(b.iter().all(|r| r.episodes > 0));
+        assert!(!b.iter().any(|r| r.method == "random" && r.group == "goal not in view"));
+        assert_eq!(b[0].method, "policy");
+    }
+
+    #[test]
+    fn start_band_bounds_the_episodes() {
+        let mut sim =
+            Simulator::new(alldaynav_sim::scenes::load("S1").unwrap(), SimConfig::default())
+                .unwrap();
+        let cfg = PolicyEvalConfig {
+            episodes: 12,
+            max_start_distance_m: Some(3.0),
+            ..Default::default()
+        };
+        let specs = episode_specs(&mut sim, &cfg, "S1").unwrap();
+        assert_eq!(specs.len(), 12);
+        for (start, goal, object) in &specs {
+            let spec =
+                EpisodeSpec { start: *start, goal: Some(*goal), episode_index: 0, max_steps: 1 };
+            sim.reset(&spec).unwrap();
+            let d = sim.geodesic_to_goal().unwrap();
+            assert!((1.5..=3.0).contains(&d), "start {d} m from the goal");
+            let vp = sim.viewpoint(*object).unwrap();
+            assert_eq!([vp.x, vp.y, vp.yaw], *goal);
+        }
+        // The same seed gives the same episodes; a band that is empty is refused by name.
+        assert_eq!(episode_specs(&mut sim, &cfg, "S1").unwrap(), specs);
+        let bad = PolicyEvalConfig { max_start_distance_m: Some(1.0), ..cfg };
+        let e = episode_specs(&mut sim, &bad, "S1").unwrap_err().to_string();
+        assert!(e.contains("max_start_distance_m"), "{e}");
+    }
 }
 
 #[cfg(test)]
@@ -691,8 +877,8 @@ mod probe {
                 (vec![], vec![], vec![], vec![], vec![]);
             let (mut stop_own, mut stop_self) = (vec![], vec![]);
             let (mut near, mut near_exp) = (vec![], vec![]);
-            for (i, &(start, goal)) in specs.iter().enumerate() {
-                let (_, other_goal) = specs[(i + 1) % specs.len()];
+            for (i, &(start, goal, _)) in specs.iter().enumerate() {
+                let (_, other_goal, _) = specs[(i + 1) % specs.len()];
                 let spec =
                     EpisodeSpec { start, goal: Some(goal), episode_index: 0, max_steps: 300 };
                 let obs = sim.reset(&spec).unwrap();

@@ -234,7 +234,15 @@ fn pretraining_resumes_exactly_and_its_checkpoint_evaluates() {
         let r: serde_json::Value =
             serde_json::from_str(&std::fs::read_to_string(out.join("results.json")).unwrap())
                 .unwrap();
-        assert!(out.join("report.md").is_file());
+        assert!(std::fs::read_to_string(out.join("report.md")).unwrap().contains("By start"));
+        // Every method's episodes by start: the in-view and not-in-view groups split them.
+        let groups = r["breakdown"].as_array().unwrap();
+        let in_view_split: u64 = groups
+            .iter()
+            .filter(|g| g["method"] == "policy" && g["group"].as_str().unwrap().contains("in view"))
+            .map(|g| g["episodes"].as_u64().unwrap())
+            .sum();
+        assert_eq!(in_view_split, 2, "{groups:?}");
         results.push((r["scores"].clone(), r["episodes"].clone()));
     }
     assert_eq!(results[0], results[1]);

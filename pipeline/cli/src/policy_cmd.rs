@@ -135,6 +135,13 @@ pub struct EvalPolicyArgs {
     pub episodes: u32,
     #[arg(long, default_value_t = 1)]
     pub seed: u64,
+    /// Starts at least this far from the goal (geodesic, metres).
+    #[arg(long, default_value_t = 1.5)]
+    pub min_start_distance: f32,
+    /// And at most this far (default: anywhere, the paper's protocol); e.g. 3 asks only for
+    /// the last approach.
+    #[arg(long)]
+    pub max_start_distance: Option<f32>,
     /// Also run the blind random and heading-only baselines on the same episodes.
     #[arg(long, default_value_t = true, action = clap::ArgAction::Set)]
     pub baselines: bool,
@@ -213,6 +220,8 @@ pub async fn eval_policy(args: EvalPolicyArgs, uri: &str) -> Result<()> {
             .collect(),
         episodes: args.episodes,
         seed: args.seed,
+        min_start_distance_m: args.min_start_distance,
+        max_start_distance_m: args.max_start_distance,
         workers: args.workers,
         ..Default::default()
     };
@@ -229,6 +238,22 @@ pub async fn eval_policy(args: EvalPolicyArgs, uri: &str) -> Result<()> {
         println!(
             "{:<6} {:<13} {:>7.2} {:>9.2} {:>6.3} {:>7.1}",
             s.scene, s.method, s.sr_gt, s.sr_reward, s.spl, s.mean_length
+        );
+    }
+    println!(
+        "{:<13} {:<18} {:>8} {:>7} {:>6} {:>8} {:>8}",
+        "method", "start", "episodes", "SR(gt)", "stops", "start m", "final m"
+    );
+    for b in &r.breakdown {
+        println!(
+            "{:<13} {:<18} {:>8} {:>7.2} {:>6.2} {:>8.2} {:>8.2}",
+            b.method,
+            b.group,
+            b.episodes,
+            b.sr_gt,
+            b.stop_rate,
+            b.mean_start_distance_m,
+            b.mean_final_distance_m
         );
     }
     println!("{:.0} s; report in {}", r.seconds, args.out.display());
