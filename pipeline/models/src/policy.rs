@@ -13,7 +13,10 @@
 //! MLP head to 8 waypoints of (dx, dy, dtheta), squashed to [-1, 1] by tanh, and one stop
 //! logit. With `goal_correlation` (the default since 2026-12-16) the readout token starts
 //! from a correlation layer over the goal and current tokens ([`GoalCorrelation`]): where the
-//! goal's content sits in the current view, which the transformer alone did not learn.
+//! goal's content sits in the current view, which the transformer alone did not learn. With
+//! `head_reads_current` (off unless named) the head also reads the current frame's tokens
+//! pooled to its four quadrants, a path around the backbone's single readout token, through
+//! which the waypoints were slow to fit (BENCHMARKS.md, "Near-goal starts").
 //!
 //! Stopping: the policy stops when its stop logit is positive (probability > 0.5); the
 //! waypoints are then not executed. Pretraining teaches it with a binary cross-entropy on the
@@ -62,6 +65,11 @@ pub struct PolicyConfig {
     /// `config.json` files) written before it existed load as the nets they are.
     #[serde(default = "absent_is_off")]
     pub goal_correlation: bool,
+    /// The action head also reads the current frame's tokens, pooled to the four quadrants
+    /// (`head.skip`, added before the head's first activation), a path around the backbone.
+    /// Off unless named (an experiment of 2026-12-18, BENCHMARKS.md).
+    #[serde(default = "absent_is_off")]
+    pub head_reads_current: bool,
 }
 
 impl Default for PolicyConfig {
@@ -83,6 +91,7 @@ impl Default for PolicyConfig {
             head_layers: 4,
             waypoints: 8,
             goal_correlation: true,
+            head_reads_current: false,
         }
     }
 }
@@ -279,6 +288,8 @@ impl GoalCorrelation {
 #[derive(Debug, Clone)]
 struct ActionHead {
     input: Linear,
+    /// The pooled current frame [B, 4 d] into the first layer (`head_reads_current`).
+    skip: Option<Linear>,
     layers: Vec<Linear>,
     output: Linear,
 }
@@ -287,6 +298,10 @@ impl ActionHead {
     fn new(cfg: &PolicyConfig, vb: VarBuilder<'_>) -> Result<Self> {
         let hdim = cfg.head_hidden;
         let input = linear(cfg.d_model, hdim, vb.pp("layers.0"))?;
+        let skip = cfg
+            .head_reads_current
+            .then(|| linear(4 * cfg.d_model, hdim, vb.pp("skip")))
+            .transpose()?;
         let layers = (1..cfg.head_layers.max(2) - 1)
             .map(|i| linear(hdim, hdim, vb.pp(format!("layers.{i}"))))
             .collect::<Result<Vec<_>>>()?;
@@ -295,10 +310,16 @@ impl ActionHead {
             cfg.waypoints * 3 + 1,
             vb.pp(format!("layers.{}", cfg.head_layers.max(2) - 1)),
         )?;
-        Ok(Self { input, layers, output })
+        Ok(Self { input, skip, layers, output })
     }
-    fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        let mut h = gelu(&self.input.forward(x)?)?;
+    /// `x` [B, d] the readout state; `current` [B, 4 d] the pooled current frame, read when
+    /// the head has its skip layer.
+    fn forward(&self, x: &Tensor, current: &Tensor) -> Result<Tensor> {
+        let mut pre = self.input.forward(x)?;
+        if let Some(skip) = &self.skip {
+            pre = (pre + skip.forward(current)?)?;
+        }
+        let mut h = gelu(&pre)?;
         for l in &self.layers {
             h = (&h + gelu(&l.forward(&h)?)?)?;
         }
@@ -675,7 +696,11 @@ impl VlaPolicy {
         parts.push(readout);
         let x = Tensor::cat(&parts, 1)?;
         let r = self.readout_output(x, bias, true)?;
-        let out = self.head.forward(&r)?;
+        let pooled = match self.head.skip {
+            Some(_) => self.pool_history(current)?.reshape((b, 4 * self.cfg.d_model))?,
+            None => r.clone(),
+        };
+        let out = self.head.forward(&r, &pooled)?;
         let k = self.cfg.waypoints;
         Ok(PolicyOutput {
             waypoints: out.narrow(1, 0, 3 * k)?.tanh()?.reshape((b, k, 3))?,
@@ -918,10 +943,6 @@ pub(crate) mod tests {
         }
     }
 
-    /// The backward of the whole policy is the derivative of its forward: for each kind of
-    /// parameter, the gradient's dot product with a random direction equals the central
-    /// finite difference of the loss along it (the fused and BLAS ops are each checked
-    /// against candle in `trainable`; this checks how they are wired together).
     /// The shift profile peaks at the shift that maps the current tokens onto the goal's, and
     /// a token's best match is highest where its content is in the goal.
     #[test]
@@ -967,6 +988,41 @@ pub(crate) mod tests {
         assert!(lo > hi, "copied tokens' best match {lo} above fresh tokens' {hi}");
     }
 
+    /// `head_reads_current` is off unless a config names it; on, the head's skip layer reads
+    /// the pooled current frame: it gets a gradient, and the waypoints change with the
+    /// current frame through it (the readout state held fixed by zeroing the head's input
+    /// from it).
+    #[test]
+    fn head_reads_current_only_when_named() {
+        assert!(!PolicyConfig::default().head_reads_current);
+        let mut v = serde_json::to_value(PolicyConfig::default()).unwrap();
+        v.as_object_mut().unwrap().remove("head_reads_current");
+        let cfg: PolicyConfig = serde_json::from_value(v).unwrap();
+        assert!(!cfg.head_reads_current);
+        let cfg = PolicyConfig { head_reads_current: true, ..PolicyConfig::default() };
+        let (vm, p) = random_policy(&cfg, 4, &Device::Cpu).unwrap();
+        let skip = vm.data().lock().unwrap()["head.skip.weight"].clone();
+        assert_eq!(skip.dims(), &[cfg.head_hidden, 4 * cfg.d_model]);
+        let (goal, cur, hist) = two_samples();
+        let out = p.forward_images(&goal, &cur, Some(&hist)).unwrap();
+        let grads = (out.waypoints.sum_all().unwrap() + out.stop_logit.sum_all().unwrap())
+            .unwrap()
+            .backward()
+            .unwrap();
+        let g = grads.get(skip.as_tensor()).unwrap();
+        assert!(g.abs().unwrap().sum_all().unwrap().to_scalar::<f32>().unwrap() > 0.0);
+        // Through the skip alone: the same readout state, a different current frame.
+        let r = Tensor::zeros((1, cfg.d_model), DType::F32, &Device::Cpu).unwrap();
+        let pooled = |i: usize| {
+            let enc = p.encode_frames(&cur.get(i).unwrap().unsqueeze(0).unwrap()).unwrap();
+            p.pool_history(&enc).unwrap().reshape((1, 4 * cfg.d_model)).unwrap()
+        };
+        let (a, b) =
+            (p.head.forward(&r, &pooled(0)).unwrap(), p.head.forward(&r, &pooled(1)).unwrap());
+        let diff = (a - b).unwrap().abs().unwrap().sum_all().unwrap().to_scalar::<f32>().unwrap();
+        assert!(diff > 1e-4, "head output moved by {diff}");
+    }
+
     /// The frozen copy computes what the trainable policy does, without tracking gradients.
     #[test]
     fn frozen_policy_matches_its_variables() {
@@ -993,6 +1049,10 @@ pub(crate) mod tests {
         assert!(p.correlation.is_none());
     }
 
+    /// The backward of the whole policy is the derivative of its forward: for each kind of
+    /// parameter, the gradient's dot product with a random direction equals the central
+    /// finite difference of the loss along it (the fused and BLAS ops are each checked
+    /// against candle in `trainable`; this checks how they are wired together).
     #[test]
     fn gradients_match_finite_differences() {
         let (vm, p) = policy(4);
