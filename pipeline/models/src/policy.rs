@@ -312,12 +312,12 @@ impl ActionHead {
         )?;
         Ok(Self { input, skip, layers, output })
     }
-    /// `x` [B, d] the readout state; `current` [B, 4 d] the pooled current frame, read when
-    /// the head has its skip layer.
-    fn forward(&self, x: &Tensor, current: &Tensor) -> Result<Tensor> {
+    /// `x` [B, d] the readout state; `current` [B, 4 d] the pooled current frame, given
+    /// when the head has its skip layer.
+    fn forward(&self, x: &Tensor, current: Option<&Tensor>) -> Result<Tensor> {
         let mut pre = self.input.forward(x)?;
-        if let Some(skip) = &self.skip {
-            pre = (pre + skip.forward(current)?)?;
+        if let (Some(skip), Some(c)) = (&self.skip, current) {
+            pre = (pre + skip.forward(c)?)?;
         }
         let mut h = gelu(&pre)?;
         for l in &self.layers {
@@ -696,11 +696,13 @@ impl VlaPolicy {
         parts.push(readout);
         let x = Tensor::cat(&parts, 1)?;
         let r = self.readout_output(x, bias, true)?;
-        let pooled = match self.head.skip {
-            Some(_) => self.pool_history(current)?.reshape((b, 4 * self.cfg.d_model))?,
-            None => r.clone(),
-        };
-        let out = self.head.forward(&r, &pooled)?;
+        let pooled = self
+            .head
+            .skip
+            .is_some()
+            .then(|| self.pool_history(current)?.reshape((b, 4 * self.cfg.d_model)))
+            .transpose()?;
+        let out = self.head.forward(&r, pooled.as_ref())?;
         let k = self.cfg.waypoints;
         Ok(PolicyOutput {
             waypoints: out.narrow(1, 0, 3 * k)?.tanh()?.reshape((b, k, 3))?,
@@ -1017,8 +1019,10 @@ pub(crate) mod tests {
             let enc = p.encode_frames(&cur.get(i).unwrap().unsqueeze(0).unwrap()).unwrap();
             p.pool_history(&enc).unwrap().reshape((1, 4 * cfg.d_model)).unwrap()
         };
-        let (a, b) =
-            (p.head.forward(&r, &pooled(0)).unwrap(), p.head.forward(&r, &pooled(1)).unwrap());
+        let (a, b) = (
+            p.head.forward(&r, Some(&pooled(0))).unwrap(),
+            p.head.forward(&r, Some(&pooled(1))).unwrap(),
+        );
         let diff = (a - b).unwrap().abs().unwrap().sum_all().unwrap().to_scalar::<f32>().unwrap();
         assert!(diff > 1e-4, "head output moved by {diff}");
     }
