@@ -747,10 +747,10 @@ impl CqlJob {
         let current = pick(samples.iter().map(|s| s.current as u32).collect(), &tokens)?;
         let next = pick(samples.iter().map(|s| s.next as u32).collect(), &tokens)?.detach();
         let h = history(samples.iter().map(|s| &s.history).collect())?;
-        let out = policy.forward_batch(&goal, &current, h.as_ref().map(|(a, b)| (a, b)))?;
+        let out = policy.forward_batch(&goal, &current, h.as_ref().map(|(a, b)| (a, b)), None)?;
         let nh = history(samples.iter().map(|s| &s.next_history).collect())?;
         let next_out =
-            policy.forward_batch(&goal.detach(), &next, nh.as_ref().map(|(a, b)| (a, b)))?;
+            policy.forward_batch(&goal.detach(), &next, nh.as_ref().map(|(a, b)| (a, b)), None)?;
         let b = samples.len();
         let as_action =
             |o: &alldaynav_models::policy::PolicyOutput| -> candle_core::Result<Tensor> {

@@ -751,7 +751,7 @@ mod probe {
         };
         for step in 0..=300 {
             let (g, c, y) = batch(train, 32, &mut rng);
-            let out = p.forward_batch(&g, &c, None).unwrap();
+            let out = p.forward_batch(&g, &c, None, None).unwrap();
             let z = &out.stop_logit;
             // BCE with logits: softplus(z) - y z.
             let sp = (z.relu().unwrap()
@@ -760,7 +760,7 @@ mod probe {
             let loss = (sp - (z * &y).unwrap()).unwrap().mean_all().unwrap();
             if step % 50 == 0 {
                 let (tg, tc, ty) = batch(test, 64, &mut rng);
-                let t = p.forward_batch(&tg, &tc, None).unwrap();
+                let t = p.forward_batch(&tg, &tc, None, None).unwrap();
                 println!(
                     "step {step}: train BCE {:.3}, accuracy {:.2}; unseen views: accuracy {:.2}",
                     loss.to_scalar::<f32>().unwrap(),
@@ -818,13 +818,13 @@ mod probe {
             std::env::var("ALLDAYNAV_PROBE_LR").ok().and_then(|s| s.parse().ok()).unwrap_or(1e-3);
         for step in 0..=steps {
             let (g, c, y) = batch(train, 32, &mut rng);
-            let out = p.forward_batch(&g, &c, None).unwrap();
+            let out = p.forward_batch(&g, &c, None, None).unwrap();
             let turn = out.waypoints.i((.., 0, 2)).unwrap();
             let target = Tensor::from_vec(y.clone(), y.len(), &dev).unwrap();
             let loss = (turn.clone() - target).unwrap().sqr().unwrap().mean_all().unwrap();
             if step % 50 == 0 || step == steps {
                 let (tg, tc, ty) = batch(test, 64, &mut rng);
-                let t = p.forward_batch(&tg, &tc, None).unwrap();
+                let t = p.forward_batch(&tg, &tc, None, None).unwrap();
                 let tt: Vec<f32> = t.waypoints.i((.., 0, 2)).unwrap().to_vec1().unwrap();
                 let tr: Vec<f32> = turn.to_vec1().unwrap();
                 println!(

@@ -82,6 +82,11 @@ pub struct PretrainConfig {
     /// (the rest end anywhere): more of the close-in-and-stop behaviour that success needs.
     pub approach_share: f64,
     pub approach_steps: usize,
+    /// Share of the other segments drawn from random-walk episodes (`null`: every labelled
+    /// step alike). The paper's 80/20 split is by episode; by step a 150-step walk outweighs
+    /// a 30-step expert episode, so uniform draws are more than half walks (18,000 of 33,992
+    /// steps in the default data), whose labels lead to a goal mostly out of sight.
+    pub walk_share: Option<f64>,
     /// Goal-matching pairs per segment (0: none). Each pair adds two stop-only samples at the
     /// segment's last step, trained by the stop BCE alone (no waypoint label): one whose goal
     /// is a view from at most 2 steps away in the same episode, independently augmented
@@ -132,6 +137,7 @@ impl Default for PretrainConfig {
             init_from: None,
             approach_share: 0.25,
             approach_steps: 30,
+            walk_share: None,
             goal_match_pairs: 0,
             match_negative_gap: 12,
             hindsight_share: 0.0,
@@ -276,6 +282,12 @@ impl PretrainJob {
             return Err(JobError::Config(format!(
                 "pretrain: hindsight_share {} must be in [0, 1] and 1 <= hindsight_min_steps {} <= hindsight_max_steps {}",
                 c.hindsight_share, c.hindsight_min_steps, c.hindsight_max_steps
+            )));
+        }
+        if c.walk_share.is_some_and(|w| !(0.0..=1.0).contains(&w)) {
+            return Err(JobError::Config(format!(
+                "pretrain: walk_share {:?} must be in [0, 1] (or null for uniform draws)",
+                c.walk_share
             )));
         }
         if c.steps_per_group == 0 || c.checkpoint_every == 0 || c.steps == 0 {
@@ -608,6 +620,8 @@ impl PretrainJob {
                 d.labels.iter().enumerate().filter(|(_, l)| l.is_some()).map(move |(t, _)| (e, t))
             })
             .collect();
+        type Steps = Vec<(usize, usize)>;
+        let (walks, experts): (Steps, Steps) = labelled.iter().partition(|(e, _)| !data[*e].expert);
         // The last steps before an expert's stop: the goal is in view and the policy learns
         // to close in and stop (what success is made of).
         let approach: Vec<(usize, usize)> = data
@@ -628,13 +642,13 @@ impl PretrainJob {
         let mut goal_imgs: Vec<RgbImage> = Vec::new();
         let mut samples: Vec<SampleRef> = Vec::new();
         for _ in 0..cfg.segments {
-            // Draw both numbers whatever the outcome, so the stream does not depend on it.
-            let (coin, k) = (rng.random::<f64>(), rng.random::<u64>() as usize);
-            let (e, t_end) = if coin < cfg.approach_share && !approach.is_empty() {
-                approach[k % approach.len()]
-            } else {
-                labelled[k % labelled.len()]
+            let pools = SegmentPools {
+                labelled: &labelled,
+                approach: &approach,
+                walks: &walks,
+                experts: &experts,
             };
+            let (e, t_end) = segment_end(cfg, &pools, rng);
             let ep = &data[e];
             let p0 = (t_end + 1).saturating_sub(cfg.segment_len);
             let f0 = p0.saturating_sub(cfg.train_history);
@@ -722,6 +736,37 @@ impl PretrainJob {
     }
 }
 
+/// Where a batch's segments may end: (episode, step) pairs of the group.
+struct SegmentPools<'a> {
+    labelled: &'a [(usize, usize)],
+    approach: &'a [(usize, usize)],
+    walks: &'a [(usize, usize)],
+    experts: &'a [(usize, usize)],
+}
+
+/// The step a segment ends at: with `approach_share` one in the last steps before an expert's
+/// stop, else with `walk_share` one of a random walk or of an expert episode, else any
+/// labelled step. `labelled` must not be empty.
+fn segment_end(
+    cfg: &PretrainConfig,
+    pools: &SegmentPools<'_>,
+    rng: &mut ChaCha8Rng,
+) -> (usize, usize) {
+    // Draw both numbers whatever the outcome, so the stream does not depend on it.
+    let (coin, k) = (rng.random::<f64>(), rng.random::<u64>() as usize);
+    // A third number only with a walk share, so the stream without one is as before.
+    let walk = cfg.walk_share.map(|w| rng.random::<f64>() < w);
+    let pick = |pool: &[(usize, usize)]| pool[k % pool.len()];
+    if coin < cfg.approach_share && !pools.approach.is_empty() {
+        return pick(pools.approach);
+    }
+    match walk {
+        Some(true) if !pools.walks.is_empty() => pick(pools.walks),
+        Some(_) if !pools.experts.is_empty() => pick(pools.experts),
+        _ => pick(pools.labelled),
+    }
+}
+
 struct Batch {
     loss: BatchLoss,
     samples: usize,
@@ -772,6 +817,7 @@ pub fn batch_loss(
     let pc = policy.config();
     let dev = current.device();
     let nc = current.dim(0)?;
+    let current_frames = current;
     let cur_enc = policy.encode_frames(current)?;
     let mut pooled = policy.pool_history(&cur_enc)?;
     if let Some(h) = history_only {
@@ -810,7 +856,21 @@ pub fn batch_loss(
         let h = flat.index_select(&idx(hidx)?, 0)?.reshape((b, hmax * 4, d))?;
         Some((h, Tensor::from_vec(hbias, (b, hmax * 4), dev)?))
     };
-    let out = policy.forward_batch(&goal, &current, history.as_ref().map(|(h, m)| (h, m)))?;
+    // Early fusion reads each sample's goal and current frames themselves.
+    let fused = if pc.early_fusion {
+        let pick = |v: Vec<u32>, t: &Tensor| t.index_select(&idx(v)?, 0);
+        let g = pick(samples.iter().map(|s| s.goal as u32).collect(), goals)?;
+        let c = pick(samples.iter().map(|s| s.current as u32).collect(), current_frames)?;
+        policy.fuse(&g, &c)?
+    } else {
+        None
+    };
+    let out = policy.forward_batch(
+        &goal,
+        &current,
+        history.as_ref().map(|(h, m)| (h, m)),
+        fused.as_ref(),
+    )?;
     // The waypoint MSE over the samples with a waypoint label.
     let labelled: Vec<u32> =
         (0..b as u32).filter(|i| samples[*i as usize].action.is_some()).collect();
@@ -827,6 +887,8 @@ pub fn batch_loss(
         pred_var = waypoints.flatten_to(0)?.var(0)?.mean_all()?.to_scalar::<f32>()?,
         target_var = target.flatten_to(0)?.var(0)?.mean_all()?.to_scalar::<f32>()?,
         current_var = current.flatten_to(0)?.var(0)?.mean_all()?.to_scalar::<f32>()?,
+        // What the head reads: how much of the readout state differs between samples.
+        state_var = out.state.var(0)?.mean_all()?.to_scalar::<f32>()?,
         "batch spread across samples"
     );
     let y: Vec<f32> = samples.iter().map(|s| if s.stop { 1.0 } else { 0.0 }).collect();
@@ -1002,6 +1064,44 @@ mod tests {
             .filter(|_| segment_hindsight_goal(&half, true, 100, 10, &mut rng).is_some())
             .count();
         assert!((430..570).contains(&n), "{n} of 1000 segments relabelled");
+    }
+
+    /// `walk_share` splits the segments between random walks and expert episodes (the
+    /// approach share first); without it every labelled step is as likely, drawn from the
+    /// same random stream as before the setting existed.
+    #[test]
+    fn walk_share_splits_segments_between_walks_and_experts() {
+        let walks: Vec<(usize, usize)> = (0..30).map(|t| (0, t)).collect();
+        let experts: Vec<(usize, usize)> = (0..10).map(|t| (1, t)).collect();
+        let labelled: Vec<(usize, usize)> = walks.iter().chain(&experts).copied().collect();
+        let approach: Vec<(usize, usize)> = vec![(1, 9)];
+        let pools = SegmentPools {
+            labelled: &labelled,
+            approach: &approach,
+            walks: &walks,
+            experts: &experts,
+        };
+        let share = |cfg: &PretrainConfig| {
+            let mut rng = ChaCha8Rng::seed_from_u64(4);
+            (0..2000).filter(|_| segment_end(cfg, &pools, &mut rng).0 == 0).count() as f64 / 2000.0
+        };
+        let base = PretrainConfig { approach_share: 0.0, ..Default::default() };
+        assert!((share(&base) - 0.75).abs() < 0.04, "uniform: 30 of 40 steps are walks");
+        let fifth = PretrainConfig { walk_share: Some(0.2), ..base.clone() };
+        assert!((share(&fifth) - 0.2).abs() < 0.03, "{}", share(&fifth));
+        assert_eq!(share(&PretrainConfig { walk_share: Some(0.0), ..base.clone() }), 0.0);
+        assert_eq!(share(&PretrainConfig { walk_share: Some(1.0), ..base.clone() }), 1.0);
+        // The approach share comes first.
+        let all_approach =
+            PretrainConfig { approach_share: 1.0, walk_share: Some(1.0), ..Default::default() };
+        let mut rng = ChaCha8Rng::seed_from_u64(5);
+        assert_eq!(segment_end(&all_approach, &pools, &mut rng), (1, 9));
+        // Without a walk share, two numbers a segment, as before.
+        let (mut a, mut b) = (ChaCha8Rng::seed_from_u64(6), ChaCha8Rng::seed_from_u64(6));
+        segment_end(&base, &pools, &mut a);
+        b.random::<f64>();
+        b.random::<u64>();
+        assert_eq!(a.random::<u64>(), b.random::<u64>());
     }
 
     /// A policy small enough for unit tests of training steps.

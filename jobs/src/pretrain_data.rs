@@ -51,6 +51,11 @@ pub struct PretrainDataConfig {
     /// turns in place first otherwise (`null`: the holonomic expert, which also moves
     /// sideways and backwards, towards path points the camera cannot see).
     pub expert_face_within_deg: Option<f32>,
+    /// `Some(metres)`: the pursuit expert, which steers towards the furthest point of its
+    /// shortest path within this arc that it can see (`ExpertConfig::lookahead_m`), with
+    /// turns that follow the path's bends; `null`: the per-cell path follower, whose turns
+    /// zigzag from cell to cell.
+    pub expert_lookahead_m: Option<f32>,
 }
 
 impl Default for PretrainDataConfig {
@@ -65,6 +70,7 @@ impl Default for PretrainDataConfig {
             seed: 3,
             prefix: "pretrain".into(),
             expert_face_within_deg: Some(30.0),
+            expert_lookahead_m: None,
         }
     }
 }
@@ -102,8 +108,11 @@ impl PretrainDataJob {
             .map(|f| alldaynav_sim::generate::fingerprint(&f))
             .collect();
         let mut rng = ChaCha8Rng::seed_from_u64(cfg.seed);
-        let expert_cfg =
-            ExpertConfig { face_within_deg: cfg.expert_face_within_deg, ..Default::default() };
+        let expert_cfg = ExpertConfig {
+            face_within_deg: cfg.expert_face_within_deg,
+            lookahead_m: cfg.expert_lookahead_m,
+            ..Default::default()
+        };
         let mut summary = PretrainDataSummary { tag: cfg.prefix.clone(), ..Default::default() };
         let bar = crate::progress::bar(
             cfg.scenes * cfg.episodes_per_scene as u64,

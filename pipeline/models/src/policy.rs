@@ -70,6 +70,12 @@ pub struct PolicyConfig {
     /// Off unless named (an experiment of 2026-12-18, BENCHMARKS.md).
     #[serde(default = "absent_is_off")]
     pub head_reads_current: bool,
+    /// Early fusion ([`FusionEncoder`], GNM's and ViNT's goal encoder): the current and goal
+    /// frames stacked channel-wise through a small strided CNN, its pooled output added to
+    /// the readout token's start and read by the action head directly. Off unless named (an experiment of 2026-12-18,
+    /// BENCHMARKS.md); a policy with it needs the frames themselves at every step.
+    #[serde(default = "absent_is_off")]
+    pub early_fusion: bool,
 }
 
 impl Default for PolicyConfig {
@@ -92,6 +98,7 @@ impl Default for PolicyConfig {
             waypoints: 8,
             goal_correlation: true,
             head_reads_current: false,
+            early_fusion: false,
         }
     }
 }
@@ -284,12 +291,61 @@ impl GoalCorrelation {
     }
 }
 
+/// Early fusion of the goal with the current frame, as GNM's encoder and ViNT's goal token
+/// do: both frames stacked channel-wise (6 channels, centred) at half resolution, four 3x3
+/// convolutions of stride 2 with GELU, the mean over what is left of the grid, and a linear
+/// layer to the model width, added to the readout token's start and fed to the action head's
+/// first layer (`head.fused`). Where the patch tokens meet
+/// the goal only through attention (or the correlation layer's fixed shifts), the
+/// convolutions compare the two frames pixel by pixel with spatial context from the first
+/// layer on. Kernels are stored flattened, [out, in * 9], so their fan-in is the last
+/// dimension like every linear layer's.
+#[derive(Debug, Clone)]
+struct FusionEncoder {
+    convs: Vec<(Tensor, Tensor)>,
+    out: Linear,
+}
+
+/// Channels of the fusion encoder's four convolutions.
+const FUSION_CHANNELS: [usize; 4] = [32, 64, 128, 128];
+
+impl FusionEncoder {
+    fn new(cfg: &PolicyConfig, vb: VarBuilder<'_>) -> Result<Self> {
+        let init = candle_nn::Init::Randn { mean: 0.0, stdev: 0.02 };
+        let mut cin = 6;
+        let mut convs = Vec::new();
+        for (i, &c) in FUSION_CHANNELS.iter().enumerate() {
+            let vb = vb.pp(format!("conv.{i}"));
+            let w = vb.get_with_hints((c, cin * 9), "weight", init)?;
+            let b = vb.get_with_hints(c, "bias", candle_nn::Init::Const(0.0))?;
+            convs.push((w, b));
+            cin = c;
+        }
+        Ok(Self { convs, out: linear(cin, cfg.d_model, vb.pp("out"))? })
+    }
+
+    /// `goal`, `current` frames [B, 3, H, W] in [0, 1] to [B, d].
+    fn forward(&self, goal: &Tensor, current: &Tensor) -> Result<Tensor> {
+        let mut x = (Tensor::cat(&[current, goal], 1)?.avg_pool2d(2)? - 0.5)?;
+        for (w, b) in &self.convs {
+            let (cout, fan_in) = w.dims2()?;
+            let k = w.reshape((cout, fan_in / 9, 3, 3))?;
+            x = gelu(&x.conv2d(&k, 1, 2, 1, 1)?.broadcast_add(&b.reshape((1, cout, 1, 1))?)?)?;
+        }
+        self.out.forward(&x.mean(3)?.mean(2)?)
+    }
+}
+
 /// The 4-layer residual MLP action head.
 #[derive(Debug, Clone)]
 struct ActionHead {
     input: Linear,
     /// The pooled current frame [B, 4 d] into the first layer (`head_reads_current`).
     skip: Option<Linear>,
+    /// The early-fusion vector [B, d] into the first layer (`early_fusion`): the CNN's
+    /// output reaches the head directly, as in GNM, not only through the readout token,
+    /// whose state varies across samples by a few percent of its size (BENCHMARKS.md).
+    fused: Option<Linear>,
     layers: Vec<Linear>,
     output: Linear,
 }
@@ -302,6 +358,8 @@ impl ActionHead {
             .head_reads_current
             .then(|| linear(4 * cfg.d_model, hdim, vb.pp("skip")))
             .transpose()?;
+        let fused =
+            cfg.early_fusion.then(|| linear(cfg.d_model, hdim, vb.pp("fused"))).transpose()?;
         let layers = (1..cfg.head_layers.max(2) - 1)
             .map(|i| linear(hdim, hdim, vb.pp(format!("layers.{i}"))))
             .collect::<Result<Vec<_>>>()?;
@@ -310,14 +368,23 @@ impl ActionHead {
             cfg.waypoints * 3 + 1,
             vb.pp(format!("layers.{}", cfg.head_layers.max(2) - 1)),
         )?;
-        Ok(Self { input, skip, layers, output })
+        Ok(Self { input, skip, fused, layers, output })
     }
     /// `x` [B, d] the readout state; `current` [B, 4 d] the pooled current frame, given
-    /// when the head has its skip layer.
-    fn forward(&self, x: &Tensor, current: Option<&Tensor>) -> Result<Tensor> {
+    /// when the head has its skip layer; `fused` [B, d] the early-fusion vector, given when
+    /// the head has its fused layer.
+    fn forward(
+        &self,
+        x: &Tensor,
+        current: Option<&Tensor>,
+        fused: Option<&Tensor>,
+    ) -> Result<Tensor> {
         let mut pre = self.input.forward(x)?;
         if let (Some(skip), Some(c)) = (&self.skip, current) {
             pre = (pre + skip.forward(c)?)?;
+        }
+        if let (Some(layer), Some(f)) = (&self.fused, fused) {
+            pre = (pre + layer.forward(f)?)?;
         }
         let mut h = gelu(&pre)?;
         for l in &self.layers {
@@ -516,6 +583,7 @@ pub struct VlaPolicy {
     backbone: std::sync::Arc<dyn Backbone>,
     head: ActionHead,
     correlation: Option<GoalCorrelation>,
+    fusion: Option<FusionEncoder>,
 }
 
 /// The attention bias of a padding key: `exp` of it underflows to exactly 0.
@@ -585,6 +653,10 @@ impl VlaPolicy {
                 .goal_correlation
                 .then(|| GoalCorrelation::new(cfg, vb.pp("correlation")))
                 .transpose()?,
+            fusion: cfg
+                .early_fusion
+                .then(|| FusionEncoder::new(cfg, vb.pp("fusion")))
+                .transpose()?,
             features,
             backbone,
             cfg: cfg.clone(),
@@ -640,18 +712,27 @@ impl VlaPolicy {
         Tensor::from_vec(bias, 2 * n_frame + 4 * history_ages.len() + 1, device)
     }
 
+    /// The early-fusion vector [B, d] of goal and current frames [B, 3, H, W] in [0, 1], for
+    /// a policy with `early_fusion` (none otherwise): what [`Self::forward_tokens`] and
+    /// [`Self::forward_batch`] then take as `fused`.
+    pub fn fuse(&self, goal: &Tensor, current: &Tensor) -> Result<Option<Tensor>> {
+        self.fusion.as_ref().map(|f| f.forward(goal, current)).transpose()
+    }
+
     /// The backbone and head over encoded tokens. `goal`, `current` [B, 64, d]; `history`
-    /// [B, 4 * n, d] pooled tokens with `history_ages` (n of them, steps old).
+    /// [B, 4 * n, d] pooled tokens with `history_ages` (n of them, steps old); `fused` from
+    /// [`Self::fuse`], required when the policy has `early_fusion`.
     pub fn forward_tokens(
         &self,
         goal: &Tensor,
         current: &Tensor,
         history: Option<&Tensor>,
         history_ages: &[usize],
+        fused: Option<&Tensor>,
     ) -> Result<PolicyOutput> {
         let history = history.filter(|_| !history_ages.is_empty());
         let bias = self.key_bias(history_ages, goal.device())?;
-        self.forward_sequence(goal, current, history, &bias)
+        self.forward_sequence(goal, current, history, &bias, fused)
     }
 
     /// The training path: a batch whose samples have different history lengths. `history` is
@@ -663,6 +744,7 @@ impl VlaPolicy {
         goal: &Tensor,
         current: &Tensor,
         history: Option<(&Tensor, &Tensor)>,
+        fused: Option<&Tensor>,
     ) -> Result<PolicyOutput> {
         let b = goal.dim(0)?;
         let frame_keys =
@@ -672,7 +754,7 @@ impl VlaPolicy {
             Some((h, hb)) => (Some(h), Tensor::cat(&[&frame_keys, hb, &readout_key], 1)?),
             None => (None, Tensor::cat(&[&frame_keys, &readout_key], 1)?),
         };
-        self.forward_sequence(goal, current, tokens, &bias)
+        self.forward_sequence(goal, current, tokens, &bias, fused)
     }
 
     fn forward_sequence(
@@ -681,6 +763,7 @@ impl VlaPolicy {
         current: &Tensor,
         history: Option<&Tensor>,
         bias: &Tensor,
+        fused: Option<&Tensor>,
     ) -> Result<PolicyOutput> {
         let b = goal.dim(0)?;
         let mut parts = vec![self.typed(goal, GOAL, true)?, self.typed(current, CURRENT, true)?];
@@ -693,6 +776,15 @@ impl VlaPolicy {
         if let Some(corr) = &self.correlation {
             readout = (readout + corr.forward(goal, current)?.unsqueeze(1)?)?;
         }
+        match (&self.fusion, fused) {
+            (Some(_), Some(f)) => readout = readout.broadcast_add(&f.unsqueeze(1)?)?,
+            (Some(_), None) => candle_core::bail!(
+                "this policy has early_fusion and needs its goal and current frames: pass \
+                 `fused` from `VlaPolicy::fuse` (a job that feeds it encoded tokens only, such \
+                 as CQL, cannot train it yet)"
+            ),
+            (None, _) => {}
+        }
         parts.push(readout);
         let x = Tensor::cat(&parts, 1)?;
         let r = self.readout_output(x, bias, true)?;
@@ -702,7 +794,7 @@ impl VlaPolicy {
             .is_some()
             .then(|| self.pool_history(current)?.reshape((b, 4 * self.cfg.d_model)))
             .transpose()?;
-        let out = self.head.forward(&r, pooled.as_ref())?;
+        let out = self.head.forward(&r, pooled.as_ref(), fused)?;
         let k = self.cfg.waypoints;
         Ok(PolicyOutput {
             waypoints: out.narrow(1, 0, 3 * k)?.tanh()?.reshape((b, k, 3))?,
@@ -728,13 +820,16 @@ impl VlaPolicy {
     ) -> Result<PolicyOutput> {
         let g = self.encode_frames(goal)?;
         let c = self.encode_frames(current)?;
-        let Some(h) = history else { return self.forward_tokens(&g, &c, None, &[]) };
+        let fused = self.fuse(goal, current)?;
+        let Some(h) = history else {
+            return self.forward_tokens(&g, &c, None, &[], fused.as_ref());
+        };
         let (b, n, ch, hh, ww) = h.dims5()?;
         let pooled =
             self.pool_history(&self.encode_frames(&h.reshape((b * n, ch, hh, ww))?)?)?;
         let pooled = pooled.reshape((b, n * 4, self.cfg.d_model))?;
         let ages: Vec<usize> = (1..=n).rev().collect();
-        self.forward_tokens(&g, &c, Some(&pooled), &ages)
+        self.forward_tokens(&g, &c, Some(&pooled), &ages, fused.as_ref())
     }
 }
 
@@ -831,6 +926,8 @@ pub fn image_tensor(img: &image::RgbImage, cfg: &PolicyConfig, device: &Device) 
 pub struct PolicySession<'a> {
     policy: &'a VlaPolicy,
     goal: Tensor,
+    /// The goal image itself, for an `early_fusion` policy.
+    goal_frame: Option<Tensor>,
     /// Pooled tokens [1, 4, d] of past frames, oldest first, at most the window.
     history: std::collections::VecDeque<Tensor>,
 }
@@ -845,7 +942,12 @@ pub struct PolicyDecision {
 
 impl<'a> PolicySession<'a> {
     pub fn new(policy: &'a VlaPolicy, goal: &Tensor) -> Result<Self> {
-        Ok(Self { policy, goal: policy.encode_frames(goal)?, history: Default::default() })
+        Ok(Self {
+            policy,
+            goal: policy.encode_frames(goal)?,
+            goal_frame: policy.fusion.is_some().then(|| goal.clone()),
+            history: Default::default(),
+        })
     }
 
     /// History frames the next step attends to.
@@ -864,7 +966,11 @@ impl<'a> PolicySession<'a> {
             Some(Tensor::cat(&self.history.iter().collect::<Vec<_>>(), 1)?)
         };
         let ages: Vec<usize> = (1..=n).rev().collect();
-        let out = p.forward_tokens(&self.goal, &current, hist.as_ref(), &ages)?;
+        let fused = match &self.goal_frame {
+            Some(g) => p.fuse(g, frame)?,
+            None => None,
+        };
+        let out = p.forward_tokens(&self.goal, &current, hist.as_ref(), &ages, fused.as_ref())?;
         self.history.push_back(p.pool_history(&current)?);
         while self.history.len() > p.cfg.history_window {
             self.history.pop_front();
@@ -1020,11 +1126,114 @@ pub(crate) mod tests {
             p.pool_history(&enc).unwrap().reshape((1, 4 * cfg.d_model)).unwrap()
         };
         let (a, b) = (
-            p.head.forward(&r, Some(&pooled(0))).unwrap(),
-            p.head.forward(&r, Some(&pooled(1))).unwrap(),
+            p.head.forward(&r, Some(&pooled(0)), None).unwrap(),
+            p.head.forward(&r, Some(&pooled(1)), None).unwrap(),
         );
         let diff = (a - b).unwrap().abs().unwrap().sum_all().unwrap().to_scalar::<f32>().unwrap();
         assert!(diff > 1e-4, "head output moved by {diff}");
+    }
+
+    /// `early_fusion` is off unless named (a config without the field reads as off). On: the
+    /// fusion CNN's kernels get a gradient, the output moves with the goal frame through it
+    /// alone (same goal tokens), a cached session computes what the full forward does, and a
+    /// forward without the fused vector is refused by name.
+    #[test]
+    fn early_fusion_only_when_named() {
+        assert!(!PolicyConfig::default().early_fusion);
+        let mut v = serde_json::to_value(PolicyConfig::default()).unwrap();
+        v.as_object_mut().unwrap().remove("early_fusion");
+        assert!(!serde_json::from_value::<PolicyConfig>(v).unwrap().early_fusion);
+        let cfg = PolicyConfig { early_fusion: true, ..PolicyConfig::default() };
+        let (vm, p) = random_policy(&cfg, 8, &Device::Cpu).unwrap();
+        let kernel = vm.data().lock().unwrap()["fusion.conv.0.weight"].clone();
+        assert_eq!(kernel.dims(), &[FUSION_CHANNELS[0], 6 * 9]);
+        let (goal, cur, hist) = two_samples();
+        let out = p.forward_images(&goal, &cur, Some(&hist)).unwrap();
+        let grads = out.waypoints.sum_all().unwrap().backward().unwrap();
+        let g = grads.get(kernel.as_tensor()).unwrap();
+        assert!(g.abs().unwrap().sum_all().unwrap().to_scalar::<f32>().unwrap() > 0.0);
+        // The goal tokens held, the fused vector from another goal frame.
+        let (gt, ct) = (p.encode_frames(&goal).unwrap(), p.encode_frames(&cur).unwrap());
+        let swapped = Tensor::cat(&[goal.get(1).unwrap(), goal.get(0).unwrap()], 0)
+            .unwrap()
+            .reshape(goal.dims())
+            .unwrap();
+        let a = p.fuse(&goal, &cur).unwrap().unwrap();
+        let b = p.fuse(&swapped, &cur).unwrap().unwrap();
+        let (oa, ob) = (
+            p.forward_tokens(&gt, &ct, None, &[], Some(&a)).unwrap(),
+            p.forward_tokens(&gt, &ct, None, &[], Some(&b)).unwrap(),
+        );
+        assert!(max_diff(&oa.waypoints, &ob.waypoints) > 1e-5);
+        let err = p.forward_tokens(&gt, &ct, None, &[], None).unwrap_err().to_string();
+        assert!(err.contains("early_fusion"), "{err}");
+        // The strided convolutions' gradients match finite differences (float64 copies).
+        let f64_policy = {
+            let data = vm.data().lock().unwrap();
+            let w: std::collections::HashMap<String, Tensor> = data
+                .iter()
+                .map(|(k, v)| (k.clone(), v.as_tensor().to_dtype(DType::F64).unwrap()))
+                .collect();
+            w
+        };
+        let fusion_at = |w: &std::collections::HashMap<String, Tensor>| {
+            FusionEncoder::new(
+                &cfg,
+                VarBuilder::from_tensors(w.clone(), DType::F64, &Device::Cpu).pp("fusion"),
+            )
+            .unwrap()
+        };
+        let (g64, c64) = (goal.to_dtype(DType::F64).unwrap(), cur.to_dtype(DType::F64).unwrap());
+        let probe = Tensor::randn(0f64, 1.0, (2, cfg.d_model), &Device::Cpu).unwrap();
+        let objective = |w: &std::collections::HashMap<String, Tensor>| {
+            let f = fusion_at(w).forward(&g64, &c64).unwrap();
+            (f * &probe).unwrap().sum_all().unwrap().to_scalar::<f64>().unwrap()
+        };
+        for name in ["fusion.conv.0.weight", "fusion.conv.2.weight", "fusion.conv.3.weight"] {
+            let var = candle_core::Var::from_tensor(&f64_policy[name]).unwrap();
+            let mut w = f64_policy.clone();
+            w.insert(name.into(), var.as_tensor().clone());
+            let f = fusion_at(&w).forward(&g64, &c64).unwrap();
+            let grads = (f * &probe).unwrap().sum_all().unwrap().backward().unwrap();
+            let analytic: Vec<f64> =
+                grads.get(var.as_tensor()).unwrap().flatten_all().unwrap().to_vec1().unwrap();
+            let base: Vec<f64> = f64_policy[name].flatten_all().unwrap().to_vec1().unwrap();
+            for i in [0, 7, base.len() / 2, base.len() - 1] {
+                let at = |d: f64| {
+                    let mut v = base.clone();
+                    v[i] += d;
+                    let mut w = f64_policy.clone();
+                    w.insert(
+                        name.into(),
+                        Tensor::from_vec(v, f64_policy[name].dims(), &Device::Cpu).unwrap(),
+                    );
+                    objective(&w)
+                };
+                let numeric = (at(1e-5) - at(-1e-5)) / 2e-5;
+                let tol = 1e-4 * (1.0 + numeric.abs());
+                assert!(
+                    (numeric - analytic[i]).abs() < tol,
+                    "{name}[{i}]: {numeric} vs {}",
+                    analytic[i]
+                );
+            }
+        }
+        // Sessions fuse each step's frame with the goal image.
+        let goal = frame(9);
+        let mut s = PolicySession::new(&p, &goal).unwrap();
+        for k in 0..3 {
+            s.step(&frame(k)).unwrap();
+        }
+        let cached = s.step(&frame(3)).unwrap();
+        let hist =
+            Tensor::cat(&(0..3).map(frame).collect::<Vec<_>>(), 0).unwrap().unsqueeze(0).unwrap();
+        let full = p.forward_images(&goal, &frame(3), Some(&hist)).unwrap();
+        let w: Vec<Vec<f32>> = full.waypoints.squeeze(0).unwrap().to_vec2().unwrap();
+        for (x, y) in cached.waypoints.iter().zip(&w) {
+            for i in 0..3 {
+                assert!((x[i] - y[i]).abs() < 1e-5, "cached {x:?} vs full {y:?}");
+            }
+        }
     }
 
     /// The frozen copy computes what the trainable policy does, without tracking gradients.
@@ -1227,8 +1436,8 @@ pub(crate) mod tests {
         let pooled: Vec<Tensor> = frames.iter().map(|f| p.pool_history(f).unwrap()).collect();
         // Sample 0 has two history frames, sample 1 none: padded to two.
         let hist0 = Tensor::cat(&[&pooled[0], &pooled[1]], 1).unwrap();
-        let one = p.forward_tokens(&frames[3], &frames[2], Some(&hist0), &[2, 1]).unwrap();
-        let none = p.forward_tokens(&frames[3], &frames[1], None, &[]).unwrap();
+        let one = p.forward_tokens(&frames[3], &frames[2], Some(&hist0), &[2, 1], None).unwrap();
+        let none = p.forward_tokens(&frames[3], &frames[1], None, &[], None).unwrap();
         let hist =
             Tensor::cat(&[hist0, Tensor::zeros((1, 8, d), DType::F32, &Device::Cpu).unwrap()], 0)
                 .unwrap();
@@ -1238,7 +1447,7 @@ pub(crate) mod tests {
         let bias = Tensor::from_vec(bias, (2, 8), &Device::Cpu).unwrap();
         let goal = Tensor::cat(&[&frames[3], &frames[3]], 0).unwrap();
         let cur = Tensor::cat(&[&frames[2], &frames[1]], 0).unwrap();
-        let batch = p.forward_batch(&goal, &cur, Some((&hist, &bias))).unwrap();
+        let batch = p.forward_batch(&goal, &cur, Some((&hist, &bias)), None).unwrap();
         let both = Tensor::cat(&[one.waypoints, none.waypoints], 0).unwrap();
         assert!(max_diff(&batch.waypoints, &both) < 1e-5);
         let stops = Tensor::cat(&[one.stop_logit, none.stop_logit], 0).unwrap();

@@ -3,6 +3,7 @@
 use crate::env::{Action, MAX_STEP_M, MAX_TURN_RAD, WAYPOINTS};
 use crate::geometry::Grid;
 use crate::sim::wrap;
+use std::f32::consts::FRAC_PI_2;
 
 /// Expert settings.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -18,11 +19,24 @@ pub struct ExpertConfig {
     /// heading and otherwise turns in place towards it first, so it travels where its camera
     /// looks (what a front-camera policy can learn to imitate).
     pub face_within_deg: Option<f32>,
+    /// `Some(l)`: the pursuit expert. Each step it steers towards the furthest point of the
+    /// shortest path within `l` metres of arc that it can see in a straight line, moving
+    /// only forward, and only when that point is within `face_within_deg` (30 if unset) of
+    /// its heading, else turning in place first. Its turns follow the path's bends, where
+    /// the per-cell path's headings zigzag at every cell (labels a policy cannot predict from
+    /// images: BENCHMARKS.md, "A smoother expert"). `None`: the per-cell path followers.
+    pub lookahead_m: Option<f32>,
 }
 
 impl Default for ExpertConfig {
     fn default() -> Self {
-        Self { spacing_m: 0.22, arrive_m: 0.2, stop_yaw_deg: 10.0, face_within_deg: None }
+        Self {
+            spacing_m: 0.22,
+            arrive_m: 0.2,
+            stop_yaw_deg: 10.0,
+            face_within_deg: None,
+            lookahead_m: None,
+        }
     }
 }
 
@@ -53,6 +67,9 @@ pub fn expert_action(
             yaw_left -= turn;
         }
         return Some(a);
+    }
+    if let Some(lookahead) = cfg.lookahead_m {
+        return pursuit_action(grid, field, pose, goal, cfg, lookahead);
     }
     let mut path = grid.descend(field, [pose[0], pose[1]])?;
     path[0] = [pose[0], pose[1]];
@@ -117,6 +134,103 @@ pub fn expert_action(
         yaw = wrap(yaw + turn);
     }
     Some(a)
+}
+
+/// Share of the bearing to its point in sight that the pursuit expert turns while moving.
+const PURSUIT_GAIN: f32 = 0.5;
+
+/// The pursuit expert's action ([`ExpertConfig::lookahead_m`]): each waypoint simulated from
+/// the previous one, towards the furthest point it can see on the shortest path within
+/// `lookahead` metres of arc (the goal itself when that is in reach), forward only.
+fn pursuit_action(
+    grid: &Grid,
+    field: &[f32],
+    pose: [f32; 3],
+    goal: [f32; 3],
+    cfg: &ExpertConfig,
+    lookahead: f32,
+) -> Option<Action> {
+    let face = cfg.face_within_deg.unwrap_or(30.0).to_radians();
+    let mut a = Action { waypoints: [[0.0; 3]; WAYPOINTS], stop: false };
+    let (mut x, mut y, mut yaw) = (pose[0], pose[1], pose[2]);
+    for k in 0..WAYPOINTS {
+        let c = grid.cell_of(x, y)?;
+        if field[c] <= cfg.arrive_m {
+            // Arrived within the plan: turn towards the goal's heading.
+            let turn = wrap(goal[2] - yaw).clamp(-MAX_TURN_RAD, MAX_TURN_RAD);
+            a.waypoints[k] = [0.0, 0.0, turn / MAX_TURN_RAD];
+            yaw = wrap(yaw + turn);
+            continue;
+        }
+        let (target, next_cell) =
+            lookahead_point(grid, field, [x, y], [goal[0], goal[1]], lookahead)?;
+        let bearing_to =
+            |t: [f32; 2], x: f32, y: f32, yaw: f32| wrap((t[1] - y).atan2(t[0] - x) - yaw);
+        let dist_to = |t: [f32; 2]| ((t[0] - x).powi(2) + (t[1] - y).powi(2)).sqrt();
+        let bearing = bearing_to(target, x, y, yaw);
+        // Towards the goal itself, square up until a straight move would pass it within half
+        // the arrival radius (else it can circle the goal at its turn limit).
+        let at_goal = target == [goal[0], goal[1]];
+        let misses =
+            at_goal && dist_to(target) * bearing.abs().min(FRAC_PI_2).sin() > 0.5 * cfg.arrive_m;
+        // A move straight at the point in sight, or (a corner grazed between the 2 cm checks)
+        // at the next cell of the path; either only within `face` of the heading.
+        let step = (!misses)
+            .then(|| {
+                [target, next_cell].into_iter().find_map(|t| {
+                    let (b, d) = (bearing_to(t, x, y, yaw), dist_to(t).min(MAX_STEP_M));
+                    let to = [x + (yaw + b).cos() * d, y + (yaw + b).sin() * d];
+                    (b.abs() <= face && d > 1e-4 && segment_free(grid, [x, y], to))
+                        .then_some((b, d, to))
+                })
+            })
+            .flatten();
+        let Some((b, d, to)) = step else {
+            let turn = bearing.clamp(-MAX_TURN_RAD, MAX_TURN_RAD);
+            a.waypoints[k] = [0.0, 0.0, turn / MAX_TURN_RAD];
+            yaw = wrap(yaw + turn);
+            continue;
+        };
+        let reached = dist_to(target) <= MAX_STEP_M;
+        (x, y) = (to[0], to[1]);
+        // Half the bearing: an even, decaying turn instead of squaring up in one step and
+        // overshooting when the point in sight moves on.
+        let gain = if at_goal { 1.0 } else { PURSUIT_GAIN };
+        let turn = if reached { 0.0 } else { gain * bearing_to(target, x, y, yaw) }
+            .clamp(-MAX_TURN_RAD, MAX_TURN_RAD);
+        a.waypoints[k] = [d * b.cos() / MAX_STEP_M, d * b.sin() / MAX_STEP_M, turn / MAX_TURN_RAD];
+        yaw = wrap(yaw + turn);
+    }
+    Some(a)
+}
+
+/// The furthest point of the shortest path from `from` within `lookahead` metres of arc that
+/// is in a straight line of sight (the goal when the path ends sooner and the goal is in
+/// sight), and the path's next cell.
+fn lookahead_point(
+    grid: &Grid,
+    field: &[f32],
+    from: [f32; 2],
+    goal: [f32; 2],
+    lookahead: f32,
+) -> Option<([f32; 2], [f32; 2])> {
+    let mut path = grid.descend(field, from)?;
+    path[0] = from;
+    path.push(goal);
+    let next_cell = path.get(1).copied().unwrap_or(goal);
+    let mut best = next_cell;
+    let mut arc = 0.0;
+    for j in 1..path.len() {
+        arc +=
+            ((path[j][0] - path[j - 1][0]).powi(2) + (path[j][1] - path[j - 1][1]).powi(2)).sqrt();
+        if arc > lookahead {
+            break;
+        }
+        if segment_free(grid, from, path[j]) {
+            best = path[j];
+        }
+    }
+    Some((best, next_cell))
 }
 
 /// Whether the agent can move straight from `a` to `b` (checked every 2 cm).

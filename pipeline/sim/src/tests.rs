@@ -357,6 +357,69 @@ fn the_face_first_expert_travels_where_it_looks() {
     expert_reaches_goals(ExpertConfig { face_within_deg: Some(30.0), ..Default::default() }, 0.6);
 }
 
+/// The pursuit expert also reaches every goal, forward only and within 30 degrees of where
+/// it looks.
+#[test]
+fn the_pursuit_expert_reaches_every_kind_of_goal() {
+    let cfg =
+        ExpertConfig { face_within_deg: Some(30.0), lookahead_m: Some(0.8), ..Default::default() };
+    expert_reaches_goals(cfg, 0.6);
+}
+
+/// Labels a policy can learn from images: while it moves, the pursuit expert's turn changes
+/// little from one step to the next (the mean absolute change of the executed waypoint's turn
+/// between consecutive moving steps is well under the face-first expert's, whose per-cell
+/// headings zigzag), and what it plans is what it then does (each step's plan after its first
+/// waypoint is about the next step's plan).
+#[test]
+fn the_pursuit_experts_labels_are_smooth() {
+    let face = ExpertConfig { face_within_deg: Some(30.0), ..Default::default() };
+    let pursuit = ExpertConfig { lookahead_m: Some(0.8), ..face };
+    let roughness = |cfg: &ExpertConfig| -> (f32, f32) {
+        let (mut turn_change, mut plan_change, mut n) = (0.0, 0.0, 0);
+        for name in ["S1", "S3", "S5"] {
+            let mut s = sim(name);
+            let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(23);
+            use rand::Rng;
+            for _ in 0..4 {
+                let k = rng.random_range(0..s.scene().objects.len());
+                let vp = s.viewpoint(k).unwrap();
+                let start = s.random_pose(&mut rng);
+                let spec = EpisodeSpec {
+                    start,
+                    goal: Some([vp.x, vp.y, vp.yaw]),
+                    episode_index: 0,
+                    max_steps: MAX_STEPS,
+                };
+                s.reset(&spec).unwrap();
+                let mut prev: Option<crate::env::Action> = None;
+                loop {
+                    let a = s.expert_action(cfg).unwrap();
+                    let moves = |a: &crate::env::Action| a.waypoints[0][0] > 1e-3;
+                    if let Some(p) = prev.as_ref().filter(|p| moves(&a) && moves(p)) {
+                        turn_change += (a.waypoints[0][2] - p.waypoints[0][2]).abs();
+                        plan_change += (0..7)
+                            .map(|i| (a.waypoints[i][2] - p.waypoints[i + 1][2]).abs())
+                            .sum::<f32>()
+                            / 7.0;
+                        n += 1;
+                    }
+                    if s.step(&a).unwrap().done {
+                        break;
+                    }
+                    prev = Some(a);
+                }
+            }
+        }
+        (turn_change / n as f32, plan_change / n as f32)
+    };
+    let (face_turn, face_plan) = roughness(&face);
+    let (pursuit_turn, pursuit_plan) = roughness(&pursuit);
+    // Measured 2026-12-18: turn change 0.292 (face-first) against 0.098 (pursuit).
+    assert!(pursuit_turn < 0.5 * face_turn, "turn change {pursuit_turn} vs {face_turn}");
+    assert!(pursuit_plan < 0.1, "plan change {pursuit_plan} (face-first {face_plan})");
+}
+
 fn expert_reaches_goals(cfg: ExpertConfig, min_spl: f32) {
     for name in ["S1", "S2", "S3", "S4", "S5", "large"] {
         let mut s = sim(name);
