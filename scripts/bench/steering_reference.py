@@ -13,7 +13,8 @@ with its label, also for a copy trained without the goal (the goal channels zero
 says how much of it the goal explains.
 
 Data: `alldaynav --lake L lake export --out P` of a pretraining-data lake, then
-`python3 scripts/bench/steering_reference.py P`. Set-up: `pip install jax optax pillow pyarrow`.
+`python3 scripts/bench/steering_reference.py P`. Set-up: `bash scripts/bench/setup.sh` (pip: jax,
+optax, pillow, pyarrow).
 """
 
 import argparse

@@ -1219,21 +1219,7 @@ pub(crate) mod tests {
             }
         }
         // Sessions fuse each step's frame with the goal image.
-        let goal = frame(9);
-        let mut s = PolicySession::new(&p, &goal).unwrap();
-        for k in 0..3 {
-            s.step(&frame(k)).unwrap();
-        }
-        let cached = s.step(&frame(3)).unwrap();
-        let hist =
-            Tensor::cat(&(0..3).map(frame).collect::<Vec<_>>(), 0).unwrap().unsqueeze(0).unwrap();
-        let full = p.forward_images(&goal, &frame(3), Some(&hist)).unwrap();
-        let w: Vec<Vec<f32>> = full.waypoints.squeeze(0).unwrap().to_vec2().unwrap();
-        for (x, y) in cached.waypoints.iter().zip(&w) {
-            for i in 0..3 {
-                assert!((x[i] - y[i]).abs() < 1e-5, "cached {x:?} vs full {y:?}");
-            }
-        }
+        session_matches_full_forward(&p, 3);
     }
 
     /// The frozen copy computes what the trainable policy does, without tracking gradients.
@@ -1389,24 +1375,36 @@ pub(crate) mod tests {
         assert!((bias[136] - (-0.05f32).exp()).abs() < 1e-6);
     }
 
-    #[test]
-    fn cached_steps_equal_a_full_forward() {
-        let (_, p) = policy(2);
+    /// Steps a session with goal `frame(9)` over frames 0..n, then decides for frame n, and
+    /// checks that decision against the full forward over the same frames. Returns the
+    /// session, the full output and the history it had.
+    fn session_matches_full_forward(
+        p: &VlaPolicy,
+        n: u32,
+    ) -> (PolicySession<'_>, PolicyOutput, Tensor) {
         let goal = frame(9);
-        let mut s = PolicySession::new(&p, &goal).unwrap();
-        for k in 0..5 {
+        let mut s = PolicySession::new(p, &goal).unwrap();
+        for k in 0..n {
             s.step(&frame(k)).unwrap();
         }
-        let cached = s.step(&frame(5)).unwrap();
+        let cached = s.step(&frame(n)).unwrap();
         let hist =
-            Tensor::cat(&(0..5).map(frame).collect::<Vec<_>>(), 0).unwrap().unsqueeze(0).unwrap();
-        let full = p.forward_images(&goal, &frame(5), Some(&hist)).unwrap();
+            Tensor::cat(&(0..n).map(frame).collect::<Vec<_>>(), 0).unwrap().unsqueeze(0).unwrap();
+        let full = p.forward_images(&goal, &frame(n), Some(&hist)).unwrap();
         let w: Vec<Vec<f32>> = full.waypoints.squeeze(0).unwrap().to_vec2().unwrap();
         for (a, b) in cached.waypoints.iter().zip(&w) {
             for i in 0..3 {
                 assert!((a[i] - b[i]).abs() < 1e-5, "cached {a:?} vs full {b:?}");
             }
         }
+        (s, full, hist)
+    }
+
+    #[test]
+    fn cached_steps_equal_a_full_forward() {
+        let (_, p) = policy(2);
+        let (mut s, full, hist) = session_matches_full_forward(&p, 5);
+        let goal = frame(9);
         // The window holds at most 64 frames.
         for k in 0..70 {
             s.step(&frame(k)).unwrap();

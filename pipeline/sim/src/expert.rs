@@ -19,12 +19,13 @@ pub struct ExpertConfig {
     /// heading and otherwise turns in place towards it first, so it travels where its camera
     /// looks (what a front-camera policy can learn to imitate).
     pub face_within_deg: Option<f32>,
-    /// `Some(l)`: the pursuit expert. Each step it steers towards the furthest point of the
-    /// shortest path within `l` metres of arc that it can see in a straight line, moving
-    /// only forward, and only when that point is within `face_within_deg` (30 if unset) of
-    /// its heading, else turning in place first. Its turns follow the path's bends, where
-    /// the per-cell path's headings zigzag at every cell (labels a policy cannot predict from
-    /// images: BENCHMARKS.md, "A smoother expert"). `None`: the per-cell path followers.
+    /// `Some(l)`: the pursuit expert. Each step it moves straight towards the furthest point
+    /// of the shortest path within `l` metres of arc that it can see in a straight line, but
+    /// only when that point is within `face_within_deg` (30 if unset) of its heading, else it
+    /// turns in place first; moving, it turns half the bearing left. Its turns follow the
+    /// path's bends, where the per-cell path's headings zigzag at every cell (labels a policy
+    /// cannot predict from images: BENCHMARKS.md, "Smoother labels, what the batches hold, and
+    /// a plain CNN on the same task"). `None`: the per-cell path followers.
     pub lookahead_m: Option<f32>,
 }
 
@@ -141,7 +142,8 @@ const PURSUIT_GAIN: f32 = 0.5;
 
 /// The pursuit expert's action ([`ExpertConfig::lookahead_m`]): each waypoint simulated from
 /// the previous one, towards the furthest point it can see on the shortest path within
-/// `lookahead` metres of arc (the goal itself when that is in reach), forward only.
+/// `lookahead` metres of arc (the goal itself when that is in reach), never more than `face`
+/// off its heading.
 fn pursuit_action(
     grid: &Grid,
     field: &[f32],

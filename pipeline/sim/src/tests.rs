@@ -357,8 +357,8 @@ fn the_face_first_expert_travels_where_it_looks() {
     expert_reaches_goals(ExpertConfig { face_within_deg: Some(30.0), ..Default::default() }, 0.6);
 }
 
-/// The pursuit expert also reaches every goal, forward only and within 30 degrees of where
-/// it looks.
+/// The pursuit expert also reaches every goal, moving only within 30 degrees of where it
+/// looks.
 #[test]
 fn the_pursuit_expert_reaches_every_kind_of_goal() {
     let cfg =
