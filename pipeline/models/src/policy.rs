@@ -16,7 +16,9 @@
 //! goal's content sits in the current view, which the transformer alone did not learn. With
 //! `head_reads_current` (off unless named) the head also reads the current frame's tokens
 //! pooled to its four quadrants, a path around the backbone's single readout token, through
-//! which the waypoints were slow to fit (BENCHMARKS.md, "Near-goal starts").
+//! which the waypoints were slow to fit (BENCHMARKS.md, "Near-goal starts"). With
+//! `early_fusion` (off unless named) a small CNN also reads the current and goal frames
+//! stacked channel-wise ([`FusionEncoder`]), into the readout token and the head.
 //!
 //! Stopping: the policy stops when its stop logit is positive (probability > 0.5); the
 //! waypoints are then not executed. Pretraining teaches it with a binary cross-entropy on the
@@ -72,8 +74,9 @@ pub struct PolicyConfig {
     pub head_reads_current: bool,
     /// Early fusion ([`FusionEncoder`], GNM's and ViNT's goal encoder): the current and goal
     /// frames stacked channel-wise through a small strided CNN, its pooled output added to
-    /// the readout token's start and read by the action head directly. Off unless named (an experiment of 2026-12-18,
-    /// BENCHMARKS.md); a policy with it needs the frames themselves at every step.
+    /// the readout token's start and read by the action head directly. Off unless named (an
+    /// experiment of 2026-12-18, BENCHMARKS.md); a policy with it needs the frames themselves
+    /// at every step.
     #[serde(default = "absent_is_off")]
     pub early_fusion: bool,
 }
@@ -295,11 +298,10 @@ impl GoalCorrelation {
 /// do: both frames stacked channel-wise (6 channels, centred) at half resolution, four 3x3
 /// convolutions of stride 2 with GELU, the mean over what is left of the grid, and a linear
 /// layer to the model width, added to the readout token's start and fed to the action head's
-/// first layer (`head.fused`). Where the patch tokens meet
-/// the goal only through attention (or the correlation layer's fixed shifts), the
-/// convolutions compare the two frames pixel by pixel with spatial context from the first
-/// layer on. Kernels are stored flattened, [out, in * 9], so their fan-in is the last
-/// dimension like every linear layer's.
+/// first layer (`head.fused`). Where the patch tokens meet the goal only through attention (or
+/// the correlation layer's fixed shifts), the convolutions compare the two frames pixel by
+/// pixel with spatial context from the first layer on. Kernels are stored flattened, [out,
+/// in * 9], so their fan-in is the last dimension like every linear layer's.
 #[derive(Debug, Clone)]
 struct FusionEncoder {
     convs: Vec<(Tensor, Tensor)>,
