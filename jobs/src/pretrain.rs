@@ -641,13 +641,13 @@ impl PretrainJob {
         let mut hist_imgs: Vec<RgbImage> = Vec::new();
         let mut goal_imgs: Vec<RgbImage> = Vec::new();
         let mut samples: Vec<SampleRef> = Vec::new();
+        let pools = SegmentPools {
+            labelled: &labelled,
+            approach: &approach,
+            walks: &walks,
+            experts: &experts,
+        };
         for _ in 0..cfg.segments {
-            let pools = SegmentPools {
-                labelled: &labelled,
-                approach: &approach,
-                walks: &walks,
-                experts: &experts,
-            };
             let (e, t_end) = segment_end(cfg, &pools, rng);
             let ep = &data[e];
             let p0 = (t_end + 1).saturating_sub(cfg.segment_len);
