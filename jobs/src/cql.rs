@@ -713,7 +713,8 @@ impl CqlJob {
             .iter()
             .map(|(e, s)| image_tensor(&data[*e].frames[s], pc, dev))
             .collect::<candle_core::Result<Vec<_>>>()?;
-        let tokens = policy.encode_frames(&Tensor::cat(&imgs, 0)?)?;
+        let frames = Tensor::cat(&imgs, 0)?;
+        let tokens = policy.encode_frames(&frames)?;
         let pooled = policy.pool_history(&tokens.detach())?;
         let d = pc.d_model;
         let pick = |ix: Vec<u32>, t: &Tensor| -> candle_core::Result<Tensor> {
@@ -743,14 +744,36 @@ impl CqlJob {
                 let h = pick(hidx, &flat)?.reshape((b, hmax * 4, d))?;
                 Ok(Some((h, Tensor::from_vec(hbias, (b, hmax * 4), dev)?)))
             };
-        let goal = pick(samples.iter().map(|s| s.goal as u32).collect(), &tokens)?;
-        let current = pick(samples.iter().map(|s| s.current as u32).collect(), &tokens)?;
-        let next = pick(samples.iter().map(|s| s.next as u32).collect(), &tokens)?.detach();
+        let (goal_ix, current_ix, next_ix): (Vec<u32>, Vec<u32>, Vec<u32>) = (
+            samples.iter().map(|s| s.goal as u32).collect(),
+            samples.iter().map(|s| s.current as u32).collect(),
+            samples.iter().map(|s| s.next as u32).collect(),
+        );
+        // An early-fusion policy also reads the goal and current frames themselves.
+        let fused = |current_ix: Vec<u32>| -> candle_core::Result<Option<Tensor>> {
+            if !pc.early_fusion {
+                return Ok(None);
+            }
+            policy.fuse(&pick(goal_ix.clone(), &frames)?, &pick(current_ix, &frames)?)
+        };
+        let (fused_now, fused_next) = (fused(current_ix.clone())?, fused(next_ix.clone())?);
+        let goal = pick(goal_ix.clone(), &tokens)?;
+        let current = pick(current_ix, &tokens)?;
+        let next = pick(next_ix, &tokens)?.detach();
         let h = history(samples.iter().map(|s| &s.history).collect())?;
-        let out = policy.forward_batch(&goal, &current, h.as_ref().map(|(a, b)| (a, b)), None)?;
+        let out = policy.forward_batch(
+            &goal,
+            &current,
+            h.as_ref().map(|(a, b)| (a, b)),
+            fused_now.as_ref(),
+        )?;
         let nh = history(samples.iter().map(|s| &s.next_history).collect())?;
-        let next_out =
-            policy.forward_batch(&goal.detach(), &next, nh.as_ref().map(|(a, b)| (a, b)), None)?;
+        let next_out = policy.forward_batch(
+            &goal.detach(),
+            &next,
+            nh.as_ref().map(|(a, b)| (a, b)),
+            fused_next.map(|f| f.detach()).as_ref(),
+        )?;
         let b = samples.len();
         let as_action =
             |o: &alldaynav_models::policy::PolicyOutput| -> candle_core::Result<Tensor> {

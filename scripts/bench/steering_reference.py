@@ -74,9 +74,12 @@ def samples(episodes, rng, lo, hi, per_episode_step=1):
     return np.stack(cur), np.stack(goal), np.stack(y)
 
 
-def init(key, widths, hidden, scheme):
+def init(key, widths, hidden, scheme, head="gnm"):
     """He-normal weights ("he"), or ours ("ours": `alldaynav_models::tiny::randomise`,
-    uniform within 1/sqrt(fan-in), a standard deviation of 1/sqrt(3 fan-in))."""
+    uniform within 1/sqrt(fan-in), a standard deviation of 1/sqrt(3 fan-in)). With `head`
+    "ours", the MLP is our policy's fused path instead (`fusion.out` to 64 wide, `head.fused`
+    to 128, two residual layers, the output layer), to tell our head's shape from the rest of
+    our net."""
 
     def weight(k, shape, fan_in, last=False):
         if scheme == "ours":
@@ -91,10 +94,13 @@ def init(key, widths, hidden, scheme):
         key, k = jax.random.split(key)
         params.append((weight(k, (3, 3, cin, w), 9 * cin), jnp.zeros(w)))
         cin = w
-    key, k1, k2, k3 = jax.random.split(key, 4)
-    mlp = [(weight(k1, (cin, hidden), cin), jnp.zeros(hidden)),
-           (weight(k2, (hidden, hidden), hidden), jnp.zeros(hidden)),
-           (weight(k3, (hidden, 24), hidden, last=True), jnp.zeros(24))]
+    if head == "ours":
+        widths = [(cin, 64), (64, 128), (128, 128), (128, 128), (128, 24)]
+    else:
+        widths = [(cin, hidden), (hidden, hidden), (hidden, 24)]
+    keys = jax.random.split(key, len(widths))
+    mlp = [(weight(k, (a, b), a, last=i == len(widths) - 1), jnp.zeros(b))
+           for i, (k, (a, b)) in enumerate(zip(keys, widths))]
     return {"conv": params, "mlp": mlp}
 
 
@@ -105,15 +111,25 @@ def forward(params, cur, goal):
                                          dimension_numbers=("NHWC", "HWIO", "NHWC")) + b
         x = jax.nn.gelu(x)
     x = x.mean(axis=(1, 2))
-    (w1, b1), (w2, b2), (w3, b3) = params["mlp"]
-    h = jax.nn.gelu(x @ w1 + b1)
-    h = h + jax.nn.gelu(h @ w2 + b2)
+    mlp = params["mlp"]
+    if len(mlp) == 5:
+        # Ours: a linear layer to the model width, then the head's first layer.
+        (wo, bo), (w1, b1) = mlp[0], mlp[1]
+        h = jax.nn.gelu((x @ wo + bo) @ w1 + b1)
+        residual = mlp[2:-1]
+    else:
+        (w1, b1) = mlp[0]
+        h = jax.nn.gelu(x @ w1 + b1)
+        residual = mlp[1:-1]
+    for w, b in residual:
+        h = h + jax.nn.gelu(h @ w + b)
+    w3, b3 = mlp[-1]
     return jnp.tanh(h @ w3 + b3)
 
 
 def run(train, val, args, use_goal):
     key = jax.random.PRNGKey(args.seed)
-    params = init(key, [32, 64, 128, 128], 256, args.init)
+    params = init(key, [32, 64, 128, 128], 256, args.init, args.head)
     sched = optax.warmup_cosine_decay_schedule(0.0, args.lr, 50, args.steps, args.lr * 0.05)
     opt = optax.adamw(sched, weight_decay=0.01)
     state = opt.init(params)
@@ -164,6 +180,8 @@ def main():
     ap.add_argument("--width", type=int, default=128)
     ap.add_argument("--height", type=int, default=96)
     ap.add_argument("--init", choices=["he", "ours"], default="he")
+    ap.add_argument("--head", choices=["gnm", "ours"], default="gnm",
+                    help="the MLP after the CNN: GNM's, or our policy's fused path")
     ap.add_argument("--no-goal-zeroed", action="store_true",
                     help="skip the copy trained with the goal zeroed")
     args = ap.parse_args()

@@ -188,6 +188,46 @@ async fn rewards_are_stored_and_cql_trains_reproducibly_from_a_snapshot() {
         "--threads",
         "1",
     ]));
+    // An early-fusion policy (its CNN reads the goal and current frames themselves) trains
+    // with CQL too: the batches carry the frames beside their tokens.
+    let fused_cfg = tmp.path().join("fused.json");
+    std::fs::write(
+        &fused_cfg,
+        r#"{"run_id": "fused", "steps": 1, "segments": 2, "segment_len": 2, "train_history": 2,
+            "checkpoint_every": 1, "policy": {"early_fusion": true}}"#,
+    )
+    .unwrap();
+    ok(&run(&["--lake", l, "pretrain", "--config", fused_cfg.to_str().unwrap(), "--threads", "1"]));
+    let said = ok(&run(&[
+        "--lake",
+        l,
+        "train",
+        "cql",
+        "--from",
+        "scored-2",
+        "--steps",
+        "1",
+        "--run-id",
+        "c5",
+        "--init-from",
+        "fused-s000001",
+        "--threads",
+        "1",
+    ]));
+    assert!(said.contains("CQL steps 0..1"), "{said}");
+    let before = candle_core::safetensors::load(
+        ck.join("fused-s000001.safetensors"),
+        &candle_core::Device::Cpu,
+    )
+    .unwrap();
+    let after = candle_core::safetensors::load(
+        ck.join("c5-s000001.safetensors"),
+        &candle_core::Device::Cpu,
+    )
+    .unwrap();
+    let kernel = "fusion.conv.0.weight";
+    let moved = (&before[kernel] - &after[kernel]).unwrap().abs().unwrap().max_all().unwrap();
+    assert!(moved.to_scalar::<f32>().unwrap() > 0.0, "CQL's gradient reaches the fusion CNN");
     // The SERL-style learner (SAC, half of each batch from successful episodes) on the same
     // snapshot: its own checkpoints (twin critics, the actor's std and temperature beside
     // them), and a resumed run ends where an uninterrupted one does.

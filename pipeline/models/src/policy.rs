@@ -782,8 +782,7 @@ impl VlaPolicy {
             (Some(_), Some(f)) => readout = readout.broadcast_add(&f.unsqueeze(1)?)?,
             (Some(_), None) => candle_core::bail!(
                 "this policy has early_fusion and needs its goal and current frames: pass \
-                 `fused` from `VlaPolicy::fuse` (a job that feeds it encoded tokens only, such \
-                 as CQL, cannot train it yet)"
+                 `fused` from `VlaPolicy::fuse` (a caller with encoded tokens only cannot run it)"
             ),
             (None, _) => {}
         }
