@@ -109,6 +109,13 @@ pub struct EpisodeOutcome {
     pub length: u32,
     pub start_distance_m: f32,
     pub final_distance_m: f32,
+    /// The smallest geodesic distance to the goal over the episode, start included.
+    pub closest_distance_m: f32,
+    /// At some step within the success radius and facing the goal: a success had it stopped
+    /// there (steering apart from stopping).
+    pub passed_goal: bool,
+    /// Steps that ended in a collision (the robot pushing into a wall or an object).
+    pub collisions: u32,
     /// The goal object covers at least [`IN_VIEW_MIN_PIXEL_SHARE`] of the first frame (by
     /// ground truth), so the first move could be read off the image.
     pub goal_in_view_at_start: bool,
@@ -132,6 +139,11 @@ pub struct StartBreakdown {
     pub stop_rate: f32,
     pub mean_start_distance_m: f32,
     pub mean_final_distance_m: f32,
+    pub mean_closest_distance_m: f32,
+    /// Share of episodes that passed through the goal region ([`EpisodeOutcome::passed_goal`]).
+    pub passed_goal_rate: f32,
+    /// Share of steps that ended in a collision.
+    pub collision_rate: f32,
 }
 
 /// The figures of one scene and method.
@@ -194,6 +206,10 @@ pub fn start_breakdown(methods: &[&str], episodes: &[EpisodeOutcome]) -> Vec<Sta
                 stop_rate: eps.iter().filter(|e| e.stopped).count() as f32 / n,
                 mean_start_distance_m: mean(|e| e.start_distance_m),
                 mean_final_distance_m: mean(|e| e.final_distance_m),
+                mean_closest_distance_m: mean(|e| e.closest_distance_m),
+                passed_goal_rate: eps.iter().filter(|e| e.passed_goal).count() as f32 / n,
+                collision_rate: eps.iter().map(|e| e.collisions).sum::<u32>() as f32
+                    / eps.iter().map(|e| e.length).sum::<u32>().max(1) as f32,
             });
         }
     }
@@ -299,6 +315,9 @@ impl PolicyEvalJob<'_> {
         let mut turn_left = 0u32;
         let mut turn = 0f32;
         let mut collided = false;
+        let mut closest_distance_m = start_distance_m;
+        let mut passed_goal = sim.at_goal();
+        let mut collisions = 0u32;
         let stopped = loop {
             let action = match (&mut session, method) {
                 (Some(s), Method::Policy { policy, .. }) => {
@@ -349,7 +368,12 @@ impl PolicyEvalJob<'_> {
                 "eval step"
             );
             collided = out.collision;
+            collisions += u32::from(out.collision);
             obs = out.observation;
+            if let Some(d) = sim.geodesic_to_goal() {
+                closest_distance_m = closest_distance_m.min(d);
+            }
+            passed_goal |= sim.at_goal();
             if out.done {
                 break out.stopped;
             }
@@ -372,6 +396,9 @@ impl PolicyEvalJob<'_> {
             length: obs.step,
             start_distance_m,
             final_distance_m: sim.geodesic_to_goal().unwrap_or(f32::NAN),
+            closest_distance_m,
+            passed_goal,
+            collisions,
             goal_in_view_at_start,
         })
     }
@@ -538,29 +565,32 @@ pub fn write_policy_eval_report(out: &Path, r: &PolicyEvalReport) -> Result<(), 
         ));
     }
     md.push_str(&format!(
-        "\n## By start (all scenes)\n\nIn view: the goal object covers at least {:.1}% of the first frame.\n\n| method | start | episodes | SR (ground truth) | stop rate | mean start distance (m) | mean final distance (m) |\n|---|---|---|---|---|---|---|\n",
+        "\n## By start (all scenes)\n\nIn view: the goal object covers at least {:.1}% of the first frame.\n\n| method | start | episodes | SR (ground truth) | stop rate | passed the goal | collisions a step | mean start distance (m) | mean final distance (m) | mean closest distance (m) |\n|---|---|---|---|---|---|---|---|---|---|\n",
         IN_VIEW_MIN_PIXEL_SHARE * 100.0
     ));
     for b in &r.breakdown {
         md.push_str(&format!(
-            "| {} | {} | {} | {:.2} | {:.2} | {:.2} | {:.2} |\n",
+            "| {} | {} | {} | {:.2} | {:.2} | {:.2} | {:.2} | {:.2} | {:.2} | {:.2} |\n",
             b.method,
             b.group,
             b.episodes,
             b.sr_gt,
             b.stop_rate,
+            b.passed_goal_rate,
+            b.collision_rate,
             b.mean_start_distance_m,
-            b.mean_final_distance_m
+            b.mean_final_distance_m,
+            b.mean_closest_distance_m
         ));
     }
     write_text(&out.join("report.md"), &md)?;
     write_text(&out.join("results.json"), &serde_json::to_string_pretty(r)?)?;
     let mut csv = String::from(
-        "scene,method,episode,success_gt,success_reward,stopped,spl,length,start_distance_m,final_distance_m,goal_in_view_at_start\n",
+        "scene,method,episode,success_gt,success_reward,stopped,spl,length,start_distance_m,final_distance_m,closest_distance_m,passed_goal,collisions,goal_in_view_at_start\n",
     );
     for e in &r.episodes {
         csv.push_str(&format!(
-            "{},{},{},{},{},{},{},{},{},{},{}\n",
+            "{},{},{},{},{},{},{},{},{},{},{},{},{},{}\n",
             e.scene,
             e.method,
             e.episode,
@@ -571,6 +601,9 @@ pub fn write_policy_eval_report(out: &Path, r: &PolicyEvalReport) -> Result<(), 
             e.length,
             e.start_distance_m,
             e.final_distance_m,
+            e.closest_distance_m,
+            e.passed_goal,
+            e.collisions,
             e.goal_in_view_at_start
         ));
     }
@@ -593,6 +626,9 @@ mod tests {
             length: 10,
             start_distance_m: start,
             final_distance_m: if success { 0.5 } else { start },
+            closest_distance_m: if success { 0.5 } else { start },
+            passed_goal: success,
+            collisions: if success { 0 } else { 5 },
             goal_in_view_at_start: in_view,
         }
     }
@@ -617,6 +653,9 @@ mod tests {
         assert_eq!((near.episodes, near.sr_gt, near.stop_rate), (2, 0.5, 0.5));
         assert!((near.mean_start_distance_m - 2.25).abs() < 1e-6);
         assert!((near.mean_final_distance_m - 1.5).abs() < 1e-6);
+        assert!((near.mean_closest_distance_m - 1.5).abs() < 1e-6);
+        assert_eq!(near.passed_goal_rate, 0.5);
+        assert_eq!(near.collision_rate, 0.25, "5 of the 20 steps");
         assert_eq!(row("policy", "start >= 6 m").episodes, 1);
         assert_eq!(row("random", "start 3-6 m").episodes, 1);
         // Empty groups are left out; methods keep their order.

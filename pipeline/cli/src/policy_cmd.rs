@@ -145,6 +145,10 @@ pub struct EvalPolicyArgs {
     /// Also run the blind random and heading-only baselines on the same episodes.
     #[arg(long, default_value_t = true, action = clap::ArgAction::Set)]
     pub baselines: bool,
+    /// The blind baselines stop with this probability a step (0: never, so that their
+    /// "passed the goal" compares with a policy's that does not stop either).
+    #[arg(long, default_value_t = 0.02)]
+    pub blind_stop_rate: f32,
     /// Reward-model success needs the embedder (scene-clip by default).
     #[arg(long, default_value = "scene-clip")]
     pub embedder: String,
@@ -211,6 +215,9 @@ pub async fn eval_policy(args: EvalPolicyArgs, uri: &str) -> Result<()> {
     if args.baselines {
         methods.extend([Method::Random, Method::HeadingOnly]);
     }
+    if !(0.0..=1.0).contains(&args.blind_stop_rate) {
+        bail!("--blind-stop-rate {} is a probability per step: give 0 to 1", args.blind_stop_rate);
+    }
     let config = PolicyEvalConfig {
         scenes: args
             .scenes
@@ -222,6 +229,7 @@ pub async fn eval_policy(args: EvalPolicyArgs, uri: &str) -> Result<()> {
         seed: args.seed,
         min_start_distance_m: args.min_start_distance,
         max_start_distance_m: args.max_start_distance,
+        blind_stop_rate: args.blind_stop_rate,
         workers: args.workers,
         ..Default::default()
     };
@@ -241,19 +249,31 @@ pub async fn eval_policy(args: EvalPolicyArgs, uri: &str) -> Result<()> {
         );
     }
     println!(
-        "{:<13} {:<18} {:>8} {:>7} {:>6} {:>8} {:>8}",
-        "method", "start", "episodes", "SR(gt)", "stops", "start m", "final m"
+        "{:<13} {:<18} {:>8} {:>7} {:>6} {:>7} {:>6} {:>8} {:>8} {:>10}",
+        "method",
+        "start",
+        "episodes",
+        "SR(gt)",
+        "stops",
+        "passed",
+        "bumps",
+        "start m",
+        "final m",
+        "closest m"
     );
     for b in &r.breakdown {
         println!(
-            "{:<13} {:<18} {:>8} {:>7.2} {:>6.2} {:>8.2} {:>8.2}",
+            "{:<13} {:<18} {:>8} {:>7.2} {:>6.2} {:>7.2} {:>6.2} {:>8.2} {:>8.2} {:>10.2}",
             b.method,
             b.group,
             b.episodes,
             b.sr_gt,
             b.stop_rate,
+            b.passed_goal_rate,
+            b.collision_rate,
             b.mean_start_distance_m,
-            b.mean_final_distance_m
+            b.mean_final_distance_m,
+            b.mean_closest_distance_m
         );
     }
     println!("{:.0} s; report in {}", r.seconds, args.out.display());

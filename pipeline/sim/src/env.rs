@@ -117,6 +117,9 @@ pub trait GroundTruth {
     fn shortest_path_length(&self) -> Option<f32>;
     /// Path length walked so far.
     fn path_length(&self) -> f32;
+    /// Within the success radius of the goal viewpoint and facing it (a success if it stopped
+    /// here).
+    fn at_goal(&self) -> bool;
     /// Stopped within the success radius of the goal viewpoint and facing it.
     fn success(&self) -> bool;
     /// Success weighted by path length: S * l / max(l, p).

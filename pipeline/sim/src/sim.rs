@@ -289,12 +289,15 @@ impl GroundTruth for Simulator {
         self.path
     }
 
-    fn success(&self) -> bool {
+    fn at_goal(&self) -> bool {
         let (Some(goal), Some(d)) = (self.goal, self.geodesic_to_goal()) else {
             return false;
         };
-        self.stopped
-            && d <= self.cfg.success_radius_m
+        d <= self.cfg.success_radius_m
             && wrap(self.pose[2] - goal[2]).abs().to_degrees() <= self.cfg.success_yaw_deg
+    }
+
+    fn success(&self) -> bool {
+        self.stopped && self.at_goal()
     }
 }

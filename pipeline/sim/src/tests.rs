@@ -342,7 +342,7 @@ fn the_step_cap_ends_an_episode() {
         }
     }
     assert_eq!(steps, 300);
-    assert!(!s.success());
+    assert!(!s.success() && !s.at_goal(), "no goal, no goal region");
 }
 
 #[test]
@@ -448,6 +448,10 @@ fn expert_reaches_goals(cfg: ExpertConfig, min_spl: f32) {
                             "{w:?}"
                         );
                     }
+                }
+                if a.stop {
+                    // Where the expert stops is in the goal region already.
+                    assert!(s.at_goal(), "{name}: stopped short of {}", s.scene().objects[k].id);
                 }
                 if s.step(&a).unwrap().done {
                     break;
