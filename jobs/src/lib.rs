@@ -48,6 +48,16 @@ pub(crate) fn sql_list<'s>(ids: impl IntoIterator<Item = &'s String>) -> String 
     ids.into_iter().map(|i| format!("'{}'", i.replace('\'', "''"))).collect::<Vec<_>>().join(", ")
 }
 
+/// Pearson correlation of two equally long series (0 where either is constant).
+pub(crate) fn pearson(a: &[f32], b: &[f32]) -> f32 {
+    let n = a.len().max(1) as f32;
+    let (ma, mb) = (a.iter().sum::<f32>() / n, b.iter().sum::<f32>() / n);
+    let cov: f32 = a.iter().zip(b).map(|(x, y)| (x - ma) * (y - mb)).sum();
+    let va: f32 = a.iter().map(|x| (x - ma) * (x - ma)).sum();
+    let vb: f32 = b.iter().map(|y| (y - mb) * (y - mb)).sum();
+    cov / (va.sqrt() * vb.sqrt()).max(1e-12)
+}
+
 /// The one error type of the jobs crate.
 #[derive(Debug, thiserror::Error)]
 pub enum JobError {
@@ -71,4 +81,15 @@ pub enum JobError {
         #[source]
         source: std::io::Error,
     },
+}
+
+#[cfg(test)]
+mod stats_tests {
+    #[test]
+    fn pearson_is_one_for_a_line_and_zero_for_a_constant() {
+        let a = [1.0, 2.0, 3.0, 4.0];
+        assert!((super::pearson(&a, &[3.0, 5.0, 7.0, 9.0]) - 1.0).abs() < 1e-6);
+        assert!((super::pearson(&a, &[4.0, 3.0, 2.0, 1.0]) + 1.0).abs() < 1e-6);
+        assert_eq!(super::pearson(&a, &[2.0; 4]), 0.0);
+    }
 }

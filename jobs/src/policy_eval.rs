@@ -698,15 +698,7 @@ mod probe {
     use super::*;
     use alldaynav_sim::expert::ExpertConfig;
 
-    /// Pearson correlation.
-    fn corr(a: &[f32], b: &[f32]) -> f32 {
-        let n = a.len() as f32;
-        let (ma, mb) = (a.iter().sum::<f32>() / n, b.iter().sum::<f32>() / n);
-        let cov: f32 = a.iter().zip(b).map(|(x, y)| (x - ma) * (y - mb)).sum();
-        let va: f32 = a.iter().map(|x| (x - ma) * (x - ma)).sum();
-        let vb: f32 = b.iter().map(|y| (y - mb) * (y - mb)).sum();
-        cov / (va.sqrt() * vb.sqrt()).max(1e-12)
-    }
+    use crate::pearson as corr;
 
     fn std(a: &[f32]) -> f32 {
         let n = a.len() as f32;

@@ -889,6 +889,10 @@ pub fn batch_loss(
         current_var = current.flatten_to(0)?.var(0)?.mean_all()?.to_scalar::<f32>()?,
         // What the head reads: how much of the readout state differs between samples.
         state_var = out.state.var(0)?.mean_all()?.to_scalar::<f32>()?,
+        // The first waypoint's turn and forward step, predicted against labelled: whether
+        // what it explains is steering.
+        turn_corr = first_waypoint_corr(&waypoints, &target, 2)?,
+        forward_corr = first_waypoint_corr(&waypoints, &target, 0)?,
         "batch spread across samples"
     );
     let y: Vec<f32> = samples.iter().map(|s| if s.stop { 1.0 } else { 0.0 }).collect();
@@ -918,6 +922,13 @@ pub(crate) fn episode_group(
     let mut order = episodes.to_vec();
     order.shuffle(&mut ChaCha8Rng::seed_from_u64(seed ^ ((pass + 1) << shift)));
     order.into_iter().skip(k * per).take(per).collect()
+}
+
+/// Correlation across the batch of component `k` (0 dx, 1 dy, 2 dtheta) of the first
+/// waypoint, predicted [B, K, 3] against labelled.
+fn first_waypoint_corr(pred: &Tensor, target: &Tensor, k: usize) -> candle_core::Result<f32> {
+    let first = |t: &Tensor| t.narrow(1, 0, 1)?.narrow(2, k, 1)?.flatten_all()?.to_vec1::<f32>();
+    Ok(crate::pearson(&first(pred)?, &first(target)?))
 }
 
 /// The optimiser state next to a checkpoint: `<name>.optim.safetensors`.
