@@ -172,22 +172,11 @@ async fn rewards_are_stored_and_cql_trains_reproducibly_from_a_snapshot() {
         cfg.to_str().unwrap(),
     ]));
     assert!(said.contains("policy: 5 transitions"), "{said}");
-    ok(&run(&[
-        "--lake",
-        l,
-        "train",
-        "cql",
-        "--from",
-        "scored-2",
-        "--steps",
-        "1",
-        "--run-id",
-        "c4",
-        "--init-from",
-        "c1-s000003",
-        "--threads",
-        "1",
-    ]));
+    let one_cql_step = |run_id: &str, init: &str| {
+        let a = ["train", "cql", "--from", "scored-2", "--steps", "1", "--run-id", run_id];
+        ok(&run(&[&["--lake", l][..], &a, &["--init-from", init, "--threads", "1"]].concat()))
+    };
+    one_cql_step("c4", "c1-s000003");
     // An early-fusion policy (its CNN reads the goal and current frames themselves) trains
     // with CQL too: the batches carry the frames beside their tokens.
     let fused_cfg = tmp.path().join("fused.json");
@@ -198,33 +187,11 @@ async fn rewards_are_stored_and_cql_trains_reproducibly_from_a_snapshot() {
     )
     .unwrap();
     ok(&run(&["--lake", l, "pretrain", "--config", fused_cfg.to_str().unwrap(), "--threads", "1"]));
-    let said = ok(&run(&[
-        "--lake",
-        l,
-        "train",
-        "cql",
-        "--from",
-        "scored-2",
-        "--steps",
-        "1",
-        "--run-id",
-        "c5",
-        "--init-from",
-        "fused-s000001",
-        "--threads",
-        "1",
-    ]));
+    let said = one_cql_step("c5", "fused-s000001");
     assert!(said.contains("CQL steps 0..1"), "{said}");
-    let before = candle_core::safetensors::load(
-        ck.join("fused-s000001.safetensors"),
-        &candle_core::Device::Cpu,
-    )
-    .unwrap();
-    let after = candle_core::safetensors::load(
-        ck.join("c5-s000001.safetensors"),
-        &candle_core::Device::Cpu,
-    )
-    .unwrap();
+    let weights =
+        |f: &str| candle_core::safetensors::load(ck.join(f), &candle_core::Device::Cpu).unwrap();
+    let (before, after) = (weights("fused-s000001.safetensors"), weights("c5-s000001.safetensors"));
     let kernel = "fusion.conv.0.weight";
     let moved = (&before[kernel] - &after[kernel]).unwrap().abs().unwrap().max_all().unwrap();
     assert!(moved.to_scalar::<f32>().unwrap() > 0.0, "CQL's gradient reaches the fusion CNN");
