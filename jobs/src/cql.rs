@@ -750,14 +750,15 @@ impl CqlJob {
             samples.iter().map(|s| s.next as u32).collect(),
         );
         // An early-fusion policy also reads the goal and current frames themselves.
-        let fused = |current_ix: Vec<u32>| -> candle_core::Result<Option<Tensor>> {
+        // (Skipped for the others: no frames picked, no indices copied.)
+        let fused = |current_ix: &[u32]| -> candle_core::Result<Option<Tensor>> {
             if !pc.early_fusion {
                 return Ok(None);
             }
-            policy.fuse(&pick(goal_ix.clone(), &frames)?, &pick(current_ix, &frames)?)
+            policy.fuse(&pick(goal_ix.clone(), &frames)?, &pick(current_ix.to_vec(), &frames)?)
         };
-        let (fused_now, fused_next) = (fused(current_ix.clone())?, fused(next_ix.clone())?);
-        let goal = pick(goal_ix.clone(), &tokens)?;
+        let (fused_now, fused_next) = (fused(&current_ix)?, fused(&next_ix)?);
+        let goal = pick(goal_ix, &tokens)?;
         let current = pick(current_ix, &tokens)?;
         let next = pick(next_ix, &tokens)?.detach();
         let h = history(samples.iter().map(|s| &s.history).collect())?;
