@@ -22,7 +22,8 @@
 //!
 //! Stopping: the policy stops when its stop logit is positive (probability > 0.5); the
 //! waypoints are then not executed. Pretraining teaches it with a binary cross-entropy on the
-//! expert's stop at the goal.
+//! expert's stop at the goal. The logit is the action head's last output, or, with
+//! `stop_head` `separate` or `detached`, that of a stop MLP of its own ([`StopHead`]).
 //!
 //! Caching ([`PolicySession`]): the goal's tokens are encoded once per episode, and each
 //! frame's 4 pooled tokens once when it is seen, so a control step encodes one new frame and
@@ -79,6 +80,30 @@ pub struct PolicyConfig {
     /// at every step.
     #[serde(default = "absent_is_off")]
     pub early_fusion: bool,
+    /// Where the stop logit comes from ([`StopHead`]). `shared` (the action head's last
+    /// output) unless named, so earlier checkpoints load as the nets they are.
+    #[serde(default)]
+    pub stop_head: StopHead,
+}
+
+/// Where the stop logit comes from, and what its loss may train.
+///
+/// With the logit on the action head, the stop BCE's gradients on the shared layers are
+/// several times the waypoint MSE's (global norm 0.7-1.8 against 0.14-0.20 without the stop
+/// loss; BENCHMARKS.md, 2026-12-18), so AdamW's per-parameter scaling, set by the larger of
+/// the two, slows the waypoints' learning there; the turn most.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum StopHead {
+    /// The action head's last output (the shipped checkpoint).
+    #[default]
+    Shared,
+    /// Its own 3-layer MLP (`stop.layers.*`) on what the action head reads (the readout
+    /// state and the fused vector); its loss also trains everything below.
+    Separate,
+    /// The same MLP on a detached copy of those inputs: the stop loss trains the stop MLP
+    /// alone, and the waypoints train everything else as if there were no stop loss.
+    Detached,
 }
 
 impl Default for PolicyConfig {
@@ -102,6 +127,7 @@ impl Default for PolicyConfig {
             goal_correlation: true,
             head_reads_current: false,
             early_fusion: false,
+            stop_head: StopHead::Shared,
         }
     }
 }
@@ -365,9 +391,10 @@ impl ActionHead {
         let layers = (1..cfg.head_layers.max(2) - 1)
             .map(|i| linear(hdim, hdim, vb.pp(format!("layers.{i}"))))
             .collect::<Result<Vec<_>>>()?;
+        let stop_output = usize::from(cfg.stop_head == StopHead::Shared);
         let output = linear(
             hdim,
-            cfg.waypoints * 3 + 1,
+            cfg.waypoints * 3 + stop_output,
             vb.pp(format!("layers.{}", cfg.head_layers.max(2) - 1)),
         )?;
         Ok(Self { input, skip, fused, layers, output })
@@ -393,6 +420,45 @@ impl ActionHead {
             h = (&h + gelu(&l.forward(&h)?)?)?;
         }
         self.output.forward(&h)
+    }
+}
+
+/// The stop MLP of [`StopHead::Separate`] and [`StopHead::Detached`]: the readout state (and
+/// the fused vector, with early fusion) concatenated, two GELU layers of the head's width, one
+/// logit.
+#[derive(Debug, Clone)]
+struct StopMlp {
+    layers: [Linear; 3],
+    detached: bool,
+}
+
+impl StopMlp {
+    fn new(cfg: &PolicyConfig, vb: VarBuilder<'_>) -> Result<Option<Self>> {
+        if cfg.stop_head == StopHead::Shared {
+            return Ok(None);
+        }
+        let input = cfg.d_model * if cfg.early_fusion { 2 } else { 1 };
+        let h = cfg.head_hidden;
+        let layers = [
+            linear(input, h, vb.pp("layers.0"))?,
+            linear(h, h, vb.pp("layers.1"))?,
+            linear(h, 1, vb.pp("layers.2"))?,
+        ];
+        Ok(Some(Self { layers, detached: cfg.stop_head == StopHead::Detached }))
+    }
+
+    /// `x` [B, d] the readout state, `fused` [B, d] the early-fusion vector; the logit [B].
+    fn forward(&self, x: &Tensor, fused: Option<&Tensor>) -> Result<Tensor> {
+        let mut input = match fused {
+            Some(f) => Tensor::cat(&[x, f], 1)?,
+            None => x.clone(),
+        };
+        if self.detached {
+            input = input.detach();
+        }
+        let h = gelu(&self.layers[0].forward(&input)?)?;
+        let h = gelu(&self.layers[1].forward(&h)?)?;
+        self.layers[2].forward(&h)?.squeeze(1)
     }
 }
 
@@ -584,6 +650,7 @@ pub struct VlaPolicy {
     readout: Tensor,
     backbone: std::sync::Arc<dyn Backbone>,
     head: ActionHead,
+    stop: Option<StopMlp>,
     correlation: Option<GoalCorrelation>,
     fusion: Option<FusionEncoder>,
 }
@@ -651,6 +718,7 @@ impl VlaPolicy {
             quadrant: vb.get_with_hints((4, d), "quadrant", init)?,
             readout: vb.get_with_hints((1, d), "readout", init)?,
             head: ActionHead::new(cfg, vb.pp("head"))?,
+            stop: StopMlp::new(cfg, vb.pp("stop"))?,
             correlation: cfg
                 .goal_correlation
                 .then(|| GoalCorrelation::new(cfg, vb.pp("correlation")))
@@ -797,9 +865,13 @@ impl VlaPolicy {
             .transpose()?;
         let out = self.head.forward(&r, pooled.as_ref(), fused)?;
         let k = self.cfg.waypoints;
+        let stop_logit = match &self.stop {
+            Some(stop) => stop.forward(&r, fused)?,
+            None => out.narrow(1, 3 * k, 1)?.squeeze(1)?,
+        };
         Ok(PolicyOutput {
             waypoints: out.narrow(1, 0, 3 * k)?.tanh()?.reshape((b, k, 3))?,
-            stop_logit: out.narrow(1, 3 * k, 1)?.squeeze(1)?,
+            stop_logit,
             state: r,
         })
     }
@@ -1469,6 +1541,51 @@ pub(crate) mod tests {
             let d = s.step(&frame(2)).unwrap();
             assert_eq!(d.stop, want);
             assert_eq!(d.stop, d.stop_probability > 0.5);
+        }
+    }
+
+    /// A stop MLP of its own: `detached`, the stop logit's gradient reaches the stop MLP and
+    /// nothing else, and the waypoints' none of it; `separate`, it also reaches the trunk but
+    /// not the action head's layers. Absent from a config, the logit stays on the head.
+    #[test]
+    fn stop_head_trains_what_it_says() {
+        let mut v = serde_json::to_value(PolicyConfig::default()).unwrap();
+        v.as_object_mut().unwrap().remove("stop_head");
+        assert_eq!(serde_json::from_value::<PolicyConfig>(v).unwrap().stop_head, StopHead::Shared);
+        let cfg: PolicyConfig =
+            serde_json::from_str(r#"{"stop_head": "detached", "early_fusion": true}"#).unwrap();
+        assert_eq!(cfg.stop_head, StopHead::Detached);
+        let (goal, cur, hist) = two_samples();
+        for (kind, trunk_learns) in [(StopHead::Detached, false), (StopHead::Separate, true)] {
+            let cfg = PolicyConfig { stop_head: kind, ..cfg.clone() };
+            let (vm, p) = random_policy(&cfg, 4, &Device::Cpu).unwrap();
+            let norm_of = |grads: &candle_core::backprop::GradStore, name: &str| {
+                let data = vm.data().lock().unwrap();
+                grads.get(data[name].as_tensor()).map_or(0.0, |g| {
+                    g.sqr().unwrap().sum_all().unwrap().to_scalar::<f32>().unwrap()
+                })
+            };
+            let out = p.forward_images(&goal, &cur, Some(&hist)).unwrap();
+            let last = format!("head.layers.{}.weight", cfg.head_layers - 1);
+            let shape = vm.data().lock().unwrap()[&last].dims().to_vec();
+            assert_eq!(shape, [3 * cfg.waypoints, cfg.head_hidden], "{kind:?}");
+            let stop = out.stop_logit.sum_all().unwrap().backward().unwrap();
+            assert!(norm_of(&stop, "stop.layers.0.weight") > 0.0, "{kind:?}");
+            assert_eq!(norm_of(&stop, &last), 0.0, "{kind:?}");
+            assert_eq!(norm_of(&stop, "head.layers.0.weight"), 0.0, "{kind:?}");
+            for trunk in ["fusion.conv.0.weight", "blocks.0.mlp.fc1.weight", "readout"] {
+                assert_eq!(norm_of(&stop, trunk) > 0.0, trunk_learns, "{kind:?} {trunk}");
+            }
+            let wp = out.waypoints.sum_all().unwrap().backward().unwrap();
+            assert_eq!(norm_of(&wp, "stop.layers.0.weight"), 0.0, "{kind:?}");
+            // The decision follows the stop MLP's logit.
+            {
+                let data = vm.data().lock().unwrap();
+                let bias = &data["stop.layers.2.bias"];
+                bias.set(&Tensor::new(&[50.0f32], &Device::Cpu).unwrap()).unwrap();
+            }
+            let mut s = PolicySession::new(&p, &frame(1)).unwrap();
+            assert!(s.step(&frame(2)).unwrap().stop, "{kind:?}");
         }
     }
 }
