@@ -85,7 +85,9 @@ pub struct PretrainConfig {
     /// Share of the other segments drawn from random-walk episodes (`null`: every labelled
     /// step alike). The paper's 80/20 split is by episode; by step a 150-step walk outweighs
     /// a 30-step expert episode, so uniform draws are more than half walks (18,000 of 33,992
-    /// steps in the default data), whose labels lead to a goal mostly out of sight.
+    /// steps in the default data), whose labels lead to a goal mostly out of sight. Policy
+    /// rollouts (`pretrain-data`'s `rollout_policy`) count with the walks: whatever is not
+    /// an expert episode, whose executed motion is not its labels.
     pub walk_share: Option<f64>,
     /// Goal-matching pairs per segment (0: none). Each pair adds two stop-only samples at the
     /// segment's last step, trained by the stop BCE alone (no waypoint label): one whose goal

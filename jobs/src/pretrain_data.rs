@@ -6,7 +6,12 @@
 //! - an **expert** episode (share `expert_share`, 80%): the shortest-path expert from a random
 //!   start to an object's goal view; or
 //! - a **random walk** (20%): smooth random motion with the goal switched to another object
-//!   every `goal_switch_every` steps.
+//!   every `goal_switch_every` steps; or
+//! - with `rollout_policy`, a **policy rollout** (share `rollout_share`, drawn first): the
+//!   policy drives from a start at most `rollout_max_start_m` from its goal, and every state
+//!   it reaches is labelled by the expert (DAgger's data step: the recovery from the states
+//!   the policy gets itself into, such as a wall at arm's length, which no expert path
+//!   passes).
 //!
 //! Every frame is an `observations` row; every goal image is an observation too (step -1,
 //! `<episode>-goal<k>`); every step a `transitions` row whose `action` is the **expert's
@@ -25,6 +30,11 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 use tracing::info;
+
+use alldaynav_models::policy::{
+    PolicyDecision, PolicySession, VlaPolicy, image_tensor, load_policy_dir,
+};
+use candle_core::Device;
 
 use crate::JobError;
 use crate::sim_episodes::{
@@ -56,6 +66,14 @@ pub struct PretrainDataConfig {
     /// turns that follow the path's bends; `null`: the per-cell path follower, whose turns
     /// zigzag from cell to cell.
     pub expert_lookahead_m: Option<f32>,
+    /// A policy folder (`config.json`, `model.safetensors`) whose rollouts are labelled by the
+    /// expert (`null`: none).
+    pub rollout_policy: Option<String>,
+    /// Share of episodes that are policy rollouts (needs `rollout_policy`).
+    pub rollout_share: f32,
+    /// A rollout starts at most this geodesic distance from its goal (metres), as the
+    /// near-start evaluation does, so that its goal is mostly in view.
+    pub rollout_max_start_m: f32,
 }
 
 impl Default for PretrainDataConfig {
@@ -71,6 +89,9 @@ impl Default for PretrainDataConfig {
             prefix: "pretrain".into(),
             expert_face_within_deg: Some(30.0),
             expert_lookahead_m: None,
+            rollout_policy: None,
+            rollout_share: 0.0,
+            rollout_max_start_m: 3.0,
         }
     }
 }
@@ -81,10 +102,30 @@ pub struct PretrainDataSummary {
     pub runs: u64,
     pub expert_episodes: u32,
     pub random_walks: u32,
+    pub policy_rollouts: u32,
     pub goal_switches: u32,
     pub frames: u64,
     pub transitions: u64,
     pub tag: String,
+}
+
+/// What drives an episode; every step is labelled by the expert alike.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Driver {
+    Expert,
+    RandomWalk,
+    Policy,
+}
+
+impl Driver {
+    /// The episode's `goal_source`.
+    fn goal_source(self) -> &'static str {
+        match self {
+            Self::Expert => "expert",
+            Self::RandomWalk => "random_walk",
+            Self::Policy => "policy_rollout",
+        }
+    }
 }
 
 /// The job.
@@ -113,6 +154,7 @@ impl PretrainDataJob {
             lookahead_m: cfg.expert_lookahead_m,
             ..Default::default()
         };
+        let rollout_policy = self.rollout_policy()?;
         let mut summary = PretrainDataSummary { tag: cfg.prefix.clone(), ..Default::default() };
         let bar = crate::progress::bar(
             cfg.scenes * cfg.episodes_per_scene as u64,
@@ -142,11 +184,23 @@ impl PretrainDataJob {
             let mut ep_w = BufferedWriter::<EpisodeRow>::new(ctx(), policy);
             let mut gap = 0i64;
             for ep in 0..cfg.episodes_per_scene {
-                let expert = rng.random::<f32>() < cfg.expert_share;
+                // Drawn only with rollouts on, so data without them is what it was.
+                let rollout = rollout_policy.is_some() && rng.random::<f32>() < cfg.rollout_share;
+                let driver = if rollout {
+                    Driver::Policy
+                } else if rng.random::<f32>() < cfg.expert_share {
+                    Driver::Expert
+                } else {
+                    Driver::RandomWalk
+                };
                 let episode_id = format!("{run_id}-ep{ep:04}");
-                let start = sim.random_pose(&mut rng);
                 let mut goal_k = 0usize;
-                let (first_object, mut goal) = random_object_view(&sim, &mut rng);
+                let (start, (first_object, mut goal)) = if rollout {
+                    near_start(&mut sim, cfg.rollout_max_start_m, cfg.max_steps, &mut rng)?
+                } else {
+                    let start = sim.random_pose(&mut rng);
+                    (start, random_object_view(&sim, &mut rng))
+                };
                 let mut obs = sim.reset(&EpisodeSpec {
                     start,
                     goal: Some(goal),
@@ -176,9 +230,19 @@ impl PretrainDataJob {
                 let mut field = sim.grid().distance_field([goal[0], goal[1]]);
                 let mut current = frame_row(&run_id, &episode_id, &obs, sim.true_pose(), gap)?;
                 let mut motion = random_action(&mut rng);
+                let mut session = match (&rollout_policy, rollout) {
+                    (Some(p), true) => {
+                        let img = sim.render_at(goal, false).0.to_image();
+                        Some(PolicySession::new(p, &image_tensor(&img, p.config(), p.device())?)?)
+                    }
+                    _ => None,
+                };
                 loop {
                     let pose = sim.true_pose();
-                    if !expert && obs.step > 0 && obs.step % cfg.goal_switch_every == 0 {
+                    if driver == Driver::RandomWalk
+                        && obs.step > 0
+                        && obs.step % cfg.goal_switch_every == 0
+                    {
                         goal_k += 1;
                         summary.goal_switches += 1;
                         goal = random_object_view(&sim, &mut rng).1;
@@ -191,10 +255,18 @@ impl PretrainDataJob {
                     else {
                         break;
                     };
-                    if !expert && obs.step % 5 == 0 {
+                    if driver == Driver::RandomWalk && obs.step % 5 == 0 {
                         motion = random_action(&mut rng);
                     }
-                    let executed = if expert { label } else { motion };
+                    let executed = match (driver, &mut session, &rollout_policy) {
+                        (Driver::Policy, Some(s), Some(p)) => {
+                            let frame =
+                                image_tensor(&obs.frame.to_image(), p.config(), p.device())?;
+                            policy_action(&s.step(&frame)?)
+                        }
+                        (Driver::Expert, ..) => label,
+                        _ => motion,
+                    };
                     // A stop ends the episode in the simulator too (so success is scored).
                     let out = sim.step(&executed)?;
                     obs = out.observation;
@@ -213,10 +285,10 @@ impl PretrainDataJob {
                 }
                 obs_w.push(lake, current).await?;
                 summary.frames += 1;
-                if expert {
-                    summary.expert_episodes += 1;
-                } else {
-                    summary.random_walks += 1;
+                match driver {
+                    Driver::Expert => summary.expert_episodes += 1,
+                    Driver::RandomWalk => summary.random_walks += 1,
+                    Driver::Policy => summary.policy_rollouts += 1,
                 }
                 let row = episode_row(
                     &sim,
@@ -230,7 +302,7 @@ impl PretrainDataJob {
                     EpisodeGoal {
                         instruction_id: None,
                         instruction: String::new(),
-                        goal_source: if expert { "expert" } else { "random_walk" }.into(),
+                        goal_source: driver.goal_source().into(),
                         goal_id: sim.scene().objects[first_object].id.clone(),
                         confidence: None,
                         fallback_reason: None,
@@ -253,6 +325,66 @@ impl PretrainDataJob {
         lake.tag(&cfg.prefix).await?;
         Ok(summary)
     }
+
+    /// The rollout policy, loaded once; checks that the config asks for one consistently.
+    fn rollout_policy(&self) -> Result<Option<VlaPolicy>, JobError> {
+        let cfg = &self.config;
+        if !(0.0..=1.0).contains(&cfg.rollout_share) || cfg.rollout_max_start_m <= 0.0 {
+            return Err(JobError::Config(format!(
+                "pretrain-data: rollout_share {} must be in [0, 1] and rollout_max_start_m {} above 0",
+                cfg.rollout_share, cfg.rollout_max_start_m
+            )));
+        }
+        match (&cfg.rollout_policy, cfg.rollout_share > 0.0) {
+            (Some(dir), true) => {
+                let policy = load_policy_dir(std::path::Path::new(dir), &Device::Cpu)?;
+                info!(policy = %dir, share = cfg.rollout_share, "policy rollouts labelled by the expert");
+                Ok(Some(policy))
+            }
+            (None, true) => Err(JobError::Config(format!(
+                "pretrain-data: rollout_share {} needs rollout_policy, a policy folder (config.json, model.safetensors)",
+                cfg.rollout_share
+            ))),
+            (_, false) => Ok(None),
+        }
+    }
+}
+
+/// The policy's decision as the simulator's action.
+fn policy_action(d: &PolicyDecision) -> Action {
+    if d.stop {
+        return Action::stop();
+    }
+    let mut waypoints = [[0f32; 3]; WAYPOINTS];
+    for (w, p) in waypoints.iter_mut().zip(&d.waypoints) {
+        *w = *p;
+    }
+    Action { waypoints, stop: false }
+}
+
+/// A start pose, and the goal: the object's index and its viewpoint.
+type StartAndGoal = ([f32; 3], (usize, [f32; 3]));
+
+/// A start at most `max_m` (geodesic) from a goal view, and the goal.
+fn near_start(
+    sim: &mut Simulator,
+    max_m: f32,
+    max_steps: u32,
+    rng: &mut ChaCha8Rng,
+) -> Result<StartAndGoal, JobError> {
+    // A narrow band rejects most uniform starts; 20,000 draws cost milliseconds.
+    for _ in 0..20_000 {
+        let (object, goal) = random_object_view(sim, rng);
+        let start = sim.random_pose(rng);
+        let spec = EpisodeSpec { start, goal: Some(goal), episode_index: 0, max_steps };
+        if sim.reset(&spec).is_ok() && sim.geodesic_to_goal().is_some_and(|d| d <= max_m) {
+            return Ok((start, (object, goal)));
+        }
+    }
+    Err(JobError::Config(format!(
+        "scene {}: no start within rollout_max_start_m {max_m} of a goal after 20000 draws; raise it",
+        sim.scene().name
+    )))
 }
 
 /// A labelled step.

@@ -87,6 +87,72 @@ fn pretraining_data_is_labelled_referential_and_deterministic() {
     }
 }
 
+/// Policy rollouts (DAgger's data step): the shipped policy drives from near starts, and
+/// every state it reaches is labelled with what the expert does there for the episode's goal,
+/// recomputed here from the stored poses. A rollout share without a policy, or a policy
+/// folder that is not there, is refused by name before any episode is written.
+#[test]
+fn policy_rollouts_are_labelled_by_the_expert() {
+    use alldaynav_sim::Simulator;
+    use alldaynav_sim::expert::{ExpertConfig, expert_action};
+    let tmp = tempfile::tempdir().unwrap();
+    let lake = tmp.path().join("lake");
+    let lake = lake.to_str().unwrap();
+    let policy = crate::repo_root().join("data_samples/models/policy-tiny");
+    let cfg = |policy: Option<&str>| {
+        let path = tmp.path().join("rollouts.json");
+        let v = serde_json::json!({
+            "scenes": 1, "episodes_per_scene": 6, "max_steps": 40, "seed": 5,
+            "rollout_share": 0.5, "rollout_policy": policy,
+        });
+        std::fs::write(&path, v.to_string()).unwrap();
+        path.to_str().unwrap().to_string()
+    };
+    for (bad, says) in [(None, "rollout_policy"), (Some("/no/such/policy"), "/no/such/policy")] {
+        let o = alldaynav(&["--lake", lake, "pretrain-data", "--config", &cfg(bad)]);
+        assert!(!o.status.success() && text(&o).contains(says), "{}", text(&o));
+    }
+    let o = alldaynav(&["--lake", lake, "pretrain-data", "--config", &cfg(policy.to_str())]);
+    assert!(o.status.success() && text(&o).contains("policy rollouts"), "{}", text(&o));
+    let rt = tokio::runtime::Runtime::new().unwrap();
+    let (obs, tr, eps) = rt.block_on(async {
+        let l = Lake::open(lake, LakeOptions::default()).await.unwrap();
+        let s = Scan::default();
+        let obs: Vec<ObservationRow> = l.read(None, &s).await.unwrap();
+        let tr: Vec<TransitionRow> = l.read(None, &s).await.unwrap();
+        let eps: Vec<EpisodeRow> = l.read(None, &s).await.unwrap();
+        (obs, tr, eps)
+    });
+    let rollouts: Vec<&EpisodeRow> =
+        eps.iter().filter(|e| e.goal_source == "policy_rollout").collect();
+    assert!(!rollouts.is_empty() && rollouts.len() < eps.len(), "{eps:?}");
+    let sim = Simulator::new(
+        alldaynav_sim::generate::training_scene(2000),
+        alldaynav_sim::SimConfig::default(),
+    )
+    .unwrap();
+    let pose = |id: &str| {
+        let o = obs.iter().find(|o| o.obs_id == id).unwrap();
+        [o.pose_x.unwrap(), o.pose_y.unwrap(), o.pose_yaw.unwrap()]
+    };
+    let expert = ExpertConfig { face_within_deg: Some(30.0), ..Default::default() };
+    let mut labelled = 0;
+    for e in &rollouts {
+        let steps: Vec<&TransitionRow> =
+            tr.iter().filter(|t| t.episode_id == e.episode_id).collect();
+        assert!(!steps.is_empty());
+        for t in steps {
+            let goal = pose(&t.goal_id);
+            let field = sim.grid().distance_field([goal[0], goal[1]]);
+            let want = expert_action(sim.grid(), &field, pose(&t.obs_id), goal, &expert).unwrap();
+            assert_eq!(t.action.0, want.flat(), "{}", t.transition_id);
+            assert_eq!((t.stop, t.policy_version), (want.stop, -1));
+            labelled += 1;
+        }
+    }
+    assert!(labelled >= rollouts.len(), "{labelled} labelled rollout steps");
+}
+
 fn alldaynav(args: &[&str]) -> std::process::Output {
     std::process::Command::new(env!("CARGO_BIN_EXE_alldaynav")).args(args).output().unwrap()
 }

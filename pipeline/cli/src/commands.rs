@@ -417,11 +417,12 @@ pub async fn run(cli: Cli) -> Result<()> {
             let s =
                 alldaynav_jobs::pretrain_data::PretrainDataJob { config: cfg }.run(&lake).await?;
             println!(
-                "{} runs: {} expert episodes, {} random walks ({} goal switches), {} frames, {} labelled transitions in {:.0} s; lake tagged `{}`",
+                "{} runs: {} expert episodes, {} random walks ({} goal switches), {} policy rollouts, {} frames, {} labelled transitions in {:.0} s; lake tagged `{}`",
                 s.runs,
                 s.expert_episodes,
                 s.random_walks,
                 s.goal_switches,
+                s.policy_rollouts,
                 s.frames,
                 s.transitions,
                 t.elapsed().as_secs_f64(),
