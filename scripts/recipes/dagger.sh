@@ -1,0 +1,69 @@
+#!/usr/bin/env bash
+# The detached-stop-head and DAgger recipe of 2026-12-18 (BENCHMARKS.md, "A stop head of its
+# own, and the policy's own states"), end to end on a fresh lake: pursuit-expert data,
+# 1,500 pretraining steps of independent samples with hindsight goals, two rounds of policy
+# rollouts labelled by the expert, 500 fine-tuning steps on them, and the near-start
+# evaluation on S1-S5 with the blind baselines. About 1.5 h on 2 cores here; not part of the
+# tests. Each step is an ordinary CLI call, so any of them can be rerun alone.
+#
+#   bash scripts/recipes/dagger.sh [LAKE] [OUT]
+#
+# QUICK=1 runs the same steps at toy sizes (a minute or two), to check the script itself.
+set -euo pipefail
+cd "$(dirname "$0")/../.."
+LAKE=${1:-out/dagger/lake}
+OUT=${2:-out/dagger}
+mkdir -p "$OUT"
+if [ "${QUICK:-0}" = 1 ]; then
+  SIZE='"scenes": 1, "episodes_per_scene": 4'; ROLL='"scenes": 1, "episodes_per_scene": 2, "max_steps": 20'
+  PRE=4; MID=2; FT=2; EVAL_EPISODES=1
+else
+  SIZE='"scenes": 16, "episodes_per_scene": 40'; ROLL='"scenes": 16, "episodes_per_scene": 10, "max_steps": 100'
+  PRE=1500; MID=500; FT=500; EVAL_EPISODES=20
+fi
+ckpt() { printf '%s-s%06d' "$1" "$2"; }
+export CARGO_TARGET_DIR=${CARGO_TARGET_DIR:-$HOME/.cache/alldaynav/target}
+cargo build --profile tuned -p alldaynav
+BIN=$CARGO_TARGET_DIR/tuned/alldaynav
+run() { "$BIN" --lake "$LAKE" "$@"; }
+
+# The policy as the rollouts and the evaluation run it: no history (it trained on none).
+POLICY='{"early_fusion": true, "history_window": 0, "stop_head": "detached"}'
+policy_dir() { # checkpoint id -> folder
+  mkdir -p "$OUT/pol-$1"
+  cp "$LAKE/checkpoints/$1.safetensors" "$OUT/pol-$1/model.safetensors"
+  echo "$POLICY" > "$OUT/pol-$1/config.json"
+}
+# Independent samples over the whole snapshot (one group holds every episode), no history,
+# hindsight goals 3-12 steps ahead, no augmentation.
+COMMON='"episodes_per_group": 100000, "steps_per_group": 100000, "segments": 64,
+ "segment_len": 1, "train_history": 0, "warmup_steps": 50, "hindsight_share": 1.0,
+ "hindsight_min_steps": 3, "hindsight_max_steps": 12, "approach_share": 0.0,
+ "augment": {"probability": 0.0}, "policy": {"early_fusion": true, "stop_head": "detached"}'
+
+echo "{\"expert_lookahead_m\": 0.8, $SIZE}" > "$OUT/data.json"
+run pretrain-data --config "$OUT/data.json"
+
+echo "{\"run_id\": \"stop-det\", \"steps\": $PRE, \"walk_share\": 0.0, \"checkpoint_every\": $MID, $COMMON}" \
+  > "$OUT/stop-det.json"
+run pretrain --config "$OUT/stop-det.json" --threads 2
+
+# Two rounds of rollouts, by the policy after 500 and after 1,500 steps.
+for round in "dagger $(ckpt stop-det $MID) 11" "dagger2 $(ckpt stop-det $PRE) 12"; do
+  read -r prefix from seed <<< "$round"
+  policy_dir "$from"
+  cat > "$OUT/$prefix.json" <<EOF
+{"expert_lookahead_m": 0.8, "prefix": "$prefix", "seed": $seed, $ROLL, "rollout_share": 1.0,
+ "rollout_policy": "$OUT/pol-$from", "rollout_max_start_m": 3.0}
+EOF
+  run pretrain-data --config "$OUT/$prefix.json"
+done
+
+echo "{\"run_id\": \"dag-b\", \"from\": \"dagger2\", \"init_from\": \"$(ckpt stop-det $PRE)\",
+ \"steps\": $FT, \"lr\": 5e-4, \"walk_share\": 0.6, \"checkpoint_every\": $FT, $COMMON}" \
+  > "$OUT/dag-b.json"
+run pretrain --config "$OUT/dag-b.json" --threads 2
+policy_dir "$(ckpt dag-b $FT)"
+
+run eval policy --checkpoint "$OUT/pol-$(ckpt dag-b $FT)" --episodes $EVAL_EPISODES --workers 2 --no-lake \
+  --max-start-distance 3 --baselines true --out "$OUT/eval-dag-b"
