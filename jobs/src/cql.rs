@@ -42,7 +42,7 @@ use image::RgbImage;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
-use tracing::info;
+use tracing::{info, warn};
 
 use crate::JobError;
 use crate::checkpoints::checkpoint_policy_config;
@@ -66,8 +66,8 @@ pub struct CqlConfig {
     pub steps: u64,
     /// Transitions per batch.
     pub batch: usize,
-    /// History frames before the current one that the policy attends to (at most its
-    /// window; fewer than the 64 it can take, to keep a step affordable on 2 cores).
+    /// History frames before the current one that the policy attends to (fewer than the 64
+    /// it can take, to keep a step affordable on 2 cores; capped at the policy's window).
     pub history: usize,
     pub gamma: f64,
     /// Weight of the conservative term (the paper's 5.0).
@@ -317,11 +317,13 @@ impl CqlJob {
         // The policy, from the pretrained weights; the critic and its target from the seed.
         let (policy_vars, policy) = self.load_policy(lake).await?;
         if cfg.history > policy.config().history_window {
-            return Err(JobError::Config(format!(
-                "cql: history {} is more than the policy's window {}",
-                cfg.history,
-                policy.config().history_window
-            )));
+            // A policy trained without history (window 0, the shipped one since 2026-12-18)
+            // gets none; the batches hold what the policy can attend to.
+            warn!(
+                history = cfg.history,
+                window = policy.config().history_window,
+                "cql: the policy's history window is shorter than `history`; batches carry its window"
+            );
         }
         let d = policy.config().d_model;
         let critic_vars = VarMap::new();
@@ -693,7 +695,7 @@ impl CqlJob {
         let mut samples = Vec::with_capacity(picks.len());
         // (slot, age) of the history frames before `step` that the episode has.
         let hist = |e: usize, step: i64, slots: &mut FrameSlots| {
-            let from = (step - cfg.history as i64).max(0);
+            let from = (step - cfg.history.min(pc.history_window) as i64).max(0);
             (from..step)
                 .filter(|s| data[e].frames.contains_key(s))
                 .map(|s| (slots.slot((e, s)), (step - s) as usize))
