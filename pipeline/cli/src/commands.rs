@@ -233,6 +233,10 @@ pub enum BenchCommand {
         /// checkpoint's layout).
         #[arg(long, default_value_t = true, action = clap::ArgAction::Set)]
         goal_correlation: bool,
+        /// Time this policy folder (its config and weights, e.g. the shipped
+        /// data_samples/models/policy-tiny) instead of random weights of the tiny default.
+        #[arg(long)]
+        policy: Option<PathBuf>,
     },
     /// Image-text embedder throughput (images/s through the image tower; texts/s).
     ///
@@ -388,8 +392,8 @@ pub async fn run(cli: Cli) -> Result<()> {
         Command::Bench(BenchCommand::TrainStep { net, batch, threads, steps, rounds }) => {
             crate::bench_train::run(&net, batch, threads, steps, rounds)
         }
-        Command::Bench(BenchCommand::PolicyStep { threads, steps, goal_correlation }) => {
-            crate::models_cmd::bench_policy(threads, steps, goal_correlation)
+        Command::Bench(BenchCommand::PolicyStep { threads, steps, goal_correlation, policy }) => {
+            crate::models_cmd::bench_policy(threads, steps, goal_correlation, policy.as_deref())
         }
         Command::Bench(BenchCommand::Embedder { embedder, batch, threads, rounds }) => {
             crate::models_cmd::bench(&embedder, batch, threads, rounds)

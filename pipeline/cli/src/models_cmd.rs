@@ -422,18 +422,38 @@ pub async fn eval(cmd: EvalCommand, uri: &str) -> Result<()> {
     }
 }
 
-/// `alldaynav bench policy-step`: the tiny policy's control step with a full history window.
-pub fn bench_policy(threads: usize, steps: usize, goal_correlation: bool) -> Result<()> {
+/// `alldaynav bench policy-step`: the tiny policy's control step with a full history window
+/// (random weights of the tiny default, or a policy folder as it loads).
+pub fn bench_policy(
+    threads: usize,
+    steps: usize,
+    goal_correlation: bool,
+    folder: Option<&std::path::Path>,
+) -> Result<()> {
     use alldaynav_models::policy::{
-        PolicyConfig, PolicySession, frozen_policy, image_tensor, random_policy,
+        PolicyConfig, PolicySession, frozen_policy, image_tensor, load_policy_dir, random_policy,
     };
     if crate::bench_train::reexec_with_threads(threads)? {
         return Ok(());
     }
-    let cfg = PolicyConfig { goal_correlation, ..PolicyConfig::default() };
-    let (vm, _) = random_policy(&cfg, 1, &Device::Cpu)?;
-    // As a loaded checkpoint runs: plain weights, no step recording a backward graph.
-    let policy = frozen_policy(&cfg, &vm, &Device::Cpu)?;
+    let (policy, params, what) = match folder {
+        Some(dir) => {
+            let policy = load_policy_dir(dir, &Device::Cpu)?;
+            let weights =
+                candle_core::safetensors::load(dir.join("model.safetensors"), &Device::Cpu)?;
+            let params: usize = weights.values().map(|t| t.elem_count()).sum();
+            (policy, params, format!("policy {}", dir.display()))
+        }
+        None => {
+            let cfg = PolicyConfig { goal_correlation, ..PolicyConfig::default() };
+            let (vm, _) = random_policy(&cfg, 1, &Device::Cpu)?;
+            let params: usize = vm.all_vars().iter().map(|v| v.elem_count()).sum();
+            // As a loaded checkpoint runs: plain weights, no step recording a backward graph.
+            let policy = frozen_policy(&cfg, &vm, &Device::Cpu)?;
+            (policy, params, format!("tiny policy, goal correlation {goal_correlation}"))
+        }
+    };
+    let cfg = policy.config().clone();
     let sim = alldaynav_sim::Simulator::new(
         alldaynav_sim::scenes::load("S1")?,
         alldaynav_sim::SimConfig::default(),
@@ -458,10 +478,9 @@ pub fn bench_policy(threads: usize, steps: usize, goal_correlation: bool) -> Res
     }
     times.sort_by(f64::total_cmp);
     let (p50, p99) = (times[times.len() / 2], times[(times.len() * 99 / 100).min(times.len() - 1)]);
-    let params: usize = vm.all_vars().iter().map(|v| v.elem_count()).sum();
     println!(
-        "tiny policy ({params} parameters, goal correlation {goal_correlation}), {threads} \
-         thread(s), history {} frames ({} tokens): p50 {p50:.2} ms/step ({:.0} Hz), p99 {p99:.2} ms",
+        "{what} ({params} parameters), {threads} thread(s), history {} frames ({} tokens): \
+         p50 {p50:.2} ms/step ({:.0} Hz), p99 {p99:.2} ms",
         session.history_len(),
         2 * cfg.tokens_per_frame() + 4 * session.history_len() + 1,
         1e3 / p50
