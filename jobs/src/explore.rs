@@ -31,7 +31,7 @@ use alldaynav_models::ImageTextEmbedder;
 use alldaynav_models::policy::{PolicySession, VlaPolicy, image_tensor};
 use alldaynav_models::vlm::Vlm;
 use alldaynav_schemas::{EpisodeRow, ObservationRow, RunRow, TransitionRow};
-use alldaynav_sim::env::{Action, Environment, EpisodeSpec, GroundTruth, MAX_STEPS, WAYPOINTS};
+use alldaynav_sim::env::{Environment, EpisodeSpec, GroundTruth, MAX_STEPS};
 use alldaynav_sim::expert::ExpertConfig;
 use alldaynav_sim::{SimConfig, Simulator};
 use arrow_array::cast::AsArray;
@@ -576,15 +576,7 @@ impl PolicyWalk<'_> {
         let mut transitions = Vec::new();
         loop {
             let d = session.step(&image_tensor(&obs.frame.to_image(), p.config(), dev)?)?;
-            let action = if d.stop {
-                Action::stop()
-            } else {
-                let mut w = [[0f32; 3]; WAYPOINTS];
-                for (k, q) in d.waypoints.iter().take(WAYPOINTS).enumerate() {
-                    w[k] = *q;
-                }
-                Action { waypoints: w, stop: false }
-            };
+            let action = crate::sim_episodes::decision_action(&d);
             let out = env.step(&action)?;
             if out.ended_without_outcome {
                 return Ok((frames, transitions));

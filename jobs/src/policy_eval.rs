@@ -323,16 +323,7 @@ impl PolicyEvalJob<'_> {
                 (Some(s), Method::Policy { policy, .. }) => {
                     let frame =
                         image_tensor(&obs.frame.to_image(), policy.config(), policy.device())?;
-                    let d = s.step(&frame)?;
-                    if d.stop {
-                        Action::stop()
-                    } else {
-                        let mut w = [[0f32; 3]; WAYPOINTS];
-                        for (k, p) in d.waypoints.iter().take(WAYPOINTS).enumerate() {
-                            w[k] = *p;
-                        }
-                        Action { waypoints: w, stop: false }
-                    }
+                    crate::sim_episodes::decision_action(&s.step(&frame)?)
                 }
                 _ if rng.random::<f32>() < cfg.blind_stop_rate => Action::stop(),
                 (_, Method::Random) => {

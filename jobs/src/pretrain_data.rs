@@ -31,14 +31,13 @@ use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 use tracing::info;
 
-use alldaynav_models::policy::{
-    PolicyDecision, PolicySession, VlaPolicy, image_tensor, load_policy_dir,
-};
+use alldaynav_models::policy::{PolicySession, VlaPolicy, image_tensor, load_policy_dir};
 use candle_core::Device;
 
 use crate::JobError;
 use crate::sim_episodes::{
-    EpisodeGoal, EpisodeStart, episode_row, frame_row, random_object_view, sim_run_row,
+    EpisodeGoal, EpisodeStart, decision_action, episode_row, frame_row, random_object_view,
+    sim_run_row,
 };
 
 /// Every setting of the pretraining data.
@@ -262,7 +261,7 @@ impl PretrainDataJob {
                         (Driver::Policy, Some(s), Some(p)) => {
                             let frame =
                                 image_tensor(&obs.frame.to_image(), p.config(), p.device())?;
-                            policy_action(&s.step(&frame)?)
+                            decision_action(&s.step(&frame)?)
                         }
                         (Driver::Expert, ..) => label,
                         _ => motion,
@@ -348,18 +347,6 @@ impl PretrainDataJob {
             (_, false) => Ok(None),
         }
     }
-}
-
-/// The policy's decision as the simulator's action.
-fn policy_action(d: &PolicyDecision) -> Action {
-    if d.stop {
-        return Action::stop();
-    }
-    let mut waypoints = [[0f32; 3]; WAYPOINTS];
-    for (w, p) in waypoints.iter_mut().zip(&d.waypoints) {
-        *w = *p;
-    }
-    Action { waypoints, stop: false }
 }
 
 /// A start pose, and the goal: the object's index and its viewpoint.

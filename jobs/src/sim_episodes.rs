@@ -342,3 +342,16 @@ pub(crate) fn random_object_view(sim: &Simulator, rng: &mut impl rand::Rng) -> (
         }
     }
 }
+
+/// A policy's decision as the simulator's action: stop, or its first `WAYPOINTS` waypoints
+/// (the explorer, the evaluation and the rollouts of the pretraining data alike).
+pub(crate) fn decision_action(d: &alldaynav_models::policy::PolicyDecision) -> Action {
+    if d.stop {
+        return Action::stop();
+    }
+    let mut waypoints = [[0f32; 3]; alldaynav_sim::env::WAYPOINTS];
+    for (w, p) in waypoints.iter_mut().zip(&d.waypoints) {
+        *w = *p;
+    }
+    Action { waypoints, stop: false }
+}
