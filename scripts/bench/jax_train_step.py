@@ -89,8 +89,12 @@ def policy_step():
     """The tiny policy's pretraining step: returns (step, state, batch)."""
     cfg = {"image_width": 128, "image_height": 96, "grid": 8, "semantic_dim": 96,
            "structural_dim": 32, "d_model": 64, "layers": 2, "heads": 4, "mlp_ratio": 2,
-           "decay_lambda": 0.05, "head_hidden": 128, "head_layers": 4, "waypoints": 8}
+           "decay_lambda": 0.05, "head_hidden": 128, "head_layers": 4, "waypoints": 8,
+           "early_fusion": False, "stop_head": "shared"}
     cfg.update(json.loads(args.policy_config))
+    if cfg.get("goal_correlation") or cfg.get("head_reads_current"):
+        sys.exit("the JAX peer has no goal_correlation or head_reads_current")
+    fusion, stop_head = cfg["early_fusion"], cfg["stop_head"]
     g, d, heads = cfg["grid"], cfg["d_model"], cfg["heads"]
     ph, pw = cfg["image_height"] // g, cfg["image_width"] // g
     patch = 3 * ph * pw
@@ -112,7 +116,11 @@ def policy_step():
         key, ke = jax.random.split(key)
         return 0.02 * jax.random.normal(ke, (n, d))
 
+    def conv(i, o):  # stored as ours: [out, in * 9], uniform in 1/sqrt(fan-in) like `linear`
+        return linear(9 * i, o)
+
     hh = cfg["head_hidden"]
+    channels = [6, 32, 64, 128, 128]
     p = {
         "sem": [linear(patch, sd), linear(sd, sd)],
         "st": [linear(2 * patch, st), linear(st, st)],
@@ -123,8 +131,15 @@ def policy_step():
                    for _ in range(cfg["layers"])],
         "final_ln": ln(),
         "head": [linear(d, hh)] + [linear(hh, hh) for _ in range(max(cfg["head_layers"], 2) - 2)]
-                + [linear(hh, 3 * k + 1)],
+                + [linear(hh, 3 * k + (1 if stop_head == "shared" else 0))],
     }
+    if fusion:
+        p["fusion"] = {"conv": [conv(channels[i], channels[i + 1]) for i in range(4)],
+                       "out": linear(128, d)}
+        p["head_fused"] = linear(d, hh)
+    if stop_head != "shared":
+        stop_in = 2 * d if fusion else d
+        p["stop"] = [linear(stop_in, hh), linear(hh, hh), linear(hh, 1)]
 
     def lin(l, x):
         return x @ l["w"].T + l["b"]
@@ -149,6 +164,18 @@ def policy_step():
         stc = lin(p["st"][1], gelu(lin(p["st"][0], patchify(jnp.concatenate([gx, gy], 1)))))
         z = jnp.concatenate([sem, stc], -1)
         return layer_norm(p["proj_ln"], lin(p["proj"][1], gelu(lin(p["proj"][0], z))))
+
+    def fuse(p, goal, current):  # ours' FusionEncoder: [B, 3, H, W] x 2 -> [B, d]
+        x = jnp.concatenate([current, goal], 1)
+        b, c, h, w = x.shape
+        x = x.reshape(b, c, h // 2, 2, w // 2, 2).mean((3, 5)) - 0.5
+        for l in p["fusion"]["conv"]:
+            o = l["w"].shape[0]
+            kern = l["w"].reshape(o, -1, 3, 3)
+            x = jax.lax.conv_general_dilated(x, kern, (2, 2), ((1, 1), (1, 1)),
+                                             dimension_numbers=("NCHW", "OIHW", "NCHW"))
+            x = gelu(x + l["b"][None, :, None, None])
+        return lin(p["fusion"]["out"], x.mean((2, 3)))
 
     def pool(t):  # [B, 64, d] -> [B, 4, d]
         b = t.shape[0]
@@ -179,29 +206,45 @@ def policy_step():
                 hidx.extend(fi * 4 + q for q in range(4))
                 hbias.extend([float(jnp.exp(-cfg["decay_lambda"] * (T + j - f)))] * 4)
     hidx = jnp.array(hidx, dtype=jnp.int32)
-    bias = jnp.concatenate([jnp.ones((B, 2 * g * g)), jnp.array(hbias).reshape(B, 4 * T),
+    bias = jnp.concatenate([jnp.ones((B, 2 * g * g)),
+                            jnp.array(hbias, dtype=jnp.float32).reshape(B, 4 * T),
                             jnp.ones((B, 1))], 1)
     cur_idx = jnp.arange(B)
     goal_idx = jnp.repeat(jnp.arange(S), L)
 
     def loss_fn(p, current, history_only, goals, target, stop):
         cur = encode(p, current)
-        hist = jax.lax.stop_gradient(encode(p, history_only))
-        pooled = jnp.concatenate([pool(cur), pool(hist)], 0).reshape(-1, d)
-        h = pooled[hidx].reshape(B, 4 * T, d) + p["token_type"][2] + jnp.tile(p["quadrant"], (T, 1))
-        gl = encode(p, goals)[goal_idx] + p["token_type"][0] + p["position"]
-        c = cur[cur_idx] + p["token_type"][1] + p["position"]
+        parts = [encode(p, goals)[goal_idx] + p["token_type"][0] + p["position"],
+                 cur[cur_idx] + p["token_type"][1] + p["position"]]
+        if T > 0:
+            hist = jax.lax.stop_gradient(encode(p, history_only))
+            pooled = jnp.concatenate([pool(cur), pool(hist)], 0).reshape(-1, d)
+            parts.append(pooled[hidx].reshape(B, 4 * T, d) + p["token_type"][2]
+                         + jnp.tile(p["quadrant"], (T, 1)))
         r = jnp.broadcast_to(p["readout"] + p["token_type"][3], (B, 1, d))
-        x = jnp.concatenate([gl, c, h, r], 1)
+        if fusion:
+            f = fuse(p, goals[goal_idx], current[cur_idx])
+            r = r + f[:, None, :]
+        x = jnp.concatenate(parts + [r], 1)
         for i, l in enumerate(p["blocks"]):
             x = block(l, x, bias, i + 1 == len(p["blocks"]))
         z = layer_norm(p["final_ln"], x[:, -1])
-        hd_ = gelu(lin(p["head"][0], z))
+        pre = lin(p["head"][0], z)
+        if fusion:
+            pre = pre + lin(p["head_fused"], f)
+        hd_ = gelu(pre)
         for l in p["head"][1:-1]:
             hd_ = hd_ + gelu(lin(l, hd_))
         out = lin(p["head"][-1], hd_)
         mse = jnp.mean((jnp.tanh(out[:, :3 * k]).reshape(B, k, 3) - target) ** 2)
-        zl = out[:, 3 * k]
+        if stop_head == "shared":
+            zl = out[:, 3 * k]
+        else:
+            sx = jnp.concatenate([z, f], -1) if fusion else z
+            if stop_head == "detached":  # the stop loss trains the stop MLP alone
+                sx = jax.lax.stop_gradient(sx)
+            sh = gelu(lin(p["stop"][1], gelu(lin(p["stop"][0], sx))))
+            zl = lin(p["stop"][2], sh)[:, 0]
         bce = jnp.mean(args.stop_pos_weight * stop * jax.nn.softplus(-zl)
                        + (1.0 - stop) * jax.nn.softplus(zl))
         return mse + args.stop_weight * bce
@@ -219,7 +262,7 @@ def policy_step():
     ks = jax.random.split(key, 4)
     shape = (cfg["image_height"], cfg["image_width"])
     batch = (jax.random.uniform(ks[0], (B, 3) + shape),
-             jax.random.uniform(ks[1], (S * T, 3) + shape),
+             jax.random.uniform(ks[1], (max(S * T, 1), 3) + shape),
              jax.random.uniform(ks[2], (S, 3) + shape),
              jax.random.uniform(ks[3], (B, k, 3), minval=-1.0, maxval=1.0),
              jnp.array([1.0 if (j + 1 == L and s_ % 2 == 0) else 0.0

@@ -4,6 +4,7 @@
 #![allow(clippy::print_stdout)] // a benchmark prints its figures
 
 use std::io::{BufRead, BufReader, Write};
+use std::path::Path;
 use std::process::{Command, Stdio};
 use std::time::Instant;
 
@@ -108,16 +109,37 @@ impl Peer {
 /// Runs the benchmark of `net` (`critic` or `policy`). With `threads` different from
 /// `RAYON_NUM_THREADS`, re-runs itself with that variable set, since candle reads it once per
 /// process. `batch` and `steps` default per net (critic: 256 and 200; policy: pretraining's
-/// 8 segments x 8 steps and 4).
+/// 8 segments x 8 steps and 4). `pretrain_config` (policy only) is the pretraining config to
+/// time instead of the default's.
 pub fn run(
     net: &str,
     batch: Option<usize>,
     threads: usize,
     steps: Option<usize>,
     rounds: usize,
+    pretrain_config: Option<&Path>,
 ) -> Result<()> {
     if !matches!(net, "critic" | "policy") {
         bail!("--net {net}: the nets are `critic` and `policy`");
+    }
+    if net == "critic" && pretrain_config.is_some() {
+        bail!("--pretrain-config is for `--net policy`; the critic's step has no such config");
+    }
+    // Read before the re-run, so a bad file is named once. Without a file, the default's step
+    // without the goal-correlation readout (the JAX peer has none; the net of the first rows).
+    let cfg = match pretrain_config {
+        Some(path) => read_pretrain_config(path)?,
+        None => {
+            let mut cfg = PretrainConfig::default();
+            cfg.policy.goal_correlation = false;
+            cfg
+        }
+    };
+    if cfg.policy.goal_correlation || cfg.policy.head_reads_current {
+        bail!(
+            "the JAX peer has no goal-correlation readout or head skip layer: time a config \
+             with `goal_correlation` and `head_reads_current` off"
+        );
     }
     if reexec_with_threads(threads)? {
         return Ok(());
@@ -126,8 +148,28 @@ pub fn run(
     alldaynav_jobs::allocator::keep_freed_memory();
     match net {
         "critic" => run_critic(batch.unwrap_or(256), threads, steps.unwrap_or(200), rounds),
-        _ => run_policy(batch, threads, steps.unwrap_or(4), rounds),
+        _ => run_policy(&cfg, batch, threads, steps.unwrap_or(4), rounds),
     }
+}
+
+/// A pretraining config from `path`: a `pretrain --config` file, or a checkpoint's
+/// `training.json` (the resolved config under `config`).
+fn read_pretrain_config(path: &Path) -> Result<PretrainConfig> {
+    let text = std::fs::read_to_string(path)
+        .with_context(|| format!("cannot read the pretraining config {}", path.display()))?;
+    let mut v: serde_json::Value =
+        serde_json::from_str(&text).with_context(|| format!("{} is not JSON", path.display()))?;
+    if v.get("command").is_some() {
+        if let Some(c) = v.get_mut("config") {
+            v = c.take();
+        }
+    }
+    serde_json::from_value(v).with_context(|| {
+        format!(
+            "{} is neither a pretraining config nor a checkpoint's training.json",
+            path.display()
+        )
+    })
 }
 
 fn run_critic(batch: usize, threads: usize, steps: usize, rounds: usize) -> Result<()> {
@@ -205,14 +247,44 @@ fn backbone_flops(pc: &PolicyConfig, keys: usize) -> f64 {
     2.0 * ((pc.layers.saturating_sub(1)) as f64 * full + last + head)
 }
 
+/// Matrix-product FLOPs of one goal and current pair through the early-fusion CNN (its four
+/// 3x3 convolutions of stride 2 on the half-resolution stack, and its output layer), as
+/// (first convolution, the rest): the first one's input needs no gradient.
+fn fusion_flops(pc: &PolicyConfig) -> (f64, f64) {
+    let (mut h, mut w, mut cin) = (pc.image_height / 2, pc.image_width / 2, 6usize);
+    let mut per = Vec::new();
+    for c in alldaynav_models::policy::FUSION_CHANNELS {
+        (h, w) = (h.div_ceil(2), w.div_ceil(2));
+        per.push(2.0 * (h * w * c * cin * 9) as f64);
+        cin = c;
+    }
+    let rest: f64 = per[1..].iter().sum::<f64>() + 2.0 * (cin * pc.d_model) as f64;
+    (per[0], rest)
+}
+
+/// Matrix-product FLOPs of one sample through the stop MLP of its own (none for `shared`).
+fn stop_flops(pc: &PolicyConfig) -> f64 {
+    if pc.stop_head == alldaynav_models::policy::StopHead::Shared {
+        return 0.0;
+    }
+    let input = pc.d_model * if pc.early_fusion { 2 } else { 1 };
+    let h = pc.head_hidden;
+    2.0 * (input * h + h * h + h) as f64
+}
+
 /// The tiny policy's pretraining step, `batch_loss` and AdamW exactly as `alldaynav pretrain`
 /// runs them, on random frames in pretraining's batch layout: `batch / segment_len` segments of
 /// `segment_len` consecutive samples of one episode, each sample seeing the `train_history`
 /// frames before it (the segment's earlier current frames with gradient, the frames before the
 /// segment without). Image decoding and augmentation, which the job does per step, are not
 /// timed; the JAX peer runs the same net, batch layout, loss and optimiser.
-fn run_policy(batch: Option<usize>, threads: usize, steps: usize, rounds: usize) -> Result<()> {
-    let cfg = PretrainConfig::default();
+fn run_policy(
+    cfg: &PretrainConfig,
+    batch: Option<usize>,
+    threads: usize,
+    steps: usize,
+    rounds: usize,
+) -> Result<()> {
     let pc = cfg.policy.clone();
     let (len, hist) = (cfg.segment_len, cfg.train_history);
     let batch = batch.unwrap_or(cfg.segments * len);
@@ -230,7 +302,7 @@ fn run_policy(batch: Option<usize>, threads: usize, steps: usize, rounds: usize)
         Ok(Tensor::from_vec(v, (n, 3, pc.image_height, pc.image_width), &dev)?)
     };
     let current = frames(segments * len, 1)?;
-    let history_only = frames(segments * hist, 2)?;
+    let history_only = (hist > 0).then(|| frames(segments * hist, 2)).transpose()?;
     let goals = frames(segments, 3)?;
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(4);
     let mut samples = Vec::new();
@@ -256,16 +328,20 @@ fn run_policy(batch: Option<usize>, threads: usize, steps: usize, rounds: usize)
         }
     }
     let step = |opt: &mut AdamWState| -> Result<f32> {
-        let l = batch_loss(&policy, &cfg, &current, Some(&history_only), &goals, &samples)?;
+        let l = batch_loss(&policy, cfg, &current, history_only.as_ref(), &goals, &samples)?;
         opt.update(&l.loss.backward()?, cfg.lr)?;
         Ok(l.mse)
     };
     // Trained through: current frames and goals 3x a forward, history-only frames 1x; the
     // backbone and head 3x per sample.
     let keys = 2 * pc.tokens_per_frame() + 4 * hist + 1;
+    // The fusion CNN 3x per sample (its first convolution 2x) and the stop MLP 3x (its
+    // input's gradient, not needed when detached, counted too: it is small).
+    let (fuse_first, fuse_rest) = if pc.early_fusion { fusion_flops(&pc) } else { (0.0, 0.0) };
     let flops = 3.0 * (segments * (len + 1)) as f64 * encode_flops(&pc)
         + (segments * hist) as f64 * encode_flops(&pc)
-        + 3.0 * batch as f64 * backbone_flops(&pc, keys);
+        + 3.0 * batch as f64 * backbone_flops(&pc, keys)
+        + batch as f64 * (2.0 * fuse_first + 3.0 * fuse_rest + 3.0 * stop_flops(&pc));
 
     let mut peer = Peer::start(
         threads,
@@ -303,9 +379,11 @@ fn run_policy(batch: Option<usize>, threads: usize, steps: usize, rounds: usize)
     let (o, j) = (median(t_ours), median(t_jax));
     let gf = |ms: f64| flops / (ms * 1e-3) / 1e9;
     println!(
-        "tiny policy pretraining step: {segments} segments x {len} samples, {hist} history frames each ({keys} tokens), {} frames encoded ({} without gradient), {threads} thread(s), {:.2} GFLOP/step; median of {rounds} rounds of {steps} steps, alternating",
+        "tiny policy pretraining step: {segments} segments x {len} samples, {hist} history frames each ({keys} tokens), {} frames encoded ({} without gradient), early fusion {}, stop head {:?}, {threads} thread(s), {:.2} GFLOP/step; median of {rounds} rounds of {steps} steps, alternating",
         segments * (len + hist + 1),
         segments * hist,
+        pc.early_fusion,
+        pc.stop_head,
         flops / 1e9
     );
     println!("JAX peer: {version}");

@@ -219,6 +219,11 @@ pub enum BenchCommand {
         steps: Option<usize>,
         #[arg(long, default_value_t = 5)]
         rounds: usize,
+        /// For `--net policy`: the pretraining config whose step to time (a `pretrain
+        /// --config` file, or a checkpoint's `training.json`, e.g. the shipped
+        /// data_samples/models/policy-tiny/training.json) instead of the default's.
+        #[arg(long)]
+        pretrain_config: Option<PathBuf>,
     },
     /// The tiny policy's control step with a full history window: one new frame encoded,
     /// the backbone over goal, current and 64 pooled history frames (ms/step and Hz).
@@ -389,8 +394,15 @@ pub async fn run(cli: Cli) -> Result<()> {
         Command::Memory(cmd) => crate::models_cmd::memory(cmd, &open(&uri).await?).await,
         Command::Ingest(args) => crate::ingest_cmd::ingest(args, &uri).await,
         Command::Export(cmd) => crate::ingest_cmd::export(cmd, &uri).await,
-        Command::Bench(BenchCommand::TrainStep { net, batch, threads, steps, rounds }) => {
-            crate::bench_train::run(&net, batch, threads, steps, rounds)
+        Command::Bench(BenchCommand::TrainStep {
+            net,
+            batch,
+            threads,
+            steps,
+            rounds,
+            pretrain_config,
+        }) => {
+            crate::bench_train::run(&net, batch, threads, steps, rounds, pretrain_config.as_deref())
         }
         Command::Bench(BenchCommand::PolicyStep { threads, steps, goal_correlation, policy }) => {
             crate::models_cmd::bench_policy(threads, steps, goal_correlation, policy.as_deref())

@@ -335,7 +335,7 @@ struct FusionEncoder {
 }
 
 /// Channels of the fusion encoder's four convolutions.
-const FUSION_CHANNELS: [usize; 4] = [32, 64, 128, 128];
+pub const FUSION_CHANNELS: [usize; 4] = [32, 64, 128, 128];
 
 impl FusionEncoder {
     fn new(cfg: &PolicyConfig, vb: VarBuilder<'_>) -> Result<Self> {
@@ -354,13 +354,13 @@ impl FusionEncoder {
 
     /// `goal`, `current` frames [B, 3, H, W] in [0, 1] to [B, d].
     fn forward(&self, goal: &Tensor, current: &Tensor) -> Result<Tensor> {
-        let mut x = (Tensor::cat(&[current, goal], 1)?.avg_pool2d(2)? - 0.5)?;
+        // Channels last from here: each layer is then one patch matrix times its kernels.
+        let x = (Tensor::cat(&[current, goal], 1)?.avg_pool2d(2)? - 0.5)?;
+        let mut x = x.permute((0, 2, 3, 1))?;
         for (w, b) in &self.convs {
-            let (cout, fan_in) = w.dims2()?;
-            let k = w.reshape((cout, fan_in / 9, 3, 3))?;
-            x = gelu(&x.conv2d(&k, 1, 2, 1, 1)?.broadcast_add(&b.reshape((1, cout, 1, 1))?)?)?;
+            x = gelu(&crate::trainable::conv2d_channels_last(&x, w, b, 3, 2, 1)?)?;
         }
-        self.out.forward(&x.mean(3)?.mean(2)?)
+        self.out.forward(&x.mean(2)?.mean(1)?)
     }
 }
 
@@ -1587,5 +1587,75 @@ pub(crate) mod tests {
             let mut s = PolicySession::new(&p, &frame(1)).unwrap();
             assert!(s.step(&frame(2)).unwrap().stop, "{kind:?}");
         }
+    }
+}
+
+#[cfg(test)]
+mod profile {
+    use super::*;
+
+    /// Where the shipped recipe's train step goes (64 samples, no history, early fusion, a
+    /// detached stop head): the encoders, the fusion CNN and the backbone with the heads, each
+    /// forward and backward, one thread. A profiling aid, not a test:
+    /// `RAYON_NUM_THREADS=1 cargo test --profile tuned -p alldaynav-models profile_train_step
+    /// -- --ignored --nocapture`.
+    #[test]
+    #[ignore]
+    fn profile_train_step() {
+        let cfg = PolicyConfig {
+            goal_correlation: false,
+            early_fusion: true,
+            stop_head: StopHead::Detached,
+            ..PolicyConfig::default()
+        };
+        let dev = Device::Cpu;
+        let (vm, p) = random_policy(&cfg, 3, &dev).unwrap();
+        let frames = |seed: u64| {
+            Tensor::rand(0f32, 1.0, (64, 3, 96, 128), &dev)
+                .unwrap()
+                .affine(1.0, 0.0 * seed as f64)
+                .unwrap()
+        };
+        let (cur, goal) = (frames(1), frames(2));
+        let time = |name: &str, f: &dyn Fn() -> Tensor| {
+            let mut best = (f64::MAX, f64::MAX);
+            for _ in 0..4 {
+                let t0 = std::time::Instant::now();
+                let loss = f();
+                let t1 = std::time::Instant::now();
+                let g = loss.backward().unwrap();
+                let t2 = std::time::Instant::now();
+                std::hint::black_box(g.get(&vm.all_vars()[0]).is_some());
+                drop(g);
+                best.0 = best.0.min((t1 - t0).as_secs_f64() * 1e3);
+                best.1 = best.1.min((t2 - t1).as_secs_f64() * 1e3);
+            }
+            eprintln!("{name:<28} forward {:>7.1} ms  backward {:>7.1} ms", best.0, best.1);
+        };
+        time("encode current + goal", &|| {
+            let a = p.encode_frames(&cur).unwrap();
+            let b = p.encode_frames(&goal).unwrap();
+            (a.sqr().unwrap().sum_all().unwrap() + b.sqr().unwrap().sum_all().unwrap()).unwrap()
+        });
+        time("fusion CNN", &|| {
+            p.fuse(&goal, &cur).unwrap().unwrap().sqr().unwrap().sum_all().unwrap()
+        });
+        let (ge, ce) =
+            (p.encode_frames(&goal).unwrap().detach(), p.encode_frames(&cur).unwrap().detach());
+        let fused = p.fuse(&goal, &cur).unwrap().unwrap().detach();
+        time("backbone + heads", &|| {
+            let out = p.forward_batch(&ge, &ce, None, Some(&fused)).unwrap();
+            (out.waypoints.sqr().unwrap().sum_all().unwrap()
+                + out.stop_logit.sqr().unwrap().sum_all().unwrap())
+            .unwrap()
+        });
+        time("everything", &|| {
+            let (g, c) = (p.encode_frames(&goal).unwrap(), p.encode_frames(&cur).unwrap());
+            let f = p.fuse(&goal, &cur).unwrap();
+            let out = p.forward_batch(&g, &c, None, f.as_ref()).unwrap();
+            (out.waypoints.sqr().unwrap().sum_all().unwrap()
+                + out.stop_logit.sqr().unwrap().sum_all().unwrap())
+            .unwrap()
+        });
     }
 }

@@ -13,7 +13,7 @@
 //! on other devices they fall back to candle's composed ops.
 
 use candle_core::{
-    CpuStorage, CustomOp1, CustomOp2, D, DType, Layout, Module, Result, Shape, Tensor,
+    CpuStorage, CustomOp1, CustomOp2, CustomOp3, D, DType, Layout, Module, Result, Shape, Tensor,
 };
 use candle_nn::{Init, VarBuilder};
 use rayon::prelude::*;
@@ -185,14 +185,13 @@ impl Module for Linear {
         let x2 = x.reshape((x.elem_count() / in_dim.max(1), in_dim))?;
         let fused =
             x.device().is_cpu() && x.dtype() == DType::F32 && self.weight.dtype() == DType::F32;
-        let y = if fused {
-            x2.contiguous()?.apply_op2(&self.weight, Product { ta: false, tb: true })?
-        } else {
-            x2.matmul(&self.weight.t()?)?
-        };
-        let y = match &self.bias {
-            Some(b) => y.broadcast_add(b)?,
-            None => y,
+        let y = match (&self.bias, fused) {
+            (Some(b), true) => x2.contiguous()?.apply_op3(&self.weight, b, BiasedProduct)?,
+            (None, true) => {
+                x2.contiguous()?.apply_op2(&self.weight, Product { ta: false, tb: true })?
+            }
+            (Some(b), false) => x2.matmul(&self.weight.t()?)?.broadcast_add(b)?,
+            (None, false) => x2.matmul(&self.weight.t()?)?,
         };
         let mut out = lead.to_vec();
         out.push(self.weight.dim(0)?);
@@ -260,10 +259,110 @@ impl CustomOp2 for Product {
             candle_core::bail!("blas-product: only x W^T has a backward")
         }
         let grad = grad.contiguous()?;
-        // y = x W^T: dx = g W, dW = g^T x.
-        let dx = grad.apply_op2_no_bwd(&b.contiguous()?, &Product { ta: false, tb: false })?;
-        let dw = grad.apply_op2_no_bwd(&a.contiguous()?, &Product { ta: true, tb: false })?;
-        Ok((Some(dx), Some(dw)))
+        // y = x W^T: dx = g W, dW = g^T x; neither for an operand no gradient reaches (the
+        // fusion CNN's first patch matrix is made of frames).
+        let dx = a
+            .track_op()
+            .then(|| grad.apply_op2_no_bwd(&b.contiguous()?, &Product { ta: false, tb: false }))
+            .transpose()?;
+        let dw = b
+            .track_op()
+            .then(|| grad.apply_op2_no_bwd(&a.contiguous()?, &Product { ta: true, tb: false }))
+            .transpose()?;
+        Ok((dx, dw))
+    }
+}
+
+/// `x W^T + b` in one op: the bias is written into the output before the product accumulates
+/// onto it, and its gradient (the column sums of the output's) is taken in the backward, so
+/// neither the broadcast add nor its reduction passes over the output again.
+struct BiasedProduct;
+
+impl CustomOp3 for BiasedProduct {
+    fn name(&self) -> &'static str {
+        "blas-biased-product"
+    }
+
+    fn cpu_fwd(
+        &self,
+        x: &CpuStorage,
+        x_layout: &Layout,
+        w: &CpuStorage,
+        w_layout: &Layout,
+        b: &CpuStorage,
+        b_layout: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let op = CustomOp3::name(self);
+        let (x, _) = rows(f32_storage(x, op)?, x_layout, op)?;
+        let (w, _) = rows(f32_storage(w, op)?, w_layout, op)?;
+        let (b, _) = rows(f32_storage(b, op)?, b_layout, op)?;
+        let ((m, k), (n, k2)) = (x_layout.shape().dims2()?, w_layout.shape().dims2()?);
+        if k != k2 || b.len() != n {
+            candle_core::bail!("{op}: input {m}x{k}, weights {n}x{k2}, bias {}", b.len())
+        }
+        let mut dst = vec![0f32; m * n];
+        if n > 0 {
+            dst.par_chunks_mut(n).for_each(|row| row.copy_from_slice(b));
+        }
+        if m > 0 && n > 0 && k > 0 {
+            crate::blas::matmul(
+                crate::blas::MatmulKernel::default(),
+                m,
+                n,
+                k,
+                &mut dst,
+                true,
+                x,
+                (k, 1),
+                w,
+                (1, k),
+                crate::blas::threads(),
+            );
+        }
+        Ok((CpuStorage::F32(dst), Shape::from((m, n))))
+    }
+
+    fn bwd(
+        &self,
+        x: &Tensor,
+        w: &Tensor,
+        b: &Tensor,
+        _res: &Tensor,
+        grad: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+        let grad = grad.contiguous()?;
+        let dx = x
+            .track_op()
+            .then(|| grad.apply_op2_no_bwd(&w.contiguous()?, &Product { ta: false, tb: false }))
+            .transpose()?;
+        let dw = w
+            .track_op()
+            .then(|| grad.apply_op2_no_bwd(&x.contiguous()?, &Product { ta: true, tb: false }))
+            .transpose()?;
+        let db = b.track_op().then(|| grad.apply_op1_no_bwd(&ColumnSums)).transpose()?;
+        Ok((dx, dw, db))
+    }
+}
+
+/// The sums of a matrix's columns, [m, n] to [n], in row order within each column (the
+/// bias gradient of [`BiasedProduct`]).
+struct ColumnSums;
+
+impl CustomOp1 for ColumnSums {
+    fn name(&self) -> &'static str {
+        "column-sums"
+    }
+
+    fn cpu_fwd(&self, storage: &CpuStorage, layout: &Layout) -> Result<(CpuStorage, Shape)> {
+        let op = CustomOp1::name(self);
+        let (g, n) = rows(f32_storage(storage, op)?, layout, op)?;
+        let mut sums = vec![0f32; n];
+        for row in g.chunks(n) {
+            for (s, v) in sums.iter_mut().zip(row) {
+                *s += v;
+            }
+        }
+        Ok((CpuStorage::F32(sums), Shape::from(n)))
     }
 }
 
@@ -381,6 +480,155 @@ pub fn softmax_with_key_bias(x: &Tensor, bias: &Tensor) -> Result<Tensor> {
         x.contiguous()?.apply_op2(&bias.detach().contiguous()?, FusedSoftmax)
     } else {
         softmax_last_dim(&x.broadcast_add(&bias.reshape((rows, 1, 1, n))?)?)
+    }
+}
+
+/// A 2-D convolution of `x` [B, H, W, C] (channels last) with `weight` [out, C * k * k] (each
+/// row one of candle's [C, k, k] kernels, flattened) and `bias` [out], `stride` and `padding`
+/// as candle's `conv2d`; returns [B, OH, OW, out]. On the CPU in f32 it is the patch matrix
+/// (im2col, whose backward folds the gradient back onto the input) times the weights in
+/// [`crate::blas::matmul`], forward and backward; candle's own CPU backward of `conv2d` is a
+/// direct `conv_transpose2d` loop, which took most of the early-fusion policy's train step.
+/// Elsewhere, candle's `conv2d` on the channels-first view.
+pub fn conv2d_channels_last(
+    x: &Tensor,
+    weight: &Tensor,
+    bias: &Tensor,
+    k: usize,
+    stride: usize,
+    padding: usize,
+) -> Result<Tensor> {
+    let (b, h, w, c) = x.dims4()?;
+    let (out, fan_in) = weight.dims2()?;
+    if fan_in != c * k * k {
+        candle_core::bail!(
+            "conv2d: {c} channels with {k}x{k} kernels against weights {:?}",
+            weight.dims()
+        )
+    }
+    let fused = x.device().is_cpu() && x.dtype() == DType::F32 && weight.dtype() == DType::F32;
+    if !fused {
+        let y = x.permute((0, 3, 1, 2))?.conv2d(
+            &weight.reshape((out, c, k, k))?,
+            padding,
+            stride,
+            1,
+            1,
+        )?;
+        return y.broadcast_add(&bias.reshape((1, out, 1, 1))?)?.permute((0, 2, 3, 1));
+    }
+    let patches = Im2Col { k, stride, padding };
+    let (oh, ow) = patches.output_size(h, w);
+    let cols = x.contiguous()?.apply_op1(patches)?;
+    let y = cols.apply_op3(weight, bias, BiasedProduct)?;
+    y.reshape((b, oh, ow, out))
+}
+
+/// The patch matrix of a channels-last image batch: one row per output pixel (b, oy, ox), its
+/// columns (c, ky, kx) in that order, zero outside the image.
+#[derive(Debug, Clone, Copy)]
+struct Im2Col {
+    k: usize,
+    stride: usize,
+    padding: usize,
+}
+
+impl Im2Col {
+    fn output_size(&self, h: usize, w: usize) -> (usize, usize) {
+        let o = |n: usize| (n + 2 * self.padding - self.k) / self.stride + 1;
+        (o(h), o(w))
+    }
+
+    /// The input pixel (iy, ix) that output (oy, ox) reads through kernel tap (ky, kx), if any.
+    fn source(&self, o: (usize, usize), tap: (usize, usize), hw: (usize, usize)) -> Option<usize> {
+        let iy = (o.0 * self.stride + tap.0).checked_sub(self.padding)?;
+        let ix = (o.1 * self.stride + tap.1).checked_sub(self.padding)?;
+        (iy < hw.0 && ix < hw.1).then_some(iy * hw.1 + ix)
+    }
+}
+
+impl CustomOp1 for Im2Col {
+    fn name(&self) -> &'static str {
+        "im2col"
+    }
+
+    fn cpu_fwd(&self, storage: &CpuStorage, layout: &Layout) -> Result<(CpuStorage, Shape)> {
+        let op = CustomOp1::name(self);
+        let (x, _) = rows(f32_storage(storage, op)?, layout, op)?;
+        let (b, h, w, c) = layout.shape().dims4()?;
+        let (oh, ow) = self.output_size(h, w);
+        let (k, cols) = (self.k, c * self.k * self.k);
+        let mut dst = vec![0f32; b * oh * ow * cols];
+        dst.par_chunks_mut(ow * cols).enumerate().for_each(|(row, dst)| {
+            let (bi, oy) = (row / oh, row % oh);
+            let image = &x[bi * h * w * c..(bi + 1) * h * w * c];
+            for ox in 0..ow {
+                let out = &mut dst[ox * cols..(ox + 1) * cols];
+                for ky in 0..k {
+                    for kx in 0..k {
+                        if let Some(p) = self.source((oy, ox), (ky, kx), (h, w)) {
+                            for (ci, v) in image[p * c..(p + 1) * c].iter().enumerate() {
+                                out[ci * k * k + ky * k + kx] = *v;
+                            }
+                        }
+                    }
+                }
+            }
+        });
+        Ok((CpuStorage::F32(dst), Shape::from((b * oh * ow, cols))))
+    }
+
+    fn bwd(&self, arg: &Tensor, _res: &Tensor, grad_res: &Tensor) -> Result<Option<Tensor>> {
+        let (b, h, w, c) = arg.dims4()?;
+        let fold = Col2Im { patches: *self, b, h, w, c };
+        Ok(Some(grad_res.contiguous()?.apply_op1_no_bwd(&fold)?))
+    }
+}
+
+/// The adjoint of [`Im2Col`]: each patch-matrix entry added back onto the input pixel it was
+/// read from (overlapping patches sum).
+struct Col2Im {
+    patches: Im2Col,
+    b: usize,
+    h: usize,
+    w: usize,
+    c: usize,
+}
+
+impl CustomOp1 for Col2Im {
+    fn name(&self) -> &'static str {
+        "col2im"
+    }
+
+    fn cpu_fwd(&self, storage: &CpuStorage, layout: &Layout) -> Result<(CpuStorage, Shape)> {
+        let op = CustomOp1::name(self);
+        let (g, _) = rows(f32_storage(storage, op)?, layout, op)?;
+        let Self { patches, b, h, w, c } = *self;
+        let (oh, ow) = patches.output_size(h, w);
+        let (k, cols) = (patches.k, c * patches.k * patches.k);
+        if g.len() != b * oh * ow * cols {
+            candle_core::bail!("{op}: {} gradients for {b}x{oh}x{ow} patches of {cols}", g.len())
+        }
+        let mut dx = vec![0f32; b * h * w * c];
+        // One image per task: its pixels are written by its own patches only.
+        dx.par_chunks_mut(h * w * c).enumerate().for_each(|(bi, image)| {
+            for oy in 0..oh {
+                for ox in 0..ow {
+                    let row = (bi * oh + oy) * ow + ox;
+                    let src = &g[row * cols..(row + 1) * cols];
+                    for ky in 0..k {
+                        for kx in 0..k {
+                            if let Some(p) = patches.source((oy, ox), (ky, kx), (h, w)) {
+                                for (ci, d) in image[p * c..(p + 1) * c].iter_mut().enumerate() {
+                                    *d += src[ci * k * k + ky * k + kx];
+                                }
+                            }
+                        }
+                    }
+                }
+            }
+        });
+        Ok((CpuStorage::F32(dx), Shape::from((b, h, w, c))))
     }
 }
 
@@ -518,6 +766,43 @@ mod tests {
 
     fn max_diff(a: &Tensor, b: &Tensor) -> f32 {
         (a - b).unwrap().abs().unwrap().flatten_all().unwrap().max(0).unwrap().to_scalar().unwrap()
+    }
+
+    /// The patch-matrix convolution equals candle's `conv2d` (on the channels-first view) in
+    /// its output and in the gradients of the input, the weights and the bias, for the fusion
+    /// encoder's 3x3 stride-2 layers and a stride-1 layer, on odd and even image sizes.
+    #[test]
+    fn patch_matrix_convolution_matches_candles_conv2d() {
+        let dev = Device::Cpu;
+        let values = |n: usize, seed: usize| -> Vec<f32> {
+            (0..n).map(|i| (((i + seed) * 7919) % 211) as f32 / 105.0 - 1.0).collect()
+        };
+        for (h, w, c, out, stride) in [(7, 9, 3, 4, 2), (8, 6, 5, 3, 2), (5, 5, 2, 6, 1)] {
+            let x = Var::from_vec(values(2 * h * w * c, 1), (2, h, w, c), &dev).unwrap();
+            let wt = Var::from_vec(values(out * c * 9, 2), (out, c * 9), &dev).unwrap();
+            let b = Var::from_vec(values(out, 3), out, &dev).unwrap();
+            let fast = conv2d_channels_last(&x, &wt, &b, 3, stride, 1).unwrap();
+            let plain = x
+                .permute((0, 3, 1, 2))
+                .unwrap()
+                .conv2d(&wt.reshape((out, c, 3, 3)).unwrap(), 1, stride, 1, 1)
+                .unwrap()
+                .broadcast_add(&b.reshape((1, out, 1, 1)).unwrap())
+                .unwrap()
+                .permute((0, 2, 3, 1))
+                .unwrap();
+            assert_eq!(fast.dims(), plain.dims());
+            assert!(max_diff(&fast, &plain) < 1e-5, "output {}", max_diff(&fast, &plain));
+            let probe = Tensor::from_vec(values(fast.elem_count(), 4), fast.dims(), &dev).unwrap();
+            let loss = |y: &Tensor| (y * &probe).unwrap().sqr().unwrap().sum_all().unwrap();
+            let (gf, gp) = (loss(&fast).backward().unwrap(), loss(&plain).backward().unwrap());
+            for (name, v) in [("input", &x), ("weight", &wt), ("bias", &b)] {
+                let (a, e) = (gf.get(v.as_tensor()).unwrap(), gp.get(v.as_tensor()).unwrap());
+                let scale = e.abs().unwrap().flatten_all().unwrap().max(0).unwrap();
+                let scale: f32 = scale.to_scalar::<f32>().unwrap().max(1.0);
+                assert!(max_diff(a, e) / scale < 1e-5, "{name} {h}x{w}: {}", max_diff(a, e));
+            }
+        }
     }
 
     /// The fused softmax's gradient is the composed softmax's.
