@@ -23,18 +23,27 @@ fn median(mut v: Vec<f64>) -> f64 {
     v[v.len() / 2]
 }
 
-/// Unless `RAYON_NUM_THREADS` is already `threads`, runs this same command again with it set
-/// (candle reads it once per process). On Unix the process replaces itself (`exec`), so its
-/// pid stays the one a supervisor started and a `kill -9` reaches the worker itself; elsewhere
-/// it waits for a child and returns true once that has finished.
+/// Unless `RAYON_NUM_THREADS` is already `threads` and `OMP_WAIT_POLICY` is set, runs this
+/// same command again with them set (candle reads the first once per process, the OpenMP
+/// runtime of BLIS the second when it loads). On Unix the process replaces itself (`exec`), so
+/// its pid stays the one a supervisor started and a `kill -9` reaches the worker itself;
+/// elsewhere it waits for a child and returns true once that has finished.
+///
+/// `OMP_WAIT_POLICY` defaults to `PASSIVE`: BLIS's OpenMP threads otherwise spin after each
+/// product, on the cores candle's rayon threads need for the element-wise ops between them; on
+/// two threads the early-fusion policy's train step took 436 ms spinning and 325 ms passive
+/// (BENCHMARKS.md, "Policy train step against JAX"). A value already set is kept.
 pub fn reexec_with_threads(threads: usize) -> Result<bool> {
-    if std::env::var("RAYON_NUM_THREADS").ok().and_then(|v| v.parse::<usize>().ok())
-        == Some(threads)
-    {
+    let rayon = std::env::var("RAYON_NUM_THREADS").ok().and_then(|v| v.parse::<usize>().ok());
+    let omp_set = std::env::var_os("OMP_WAIT_POLICY").is_some();
+    if rayon == Some(threads) && omp_set {
         return Ok(false);
     }
     let mut cmd = Command::new(std::env::current_exe()?);
     cmd.args(std::env::args_os().skip(1)).env("RAYON_NUM_THREADS", threads.to_string());
+    if !omp_set {
+        cmd.env("OMP_WAIT_POLICY", "PASSIVE");
+    }
     #[cfg(unix)]
     {
         use std::os::unix::process::CommandExt;

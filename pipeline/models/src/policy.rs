@@ -355,12 +355,65 @@ impl FusionEncoder {
     /// `goal`, `current` frames [B, 3, H, W] in [0, 1] to [B, d].
     fn forward(&self, goal: &Tensor, current: &Tensor) -> Result<Tensor> {
         // Channels last from here: each layer is then one patch matrix times its kernels.
-        let x = (Tensor::cat(&[current, goal], 1)?.avg_pool2d(2)? - 0.5)?;
-        let mut x = x.permute((0, 2, 3, 1))?;
+        let mut x = stacked_half_resolution(current, goal)?;
         for (w, b) in &self.convs {
             x = gelu(&crate::trainable::conv2d_channels_last(&x, w, b, 3, 2, 1)?)?;
         }
         self.out.forward(&x.mean(2)?.mean(1)?)
+    }
+}
+
+/// The fusion encoder's input: current and goal frames [B, 3, H, W] stacked channel-wise
+/// (current first), averaged over 2x2 blocks and centred, channels last: [B, H/2, W/2, 6]. On
+/// the CPU in f32 for frames without gradient (every caller's) one pass; otherwise the same
+/// from tensor ops.
+fn stacked_half_resolution(current: &Tensor, goal: &Tensor) -> Result<Tensor> {
+    let fused = current.device().is_cpu()
+        && [current.dtype(), goal.dtype()] == [DType::F32; 2]
+        && !current.track_op()
+        && !goal.track_op()
+        && current.dims() == goal.dims();
+    if fused {
+        return current.contiguous()?.apply_op2_no_bwd(&goal.contiguous()?, &StackHalf);
+    }
+    (Tensor::cat(&[current, goal], 1)?.avg_pool2d(2)? - 0.5)?.permute((0, 2, 3, 1))
+}
+
+struct StackHalf;
+
+impl candle_core::CustomOp2 for StackHalf {
+    fn name(&self) -> &'static str {
+        "stack-half-resolution"
+    }
+
+    fn cpu_fwd(
+        &self,
+        a: &candle_core::CpuStorage,
+        a_layout: &candle_core::Layout,
+        b: &candle_core::CpuStorage,
+        b_layout: &candle_core::Layout,
+    ) -> Result<(candle_core::CpuStorage, candle_core::Shape)> {
+        use rayon::prelude::*;
+        let op = "stack-half-resolution";
+        let a = crate::trainable::rows(crate::trainable::f32_storage(a, op)?, a_layout, op)?.0;
+        let b = crate::trainable::rows(crate::trainable::f32_storage(b, op)?, b_layout, op)?.0;
+        let (n, c, h, w) = a_layout.shape().dims4()?;
+        let (oh, ow) = (h / 2, w / 2);
+        let mut dst = vec![0f32; n * oh * ow * 2 * c];
+        dst.par_chunks_mut(ow * 2 * c).enumerate().for_each(|(row, out)| {
+            let (img, oy) = (row / oh, row % oh);
+            for (half, src) in [a, b].into_iter().enumerate() {
+                for ch in 0..c {
+                    let plane = &src[(img * c + ch) * h * w..(img * c + ch + 1) * h * w];
+                    let (r0, r1) = (&plane[2 * oy * w..], &plane[(2 * oy + 1) * w..]);
+                    for ox in 0..ow {
+                        let s = r0[2 * ox] + r0[2 * ox + 1] + r1[2 * ox] + r1[2 * ox + 1];
+                        out[ox * 2 * c + half * c + ch] = s / 4.0 - 0.5;
+                    }
+                }
+            }
+        });
+        Ok((candle_core::CpuStorage::F32(dst), candle_core::Shape::from((n, oh, ow, 2 * c))))
     }
 }
 
@@ -1204,6 +1257,25 @@ pub(crate) mod tests {
         );
         let diff = (a - b).unwrap().abs().unwrap().sum_all().unwrap().to_scalar::<f32>().unwrap();
         assert!(diff > 1e-4, "head output moved by {diff}");
+    }
+
+    /// The fusion input in one pass equals the tensor ops it replaces (stack, 2x2 average,
+    /// centre, channels last).
+    #[test]
+    fn fusion_input_in_one_pass_equals_the_tensor_ops() {
+        let dev = Device::Cpu;
+        let (c, g) = (
+            Tensor::rand(0f32, 1.0, (2, 3, 6, 10), &dev).unwrap(),
+            Tensor::rand(0f32, 1.0, (2, 3, 6, 10), &dev).unwrap(),
+        );
+        let fast = stacked_half_resolution(&c, &g).unwrap();
+        let ops = (Tensor::cat(&[&c, &g], 1).unwrap().avg_pool2d(2).unwrap() - 0.5)
+            .unwrap()
+            .permute((0, 2, 3, 1))
+            .unwrap();
+        assert_eq!(fast.dims(), &[2, 3, 5, 6]);
+        let d: f32 = (fast - ops).unwrap().abs().unwrap().max_all().unwrap().to_scalar().unwrap();
+        assert!(d < 1e-6, "{d}");
     }
 
     /// `early_fusion` is off unless named (a config without the field reads as off). On: the

@@ -37,6 +37,12 @@ pub fn layer_norm(size: usize, eps: f64, vb: VarBuilder<'_>) -> Result<LayerNorm
 
 impl Module for LayerNorm {
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        let fused = x.device().is_cpu()
+            && [x.dtype(), self.weight.dtype(), self.bias.dtype()] == [DType::F32; 3];
+        if fused {
+            let op = FusedLayerNorm { eps: self.eps as f32 };
+            return x.contiguous()?.apply_op3(&self.weight, &self.bias, op);
+        }
         let d = x.dim(D::Minus1)? as f64;
         let centred = x.broadcast_sub(&(x.sum_keepdim(D::Minus1)? / d)?)?;
         let var = (centred.sqr()?.sum_keepdim(D::Minus1)? / d)?;
@@ -44,6 +50,175 @@ impl Module for LayerNorm {
             .broadcast_div(&(var + self.eps)?.sqrt()?)?
             .broadcast_mul(&self.weight)?
             .broadcast_add(&self.bias)
+    }
+}
+
+/// [`LayerNorm`] on the CPU in f32: one pass over each row forward, one for the input's
+/// gradient and one for the weight's and the bias's, where the composed form takes about ten
+/// tensor passes forward and twenty back (the policy has five of them on every sample).
+#[derive(Debug, Clone, Copy)]
+struct FusedLayerNorm {
+    eps: f32,
+}
+
+impl FusedLayerNorm {
+    /// The row's mean and 1 / sqrt(var + eps), as the composed form computes them.
+    fn moments(&self, row: &[f32]) -> (f32, f32) {
+        let d = row.len() as f32;
+        let mean = row.iter().sum::<f32>() / d;
+        let var = row.iter().map(|v| (v - mean) * (v - mean)).sum::<f32>() / d;
+        (mean, 1.0 / (var + self.eps).sqrt())
+    }
+}
+
+impl CustomOp3 for FusedLayerNorm {
+    fn name(&self) -> &'static str {
+        "fused-layer-norm"
+    }
+
+    fn cpu_fwd(
+        &self,
+        x: &CpuStorage,
+        x_layout: &Layout,
+        w: &CpuStorage,
+        w_layout: &Layout,
+        b: &CpuStorage,
+        b_layout: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let op = CustomOp3::name(self);
+        let (x, d) = rows(f32_storage(x, op)?, x_layout, op)?;
+        let (w, _) = rows(f32_storage(w, op)?, w_layout, op)?;
+        let (b, _) = rows(f32_storage(b, op)?, b_layout, op)?;
+        if w.len() != d || b.len() != d {
+            candle_core::bail!("{op}: rows of {d} against {} weights, {} biases", w.len(), b.len())
+        }
+        let mut y = vec![0f32; x.len()];
+        y.par_chunks_mut(d).zip(x.par_chunks(d)).for_each(|(y, x)| {
+            let (mean, rstd) = self.moments(x);
+            for (((y, &x), &w), &b) in y.iter_mut().zip(x).zip(w).zip(b) {
+                *y = (x - mean) * rstd * w + b;
+            }
+        });
+        Ok((CpuStorage::F32(y), x_layout.shape().clone()))
+    }
+
+    fn bwd(
+        &self,
+        x: &Tensor,
+        w: &Tensor,
+        b: &Tensor,
+        _res: &Tensor,
+        grad: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+        let grad = grad.contiguous()?;
+        let dx = x
+            .track_op()
+            .then(|| x.apply_op3_no_bwd(w, &grad, &LayerNormInputGrad(*self)))
+            .transpose()?;
+        let (dw, db) = if w.track_op() || b.track_op() {
+            let both = x.apply_op2_no_bwd(&grad, &LayerNormParamGrad(*self))?;
+            (Some(both.get(0)?), Some(both.get(1)?))
+        } else {
+            (None, None)
+        };
+        Ok((dx, dw, db))
+    }
+}
+
+/// The input's gradient of [`FusedLayerNorm`]: with `xhat = (x - mean) rstd` and
+/// `h = g * weight`, `dx = rstd (h - mean(h) - xhat mean(h xhat))`.
+struct LayerNormInputGrad(FusedLayerNorm);
+
+impl CustomOp3 for LayerNormInputGrad {
+    fn name(&self) -> &'static str {
+        "fused-layer-norm-input-grad"
+    }
+
+    fn cpu_fwd(
+        &self,
+        x: &CpuStorage,
+        x_layout: &Layout,
+        w: &CpuStorage,
+        w_layout: &Layout,
+        g: &CpuStorage,
+        g_layout: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let op = CustomOp3::name(self);
+        let (x, d) = rows(f32_storage(x, op)?, x_layout, op)?;
+        let (w, _) = rows(f32_storage(w, op)?, w_layout, op)?;
+        let (g, _) = rows(f32_storage(g, op)?, g_layout, op)?;
+        if g.len() != x.len() || w.len() != d {
+            candle_core::bail!(
+                "{op}: {} inputs, {} gradients, {} weights",
+                x.len(),
+                g.len(),
+                w.len()
+            )
+        }
+        let n = d as f32;
+        let mut dx = vec![0f32; x.len()];
+        dx.par_chunks_mut(d).zip(x.par_chunks(d).zip(g.par_chunks(d))).for_each(|(dx, (x, g))| {
+            let (mean, rstd) = self.0.moments(x);
+            let (mut sum_h, mut sum_hx) = (0f32, 0f32);
+            for ((&x, &g), &w) in x.iter().zip(g).zip(w) {
+                let h = g * w;
+                sum_h += h;
+                sum_hx += h * (x - mean) * rstd;
+            }
+            let (mh, mhx) = (sum_h / n, sum_hx / n);
+            for (((dx, &x), &g), &w) in dx.iter_mut().zip(x).zip(g).zip(w) {
+                *dx = rstd * (g * w - mh - (x - mean) * rstd * mhx);
+            }
+        });
+        Ok((CpuStorage::F32(dx), x_layout.shape().clone()))
+    }
+}
+
+/// The weight's and the bias's gradients of [`FusedLayerNorm`], as rows of one [2, d]
+/// tensor: `sum(g xhat)` and `sum(g)` over the rows.
+struct LayerNormParamGrad(FusedLayerNorm);
+
+impl CustomOp2 for LayerNormParamGrad {
+    fn name(&self) -> &'static str {
+        "fused-layer-norm-param-grad"
+    }
+
+    fn cpu_fwd(
+        &self,
+        x: &CpuStorage,
+        x_layout: &Layout,
+        g: &CpuStorage,
+        g_layout: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let op = CustomOp2::name(self);
+        let (x, d) = rows(f32_storage(x, op)?, x_layout, op)?;
+        let (g, _) = rows(f32_storage(g, op)?, g_layout, op)?;
+        if g.len() != x.len() {
+            candle_core::bail!("{op}: {} inputs against {} gradients", x.len(), g.len())
+        }
+        // Per chunk of rows, then the chunks in order: the same sums on any thread count.
+        let partial: Vec<Vec<f32>> = x
+            .par_chunks(d * 256)
+            .zip(g.par_chunks(d * 256))
+            .map(|(x, g)| {
+                let mut acc = vec![0f32; 2 * d];
+                for (x, g) in x.chunks(d).zip(g.chunks(d)) {
+                    let (mean, rstd) = self.0.moments(x);
+                    for (i, (&x, &g)) in x.iter().zip(g).enumerate() {
+                        acc[i] += g * (x - mean) * rstd;
+                        acc[d + i] += g;
+                    }
+                }
+                acc
+            })
+            .collect();
+        let mut out = vec![0f32; 2 * d];
+        for p in partial {
+            for (o, v) in out.iter_mut().zip(p) {
+                *o += v;
+            }
+        }
+        Ok((CpuStorage::F32(out), Shape::from((2, d))))
     }
 }
 
@@ -802,6 +977,38 @@ mod tests {
                 let scale: f32 = scale.to_scalar::<f32>().unwrap().max(1.0);
                 assert!(max_diff(a, e) / scale < 1e-5, "{name} {h}x{w}: {}", max_diff(a, e));
             }
+        }
+    }
+
+    /// The fused LayerNorm's output and its gradients of the input, the weight and the bias
+    /// are the composed form's (written out here as the fallback computes it).
+    #[test]
+    fn fused_layer_norm_matches_the_composed_one() {
+        let dev = Device::Cpu;
+        let x = input();
+        let w = Var::from_vec((0..8).map(|i| 0.5 + i as f32 / 8.0).collect(), 8, &dev).unwrap();
+        let b = Var::from_vec((0..8).map(|i| i as f32 / 4.0 - 1.0).collect(), 8, &dev).unwrap();
+        let ln =
+            LayerNorm { weight: w.as_tensor().clone(), bias: b.as_tensor().clone(), eps: 1e-5 };
+        let fused = ln.forward(&x).unwrap();
+        let centred = x.broadcast_sub(&(x.sum_keepdim(D::Minus1).unwrap() / 8.0).unwrap()).unwrap();
+        let var = (centred.sqr().unwrap().sum_keepdim(D::Minus1).unwrap() / 8.0).unwrap();
+        let composed = centred
+            .broadcast_div(&(var + 1e-5).unwrap().sqrt().unwrap())
+            .unwrap()
+            .broadcast_mul(&w)
+            .unwrap()
+            .broadcast_add(&b)
+            .unwrap();
+        assert!(max_diff(&fused, &composed) < 1e-5, "{}", max_diff(&fused, &composed));
+        let probe = Tensor::arange(0f32, 48.0, &dev).unwrap().reshape((2, 3, 8)).unwrap();
+        let loss = |y: &Tensor| (y * &probe).unwrap().sqr().unwrap().sum_all().unwrap();
+        let (gf, gc) = (loss(&fused).backward().unwrap(), loss(&composed).backward().unwrap());
+        for (name, v) in [("input", &x), ("weight", &w), ("bias", &b)] {
+            let (a, e) = (gf.get(v.as_tensor()).unwrap(), gc.get(v.as_tensor()).unwrap());
+            let scale: f32 =
+                e.abs().unwrap().flatten_all().unwrap().max(0).unwrap().to_scalar().unwrap();
+            assert!(max_diff(a, e) <= 1e-5 * scale.max(1.0), "{name}: {}", max_diff(a, e));
         }
     }
 
