@@ -168,10 +168,10 @@ fn read_pretrain_config(path: &Path) -> Result<PretrainConfig> {
         .with_context(|| format!("cannot read the pretraining config {}", path.display()))?;
     let mut v: serde_json::Value =
         serde_json::from_str(&text).with_context(|| format!("{} is not JSON", path.display()))?;
-    if v.get("command").is_some() {
-        if let Some(c) = v.get_mut("config") {
-            v = c.take();
-        }
+    if v.get("command").is_some()
+        && let Some(c) = v.get_mut("config")
+    {
+        v = c.take();
     }
     serde_json::from_value(v).with_context(|| {
         format!(

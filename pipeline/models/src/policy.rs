@@ -1673,6 +1673,7 @@ mod profile {
     /// -- --ignored --nocapture`.
     #[test]
     #[ignore]
+    #[allow(clippy::print_stderr)] // a profiling aid prints its figures
     fn profile_train_step() {
         let cfg = PolicyConfig {
             goal_correlation: false,
@@ -1682,13 +1683,9 @@ mod profile {
         };
         let dev = Device::Cpu;
         let (vm, p) = random_policy(&cfg, 3, &dev).unwrap();
-        let frames = |seed: u64| {
-            Tensor::rand(0f32, 1.0, (64, 3, 96, 128), &dev)
-                .unwrap()
-                .affine(1.0, 0.0 * seed as f64)
-                .unwrap()
-        };
-        let (cur, goal) = (frames(1), frames(2));
+        // Random frames: the timing does not depend on their values.
+        let frames = || Tensor::rand(0f32, 1.0, (64, 3, 96, 128), &dev).unwrap();
+        let (cur, goal) = (frames(), frames());
         let time = |name: &str, f: &dyn Fn() -> Tensor| {
             let mut best = (f64::MAX, f64::MAX);
             for _ in 0..4 {
