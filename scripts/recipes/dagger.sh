@@ -3,8 +3,9 @@
 # own, and the policy's own states"), end to end on a fresh lake: pursuit-expert data,
 # 1,500 pretraining steps of independent samples with hindsight goals, two rounds of policy
 # rollouts labelled by the expert, 500 fine-tuning steps on them, and the near-start
-# evaluation on S1-S5 with the blind baselines. About 1.5 h on 2 cores here; not part of the
-# tests. Each step is an ordinary CLI call, so any of them can be rerun alone.
+# evaluation on S1-S5 with the blind baselines. About 1.5 h on 2 cores here when it was made;
+# its training steps have since become 2-4x faster (BENCHMARKS.md, "The shipped recipe's
+# step"), so expect well under an hour. Not part of the tests. Each step is an ordinary CLI call, so any of them can be rerun alone.
 #
 #   bash scripts/recipes/dagger.sh [LAKE] [OUT]
 #
