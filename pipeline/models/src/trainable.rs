@@ -111,10 +111,7 @@ impl CustomOp3 for FusedLayerNorm {
         grad: &Tensor,
     ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
         let grad = grad.contiguous()?;
-        let dx = x
-            .track_op()
-            .then(|| x.apply_op3_no_bwd(w, &grad, &LayerNormInputGrad(*self)))
-            .transpose()?;
+        let dx = grad_for(x, || x.apply_op3_no_bwd(w, &grad, &LayerNormInputGrad(*self)))?;
         let (dw, db) = if w.track_op() || b.track_op() {
             let both = x.apply_op2_no_bwd(&grad, &LayerNormParamGrad(*self))?;
             (Some(both.get(0)?), Some(both.get(1)?))
@@ -436,14 +433,12 @@ impl CustomOp2 for Product {
         let grad = grad.contiguous()?;
         // y = x W^T: dx = g W, dW = g^T x; neither for an operand no gradient reaches (the
         // fusion CNN's first patch matrix is made of frames).
-        let dx = a
-            .track_op()
-            .then(|| grad.apply_op2_no_bwd(&b.contiguous()?, &Product { ta: false, tb: false }))
-            .transpose()?;
-        let dw = b
-            .track_op()
-            .then(|| grad.apply_op2_no_bwd(&a.contiguous()?, &Product { ta: true, tb: false }))
-            .transpose()?;
+        let dx = grad_for(a, || {
+            grad.apply_op2_no_bwd(&b.contiguous()?, &Product { ta: false, tb: false })
+        })?;
+        let dw = grad_for(b, || {
+            grad.apply_op2_no_bwd(&a.contiguous()?, &Product { ta: true, tb: false })
+        })?;
         Ok((dx, dw))
     }
 }
@@ -506,15 +501,13 @@ impl CustomOp3 for BiasedProduct {
         grad: &Tensor,
     ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
         let grad = grad.contiguous()?;
-        let dx = x
-            .track_op()
-            .then(|| grad.apply_op2_no_bwd(&w.contiguous()?, &Product { ta: false, tb: false }))
-            .transpose()?;
-        let dw = w
-            .track_op()
-            .then(|| grad.apply_op2_no_bwd(&x.contiguous()?, &Product { ta: true, tb: false }))
-            .transpose()?;
-        let db = b.track_op().then(|| grad.apply_op1_no_bwd(&ColumnSums)).transpose()?;
+        let dx = grad_for(x, || {
+            grad.apply_op2_no_bwd(&w.contiguous()?, &Product { ta: false, tb: false })
+        })?;
+        let dw = grad_for(w, || {
+            grad.apply_op2_no_bwd(&x.contiguous()?, &Product { ta: true, tb: false })
+        })?;
+        let db = grad_for(b, || grad.apply_op1_no_bwd(&ColumnSums))?;
         Ok((dx, dw, db))
     }
 }
@@ -805,6 +798,12 @@ impl CustomOp1 for Col2Im {
         });
         Ok((CpuStorage::F32(dx), Shape::from((b, h, w, c))))
     }
+}
+
+/// `f()` when a gradient reaches `t` (a variable, or made from one), else `None`: an op's
+/// backward computes no gradient that nothing would receive.
+fn grad_for(t: &Tensor, f: impl FnOnce() -> Result<Tensor>) -> Result<Option<Tensor>> {
+    t.track_op().then(f).transpose()
 }
 
 /// Rows of the last dimension of a contiguous layout, or an error naming the op.
