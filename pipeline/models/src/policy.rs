@@ -379,6 +379,7 @@ fn stacked_half_resolution(current: &Tensor, goal: &Tensor) -> Result<Tensor> {
     (Tensor::cat(&[current, goal], 1)?.avg_pool2d(2)? - 0.5)?.permute((0, 2, 3, 1))
 }
 
+/// [`stacked_half_resolution`] in one pass; no backward (the frames take no gradient).
 struct StackHalf;
 
 impl candle_core::CustomOp2 for StackHalf {
@@ -1668,9 +1669,10 @@ mod profile {
 
     /// Where the shipped recipe's train step goes (64 samples, no history, early fusion, a
     /// detached stop head): the encoders, the fusion CNN and the backbone with the heads, each
-    /// forward and backward, one thread. A profiling aid, not a test:
-    /// `RAYON_NUM_THREADS=1 cargo test --profile tuned -p alldaynav-models profile_train_step
-    /// -- --ignored --nocapture`.
+    /// forward and backward. A profiling aid, not a test: `RAYON_NUM_THREADS=1
+    /// OMP_WAIT_POLICY=PASSIVE cargo test --profile tuned -p alldaynav-models --features blis
+    /// profile_train_step -- --ignored --nocapture` (without `blis` the products run in the
+    /// `gemm` crate, not in the BLAS the training jobs use).
     #[test]
     #[ignore]
     #[allow(clippy::print_stderr)] // a profiling aid prints its figures

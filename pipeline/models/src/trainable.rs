@@ -1,5 +1,6 @@
 //! The layers and ops the policies train through: normalisations, softmax and GELU with
-//! backward passes, and dense and batched products in a BLAS ([`crate::blas`]).
+//! backward passes, and dense and batched products and convolutions in a BLAS
+//! ([`crate::blas`]).
 //!
 //! candle-nn 0.11's `LayerNorm` and `RmsNorm` take a fused kernel on contiguous input, and
 //! `ops::softmax_last_dim` is one too; all three apply it with `apply_op*_no_bwd`, which records
@@ -8,9 +9,11 @@
 //! action head learned; issue 7). These compose the same arithmetic from differentiable tensor
 //! ops, with the same parameter names (`weight`, `bias`), so checkpoints load unchanged.
 //!
-//! On the CPU in f32 the large ones are fused candle custom ops (softmax with the attention's
-//! key bias, GELU, the products), each tested against candle's own op forward and backward;
-//! on other devices they fall back to candle's composed ops.
+//! On the CPU in f32 the large ones are fused candle custom ops (LayerNorm, softmax with the
+//! attention's key bias, GELU, the products with their biases, convolutions as patch
+//! matrices), each tested against candle's own or the composed op, forward and backward; on
+//! other devices they fall back to candle's composed ops. A backward computes no gradient for
+//! an operand that none reaches (frames, constants).
 
 use candle_core::{
     CpuStorage, CustomOp1, CustomOp2, CustomOp3, D, DType, Layout, Module, Result, Shape, Tensor,
