@@ -1184,6 +1184,70 @@ mod tests {
         assert!(e.contains("none of the policy's parameters"), "{e}");
     }
 
+    /// Issue 12's check for the policy: ten pretraining steps (`batch_loss`, AdamW) through
+    /// the fused CPU ops give the losses and parameters the plain candle ops give from the
+    /// same seed, for a net with every part the fused ops touch (the encoders, the goal
+    /// correlation, early fusion, history, a detached stop MLP). The bounds are the critic
+    /// fast path's (BLAS and candle's `gemm` sum in different orders, and AdamW moves a weight
+    /// whose gradient is near zero by about the learning rate whichever its sign).
+    #[test]
+    fn fused_ops_train_as_plain_candle_does() {
+        use alldaynav_models::policy::{StopHead, random_policy};
+        use alldaynav_models::trainable::with_plain_ops;
+        let dev = Device::Cpu;
+        // Square frames: candle's own `conv2d` backward takes the output padding of both
+        // dimensions from the height, so on 32 x 24 frames (a 4 x 3 map two layers down) the
+        // plain path fails with a shape error; the patch-matrix path does not.
+        let pc = PolicyConfig {
+            image_height: 32,
+            early_fusion: true,
+            stop_head: StopHead::Detached,
+            ..small_policy()
+        };
+        let cfg = PretrainConfig { policy: pc.clone(), ..Default::default() };
+        let mut rng = ChaCha8Rng::seed_from_u64(9);
+        let px: Vec<f32> = (0..6 * 3 * 32 * 32).map(|_| rng.random()).collect();
+        let frames = Tensor::from_vec(px, (6, 3, 32, 32), &dev).unwrap();
+        let samples: Vec<SampleRef> = (2..6)
+            .map(|i| SampleRef {
+                current: i,
+                history: (0..i).map(|f| (FrameRef::Current(f), i - f)).collect(),
+                goal: (i + 1) % 6,
+                action: Some((0..3 * pc.waypoints).map(|_| rng.random_range(-1.0..1.0)).collect()),
+                stop: i % 2 == 0,
+            })
+            .collect();
+        let train = || {
+            let (vars, p) = random_policy(&pc, 4, &dev).unwrap();
+            let mut opt = AdamWState::new(&vars, cfg.optimiser.clone()).unwrap();
+            let mut losses = Vec::new();
+            for _ in 0..10 {
+                let l = batch_loss(&p, &cfg, &frames, None, &frames, &samples).unwrap();
+                losses.push(l.loss.to_scalar::<f32>().unwrap());
+                opt.update(&l.loss.backward().unwrap(), 1e-3).unwrap();
+            }
+            let params: BTreeMap<String, Vec<f32>> = vars
+                .data()
+                .lock()
+                .unwrap()
+                .iter()
+                .map(|(k, v)| (k.clone(), v.flatten_all().unwrap().to_vec1().unwrap()))
+                .collect();
+            (losses, params)
+        };
+        let (fused_losses, fused) = train();
+        let (plain_losses, plain) = with_plain_ops(train);
+        for (i, (a, b)) in fused_losses.iter().zip(&plain_losses).enumerate() {
+            assert!((a - b).abs() <= 1e-5 * b.abs().max(1.0), "step {i}: loss {a} against {b}");
+        }
+        assert_eq!(fused.keys().collect::<Vec<_>>(), plain.keys().collect::<Vec<_>>());
+        let worst = fused
+            .iter()
+            .flat_map(|(k, a)| a.iter().zip(&plain[k]).map(|(x, y)| (x - y).abs()))
+            .fold(0f32, f32::max);
+        assert!(worst <= 5e-4, "parameters apart by {worst} after 10 steps");
+    }
+
     /// Stop-only samples add to the stop BCE and leave the waypoint MSE to the labelled ones.
     #[test]
     fn stop_only_samples_train_the_stop_alone() {

@@ -368,8 +368,7 @@ impl FusionEncoder {
 /// the CPU in f32 for frames without gradient (every caller's) one pass; otherwise the same
 /// from tensor ops.
 fn stacked_half_resolution(current: &Tensor, goal: &Tensor) -> Result<Tensor> {
-    let fused = current.device().is_cpu()
-        && [current.dtype(), goal.dtype()] == [DType::F32; 2]
+    let fused = crate::trainable::cpu_f32(&[current, goal])
         && !current.track_op()
         && !goal.track_op()
         && current.dims() == goal.dims();
@@ -562,7 +561,7 @@ impl TinyFeatures {
     /// frames and training settles on the mean action.
     fn inputs(&self, x: &Tensor) -> Result<(Tensor, Tensor)> {
         let (ph, pw, g) = (self.patch_h, self.patch_w, self.grid);
-        if !x.track_op() && x.device().is_cpu() && x.dtype() == DType::F32 {
+        if !x.track_op() && crate::trainable::cpu_f32(&[x]) {
             return patch_inputs(x, g, ph, pw);
         }
         let x = &((x - 0.5)? * 4.0)?;

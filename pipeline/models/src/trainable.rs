@@ -40,9 +40,7 @@ pub fn layer_norm(size: usize, eps: f64, vb: VarBuilder<'_>) -> Result<LayerNorm
 
 impl Module for LayerNorm {
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        let fused = x.device().is_cpu()
-            && [x.dtype(), self.weight.dtype(), self.bias.dtype()] == [DType::F32; 3];
-        if fused {
+        if cpu_f32(&[x, &self.weight, &self.bias]) {
             let op = FusedLayerNorm { eps: self.eps as f32 };
             return x.contiguous()?.apply_op3(&self.weight, &self.bias, op);
         }
@@ -247,7 +245,7 @@ impl Module for RmsNorm {
 /// composed form takes five tensor passes forward and about ten back: the tiny policy's
 /// attention is its largest tensor (150 MB a pretraining step). Elsewhere, the composed form.
 pub fn softmax_last_dim(x: &Tensor) -> Result<Tensor> {
-    if x.device().is_cpu() && x.dtype() == DType::F32 && x.rank() > 0 {
+    if cpu_f32(&[x]) && x.rank() > 0 {
         x.contiguous()?.apply_op1(FusedSoftmax)
     } else {
         candle_nn::ops::softmax(x, D::Minus1)
@@ -258,11 +256,7 @@ pub fn softmax_last_dim(x: &Tensor) -> Result<Tensor> {
 /// computing the tanh once, where candle's composes about twelve tensor ops with a `powf` and a
 /// second `tanh`. The forward is candle's own formula.
 pub fn gelu(x: &Tensor) -> Result<Tensor> {
-    if x.device().is_cpu() && x.dtype() == DType::F32 {
-        x.contiguous()?.apply_op1(Gelu)
-    } else {
-        x.gelu()
-    }
+    if cpu_f32(&[x]) { x.contiguous()?.apply_op1(Gelu) } else { x.gelu() }
 }
 
 const SQRT_TWO_OVER_PI: f32 = 0.797_884_6;
@@ -358,8 +352,7 @@ impl Module for Linear {
             candle_core::bail!("linear: a scalar input")
         };
         let x2 = x.reshape((x.elem_count() / in_dim.max(1), in_dim))?;
-        let fused =
-            x.device().is_cpu() && x.dtype() == DType::F32 && self.weight.dtype() == DType::F32;
+        let fused = cpu_f32(&[x, &self.weight]);
         let y = match (&self.bias, fused) {
             (Some(b), true) => x2.contiguous()?.apply_op3(&self.weight, b, BiasedProduct)?,
             (None, true) => {
@@ -543,9 +536,7 @@ impl CustomOp1 for ColumnSums {
 /// device or dtype, rank 2, broadcast batches), candle's matmul.
 pub fn batched_matmul(a: &Tensor, b: &Tensor) -> Result<Tensor> {
     let (ad, bd) = (a.dims(), b.dims());
-    let fused = a.device().is_cpu()
-        && a.dtype() == DType::F32
-        && b.dtype() == DType::F32
+    let fused = cpu_f32(&[a, b])
         && ad.len() >= 3
         && ad.len() == bd.len()
         && ad[..ad.len() - 2] == bd[..bd.len() - 2];
@@ -647,7 +638,7 @@ pub fn softmax_with_key_bias(x: &Tensor, bias: &Tensor) -> Result<Tensor> {
     if bias.elem_count() != rows * n || (rows != 1 && rows != b) {
         candle_core::bail!("key bias {:?} does not fit logits {:?}", bias.dims(), x.dims())
     }
-    if x.device().is_cpu() && x.dtype() == DType::F32 && bias.dtype() == DType::F32 {
+    if cpu_f32(&[x, bias]) {
         x.contiguous()?.apply_op2(&bias.detach().contiguous()?, FusedSoftmax)
     } else {
         softmax_last_dim(&x.broadcast_add(&bias.reshape((rows, 1, 1, n))?)?)
@@ -677,8 +668,7 @@ pub fn conv2d_channels_last(
             weight.dims()
         )
     }
-    let fused = x.device().is_cpu() && x.dtype() == DType::F32 && weight.dtype() == DType::F32;
-    if !fused {
+    if !cpu_f32(&[x, weight, bias]) {
         let y = x.permute((0, 3, 1, 2))?.conv2d(
             &weight.reshape((out, c, k, k))?,
             padding,
@@ -807,6 +797,27 @@ impl CustomOp1 for Col2Im {
 /// backward computes no gradient that nothing would receive.
 fn grad_for(t: &Tensor, f: impl FnOnce() -> Result<Tensor>) -> Result<Option<Tensor>> {
     t.track_op().then(f).transpose()
+}
+
+thread_local! {
+    static PLAIN_OPS: std::cell::Cell<bool> = const { std::cell::Cell::new(false) };
+}
+
+/// Whether the fused CPU ops of this module apply to `tensors`: all on the CPU in f32, and
+/// this thread not inside [`with_plain_ops`].
+pub fn cpu_f32(tensors: &[&Tensor]) -> bool {
+    !PLAIN_OPS.with(std::cell::Cell::get)
+        && tensors.iter().all(|t| t.device().is_cpu() && t.dtype() == DType::F32)
+}
+
+/// Runs `f` with candle's own composed ops in place of this module's fused ones (on this
+/// thread; the ops a tensor op builds are chosen on the thread that calls it): the plain
+/// candle path that tests hold the fused one against.
+pub fn with_plain_ops<R>(f: impl FnOnce() -> R) -> R {
+    let before = PLAIN_OPS.with(|p| p.replace(true));
+    let out = f();
+    PLAIN_OPS.with(|p| p.set(before));
+    out
 }
 
 /// Rows of the last dimension of a contiguous layout, or an error naming the op.
