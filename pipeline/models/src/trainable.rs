@@ -651,7 +651,9 @@ pub fn softmax_with_key_bias(x: &Tensor, bias: &Tensor) -> Result<Tensor> {
 /// (im2col, whose backward folds the gradient back onto the input) times the weights in
 /// [`crate::blas::matmul`], forward and backward; candle's own CPU backward of `conv2d` is a
 /// direct `conv_transpose2d` loop, which took most of the early-fusion policy's train step.
-/// Elsewhere, candle's `conv2d` on the channels-first view.
+/// Elsewhere, candle's `conv2d` on the channels-first view; its backward (candle 0.11) takes
+/// the output padding of both dimensions from the height, so there a map whose height and
+/// width differ in parity fails with a shape error (not the tiny policy's 96 x 128 frames).
 pub fn conv2d_channels_last(
     x: &Tensor,
     weight: &Tensor,
