@@ -29,20 +29,25 @@ fn median(mut v: Vec<f64>) -> f64 {
 /// its pid stays the one a supervisor started and a `kill -9` reaches the worker itself;
 /// elsewhere it waits for a child and returns true once that has finished.
 ///
-/// `OMP_WAIT_POLICY` defaults to `PASSIVE`: BLIS's OpenMP threads otherwise spin after each
-/// product, on the cores candle's rayon threads need for the element-wise ops between them; on
-/// two threads the early-fusion policy's train step took 436 ms spinning and 325 ms passive
-/// (BENCHMARKS.md, "Policy train step against JAX"). A value already set is kept.
+/// Two thread pools wait less: `OMP_WAIT_POLICY` defaults to `PASSIVE` (BLIS's OpenMP threads
+/// otherwise spin after each product, on the cores candle's threads need for the element-wise
+/// ops between them) and `CANDLE_BARRIER_POOL_SPIN_LIMIT` to 1,000 (candle's element-wise
+/// workers spin 25,000 rounds before they sleep). On two threads the early-fusion policy's
+/// train step took 437 ms with both spinning, 325-341 ms with OpenMP passive and 313-327 ms
+/// with both set (BENCHMARKS.md, "Policy train step against JAX"). A value already set is
+/// kept.
 pub fn reexec_with_threads(threads: usize) -> Result<bool> {
+    const WAITS: [(&str, &str); 2] =
+        [("OMP_WAIT_POLICY", "PASSIVE"), ("CANDLE_BARRIER_POOL_SPIN_LIMIT", "1000")];
     let rayon = std::env::var("RAYON_NUM_THREADS").ok().and_then(|v| v.parse::<usize>().ok());
-    let omp_set = std::env::var_os("OMP_WAIT_POLICY").is_some();
-    if rayon == Some(threads) && omp_set {
+    let unset: Vec<_> = WAITS.iter().filter(|(name, _)| std::env::var_os(name).is_none()).collect();
+    if rayon == Some(threads) && unset.is_empty() {
         return Ok(false);
     }
     let mut cmd = Command::new(std::env::current_exe()?);
     cmd.args(std::env::args_os().skip(1)).env("RAYON_NUM_THREADS", threads.to_string());
-    if !omp_set {
-        cmd.env("OMP_WAIT_POLICY", "PASSIVE");
+    for (name, value) in unset {
+        cmd.env(name, value);
     }
     #[cfg(unix)]
     {
