@@ -23,9 +23,9 @@ fn median(mut v: Vec<f64>) -> f64 {
     v[v.len() / 2]
 }
 
-/// Unless `RAYON_NUM_THREADS` is already `threads` and `OMP_WAIT_POLICY` is set, runs this
-/// same command again with them set (candle reads the first once per process, the OpenMP
-/// runtime of BLIS the second when it loads). On Unix the process replaces itself (`exec`), so
+/// Unless `RAYON_NUM_THREADS` is already `threads` and the two wait settings below are set,
+/// runs this same command again with them set (candle reads its variables once per process,
+/// the OpenMP runtime of BLIS its own when it loads). On Unix the process replaces itself (`exec`), so
 /// its pid stays the one a supervisor started and a `kill -9` reaches the worker itself;
 /// elsewhere it waits for a child and returns true once that has finished.
 ///
