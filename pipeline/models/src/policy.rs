@@ -1673,7 +1673,7 @@ mod profile {
     /// profile_train_step -- --ignored --nocapture` (without `blis` the products run in the
     /// `gemm` crate, not in the BLAS the training jobs use).
     #[test]
-    #[ignore]
+    #[ignore = "a profiling aid that prints timings; run it with --ignored --nocapture"]
     #[allow(clippy::print_stderr)] // a profiling aid prints its figures
     fn profile_train_step() {
         let cfg = PolicyConfig {

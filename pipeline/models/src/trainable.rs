@@ -493,17 +493,12 @@ impl CustomOp3 for BiasedProduct {
         x: &Tensor,
         w: &Tensor,
         b: &Tensor,
-        _res: &Tensor,
+        res: &Tensor,
         grad: &Tensor,
     ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
-        let grad = grad.contiguous()?;
-        let dx = grad_for(x, || {
-            grad.apply_op2_no_bwd(&w.contiguous()?, &Product { ta: false, tb: false })
-        })?;
-        let dw = grad_for(w, || {
-            grad.apply_op2_no_bwd(&x.contiguous()?, &Product { ta: true, tb: false })
-        })?;
-        let db = grad_for(b, || grad.apply_op1_no_bwd(&ColumnSums))?;
+        // The product's gradients are the unbiased layer's.
+        let (dx, dw) = CustomOp2::bwd(&Product { ta: false, tb: true }, x, w, res, grad)?;
+        let db = grad_for(b, || grad.contiguous()?.apply_op1_no_bwd(&ColumnSums))?;
         Ok((dx, dw, db))
     }
 }
