@@ -1401,7 +1401,8 @@ pub(crate) mod tests {
     fn gradients_match_finite_differences() {
         let (vm, p) = policy(4);
         let (goal, cur, hist) = two_samples();
-        let target = Tensor::rand(-0.5f32, 0.5, (2, 8, 3), &Device::Cpu).unwrap();
+        let target: Vec<f32> = (0..48).map(|i| ((i * 37 + 13) % 97) as f32 / 97.0 - 0.5).collect();
+        let target = Tensor::from_vec(target, (2, 8, 3), &Device::Cpu).unwrap();
         let loss = || {
             let out = p.forward_images(&goal, &cur, Some(&hist)).unwrap();
             ((&out.waypoints - &target).unwrap().sqr().unwrap().sum_all().unwrap()
@@ -1436,7 +1437,14 @@ pub(crate) mod tests {
                 name.split_once(':').map_or((name, false), |(k, _)| (k, true));
             let var = &data[key];
             let w0 = var.as_tensor().copy().unwrap();
-            let mut dir = w0.randn_like(0.0, 1.0).unwrap();
+            // A fixed direction, like the target: with candle's unseeded `rand`/`randn_like`
+            // the test drew new ones each run, and now and then a derivative small enough for
+            // the f32 loss's rounding to move the difference quotient by 7% (seen once in CI).
+            // Fixed, every derivative here is within 1% of its difference quotient.
+            let n = w0.elem_count();
+            let values: Vec<f32> =
+                (0..n).map(|i| ((i * 7919 + 13) % 211) as f32 / 105.0 - 1.0).collect();
+            let mut dir = Tensor::from_vec(values, w0.shape(), &Device::Cpu).unwrap();
             if queries_only {
                 let d = p.config().d_model;
                 let q = dir.narrow(0, 0, d).unwrap();
