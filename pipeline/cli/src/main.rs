@@ -19,6 +19,7 @@ use std::process::ExitCode;
 use clap::Parser;
 
 fn main() -> ExitCode {
+    choose_blas_kernels();
     let cli = commands::Cli::parse();
     init_tracing(cli.verbose);
     let runtime = match tokio::runtime::Builder::new_multi_thread().enable_all().build() {
@@ -34,6 +35,17 @@ fn main() -> ExitCode {
             report(&e);
             ExitCode::FAILURE
         }
+    }
+}
+
+/// BLIS reads `BLIS_ARCH_TYPE` once, when it first runs; on a CPU its detection does not know
+/// it would run reference kernels (`alldaynav_models::blas::blis_arch_override`).
+#[allow(unsafe_code)]
+fn choose_blas_kernels() {
+    if let Some(arch) = alldaynav_models::blas::blis_arch_override() {
+        // SAFETY: the first thing `main` does: no other thread exists yet to read the
+        // environment while it changes.
+        unsafe { std::env::set_var("BLIS_ARCH_TYPE", arch) };
     }
 }
 

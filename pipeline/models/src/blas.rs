@@ -119,13 +119,57 @@ compile_error!("features `blis` and `openblas` both export cblas_sgemm: enable o
 
 /// BLIS through its typed API, which takes any row and column strides (no layout flags) and
 /// does not clash with OpenBLAS's symbols.
+///
+/// Each product goes through the expert call `bli_sgemm_ex` with a runtime object of its own:
+/// - the thread count is the call's, not a global that a product on another thread may set
+///   between our setting it and our call reading it;
+/// - BLIS 0.9's small-matrix ("sup") path is off whenever k is not a multiple of 8. Its
+///   `bli_sgemmsup_rd_haswell_asm_1x16n` millikernel (the haswell, zen, zen2 and zen3
+///   configurations) reads one element of a second row of A that a one-row problem does not
+///   have, in the loop over the last k % 8 columns (flame/blis#821, fixed upstream by #824,
+///   after 0.9). Where A ends at a page boundary that is a SIGSEGV: the models' unit tests
+///   died of it twice on a Zen 1 machine. A test below puts A against a guard page.
 #[cfg(feature = "blis")]
 #[allow(unsafe_code)]
-mod blis {
+pub(crate) mod blis {
+    use std::ffi::{CStr, c_char, c_void};
+
     /// BLIS's `dim_t` and `inc_t`: `signed long` in Debian's build (checked at run time).
     type Dim = i64;
     /// `trans_t`: BLIS_NO_TRANSPOSE.
     const NO_TRANSPOSE: u32 = 0;
+    /// `arch_t`'s value for the reference kernels (`BLIS_ARCH_GENERIC` in 0.9's blis.h).
+    const ARCH_GENERIC: u32 = 25;
+
+    /// BLIS 0.9's `rntm_t` (blis.h; 88 bytes, `l3_sup` at offset 66, checked against the
+    /// header with a C program). Used only on a 0.9 library ([`runtime_object_fits`]).
+    #[repr(C)]
+    struct Runtime {
+        auto_factor: bool,
+        num_threads: Dim,
+        thrloop: [Dim; 6],
+        pack_a: bool,
+        pack_b: bool,
+        l3_sup: bool,
+        sba_pool: *mut c_void,
+        pba: *mut c_void,
+    }
+
+    impl Runtime {
+        /// `BLIS_RNTM_INITIALIZER` followed by `bli_rntm_set_num_threads(threads)`.
+        fn new(threads: usize, small_matrix_path: bool) -> Self {
+            Self {
+                auto_factor: true,
+                num_threads: threads.max(1) as Dim,
+                thrloop: [-1; 6],
+                pack_a: false,
+                pack_b: false,
+                l3_sup: small_matrix_path,
+                sba_pool: std::ptr::null_mut(),
+                pba: std::ptr::null_mut(),
+            }
+        }
+    }
 
     #[link(name = "blis")]
     unsafe extern "C" {
@@ -148,11 +192,74 @@ mod blis {
             rsc: Dim,
             csc: Dim,
         );
+        #[allow(clippy::too_many_arguments)]
+        fn bli_sgemm_ex(
+            transa: u32,
+            transb: u32,
+            m: Dim,
+            n: Dim,
+            k: Dim,
+            alpha: *const f32,
+            a: *const f32,
+            rsa: Dim,
+            csa: Dim,
+            b: *const f32,
+            rsb: Dim,
+            csb: Dim,
+            beta: *const f32,
+            c: *mut f32,
+            rsc: Dim,
+            csc: Dim,
+            cntx: *const c_void,
+            rntm: *mut Runtime,
+        );
         fn bli_thread_set_num_threads(n: Dim);
         fn bli_info_get_int_type_size() -> Dim;
+        fn bli_info_get_version_str() -> *const c_char;
+        fn bli_arch_query_id() -> u32;
+        fn bli_arch_string(id: u32) -> *const c_char;
     }
 
-    fn check_integer_size() {
+    /// The library's version, e.g. "0.9.0".
+    fn version() -> String {
+        // SAFETY: BLIS returns a pointer to a static NUL-terminated string.
+        unsafe { CStr::from_ptr(bli_info_get_version_str()) }.to_string_lossy().into_owned()
+    }
+
+    /// Whether our [`Runtime`] mirrors the loaded library's `rntm_t` (0.9's layout; 1.0
+    /// changed the runtime object and has the millikernel fixed, so it takes the plain call).
+    fn runtime_object_fits() -> bool {
+        static FITS: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
+        *FITS.get_or_init(|| {
+            let v = version();
+            let fits = v.starts_with("0.9");
+            if !fits {
+                tracing::debug!(version = %v, "BLIS is not 0.9: products take the plain call");
+            }
+            fits
+        })
+    }
+
+    /// The kernels BLIS runs in this process (its sub-configuration: "skx", "zen", "haswell",
+    /// "generic", ...); chosen once, when BLIS first runs, from `BLIS_ARCH_TYPE` or the CPU.
+    pub fn arch() -> String {
+        // SAFETY: a query; BLIS initialises itself on first use and returns a static string.
+        let (id, name) = unsafe {
+            let id = bli_arch_query_id();
+            (id, CStr::from_ptr(bli_arch_string(id)).to_string_lossy().into_owned())
+        };
+        if id == ARCH_GENERIC && super::cpu_has_avx512() {
+            tracing::warn!(
+                "BLIS runs its generic (reference) kernels on a CPU with AVX-512: products run \
+                 at a tenth of their speed; set BLIS_ARCH_TYPE={} (skx) before the process \
+                 starts",
+                super::BLIS_ARCH_SKX
+            );
+        }
+        name
+    }
+
+    fn check_library() {
         static CHECKED: std::sync::Once = std::sync::Once::new();
         CHECKED.call_once(|| {
             // SAFETY: a query without arguments.
@@ -162,6 +269,7 @@ mod blis {
                 bits == 64 || (bits == 0 && std::mem::size_of::<std::ffi::c_long>() == 8),
                 "libblis uses {bits}-bit dimensions; the fast MLP needs a 64-bit build"
             );
+            tracing::debug!(version = %version(), kernels = %arch(), "BLIS");
         });
     }
 
@@ -178,31 +286,56 @@ mod blis {
         b_strides: (usize, usize),
         threads: usize,
     ) {
-        check_integer_size();
+        check_library();
         let (alpha, beta) = (1.0f32, if accumulate { 1.0f32 } else { 0.0 });
         let d = |x: usize| x as Dim;
         // SAFETY: the caller asserted that every element these strides reach lies inside the
         // slices; BLIS reads `a` and `b` and writes only the m x n view of `dst` (row stride n).
+        // The runtime object lives across the call and matches the library's layout.
         unsafe {
-            bli_thread_set_num_threads(d(threads));
-            bli_sgemm(
-                NO_TRANSPOSE,
-                NO_TRANSPOSE,
-                d(m),
-                d(n),
-                d(k),
-                &alpha,
-                a.as_ptr(),
-                d(a_strides.0),
-                d(a_strides.1),
-                b.as_ptr(),
-                d(b_strides.0),
-                d(b_strides.1),
-                &beta,
-                dst.as_mut_ptr(),
-                d(n),
-                1,
-            );
+            if runtime_object_fits() {
+                let mut runtime = Runtime::new(threads, k.is_multiple_of(8));
+                bli_sgemm_ex(
+                    NO_TRANSPOSE,
+                    NO_TRANSPOSE,
+                    d(m),
+                    d(n),
+                    d(k),
+                    &alpha,
+                    a.as_ptr(),
+                    d(a_strides.0),
+                    d(a_strides.1),
+                    b.as_ptr(),
+                    d(b_strides.0),
+                    d(b_strides.1),
+                    &beta,
+                    dst.as_mut_ptr(),
+                    d(n),
+                    1,
+                    std::ptr::null(),
+                    &mut runtime,
+                );
+            } else {
+                bli_thread_set_num_threads(d(threads));
+                bli_sgemm(
+                    NO_TRANSPOSE,
+                    NO_TRANSPOSE,
+                    d(m),
+                    d(n),
+                    d(k),
+                    &alpha,
+                    a.as_ptr(),
+                    d(a_strides.0),
+                    d(a_strides.1),
+                    b.as_ptr(),
+                    d(b_strides.0),
+                    d(b_strides.1),
+                    &beta,
+                    dst.as_mut_ptr(),
+                    d(n),
+                    1,
+                );
+            }
         }
     }
 }
@@ -289,6 +422,48 @@ mod openblas {
     }
 }
 
+/// `BLIS_ARCH_TYPE` of BLIS's AVX-512 kernels (`BLIS_ARCH_SKX` in 0.9's `arch_t`).
+pub const BLIS_ARCH_SKX: u32 = 0;
+
+/// Whether this CPU runs AVX-512 with the extensions BLIS's `skx` kernels use.
+pub fn cpu_has_avx512() -> bool {
+    #[cfg(target_arch = "x86_64")]
+    {
+        std::arch::is_x86_feature_detected!("avx512f")
+            && std::arch::is_x86_feature_detected!("avx512dq")
+            && std::arch::is_x86_feature_detected!("avx512bw")
+            && std::arch::is_x86_feature_detected!("avx512vl")
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    false
+}
+
+/// The `BLIS_ARCH_TYPE` a process should start with, if any: the AVX-512 (`skx`) kernels on a
+/// CPU that has AVX-512, unless the variable is set already. BLIS 0.9 knows AMD's CPUs up to
+/// family 0x19: on a Zen 5 (family 0x1a) it falls back to its reference kernels, which ran a
+/// 256^3 product at 11.6 GFLOP/s on one core where `skx` ran it at 74-160 (BENCHMARKS.md).
+/// On Intel's AVX-512 parts BLIS picks `skx` itself. BLIS reads the variable once, when it
+/// first runs, so the binary sets it first thing in `main` and `scripts/test.sh` exports the
+/// same choice for the tests.
+pub fn blis_arch_override() -> Option<String> {
+    if std::env::var_os("BLIS_ARCH_TYPE").is_some() || !cpu_has_avx512() {
+        return None;
+    }
+    Some(BLIS_ARCH_SKX.to_string())
+}
+
+/// The kernels [`MatmulKernel::default`] runs: BLIS's sub-configuration ("skx", "zen",
+/// "generic", ...), OpenBLAS or the `gemm` crate. For benchmarks to print beside their figures.
+pub fn kernels_in_use() -> String {
+    match MatmulKernel::default() {
+        #[cfg(feature = "blis")]
+        MatmulKernel::Blis => format!("BLIS {}", blis::arch()),
+        #[cfg(feature = "openblas")]
+        MatmulKernel::OpenBlas => "OpenBLAS".to_string(),
+        MatmulKernel::GemmCrate => "gemm crate".to_string(),
+    }
+}
+
 /// Threads for a product: what candle uses for its own CPU ops (`RAYON_NUM_THREADS`, else
 /// every core).
 pub fn threads() -> usize {
@@ -335,5 +510,128 @@ mod tests {
                 }
             }
         }
+    }
+
+    /// f32 buffers that end at a page boundary followed by a page that cannot be read, so a
+    /// kernel that reads one element past an operand faults at once instead of now and then.
+    #[cfg(all(feature = "blis", target_os = "linux", target_arch = "x86_64"))]
+    #[allow(unsafe_code)]
+    mod guarded {
+        use std::ffi::{c_int, c_long, c_void};
+
+        unsafe extern "C" {
+            fn mmap(
+                a: *mut c_void,
+                len: usize,
+                prot: c_int,
+                f: c_int,
+                fd: c_int,
+                o: c_long,
+            ) -> *mut c_void;
+            fn mprotect(a: *mut c_void, len: usize, prot: c_int) -> c_int;
+            fn munmap(a: *mut c_void, len: usize) -> c_int;
+        }
+        const PAGE: usize = 4096;
+
+        pub struct Guarded {
+            base: *mut c_void,
+            span: usize,
+            len: usize,
+        }
+
+        impl Guarded {
+            pub fn new(values: impl Iterator<Item = f32>, len: usize) -> Self {
+                let span = (len * 4).div_ceil(PAGE) * PAGE + PAGE;
+                // SAFETY: an anonymous private mapping, then its last page made unreadable;
+                // both calls are checked.
+                let base = unsafe { mmap(std::ptr::null_mut(), span, 1 | 2, 0x02 | 0x20, -1, 0) };
+                assert!(base as isize != -1, "mmap failed");
+                let guard = unsafe { base.cast::<u8>().add(span - PAGE) };
+                assert_eq!(unsafe { mprotect(guard.cast(), PAGE, 0) }, 0, "mprotect failed");
+                let mut g = Self { base, span, len };
+                for (d, v) in g.slice_mut().iter_mut().zip(values) {
+                    *d = v;
+                }
+                g
+            }
+
+            fn start(&self) -> *mut f32 {
+                // SAFETY: inside the mapping; the `len` floats end where the guard page starts.
+                unsafe { self.base.cast::<u8>().add(self.span - PAGE - self.len * 4).cast() }
+            }
+
+            pub fn slice(&self) -> &[f32] {
+                // SAFETY: `len` initialised, readable floats owned by self.
+                unsafe { std::slice::from_raw_parts(self.start(), self.len) }
+            }
+
+            fn slice_mut(&mut self) -> &mut [f32] {
+                // SAFETY: as `slice`, borrowed mutably.
+                unsafe { std::slice::from_raw_parts_mut(self.start(), self.len) }
+            }
+        }
+
+        impl Drop for Guarded {
+            fn drop(&mut self) {
+                // SAFETY: the mapping made in `new`, unmapped once.
+                unsafe { munmap(self.base, self.span) };
+            }
+        }
+    }
+
+    /// Small products in every stride pattern, each operand against a guard page, checked
+    /// against a plain loop.
+    #[cfg(all(feature = "blis", target_os = "linux", target_arch = "x86_64"))]
+    fn guarded_products() {
+        use guarded::Guarded;
+        for m in 1..=8 {
+            for n in [1, 8, 16, 17, 33] {
+                for k in 1..=17 {
+                    let a = Guarded::new((0..m * k).map(|i| (i % 7) as f32 - 3.0), m * k);
+                    let b = Guarded::new((0..k * n).map(|i| (i % 5) as f32 - 2.0), k * n);
+                    for (a_s, b_s) in
+                        [((k, 1), (n, 1)), ((1, m), (n, 1)), ((k, 1), (1, k)), ((1, m), (1, k))]
+                    {
+                        let (a, b) = (a.slice(), b.slice());
+                        let mut d = vec![0.0f32; m * n];
+                        matmul(MatmulKernel::Blis, m, n, k, &mut d, false, a, a_s, b, b_s, 1);
+                        for i in 0..m {
+                            for j in 0..n {
+                                let want: f32 = (0..k)
+                                    .map(|p| a[i * a_s.0 + p * a_s.1] * b[p * b_s.0 + j * b_s.1])
+                                    .sum();
+                                assert_eq!(d[i * n + j], want, "{m}x{n}x{k} {a_s:?} {b_s:?}");
+                            }
+                        }
+                    }
+                }
+            }
+        }
+    }
+
+    /// BLIS 0.9's `rd_haswell_asm_1x16n` millikernel read past A (module `blis`): the grid
+    /// of small products runs here on whatever kernels BLIS chose, then in a child process on
+    /// the haswell ones (`BLIS_ARCH_TYPE=3`, where the faulty millikernel lives; with the plain
+    /// `bli_sgemm` the child died at 1 x 16 x 2, A row-major, B column-major).
+    #[cfg(all(feature = "blis", target_os = "linux", target_arch = "x86_64"))]
+    #[test]
+    fn blis_products_stay_inside_their_operands() {
+        const CHILD: &str = "ALLDAYNAV_GUARDED_PRODUCTS_CHILD";
+        guarded_products();
+        if std::env::var_os(CHILD).is_some()
+            || !(std::arch::is_x86_feature_detected!("avx2")
+                && std::arch::is_x86_feature_detected!("fma"))
+        {
+            return;
+        }
+        let status = std::process::Command::new(std::env::current_exe().expect("test binary"))
+            .args(["--exact", "blas::tests::blis_products_stay_inside_their_operands"])
+            .args(["--test-threads", "1", "--quiet"])
+            .env(CHILD, "1")
+            .env("BLIS_ARCH_TYPE", "3")
+            .stdout(std::process::Stdio::null())
+            .status()
+            .expect("re-run the test binary");
+        assert!(status.success(), "the products on BLIS's haswell kernels failed: {status}");
     }
 }
