@@ -72,6 +72,9 @@ pub struct FastMlp {
     step_t: i32,
     threads: usize,
     kernel: MatmulKernel,
+    /// Weight and bias gradients of batch shards 1.. (shard 0 writes the layers' own), per
+    /// shard and layer; empty on one thread.
+    shard_grads: Vec<Vec<(Vec<f32>, Vec<f32>)>>,
 }
 
 /// The step's element-wise passes, compiled a second time for AVX2 and chosen at run time
@@ -130,9 +133,21 @@ mod elementwise {
         }
     }
 
+    #[inline(always)]
+    fn add_into_body(dst: &mut [f32], src: &[f32]) {
+        for (d, s) in dst.iter_mut().zip(src) {
+            *d += s;
+        }
+    }
+
     #[cfg(target_arch = "x86_64")]
     mod avx2 {
         use super::*;
+
+        #[target_feature(enable = "avx2")]
+        pub(super) fn add_into(dst: &mut [f32], src: &[f32]) {
+            add_into_body(dst, src)
+        }
 
         #[target_feature(enable = "avx2")]
         pub(super) fn adamw(t: &mut [f32], g: &[f32], m: &mut [f32], v: &mut [f32], c: AdamStep) {
@@ -171,6 +186,15 @@ mod elementwise {
             return unsafe { avx2::adamw(t, g, m, v, c) };
         }
         adamw_body(t, g, m, v, c)
+    }
+
+    #[allow(unsafe_code)]
+    pub(super) fn add_into(dst: &mut [f32], src: &[f32]) {
+        #[cfg(target_arch = "x86_64")]
+        if have_avx2() {
+            return unsafe { avx2::add_into(dst, src) };
+        }
+        add_into_body(dst, src)
     }
 
     #[allow(unsafe_code)]
@@ -291,6 +315,7 @@ impl FastMlp {
         }
         let acts = sizes.iter().map(|s| vec![0.0; batch * s]).collect();
         let deltas = sizes[1..].iter().map(|s| vec![0.0; batch * s]).collect();
+        let shard_grads = shard_gradients(&layers, threads, batch, ThreadSplit::default());
         Ok(Self {
             layers,
             batch,
@@ -300,12 +325,19 @@ impl FastMlp {
             step_t: 0,
             threads: threads.max(1),
             kernel: MatmulKernel::default(),
+            shard_grads,
         })
     }
 
     /// Chooses the matmul kernel (default: [`MatmulKernel::default`]).
     pub fn with_kernel(mut self, kernel: MatmulKernel) -> Self {
         self.kernel = kernel;
+        self
+    }
+
+    /// Chooses how the step uses its threads (default: [`ThreadSplit::Batch`]).
+    pub fn with_split(mut self, split: ThreadSplit) -> Self {
+        self.shard_grads = shard_gradients(&self.layers, self.threads, self.batch, split);
         self
     }
 
@@ -388,7 +420,26 @@ impl FastMlp {
 
     /// One training step on MSE to `target` ([batch, output]): forward, backward, AdamW.
     /// Returns the loss before the update.
+    ///
+    /// On more than one thread the batch is split into one shard of rows per thread, each
+    /// shard's forward and backward run on its own thread with single-threaded products, and
+    /// the shards' weight gradients are summed before AdamW (split over the threads by
+    /// parameter). The step is the same sum over the batch in another order. On two threads
+    /// of the Zen 5 machine this ran the critic step in 1.22-1.32 ms where splitting each
+    /// product over the threads took 1.51-1.78 ms and one thread 1.73-2.15 (BENCHMARKS.md,
+    /// "Critic train step against JAX"): a 256 x 256 x 256 product is too small to split
+    /// well, and the element-wise passes between the products ran on one core.
     pub fn train_step(&mut self, x: &[f32], target: &[f32]) -> f32 {
+        if self.shard_grads.is_empty() {
+            self.train_step_whole(x, target)
+        } else {
+            self.train_step_sharded(x, target)
+        }
+    }
+
+    /// [`Self::train_step`] on one shard: products on `self.threads` threads, each layer's
+    /// AdamW as soon as its gradient is ready.
+    fn train_step_whole(&mut self, x: &[f32], target: &[f32]) -> f32 {
         let n_layers = self.layers.len();
         self.forward(x);
         // d(mean (q - y)^2)/dq = 2 (q - y) / N
@@ -450,6 +501,99 @@ impl FastMlp {
         loss
     }
 
+    /// [`Self::train_step`] with the batch split into shards of rows (see there).
+    fn train_step_sharded(&mut self, x: &[f32], target: &[f32]) -> f32 {
+        let shards = self.shard_grads.len() + 1;
+        let (batch, kernel) = (self.batch, self.kernel);
+        // Rows of each shard: as even as the batch allows, in order.
+        let bounds: Vec<usize> = (0..=shards).map(|s| s * batch / shards).collect();
+        let scale = 2.0 / (batch * self.layers.last().map_or(1, |l| l.output)) as f32;
+        let widths: Vec<usize> = std::iter::once(self.layers[0].input)
+            .chain(self.layers.iter().map(|l| l.output))
+            .collect();
+        let k = self.next_adam_step();
+
+        // Each shard's rows of every activation and delta buffer, and its gradient buffers.
+        let mut views: Vec<ShardView<'_>> = (0..shards)
+            .map(|s| ShardView {
+                rows: bounds[s + 1] - bounds[s],
+                x: &x[bounds[s] * widths[0]..bounds[s + 1] * widths[0]],
+                target: &target[bounds[s] * widths[widths.len() - 1]
+                    ..bounds[s + 1] * widths[widths.len() - 1]],
+                acts: Vec::new(),
+                deltas: Vec::new(),
+                grads: Vec::new(),
+            })
+            .collect();
+        for (buf, &w) in self.acts.iter_mut().zip(&widths) {
+            for (view, part) in views.iter_mut().zip(split_rows(buf, w, &bounds)) {
+                view.acts.push(part);
+            }
+        }
+        for (buf, &w) in self.deltas.iter_mut().zip(&widths[1..]) {
+            for (view, part) in views.iter_mut().zip(split_rows(buf, w, &bounds)) {
+                view.deltas.push(part);
+            }
+        }
+        let mut weights = Vec::new();
+        for layer in self.layers.iter_mut() {
+            let Layer { w, b, gw, gb, input, output, .. } = layer;
+            weights.push((&w[..], &b[..], *input, *output));
+            views[0].grads.push((&mut gw[..], &mut gb[..]));
+        }
+        for (view, grads) in views[1..].iter_mut().zip(self.shard_grads.iter_mut()) {
+            view.grads = grads.iter_mut().map(|(gw, gb)| (&mut gw[..], &mut gb[..])).collect();
+        }
+
+        let losses: Vec<f64> = {
+            use rayon::prelude::*;
+            views.into_par_iter().map(|v| v.forward_backward(&weights, scale, kernel)).collect()
+        };
+        let loss = (losses.iter().sum::<f64>() / (batch * widths[widths.len() - 1]) as f64) as f32;
+
+        // Sum the shards' gradients into the layers' own and update, one parameter range of
+        // every layer per thread.
+        let others = &self.shard_grads;
+        let mut chunks = Vec::new();
+        for (l, layer) in self.layers.iter_mut().enumerate() {
+            let Layer { w, b, gw, gb, mw, vw, mb, vb, .. } = layer;
+            let per = w.len().div_ceil(shards);
+            for (s, ((((w, gw), mw), vw), offset)) in w
+                .chunks_mut(per)
+                .zip(gw.chunks_mut(per))
+                .zip(mw.chunks_mut(per))
+                .zip(vw.chunks_mut(per))
+                .zip((0..).step_by(per))
+                .enumerate()
+            {
+                chunks.push((s, l, offset, w, gw, mw, vw));
+            }
+            // The biases are small: shard 0's task takes them whole.
+            chunks.push((0, l, usize::MAX, b, gb, mb, vb));
+        }
+        {
+            use rayon::prelude::*;
+            let mut by_thread: Vec<Vec<_>> = (0..shards).map(|_| Vec::new()).collect();
+            for c in chunks {
+                by_thread[c.0].push(c);
+            }
+            by_thread.into_par_iter().for_each(|tasks| {
+                for (_, l, offset, theta, g, m, v) in tasks {
+                    for grads in others {
+                        let other = if offset == usize::MAX {
+                            &grads[l].1[..]
+                        } else {
+                            &grads[l].0[offset..offset + g.len()]
+                        };
+                        elementwise::add_into(g, other);
+                    }
+                    elementwise::adamw(theta, g, m, v, k);
+                }
+            });
+        }
+        loss
+    }
+
     /// Advances the step count and returns that step's AdamW constants.
     fn next_adam_step(&mut self) -> elementwise::AdamStep {
         self.step_t += 1;
@@ -472,6 +616,136 @@ impl FastMlp {
             eps: c.eps as f32,
         }
     }
+}
+
+/// How [`FastMlp::train_step`] uses more than one thread.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub enum ThreadSplit {
+    /// One shard of the batch's rows per thread, products on one thread each, the shards'
+    /// gradients summed (the same sum over the batch in another order).
+    #[default]
+    Batch,
+    /// The whole batch on one thread, each product split over the threads by the kernel:
+    /// with the `gemm`-crate kernel, bit for bit candle's own order.
+    Products,
+}
+
+/// Gradient buffers of batch shards 1.. for `threads` threads (none with one shard).
+fn shard_gradients(
+    layers: &[Layer],
+    threads: usize,
+    batch: usize,
+    split: ThreadSplit,
+) -> Vec<Vec<(Vec<f32>, Vec<f32>)>> {
+    // One shard of the batch per thread, none smaller than MIN_SHARD_ROWS rows.
+    let shards = match split {
+        ThreadSplit::Batch => threads.max(1).min((batch / MIN_SHARD_ROWS).max(1)),
+        ThreadSplit::Products => 1,
+    };
+    (1..shards)
+        .map(|_| {
+            layers.iter().map(|l| (vec![0.0; l.input * l.output], vec![0.0; l.output])).collect()
+        })
+        .collect()
+}
+
+/// Shards of the batch smaller than this run on fewer threads (a product of fewer rows is
+/// too small to pay for a thread).
+const MIN_SHARD_ROWS: usize = 32;
+
+/// One shard's rows of the step's buffers.
+struct ShardView<'a> {
+    rows: usize,
+    x: &'a [f32],
+    target: &'a [f32],
+    /// acts[0] = input rows; acts[l + 1] = layer l's output rows.
+    acts: Vec<&'a mut [f32]>,
+    deltas: Vec<&'a mut [f32]>,
+    /// (weight, bias) gradient of each layer from this shard's rows.
+    grads: Vec<(&'a mut [f32], &'a mut [f32])>,
+}
+
+impl ShardView<'_> {
+    /// Forward and backward of this shard with single-threaded products, the same arithmetic
+    /// as [`FastMlp::train_step_whole`] on these rows; `scale` is 2 / (whole batch x outputs).
+    /// Returns the shard's sum of squared errors.
+    fn forward_backward(
+        mut self,
+        weights: &[(&[f32], &[f32], usize, usize)],
+        scale: f32,
+        kernel: MatmulKernel,
+    ) -> f64 {
+        let n_layers = weights.len();
+        self.acts[0].copy_from_slice(self.x);
+        for (l, &(w, b, input, output)) in weights.iter().enumerate() {
+            let (lower, upper) = self.acts.split_at_mut(l + 1);
+            let (inp, out) = (&*lower[l], &mut *upper[0]);
+            for row in out.chunks_exact_mut(output) {
+                row.copy_from_slice(b);
+            }
+            matmul(kernel, self.rows, output, input, out, true, inp, (input, 1), w, (1, input), 1);
+            if l + 1 < n_layers {
+                elementwise::relu(out);
+            }
+        }
+        let mut loss = 0.0f64;
+        for ((d, q), y) in
+            self.deltas[n_layers - 1].iter_mut().zip(&*self.acts[n_layers]).zip(self.target)
+        {
+            let e = q - y;
+            loss += (e * e) as f64;
+            *d = e * scale;
+        }
+        for l in (0..n_layers).rev() {
+            let (w, _, input, output) = weights[l];
+            let (gw, gb) = &mut self.grads[l];
+            matmul(
+                kernel,
+                output,
+                input,
+                self.rows,
+                gw,
+                false,
+                &*self.deltas[l],
+                (1, output),
+                &*self.acts[l],
+                (input, 1),
+                1,
+            );
+            elementwise::column_sums(gb, self.deltas[l]);
+            if l > 0 {
+                let (lower, upper) = self.deltas.split_at_mut(l);
+                let prev = &mut *lower[l - 1];
+                matmul(
+                    kernel,
+                    self.rows,
+                    input,
+                    output,
+                    prev,
+                    false,
+                    &*upper[0],
+                    (output, 1),
+                    w,
+                    (input, 1),
+                    1,
+                );
+                elementwise::relu_mask(prev, self.acts[l]);
+            }
+        }
+        loss
+    }
+}
+
+/// Splits `buf` ([batch, width] row-major) at the row `bounds`, one part per shard.
+fn split_rows<'a>(buf: &'a mut [f32], width: usize, bounds: &[usize]) -> Vec<&'a mut [f32]> {
+    let mut parts = Vec::with_capacity(bounds.len() - 1);
+    let mut rest = buf;
+    for pair in bounds.windows(2) {
+        let (part, tail) = rest.split_at_mut((pair[1] - pair[0]) * width);
+        parts.push(part);
+        rest = tail;
+    }
+    parts
 }
 
 impl Layer {
@@ -602,13 +876,14 @@ mod tests {
 
     /// Runs 10 steps on both paths from the same seed; returns (max relative loss difference,
     /// max parameter difference).
-    fn compare(kernel: MatmulKernel, threads: usize) -> (f32, f32) {
+    fn compare(kernel: MatmulKernel, threads: usize, split: ThreadSplit) -> (f32, f32) {
         let sizes = CRITIC_SIZES;
         let b = 256;
         let init = seeded_parameters(&sizes, 42);
         let mut fast = FastMlp::new(&sizes, b, init.clone(), AdamWConfig::default(), threads)
             .unwrap()
-            .with_kernel(kernel);
+            .with_kernel(kernel)
+            .with_split(split);
         let mut plain = CandleMlp::new(&sizes, &init, AdamWConfig::default(), "l").unwrap();
         let mut worst = (0.0f32, 0.0f32);
         for step in 0..10 {
@@ -636,13 +911,48 @@ mod tests {
     }
 
     /// With candle's own kernel the fused path computes the same step: loss and every
-    /// parameter within 1e-5 after 10 AdamW steps, on one thread and on two.
+    /// parameter within 1e-5 after 10 AdamW steps, on one thread and on two (products split).
     #[test]
     fn fast_path_matches_plain_candle_over_ten_steps() {
         for threads in [1, 2] {
-            let (dl, dp) = compare(MatmulKernel::GemmCrate, threads);
+            let (dl, dp) = compare(MatmulKernel::GemmCrate, threads, ThreadSplit::Products);
             assert!(dl <= 1e-5 && dp <= 1e-5, "threads {threads}: loss {dl}, params {dp}");
         }
+    }
+
+    /// The batch split sums each weight gradient as two halves: after one step from the same
+    /// parameters every gradient is within 1e-6 of the whole batch's (relative to the
+    /// largest), and over 10 AdamW steps the loss agrees with plain candle to 1e-5 and the
+    /// parameters to half a learning rate, as for a BLAS's own order (below).
+    #[test]
+    fn batch_split_sums_the_same_gradients() {
+        let sizes = CRITIC_SIZES;
+        let b = 256;
+        let init = seeded_parameters(&sizes, 42);
+        let (x, y) = batch(&sizes, b, 100);
+        let step = |threads: usize, split: ThreadSplit| {
+            let mut m = FastMlp::new(&sizes, b, init.clone(), AdamWConfig::default(), threads)
+                .unwrap()
+                .with_kernel(MatmulKernel::GemmCrate)
+                .with_split(split);
+            let loss = m.train_step(&x, &y);
+            (loss, m.layers.iter().map(|l| (l.gw.clone(), l.gb.clone())).collect::<Vec<_>>())
+        };
+        let (whole_loss, whole) = step(1, ThreadSplit::Products);
+        for threads in [2, 3] {
+            let (loss, split) = step(threads, ThreadSplit::Batch);
+            assert!((loss - whole_loss).abs() <= 1e-6 * whole_loss.abs(), "{loss} vs {whole_loss}");
+            for (l, ((gw, gb), (ww, wb))) in split.iter().zip(&whole).enumerate() {
+                for (got, want) in [(gw, ww), (gb, wb)] {
+                    let top = want.iter().fold(0.0f32, |a, v| a.max(v.abs()));
+                    let worst =
+                        got.iter().zip(want).map(|(a, b)| (a - b).abs()).fold(0.0f32, f32::max);
+                    assert!(worst <= 1e-6 * top, "threads {threads} layer {l}: {worst} of {top}");
+                }
+            }
+        }
+        let (dl, dp) = compare(MatmulKernel::GemmCrate, 2, ThreadSplit::Batch);
+        assert!(dl <= 1e-5 && dp <= 5e-4, "loss {dl}, params {dp}");
     }
 
     /// OpenBLAS sums in another order, and AdamW divides by sqrt(v), so a parameter whose
@@ -652,7 +962,7 @@ mod tests {
     #[test]
     fn openblas_kernel_agrees_with_plain_candle() {
         for threads in [1, 2] {
-            let (dl, dp) = compare(MatmulKernel::OpenBlas, threads);
+            let (dl, dp) = compare(MatmulKernel::OpenBlas, threads, ThreadSplit::default());
             assert!(dl <= 1e-5 && dp <= 5e-4, "threads {threads}: loss {dl}, params {dp}");
         }
     }
@@ -662,7 +972,7 @@ mod tests {
     #[test]
     fn blis_kernel_agrees_with_plain_candle() {
         for threads in [1, 2] {
-            let (dl, dp) = compare(MatmulKernel::Blis, threads);
+            let (dl, dp) = compare(MatmulKernel::Blis, threads, ThreadSplit::default());
             assert!(dl <= 1e-5 && dp <= 5e-4, "threads {threads}: loss {dl}, params {dp}");
         }
     }

@@ -9,7 +9,7 @@ use std::process::{Command, Stdio};
 use std::time::Instant;
 
 use alldaynav_jobs::fast_mlp::{
-    AdamWConfig, CRITIC_SIZES, CandleMlp, FastMlp, seeded_parameters, train_step_flops,
+    AdamWConfig, CRITIC_SIZES, CandleMlp, FastMlp, ThreadSplit, seeded_parameters, train_step_flops,
 };
 use alldaynav_jobs::optim::AdamWState;
 use alldaynav_jobs::pretrain::{FrameRef, PretrainConfig, SampleRef, batch_loss};
@@ -186,6 +186,24 @@ fn read_pretrain_config(path: &Path) -> Result<PretrainConfig> {
     })
 }
 
+/// Untimed steps at the start of each contender's turn of a critic round. A step of about
+/// 2 ms right after another contender's turn pays for that one's threads still spinning and
+/// for caches it filled: with 200-step rounds and no lead-in, two-thread figures here moved
+/// by 2x between 200-step and 2,000-step rounds.
+const CRITIC_LEAD_IN: usize = 20;
+
+/// Milliseconds per step of `steps` calls of `step`, after [`CRITIC_LEAD_IN`] untimed ones.
+fn timed_turn(steps: usize, mut step: impl FnMut() -> Result<()>) -> Result<f64> {
+    for _ in 0..CRITIC_LEAD_IN {
+        step()?;
+    }
+    let t0 = Instant::now();
+    for _ in 0..steps {
+        step()?;
+    }
+    Ok(t0.elapsed().as_secs_f64() * 1e3 / steps as f64)
+}
+
 fn run_critic(batch: usize, threads: usize, steps: usize, rounds: usize) -> Result<()> {
     let sizes = CRITIC_SIZES;
     let flops = train_step_flops(&sizes, batch);
@@ -196,7 +214,15 @@ fn run_critic(batch: usize, threads: usize, steps: usize, rounds: usize) -> Resu
     let xt = Tensor::from_slice(&x, (batch, sizes[0]), &Device::Cpu)?;
     let yt = Tensor::from_slice(&y, (batch, 1), &Device::Cpu)?;
     let mut plain = CandleMlp::new(&sizes, &init, AdamWConfig::default(), "l")?;
-    let mut fast = FastMlp::new(&sizes, batch, init, AdamWConfig::default(), threads)?;
+    let mut fast = FastMlp::new(&sizes, batch, init.clone(), AdamWConfig::default(), threads)?;
+    // On more than one thread, also the products-split step (what the default was before the
+    // batch split), in the same rounds.
+    let mut products = (threads > 1)
+        .then(|| {
+            FastMlp::new(&sizes, batch, init, AdamWConfig::default(), threads)
+                .map(|m| m.with_split(ThreadSplit::Products))
+        })
+        .transpose()?;
 
     let sizes_arg = sizes.iter().map(|s| s.to_string()).collect::<Vec<_>>().join(",");
     let mut peer =
@@ -205,19 +231,25 @@ fn run_critic(batch: usize, threads: usize, steps: usize, rounds: usize) -> Resu
     for _ in 0..20 {
         plain.train_step(&xt, &yt)?;
         fast.train_step(&x, &y);
+        if let Some(m) = products.as_mut() {
+            m.train_step(&x, &y);
+        }
     }
     let (mut t_plain, mut t_fast, mut t_jax) = (Vec::new(), Vec::new(), Vec::new());
+    let mut t_products = Vec::new();
     for _ in 0..rounds {
-        let t0 = Instant::now();
-        for _ in 0..steps {
-            plain.train_step(&xt, &yt)?;
-        }
-        t_plain.push(t0.elapsed().as_secs_f64() * 1e3 / steps as f64);
-        let t0 = Instant::now();
-        for _ in 0..steps {
+        t_plain.push(timed_turn(steps, || Ok(plain.train_step(&xt, &yt).map(|_| ())?))?);
+        t_fast.push(timed_turn(steps, || {
             std::hint::black_box(fast.train_step(&x, &y));
+            Ok(())
+        })?);
+        if let Some(m) = products.as_mut() {
+            t_products.push(timed_turn(steps, || {
+                std::hint::black_box(m.train_step(&x, &y));
+                Ok(())
+            })?);
         }
-        t_fast.push(t0.elapsed().as_secs_f64() * 1e3 / steps as f64);
+        peer.round(CRITIC_LEAD_IN)?;
         t_jax.push(peer.round(steps)?);
     }
     let version = peer.version.clone();
@@ -225,13 +257,23 @@ fn run_critic(batch: usize, threads: usize, steps: usize, rounds: usize) -> Resu
     let (p, f, j) = (median(t_plain), median(t_fast), median(t_jax));
     let gf = |ms: f64| flops / (ms * 1e-3) / 1e9;
     println!(
-        "critic MLP {sizes:?}, batch {batch}, AdamW, {threads} thread(s), {:.1} MFLOP/step; median of {rounds} rounds of {steps} steps, alternating",
+        "critic MLP {sizes:?}, batch {batch}, AdamW, {threads} thread(s), {:.1} MFLOP/step; median of {rounds} rounds of {steps} steps after {CRITIC_LEAD_IN} untimed, alternating",
         flops / 1e6
     );
-    println!("JAX peer: {version}");
+    println!("JAX peer: {version}; our products: {}", alldaynav_models::blas::kernels_in_use());
     println!("{:<22} {:>9} {:>9}", "", "ms/step", "GFLOP/s");
     println!("{:<22} {:>9.3} {:>9.1}", "candle (plain)", p, gf(p));
     println!("{:<22} {:>9.3} {:>9.1}", "ours (fast path)", f, gf(f));
+    if !t_products.is_empty() {
+        let ps = median(t_products);
+        println!(
+            "{:<22} {:>9.3} {:>9.1}  (ratio JAX/this {:.2})",
+            "ours, products split",
+            ps,
+            gf(ps),
+            j / ps
+        );
+    }
     println!("{:<22} {:>9.3} {:>9.1}", "JAX/XLA", j, gf(j));
     println!(
         "ratio JAX/ours {:.2} (>= 1 means ours is faster); plain candle/ours {:.2}",
@@ -400,7 +442,7 @@ fn run_policy(
         pc.stop_head,
         flops / 1e9
     );
-    println!("JAX peer: {version}");
+    println!("JAX peer: {version}; our products: {}", alldaynav_models::blas::kernels_in_use());
     println!("{:<22} {:>9} {:>9} {:>10}", "", "ms/step", "GFLOP/s", "samples/s");
     for (name, ms) in [("ours (candle)", o), ("JAX/XLA", j)] {
         println!("{name:<22} {ms:>9.1} {:>9.1} {:>10.1}", gf(ms), batch as f64 / (ms * 1e-3));
