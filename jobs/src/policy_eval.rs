@@ -32,6 +32,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::JobError;
 use crate::files::write_text;
+use crate::sim_episodes::BumpRecovery;
 
 /// Every setting of the evaluation.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -75,7 +76,12 @@ impl Default for PolicyEvalConfig {
 /// A controller under evaluation.
 #[derive(Clone, Copy)]
 pub enum Method<'a> {
-    Policy { policy: &'a VlaPolicy, checkpoint: &'a str },
+    /// With `bump_recovery`, behind a [`BumpRecovery`] reflex (the method `policy+bump`).
+    Policy {
+        policy: &'a VlaPolicy,
+        checkpoint: &'a str,
+        bump_recovery: bool,
+    },
     Random,
     HeadingOnly,
 }
@@ -83,7 +89,8 @@ pub enum Method<'a> {
 impl Method<'_> {
     pub fn name(&self) -> &'static str {
         match self {
-            Self::Policy { .. } => "policy",
+            Self::Policy { bump_recovery: false, .. } => "policy",
+            Self::Policy { bump_recovery: true, .. } => "policy+bump",
             Self::Random => "random",
             Self::HeadingOnly => "heading_only",
         }
@@ -305,6 +312,10 @@ impl PolicyEvalJob<'_> {
                 m.objects.iter().any(|o| o.id == *id && o.pixel_share >= IN_VIEW_MIN_PIXEL_SHARE)
             })
         };
+        let mut bump = match method {
+            Method::Policy { bump_recovery: true, .. } => Some(BumpRecovery::new(rng.random())),
+            _ => None,
+        };
         let mut session = match method {
             Method::Policy { policy, .. } => Some(PolicySession::new(
                 policy,
@@ -323,7 +334,11 @@ impl PolicyEvalJob<'_> {
                 (Some(s), Method::Policy { policy, .. }) => {
                     let frame =
                         image_tensor(&obs.frame.to_image(), policy.config(), policy.device())?;
-                    crate::sim_episodes::decision_action(&s.step(&frame)?)
+                    let proposed = crate::sim_episodes::decision_action(&s.step(&frame)?);
+                    match &mut bump {
+                        Some(b) => b.action(proposed, collided),
+                        None => proposed,
+                    }
                 }
                 _ if rng.random::<f32>() < cfg.blind_stop_rate => Action::stop(),
                 (_, Method::Random) => {

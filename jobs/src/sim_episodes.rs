@@ -355,3 +355,71 @@ pub(crate) fn decision_action(d: &alldaynav_models::policy::PolicyDecision) -> A
     }
     Action { waypoints, stop: false }
 }
+
+/// A bump reflex around a policy: after a step that ended in a collision it turns in place,
+/// one way, for 2-5 steps (direction and count drawn from its own generator), then hands the
+/// robot back to the policy. A memoryless deterministic policy pushed against a wall sees the
+/// same frame again and repeats its move: about a third of the shipped policy's evaluation
+/// steps were spent so. The heading-only baseline turns the same way after a bump. A stop
+/// always goes through.
+#[derive(Debug, Clone)]
+pub struct BumpRecovery {
+    rng: ChaCha8Rng,
+    turns_left: u32,
+    turn: f32,
+}
+
+impl BumpRecovery {
+    pub fn new(seed: u64) -> Self {
+        Self { rng: ChaCha8Rng::seed_from_u64(seed), turns_left: 0, turn: 0.0 }
+    }
+
+    /// The action to take: `proposed`, unless the last step collided or a turn is under way.
+    pub fn action(&mut self, proposed: Action, last_step_collided: bool) -> Action {
+        if proposed.stop {
+            self.turns_left = 0;
+            return proposed;
+        }
+        if last_step_collided && self.turns_left == 0 {
+            self.turns_left = self.rng.random_range(2..6);
+            self.turn = if self.rng.random::<bool>() { 1.0 } else { -1.0 };
+        }
+        if self.turns_left == 0 {
+            return proposed;
+        }
+        self.turns_left -= 1;
+        Action { waypoints: [[0.0, 0.0, self.turn]; alldaynav_sim::env::WAYPOINTS], stop: false }
+    }
+
+    /// Whether the next action will be the reflex's rather than the policy's.
+    pub fn turning(&self) -> bool {
+        self.turns_left > 0
+    }
+}
+
+#[cfg(test)]
+mod bump_recovery_tests {
+    use super::*;
+
+    #[test]
+    fn turns_in_place_after_a_bump_then_hands_back() {
+        let forward =
+            Action { waypoints: [[1.0, 0.0, 0.0]; alldaynav_sim::env::WAYPOINTS], stop: false };
+        let mut r = BumpRecovery::new(7);
+        assert_eq!(r.action(forward, false), forward, "no bump: the policy's move");
+        let first = r.action(forward, true);
+        let turn = first.waypoints[0][2];
+        assert!(turn.abs() == 1.0 && first.waypoints.iter().all(|w| w == &[0.0, 0.0, turn]));
+        let mut turns = 1;
+        while r.turning() {
+            let a = r.action(forward, true);
+            assert_eq!(a.waypoints[0], [0.0, 0.0, turn], "one direction for the whole turn");
+            turns += 1;
+        }
+        assert!((2..6).contains(&turns), "{turns} turning steps");
+        assert_eq!(r.action(forward, false), forward, "then the policy again");
+        r.action(forward, true);
+        assert!(r.action(Action::stop(), false).stop, "a stop goes through a turn");
+        assert!(!r.turning());
+    }
+}

@@ -145,6 +145,10 @@ pub struct EvalPolicyArgs {
     /// Also run the blind random and heading-only baselines on the same episodes.
     #[arg(long, default_value_t = true, action = clap::ArgAction::Set)]
     pub baselines: bool,
+    /// Also run the policy behind a bump reflex (method `policy+bump`: after a collision it
+    /// turns in place for 2-5 steps, then the policy drives again).
+    #[arg(long)]
+    pub bump_recovery: bool,
     /// The blind baselines stop with this probability a step (0: never, so that their
     /// "passed the goal" compares with a policy's that does not stop either).
     #[arg(long, default_value_t = 0.02)]
@@ -211,7 +215,15 @@ pub async fn eval_policy(args: EvalPolicyArgs, uri: &str) -> Result<()> {
     let (policy, checkpoint) =
         load_policy(&args.checkpoint, uri, &alldaynav_models::device(&args.device)?).await?;
     let embedder = alldaynav_models::load_embedder(&args.embedder, &Device::Cpu)?;
-    let mut methods = vec![Method::Policy { policy: &policy, checkpoint: &checkpoint }];
+    let mut methods =
+        vec![Method::Policy { policy: &policy, checkpoint: &checkpoint, bump_recovery: false }];
+    if args.bump_recovery {
+        methods.push(Method::Policy {
+            policy: &policy,
+            checkpoint: &checkpoint,
+            bump_recovery: true,
+        });
+    }
     if args.baselines {
         methods.extend([Method::Random, Method::HeadingOnly]);
     }
