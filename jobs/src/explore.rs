@@ -48,7 +48,7 @@ use crate::object_map::{ObjectMap, ObjectMapConfig};
 use crate::reward::{EpisodeReward, RewardConfig};
 use crate::self_instruction::{SelfInstructionConfig, SelfInstructionJob};
 use crate::sim_episodes::{
-    EpisodeGoal, EpisodeStart, episode_row, expert_walk, frame_row, sim_run_row,
+    BumpRecovery, EpisodeGoal, EpisodeStart, episode_row, expert_walk, frame_row, sim_run_row,
 };
 
 /// Every setting of an exploration run.
@@ -73,6 +73,10 @@ pub struct ExploreConfig {
     /// frames ([`crate::object_map`]) instead of the memory (which is still built, for the
     /// self-instruction rounds).
     pub object_map: Option<ObjectMapConfig>,
+    /// Not in the paper: the policy's walks behind a [`crate::sim_episodes::BumpRecovery`]
+    /// reflex (after a collision, 2-5 steps of turning in place). On issue 7's protocol it
+    /// doubled the shipped policy's SR (0.04 to 0.08; BENCHMARKS.md, "A bump reflex").
+    pub bump_recovery: bool,
 }
 
 impl Default for ExploreConfig {
@@ -90,6 +94,7 @@ impl Default for ExploreConfig {
             reward: RewardConfig::default(),
             self_instruction: true,
             object_map: None,
+            bump_recovery: false,
         }
     }
 }
@@ -347,6 +352,8 @@ impl ExploreJob<'_> {
                         run_id: &cfg.run_id,
                         episode_id: &episode_id,
                         goal_id: &goal_ref,
+                        // Drawn only when on, so that runs without it draw what they did.
+                        bump_recovery: cfg.bump_recovery.then(|| rng.random()),
                     };
                     let (mut f, t) = walk.run(&mut sim, &goal_img, &mut obs, gap)?;
                     summary.transitions += t.len() as u64;
@@ -541,6 +548,9 @@ pub struct PolicyWalk<'a> {
     pub run_id: &'a str,
     pub episode_id: &'a str,
     pub goal_id: &'a str,
+    /// `Some(seed)`: behind a [`BumpRecovery`] reflex with that seed; the transitions hold the
+    /// actions taken (the reflex's where it turned).
+    pub bump_recovery: Option<u64>,
 }
 
 impl PolicyWalk<'_> {
@@ -574,10 +584,17 @@ impl PolicyWalk<'_> {
         let mut reward = EpisodeReward::new(self.reward);
         let mut frames = vec![row(env, obs)?];
         let mut transitions = Vec::new();
+        let mut bump = self.bump_recovery.map(BumpRecovery::new);
+        let mut collided = false;
         loop {
             let d = session.step(&image_tensor(&obs.frame.to_image(), p.config(), dev)?)?;
-            let action = crate::sim_episodes::decision_action(&d);
+            let proposed = crate::sim_episodes::decision_action(&d);
+            let action = match bump.as_mut() {
+                Some(b) => b.action(proposed, collided),
+                None => proposed,
+            };
             let out = env.step(&action)?;
+            collided = out.collision;
             if out.ended_without_outcome {
                 return Ok((frames, transitions));
             }

@@ -59,6 +59,10 @@ pub struct HeldOutNavConfig {
     /// The explicit-map baseline: goals from the object map of `memory_run`'s frames
     /// instead of the memory.
     pub object_map: Option<ObjectMapConfig>,
+    /// Not in the paper: the policy's walks (the run's own setting, [`crate::explore::ExploreConfig`]) behind a [`crate::sim_episodes::BumpRecovery`]
+    /// reflex (after a collision, 2-5 steps of turning in place). On issue 7's protocol it
+    /// doubled the shipped policy's SR (0.04 to 0.08; BENCHMARKS.md, "A bump reflex").
+    pub bump_recovery: bool,
 }
 
 impl Default for HeldOutNavConfig {
@@ -73,6 +77,7 @@ impl Default for HeldOutNavConfig {
             reward: RewardConfig::default(),
             cross_episode_memory: true,
             object_map: None,
+            bump_recovery: false,
         }
     }
 }
@@ -218,6 +223,7 @@ impl HeldOutNavJob<'_> {
                 run_id: "heldout",
                 episode_id: &episode_id,
                 goal_id: &g.goal_id,
+                bump_recovery: cfg.bump_recovery.then(|| rand::Rng::random(&mut rng)),
             };
             let (_, transitions) = walk.run(&mut sim, &goal_img, &mut obs, 0)?;
             let last = transitions.last();

@@ -301,6 +301,8 @@ fn walk_episode(
         run_id: &cfg.run_id,
         episode_id: &g.episode_id,
         goal_id: &g.goal_id,
+        // A robot's own base handles bumps; the bridge drives the policy as it is.
+        bump_recovery: None,
     };
     let run_id = cfg.run_id.clone();
     let walked =

@@ -37,6 +37,10 @@ pub struct RunArgs {
     /// Deterministic mode: the explorer waits for each update the optimiser owes.
     #[arg(long)]
     pub lockstep: bool,
+    /// The policy's walks (explorer and held-out) behind a bump reflex: after a collision it
+    /// turns in place for 2-5 steps (not in the paper; `explore.bump_recovery`).
+    #[arg(long)]
+    pub bump_recovery: bool,
     /// Held-out evaluation every this many minutes (besides the start and the end).
     #[arg(long)]
     pub eval_every: Option<f64>,
@@ -259,6 +263,7 @@ impl Evaluator {
                 reward: self.config.explore.reward.clone(),
                 cross_episode_memory: !self.config.explore.memory.clear_each_episode,
                 object_map: self.config.explore.object_map,
+                bump_recovery: self.config.explore.bump_recovery,
             },
             policy,
             checkpoint,
@@ -284,6 +289,7 @@ pub async fn run(args: RunArgs, uri: &str) -> Result<()> {
         args.episodes.unwrap_or(if args.minutes.is_some() { u32::MAX } else { config.episodes });
     config.minutes = args.minutes.or(config.minutes);
     config.lockstep |= args.lockstep;
+    config.explore.bump_recovery |= args.bump_recovery;
     config.eval_every_minutes = args.eval_every.unwrap_or(config.eval_every_minutes);
     config.eval_instructions = args.eval_instructions.unwrap_or(config.eval_instructions);
     let config = config.resolved();
