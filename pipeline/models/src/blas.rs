@@ -174,25 +174,6 @@ pub(crate) mod blis {
     #[link(name = "blis")]
     unsafe extern "C" {
         #[allow(clippy::too_many_arguments)]
-        fn bli_sgemm(
-            transa: u32,
-            transb: u32,
-            m: Dim,
-            n: Dim,
-            k: Dim,
-            alpha: *const f32,
-            a: *const f32,
-            rsa: Dim,
-            csa: Dim,
-            b: *const f32,
-            rsb: Dim,
-            csb: Dim,
-            beta: *const f32,
-            c: *mut f32,
-            rsc: Dim,
-            csc: Dim,
-        );
-        #[allow(clippy::too_many_arguments)]
         fn bli_sgemm_ex(
             transa: u32,
             transb: u32,
@@ -227,14 +208,15 @@ pub(crate) mod blis {
     }
 
     /// Whether our [`Runtime`] mirrors the loaded library's `rntm_t` (0.9's layout; 1.0
-    /// changed the runtime object and has the millikernel fixed, so it takes the plain call).
+    /// changed the runtime object and has the millikernel fixed, so it gets a null runtime,
+    /// BLIS's global one).
     fn runtime_object_fits() -> bool {
         static FITS: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
         *FITS.get_or_init(|| {
             let v = version();
             let fits = v.starts_with("0.9");
             if !fits {
-                tracing::debug!(version = %v, "BLIS is not 0.9: products take the plain call");
+                tracing::debug!(version = %v, "BLIS is not 0.9: products use its global runtime");
             }
             fits
         })
@@ -291,51 +273,39 @@ pub(crate) mod blis {
         let d = |x: usize| x as Dim;
         // SAFETY: the caller asserted that every element these strides reach lies inside the
         // slices; BLIS reads `a` and `b` and writes only the m x n view of `dst` (row stride n).
-        // The runtime object lives across the call and matches the library's layout.
+        // Our runtime object, where used, lives across the call and matches the library's layout.
         unsafe {
-            if runtime_object_fits() {
-                let mut runtime = Runtime::new(threads, k.is_multiple_of(8));
-                bli_sgemm_ex(
-                    NO_TRANSPOSE,
-                    NO_TRANSPOSE,
-                    d(m),
-                    d(n),
-                    d(k),
-                    &alpha,
-                    a.as_ptr(),
-                    d(a_strides.0),
-                    d(a_strides.1),
-                    b.as_ptr(),
-                    d(b_strides.0),
-                    d(b_strides.1),
-                    &beta,
-                    dst.as_mut_ptr(),
-                    d(n),
-                    1,
-                    std::ptr::null(),
-                    &mut runtime,
-                );
-            } else {
-                bli_thread_set_num_threads(d(threads));
-                bli_sgemm(
-                    NO_TRANSPOSE,
-                    NO_TRANSPOSE,
-                    d(m),
-                    d(n),
-                    d(k),
-                    &alpha,
-                    a.as_ptr(),
-                    d(a_strides.0),
-                    d(a_strides.1),
-                    b.as_ptr(),
-                    d(b_strides.0),
-                    d(b_strides.1),
-                    &beta,
-                    dst.as_mut_ptr(),
-                    d(n),
-                    1,
-                );
-            }
+            // Without our runtime object, BLIS's global one (a null runtime), with the
+            // process-wide thread count set first.
+            let mut runtime =
+                runtime_object_fits().then(|| Runtime::new(threads, k.is_multiple_of(8)));
+            let runtime_ptr = match runtime.as_mut() {
+                Some(r) => r as *mut Runtime,
+                None => {
+                    bli_thread_set_num_threads(d(threads));
+                    std::ptr::null_mut()
+                }
+            };
+            bli_sgemm_ex(
+                NO_TRANSPOSE,
+                NO_TRANSPOSE,
+                d(m),
+                d(n),
+                d(k),
+                &alpha,
+                a.as_ptr(),
+                d(a_strides.0),
+                d(a_strides.1),
+                b.as_ptr(),
+                d(b_strides.0),
+                d(b_strides.1),
+                &beta,
+                dst.as_mut_ptr(),
+                d(n),
+                1,
+                std::ptr::null(),
+                runtime_ptr,
+            );
         }
     }
 }
@@ -611,8 +581,8 @@ mod tests {
 
     /// BLIS 0.9's `rd_haswell_asm_1x16n` millikernel read past A (module `blis`): the grid
     /// of small products runs here on whatever kernels BLIS chose, then in a child process on
-    /// the haswell ones (`BLIS_ARCH_TYPE=3`, where the faulty millikernel lives; with the plain
-    /// `bli_sgemm` the child died at 1 x 16 x 2, A row-major, B column-major).
+    /// the haswell ones (`BLIS_ARCH_TYPE=3`, where the faulty millikernel lives; with the
+    /// small-matrix path on, the child died at 1 x 16 x 2, A row-major, B column-major).
     #[cfg(all(feature = "blis", target_os = "linux", target_arch = "x86_64"))]
     #[test]
     fn blis_products_stay_inside_their_operands() {
