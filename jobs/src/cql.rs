@@ -187,7 +187,7 @@ impl Critic {
         Ok(Self { layers })
     }
 
-    /// Q for `state` [N, d] and `action` [N, 25]: [N].
+    /// Q for `state` `[N, d]` and `action` `[N, 25]`: `[N]`.
     pub fn q(&self, state: &Tensor, action: &Tensor) -> candle_core::Result<Tensor> {
         let mut x = Tensor::cat(&[state, action], 1)?;
         let last = self.layers.len() - 1;

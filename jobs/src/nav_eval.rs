@@ -59,9 +59,9 @@ pub struct HeldOutNavConfig {
     /// The explicit-map baseline: goals from the object map of `memory_run`'s frames
     /// instead of the memory.
     pub object_map: Option<ObjectMapConfig>,
-    /// Not in the paper: the policy's walks (the run's own setting, [`crate::explore::ExploreConfig`]) behind a [`crate::sim_episodes::BumpRecovery`]
-    /// reflex (after a collision, 2-5 steps of turning in place). On issue 7's protocol it
-    /// doubled the shipped policy's SR (0.04 to 0.08; BENCHMARKS.md, "A bump reflex").
+    /// Not in the paper: the policy's walks behind a [`crate::sim_episodes::BumpRecovery`]
+    /// reflex, as [`crate::explore::ExploreConfig::bump_recovery`] (the lifelong run passes
+    /// its explorer's setting).
     pub bump_recovery: bool,
 }
 
