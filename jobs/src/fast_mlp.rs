@@ -388,34 +388,10 @@ impl FastMlp {
 
     /// Forward pass on `x` ([batch, input] row-major); returns the output buffer.
     pub fn forward(&mut self, x: &[f32]) -> &[f32] {
-        self.acts[0].copy_from_slice(x);
-        let n_layers = self.layers.len();
-        for l in 0..n_layers {
-            let (lower, upper) = self.acts.split_at_mut(l + 1);
-            let (inp, out) = (&lower[l], &mut upper[0]);
-            let layer = &self.layers[l];
-            for row in out.chunks_exact_mut(layer.output) {
-                row.copy_from_slice(&layer.b);
-            }
-            // out[B, o] += inp[B, i] * W^T, with W [o, i] read through transposed strides.
-            matmul(
-                self.kernel,
-                self.batch,
-                layer.output,
-                layer.input,
-                out,
-                true,
-                inp,
-                (layer.input, 1),
-                &layer.w,
-                (1, layer.input),
-                self.threads,
-            );
-            if l + 1 < n_layers {
-                elementwise::relu(out);
-            }
-        }
-        &self.acts[n_layers]
+        let (kernel, threads, batch) = (self.kernel, self.threads, self.batch);
+        let (mut views, weights) = self.shard_views(&[0, batch], threads);
+        views[0].forward(x, &weights, kernel);
+        &self.acts[self.layers.len()]
     }
 
     /// One training step on MSE to `target` ([batch, output]): forward, backward, AdamW.
@@ -437,68 +413,21 @@ impl FastMlp {
         }
     }
 
-    /// [`Self::train_step`] on one shard: products on `self.threads` threads, each layer's
-    /// AdamW as soon as its gradient is ready.
+    /// [`Self::train_step`] on one shard: products on `self.threads` threads, then AdamW.
     fn train_step_whole(&mut self, x: &[f32], target: &[f32]) -> f32 {
-        let n_layers = self.layers.len();
-        self.forward(x);
-        // d(mean (q - y)^2)/dq = 2 (q - y) / N
-        let out = &self.acts[n_layers];
-        let scale = 2.0 / out.len() as f32;
-        let mut loss = 0.0f64;
-        for ((d, q), y) in self.deltas[n_layers - 1].iter_mut().zip(out).zip(target) {
-            let e = q - y;
-            loss += (e * e) as f64;
-            *d = e * scale;
-        }
-        let loss = (loss / out.len() as f64) as f32;
+        let (kernel, threads, batch) = (self.kernel, self.threads, self.batch);
+        let outputs = batch * self.layers.last().map_or(1, |l| l.output);
+        let sse = {
+            let (mut views, weights) = self.shard_views(&[0, batch], threads);
+            let whole = &mut views[0];
+            whole.forward(x, &weights, kernel);
+            whole.backward(target, &weights, 2.0 / outputs as f32, kernel)
+        };
         let k = self.next_adam_step();
-        for l in (0..n_layers).rev() {
-            let (input, output) = (self.layers[l].input, self.layers[l].output);
-            {
-                let delta = &self.deltas[l];
-                let layer = &mut self.layers[l];
-                // gW[o, i] = delta^T[o, B] * act[B, i]
-                matmul(
-                    self.kernel,
-                    output,
-                    input,
-                    self.batch,
-                    &mut layer.gw,
-                    false,
-                    delta,
-                    (1, output),
-                    &self.acts[l],
-                    (input, 1),
-                    self.threads,
-                );
-                elementwise::column_sums(&mut layer.gb, delta);
-            }
-            if l > 0 {
-                // delta_prev[B, i] = delta[B, o] * W[o, i], masked by the ReLU of layer l-1.
-                let (lower, upper) = self.deltas.split_at_mut(l);
-                let prev = &mut lower[l - 1];
-                matmul(
-                    self.kernel,
-                    self.batch,
-                    input,
-                    output,
-                    prev,
-                    false,
-                    &upper[0],
-                    (output, 1),
-                    &self.layers[l].w,
-                    (input, 1),
-                    self.threads,
-                );
-                elementwise::relu_mask(prev, &self.acts[l]);
-            }
-            // Layer l's update as soon as nothing reads its old weights, while its gradient
-            // is still in cache (a separate pass after the backward ran at a third of the
-            // speed on two threads). Same arithmetic, same order per parameter.
-            self.layers[l].adamw(k);
+        for layer in &mut self.layers {
+            layer.adamw(k);
         }
-        loss
+        (sse / outputs as f64) as f32
     }
 
     /// [`Self::train_step`] with the batch split into shards of rows (see there).
@@ -507,49 +436,20 @@ impl FastMlp {
         let (batch, kernel) = (self.batch, self.kernel);
         // Rows of each shard: as even as the batch allows, in order.
         let bounds: Vec<usize> = (0..=shards).map(|s| s * batch / shards).collect();
-        let scale = 2.0 / (batch * self.layers.last().map_or(1, |l| l.output)) as f32;
-        let widths: Vec<usize> = std::iter::once(self.layers[0].input)
-            .chain(self.layers.iter().map(|l| l.output))
-            .collect();
+        let outputs = batch * self.layers.last().map_or(1, |l| l.output);
         let k = self.next_adam_step();
-
-        // Each shard's rows of every activation and delta buffer, and its gradient buffers.
-        let mut views: Vec<ShardView<'_>> = (0..shards)
-            .map(|s| ShardView {
-                rows: bounds[s + 1] - bounds[s],
-                x: &x[bounds[s] * widths[0]..bounds[s + 1] * widths[0]],
-                target: &target[bounds[s] * widths[widths.len() - 1]
-                    ..bounds[s + 1] * widths[widths.len() - 1]],
-                acts: Vec::new(),
-                deltas: Vec::new(),
-                grads: Vec::new(),
-            })
-            .collect();
-        for (buf, &w) in self.acts.iter_mut().zip(&widths) {
-            for (view, part) in views.iter_mut().zip(split_rows(buf, w, &bounds)) {
-                view.acts.push(part);
-            }
-        }
-        for (buf, &w) in self.deltas.iter_mut().zip(&widths[1..]) {
-            for (view, part) in views.iter_mut().zip(split_rows(buf, w, &bounds)) {
-                view.deltas.push(part);
-            }
-        }
-        let mut weights = Vec::new();
-        for layer in self.layers.iter_mut() {
-            let Layer { w, b, gw, gb, input, output, .. } = layer;
-            weights.push((&w[..], &b[..], *input, *output));
-            views[0].grads.push((&mut gw[..], &mut gb[..]));
-        }
-        for (view, grads) in views[1..].iter_mut().zip(self.shard_grads.iter_mut()) {
-            view.grads = grads.iter_mut().map(|(gw, gb)| (&mut gw[..], &mut gb[..])).collect();
-        }
-
         let losses: Vec<f64> = {
             use rayon::prelude::*;
-            views.into_par_iter().map(|v| v.forward_backward(&weights, scale, kernel)).collect()
+            let (views, weights) = self.shard_views(&bounds, 1);
+            views
+                .into_par_iter()
+                .map(|mut v| {
+                    v.forward(x, &weights, kernel);
+                    v.backward(target, &weights, 2.0 / outputs as f32, kernel)
+                })
+                .collect()
         };
-        let loss = (losses.iter().sum::<f64>() / (batch * widths[widths.len() - 1]) as f64) as f32;
+        let loss = (losses.iter().sum::<f64>() / outputs as f64) as f32;
 
         // Sum the shards' gradients into the layers' own and update, one parameter range of
         // every layer per thread.
@@ -592,6 +492,49 @@ impl FastMlp {
             });
         }
         loss
+    }
+
+    /// The step's buffers split at the row `bounds`, one view per shard, each with products
+    /// on `threads` threads: shard 0 writes the layers' own gradients, shard s > 0
+    /// `shard_grads[s - 1]`. With them every layer's weights, which all shards read.
+    fn shard_views(
+        &mut self,
+        bounds: &[usize],
+        threads: usize,
+    ) -> (Vec<ShardView<'_>>, Vec<LayerWeights<'_>>) {
+        let Self { layers, acts, deltas, shard_grads, .. } = self;
+        let widths: Vec<usize> =
+            std::iter::once(layers[0].input).chain(layers.iter().map(|l| l.output)).collect();
+        let mut views: Vec<ShardView<'_>> = bounds
+            .windows(2)
+            .map(|r| ShardView {
+                rows: r[0]..r[1],
+                threads,
+                acts: Vec::new(),
+                deltas: Vec::new(),
+                grads: Vec::new(),
+            })
+            .collect();
+        for (buf, &w) in acts.iter_mut().zip(&widths) {
+            for (view, part) in views.iter_mut().zip(split_rows(buf, w, bounds)) {
+                view.acts.push(part);
+            }
+        }
+        for (buf, &w) in deltas.iter_mut().zip(&widths[1..]) {
+            for (view, part) in views.iter_mut().zip(split_rows(buf, w, bounds)) {
+                view.deltas.push(part);
+            }
+        }
+        let mut weights = Vec::new();
+        for layer in layers.iter_mut() {
+            let Layer { w, b, gw, gb, input, output, .. } = layer;
+            weights.push((&w[..], &b[..], *input, *output));
+            views[0].grads.push((&mut gw[..], &mut gb[..]));
+        }
+        for (view, grads) in views[1..].iter_mut().zip(shard_grads.iter_mut()) {
+            view.grads = grads.iter_mut().map(|(gw, gb)| (&mut gw[..], &mut gb[..])).collect();
+        }
+        (views, weights)
     }
 
     /// Advances the step count and returns that step's AdamW constants.
@@ -653,11 +596,14 @@ fn shard_gradients(
 /// too small to pay for a thread).
 const MIN_SHARD_ROWS: usize = 32;
 
-/// One shard's rows of the step's buffers.
+/// A layer's (weight, bias, inputs, outputs).
+type LayerWeights<'a> = (&'a [f32], &'a [f32], usize, usize);
+
+/// One shard's rows of the step's buffers, and the threads its products run on.
 struct ShardView<'a> {
-    rows: usize,
-    x: &'a [f32],
-    target: &'a [f32],
+    /// The batch rows this shard covers.
+    rows: std::ops::Range<usize>,
+    threads: usize,
     /// acts[0] = input rows; acts[l + 1] = layer l's output rows.
     acts: Vec<&'a mut [f32]>,
     deltas: Vec<&'a mut [f32]>,
@@ -666,31 +612,42 @@ struct ShardView<'a> {
 }
 
 impl ShardView<'_> {
-    /// Forward and backward of this shard with single-threaded products, the same arithmetic
-    /// as [`FastMlp::train_step_whole`] on these rows; `scale` is 2 / (whole batch x outputs).
-    /// Returns the shard's sum of squared errors.
-    fn forward_backward(
-        mut self,
-        weights: &[(&[f32], &[f32], usize, usize)],
-        scale: f32,
-        kernel: MatmulKernel,
-    ) -> f64 {
-        let n_layers = weights.len();
-        self.acts[0].copy_from_slice(self.x);
+    /// This shard's rows of the forward pass of the whole batch `x`.
+    fn forward(&mut self, x: &[f32], weights: &[LayerWeights<'_>], kernel: MatmulKernel) {
+        let (n_layers, rows, threads) = (weights.len(), self.rows.len(), self.threads);
+        let width = weights[0].2;
+        self.acts[0].copy_from_slice(&x[self.rows.start * width..self.rows.end * width]);
         for (l, &(w, b, input, output)) in weights.iter().enumerate() {
             let (lower, upper) = self.acts.split_at_mut(l + 1);
             let (inp, out) = (&*lower[l], &mut *upper[0]);
             for row in out.chunks_exact_mut(output) {
                 row.copy_from_slice(b);
             }
-            matmul(kernel, self.rows, output, input, out, true, inp, (input, 1), w, (1, input), 1);
+            // out[B, o] += inp[B, i] * W^T, with W [o, i] read through transposed strides.
+            matmul(kernel, rows, output, input, out, true, inp, (input, 1), w, (1, input), threads);
             if l + 1 < n_layers {
                 elementwise::relu(out);
             }
         }
+    }
+
+    /// After [`Self::forward`]: the MSE gradient at the output for this shard's rows of the
+    /// whole batch's `target`, then the backward into the shard's gradients. `scale` is
+    /// 2 / (whole batch x outputs), d(mean (q - y)^2)/dq = 2 (q - y) / N. Returns the shard's
+    /// sum of squared errors.
+    fn backward(
+        &mut self,
+        target: &[f32],
+        weights: &[LayerWeights<'_>],
+        scale: f32,
+        kernel: MatmulKernel,
+    ) -> f64 {
+        let (n_layers, rows, threads) = (weights.len(), self.rows.len(), self.threads);
+        let width = weights[n_layers - 1].3;
+        let target = &target[self.rows.start * width..self.rows.end * width];
         let mut loss = 0.0f64;
         for ((d, q), y) in
-            self.deltas[n_layers - 1].iter_mut().zip(&*self.acts[n_layers]).zip(self.target)
+            self.deltas[n_layers - 1].iter_mut().zip(&*self.acts[n_layers]).zip(target)
         {
             let e = q - y;
             loss += (e * e) as f64;
@@ -699,26 +656,28 @@ impl ShardView<'_> {
         for l in (0..n_layers).rev() {
             let (w, _, input, output) = weights[l];
             let (gw, gb) = &mut self.grads[l];
+            // gW[o, i] = delta^T[o, B] * act[B, i]
             matmul(
                 kernel,
                 output,
                 input,
-                self.rows,
+                rows,
                 gw,
                 false,
                 &*self.deltas[l],
                 (1, output),
                 &*self.acts[l],
                 (input, 1),
-                1,
+                threads,
             );
             elementwise::column_sums(gb, self.deltas[l]);
             if l > 0 {
+                // delta_prev[B, i] = delta[B, o] * W[o, i], masked by the ReLU of layer l-1.
                 let (lower, upper) = self.deltas.split_at_mut(l);
                 let prev = &mut *lower[l - 1];
                 matmul(
                     kernel,
-                    self.rows,
+                    rows,
                     input,
                     output,
                     prev,
@@ -727,7 +686,7 @@ impl ShardView<'_> {
                     (output, 1),
                     w,
                     (input, 1),
-                    1,
+                    threads,
                 );
                 elementwise::relu_mask(prev, self.acts[l]);
             }
