@@ -63,8 +63,23 @@ impl AdamWState {
         Ok(Self { settings, vars, m, v, step: 0 })
     }
 
-    /// One update at learning rate `lr`.
+    /// One update at learning rate `lr`: on the CPU in f32 one pass per variable over its
+    /// gradient, moments and values ([`Self::update_fused`]), elsewhere as tensor ops
+    /// ([`Self::update_tensors`]); the two compute the same f32 arithmetic.
     pub fn update(&mut self, grads: &GradStore, lr: f64) -> Result<UpdateStats, JobError> {
+        let fusable = self.vars.iter().all(|(_, v)| v.device().is_cpu() && v.dtype() == DType::F32);
+        if fusable { self.update_fused(grads, lr) } else { self.update_tensors(grads, lr) }
+    }
+
+    /// The global gradient norm's clipping factor.
+    fn clip_scale(&self, grad_norm: f64) -> f64 {
+        let clip = self.settings.grad_clip;
+        if clip > 0.0 && grad_norm > clip { clip / (grad_norm + 1e-6) } else { 1.0 }
+    }
+
+    /// The update as candle tensor ops, a dozen small ops and temporaries per variable (the
+    /// path for any device and dtype).
+    pub fn update_tensors(&mut self, grads: &GradStore, lr: f64) -> Result<UpdateStats, JobError> {
         let s = self.settings.clone();
         let mut sq = 0f64;
         let mut gs = Vec::with_capacity(self.vars.len());
@@ -77,11 +92,7 @@ impl AdamWState {
             gs.push(g);
         }
         let grad_norm = sq.sqrt();
-        let scale = if s.grad_clip > 0.0 && grad_norm > s.grad_clip {
-            s.grad_clip / (grad_norm + 1e-6)
-        } else {
-            1.0
-        };
+        let scale = self.clip_scale(grad_norm);
         self.step += 1;
         let t = self.step as i32;
         let (c1, c2) = (1.0 - s.beta1.powi(t), 1.0 - s.beta2.powi(t));
@@ -94,6 +105,49 @@ impl AdamWState {
             var.set(&theta)?;
             self.m[i] = m;
             self.v[i] = v;
+        }
+        Ok(UpdateStats { grad_norm })
+    }
+
+    /// The update on f32 CPU variables, each in one loop over its elements: the same f32
+    /// operations in the same order as [`Self::update_tensors`] (candle's scalar ops are
+    /// `x * mul + add` with the scalars cast to f32), without its temporaries.
+    pub fn update_fused(&mut self, grads: &GradStore, lr: f64) -> Result<UpdateStats, JobError> {
+        let s = self.settings.clone();
+        let host = |t: &Tensor| -> Result<Vec<f32>, JobError> { Ok(t.flatten_all()?.to_vec1()?) };
+        let mut gs = Vec::with_capacity(self.vars.len());
+        let mut sq = 0f64;
+        for (_, var) in &self.vars {
+            let g = match grads.get(var.as_tensor()) {
+                Some(g) => host(g)?,
+                None => vec![0.0; var.elem_count()],
+            };
+            sq += f64::from(g.iter().map(|x| x * x).sum::<f32>());
+            gs.push(g);
+        }
+        let grad_norm = sq.sqrt();
+        let scale = self.clip_scale(grad_norm) as f32;
+        self.step += 1;
+        let t = self.step as i32;
+        let (c1, c2) = (1.0 - s.beta1.powi(t), 1.0 - s.beta2.powi(t));
+        let (b1, one_b1) = (s.beta1 as f32, (1.0 - s.beta1) as f32);
+        let (b2, one_b2) = (s.beta2 as f32, (1.0 - s.beta2) as f32);
+        let (inv_c1, inv_c2, eps) = ((1.0 / c1) as f32, (1.0 / c2) as f32, s.eps as f32);
+        let (decay, lr32) = ((1.0 - lr * s.weight_decay) as f32, lr as f32);
+        for (i, (_, var)) in self.vars.iter().enumerate() {
+            let (mut m, mut v, mut theta) = (host(&self.m[i])?, host(&self.v[i])?, host(var)?);
+            for (j, &g) in gs[i].iter().enumerate() {
+                let g = g * scale;
+                m[j] = m[j] * b1 + g * one_b1;
+                v[j] = v[j] * b2 + (g * g) * one_b2;
+                let step = (m[j] * inv_c1) / ((v[j] * inv_c2).sqrt() + eps);
+                theta[j] = theta[j] * decay - step * lr32;
+            }
+            let shape = var.shape().clone();
+            let dev = var.device().clone();
+            var.set(&Tensor::from_vec(theta, shape.clone(), &dev)?)?;
+            self.m[i] = Tensor::from_vec(m, shape.clone(), &dev)?;
+            self.v[i] = Tensor::from_vec(v, shape, &dev)?;
         }
         Ok(UpdateStats { grad_norm })
     }
@@ -186,6 +240,36 @@ mod tests {
             let d = (da[k].as_tensor() - db[k].as_tensor()).unwrap().abs().unwrap();
             let d = d.flatten_all().unwrap().max(0).unwrap().to_scalar::<f32>().unwrap();
             assert!(d < 1e-6, "{k} differs by {d}");
+        }
+    }
+
+    /// The fused CPU update is the tensor-op update: same parameters and moments over ten
+    /// steps with clipping on (the issue 12 check of the fast path against plain candle).
+    #[test]
+    fn fused_update_is_the_tensor_update() {
+        let (a, x, y) = problem(3);
+        let (b, _, _) = problem(3);
+        let settings = AdamWSettings { grad_clip: 0.05, ..Default::default() };
+        let mut fused = AdamWState::new(&a, settings.clone()).unwrap();
+        let mut plain = AdamWState::new(&b, settings).unwrap();
+        for _ in 0..10 {
+            let fa = fused.update_fused(&loss(&a, &x, &y).backward().unwrap(), 0.02).unwrap();
+            let pb = plain.update_tensors(&loss(&b, &x, &y).backward().unwrap(), 0.02).unwrap();
+            assert!((fa.grad_norm - pb.grad_norm).abs() <= 1e-6 * pb.grad_norm.max(1.0));
+            assert!(fa.grad_norm > 0.05, "clipping is exercised");
+        }
+        let max_diff = |p: &Tensor, q: &Tensor| {
+            let d = (p - q).unwrap().abs().unwrap().flatten_all().unwrap();
+            d.max(0).unwrap().to_scalar::<f32>().unwrap()
+        };
+        let (da, db) = (a.data().lock().unwrap(), b.data().lock().unwrap());
+        for k in ["l.weight", "l.bias"] {
+            let d = max_diff(da[k].as_tensor(), db[k].as_tensor());
+            assert!(d < 1e-6, "{k} differs by {d}");
+        }
+        for i in 0..2 {
+            assert!(max_diff(&fused.m[i], &plain.m[i]) < 1e-7);
+            assert!(max_diff(&fused.v[i], &plain.v[i]) < 1e-8);
         }
     }
 

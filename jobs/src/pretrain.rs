@@ -37,6 +37,7 @@ use alldaynav_lake::{AsOf, Lake, Scan, Snapshot, WriteContext};
 use alldaynav_models::policy::{MASKED, PolicyConfig, VlaPolicy};
 use alldaynav_queries::plot::{LinePlot, Series};
 use alldaynav_schemas::{CheckpointRow, EpisodeRow, ObservationRow, RunRow, TransitionRow};
+use candle_core::backprop::GradStore;
 use candle_core::{DType, Device, Tensor};
 use candle_nn::{VarBuilder, VarMap};
 use image::RgbImage;
@@ -478,13 +479,13 @@ impl PretrainJob {
             let mut rng = step_rng(cfg.seed, step);
             let batch = self.batch(&policy, data, &mut rng)?;
             let lr = lr_at(cfg, step);
-            let stats = opt.update(&batch.loss.loss.backward()?, lr)?;
+            let stats = opt.update(&batch.step.grads, lr)?;
             samples += batch.samples as u64;
             let point = LossPoint {
                 step: step + 1,
-                loss: batch.loss.loss.to_scalar::<f32>()?,
-                waypoint_mse: batch.loss.mse,
-                stop_bce: batch.loss.bce,
+                loss: batch.step.loss,
+                waypoint_mse: batch.step.mse,
+                stop_bce: batch.step.bce,
                 lr,
                 grad_norm: stats.grad_norm as f32,
             };
@@ -726,15 +727,16 @@ impl PretrainJob {
             Ok(Tensor::cat(&ts, 0)?)
         };
         let history_only = if hist_imgs.is_empty() { None } else { Some(to_tensor(&hist_imgs)?) };
-        let loss = batch_loss(
+        let step = batch_grads(
             policy,
             cfg,
             &to_tensor(&cur_imgs)?,
             history_only.as_ref(),
             &to_tensor(&goal_imgs)?,
             &samples,
+            Some(SHARD_SAMPLES),
         )?;
-        Ok(Batch { samples: samples.len(), loss })
+        Ok(Batch { samples: samples.len(), step })
     }
 }
 
@@ -770,7 +772,7 @@ fn segment_end(
 }
 
 struct Batch {
-    loss: BatchLoss,
+    step: StepGrads,
     samples: usize,
 }
 
@@ -802,6 +804,23 @@ pub struct BatchLoss {
     pub bce: f32,
 }
 
+/// What a loss is divided by: the whole batch's labelled samples (the waypoint MSE's mean)
+/// and samples (the BCE's), also where a shard of the batch computes its part.
+#[derive(Debug, Clone, Copy)]
+struct LossNorm {
+    labelled: usize,
+    samples: usize,
+}
+
+impl LossNorm {
+    fn of(samples: &[SampleRef]) -> Self {
+        Self {
+            labelled: samples.iter().filter(|s| s.action.is_some()).count(),
+            samples: samples.len(),
+        }
+    }
+}
+
 /// The pretraining loss of one batch (what `alldaynav pretrain` steps on, and what `alldaynav
 /// bench train-step --net policy` times): frames [N, 3, H, W] in [0, 1] seen as some sample's
 /// current frame (`current`, encoded with gradient), frames only ever seen as history
@@ -815,6 +834,21 @@ pub fn batch_loss(
     history_only: Option<&Tensor>,
     goals: &Tensor,
     samples: &[SampleRef],
+) -> Result<BatchLoss, JobError> {
+    loss_part(policy, cfg, current, history_only, goals, samples, LossNorm::of(samples))
+}
+
+/// [`batch_loss`] of `samples`, part of a batch whose whole is `norm`: the sums of its
+/// squared errors and BCE terms over the whole batch's counts, so the parts of a split batch
+/// add up to the whole batch's loss.
+fn loss_part(
+    policy: &VlaPolicy,
+    cfg: &PretrainConfig,
+    current: &Tensor,
+    history_only: Option<&Tensor>,
+    goals: &Tensor,
+    samples: &[SampleRef],
+    norm: LossNorm,
 ) -> Result<BatchLoss, JobError> {
     let pc = policy.config();
     let dev = current.device();
@@ -884,7 +918,12 @@ pub fn batch_loss(
     let target: Vec<f32> =
         samples.iter().filter_map(|s| s.action.as_ref()).flatten().copied().collect();
     let target = Tensor::from_vec(target, (labelled.len(), pc.waypoints, 3), dev)?;
-    let mse = (&waypoints - &target)?.sqr()?.mean_all()?;
+    // `mean_all` is this sum over the element count: the whole batch's loss is unchanged.
+    let mse = if labelled.is_empty() {
+        Tensor::zeros((), DType::F32, dev)?
+    } else {
+        ((&waypoints - &target)?.sqr()?.sum_all()? / (norm.labelled * pc.waypoints * 3) as f64)?
+    };
     tracing::debug!(
         pred_var = waypoints.flatten_to(0)?.var(0)?.mean_all()?.to_scalar::<f32>()?,
         target_var = target.flatten_to(0)?.var(0)?.mean_all()?.to_scalar::<f32>()?,
@@ -901,11 +940,208 @@ pub fn batch_loss(
     let y = Tensor::from_vec(y, b, dev)?;
     let z = &out.stop_logit;
     // -[w y log s(z) + (1 - y) log(1 - s(z))] = w y softplus(-z) + (1 - y) softplus(z)
-    let bce = ((&y * cfg.stop_pos_weight)? * softplus(&z.neg()?)?)?
+    let bce = (((&y * cfg.stop_pos_weight)? * softplus(&z.neg()?)?)?
         .add(&((1.0 - &y)? * softplus(z)?)?)?
-        .mean_all()?;
+        .sum_all()?
+        / norm.samples as f64)?;
     let loss = (&mse + (&bce * cfg.stop_weight)?)?;
     Ok(BatchLoss { mse: mse.to_scalar::<f32>()?, bce: bce.to_scalar::<f32>()?, loss })
+}
+
+/// Samples a shard of a split batch holds (about: shards are whole groups of samples). Measured
+/// on the shipped recipe (64 samples, `alldaynav bench train-step --net policy`, BENCHMARKS.md),
+/// shards of 8 step faster than the whole batch also on one thread (the step's temporaries stay
+/// in the caches) and keep two threads busy.
+pub const SHARD_SAMPLES: usize = 8;
+
+/// One training step's gradients (the shards' summed, in the shards' order) and its loss.
+pub struct StepGrads {
+    pub grads: GradStore,
+    /// Waypoint MSE + `stop_weight` * stop BCE.
+    pub loss: f32,
+    pub mse: f32,
+    pub bce: f32,
+}
+
+/// [`batch_loss`] and its backward, the batch split into shards of about `shard_samples`
+/// samples (`None`: the whole batch at once, its products on
+/// [`alldaynav_models::blas::threads`]). A shard is whole groups of samples that share no frame
+/// ([`shard_groups`]); it encodes its own frames and runs its forward and backward on one of
+/// rayon's threads, its products on that thread alone, so candle's element-wise ops and
+/// backward, single-threaded, run side by side instead of one after the other. Each shard's
+/// loss is its part of the whole batch's ([`loss_part`]) and the shards' gradients are summed
+/// in the shards' order, so the step is the whole batch's up to float rounding, and the same
+/// on any number of threads.
+pub fn batch_grads(
+    policy: &VlaPolicy,
+    cfg: &PretrainConfig,
+    current: &Tensor,
+    history_only: Option<&Tensor>,
+    goals: &Tensor,
+    samples: &[SampleRef],
+    shard_samples: Option<usize>,
+) -> Result<StepGrads, JobError> {
+    use rayon::prelude::*;
+    let norm = LossNorm::of(samples);
+    let groups = match shard_samples {
+        Some(k) => shard_groups(samples, samples.len().div_ceil(k.max(1))),
+        None => Vec::new(),
+    };
+    if groups.len() < 2 {
+        let l = loss_part(policy, cfg, current, history_only, goals, samples, norm)?;
+        let loss = l.loss.to_scalar::<f32>()?;
+        return Ok(StepGrads { grads: l.loss.backward()?, loss, mse: l.mse, bce: l.bce });
+    }
+    let parts = groups
+        .par_iter()
+        .map(|members| {
+            alldaynav_models::blas::with_product_threads(1, || {
+                let shard = Shard::of(current, history_only, goals, samples, members)?;
+                let l = loss_part(
+                    policy,
+                    cfg,
+                    &shard.current,
+                    shard.history_only.as_ref(),
+                    &shard.goals,
+                    &shard.samples,
+                    norm,
+                )?;
+                // The store holds the variables' gradients only (candle drops the others').
+                Ok((l.loss.to_scalar::<f32>()?, l.mse, l.bce, l.loss.backward()?))
+            })
+        })
+        .collect::<Result<Vec<_>, JobError>>()?;
+    let mut parts = parts.into_iter();
+    let (loss, mse, bce, grads) = parts.next().expect("two shards or more");
+    let mut step = StepGrads { grads, loss, mse, bce };
+    for (loss, mse, bce, grads) in parts {
+        step.loss += loss;
+        step.mse += mse;
+        step.bce += bce;
+        step.grads.extend(grads)?;
+    }
+    Ok(step)
+}
+
+/// Splits a batch's samples into at most `n` shards that share no frame: samples that see a
+/// frame in common (a segment's samples, its stop-only samples) are one group, and whole
+/// groups, in the batch's order, fill the shards to about `len / n` samples each. Each shard
+/// lists its samples in the batch's order; fewer than `n` shards where there are fewer groups.
+pub(crate) fn shard_groups(samples: &[SampleRef], n: usize) -> Vec<Vec<usize>> {
+    fn root(parent: &mut [usize], mut i: usize) -> usize {
+        while parent[i] != i {
+            parent[i] = parent[parent[i]];
+            i = parent[i];
+        }
+        i
+    }
+    let mut parent: Vec<usize> = (0..samples.len()).collect();
+    // Frames by kind (0 current, 1 history-only, 2 goal) and index: the first sample seeing it.
+    let mut seen: BTreeMap<(u8, usize), usize> = BTreeMap::new();
+    for (i, s) in samples.iter().enumerate() {
+        let history = s.history.iter().map(|(f, _)| match f {
+            FrameRef::Current(c) => (0, *c),
+            FrameRef::HistoryOnly(h) => (1, *h),
+        });
+        for key in [(0, s.current), (2, s.goal)].into_iter().chain(history) {
+            let first = *seen.entry(key).or_insert(i);
+            let (a, b) = (root(&mut parent, i), root(&mut parent, first));
+            // The smaller index as the root: a group is named by its first sample.
+            parent[a.max(b)] = a.min(b);
+        }
+    }
+    let mut groups: BTreeMap<usize, Vec<usize>> = BTreeMap::new();
+    for i in 0..samples.len() {
+        let r = root(&mut parent, i);
+        groups.entry(r).or_default().push(i);
+    }
+    let mut shards: Vec<Vec<usize>> = Vec::new();
+    let mut filled = 0;
+    for members in groups.into_values() {
+        // A new shard once the ones so far hold their share of the samples.
+        let share = (shards.len() * samples.len()).div_ceil(n.max(1));
+        if shards.is_empty() || (filled >= share && shards.len() < n) {
+            shards.push(Vec::new());
+        }
+        filled += members.len();
+        shards.last_mut().expect("pushed").extend(members);
+    }
+    for s in &mut shards {
+        s.sort_unstable();
+    }
+    shards
+}
+
+/// A shard's frames (those its samples see, in the batch's order) and its samples, re-indexed
+/// into them.
+struct Shard {
+    current: Tensor,
+    history_only: Option<Tensor>,
+    goals: Tensor,
+    samples: Vec<SampleRef>,
+}
+
+impl Shard {
+    fn of(
+        current: &Tensor,
+        history_only: Option<&Tensor>,
+        goals: &Tensor,
+        samples: &[SampleRef],
+        members: &[usize],
+    ) -> Result<Self, JobError> {
+        let (mut cur, mut hist, mut goal) = (BTreeSet::new(), BTreeSet::new(), BTreeSet::new());
+        for s in members.iter().map(|&i| &samples[i]) {
+            cur.insert(s.current);
+            goal.insert(s.goal);
+            for (f, _) in &s.history {
+                match f {
+                    FrameRef::Current(c) => cur.insert(*c),
+                    FrameRef::HistoryOnly(h) => hist.insert(*h),
+                };
+            }
+        }
+        // Old index -> new, and the frames themselves.
+        let pick = |t: &Tensor,
+                    set: &BTreeSet<usize>|
+         -> Result<(BTreeMap<usize, usize>, Tensor), JobError> {
+            let ids: Vec<u32> = set.iter().map(|&i| i as u32).collect();
+            let map = set.iter().enumerate().map(|(new, &old)| (old, new)).collect();
+            Ok((map, t.index_select(&Tensor::from_vec(ids, set.len(), t.device())?, 0)?))
+        };
+        let (cur_map, current) = pick(current, &cur)?;
+        let (goal_map, goals) = pick(goals, &goal)?;
+        let (hist_map, history_only) = match history_only {
+            Some(h) if !hist.is_empty() => {
+                let (m, t) = pick(h, &hist)?;
+                (m, Some(t))
+            }
+            _ => (BTreeMap::new(), None),
+        };
+        let samples = members
+            .iter()
+            .map(|&i| {
+                let s = &samples[i];
+                SampleRef {
+                    current: cur_map[&s.current],
+                    history: s
+                        .history
+                        .iter()
+                        .map(|(f, age)| {
+                            let f = match f {
+                                FrameRef::Current(c) => FrameRef::Current(cur_map[c]),
+                                FrameRef::HistoryOnly(h) => FrameRef::HistoryOnly(hist_map[h]),
+                            };
+                            (f, *age)
+                        })
+                        .collect(),
+                    goal: goal_map[&s.goal],
+                    action: s.action.clone(),
+                    stop: s.stop,
+                }
+            })
+            .collect();
+        Ok(Self { current, history_only, goals, samples })
+    }
 }
 
 /// Which episodes group `g` of `per` holds: each pass over `episodes` (sorted) in its own
@@ -1276,5 +1512,152 @@ mod tests {
         let grads = b.loss.backward().unwrap();
         let g = vars.data().lock().unwrap()["semantic.fc1.weight"].as_tensor().clone();
         assert!(grads.get(&g).is_some());
+    }
+
+    /// Segments of `len` samples over `hist` history-only frames each, with a stop-only
+    /// sample at each segment's end (pretraining's batch layout), on random frames.
+    fn segment_batch(
+        pc: &PolicyConfig,
+        segments: usize,
+        len: usize,
+        hist: usize,
+    ) -> (Tensor, Tensor, Tensor, Vec<SampleRef>) {
+        let dev = Device::Cpu;
+        let mut rng = ChaCha8Rng::seed_from_u64(11);
+        let mut frames = |n: usize| {
+            let px: Vec<f32> = (0..n * 3 * 24 * 32).map(|_| rng.random()).collect();
+            Tensor::from_vec(px, (n, 3, 24, 32), &dev).unwrap()
+        };
+        let (current, history_only, goals) =
+            (frames(segments * len), frames(segments * hist), frames(2 * segments));
+        let mut samples = Vec::new();
+        for s in 0..segments {
+            let frame = |f: usize| {
+                if f < hist {
+                    FrameRef::HistoryOnly(s * hist + f)
+                } else {
+                    FrameRef::Current(s * len + f - hist)
+                }
+            };
+            for j in 0..len {
+                samples.push(SampleRef {
+                    current: s * len + j,
+                    history: (j..hist + j).map(|f| (frame(f), hist + j - f)).collect(),
+                    goal: 2 * s,
+                    action: Some(
+                        (0..3 * pc.waypoints).map(|_| rng.random_range(-1.0..1.0)).collect(),
+                    ),
+                    stop: j + 1 == len && s % 2 == 0,
+                });
+            }
+            let last = samples.last().unwrap().clone();
+            samples.push(SampleRef { goal: 2 * s + 1, action: None, stop: true, ..last });
+        }
+        (current, history_only, goals, samples)
+    }
+
+    /// The shards of a split batch are whole segments (no frame in two shards), in the
+    /// batch's order, and as even as whole segments allow.
+    #[test]
+    fn shards_are_whole_segments() {
+        let (.., samples) = segment_batch(&small_policy(), 5, 3, 2);
+        let shards = shard_groups(&samples, 2);
+        // 5 segments of 4 samples: 3 and 2 segments.
+        assert_eq!(shards, vec![(0..12).collect::<Vec<_>>(), (12..20).collect()]);
+        assert_eq!(shard_groups(&samples, 1), vec![(0..20).collect::<Vec<_>>()]);
+        assert_eq!(shard_groups(&samples, 8).len(), 5, "one shard per segment at most");
+        // A sample that sees another segment's frame joins the two segments.
+        let mut joined = samples.clone();
+        joined[0].history.push((FrameRef::Current(14), 9));
+        let first: Vec<usize> = (0..8).chain(16..20).collect();
+        assert_eq!(shard_groups(&joined, 2), vec![first, (8..16).collect()]);
+    }
+
+    /// Issue 12's check of the policy's batch split: the shards' gradients sum to the whole
+    /// batch's (within float rounding of the sums' order), the loss parts to its loss, and
+    /// ten steps through the split land where ten whole-batch steps do.
+    #[test]
+    fn batch_split_sums_the_whole_batchs_gradients() {
+        use alldaynav_models::policy::random_policy;
+        let dev = Device::Cpu;
+        let pc = small_policy();
+        let cfg = PretrainConfig { policy: pc.clone(), ..Default::default() };
+        let (current, history_only, goals, samples) = segment_batch(&pc, 4, 3, 2);
+        let (vars, p) = random_policy(&pc, 4, &dev).unwrap();
+        let grads = |split| {
+            batch_grads(&p, &cfg, &current, Some(&history_only), &goals, &samples, split).unwrap()
+        };
+        let whole = grads(None);
+        let named: Vec<(String, candle_core::Var)> =
+            vars.data().lock().unwrap().iter().map(|(k, v)| (k.clone(), v.clone())).collect();
+        // 4 segments of 4 samples: shards of 1 segment, of 2, and the whole batch as one.
+        for per in [1, 8, 16] {
+            let split = grads(Some(per));
+            for (a, b, what) in [
+                (split.loss, whole.loss, "loss"),
+                (split.mse, whole.mse, "mse"),
+                (split.bce, whole.bce, "bce"),
+            ] {
+                assert!(
+                    (a - b).abs() <= 1e-5 * b.abs().max(1.0),
+                    "shards of {per}: {what} {a} against {b}"
+                );
+            }
+            let mut reached = 0;
+            for (name, var) in &named {
+                let Some(w) = whole.grads.get(var.as_tensor()) else { continue };
+                reached += 1;
+                let w = w.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+                let g = split.grads.get(var.as_tensor()).expect("every shard reaches it");
+                let g = g.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+                let scale = w.iter().fold(0f32, |m, x| m.max(x.abs())).max(1e-12);
+                let worst = w.iter().zip(&g).fold(0f32, |m, (a, b)| m.max((a - b).abs()));
+                assert!(
+                    worst <= 1e-5 * scale,
+                    "shards of {per}: {name} apart by {worst} (largest {scale})"
+                );
+            }
+            assert!(reached > 20, "the gradients reach the net's parameters ({reached})");
+        }
+        // The same shards on one thread and on three: the same gradients, to the bit.
+        let on = |threads| {
+            let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().unwrap();
+            let g = pool.install(|| grads(Some(4)));
+            named
+                .iter()
+                .map(|(_, v)| {
+                    g.grads
+                        .get(v.as_tensor())
+                        .map(|t| t.flatten_all().unwrap().to_vec1::<f32>().unwrap())
+                })
+                .collect::<Vec<_>>()
+        };
+        assert!(on(1) == on(3), "the split step depends on the thread count");
+        let train = |split| {
+            let (vars, p) = random_policy(&pc, 4, &dev).unwrap();
+            let mut opt = AdamWState::new(&vars, cfg.optimiser.clone()).unwrap();
+            for _ in 0..10 {
+                let g =
+                    batch_grads(&p, &cfg, &current, Some(&history_only), &goals, &samples, split)
+                        .unwrap();
+                opt.update(&g.grads, 1e-3).unwrap();
+            }
+            let params: BTreeMap<String, Vec<f32>> = vars
+                .data()
+                .lock()
+                .unwrap()
+                .iter()
+                .map(|(k, v)| (k.clone(), v.flatten_all().unwrap().to_vec1().unwrap()))
+                .collect();
+            params
+        };
+        // The split step on rayon's threads, whichever their number: the same shards, summed
+        // in the same order.
+        let (whole, split) = (train(None), train(Some(4)));
+        let worst = whole
+            .iter()
+            .flat_map(|(k, a)| a.iter().zip(&split[k]).map(|(x, y)| (x - y).abs()))
+            .fold(0f32, f32::max);
+        assert!(worst <= 5e-4, "parameters apart by {worst} after 10 steps");
     }
 }

@@ -12,7 +12,7 @@ use alldaynav_jobs::fast_mlp::{
     AdamWConfig, CRITIC_SIZES, CandleMlp, FastMlp, ThreadSplit, seeded_parameters, train_step_flops,
 };
 use alldaynav_jobs::optim::AdamWState;
-use alldaynav_jobs::pretrain::{FrameRef, PretrainConfig, SampleRef, batch_loss};
+use alldaynav_jobs::pretrain::{FrameRef, PretrainConfig, SHARD_SAMPLES, SampleRef, batch_grads};
 use alldaynav_models::policy::{PolicyConfig, random_policy};
 use anyhow::{Context, Result, bail};
 use candle_core::{Device, Tensor};
@@ -328,7 +328,7 @@ fn stop_flops(pc: &PolicyConfig) -> f64 {
     2.0 * (input * h + h * h + h) as f64
 }
 
-/// The tiny policy's pretraining step, `batch_loss` and AdamW exactly as `alldaynav pretrain`
+/// The tiny policy's pretraining step, `batch_grads` and AdamW exactly as `alldaynav pretrain`
 /// runs them, on random frames in pretraining's batch layout: `batch / segment_len` segments of
 /// `segment_len` consecutive samples of one episode, each sample seeing the `train_history`
 /// frames before it (the segment's earlier current frames with gradient, the frames before the
@@ -383,10 +383,13 @@ fn run_policy(
             });
         }
     }
-    let step = |opt: &mut AdamWState| -> Result<f32> {
-        let l = batch_loss(&policy, cfg, &current, history_only.as_ref(), &goals, &samples)?;
-        opt.update(&l.loss.backward()?, cfg.lr)?;
-        Ok(l.mse)
+    // `split` as the job runs it, or `None`: the whole batch at once, products on every thread
+    // (the step before the batch split, timed beside it).
+    let step = |opt: &mut AdamWState, split: Option<usize>| -> Result<f32> {
+        let g =
+            batch_grads(&policy, cfg, &current, history_only.as_ref(), &goals, &samples, split)?;
+        opt.update(&g.grads, cfg.lr)?;
+        Ok(g.mse)
     };
     // Trained through: current frames and goals 3x a forward, history-only frames 1x; the
     // backbone and head 3x per sample.
@@ -418,16 +421,21 @@ fn run_policy(
             cfg.stop_weight.to_string(),
         ],
     )?;
+    let split = Some(SHARD_SAMPLES);
     for _ in 0..2 {
-        step(&mut opt)?;
+        step(&mut opt, split)?;
+        step(&mut opt, None)?;
     }
-    let (mut t_ours, mut t_jax) = (Vec::new(), Vec::new());
+    let (mut t_ours, mut t_whole, mut t_jax) = (Vec::new(), Vec::new(), Vec::new());
     for _ in 0..rounds {
-        let t0 = Instant::now();
-        for _ in 0..steps {
-            std::hint::black_box(step(&mut opt)?);
-        }
-        t_ours.push(t0.elapsed().as_secs_f64() * 1e3 / steps as f64);
+        t_ours.push(timed_turn(steps, || {
+            std::hint::black_box(step(&mut opt, split)?);
+            Ok(())
+        })?);
+        t_whole.push(timed_turn(steps, || {
+            std::hint::black_box(step(&mut opt, None)?);
+            Ok(())
+        })?);
         t_jax.push(peer.round(steps)?);
     }
     let version = peer.version.clone();
@@ -444,9 +452,14 @@ fn run_policy(
     );
     println!("JAX peer: {version}; our products: {}", alldaynav_models::blas::kernels_in_use());
     println!("{:<22} {:>9} {:>9} {:>10}", "", "ms/step", "GFLOP/s", "samples/s");
-    for (name, ms) in [("ours (candle)", o), ("JAX/XLA", j)] {
+    let row = |name: &str, ms: f64| {
         println!("{name:<22} {ms:>9.1} {:>9.1} {:>10.1}", gf(ms), batch as f64 / (ms * 1e-3));
-    }
+    };
+    row(&format!("ours (shards of {SHARD_SAMPLES})"), o);
+    let w = median(t_whole);
+    row("ours, whole batch", w);
+    println!("{:<22} (ratio JAX/this {:.2})", "", j / w);
+    row("JAX/XLA", j);
     println!("ratio JAX/ours {:.2} (>= 1 means ours is faster)", j / o);
     Ok(())
 }

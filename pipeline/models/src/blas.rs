@@ -434,10 +434,32 @@ pub fn kernels_in_use() -> String {
     }
 }
 
-/// Threads for a product: what candle uses for its own CPU ops (`RAYON_NUM_THREADS`, else
-/// every core).
+thread_local! {
+    /// This thread's product threads, where [`with_product_threads`] set them (0: unset).
+    static PRODUCT_THREADS: std::cell::Cell<usize> = const { std::cell::Cell::new(0) };
+}
+
+/// Threads for a product: those [`with_product_threads`] set on this thread, else what candle
+/// uses for its own CPU ops (`RAYON_NUM_THREADS`, else every core).
 pub fn threads() -> usize {
-    candle_core::utils::get_num_threads()
+    match PRODUCT_THREADS.with(|t| t.get()) {
+        0 => candle_core::utils::get_num_threads(),
+        n => n,
+    }
+}
+
+/// Runs `f` with this thread's products on `n` threads (a batch split runs each shard's graph
+/// on a thread of its own with single-threaded products), then restores the earlier setting,
+/// also where `f` panics.
+pub fn with_product_threads<R>(n: usize, f: impl FnOnce() -> R) -> R {
+    struct Restore(usize);
+    impl Drop for Restore {
+        fn drop(&mut self) {
+            PRODUCT_THREADS.with(|t| t.set(self.0));
+        }
+    }
+    let _restore = Restore(PRODUCT_THREADS.with(|t| t.replace(n.max(1))));
+    f()
 }
 
 #[cfg(test)]
