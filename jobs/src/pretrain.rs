@@ -1462,14 +1462,7 @@ mod tests {
                 losses.push(l.loss.to_scalar::<f32>().unwrap());
                 opt.update(&l.loss.backward().unwrap(), 1e-3).unwrap();
             }
-            let params: BTreeMap<String, Vec<f32>> = vars
-                .data()
-                .lock()
-                .unwrap()
-                .iter()
-                .map(|(k, v)| (k.clone(), v.flatten_all().unwrap().to_vec1().unwrap()))
-                .collect();
-            (losses, params)
+            (losses, params_of(&vars))
         };
         let (fused_losses, fused) = train();
         let (plain_losses, plain) = with_plain_ops(train);
@@ -1512,6 +1505,12 @@ mod tests {
         let grads = b.loss.backward().unwrap();
         let g = vars.data().lock().unwrap()["semantic.fc1.weight"].as_tensor().clone();
         assert!(grads.get(&g).is_some());
+    }
+
+    /// Every parameter's values by name.
+    fn params_of(vars: &VarMap) -> BTreeMap<String, Vec<f32>> {
+        let data = vars.data().lock().unwrap();
+        data.iter().map(|(k, v)| (k.clone(), v.flatten_all().unwrap().to_vec1().unwrap())).collect()
     }
 
     /// Segments of `len` samples over `hist` history-only frames each, with a stop-only
@@ -1642,14 +1641,7 @@ mod tests {
                         .unwrap();
                 opt.update(&g.grads, 1e-3).unwrap();
             }
-            let params: BTreeMap<String, Vec<f32>> = vars
-                .data()
-                .lock()
-                .unwrap()
-                .iter()
-                .map(|(k, v)| (k.clone(), v.flatten_all().unwrap().to_vec1().unwrap()))
-                .collect();
-            params
+            params_of(&vars)
         };
         // The split step on rayon's threads, whichever their number: the same shards, summed
         // in the same order.
