@@ -3,6 +3,8 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 source scripts/setup.sh
-cargo build --profile tuned -p alldaynav
+# `--workspace`, not `-p alldaynav`: the same features as the test build, so after the tests
+# nothing is rebuilt (with `-p`, 11 minutes of lance, datafusion and polars again here).
+cargo build --profile tuned --workspace --bins
 rm -rf data_samples/lake
 "$CARGO_TARGET_DIR/tuned/alldaynav" --lake data_samples/lake sample-lake --seed 7

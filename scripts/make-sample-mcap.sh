@@ -5,7 +5,9 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 source scripts/setup.sh
-cargo build --profile tuned -p alldaynav
+# `--workspace`, not `-p alldaynav`: the same features as the test build, so after the tests
+# nothing is rebuilt (with `-p`, 11 minutes of lance, datafusion and polars again here).
+cargo build --profile tuned --workspace --bins
 tmp=$(mktemp -d)
 trap 'rm -rf "$tmp"' EXIT
 "$CARGO_TARGET_DIR/tuned/alldaynav" --lake "$tmp/lake" sim episodes --scene S1 --episodes 3 --seed 3

@@ -6,7 +6,9 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 source scripts/setup.sh
-cargo build --profile tuned -p alldaynav
+# `--workspace`, not `-p alldaynav`: the same features as the test build, so after the tests
+# nothing is rebuilt (with `-p`, 11 minutes of lance, datafusion and polars again here).
+cargo build --profile tuned --workspace --bins
 if [ $# -eq 0 ]; then
     set -- --scene S1 --episodes 30 --eval-instructions 20
 fi
