@@ -16,6 +16,9 @@
 //! - **Policy loss**: `-Q(s, pi(s)) + bc_weight * BC`, BC the squared error to the data action
 //!   on transitions of successful episodes only (the paper's 0.1 * BC); only the policy's
 //!   parameters step on it.
+//! - **Fast critic** (`fast_critic`, the default on the CPU): the critic's update, the
+//!   policy's action gradient and the target's EMA run on the fast MLP (`crate::cql_fast`),
+//!   the same step as the candle graph (`CqlJob::cql_step_graph`) within 1e-5 in a test.
 //! - **`learner: sac`** swaps the two losses above for SERL's SAC (the `serl` baseline of
 //!   `bench-paper`; [`Learner::Sac`] says what it computes), on the same batches, states and
 //!   checkpoints.
@@ -46,6 +49,7 @@ use tracing::{info, warn};
 
 use crate::JobError;
 use crate::checkpoints::checkpoint_policy_config;
+use crate::cql_fast::FastCqlCritic;
 use crate::files::io_error;
 use crate::optim::{AdamWSettings, AdamWState};
 use crate::pretrain::optimiser_path;
@@ -107,6 +111,10 @@ pub struct CqlConfig {
     /// SAC: the actor's initial std around the policy's action, and the initial temperature.
     pub sac_init_std: f64,
     pub sac_init_temperature: f64,
+    /// CQL's critic update on the fast MLP path (`cql_fast`: the same losses and gradients
+    /// on pre-allocated buffers, a test holds it to the graph within 1e-5 over 10 steps);
+    /// false builds it as a candle graph. The CPU only; SAC always uses the graph.
+    pub fast_critic: bool,
 }
 
 /// The off-policy learner of a run.
@@ -155,6 +163,7 @@ impl Default for CqlConfig {
             sac_lr: 3e-4,
             sac_init_std: 0.3,
             sac_init_temperature: 0.1,
+            fast_critic: true,
         }
     }
 }
@@ -392,6 +401,16 @@ impl CqlJob {
             .await?;
         }
 
+        // CQL's critic on the fast MLP (CPU), from the weights and moments as they now are.
+        let mut fast = match cfg.learner == Learner::Cql && cfg.fast_critic && dev.is_cpu() {
+            true => {
+                let mut f = FastCqlCritic::new(cfg, d, &critic_vars, &target_vars)?;
+                f.import_moments(&critic_opt)?;
+                Some(f)
+            }
+            false => None,
+        };
+
         let end = self.stop_after.map_or(cfg.steps, |s| s.clamp(start, cfg.steps));
         let bar = crate::progress::bar(cfg.steps, "CQL (gradient steps)");
         bar.set_position(start);
@@ -408,12 +427,12 @@ impl CqlJob {
             let mut rng = step_rng(cfg.seed, step);
             let batch = self.batch(&policy, data, &mut rng)?;
 
-            let s = batch.state.detach();
-            let not_done = (1.0 - &batch.done)?;
             let point = match (&mut sac, &critic2, &target2) {
                 (Some(actor), Some(critic2), Some(target2)) => {
                     let twins = SacCritics { critic: &critic, critic2, target: &target, target2 };
-                    let p = actor.step(
+                    let s = batch.state.detach();
+                    let not_done = (1.0 - &batch.done)?;
+                    actor.step(
                         cfg,
                         &twins,
                         &batch,
@@ -421,45 +440,23 @@ impl CqlJob {
                         &not_done,
                         &mut rng,
                         (&mut critic_opt, &mut policy_opt),
-                    )?;
-                    CqlLoss { step: step + 1, ..p }
+                    )?
                 }
-                _ => {
-                    // Critic: TD error to the EMA target, plus the conservative term.
-                    let q_data = critic.q(&s, &batch.action)?;
-                    let q_next = target.q(&batch.next_state, &batch.next_action)?.detach();
-                    let y = (&batch.reward + ((&not_done * q_next)? * cfg.gamma)?)?;
-                    let td = (&q_data - &y)?.sqr()?.mean_all()?;
-                    let lse = self.logsumexp_proposals(
-                        &critic,
-                        &s,
-                        &batch.policy_action.detach(),
+                _ => match &mut fast {
+                    Some(fast) => fast.step(cfg, &batch, &mut rng, &mut policy_opt)?,
+                    None => self.cql_step_graph(
+                        (&critic, &target),
+                        &batch,
                         &mut rng,
-                    )?;
-                    let conservative = ((&lse - &q_data)?.mean_all()? * cfg.alpha)?;
-                    let critic_loss = (&td + &conservative)?;
-                    critic_opt.update(&critic_loss.backward()?, cfg.critic_lr)?;
-
-                    // Policy: up the critic's hill, held near the successful data.
-                    let q_pi = critic.q(&s, &batch.policy_action)?;
-                    let err = (&batch.policy_action - &batch.action)?.sqr()?.mean(1)?;
-                    let bc = (err * &batch.successful)?.sum_all()? / batch.n_successful.max(1.0);
-                    let bc = bc?;
-                    let policy_loss = ((q_pi.mean_all()?.neg()?) + (&bc * cfg.bc_weight)?)?;
-                    policy_opt.update(&policy_loss.backward()?, cfg.policy_lr)?;
-                    CqlLoss {
-                        step: step + 1,
-                        critic: critic_loss.to_scalar()?,
-                        td: td.to_scalar()?,
-                        conservative: conservative.to_scalar()?,
-                        policy: policy_loss.to_scalar()?,
-                        bc: bc.to_scalar()?,
-                        q_data: q_data.mean_all()?.to_scalar()?,
-                        temperature: 0.0,
-                    }
-                }
+                        (&mut critic_opt, &mut policy_opt),
+                    )?,
+                },
             };
-            copy_vars(&critic_vars, &target_vars, cfg.tau)?;
+            let point = CqlLoss { step: step + 1, ..point };
+            // The fast critic moves its target itself.
+            if fast.is_none() {
+                copy_vars(&critic_vars, &target_vars, cfg.tau)?;
+            }
 
             losses.push(point);
             bar.set_message(format!(
@@ -469,6 +466,9 @@ impl CqlJob {
             bar.inc(1);
             if (step + 1) % cfg.checkpoint_every == 0 || step + 1 == end {
                 version += 1;
+                if let Some(fast) = &fast {
+                    fast.export(&critic_vars, &target_vars, &mut critic_opt)?;
+                }
                 let state = TrainState {
                     policy_config: policy.config(),
                     policy: &policy_vars,
@@ -701,10 +701,19 @@ impl CqlJob {
                 .map(|s| (slots.slot((e, s)), (step - s) as usize))
                 .collect::<Vec<_>>()
         };
-        for &(e, i) in &picks {
+        // The goal and current frames, the only ones the policy's loss reaches, take the first
+        // slots: only they are encoded in the graph the backward walks (the next and
+        // history-only frames are read without gradient).
+        let reached: Vec<(usize, usize)> = picks
+            .iter()
+            .map(|&(e, i)| {
+                let t = &data[e].transitions[i];
+                (slots.slot((e, goal_key(&t.goal_id))), slots.slot((e, t.step)))
+            })
+            .collect();
+        let n_reached = slots.keys.len();
+        for (&(e, i), (goal, current)) in picks.iter().zip(reached) {
             let t = &data[e].transitions[i];
-            let goal = slots.slot((e, goal_key(&t.goal_id)));
-            let current = slots.slot((e, t.step));
             let next = slots.slot((e, t.step + 1));
             let history = hist(e, t.step, &mut slots);
             let next_history = hist(e, t.step + 1, &mut slots);
@@ -716,7 +725,14 @@ impl CqlJob {
             .map(|(e, s)| image_tensor(&data[*e].frames[s], pc, dev))
             .collect::<candle_core::Result<Vec<_>>>()?;
         let frames = Tensor::cat(&imgs, 0)?;
-        let tokens = policy.encode_frames(&frames)?;
+        let tokens = policy.encode_frames(&frames.narrow(0, 0, n_reached)?)?;
+        let tokens = match keys.len() - n_reached {
+            0 => tokens,
+            rest => {
+                let rest = policy.encode_frames(&frames.narrow(0, n_reached, rest)?)?;
+                Tensor::cat(&[tokens, rest.detach()], 0)?
+            }
+        };
         let pooled = policy.pool_history(&tokens.detach())?;
         let d = pc.d_model;
         let pick = |ix: Vec<u32>, t: &Tensor| -> candle_core::Result<Tensor> {
@@ -818,11 +834,9 @@ impl CqlJob {
         let (b, d) = s.dims2()?;
         let n = cfg.proposal_actions.max(1);
         let dev = s.device();
-        let uniform: Vec<f32> =
-            (0..b * n * ACTION_DIM).map(|_| rng.random_range(-1.0f32..=1.0)).collect();
-        let noise: Vec<f32> = (0..b * n * ACTION_DIM).map(|_| standard_normal(rng)).collect();
-        let uniform = Tensor::from_vec(uniform, (b * n, ACTION_DIM), dev)?;
-        let noise = Tensor::from_vec(noise, (b, n, ACTION_DIM), dev)?;
+        let p = Proposals::draw(rng, b, n);
+        let uniform = Tensor::from_vec(p.uniform, (b * n, ACTION_DIM), dev)?;
+        let noise = Tensor::from_vec(p.noise, (b, n, ACTION_DIM), dev)?;
         let sigma = cfg.policy_noise;
         let around = pi
             .unsqueeze(1)?
@@ -840,6 +854,47 @@ impl CqlJob {
         let m = all.max_keepdim(1)?.detach();
         let lse = (all.broadcast_sub(&m)?.exp()?.sum(1)?.log()? + m.squeeze(1)?)?;
         Ok((lse - ((2 * n) as f64).ln())?)
+    }
+
+    /// One CQL step as a candle graph: the critic on TD to the EMA target plus the
+    /// conservative term, then the policy up the updated critic's hill and held near the
+    /// successful data (`cql_fast` is the same step on the fast MLP). The target's EMA is the
+    /// caller's.
+    pub(crate) fn cql_step_graph(
+        &self,
+        (critic, target): (&Critic, &Critic),
+        batch: &Batch,
+        rng: &mut ChaCha8Rng,
+        (critic_opt, policy_opt): (&mut AdamWState, &mut AdamWState),
+    ) -> Result<CqlLoss, JobError> {
+        let cfg = &self.config;
+        let s = batch.state.detach();
+        let not_done = (1.0 - &batch.done)?;
+        // Critic: TD error to the EMA target, plus the conservative term.
+        let q_data = critic.q(&s, &batch.action)?;
+        let q_next = target.q(&batch.next_state, &batch.next_action)?.detach();
+        let y = (&batch.reward + ((&not_done * q_next)? * cfg.gamma)?)?;
+        let td = (&q_data - &y)?.sqr()?.mean_all()?;
+        let lse = self.logsumexp_proposals(critic, &s, &batch.policy_action.detach(), rng)?;
+        let conservative = ((&lse - &q_data)?.mean_all()? * cfg.alpha)?;
+        let critic_loss = (&td + &conservative)?;
+        critic_opt.update(&critic_loss.backward()?, cfg.critic_lr)?;
+
+        // Policy: up the critic's hill, held near the successful data.
+        let q_pi = critic.q(&s, &batch.policy_action)?;
+        let bc = batch.bc_loss()?;
+        let policy_loss = ((q_pi.mean_all()?.neg()?) + (&bc * cfg.bc_weight)?)?;
+        policy_opt.update(&policy_loss.backward()?, cfg.policy_lr)?;
+        Ok(CqlLoss {
+            step: 0,
+            critic: critic_loss.to_scalar()?,
+            td: td.to_scalar()?,
+            conservative: conservative.to_scalar()?,
+            policy: policy_loss.to_scalar()?,
+            bc: bc.to_scalar()?,
+            q_data: q_data.mean_all()?.to_scalar()?,
+            temperature: 0.0,
+        })
     }
 
     /// The run's latest policy checkpoint row and loss history; a run made with another
@@ -1150,22 +1205,47 @@ impl FrameSlots {
     }
 }
 
-struct Batch {
+pub(crate) struct Batch {
     /// [B, d] with gradient (the policy's readout).
-    state: Tensor,
+    pub(crate) state: Tensor,
     /// [B, 25] with gradient.
-    policy_action: Tensor,
-    next_state: Tensor,
-    next_action: Tensor,
-    action: Tensor,
-    reward: Tensor,
-    done: Tensor,
-    successful: Tensor,
-    n_successful: f64,
+    pub(crate) policy_action: Tensor,
+    pub(crate) next_state: Tensor,
+    pub(crate) next_action: Tensor,
+    pub(crate) action: Tensor,
+    pub(crate) reward: Tensor,
+    pub(crate) done: Tensor,
+    pub(crate) successful: Tensor,
+    pub(crate) n_successful: f64,
+}
+
+impl Batch {
+    /// BC: the policy action's mean squared error to the data action over the transitions
+    /// of successful episodes.
+    pub(crate) fn bc_loss(&self) -> candle_core::Result<Tensor> {
+        let err = (&self.policy_action - &self.action)?.sqr()?.mean(1)?;
+        (err * &self.successful)?.sum_all()? / self.n_successful.max(1.0)
+    }
+}
+
+/// The conservative term's random actions for `b` states: `n` uniform on [-1, 1]^25 per
+/// state (`[b * n, 25]`), then the standard normal noise of `n` actions around the policy's
+/// (`[b, n, 25]`), in that order from the step's RNG.
+pub(crate) struct Proposals {
+    pub(crate) uniform: Vec<f32>,
+    pub(crate) noise: Vec<f32>,
+}
+
+impl Proposals {
+    pub(crate) fn draw(rng: &mut ChaCha8Rng, b: usize, n: usize) -> Self {
+        let uniform = (0..b * n * ACTION_DIM).map(|_| rng.random_range(-1.0f32..=1.0)).collect();
+        let noise = (0..b * n * ACTION_DIM).map(|_| standard_normal(rng)).collect();
+        Self { uniform, noise }
+    }
 }
 
 /// `to = (1 - tau) to + tau from`, variable by variable (tau 1: a copy).
-fn copy_vars(from: &VarMap, to: &VarMap, tau: f64) -> Result<(), JobError> {
+pub(crate) fn copy_vars(from: &VarMap, to: &VarMap, tau: f64) -> Result<(), JobError> {
     let src = from.data().lock().map_err(|_| JobError::Config("var map poisoned".into()))?;
     let dst = to.data().lock().map_err(|_| JobError::Config("var map poisoned".into()))?;
     for (name, v) in dst.iter() {
@@ -1223,6 +1303,54 @@ mod tests {
         let again: Vec<f32> =
             job.logsumexp_proposals(&critic, &s, &pi, &mut rng).unwrap().to_vec1().unwrap();
         assert_eq!(v, again);
+    }
+
+    /// Issue 12's check for the CQL job: over 10 steps from the same seed, the fast critic
+    /// (`cql_fast`, with candle's own matmul kernel) and the candle graph give the same
+    /// losses (each within 1e-5, relative to its size when above 1) and the same critic,
+    /// target, critic moments and policy parameters (within 1e-5), with candle's own matmul
+    /// kernel and with the default one (BLIS where built with it), whose sums run in another
+    /// order (measured: 1.2e-7 at most for the parameters on both).
+    #[test]
+    fn fast_critic_step_is_the_graph_step() {
+        use crate::cql_fast::CqlStepProblem;
+        use crate::fast_mlp::MatmulKernel;
+        let worst = |a: &BTreeMap<String, Vec<f32>>, b: &BTreeMap<String, Vec<f32>>| {
+            assert_eq!(a.keys().collect::<Vec<_>>(), b.keys().collect::<Vec<_>>());
+            a.iter()
+                .flat_map(|(k, x)| x.iter().zip(&b[k]).map(|(p, q)| (p - q).abs()))
+                .fold(0.0f32, f32::max)
+        };
+        let cfg = CqlConfig { batch: 16, proposal_actions: 6, ..Default::default() };
+        for kernel in [MatmulKernel::GemmCrate, MatmulKernel::default()] {
+            let mut graph = CqlStepProblem::new(cfg.clone(), 24, false).unwrap();
+            let mut fast = CqlStepProblem::new(cfg.clone(), 24, true).unwrap().with_kernel(kernel);
+            for k in 0..10 {
+                let (g, f) = (graph.step(k).unwrap(), fast.step(k).unwrap());
+                for (name, a, b) in [
+                    ("critic", g.critic, f.critic),
+                    ("td", g.td, f.td),
+                    ("conservative", g.conservative, f.conservative),
+                    ("policy", g.policy, f.policy),
+                    ("bc", g.bc, f.bc),
+                    ("q_data", g.q_data, f.q_data),
+                ] {
+                    let gap = (a - b).abs() / a.abs().max(1.0);
+                    assert!(gap <= 1e-5, "{kernel:?} step {k}: {name} {a} against {b}");
+                }
+            }
+            let (g, f) = (graph.state().unwrap(), fast.state().unwrap());
+            assert_eq!(f.critic_step, 10);
+            for (what, a, b) in [
+                ("critic", &g.critic, &f.critic),
+                ("target", &g.target, &f.target),
+                ("policy", &g.policy, &f.policy),
+                ("critic moments", &g.critic_moments, &f.critic_moments),
+            ] {
+                let gap = worst(a, b);
+                assert!(gap <= 1e-5, "{kernel:?}: {what} differ by {gap}");
+            }
+        }
     }
 
     #[test]

@@ -94,11 +94,14 @@ mod elementwise {
         pub decay: f32,
         pub lr: f32,
         pub eps: f32,
+        /// The gradients' clipping factor (1: none; `g * 1.0` is `g` exactly).
+        pub grad_scale: f32,
     }
 
     #[inline(always)]
     fn adamw_body(theta: &mut [f32], g: &[f32], m: &mut [f32], v: &mut [f32], c: AdamStep) {
         for (((t, g), m), v) in theta.iter_mut().zip(g).zip(m.iter_mut()).zip(v.iter_mut()) {
+            let g = g * c.grad_scale;
             *m = *m * c.b1 + g * c.one_b1;
             *v = *v * c.b2 + (g * g) * c.one_b2;
             let adjusted = (*m * c.scale_m) / ((*v * c.scale_v).sqrt() + c.eps);
@@ -247,6 +250,7 @@ mod elementwise {
                 decay: 0.9999,
                 lr: 3e-4,
                 eps: 1e-8,
+                grad_scale: 0.7,
             };
             let (g, act) = (data(1), data(2));
             let (mut t1, mut m1, mut v1) =
@@ -392,6 +396,142 @@ impl FastMlp {
         let (mut views, weights) = self.shard_views(&[0, batch], threads);
         views[0].forward(x, &weights, kernel);
         &self.acts[self.layers.len()]
+    }
+
+    /// Forward pass on `x` with any number of rows (`[rows, input]`): the step's buffers are
+    /// resized to `rows`, which becomes the batch of the calls after it. Returns the output
+    /// rows. With [`Self::backward_from`] and [`Self::adamw_step`] this trains on any loss of
+    /// the outputs (the CQL critic's TD and conservative terms, `crate::cql_fast`).
+    pub fn forward_rows(&mut self, x: &[f32]) -> Result<&[f32], JobError> {
+        let input = self.layers[0].input;
+        if x.is_empty() || !x.len().is_multiple_of(input) {
+            return Err(JobError::Config(format!(
+                "fast MLP: {} input values are not whole rows of {input}",
+                x.len()
+            )));
+        }
+        self.set_rows(x.len() / input);
+        let (kernel, threads, batch) = (self.kernel, self.threads, self.batch);
+        let (mut views, weights) = self.shard_views(&[0, batch], threads);
+        views[0].forward(x, &weights, kernel);
+        Ok(&self.acts[self.layers.len()])
+    }
+
+    /// After [`Self::forward_rows`]: the backward from `d_out`, the loss's gradient at the
+    /// outputs (`[rows, outputs]`). With `param_grads` it writes the layers' weight and bias
+    /// gradients (for [`Self::adamw_step`]); with `input_grad` it also writes the gradient at
+    /// the input (`[rows, input]`), as an actor's loss through a critic needs.
+    pub fn backward_from(
+        &mut self,
+        d_out: &[f32],
+        param_grads: bool,
+        input_grad: Option<&mut [f32]>,
+    ) -> Result<(), JobError> {
+        let (kernel, threads, batch) = (self.kernel, self.threads, self.batch);
+        let (input, outputs) = (self.layers[0].input, self.layers.last().map_or(1, |l| l.output));
+        if d_out.len() != batch * outputs
+            || input_grad.as_ref().is_some_and(|g| g.len() != batch * input)
+        {
+            return Err(JobError::Config(format!(
+                "fast MLP backward: {} output gradients for {batch} rows of {outputs}",
+                d_out.len()
+            )));
+        }
+        let (mut views, weights) = self.shard_views(&[0, batch], threads);
+        let whole = &mut views[0];
+        whole.deltas[weights.len() - 1].copy_from_slice(d_out);
+        whole.backward_deltas(&weights, kernel, param_grads, input_grad);
+        Ok(())
+    }
+
+    /// AdamW on the gradients [`Self::backward_from`] wrote, at learning rate `lr`, after
+    /// scaling them so their global L2 norm is at most `grad_clip` (0: no clipping). This is
+    /// `crate::optim::AdamWState::update`'s arithmetic (the norm as a sum over the variables
+    /// in name order of each one's f32 sum of squares); returns the norm before clipping.
+    pub fn adamw_step(&mut self, lr: f64, grad_clip: f64) -> f64 {
+        let sum_sq = |g: &[f32]| f64::from(g.iter().map(|x| x * x).sum::<f32>());
+        // `l0.bias` sorts before `l0.weight`.
+        let sq: f64 = self.layers.iter().map(|l| sum_sq(&l.gb) + sum_sq(&l.gw)).sum();
+        let norm = sq.sqrt();
+        let scale =
+            if grad_clip > 0.0 && norm > grad_clip { grad_clip / (norm + 1e-6) } else { 1.0 };
+        let mut k = self.next_adam_step();
+        k.lr = lr as f32;
+        k.decay = (1.0 - lr * self.adam.weight_decay) as f32;
+        k.grad_scale = scale as f32;
+        for layer in &mut self.layers {
+            layer.adamw(k);
+        }
+        norm
+    }
+
+    /// `self = (1 - tau) self + tau source`, parameter by parameter (a target network's EMA;
+    /// `candle`'s `(a * (1 - tau)) + (b * tau)` in f32).
+    pub fn ema_toward(&mut self, source: &FastMlp, tau: f64) -> Result<(), JobError> {
+        if self.layers.len() != source.layers.len() {
+            return Err(JobError::Config("fast MLP EMA: the networks differ in depth".into()));
+        }
+        let (keep, take) = ((1.0 - tau) as f32, tau as f32);
+        for (dst, src) in self.layers.iter_mut().zip(&source.layers) {
+            if (dst.input, dst.output) != (src.input, src.output) {
+                return Err(JobError::Config("fast MLP EMA: the layers differ in shape".into()));
+            }
+            for (t, s) in dst.w.iter_mut().zip(&src.w).chain(dst.b.iter_mut().zip(&src.b)) {
+                *t = *t * keep + *s * take;
+            }
+        }
+        Ok(())
+    }
+
+    /// AdamW's moments per layer as (weight m, weight v, bias m, bias v), and the step count.
+    pub fn adamw_moments(&self) -> (Vec<[&[f32]; 4]>, u64) {
+        let m = self.layers.iter().map(|l| [&l.mw[..], &l.vw[..], &l.mb[..], &l.vb[..]]).collect();
+        (m, self.step_t as u64)
+    }
+
+    /// Sets what [`Self::adamw_moments`] returns (a resumed run's optimiser state).
+    pub fn set_adamw_moments(
+        &mut self,
+        moments: Vec<[Vec<f32>; 4]>,
+        step: u64,
+    ) -> Result<(), JobError> {
+        if moments.len() != self.layers.len() {
+            return Err(JobError::Config(format!(
+                "fast MLP: moments for {} layers, the net has {}",
+                moments.len(),
+                self.layers.len()
+            )));
+        }
+        for (l, (layer, [mw, vw, mb, vb])) in self.layers.iter_mut().zip(moments).enumerate() {
+            if mw.len() != layer.w.len()
+                || vw.len() != layer.w.len()
+                || mb.len() != layer.b.len()
+                || vb.len() != layer.b.len()
+            {
+                return Err(JobError::Config(format!("fast MLP: layer {l}'s moments misfit")));
+            }
+            (layer.mw, layer.vw, layer.mb, layer.vb) = (mw, vw, mb, vb);
+        }
+        self.step_t = i32::try_from(step)
+            .map_err(|_| JobError::Config(format!("fast MLP: AdamW step {step} is too large")))?;
+        Ok(())
+    }
+
+    /// Resizes the activation and delta buffers to `rows` rows.
+    fn set_rows(&mut self, rows: usize) {
+        if rows == self.batch {
+            return;
+        }
+        let widths: Vec<usize> = std::iter::once(self.layers[0].input)
+            .chain(self.layers.iter().map(|l| l.output))
+            .collect();
+        for (buf, w) in self.acts.iter_mut().zip(&widths) {
+            buf.resize(rows * w, 0.0);
+        }
+        for (buf, w) in self.deltas.iter_mut().zip(&widths[1..]) {
+            buf.resize(rows * w, 0.0);
+        }
+        self.batch = rows;
     }
 
     /// One training step on MSE to `target` ([batch, output]): forward, backward, AdamW.
@@ -557,6 +697,7 @@ impl FastMlp {
             decay,
             lr: c.lr as f32,
             eps: c.eps as f32,
+            grad_scale: 1.0,
         }
     }
 }
@@ -642,7 +783,7 @@ impl ShardView<'_> {
         scale: f32,
         kernel: MatmulKernel,
     ) -> f64 {
-        let (n_layers, rows, threads) = (weights.len(), self.rows.len(), self.threads);
+        let n_layers = weights.len();
         let width = weights[n_layers - 1].3;
         let target = &target[self.rows.start * width..self.rows.end * width];
         let mut loss = 0.0f64;
@@ -653,24 +794,41 @@ impl ShardView<'_> {
             loss += (e * e) as f64;
             *d = e * scale;
         }
+        self.backward_deltas(weights, kernel, true, None);
+        loss
+    }
+
+    /// The backward from the output gradient already in the last layer's deltas: with
+    /// `param_grads` into the shard's weight and bias gradients, with `input_grad` also to
+    /// the input rows (`[rows, input]`, overwritten).
+    fn backward_deltas(
+        &mut self,
+        weights: &[LayerWeights<'_>],
+        kernel: MatmulKernel,
+        param_grads: bool,
+        input_grad: Option<&mut [f32]>,
+    ) {
+        let (n_layers, rows, threads) = (weights.len(), self.rows.len(), self.threads);
         for l in (0..n_layers).rev() {
             let (w, _, input, output) = weights[l];
-            let (gw, gb) = &mut self.grads[l];
-            // gW[o, i] = delta^T[o, B] * act[B, i]
-            matmul(
-                kernel,
-                output,
-                input,
-                rows,
-                gw,
-                false,
-                &*self.deltas[l],
-                (1, output),
-                &*self.acts[l],
-                (input, 1),
-                threads,
-            );
-            elementwise::column_sums(gb, self.deltas[l]);
+            if param_grads {
+                let (gw, gb) = &mut self.grads[l];
+                // gW[o, i] = delta^T[o, B] * act[B, i]
+                matmul(
+                    kernel,
+                    output,
+                    input,
+                    rows,
+                    gw,
+                    false,
+                    &*self.deltas[l],
+                    (1, output),
+                    &*self.acts[l],
+                    (input, 1),
+                    threads,
+                );
+                elementwise::column_sums(gb, self.deltas[l]);
+            }
             if l > 0 {
                 // delta_prev[B, i] = delta[B, o] * W[o, i], masked by the ReLU of layer l-1.
                 let (lower, upper) = self.deltas.split_at_mut(l);
@@ -691,7 +849,23 @@ impl ShardView<'_> {
                 elementwise::relu_mask(prev, self.acts[l]);
             }
         }
-        loss
+        if let Some(dx) = input_grad {
+            // dx[B, i] = delta_0[B, o] * W_0[o, i]: the input has no ReLU.
+            let (w, _, input, output) = weights[0];
+            matmul(
+                kernel,
+                rows,
+                input,
+                output,
+                dx,
+                false,
+                &*self.deltas[0],
+                (output, 1),
+                w,
+                (input, 1),
+                threads,
+            );
+        }
     }
 }
 

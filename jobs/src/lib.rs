@@ -8,6 +8,7 @@ pub mod allocator;
 pub mod augment;
 pub mod checkpoints;
 pub mod cql;
+pub mod cql_fast;
 pub mod embedder_calibration;
 pub mod embedder_train;
 pub mod explore;

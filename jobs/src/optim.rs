@@ -152,6 +152,32 @@ impl AdamWState {
         Ok(UpdateStats { grad_norm })
     }
 
+    /// The moments (m, v) of the variable `name`.
+    pub fn moments(&self, name: &str) -> Option<(&Tensor, &Tensor)> {
+        let i = self.vars.iter().position(|(n, _)| n == name)?;
+        Some((&self.m[i], &self.v[i]))
+    }
+
+    /// Replaces the moments of the variable `name` (an optimiser kept elsewhere, such as the
+    /// fast MLP's, saved through this one's [`Self::save`]); shapes must match.
+    pub fn set_moments(&mut self, name: &str, m: Tensor, v: Tensor) -> Result<(), JobError> {
+        let i = self
+            .vars
+            .iter()
+            .position(|(n, _)| n == name)
+            .ok_or_else(|| JobError::Config(format!("optimiser has no variable `{name}`")))?;
+        if m.dims() != self.m[i].dims() || v.dims() != self.v[i].dims() {
+            return Err(JobError::Config(format!(
+                "optimiser: moments of `{name}` are {:?}/{:?}, the variable is {:?}",
+                m.dims(),
+                v.dims(),
+                self.m[i].dims()
+            )));
+        }
+        (self.m[i], self.v[i]) = (m, v);
+        Ok(())
+    }
+
     /// Saves the moments and the step count as safetensors (`m.<name>`, `v.<name>`, `step`).
     pub fn save(&self, path: &Path) -> Result<(), JobError> {
         let mut t: BTreeMap<String, Tensor> = BTreeMap::new();
