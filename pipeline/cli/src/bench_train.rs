@@ -1,6 +1,7 @@
 //! `alldaynav bench train-step`: our train steps against the same steps in JAX/XLA,
 //! alternating in one run: the critic MLP (plain candle and the fast path) and the tiny
-//! policy's pretraining step.
+//! policy's pretraining step; and the CQL job's critic half of a step, graph against fast
+//! path (no JAX peer computes that loss).
 #![allow(clippy::print_stdout)] // a benchmark prints its figures
 
 use std::io::{BufRead, BufReader, Write};
@@ -133,11 +134,11 @@ pub fn run(
     rounds: usize,
     pretrain_config: Option<&Path>,
 ) -> Result<()> {
-    if !matches!(net, "critic" | "policy") {
-        bail!("--net {net}: the nets are `critic` and `policy`");
+    if !matches!(net, "critic" | "policy" | "cql") {
+        bail!("--net {net}: the nets are `critic`, `policy` and `cql`");
     }
-    if net == "critic" && pretrain_config.is_some() {
-        bail!("--pretrain-config is for `--net policy`; the critic's step has no such config");
+    if net != "policy" && pretrain_config.is_some() {
+        bail!("--pretrain-config is for `--net policy`; the {net} step has no such config");
     }
     // Read before the re-run, so a bad file is named once. Without a file, the default's step
     // without the goal-correlation readout (the JAX peer has none; the net of the first rows).
@@ -162,6 +163,7 @@ pub fn run(
     alldaynav_jobs::allocator::keep_freed_memory();
     match net {
         "critic" => run_critic(batch.unwrap_or(256), threads, steps.unwrap_or(200), rounds),
+        "cql" => run_cql(batch, threads, steps.unwrap_or(50), rounds),
         _ => run_policy(&cfg, batch, threads, steps.unwrap_or(4), rounds),
     }
 }
@@ -280,6 +282,59 @@ fn run_critic(batch: usize, threads: usize, steps: usize, rounds: usize) -> Resu
         j / f,
         p / f
     );
+    Ok(())
+}
+
+/// The CQL job's critic half of a step at the job's defaults (`CqlConfig`: batch 32, 10
+/// proposals of each kind, a 4-layer critic of 256 over the tiny policy's state and the
+/// action): the TD target, the critic's update over the data and proposal actions, the
+/// action gradient the policy's update takes, and the target's EMA, as the candle graph and
+/// on the fast path (`alldaynav_jobs::cql_fast`), alternating. The policy is a linear
+/// stand-in (its update costs next to nothing), so this is the step minus the policy's own
+/// forward and backward.
+fn run_cql(batch: Option<usize>, threads: usize, steps: usize, rounds: usize) -> Result<()> {
+    use alldaynav_jobs::cql::CqlConfig;
+    use alldaynav_jobs::cql_fast::CqlStepProblem;
+    let defaults = CqlConfig::default();
+    let cfg = CqlConfig { batch: batch.unwrap_or(defaults.batch), ..defaults };
+    let state_dim = PolicyConfig::default().d_model;
+    let mut graph = CqlStepProblem::new(cfg.clone(), state_dim, false)?;
+    let mut fast = CqlStepProblem::new(cfg.clone(), state_dim, true)?;
+    let n = cfg.proposal_actions.max(1);
+    let mut sizes = vec![state_dim + 25];
+    sizes.extend(std::iter::repeat_n(cfg.critic_hidden, cfg.critic_layers.max(2) - 1));
+    sizes.push(1);
+    let layer_flops =
+        |rows: usize| -> f64 { sizes.windows(2).map(|w| 2.0 * (rows * w[0] * w[1]) as f64).sum() };
+    // Forward and backward over the data and proposal rows, the target's forward, and the
+    // actor's forward and backward to the input.
+    let b = cfg.batch;
+    let flops = 3.0 * layer_flops(b * (1 + 2 * n)) + layer_flops(b) + 3.0 * layer_flops(b);
+    let mut k = 0u64;
+    let (mut t_graph, mut t_fast) = (Vec::new(), Vec::new());
+    for _ in 0..rounds {
+        t_graph.push(timed_turn(steps, || {
+            k += 1;
+            std::hint::black_box(graph.step(k)?);
+            Ok(())
+        })?);
+        t_fast.push(timed_turn(steps, || {
+            k += 1;
+            std::hint::black_box(fast.step(k)?);
+            Ok(())
+        })?);
+    }
+    let (g, f) = (median(t_graph), median(t_fast));
+    let gf = |ms: f64| flops / (ms * 1e-3) / 1e9;
+    println!(
+        "CQL critic half-step: batch {b}, {n} + {n} proposals, critic {sizes:?}, {threads} thread(s), {:.1} MFLOP/step; median of {rounds} rounds of {steps} steps after {CRITIC_LEAD_IN} untimed, alternating",
+        flops / 1e6
+    );
+    println!("our products: {}", alldaynav_models::blas::kernels_in_use());
+    println!("{:<22} {:>9} {:>9}", "", "ms/step", "GFLOP/s");
+    println!("{:<22} {:>9.3} {:>9.1}", "candle graph", g, gf(g));
+    println!("{:<22} {:>9.3} {:>9.1}", "ours (fast path)", f, gf(f));
+    println!("ratio graph/fast {:.2}", g / f);
     Ok(())
 }
 

@@ -206,15 +206,16 @@ pub enum BenchCommand {
     ///
     /// Example: alldaynav bench train-step --net critic --batch 256 --threads 1
     TrainStep {
-        /// `critic` (the CQL critic MLP) or `policy` (the tiny policy's pretraining step).
+        /// `critic` (the CQL critic MLP), `policy` (the tiny policy's pretraining step) or
+        /// `cql` (the CQL job's critic half of a step, graph against fast path; no JAX peer).
         #[arg(long, default_value = "critic")]
         net: String,
-        /// Samples per step (critic: 256; policy: pretraining's 8 segments x 8 steps).
+        /// Samples per step (critic: 256; policy: pretraining's 8 segments x 8 steps; cql: 32).
         #[arg(long)]
         batch: Option<usize>,
         #[arg(long, default_value_t = 1)]
         threads: usize,
-        /// Steps per timed round (critic: 200; policy: 4).
+        /// Steps per timed round (critic: 200; policy: 4; cql: 50).
         #[arg(long)]
         steps: Option<usize>,
         #[arg(long, default_value_t = 5)]
