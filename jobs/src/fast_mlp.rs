@@ -450,8 +450,8 @@ impl FastMlp {
     /// in name order of each one's f32 sum of squares); returns the norm before clipping.
     pub fn adamw_step(&mut self, lr: f64, grad_clip: f64) -> f64 {
         let sum_sq = |g: &[f32]| f64::from(g.iter().map(|x| x * x).sum::<f32>());
-        // `l0.bias` sorts before `l0.weight`.
-        let sq: f64 = self.layers.iter().map(|l| sum_sq(&l.gb) + sum_sq(&l.gw)).sum();
+        // `l0.bias` sorts before `l0.weight`; added one variable at a time, as there.
+        let sq = self.layers.iter().fold(0.0, |acc, l| acc + sum_sq(&l.gb) + sum_sq(&l.gw));
         let norm = sq.sqrt();
         let scale =
             if grad_clip > 0.0 && norm > grad_clip { grad_clip / (norm + 1e-6) } else { 1.0 };
