@@ -34,6 +34,15 @@ use crate::cql::{ACTION_DIM, Batch, CqlConfig, CqlJob, CqlLoss, Critic, Proposal
 use crate::fast_mlp::{AdamWConfig, FastMlp, MatmulKernel};
 use crate::optim::AdamWState;
 
+/// Layer sizes of the critic (`crate::cql::Critic`'s) over states of `state_dim` values:
+/// `[state_dim + 25, critic_hidden x (critic_layers - 1), 1]`.
+pub fn critic_sizes(cfg: &CqlConfig, state_dim: usize) -> Vec<usize> {
+    let mut sizes = vec![state_dim + ACTION_DIM];
+    sizes.extend(std::iter::repeat_n(cfg.critic_hidden, cfg.critic_layers.max(2) - 1));
+    sizes.push(1);
+    sizes
+}
+
 /// The critic, its EMA target and the step's input rows.
 pub(crate) struct FastCqlCritic {
     critic: FastMlp,
@@ -57,10 +66,7 @@ impl FastCqlCritic {
         critic: &VarMap,
         target: &VarMap,
     ) -> Result<Self, JobError> {
-        let n = cfg.critic_layers.max(2);
-        let mut sizes = vec![state_dim + ACTION_DIM];
-        sizes.extend(std::iter::repeat_n(cfg.critic_hidden, n - 1));
-        sizes.push(1);
+        let sizes = critic_sizes(cfg, state_dim);
         let o = &cfg.optimiser;
         // The learning rate is given per step (`critic_lr`).
         let adam = AdamWConfig {

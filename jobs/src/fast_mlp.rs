@@ -395,11 +395,11 @@ impl FastMlp {
         let (kernel, threads, batch) = (self.kernel, self.threads, self.batch);
         let (mut views, weights) = self.shard_views(&[0, batch], threads);
         views[0].forward(x, &weights, kernel);
-        &self.acts[self.layers.len()]
+        self.outputs()
     }
 
-    /// Forward pass on `x` with any number of rows (`[rows, input]`): the step's buffers are
-    /// resized to `rows`, which becomes the batch of the calls after it. Returns the output
+    /// Forward pass on `x` with any number of rows (`[rows, input]`): `rows` becomes the
+    /// batch of the calls after it (the buffers grow where they must). Returns the output
     /// rows. With [`Self::backward_from`] and [`Self::adamw_step`] this trains on any loss of
     /// the outputs (the CQL critic's TD and conservative terms, `crate::cql_fast`).
     pub fn forward_rows(&mut self, x: &[f32]) -> Result<&[f32], JobError> {
@@ -414,7 +414,7 @@ impl FastMlp {
         let (kernel, threads, batch) = (self.kernel, self.threads, self.batch);
         let (mut views, weights) = self.shard_views(&[0, batch], threads);
         views[0].forward(x, &weights, kernel);
-        Ok(&self.acts[self.layers.len()])
+        Ok(self.outputs())
     }
 
     /// After [`Self::forward_rows`]: the backward from `d_out`, the loss's gradient at the
@@ -517,21 +517,27 @@ impl FastMlp {
         Ok(())
     }
 
-    /// Resizes the activation and delta buffers to `rows` rows.
+    /// Makes `rows` the batch. The activation and delta buffers only grow (the views of the
+    /// step cover their first `rows` rows), so alternating row counts, as the CQL step's 32
+    /// and 672, zero and reallocate nothing after the first step.
     fn set_rows(&mut self, rows: usize) {
-        if rows == self.batch {
-            return;
-        }
         let widths: Vec<usize> = std::iter::once(self.layers[0].input)
             .chain(self.layers.iter().map(|l| l.output))
             .collect();
-        for (buf, w) in self.acts.iter_mut().zip(&widths) {
-            buf.resize(rows * w, 0.0);
-        }
-        for (buf, w) in self.deltas.iter_mut().zip(&widths[1..]) {
-            buf.resize(rows * w, 0.0);
+        let bufs =
+            self.acts.iter_mut().zip(&widths).chain(self.deltas.iter_mut().zip(&widths[1..]));
+        for (buf, w) in bufs {
+            if buf.len() < rows * w {
+                buf.resize(rows * w, 0.0);
+            }
         }
         self.batch = rows;
+    }
+
+    /// The last forward pass's output rows.
+    fn outputs(&self) -> &[f32] {
+        let out = self.layers.last().map_or(1, |l| l.output);
+        &self.acts[self.layers.len()][..self.batch * out]
     }
 
     /// One training step on MSE to `target` ([batch, output]): forward, backward, AdamW.

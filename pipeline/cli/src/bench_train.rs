@@ -301,9 +301,7 @@ fn run_cql(batch: Option<usize>, threads: usize, steps: usize, rounds: usize) ->
     let mut graph = CqlStepProblem::new(cfg.clone(), state_dim, false)?;
     let mut fast = CqlStepProblem::new(cfg.clone(), state_dim, true)?;
     let n = cfg.proposal_actions.max(1);
-    let mut sizes = vec![state_dim + 25];
-    sizes.extend(std::iter::repeat_n(cfg.critic_hidden, cfg.critic_layers.max(2) - 1));
-    sizes.push(1);
+    let sizes = alldaynav_jobs::cql_fast::critic_sizes(&cfg, state_dim);
     let layer_flops =
         |rows: usize| -> f64 { sizes.windows(2).map(|w| 2.0 * (rows * w[0] * w[1]) as f64).sum() };
     // Forward and backward over the data and proposal rows, the target's forward, and the
