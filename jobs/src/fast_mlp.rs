@@ -72,8 +72,11 @@ pub struct FastMlp {
     step_t: i32,
     threads: usize,
     kernel: MatmulKernel,
-    /// Weight and bias gradients of batch shards 1.. (shard 0 writes the layers' own), per
-    /// shard and layer; empty on one thread.
+    split: ThreadSplit,
+    /// Shards of the batch's rows the step runs on (1: the whole batch on one task).
+    shards: usize,
+    /// With [`ThreadSplit::RowsSummed`], the weight and bias gradients of batch shards 1..
+    /// (shard 0 writes the layers' own), per shard and layer; otherwise empty.
     shard_grads: Vec<Vec<(Vec<f32>, Vec<f32>)>>,
 }
 
@@ -124,14 +127,57 @@ mod elementwise {
         }
     }
 
-    /// Column sums of `delta` [rows, cols] into `gb` [cols], row by row (the same order as
-    /// the plain loop).
+    /// Sums of the columns `offset..offset + gb.len()` of `delta` [rows, width] into `gb`,
+    /// row by row (the same order as the plain loop, for any range of columns).
     #[inline(always)]
-    fn column_sums_body(gb: &mut [f32], delta: &[f32]) {
+    fn column_sums_body(gb: &mut [f32], delta: &[f32], width: usize, offset: usize) {
         gb.fill(0.0);
-        for row in delta.chunks_exact(gb.len()) {
-            for (g, d) in gb.iter_mut().zip(row) {
+        let cols = gb.len();
+        for row in delta.chunks_exact(width) {
+            for (g, d) in gb.iter_mut().zip(&row[offset..offset + cols]) {
                 *g += d;
+            }
+        }
+    }
+
+    /// `out[r] += row_r . w` for the rows of `inp` ([out.len(), w.len()]), each dot in 16
+    /// partial sums (a one-unit layer's forward).
+    #[inline(always)]
+    fn row_dots_body(out: &mut [f32], inp: &[f32], w: &[f32]) {
+        let n = w.len();
+        let whole = n - n % 16;
+        for (o, row) in out.iter_mut().zip(inp.chunks_exact(n)) {
+            let mut acc = [0.0f32; 16];
+            for (x, y) in row[..whole].chunks_exact(16).zip(w[..whole].chunks_exact(16)) {
+                for j in 0..16 {
+                    acc[j] += x[j] * y[j];
+                }
+            }
+            let mut sum = acc.iter().sum::<f32>();
+            for (x, y) in row[whole..].iter().zip(&w[whole..]) {
+                sum += x * y;
+            }
+            *o += sum;
+        }
+    }
+
+    /// `dst[i] = sum_r scale[r] rows[r, i]`, row by row (a one-unit layer's weight gradient).
+    #[inline(always)]
+    fn weighted_row_sum_body(dst: &mut [f32], rows: &[f32], scale: &[f32]) {
+        dst.fill(0.0);
+        for (row, s) in rows.chunks_exact(dst.len()).zip(scale) {
+            for (d, x) in dst.iter_mut().zip(row) {
+                *d += s * x;
+            }
+        }
+    }
+
+    /// `dst[r, :] = scale[r] w` (a one-unit layer's gradient at its input).
+    #[inline(always)]
+    fn scaled_rows_body(dst: &mut [f32], scale: &[f32], w: &[f32]) {
+        for (row, s) in dst.chunks_exact_mut(w.len()).zip(scale) {
+            for (d, x) in row.iter_mut().zip(w) {
+                *d = s * x;
             }
         }
     }
@@ -168,8 +214,23 @@ mod elementwise {
         }
 
         #[target_feature(enable = "avx2")]
-        pub(super) fn column_sums(gb: &mut [f32], delta: &[f32]) {
-            column_sums_body(gb, delta)
+        pub(super) fn column_sums(gb: &mut [f32], delta: &[f32], width: usize, offset: usize) {
+            column_sums_body(gb, delta, width, offset)
+        }
+
+        #[target_feature(enable = "avx2")]
+        pub(super) fn row_dots(out: &mut [f32], inp: &[f32], w: &[f32]) {
+            row_dots_body(out, inp, w)
+        }
+
+        #[target_feature(enable = "avx2")]
+        pub(super) fn weighted_row_sum(dst: &mut [f32], rows: &[f32], scale: &[f32]) {
+            weighted_row_sum_body(dst, rows, scale)
+        }
+
+        #[target_feature(enable = "avx2")]
+        pub(super) fn scaled_rows(dst: &mut [f32], scale: &[f32], w: &[f32]) {
+            scaled_rows_body(dst, scale, w)
         }
     }
 
@@ -219,12 +280,39 @@ mod elementwise {
     }
 
     #[allow(unsafe_code)]
-    pub(super) fn column_sums(gb: &mut [f32], delta: &[f32]) {
+    pub(super) fn column_sums(gb: &mut [f32], delta: &[f32], width: usize, offset: usize) {
         #[cfg(target_arch = "x86_64")]
         if have_avx2() {
-            return unsafe { avx2::column_sums(gb, delta) };
+            return unsafe { avx2::column_sums(gb, delta, width, offset) };
         }
-        column_sums_body(gb, delta)
+        column_sums_body(gb, delta, width, offset)
+    }
+
+    #[allow(unsafe_code)]
+    pub(super) fn row_dots(out: &mut [f32], inp: &[f32], w: &[f32]) {
+        #[cfg(target_arch = "x86_64")]
+        if have_avx2() {
+            return unsafe { avx2::row_dots(out, inp, w) };
+        }
+        row_dots_body(out, inp, w)
+    }
+
+    #[allow(unsafe_code)]
+    pub(super) fn weighted_row_sum(dst: &mut [f32], rows: &[f32], scale: &[f32]) {
+        #[cfg(target_arch = "x86_64")]
+        if have_avx2() {
+            return unsafe { avx2::weighted_row_sum(dst, rows, scale) };
+        }
+        weighted_row_sum_body(dst, rows, scale)
+    }
+
+    #[allow(unsafe_code)]
+    pub(super) fn scaled_rows(dst: &mut [f32], scale: &[f32], w: &[f32]) {
+        #[cfg(target_arch = "x86_64")]
+        if have_avx2() {
+            return unsafe { avx2::scaled_rows(dst, scale, w) };
+        }
+        scaled_rows_body(dst, scale, w)
     }
 
     #[cfg(test)]
@@ -269,9 +357,27 @@ mod elementwise {
             assert_eq!(d1, d2);
             let delta = data(8)[..1000].to_vec();
             let (mut s1, mut s2) = (vec![0.0; 40], vec![0.0; 40]);
-            column_sums(&mut s1, &delta);
-            column_sums_body(&mut s2, &delta);
+            column_sums(&mut s1, &delta, 40, 0);
+            column_sums_body(&mut s2, &delta, 40, 0);
             assert_eq!(s1, s2);
+            // A range of columns sums each as the whole does.
+            let mut part = vec![0.0; 13];
+            column_sums(&mut part, &delta, 40, 21);
+            assert_eq!(part, s1[21..34]);
+            // The one-unit layer's passes (37 columns: 16-wide blocks and a tail).
+            let (rows, scale, w) = (&data(9)[..37 * 20], &data(10)[..20], &data(11)[..37]);
+            let (mut o1, mut o2) = (data(12)[..20].to_vec(), data(12)[..20].to_vec());
+            row_dots(&mut o1, rows, w);
+            row_dots_body(&mut o2, rows, w);
+            assert_eq!(o1, o2);
+            let (mut g1, mut g2) = (vec![1.0; 37], vec![2.0; 37]);
+            weighted_row_sum(&mut g1, rows, scale);
+            weighted_row_sum_body(&mut g2, rows, scale);
+            assert_eq!(g1, g2);
+            let (mut r1, mut r2) = (vec![0.0; 37 * 20], vec![0.0; 37 * 20]);
+            scaled_rows(&mut r1, scale, w);
+            scaled_rows_body(&mut r2, scale, w);
+            assert_eq!(r1, r2);
         }
     }
 }
@@ -319,7 +425,9 @@ impl FastMlp {
         }
         let acts = sizes.iter().map(|s| vec![0.0; batch * s]).collect();
         let deltas = sizes[1..].iter().map(|s| vec![0.0; batch * s]).collect();
-        let shard_grads = shard_gradients(&layers, threads, batch, ThreadSplit::default());
+        let split = ThreadSplit::default();
+        let shards = row_shards(threads, batch, split);
+        let shard_grads = shard_gradients(&layers, shards, split);
         Ok(Self {
             layers,
             batch,
@@ -329,6 +437,8 @@ impl FastMlp {
             step_t: 0,
             threads: threads.max(1),
             kernel: MatmulKernel::default(),
+            split,
+            shards,
             shard_grads,
         })
     }
@@ -339,9 +449,11 @@ impl FastMlp {
         self
     }
 
-    /// Chooses how the step uses its threads (default: [`ThreadSplit::Batch`]).
+    /// Chooses how the step uses its threads (default: [`ThreadSplit::RowsThenUnits`]).
     pub fn with_split(mut self, split: ThreadSplit) -> Self {
-        self.shard_grads = shard_gradients(&self.layers, self.threads, self.batch, split);
+        self.split = split;
+        self.shards = row_shards(self.threads, self.batch, split);
+        self.shard_grads = shard_gradients(&self.layers, self.shards, split);
         self
     }
 
@@ -543,19 +655,17 @@ impl FastMlp {
     /// One training step on MSE to `target` ([batch, output]): forward, backward, AdamW.
     /// Returns the loss before the update.
     ///
-    /// On more than one thread the batch is split into one shard of rows per thread, each
-    /// shard's forward and backward run on its own thread with single-threaded products, and
-    /// the shards' weight gradients are summed before AdamW (split over the threads by
-    /// parameter). The step is the same sum over the batch in another order. On two threads
-    /// of the Zen 5 machine this ran the critic step in 1.22-1.32 ms where splitting each
-    /// product over the threads took 1.51-1.78 ms and one thread 1.73-2.15 (BENCHMARKS.md,
-    /// "Critic train step against JAX"): a 256 x 256 x 256 product is too small to split
-    /// well, and the element-wise passes between the products ran on one core.
+    /// On more than one thread it runs as [`ThreadSplit`] says, by default
+    /// [`ThreadSplit::RowsThenUnits`]: the forward and the deltas on one shard of rows per
+    /// thread, then the weight gradients and AdamW on one share of every layer's units per
+    /// thread. A 256 x 256 x 256 product is too small to split well over threads
+    /// (BENCHMARKS.md, "Critic train step against JAX"), and this way no thread sums another's
+    /// gradients.
     pub fn train_step(&mut self, x: &[f32], target: &[f32]) -> f32 {
-        if self.shard_grads.is_empty() {
-            self.train_step_whole(x, target)
-        } else {
-            self.train_step_sharded(x, target)
+        match (self.shards, self.split) {
+            (1, _) | (_, ThreadSplit::Products) => self.train_step_whole(x, target),
+            (_, ThreadSplit::RowsSummed) => self.train_step_sharded(x, target),
+            (_, ThreadSplit::RowsThenUnits) => self.train_step_rows_then_units(x, target),
         }
     }
 
@@ -576,9 +686,46 @@ impl FastMlp {
         (sse / outputs as f64) as f32
     }
 
-    /// [`Self::train_step`] with the batch split into shards of rows (see there).
+    /// [`Self::train_step`] as [`ThreadSplit::RowsThenUnits`] (see there).
+    fn train_step_rows_then_units(&mut self, x: &[f32], target: &[f32]) -> f32 {
+        use rayon::prelude::*;
+        let (shards, batch, kernel) = (self.shards, self.batch, self.kernel);
+        let bounds: Vec<usize> = (0..=shards).map(|s| s * batch / shards).collect();
+        let outputs = batch * self.layers.last().map_or(1, |l| l.output);
+        let k = self.next_adam_step();
+        // Rows: each shard's forward, output gradient and deltas, no parameter gradient.
+        let losses: Vec<f64> = {
+            let (views, weights) = self.shard_views(&bounds, 1);
+            views
+                .into_par_iter()
+                .map(|mut v| {
+                    v.forward(x, &weights, kernel);
+                    let sse = v.output_delta(target, &weights, 2.0 / outputs as f32);
+                    v.backward_deltas(&weights, kernel, false, None);
+                    sse
+                })
+                .collect()
+        };
+        let loss = (losses.iter().sum::<f64>() / outputs as f64) as f32;
+
+        // Units: each share's weight and bias gradients over the whole batch, then its AdamW.
+        let Self { layers, acts, deltas, .. } = self;
+        let mut by_thread: Vec<Vec<UnitShare<'_>>> = (0..shards).map(|_| Vec::new()).collect();
+        for (share, thread) in unit_shares(layers, shards).into_iter().zip((0..shards).cycle()) {
+            by_thread[thread].push(share);
+        }
+        let (acts, deltas) = (&*acts, &*deltas);
+        by_thread.into_par_iter().for_each(|shares| {
+            for share in shares {
+                share.gradients_and_update(acts, deltas, batch, kernel, k);
+            }
+        });
+        loss
+    }
+
+    /// [`Self::train_step`] as [`ThreadSplit::RowsSummed`] (see there).
     fn train_step_sharded(&mut self, x: &[f32], target: &[f32]) -> f32 {
-        let shards = self.shard_grads.len() + 1;
+        let shards = self.shards;
         let (batch, kernel) = (self.batch, self.kernel);
         // Rows of each shard: as even as the batch allows, in order.
         let bounds: Vec<usize> = (0..=shards).map(|s| s * batch / shards).collect();
@@ -708,35 +855,129 @@ impl FastMlp {
     }
 }
 
-/// How [`FastMlp::train_step`] uses more than one thread.
+/// How [`FastMlp::train_step`] uses more than one thread. Every product runs on one thread
+/// except with [`ThreadSplit::Products`].
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
 pub enum ThreadSplit {
-    /// One shard of the batch's rows per thread, products on one thread each, the shards'
-    /// gradients summed (the same sum over the batch in another order).
+    /// Two phases. First one shard of the batch's rows per thread: the forward, the output
+    /// gradient and the deltas down the layers (rows do not mix until the weight gradients).
+    /// Then one share of every layer's output units per thread: those units' weight and bias
+    /// gradients over the whole batch, and AdamW on those parameters. Every gradient is one
+    /// product over the whole batch in the one-thread step's order, so the step is that
+    /// step bit for bit on any number of threads, and no thread sums another's gradients.
     #[default]
-    Batch,
-    /// The whole batch on one thread, each product split over the threads by the kernel:
-    /// with the `gemm`-crate kernel, bit for bit candle's own order.
+    RowsThenUnits,
+    /// One shard of the batch's rows per thread for the whole forward and backward, each
+    /// shard's gradients into buffers of its own, summed before AdamW (the same sum over the
+    /// batch in another order). The default before `RowsThenUnits`: the sum reads the other
+    /// shards' gradients from the other cores' caches.
+    RowsSummed,
+    /// The whole batch on one task, each product split over the threads by the kernel: with
+    /// the `gemm`-crate kernel, bit for bit candle's own order.
     Products,
 }
 
-/// Gradient buffers of batch shards 1.. for `threads` threads (none with one shard).
+/// Shards of rows for `threads` threads: one a thread, none smaller than [`MIN_SHARD_ROWS`]
+/// rows (one with [`ThreadSplit::Products`]).
+fn row_shards(threads: usize, batch: usize, split: ThreadSplit) -> usize {
+    match split {
+        ThreadSplit::RowsThenUnits | ThreadSplit::RowsSummed => {
+            threads.max(1).min((batch / MIN_SHARD_ROWS).max(1))
+        }
+        ThreadSplit::Products => 1,
+    }
+}
+
+/// Gradient buffers of row shards 1.. (only [`ThreadSplit::RowsSummed`] has them).
 fn shard_gradients(
     layers: &[Layer],
-    threads: usize,
-    batch: usize,
+    shards: usize,
     split: ThreadSplit,
 ) -> Vec<Vec<(Vec<f32>, Vec<f32>)>> {
-    // One shard of the batch per thread, none smaller than MIN_SHARD_ROWS rows.
-    let shards = match split {
-        ThreadSplit::Batch => threads.max(1).min((batch / MIN_SHARD_ROWS).max(1)),
-        ThreadSplit::Products => 1,
-    };
+    if split != ThreadSplit::RowsSummed {
+        return Vec::new();
+    }
     (1..shards)
         .map(|_| {
             layers.iter().map(|l| (vec![0.0; l.input * l.output], vec![0.0; l.output])).collect()
         })
         .collect()
+}
+
+/// Output units of a layer that one task of [`ThreadSplit::RowsThenUnits`] takes, with their
+/// rows of the layer's parameters, gradients and moments.
+struct UnitShare<'a> {
+    layer: usize,
+    /// The first unit; the share covers `bias.len()` units from it.
+    first: usize,
+    input: usize,
+    output: usize,
+    w: &'a mut [f32],
+    gw: &'a mut [f32],
+    mw: &'a mut [f32],
+    vw: &'a mut [f32],
+    b: &'a mut [f32],
+    gb: &'a mut [f32],
+    mb: &'a mut [f32],
+    vb: &'a mut [f32],
+}
+
+/// Every layer's units in `shares` shares of whole 16-unit blocks (a layer narrower than
+/// that is one share), in layer order; the step deals them to its tasks in turn.
+fn unit_shares(layers: &mut [Layer], shares: usize) -> Vec<UnitShare<'_>> {
+    let mut out = Vec::new();
+    for (l, layer) in layers.iter_mut().enumerate() {
+        let Layer { input, output, w, b, gw, gb, mw, vw, mb, vb } = layer;
+        let (input, output) = (*input, *output);
+        let per = output.div_ceil(shares).next_multiple_of(16).min(output);
+        let n = per * input;
+        let weights =
+            w.chunks_mut(n).zip(gw.chunks_mut(n)).zip(mw.chunks_mut(n)).zip(vw.chunks_mut(n));
+        let biases = b
+            .chunks_mut(per)
+            .zip(gb.chunks_mut(per))
+            .zip(mb.chunks_mut(per))
+            .zip(vb.chunks_mut(per));
+        for (j, ((((w, gw), mw), vw), (((b, gb), mb), vb))) in weights.zip(biases).enumerate() {
+            out.push(UnitShare {
+                layer: l,
+                first: j * per,
+                input,
+                output,
+                w,
+                gw,
+                mw,
+                vw,
+                b,
+                gb,
+                mb,
+                vb,
+            });
+        }
+    }
+    out
+}
+
+impl UnitShare<'_> {
+    /// This share's weight gradient `delta[:, units]^T act` and bias gradient (column sums
+    /// of `delta[:, units]`) over the whole batch, each the same sum in the same order as
+    /// the one-thread step's product, then AdamW on its parameters.
+    fn gradients_and_update(
+        self,
+        acts: &[Vec<f32>],
+        deltas: &[Vec<f32>],
+        batch: usize,
+        kernel: MatmulKernel,
+        k: elementwise::AdamStep,
+    ) {
+        let Self { layer, first, input, output, w, gw, mw, vw, b, gb, mb, vb } = self;
+        let delta = &deltas[layer][..batch * output];
+        let act = &acts[layer][..batch * input];
+        weight_gradient(kernel, (first, b.len()), input, output, batch, gw, delta, act, 1);
+        elementwise::column_sums(gb, delta, output, first);
+        elementwise::adamw(w, gw, mw, vw, k);
+        elementwise::adamw(b, gb, mb, vb, k);
+    }
 }
 
 /// Shards of the batch smaller than this run on fewer threads (a product of fewer rows is
@@ -770,8 +1011,7 @@ impl ShardView<'_> {
             for row in out.chunks_exact_mut(output) {
                 row.copy_from_slice(b);
             }
-            // out[B, o] += inp[B, i] * W^T, with W [o, i] read through transposed strides.
-            matmul(kernel, rows, output, input, out, true, inp, (input, 1), w, (1, input), threads);
+            layer_product(kernel, rows, input, output, out, inp, w, threads);
             if l + 1 < n_layers {
                 elementwise::relu(out);
             }
@@ -789,6 +1029,15 @@ impl ShardView<'_> {
         scale: f32,
         kernel: MatmulKernel,
     ) -> f64 {
+        let loss = self.output_delta(target, weights, scale);
+        self.backward_deltas(weights, kernel, true, None);
+        loss
+    }
+
+    /// After [`Self::forward`]: the MSE gradient at the output for this shard's rows (see
+    /// [`Self::backward`]) into the last layer's deltas; returns the shard's sum of squared
+    /// errors.
+    fn output_delta(&mut self, target: &[f32], weights: &[LayerWeights<'_>], scale: f32) -> f64 {
         let n_layers = weights.len();
         let width = weights[n_layers - 1].3;
         let target = &target[self.rows.start * width..self.rows.end * width];
@@ -800,7 +1049,6 @@ impl ShardView<'_> {
             loss += (e * e) as f64;
             *d = e * scale;
         }
-        self.backward_deltas(weights, kernel, true, None);
         loss
     }
 
@@ -819,59 +1067,85 @@ impl ShardView<'_> {
             let (w, _, input, output) = weights[l];
             if param_grads {
                 let (gw, gb) = &mut self.grads[l];
-                // gW[o, i] = delta^T[o, B] * act[B, i]
-                matmul(
-                    kernel,
-                    output,
-                    input,
-                    rows,
-                    gw,
-                    false,
-                    &*self.deltas[l],
-                    (1, output),
-                    &*self.acts[l],
-                    (input, 1),
-                    threads,
-                );
-                elementwise::column_sums(gb, self.deltas[l]);
+                let (delta, act) = (&*self.deltas[l], &*self.acts[l]);
+                weight_gradient(kernel, (0, output), input, output, rows, gw, delta, act, threads);
+                elementwise::column_sums(gb, delta, output, 0);
             }
             if l > 0 {
                 // delta_prev[B, i] = delta[B, o] * W[o, i], masked by the ReLU of layer l-1.
                 let (lower, upper) = self.deltas.split_at_mut(l);
                 let prev = &mut *lower[l - 1];
-                matmul(
-                    kernel,
-                    rows,
-                    input,
-                    output,
-                    prev,
-                    false,
-                    &*upper[0],
-                    (output, 1),
-                    w,
-                    (input, 1),
-                    threads,
-                );
+                input_product(kernel, rows, input, output, prev, &*upper[0], w, threads);
                 elementwise::relu_mask(prev, self.acts[l]);
             }
         }
         if let Some(dx) = input_grad {
             // dx[B, i] = delta_0[B, o] * W_0[o, i]: the input has no ReLU.
             let (w, _, input, output) = weights[0];
-            matmul(
-                kernel,
-                rows,
-                input,
-                output,
-                dx,
-                false,
-                &*self.deltas[0],
-                (output, 1),
-                w,
-                (input, 1),
-                threads,
-            );
+            input_product(kernel, rows, input, output, dx, &*self.deltas[0], w, threads);
         }
+    }
+}
+
+/// `out[rows, o] += inp[rows, i] W^T` for a layer's weights `W` ([o, i] row-major, read
+/// through transposed strides). A one-unit layer (the critic's last) is a dot product per
+/// row instead: BLIS runs an `n = 1` product at 3-14 GFLOP/s (`profile_matmuls`).
+#[allow(clippy::too_many_arguments)]
+fn layer_product(
+    kernel: MatmulKernel,
+    rows: usize,
+    input: usize,
+    output: usize,
+    out: &mut [f32],
+    inp: &[f32],
+    w: &[f32],
+    threads: usize,
+) {
+    if output == 1 {
+        elementwise::row_dots(&mut out[..rows], &inp[..rows * input], w);
+    } else {
+        matmul(kernel, rows, output, input, out, true, inp, (input, 1), w, (1, input), threads);
+    }
+}
+
+/// `gW[units, i] = delta[rows, units]^T act[rows, i]` for the units `first..first + n` of a
+/// layer of `output` units (`units = (first, n)`), written to `gw` ([n, input]).
+#[allow(clippy::too_many_arguments)]
+fn weight_gradient(
+    kernel: MatmulKernel,
+    (first, n): (usize, usize),
+    input: usize,
+    output: usize,
+    rows: usize,
+    gw: &mut [f32],
+    delta: &[f32],
+    act: &[f32],
+    threads: usize,
+) {
+    if output == 1 {
+        elementwise::weighted_row_sum(&mut gw[..input], &act[..rows * input], &delta[..rows]);
+    } else {
+        let a = &delta[first..];
+        matmul(kernel, n, input, rows, gw, false, a, (1, output), act, (input, 1), threads);
+    }
+}
+
+/// `dx[rows, i] = delta[rows, o] W[o, i]`, the gradient at a layer's input.
+#[allow(clippy::too_many_arguments)]
+fn input_product(
+    kernel: MatmulKernel,
+    rows: usize,
+    input: usize,
+    output: usize,
+    dx: &mut [f32],
+    delta: &[f32],
+    w: &[f32],
+    threads: usize,
+) {
+    if output == 1 {
+        elementwise::scaled_rows(&mut dx[..rows * input], &delta[..rows], w);
+    } else {
+        matmul(kernel, rows, input, output, dx, false, delta, (output, 1), w, (input, 1), threads);
     }
 }
 
@@ -1059,12 +1333,48 @@ mod tests {
         }
     }
 
-    /// The batch split sums each weight gradient as two halves: after one step from the same
-    /// parameters every gradient is within 1e-6 of the whole batch's (relative to the
-    /// largest), and over 10 AdamW steps the loss agrees with plain candle to 1e-5 and the
-    /// parameters to half a learning rate, as for a BLAS's own order (below).
+    /// Rows then units gives the one-thread step bit for bit: every loss, parameter and
+    /// moment over 10 steps from one seed, on 2 and 3 threads (3 shards on the test's pool),
+    /// on candle's kernel and on the default one.
     #[test]
-    fn batch_split_sums_the_same_gradients() {
+    fn rows_then_units_is_the_one_thread_step() {
+        let sizes = CRITIC_SIZES;
+        let b = 256;
+        let init = seeded_parameters(&sizes, 42);
+        let run = |kernel: MatmulKernel, threads: usize, split: ThreadSplit| {
+            let mut m = FastMlp::new(&sizes, b, init.clone(), AdamWConfig::default(), threads)
+                .unwrap()
+                .with_kernel(kernel)
+                .with_split(split);
+            let losses: Vec<f32> = (0..10)
+                .map(|step| {
+                    let (x, y) = batch(&sizes, b, 100 + step);
+                    m.train_step(&x, &y)
+                })
+                .collect();
+            let state: Vec<Vec<f32>> = m
+                .layers
+                .iter()
+                .flat_map(|l| [&l.w, &l.b, &l.mw, &l.vw, &l.mb, &l.vb].map(|v| v.clone()))
+                .collect();
+            (losses, state)
+        };
+        for kernel in [MatmulKernel::GemmCrate, MatmulKernel::default()] {
+            let (one_loss, one) = run(kernel, 1, ThreadSplit::RowsThenUnits);
+            for threads in [2, 3] {
+                let (loss, state) = run(kernel, threads, ThreadSplit::RowsThenUnits);
+                assert_eq!(loss, one_loss, "{kernel:?}, {threads} threads: losses");
+                assert!(state == one, "{kernel:?}, {threads} threads: parameters or moments");
+            }
+        }
+    }
+
+    /// The rows-summed split sums each weight gradient as two halves: after one step from
+    /// the same parameters every gradient is within 1e-6 of the whole batch's (relative to
+    /// the largest), and over 10 AdamW steps the loss agrees with plain candle to 1e-5 and
+    /// the parameters to half a learning rate, as for a BLAS's own order (below).
+    #[test]
+    fn rows_summed_sums_the_same_gradients() {
         let sizes = CRITIC_SIZES;
         let b = 256;
         let init = seeded_parameters(&sizes, 42);
@@ -1079,7 +1389,7 @@ mod tests {
         };
         let (whole_loss, whole) = step(1, ThreadSplit::Products);
         for threads in [2, 3] {
-            let (loss, split) = step(threads, ThreadSplit::Batch);
+            let (loss, split) = step(threads, ThreadSplit::RowsSummed);
             assert!((loss - whole_loss).abs() <= 1e-6 * whole_loss.abs(), "{loss} vs {whole_loss}");
             for (l, ((gw, gb), (ww, wb))) in split.iter().zip(&whole).enumerate() {
                 for (got, want) in [(gw, ww), (gb, wb)] {
@@ -1090,7 +1400,7 @@ mod tests {
                 }
             }
         }
-        let (dl, dp) = compare(MatmulKernel::GemmCrate, 2, ThreadSplit::Batch);
+        let (dl, dp) = compare(MatmulKernel::GemmCrate, 2, ThreadSplit::RowsSummed);
         assert!(dl <= 1e-5 && dp <= 5e-4, "loss {dl}, params {dp}");
     }
 
@@ -1194,7 +1504,13 @@ mod profile {
             threads,
         )
         .unwrap();
-        let (x, y) = (vec![0.1f32; 256 * sizes[0]], vec![0.5f32; 256]);
+        // The bench's data (`bench train-step --net critic`): uniform in [-1, 1).
+        let (x, y) = {
+            use rand::{Rng, SeedableRng};
+            let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(1);
+            let x: Vec<f32> = (0..256 * sizes[0]).map(|_| rng.random_range(-1.0..1.0f32)).collect();
+            (x, (0..256).map(|_| rng.random_range(-1.0..1.0f32)).collect::<Vec<f32>>())
+        };
         for _ in 0..20 {
             fast.train_step(&x, &y);
         }

@@ -217,14 +217,19 @@ fn run_critic(batch: usize, threads: usize, steps: usize, rounds: usize) -> Resu
     let yt = Tensor::from_slice(&y, (batch, 1), &Device::Cpu)?;
     let mut plain = CandleMlp::new(&sizes, &init, AdamWConfig::default(), "l")?;
     let mut fast = FastMlp::new(&sizes, batch, init.clone(), AdamWConfig::default(), threads)?;
-    // On more than one thread, also the products-split step (what the default was before the
-    // batch split), in the same rounds.
-    let mut products = (threads > 1)
-        .then(|| {
-            FastMlp::new(&sizes, batch, init, AdamWConfig::default(), threads)
-                .map(|m| m.with_split(ThreadSplit::Products))
-        })
-        .transpose()?;
+    // On more than one thread, also the other splits (the products split, the default before
+    // the batch split; the rows-summed split, the default before rows-then-units), in the
+    // same rounds.
+    let other = |split: ThreadSplit| {
+        (threads > 1)
+            .then(|| {
+                FastMlp::new(&sizes, batch, init.clone(), AdamWConfig::default(), threads)
+                    .map(|m| m.with_split(split))
+            })
+            .transpose()
+    };
+    let mut products = other(ThreadSplit::Products)?;
+    let mut summed = other(ThreadSplit::RowsSummed)?;
 
     let sizes_arg = sizes.iter().map(|s| s.to_string()).collect::<Vec<_>>().join(",");
     let mut peer =
@@ -233,23 +238,25 @@ fn run_critic(batch: usize, threads: usize, steps: usize, rounds: usize) -> Resu
     for _ in 0..20 {
         plain.train_step(&xt, &yt)?;
         fast.train_step(&x, &y);
-        if let Some(m) = products.as_mut() {
+        for m in products.iter_mut().chain(summed.iter_mut()) {
             m.train_step(&x, &y);
         }
     }
     let (mut t_plain, mut t_fast, mut t_jax) = (Vec::new(), Vec::new(), Vec::new());
-    let mut t_products = Vec::new();
+    let (mut t_products, mut t_summed) = (Vec::new(), Vec::new());
     for _ in 0..rounds {
         t_plain.push(timed_turn(steps, || Ok(plain.train_step(&xt, &yt).map(|_| ())?))?);
         t_fast.push(timed_turn(steps, || {
             std::hint::black_box(fast.train_step(&x, &y));
             Ok(())
         })?);
-        if let Some(m) = products.as_mut() {
-            t_products.push(timed_turn(steps, || {
-                std::hint::black_box(m.train_step(&x, &y));
-                Ok(())
-            })?);
+        for (m, times) in [(&mut products, &mut t_products), (&mut summed, &mut t_summed)] {
+            if let Some(m) = m.as_mut() {
+                times.push(timed_turn(steps, || {
+                    std::hint::black_box(m.train_step(&x, &y));
+                    Ok(())
+                })?);
+            }
         }
         peer.round(CRITIC_LEAD_IN)?;
         t_jax.push(peer.round(steps)?);
@@ -266,15 +273,11 @@ fn run_critic(batch: usize, threads: usize, steps: usize, rounds: usize) -> Resu
     println!("{:<22} {:>9} {:>9}", "", "ms/step", "GFLOP/s");
     println!("{:<22} {:>9.3} {:>9.1}", "candle (plain)", p, gf(p));
     println!("{:<22} {:>9.3} {:>9.1}", "ours (fast path)", f, gf(f));
-    if !t_products.is_empty() {
-        let ps = median(t_products);
-        println!(
-            "{:<22} {:>9.3} {:>9.1}  (ratio JAX/this {:.2})",
-            "ours, products split",
-            ps,
-            gf(ps),
-            j / ps
-        );
+    for (name, times) in [("ours, products split", t_products), ("ours, rows summed", t_summed)] {
+        if !times.is_empty() {
+            let t = median(times);
+            println!("{name:<22} {t:>9.3} {:>9.1}  (ratio JAX/this {:.2})", gf(t), j / t);
+        }
     }
     println!("{:<22} {:>9.3} {:>9.1}", "JAX/XLA", j, gf(j));
     println!(
