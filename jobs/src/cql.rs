@@ -19,6 +19,10 @@
 //! - **Fast critic** (`fast_critic`, the default on the CPU): the critic's update, the
 //!   policy's action gradient and the target's EMA run on the fast MLP (`crate::cql_fast`),
 //!   the same step as the candle graph (`CqlJob::cql_step_graph`) within 1e-5 in a test.
+//! - **Shards** (`shard_samples`): a batch's policy forward, and on the fast critic's path its
+//!   backward, run in shards of samples that share no frame with gradient, side by side on
+//!   rayon's threads, as pretraining's batch split does; a test holds the states, actions and
+//!   policy gradients to the whole batch's.
 //! - **`learner: sac`** swaps the two losses above for SERL's SAC (the `serl` baseline of
 //!   `bench-paper`; [`Learner::Sac`] says what it computes), on the same batches, states and
 //!   checkpoints.
@@ -52,7 +56,7 @@ use crate::checkpoints::checkpoint_policy_config;
 use crate::cql_fast::FastCqlCritic;
 use crate::files::io_error;
 use crate::optim::{AdamWSettings, AdamWState};
-use crate::pretrain::optimiser_path;
+use crate::pretrain::{SHARD_SAMPLES, optimiser_path};
 
 /// Every hyperparameter of a CQL run.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -115,6 +119,10 @@ pub struct CqlConfig {
     /// on pre-allocated buffers, a test holds it to the graph within 1e-5 over 10 steps);
     /// false builds it as a candle graph. The CPU only; SAC always uses the graph.
     pub fast_critic: bool,
+    /// Samples per shard of a batch's policy forward and backward (about: a shard is whole
+    /// groups of samples that share a goal or current frame), the shards side by side on
+    /// rayon's threads as in pretraining; 0: the whole batch as one graph.
+    pub shard_samples: usize,
 }
 
 /// The off-policy learner of a run.
@@ -164,6 +172,7 @@ impl Default for CqlConfig {
             sac_init_std: 0.3,
             sac_init_temperature: 0.1,
             fast_critic: true,
+            shard_samples: SHARD_SAMPLES,
         }
     }
 }
@@ -720,25 +729,58 @@ impl CqlJob {
             samples.push(Sample { goal, current, next, history, next_history });
         }
         let keys = slots.keys;
-        let imgs = keys
-            .iter()
-            .map(|(e, s)| image_tensor(&data[*e].frames[s], pc, dev))
-            .collect::<candle_core::Result<Vec<_>>>()?;
-        let frames = Tensor::cat(&imgs, 0)?;
-        let tokens = policy.encode_frames(&frames.narrow(0, 0, n_reached)?)?;
-        let tokens = match keys.len() - n_reached {
-            0 => tokens,
-            rest => {
-                let rest = policy.encode_frames(&frames.narrow(0, n_reached, rest)?)?;
-                Tensor::cat(&[tokens, rest.detach()], 0)?
-            }
+        let imgs = {
+            use rayon::prelude::*;
+            keys.par_iter()
+                .map(|(e, s)| image_tensor(&data[*e].frames[s], pc, dev))
+                .collect::<candle_core::Result<Vec<_>>>()?
         };
-        let pooled = policy.pool_history(&tokens.detach())?;
+        let frames = Tensor::cat(&imgs, 0)?;
         let d = pc.d_model;
         let pick = |ix: Vec<u32>, t: &Tensor| -> candle_core::Result<Tensor> {
             let n = ix.len();
             t.index_select(&Tensor::from_vec(ix, n, dev)?, 0)
         };
+
+        // Shards of samples that share no goal or current frame: each encodes its own, runs
+        // its forward and later its backward on one of rayon's threads (products on that
+        // thread alone), as pretraining's `batch_grads` does. The next and history-only
+        // frames, read without gradient, are encoded apart in chunks.
+        let links: Vec<Vec<(u8, usize)>> =
+            samples.iter().map(|s| vec![(0, s.goal), (0, s.current)]).collect();
+        let shards = match cfg.shard_samples {
+            0 => 1,
+            k => samples.len().div_ceil(k),
+        };
+        let groups = crate::pretrain::shards_sharing_nothing(&links, shards);
+        // Each shard's frames with gradient (its samples' goal and current slots, ascending).
+        let shard_slots: Vec<Vec<usize>> = groups
+            .iter()
+            .map(|g| {
+                let set: BTreeSet<usize> =
+                    g.iter().flat_map(|&i| [samples[i].goal, samples[i].current]).collect();
+                set.into_iter().collect()
+            })
+            .collect();
+        let rest: Vec<usize> = (n_reached..keys.len()).collect();
+        let jobs: Vec<(&[usize], bool)> = shard_slots
+            .iter()
+            .map(|s| (&s[..], true))
+            .chain(rest.chunks(SHARD_SAMPLES).map(|c| (c, false)))
+            .collect();
+        let encoded = on_shards(&jobs, |&(slots, graph)| {
+            let ix = slots.iter().map(|&s| s as u32).collect();
+            let tokens = policy.encode_frames(&pick(ix, &frames)?)?;
+            Ok(if graph { tokens } else { tokens.detach() })
+        })?;
+        // Every frame's tokens without gradient, by slot (a reached frame is in one shard).
+        let mut row_of = vec![0u32; keys.len()];
+        for (r, &slot) in jobs.iter().flat_map(|(slots, _)| slots.iter()).enumerate() {
+            row_of[slot] = r as u32;
+        }
+        let detached: Vec<Tensor> = encoded.iter().map(|t| t.detach()).collect();
+        let table = pick(row_of, &Tensor::cat(&detached, 0)?)?;
+        let pooled = policy.pool_history(&table)?;
         let history =
             |hs: Vec<&Vec<(usize, usize)>>| -> candle_core::Result<Option<(Tensor, Tensor)>> {
                 let hmax = hs.iter().map(|h| h.len()).max().unwrap_or(0);
@@ -762,42 +804,68 @@ impl CqlJob {
                 let h = pick(hidx, &flat)?.reshape((b, hmax * 4, d))?;
                 Ok(Some((h, Tensor::from_vec(hbias, (b, hmax * 4), dev)?)))
             };
-        let (goal_ix, current_ix, next_ix): (Vec<u32>, Vec<u32>, Vec<u32>) = (
-            samples.iter().map(|s| s.goal as u32).collect(),
-            samples.iter().map(|s| s.current as u32).collect(),
-            samples.iter().map(|s| s.next as u32).collect(),
-        );
-        // An early-fusion policy also reads the goal and current frames themselves.
-        // (Skipped for the others: no frames picked, no indices copied.)
-        let fused = |current_ix: &[u32]| -> candle_core::Result<Option<Tensor>> {
-            if !pc.early_fusion {
-                return Ok(None);
-            }
-            policy.fuse(&pick(goal_ix.clone(), &frames)?, &pick(current_ix.to_vec(), &frames)?)
-        };
-        let (fused_now, fused_next) = (fused(&current_ix)?, fused(&next_ix)?);
-        let goal = pick(goal_ix, &tokens)?;
-        let current = pick(current_ix, &tokens)?;
-        let next = pick(next_ix, &tokens)?.detach();
-        let h = history(samples.iter().map(|s| &s.history).collect())?;
-        let out = policy.forward_batch(
-            &goal,
-            &current,
-            h.as_ref().map(|(a, b)| (a, b)),
-            fused_now.as_ref(),
-        )?;
-        let nh = history(samples.iter().map(|s| &s.next_history).collect())?;
-        let next_out = policy.forward_batch(
-            &goal.detach(),
-            &next,
-            nh.as_ref().map(|(a, b)| (a, b)),
-            fused_next.map(|f| f.detach()).as_ref(),
-        )?;
-        let b = samples.len();
         let as_action =
             |o: &alldaynav_models::policy::PolicyOutput| -> candle_core::Result<Tensor> {
+                let b = o.stop_logit.dim(0)?;
                 Tensor::cat(&[o.waypoints.reshape((b, 24))?, o.stop_logit.tanh()?.unsqueeze(1)?], 1)
             };
+        // Each shard's forward on its own samples (the next step's without gradient).
+        let shard_jobs: Vec<(&Vec<usize>, &Vec<usize>, &Tensor)> =
+            groups.iter().zip(&shard_slots).zip(&encoded).map(|((g, s), t)| (g, s, t)).collect();
+        let outputs = on_shards(&shard_jobs, |&(members, slots, tokens)| {
+            let local = |slot: usize| slots.binary_search(&slot).expect("the shard's slot") as u32;
+            // A field of each of the shard's samples (a slot).
+            let of = |f: fn(&Sample) -> usize| -> Vec<u32> {
+                members.iter().map(|&i| f(&samples[i]) as u32).collect()
+            };
+            let in_shard = |slots: Vec<u32>| slots.into_iter().map(|s| local(s as usize)).collect();
+            let goal = pick(in_shard(of(|s| s.goal)), tokens)?;
+            let current = pick(in_shard(of(|s| s.current)), tokens)?;
+            let next = pick(of(|s| s.next), &table)?;
+            // An early-fusion policy also reads the goal and current frames themselves.
+            let fused = |now: Vec<u32>| -> candle_core::Result<Option<Tensor>> {
+                if !pc.early_fusion {
+                    return Ok(None);
+                }
+                policy.fuse(&pick(of(|s| s.goal), &frames)?, &pick(now, &frames)?)
+            };
+            let h = history(members.iter().map(|&i| &samples[i].history).collect())?;
+            let out = policy.forward_batch(
+                &goal,
+                &current,
+                h.as_ref().map(|(a, b)| (a, b)),
+                fused(of(|s| s.current))?.as_ref(),
+            )?;
+            let nh = history(members.iter().map(|&i| &samples[i].next_history).collect())?;
+            let next_out = policy.forward_batch(
+                &goal.detach(),
+                &next,
+                nh.as_ref().map(|(a, b)| (a, b)),
+                fused(of(|s| s.next))?.map(|f| f.detach()).as_ref(),
+            )?;
+            Ok(BatchShard {
+                rows: members.iter().map(|&i| i as u32).collect(),
+                state: out.state.clone(),
+                policy_action: as_action(&out)?,
+                next_state: next_out.state.detach(),
+                next_action: as_action(&next_out)?.detach(),
+            })
+        })?;
+        // The whole batch in the samples' order (through the shards' graphs).
+        let whole = |part: fn(&BatchShard) -> &Tensor| -> candle_core::Result<Tensor> {
+            if outputs.len() == 1 {
+                return Ok(part(&outputs[0]).clone());
+            }
+            let mut at = vec![0u32; samples.len()];
+            for (r, &i) in outputs.iter().flat_map(|o| o.rows.iter()).enumerate() {
+                at[i as usize] = r as u32;
+            }
+            let parts: Vec<Tensor> = outputs.iter().map(|o| part(o).clone()).collect();
+            pick(at, &Tensor::cat(&parts, 0)?)
+        };
+        let (state, policy_action) = (whole(|o| &o.state)?, whole(|o| &o.policy_action)?);
+        let (next_state, next_action) = (whole(|o| &o.next_state)?, whole(|o| &o.next_action)?);
+        let b = samples.len();
         let rows: Vec<&TransitionRow> =
             picks.iter().map(|&(e, i)| &data[e].transitions[i]).collect();
         let action: Vec<f32> = rows.iter().flat_map(|t| data_action(t)).collect();
@@ -805,10 +873,10 @@ impl CqlJob {
             picks.iter().map(|&(e, _)| if data[e].successful { 1.0 } else { 0.0 }).collect();
         let n_successful = successful.iter().sum::<f32>() as f64;
         Ok(Batch {
-            state: out.state.clone(),
-            policy_action: as_action(&out)?,
-            next_state: next_out.state.detach(),
-            next_action: as_action(&next_out)?.detach(),
+            state,
+            policy_action,
+            next_state,
+            next_action,
             action: Tensor::from_vec(action, (b, ACTION_DIM), dev)?,
             reward: Tensor::from_vec(rows.iter().map(|t| t.reward).collect::<Vec<_>>(), b, dev)?,
             done: Tensor::from_vec(
@@ -818,6 +886,7 @@ impl CqlJob {
             )?,
             successful: Tensor::from_vec(successful, b, dev)?,
             n_successful,
+            shards: if outputs.len() > 1 { outputs } else { Vec::new() },
         })
     }
 
@@ -1217,15 +1286,95 @@ pub(crate) struct Batch {
     pub(crate) done: Tensor,
     pub(crate) successful: Tensor,
     pub(crate) n_successful: f64,
+    /// The shards the batch was built in, each with its own graph (empty: one graph, the
+    /// whole batch's).
+    pub(crate) shards: Vec<BatchShard>,
+}
+
+/// Samples of a batch whose frames were encoded and run together (see `CqlJob::batch`).
+pub(crate) struct BatchShard {
+    /// The batch rows of the shard's samples, in the shard's order.
+    pub(crate) rows: Vec<u32>,
+    /// [n, d] and [n, 25] with gradient, through the shard's own graph.
+    pub(crate) state: Tensor,
+    pub(crate) policy_action: Tensor,
+    next_state: Tensor,
+    next_action: Tensor,
 }
 
 impl Batch {
     /// BC: the policy action's mean squared error to the data action over the transitions
     /// of successful episodes.
     pub(crate) fn bc_loss(&self) -> candle_core::Result<Tensor> {
-        let err = (&self.policy_action - &self.action)?.sqr()?.mean(1)?;
-        (err * &self.successful)?.sum_all()? / self.n_successful.max(1.0)
+        Self::bc_of(&self.policy_action, &self.action, &self.successful, self.n_successful)
     }
+
+    fn bc_of(
+        pi: &Tensor,
+        action: &Tensor,
+        successful: &Tensor,
+        n: f64,
+    ) -> candle_core::Result<Tensor> {
+        let err = (pi - action)?.sqr()?.mean(1)?;
+        (err * successful)?.sum_all()? / n.max(1.0)
+    }
+
+    /// The gradients of the policy's surrogate `sum(pi * dq_da) + bc_weight * BC` (`dq_da`:
+    /// [B, 25] row-major), by the shards' graphs side by side where the batch has shards:
+    /// each shard's part of the sum and of the BC (over the whole batch's successful count)
+    /// on one of rayon's threads, the parts' gradients summed in the shards' order.
+    pub(crate) fn surrogate_grads(
+        &self,
+        dq_da: Vec<f32>,
+        bc_weight: f64,
+    ) -> Result<candle_core::backprop::GradStore, JobError> {
+        let dev = self.policy_action.device();
+        let b = self.policy_action.dim(0)?;
+        if self.shards.is_empty() {
+            let da = Tensor::from_vec(dq_da, (b, ACTION_DIM), dev)?;
+            let q_term = (&self.policy_action * &da)?.sum_all()?;
+            return Ok((q_term + (self.bc_loss()? * bc_weight)?)?.backward()?);
+        }
+        let parts = on_shards(&self.shards, |shard| {
+            let n = shard.rows.len();
+            let rows = Tensor::from_vec(shard.rows.clone(), n, dev)?;
+            let da: Vec<f32> = shard
+                .rows
+                .iter()
+                .flat_map(|&r| {
+                    dq_da[r as usize * ACTION_DIM..(r as usize + 1) * ACTION_DIM].to_vec()
+                })
+                .collect();
+            let da = Tensor::from_vec(da, (n, ACTION_DIM), dev)?;
+            let q_term = (&shard.policy_action * &da)?.sum_all()?;
+            let bc = Self::bc_of(
+                &shard.policy_action,
+                &self.action.index_select(&rows, 0)?,
+                &self.successful.index_select(&rows, 0)?,
+                self.n_successful,
+            )?;
+            (q_term + (bc * bc_weight)?)?.backward()
+        })?;
+        let mut parts = parts.into_iter();
+        let mut grads = parts.next().expect("a shard or more");
+        for g in parts {
+            grads.extend(g)?;
+        }
+        Ok(grads)
+    }
+}
+
+/// `f` on each of `jobs`, on rayon's threads with each job's products on its thread alone;
+/// the results in the jobs' order.
+fn on_shards<J: Sync, R: Send>(
+    jobs: &[J],
+    f: impl Fn(&J) -> candle_core::Result<R> + Sync,
+) -> Result<Vec<R>, JobError> {
+    use rayon::prelude::*;
+    Ok(jobs
+        .par_iter()
+        .map(|j| alldaynav_models::blas::with_product_threads(1, || f(j)))
+        .collect::<candle_core::Result<Vec<R>>>()?)
 }
 
 /// The conservative term's random actions for `b` states: `n` uniform on [-1, 1]^25 per
@@ -1311,6 +1460,121 @@ mod tests {
     /// target, critic moments and policy parameters (within 1e-5), with candle's own matmul
     /// kernel and with the default one (BLIS where built with it), whose sums run in another
     /// order (measured: 1.2e-7 at most for the parameters on both).
+    /// A batch built in shards is the whole batch's: the same states and actions, and the
+    /// same gradients of the policy's surrogate, up to float rounding (with and without the
+    /// policy's early fusion).
+    #[test]
+    fn sharded_batch_is_the_whole_batch() {
+        let dev = Device::Cpu;
+        let mut rng = ChaCha8Rng::seed_from_u64(11);
+        for early_fusion in [false, true] {
+            let pc = PolicyConfig { early_fusion, ..PolicyConfig::default() };
+            let vars = VarMap::new();
+            let policy =
+                VlaPolicy::new(&pc, VarBuilder::from_varmap(&vars, DType::F32, &dev)).unwrap();
+            // Six episodes of 10 steps, each with its own goal; half of them successful.
+            let mut frame = || {
+                RgbImage::from_fn(pc.image_width as u32, pc.image_height as u32, |_, _| {
+                    image::Rgb([rng.random(), rng.random(), rng.random()])
+                })
+            };
+            let data: Vec<EpisodeData> = (0..6)
+                .map(|e| {
+                    let goal_id = format!("goal-{e}");
+                    let mut frames: BTreeMap<i64, RgbImage> =
+                        (0..=10).map(|s| (s, frame())).collect();
+                    frames.insert(goal_key(&goal_id), frame());
+                    let transitions = (0..10)
+                        .map(|s| TransitionRow {
+                            transition_id: format!("t{e}-{s}"),
+                            run_id: "r".into(),
+                            episode_id: format!("e{e}"),
+                            step: s,
+                            obs_id: String::new(),
+                            next_obs_id: String::new(),
+                            goal_id: goal_id.clone(),
+                            action: alldaynav_schemas::Waypoints([0.1 * s as f32; 24]),
+                            stop: s == 9,
+                            reward: 0.5,
+                            reward_success: 0.0,
+                            reward_progress: 0.0,
+                            reward_step: 0.0,
+                            reward_collision: 0.0,
+                            similarity: 0.0,
+                            done: s == 9,
+                            success: e % 2 == 0,
+                            collision: false,
+                            policy_version: -1,
+                        })
+                        .collect();
+                    EpisodeData { frames, transitions, successful: e % 2 == 0 }
+                })
+                .collect();
+            let job = |shard_samples: usize| CqlJob {
+                config: CqlConfig { batch: 24, history: 4, shard_samples, ..Default::default() },
+                files: PathBuf::new(),
+                path_prefix: String::new(),
+                shipped_policy: PathBuf::new(),
+                device: dev.clone(),
+                stop_after: None,
+                round: None,
+            };
+            let build =
+                |k: usize| job(k).batch(&policy, &data, &mut ChaCha8Rng::seed_from_u64(3)).unwrap();
+            let (whole, sharded) = (build(0), build(4));
+            assert!(whole.shards.is_empty() && sharded.shards.len() > 2, "fusion {early_fusion}");
+            let close = |a: &Tensor, b: &Tensor, what: &str| {
+                let (a, b) = (a.flatten_all().unwrap(), b.flatten_all().unwrap());
+                let (a, b) = (a.to_vec1::<f32>().unwrap(), b.to_vec1::<f32>().unwrap());
+                let top = a.iter().fold(0.0f32, |m, v| m.max(v.abs()));
+                let worst = a.iter().zip(&b).map(|(x, y)| (x - y).abs()).fold(0.0, f32::max);
+                assert!(worst <= 1e-5 * top.max(1.0), "{what} (fusion {early_fusion}): {worst}");
+            };
+            for (a, b, what) in [
+                (&whole.state, &sharded.state, "state"),
+                (&whole.policy_action, &sharded.policy_action, "policy action"),
+                (&whole.next_state, &sharded.next_state, "next state"),
+                (&whole.next_action, &sharded.next_action, "next action"),
+                (&whole.action, &sharded.action, "data action"),
+            ] {
+                close(a, b, what);
+            }
+            // The Q term alone, then the BC alone (each at its own scale).
+            let da: Vec<f32> = (0..24 * ACTION_DIM).map(|_| rng.random_range(-1.0..1.0)).collect();
+            for (da, bc_weight) in [(da, 0.0), (vec![0.0; 24 * ACTION_DIM], 1.0)] {
+                let (gw, gs) = (
+                    whole.surrogate_grads(da.clone(), bc_weight).unwrap(),
+                    sharded.surrogate_grads(da, bc_weight).unwrap(),
+                );
+                let mut reached = 0;
+                for (name, var) in vars.data().lock().unwrap().iter() {
+                    match (gw.get(var.as_tensor()), gs.get(var.as_tensor())) {
+                        (Some(a), Some(b)) => {
+                            let top =
+                                a.abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap();
+                            let worst = (a - b)
+                                .unwrap()
+                                .abs()
+                                .unwrap()
+                                .max_all()
+                                .unwrap()
+                                .to_scalar::<f32>()
+                                .unwrap();
+                            assert!(
+                                worst <= 1e-5 * top,
+                                "{name} (bc {bc_weight}): {worst} of {top}"
+                            );
+                            reached += 1;
+                        }
+                        (None, None) => {}
+                        _ => panic!("{name}: a gradient on one path only"),
+                    }
+                }
+                assert!(reached > 10, "{reached} parameters with gradients");
+            }
+        }
+    }
+
     #[test]
     fn fast_critic_step_is_the_graph_step() {
         use crate::cql_fast::CqlStepProblem;

@@ -234,12 +234,9 @@ impl FastCqlCritic {
         let mut dx = vec![0f32; b * self.sizes[0]];
         self.critic.backward_from(&vec![-inv_b; b], false, Some(&mut dx))?;
         let da: Vec<f32> = dx.chunks_exact(self.sizes[0]).flat_map(|r| r[d..].to_vec()).collect();
-        let da = Tensor::from_vec(da, (b, ACTION_DIM), batch.policy_action.device())?;
-        let q_term = (&batch.policy_action * &da)?.sum_all()?;
-        let bc = batch.bc_loss()?;
-        let surrogate = (q_term + (&bc * cfg.bc_weight)?)?;
-        policy_opt.update(&surrogate.backward()?, cfg.policy_lr)?;
-        let bc: f32 = bc.to_scalar()?;
+        let grads = batch.surrogate_grads(da, cfg.bc_weight)?;
+        policy_opt.update(&grads, cfg.policy_lr)?;
+        let bc: f32 = batch.bc_loss()?.to_scalar()?;
 
         // 4. The target's EMA.
         self.target.ema_toward(&self.critic, cfg.tau)?;
@@ -366,6 +363,7 @@ impl CqlStepProblem {
             done: t(done, &[b])?,
             n_successful: f64::from(successful.iter().sum::<f32>()),
             successful: t(successful, &[b])?,
+            shards: Vec::new(),
         })
     }
 

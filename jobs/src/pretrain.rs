@@ -1028,6 +1028,25 @@ pub fn batch_grads(
 /// groups, in the batch's order, fill the shards to about `len / n` samples each. Each shard
 /// lists its samples in the batch's order; fewer than `n` shards where there are fewer groups.
 pub(crate) fn shard_groups(samples: &[SampleRef], n: usize) -> Vec<Vec<usize>> {
+    // Frames by kind (0 current, 1 history-only, 2 goal) and index.
+    let links: Vec<Vec<(u8, usize)>> = samples
+        .iter()
+        .map(|s| {
+            let history = s.history.iter().map(|(f, _)| match f {
+                FrameRef::Current(c) => (0, *c),
+                FrameRef::HistoryOnly(h) => (1, *h),
+            });
+            [(0, s.current), (2, s.goal)].into_iter().chain(history).collect()
+        })
+        .collect();
+    shards_sharing_nothing(&links, n)
+}
+
+/// Splits items into at most `n` shards so that items sharing a key (`links[i]`: item i's
+/// keys) are in one shard: linked items form a group, and whole groups, in the items'
+/// order, fill the shards to about `len / n` items each. Each shard lists its items in
+/// order; fewer than `n` shards where there are fewer groups.
+pub(crate) fn shards_sharing_nothing(links: &[Vec<(u8, usize)>], n: usize) -> Vec<Vec<usize>> {
     fn root(parent: &mut [usize], mut i: usize) -> usize {
         while parent[i] != i {
             parent[i] = parent[parent[i]];
@@ -1035,31 +1054,28 @@ pub(crate) fn shard_groups(samples: &[SampleRef], n: usize) -> Vec<Vec<usize>> {
         }
         i
     }
-    let mut parent: Vec<usize> = (0..samples.len()).collect();
-    // Frames by kind (0 current, 1 history-only, 2 goal) and index: the first sample seeing it.
+    let len = links.len();
+    let mut parent: Vec<usize> = (0..len).collect();
+    // Each key's first item.
     let mut seen: BTreeMap<(u8, usize), usize> = BTreeMap::new();
-    for (i, s) in samples.iter().enumerate() {
-        let history = s.history.iter().map(|(f, _)| match f {
-            FrameRef::Current(c) => (0, *c),
-            FrameRef::HistoryOnly(h) => (1, *h),
-        });
-        for key in [(0, s.current), (2, s.goal)].into_iter().chain(history) {
+    for (i, keys) in links.iter().enumerate() {
+        for &key in keys {
             let first = *seen.entry(key).or_insert(i);
             let (a, b) = (root(&mut parent, i), root(&mut parent, first));
-            // The smaller index as the root: a group is named by its first sample.
+            // The smaller index as the root: a group is named by its first item.
             parent[a.max(b)] = a.min(b);
         }
     }
     let mut groups: BTreeMap<usize, Vec<usize>> = BTreeMap::new();
-    for i in 0..samples.len() {
+    for i in 0..len {
         let r = root(&mut parent, i);
         groups.entry(r).or_default().push(i);
     }
     let mut shards: Vec<Vec<usize>> = Vec::new();
     let mut filled = 0;
     for members in groups.into_values() {
-        // A new shard once the ones so far hold their share of the samples.
-        let share = (shards.len() * samples.len()).div_ceil(n.max(1));
+        // A new shard once the ones so far hold their share of the items.
+        let share = (shards.len() * len).div_ceil(n.max(1));
         if shards.is_empty() || (filled >= share && shards.len() < n) {
             shards.push(Vec::new());
         }
