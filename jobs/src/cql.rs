@@ -1454,12 +1454,6 @@ mod tests {
         assert_eq!(v, again);
     }
 
-    /// Issue 12's check for the CQL job: over 10 steps from the same seed, the fast critic
-    /// (`cql_fast`, with candle's own matmul kernel) and the candle graph give the same
-    /// losses (each within 1e-5, relative to its size when above 1) and the same critic,
-    /// target, critic moments and policy parameters (within 1e-5), with candle's own matmul
-    /// kernel and with the default one (BLIS where built with it), whose sums run in another
-    /// order (measured: 1.2e-7 at most for the parameters on both).
     /// A batch built in shards is the whole batch's: the same states and actions, and the
     /// same gradients of the policy's surrogate, up to float rounding (with and without the
     /// policy's early fusion).
@@ -1575,6 +1569,12 @@ mod tests {
         }
     }
 
+    /// Issue 12's check for the CQL job: over 10 steps from the same seed, the fast critic
+    /// (`cql_fast`, with candle's own matmul kernel) and the candle graph give the same
+    /// losses (each within 1e-5, relative to its size when above 1) and the same critic,
+    /// target, critic moments and policy parameters (within 1e-5), with candle's own matmul
+    /// kernel and with the default one (BLIS where built with it), whose sums run in another
+    /// order (measured: 1.2e-7 at most for the parameters on both).
     #[test]
     fn fast_critic_step_is_the_graph_step() {
         use crate::cql_fast::CqlStepProblem;
