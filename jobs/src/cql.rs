@@ -1415,6 +1415,19 @@ pub(crate) fn copy_vars(from: &VarMap, to: &VarMap, tau: f64) -> Result<(), JobE
 mod tests {
     use super::*;
 
+    /// A CPU job of `config` for the parts that need no lake or files.
+    fn lake_free_job(config: CqlConfig) -> CqlJob {
+        CqlJob {
+            config,
+            files: PathBuf::new(),
+            path_prefix: String::new(),
+            shipped_policy: PathBuf::new(),
+            device: Device::Cpu,
+            stop_after: None,
+            round: None,
+        }
+    }
+
     /// With a constant critic `Q = c`, the importance-sampled logsumexp is exactly
     /// `log(n e^(c + 25 ln 2) + sum_j e^(c - log p_j)) - log 2n`: at least
     /// `c + 25 ln 2 - ln 2` (the uniform half alone), finite at 25 dimensions, and the same for
@@ -1422,15 +1435,7 @@ mod tests {
     #[test]
     fn logsumexp_proposals_is_finite_weighted_and_seeded() {
         let dev = Device::Cpu;
-        let job = CqlJob {
-            config: CqlConfig { proposal_actions: 10, ..Default::default() },
-            files: PathBuf::new(),
-            path_prefix: String::new(),
-            shipped_policy: PathBuf::new(),
-            device: dev.clone(),
-            stop_after: None,
-            round: None,
-        };
+        let job = lake_free_job(CqlConfig { proposal_actions: 10, ..Default::default() });
         let vars = VarMap::new();
         let critic =
             Critic::new(4 + ACTION_DIM, 16, 3, VarBuilder::from_varmap(&vars, DType::F32, &dev))
@@ -1504,14 +1509,13 @@ mod tests {
                     EpisodeData { frames, transitions, successful: e % 2 == 0 }
                 })
                 .collect();
-            let job = |shard_samples: usize| CqlJob {
-                config: CqlConfig { batch: 24, history: 4, shard_samples, ..Default::default() },
-                files: PathBuf::new(),
-                path_prefix: String::new(),
-                shipped_policy: PathBuf::new(),
-                device: dev.clone(),
-                stop_after: None,
-                round: None,
+            let job = |shard_samples: usize| {
+                lake_free_job(CqlConfig {
+                    batch: 24,
+                    history: 4,
+                    shard_samples,
+                    ..Default::default()
+                })
             };
             let build =
                 |k: usize| job(k).batch(&policy, &data, &mut ChaCha8Rng::seed_from_u64(3)).unwrap();
