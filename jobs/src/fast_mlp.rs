@@ -189,51 +189,6 @@ mod elementwise {
         }
     }
 
-    #[cfg(target_arch = "x86_64")]
-    mod avx2 {
-        use super::*;
-
-        #[target_feature(enable = "avx2")]
-        pub(super) fn add_into(dst: &mut [f32], src: &[f32]) {
-            add_into_body(dst, src)
-        }
-
-        #[target_feature(enable = "avx2")]
-        pub(super) fn adamw(t: &mut [f32], g: &[f32], m: &mut [f32], v: &mut [f32], c: AdamStep) {
-            adamw_body(t, g, m, v, c)
-        }
-
-        #[target_feature(enable = "avx2")]
-        pub(super) fn relu(x: &mut [f32]) {
-            relu_body(x)
-        }
-
-        #[target_feature(enable = "avx2")]
-        pub(super) fn relu_mask(delta: &mut [f32], act: &[f32]) {
-            relu_mask_body(delta, act)
-        }
-
-        #[target_feature(enable = "avx2")]
-        pub(super) fn column_sums(gb: &mut [f32], delta: &[f32], width: usize, offset: usize) {
-            column_sums_body(gb, delta, width, offset)
-        }
-
-        #[target_feature(enable = "avx2")]
-        pub(super) fn row_dots(out: &mut [f32], inp: &[f32], w: &[f32]) {
-            row_dots_body(out, inp, w)
-        }
-
-        #[target_feature(enable = "avx2")]
-        pub(super) fn weighted_row_sum(dst: &mut [f32], rows: &[f32], scale: &[f32]) {
-            weighted_row_sum_body(dst, rows, scale)
-        }
-
-        #[target_feature(enable = "avx2")]
-        pub(super) fn scaled_rows(dst: &mut [f32], scale: &[f32], w: &[f32]) {
-            scaled_rows_body(dst, scale, w)
-        }
-    }
-
     fn have_avx2() -> bool {
         #[cfg(target_arch = "x86_64")]
         return std::arch::is_x86_feature_detected!("avx2");
@@ -241,78 +196,44 @@ mod elementwise {
         return false;
     }
 
-    // SAFETY (every `unsafe` below): the AVX2 version runs only after the CPU said it has
-    // AVX2; the functions touch nothing but their slices.
-    #[allow(unsafe_code)]
-    pub(super) fn adamw(t: &mut [f32], g: &[f32], m: &mut [f32], v: &mut [f32], c: AdamStep) {
-        #[cfg(target_arch = "x86_64")]
-        if have_avx2() {
-            return unsafe { avx2::adamw(t, g, m, v, c) };
-        }
-        adamw_body(t, g, m, v, c)
+    /// Each `name(args) => body` as `pub(super) fn name`, which runs `body` compiled for AVX2
+    /// where the CPU has it and as built otherwise.
+    macro_rules! dispatched {
+        ($(fn $name:ident($($arg:ident: $ty:ty),* $(,)?) => $body:ident;)*) => {
+            #[cfg(target_arch = "x86_64")]
+            mod avx2 {
+                use super::*;
+                $(
+                    #[target_feature(enable = "avx2")]
+                    pub(super) fn $name($($arg: $ty),*) {
+                        $body($($arg),*)
+                    }
+                )*
+            }
+            $(
+                // SAFETY: the AVX2 version runs only after the CPU said it has AVX2; the
+                // functions touch nothing but their arguments.
+                #[allow(unsafe_code)]
+                pub(super) fn $name($($arg: $ty),*) {
+                    #[cfg(target_arch = "x86_64")]
+                    if have_avx2() {
+                        return unsafe { avx2::$name($($arg),*) };
+                    }
+                    $body($($arg),*)
+                }
+            )*
+        };
     }
 
-    #[allow(unsafe_code)]
-    pub(super) fn add_into(dst: &mut [f32], src: &[f32]) {
-        #[cfg(target_arch = "x86_64")]
-        if have_avx2() {
-            return unsafe { avx2::add_into(dst, src) };
-        }
-        add_into_body(dst, src)
-    }
-
-    #[allow(unsafe_code)]
-    pub(super) fn relu(x: &mut [f32]) {
-        #[cfg(target_arch = "x86_64")]
-        if have_avx2() {
-            return unsafe { avx2::relu(x) };
-        }
-        relu_body(x)
-    }
-
-    #[allow(unsafe_code)]
-    pub(super) fn relu_mask(delta: &mut [f32], act: &[f32]) {
-        #[cfg(target_arch = "x86_64")]
-        if have_avx2() {
-            return unsafe { avx2::relu_mask(delta, act) };
-        }
-        relu_mask_body(delta, act)
-    }
-
-    #[allow(unsafe_code)]
-    pub(super) fn column_sums(gb: &mut [f32], delta: &[f32], width: usize, offset: usize) {
-        #[cfg(target_arch = "x86_64")]
-        if have_avx2() {
-            return unsafe { avx2::column_sums(gb, delta, width, offset) };
-        }
-        column_sums_body(gb, delta, width, offset)
-    }
-
-    #[allow(unsafe_code)]
-    pub(super) fn row_dots(out: &mut [f32], inp: &[f32], w: &[f32]) {
-        #[cfg(target_arch = "x86_64")]
-        if have_avx2() {
-            return unsafe { avx2::row_dots(out, inp, w) };
-        }
-        row_dots_body(out, inp, w)
-    }
-
-    #[allow(unsafe_code)]
-    pub(super) fn weighted_row_sum(dst: &mut [f32], rows: &[f32], scale: &[f32]) {
-        #[cfg(target_arch = "x86_64")]
-        if have_avx2() {
-            return unsafe { avx2::weighted_row_sum(dst, rows, scale) };
-        }
-        weighted_row_sum_body(dst, rows, scale)
-    }
-
-    #[allow(unsafe_code)]
-    pub(super) fn scaled_rows(dst: &mut [f32], scale: &[f32], w: &[f32]) {
-        #[cfg(target_arch = "x86_64")]
-        if have_avx2() {
-            return unsafe { avx2::scaled_rows(dst, scale, w) };
-        }
-        scaled_rows_body(dst, scale, w)
+    dispatched! {
+        fn add_into(dst: &mut [f32], src: &[f32]) => add_into_body;
+        fn adamw(t: &mut [f32], g: &[f32], m: &mut [f32], v: &mut [f32], c: AdamStep) => adamw_body;
+        fn relu(x: &mut [f32]) => relu_body;
+        fn relu_mask(delta: &mut [f32], act: &[f32]) => relu_mask_body;
+        fn column_sums(gb: &mut [f32], delta: &[f32], width: usize, offset: usize) => column_sums_body;
+        fn row_dots(out: &mut [f32], inp: &[f32], w: &[f32]) => row_dots_body;
+        fn weighted_row_sum(dst: &mut [f32], rows: &[f32], scale: &[f32]) => weighted_row_sum_body;
+        fn scaled_rows(dst: &mut [f32], scale: &[f32], w: &[f32]) => scaled_rows_body;
     }
 
     #[cfg(test)]
