@@ -851,17 +851,18 @@ impl CqlJob {
                 next_action: as_action(&next_out)?.detach(),
             })
         })?;
-        // The whole batch in the samples' order (through the shards' graphs).
+        // The whole batch in the samples' order (through the shards' graphs): sample i is row
+        // at[i] of the shards' rows end to end.
+        let mut at = vec![0u32; samples.len()];
+        for (r, &i) in outputs.iter().flat_map(|o| o.rows.iter()).enumerate() {
+            at[i as usize] = r as u32;
+        }
         let whole = |part: fn(&BatchShard) -> &Tensor| -> candle_core::Result<Tensor> {
             if outputs.len() == 1 {
                 return Ok(part(&outputs[0]).clone());
             }
-            let mut at = vec![0u32; samples.len()];
-            for (r, &i) in outputs.iter().flat_map(|o| o.rows.iter()).enumerate() {
-                at[i as usize] = r as u32;
-            }
             let parts: Vec<Tensor> = outputs.iter().map(|o| part(o).clone()).collect();
-            pick(at, &Tensor::cat(&parts, 0)?)
+            pick(at.clone(), &Tensor::cat(&parts, 0)?)
         };
         let (state, policy_action) = (whole(|o| &o.state)?, whole(|o| &o.policy_action)?);
         let (next_state, next_action) = (whole(|o| &o.next_state)?, whole(|o| &o.next_action)?);

@@ -611,23 +611,9 @@ impl FastMlp {
     fn train_step_rows_then_units(&mut self, x: &[f32], target: &[f32]) -> f32 {
         use rayon::prelude::*;
         let (shards, batch, kernel) = (self.shards, self.batch, self.kernel);
-        let bounds: Vec<usize> = (0..=shards).map(|s| s * batch / shards).collect();
-        let outputs = batch * self.layers.last().map_or(1, |l| l.output);
         let k = self.next_adam_step();
         // Rows: each shard's forward, output gradient and deltas, no parameter gradient.
-        let losses: Vec<f64> = {
-            let (views, weights) = self.shard_views(&bounds, 1);
-            views
-                .into_par_iter()
-                .map(|mut v| {
-                    v.forward(x, &weights, kernel);
-                    let sse = v.output_delta(target, &weights, 2.0 / outputs as f32);
-                    v.backward_deltas(&weights, kernel, false, None);
-                    sse
-                })
-                .collect()
-        };
-        let loss = (losses.iter().sum::<f64>() / outputs as f64) as f32;
+        let loss = self.rows_phase(x, target, false);
 
         // Units: each share's weight and bias gradients over the whole batch, then its AdamW.
         let Self { layers, acts, deltas, .. } = self;
@@ -644,26 +630,32 @@ impl FastMlp {
         loss
     }
 
+    /// The rows of a split step: one shard of rows a task (as even as the batch allows, in
+    /// order), each with the forward, the MSE output gradient and the backward, into its own
+    /// parameter gradients with `param_grads`. Returns the batch's mean loss.
+    fn rows_phase(&mut self, x: &[f32], target: &[f32], param_grads: bool) -> f32 {
+        use rayon::prelude::*;
+        let (shards, batch, kernel) = (self.shards, self.batch, self.kernel);
+        let bounds: Vec<usize> = (0..=shards).map(|s| s * batch / shards).collect();
+        let outputs = batch * self.layers.last().map_or(1, |l| l.output);
+        let (views, weights) = self.shard_views(&bounds, 1);
+        let losses: Vec<f64> = views
+            .into_par_iter()
+            .map(|mut v| {
+                v.forward(x, &weights, kernel);
+                let sse = v.output_delta(target, &weights, 2.0 / outputs as f32);
+                v.backward_deltas(&weights, kernel, param_grads, None);
+                sse
+            })
+            .collect();
+        (losses.iter().sum::<f64>() / outputs as f64) as f32
+    }
+
     /// [`Self::train_step`] as [`ThreadSplit::RowsSummed`] (see there).
     fn train_step_sharded(&mut self, x: &[f32], target: &[f32]) -> f32 {
         let shards = self.shards;
-        let (batch, kernel) = (self.batch, self.kernel);
-        // Rows of each shard: as even as the batch allows, in order.
-        let bounds: Vec<usize> = (0..=shards).map(|s| s * batch / shards).collect();
-        let outputs = batch * self.layers.last().map_or(1, |l| l.output);
         let k = self.next_adam_step();
-        let losses: Vec<f64> = {
-            use rayon::prelude::*;
-            let (views, weights) = self.shard_views(&bounds, 1);
-            views
-                .into_par_iter()
-                .map(|mut v| {
-                    v.forward(x, &weights, kernel);
-                    v.backward(target, &weights, 2.0 / outputs as f32, kernel)
-                })
-                .collect()
-        };
-        let loss = (losses.iter().sum::<f64>() / outputs as f64) as f32;
+        let loss = self.rows_phase(x, target, true);
 
         // Sum the shards' gradients into the layers' own and update, one parameter range of
         // every layer per thread.
