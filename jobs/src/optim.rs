@@ -152,6 +152,23 @@ impl AdamWState {
         Ok(UpdateStats { grad_norm })
     }
 
+    /// Keeps only the variables whose names pass `keep`: the others are no longer updated,
+    /// count in no gradient norm, and are not saved with the state.
+    pub fn retain(&mut self, keep: impl Fn(&str) -> bool) {
+        let kept: Vec<bool> = self.vars.iter().map(|(n, _)| keep(n)).collect();
+        let mut k = kept.iter();
+        self.vars.retain(|_| *k.next().expect("one flag a variable"));
+        let mut k = kept.iter();
+        self.m.retain(|_| *k.next().expect("one flag a variable"));
+        let mut k = kept.iter();
+        self.v.retain(|_| *k.next().expect("one flag a variable"));
+    }
+
+    /// How many variables the optimiser updates.
+    pub fn variables(&self) -> usize {
+        self.vars.len()
+    }
+
     /// The moments (m, v) of the variable `name`.
     pub fn moments(&self, name: &str) -> Option<(&Tensor, &Tensor)> {
         let i = self.vars.iter().position(|(n, _)| n == name)?;

@@ -8,7 +8,10 @@
 //!
 //! Methods, all behind the same episode loop:
 //! - `policy`: the VLA policy with its caches ([`PolicySession`]), executing its first waypoint
-//!   and stopping when its stop logit is positive;
+//!   and stopping when its stop probability is above its config's `stop_threshold` (0.5: a
+//!   positive logit); its variants (`policy+bump`, `policy+simS`, `policy@T`) are the same
+//!   policy behind a bump reflex, with a stop by the embedder's similarity, or at another
+//!   threshold ([`Method::Policy`]);
 //! - `random`: a random smooth walk (blind), stopping with probability `blind_stop_rate` a step;
 //! - `heading_only`: straight ahead, a random turn after a collision (blind), stopping like
 //!   `random`.
@@ -76,23 +79,40 @@ impl Default for PolicyEvalConfig {
 /// A controller under evaluation.
 #[derive(Clone, Copy)]
 pub enum Method<'a> {
-    /// With `bump_recovery`, behind a [`BumpRecovery`] reflex (the method `policy+bump`).
+    /// With `bump_recovery`, behind a [`BumpRecovery`] reflex (the method `policy+bump`);
+    /// with `sim_stop`, also stopping once the embedder's cosine between the current frame
+    /// and the goal image reaches it (`policy+sim0.8`; not in the paper: the reward model as
+    /// a stop detector); with `stop_threshold`, stopping above that stop probability instead
+    /// of the policy config's (`policy@T`, `policy+bump@T`).
     Policy {
         policy: &'a VlaPolicy,
         checkpoint: &'a str,
         bump_recovery: bool,
+        sim_stop: Option<f32>,
+        stop_threshold: Option<f32>,
     },
     Random,
     HeadingOnly,
 }
 
 impl Method<'_> {
-    pub fn name(&self) -> &'static str {
+    pub fn name(&self) -> String {
         match self {
-            Self::Policy { bump_recovery: false, .. } => "policy",
-            Self::Policy { bump_recovery: true, .. } => "policy+bump",
-            Self::Random => "random",
-            Self::HeadingOnly => "heading_only",
+            Self::Policy { bump_recovery, sim_stop, stop_threshold, .. } => {
+                let mut name = String::from("policy");
+                if *bump_recovery {
+                    name.push_str("+bump");
+                }
+                if let Some(s) = sim_stop {
+                    name.push_str(&format!("+sim{s}"));
+                }
+                if let Some(t) = stop_threshold {
+                    name.push_str(&format!("@{t}"));
+                }
+                name
+            }
+            Self::Random => "random".into(),
+            Self::HeadingOnly => "heading_only".into(),
         }
     }
     fn checkpoint(&self) -> String {
@@ -317,10 +337,26 @@ impl PolicyEvalJob<'_> {
             _ => None,
         };
         let mut session = match method {
-            Method::Policy { policy, .. } => Some(PolicySession::new(
-                policy,
-                &image_tensor(&goal_img, policy.config(), policy.device())?,
-            )?),
+            Method::Policy { policy, stop_threshold, .. } => {
+                let goal = image_tensor(&goal_img, policy.config(), policy.device())?;
+                let session = PolicySession::new(policy, &goal)?;
+                Some(match stop_threshold {
+                    Some(t) => session.with_stop_threshold(t)?,
+                    None => session,
+                })
+            }
+            _ => None,
+        };
+        // The goal's embedding, for a stop by similarity.
+        let sim_stop = match (method, self.embedder) {
+            (Method::Policy { sim_stop: Some(t), .. }, Some(e)) => {
+                Some((t, e, e.embed_images(&[&goal_img])?.remove(0)))
+            }
+            (Method::Policy { sim_stop: Some(_), .. }, None) => {
+                return Err(JobError::Config(
+                    "policy eval: a similarity stop (sim_stop) needs the embedder".into(),
+                ));
+            }
             _ => None,
         };
         let mut turn_left = 0u32;
@@ -334,7 +370,15 @@ impl PolicyEvalJob<'_> {
                 (Some(s), Method::Policy { policy, .. }) => {
                     let frame =
                         image_tensor(&obs.frame.to_image(), policy.config(), policy.device())?;
-                    let proposed = crate::sim_episodes::decision_action(&s.step(&frame)?);
+                    let mut proposed = crate::sim_episodes::decision_action(&s.step(&frame)?);
+                    if let Some((t, e, goal)) = &sim_stop
+                        && !proposed.stop
+                    {
+                        let v = e.embed_images(&[&obs.frame.to_image()])?;
+                        if alldaynav_models::cosine(&v[0], goal) >= *t {
+                            proposed = Action::stop();
+                        }
+                    }
                     match &mut bump {
                         Some(b) => b.action(proposed, collided),
                         None => proposed,
@@ -393,7 +437,7 @@ impl PolicyEvalJob<'_> {
         };
         Ok(EpisodeOutcome {
             scene: scene.to_string(),
-            method: method.name().into(),
+            method: method.name(),
             episode: index,
             success_gt: sim.success(),
             success_reward,
@@ -491,16 +535,17 @@ impl PolicyEvalJob<'_> {
         let mut scores = Vec::new();
         for scene in cfg.scenes.iter().map(String::as_str).chain(["all"]) {
             for m in &self.methods {
+                let name = m.name();
                 let eps: Vec<&EpisodeOutcome> = episodes
                     .iter()
-                    .filter(|e| (scene == "all" || e.scene == scene) && e.method == m.name())
+                    .filter(|e| (scene == "all" || e.scene == scene) && e.method == name)
                     .collect();
                 let n = eps.len().max(1) as f32;
                 let share =
                     |f: fn(&EpisodeOutcome) -> bool| eps.iter().filter(|e| f(e)).count() as f32 / n;
                 scores.push(MethodScore {
                     scene: scene.to_string(),
-                    method: m.name().into(),
+                    method: name,
                     episodes: eps.len() as u32,
                     sr_gt: share(|e| e.success_gt),
                     sr_reward: share(|e| e.success_reward),
@@ -520,8 +565,12 @@ impl PolicyEvalJob<'_> {
             let rows: Vec<EvaluationRow> = episodes
                 .iter()
                 .map(|e| {
-                    let ckpt =
-                        if e.method == "policy" { checkpoint.clone() } else { "none".into() };
+                    // Every policy method (`policy`, `policy+bump`, `policy@T`) ran the checkpoint.
+                    let ckpt = if e.method.starts_with("policy") {
+                        checkpoint.clone()
+                    } else {
+                        "none".into()
+                    };
                     EvaluationRow {
                         evaluation_id: format!(
                             "gt-goal-{}-{}-{}-{:03}",
@@ -541,7 +590,8 @@ impl PolicyEvalJob<'_> {
                 .collect();
             lake.append(&rows, &WriteContext::new("policy_eval", "eval").with_params(cfg)).await?;
         }
-        let names: Vec<&str> = self.methods.iter().map(|m| m.name()).collect();
+        let names: Vec<String> = self.methods.iter().map(Method::name).collect();
+        let names: Vec<&str> = names.iter().map(String::as_str).collect();
         Ok(PolicyEvalReport {
             config: cfg.clone(),
             checkpoint,

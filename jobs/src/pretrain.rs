@@ -21,8 +21,9 @@
 //!    samples whose goal is the current view or a far one.
 //! 5. Loss: MSE between the predicted and the expert's 8 waypoints, plus `stop_weight` times a
 //!    binary cross-entropy on the stop logit (positives weighted `stop_pos_weight`, since an
-//!    episode stops once). AdamW with global-norm clipping, linear warm-up then cosine decay
-//!    to `min_lr_ratio`.
+//!    episode stops once; with `stop_region`, positive wherever the sample's pose is that
+//!    close to its goal's). AdamW with global-norm clipping, linear warm-up then cosine decay
+//!    to `min_lr_ratio`, on every parameter or, with `train_only`, on those with its prefix.
 //! 6. Every `checkpoint_every` steps and at the end: the weights and the optimiser state as
 //!    safetensors, a `checkpoints` row (`kind = policy`) with the snapshot's table versions in
 //!    `trained_from` and the resolved config, loss so far and lake version in `metrics_json`,
@@ -112,6 +113,34 @@ pub struct PretrainConfig {
     /// Start from these weights instead of random ones: a policy checkpoint id of the lake
     /// or a safetensors path (fine-tuning, or a longer schedule after a short one).
     pub init_from: Option<String>,
+    /// `None`: a sample's stop label is the expert's stop, which comes only within 0.2 m and
+    /// 10 degrees of the goal's viewpoint (`ExpertConfig`), once an episode. `Some(region)`:
+    /// it is whether the sample's own pose is within the region of the goal's pose (the
+    /// evaluator's success region is 1 m and 45 degrees), whatever the expert does there, so
+    /// the stop learns where stopping counts as success. Poses are the frames' recorded ones
+    /// (straight-line distance); a sample without poses keeps the expert's label. Tried on
+    /// the shipped checkpoint's stop MLP alone (2026-12-21): SR did not move (BENCHMARKS.md,
+    /// "Where the stop is lost").
+    pub stop_region: Option<StopRegion>,
+    /// Only the parameters whose names start with this are updated (`"stop."`: the stop MLP
+    /// alone); the others keep their initial weights. `None`: every parameter.
+    pub train_only: Option<String>,
+}
+
+/// Where a stop is labelled positive ([`PretrainConfig::stop_region`]).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct StopRegion {
+    pub radius_m: f32,
+    pub yaw_deg: f32,
+}
+
+impl StopRegion {
+    /// Whether `pose` is within the region around `goal` (both `[x, y, yaw]`).
+    pub fn contains(&self, pose: [f32; 3], goal: [f32; 3]) -> bool {
+        let yaw = alldaynav_sim::sim::wrap(pose[2] - goal[2]).abs().to_degrees();
+        (pose[0] - goal[0]).hypot(pose[1] - goal[1]) <= self.radius_m && yaw <= self.yaw_deg
+    }
 }
 
 impl Default for PretrainConfig {
@@ -146,6 +175,8 @@ impl Default for PretrainConfig {
             hindsight_share: 0.0,
             hindsight_min_steps: 4,
             hindsight_max_steps: 24,
+            stop_region: None,
+            train_only: None,
         }
     }
 }
@@ -196,6 +227,9 @@ struct EpisodeData {
     expert: bool,
     /// The label of the step from frame `t`: goal id, 24 waypoint floats, stop.
     labels: Vec<Option<(String, Vec<f32>, bool)>>,
+    /// Recorded poses `[x, y, yaw]` of the frames (by step) and of the goals (by id).
+    poses: Vec<Option<[f32; 3]>>,
+    goal_poses: BTreeMap<String, [f32; 3]>,
 }
 
 /// The learning rate at `step` (0-based): linear warm-up, then cosine to `min_lr_ratio`.
@@ -207,6 +241,26 @@ pub fn lr_at(cfg: &PretrainConfig, step: u64) -> f64 {
     let p = ((step - cfg.warmup_steps) as f64 / span).min(1.0);
     let min = cfg.lr * cfg.min_lr_ratio;
     min + (cfg.lr - min) * 0.5 * (1.0 + (std::f64::consts::PI * p).cos())
+}
+
+/// The stop label of the sample at frame `p` of `ep` whose goal is `goal_id`, or frame
+/// `hindsight` of the episode (see [`PretrainConfig::stop_region`]).
+fn stop_label(
+    region: Option<StopRegion>,
+    ep: &EpisodeData,
+    p: usize,
+    goal_id: &str,
+    hindsight: Option<usize>,
+    expert_stop: bool,
+) -> bool {
+    let goal = match hindsight {
+        Some(g) => ep.poses.get(g).copied().flatten(),
+        None => ep.goal_poses.get(goal_id).copied(),
+    };
+    match (region, ep.poses.get(p).copied().flatten(), goal) {
+        (Some(region), Some(pose), Some(goal)) => region.contains(pose, goal),
+        _ => expert_stop,
+    }
 }
 
 /// `log(1 + exp(x))`, stable for large |x|.
@@ -293,6 +347,14 @@ impl PretrainJob {
                 c.walk_share
             )));
         }
+        if let Some(r) = c.stop_region
+            && !(r.radius_m > 0.0 && r.yaw_deg > 0.0 && r.yaw_deg <= 180.0)
+        {
+            return Err(JobError::Config(format!(
+                "pretrain: stop_region {r:?} needs radius_m > 0 and yaw_deg in (0, 180] (the \
+                 evaluator's success region is 1 m and 45 degrees)"
+            )));
+        }
         if c.steps_per_group == 0 || c.checkpoint_every == 0 || c.steps == 0 {
             return Err(JobError::Config(
                 "pretrain: steps, steps_per_group and checkpoint_every must be at least 1".into(),
@@ -353,25 +415,36 @@ impl PretrainJob {
                     goals: BTreeMap::new(),
                     expert: experts.contains(i),
                     labels: vec![],
+                    poses: vec![],
+                    goal_poses: BTreeMap::new(),
                 };
                 (i.clone(), e)
             })
             .collect();
-        let mut frames: BTreeMap<String, Vec<(i64, RgbImage)>> = BTreeMap::new();
+        type Frame = (i64, RgbImage, Option<[f32; 3]>);
+        let mut frames: BTreeMap<String, Vec<Frame>> = BTreeMap::new();
         for o in &obs {
             let ep = o.episode_id.clone().unwrap_or_default();
             let Some(e) = by_ep.get_mut(&ep) else { continue };
+            let pose = match (o.pose_x, o.pose_y, o.pose_yaw) {
+                (Some(x), Some(y), Some(yaw)) => Some([x, y, yaw]),
+                _ => None,
+            };
             if o.step < 0 {
                 e.goals.insert(o.obs_id.clone(), decode(o)?);
+                if let Some(p) = pose {
+                    e.goal_poses.insert(o.obs_id.clone(), p);
+                }
             } else {
-                frames.entry(ep).or_default().push((o.step, decode(o)?));
+                frames.entry(ep).or_default().push((o.step, decode(o)?, pose));
             }
         }
         for (ep, mut f) in frames {
-            f.sort_by_key(|(s, _)| *s);
+            f.sort_by_key(|(s, ..)| *s);
             let e = by_ep.get_mut(&ep).expect("listed");
             e.labels = vec![None; f.len()];
-            e.frames = f.into_iter().map(|(_, i)| i).collect();
+            e.poses = f.iter().map(|(.., p)| *p).collect();
+            e.frames = f.into_iter().map(|(_, i, _)| i).collect();
         }
         for t in trs {
             let Some(e) = by_ep.get_mut(&t.episode_id) else { continue };
@@ -420,6 +493,17 @@ impl PretrainJob {
             info!(from = %path.display(), kept_seeded = ?fresh, "initial weights");
         }
         let mut opt = AdamWState::new(&varmap, cfg.optimiser.clone())?;
+        if let Some(prefix) = &cfg.train_only {
+            opt.retain(|name| name.starts_with(prefix.as_str()));
+            if opt.variables() == 0 {
+                return Err(JobError::Config(format!(
+                    "train_only {prefix:?}: no parameter of the policy starts with it (the \
+                     stop MLP's are `stop.*`, with `\"stop_head\": \"separate\"` or \
+                     `\"detached\"`)"
+                )));
+            }
+            info!(prefix = %prefix, variables = opt.variables(), "training only these");
+        }
         let (mut start, mut losses, mut version) = (0u64, Vec::new(), 0i64);
         if let Some((row, l)) = self.resume_point(lake).await? {
             let model = self.resolve_path(&row.path);
@@ -668,11 +752,12 @@ impl PretrainJob {
                 }
             };
             let mut goals: BTreeMap<&str, usize> = BTreeMap::new();
-            let hindsight = segment_hindsight_goal(cfg, ep.expert, ep.frames.len(), t_end, rng)
-                .map(|g| {
-                    goal_imgs.push(augment(&ep.frames[g], &cfg.augment, rng).0);
-                    goal_imgs.len() - 1
-                });
+            let hindsight_frame =
+                segment_hindsight_goal(cfg, ep.expert, ep.frames.len(), t_end, rng);
+            let hindsight = hindsight_frame.map(|g| {
+                goal_imgs.push(augment(&ep.frames[g], &cfg.augment, rng).0);
+                goal_imgs.len() - 1
+            });
             let segment_start = samples.len();
             for p in p0..=t_end {
                 let Some((goal_id, action, stop)) = &ep.labels[p] else { continue };
@@ -686,12 +771,13 @@ impl PretrainJob {
                 };
                 let h0 = p.saturating_sub(cfg.train_history).max(f0);
                 let hist = (h0..p).map(|j| (frame(j), p - j)).collect();
+                let stop = stop_label(cfg.stop_region, ep, p, goal_id, hindsight_frame, *stop);
                 samples.push(SampleRef {
                     current: cbase + p - p0,
                     history: hist,
                     goal: gi,
                     action: Some(action.clone()),
-                    stop: *stop,
+                    stop,
                 });
             }
             // The pairs share the segment's last labelled sample's current frame and history.
@@ -1367,6 +1453,71 @@ mod tests {
         b.random::<f64>();
         b.random::<u64>();
         assert_eq!(a.random::<u64>(), b.random::<u64>());
+    }
+
+    /// With a stop region, a sample's stop label is whether its pose is in the region of its
+    /// goal's pose (the real goal's, or the hindsight frame's); without one, or without poses,
+    /// the expert's.
+    #[test]
+    fn stop_region_labels_by_pose() {
+        let ep = EpisodeData {
+            frames: vec![],
+            goals: BTreeMap::new(),
+            expert: true,
+            labels: vec![],
+            poses: vec![Some([0.0, 0.0, 0.0]), Some([2.3, 0.0, 0.5]), None, Some([3.0, 0.0, 1.0])],
+            goal_poses: [("g".to_string(), [3.0, 0.0, 0.0])].into_iter().collect(),
+        };
+        let region = Some(StopRegion { radius_m: 1.0, yaw_deg: 45.0 });
+        // 0.7 m and 29 degrees from the goal: in; 3 m away: out, whatever the expert says.
+        assert!(stop_label(region, &ep, 1, "g", None, false));
+        assert!(!stop_label(region, &ep, 0, "g", None, true));
+        // At the goal's place but 57 degrees off: out.
+        assert!(!stop_label(region, &ep, 3, "g", None, true));
+        // The hindsight frame 3 is the goal: frame 1 is 0.7 m and 29 degrees from it.
+        assert!(stop_label(region, &ep, 1, "g", Some(3), false));
+        // No pose for the frame, or no region: the expert's label.
+        assert!(stop_label(region, &ep, 2, "g", None, true));
+        assert!(!stop_label(None, &ep, 1, "g", None, false));
+        assert!(stop_label(None, &ep, 0, "g", None, true));
+        // An unknown goal has no pose either.
+        assert!(!stop_label(region, &ep, 1, "other", None, false));
+    }
+
+    /// `train_only` updates the parameters with the prefix and leaves every other as it was;
+    /// a prefix no parameter has is refused by name.
+    #[test]
+    fn train_only_updates_its_prefix_alone() {
+        use alldaynav_models::policy::StopHead;
+        let pc = PolicyConfig { stop_head: StopHead::Detached, ..small_policy() };
+        let vars = VarMap::new();
+        let p =
+            VlaPolicy::new(&pc, VarBuilder::from_varmap(&vars, DType::F32, &Device::Cpu)).unwrap();
+        alldaynav_models::tiny::randomise(&vars, 3, &[]).unwrap();
+        let before = params_of(&vars);
+        let mut opt = AdamWState::new(&vars, AdamWSettings::default()).unwrap();
+        opt.retain(|n| n.starts_with("stop."));
+        assert!(opt.variables() > 0 && opt.variables() < before.len());
+        let cfg = PretrainConfig { policy: pc.clone(), ..Default::default() };
+        let frames = Tensor::rand(0f32, 1.0, (3, 3, 24, 32), &Device::Cpu).unwrap();
+        let samples: Vec<SampleRef> = (0..2)
+            .map(|k| SampleRef {
+                current: k + 1,
+                history: vec![],
+                goal: k,
+                action: Some(vec![0.3; 3 * pc.waypoints]),
+                stop: k == 0,
+            })
+            .collect();
+        let loss = batch_loss(&p, &cfg, &frames, None, &frames, &samples).unwrap();
+        opt.update(&loss.loss.backward().unwrap(), 1e-2).unwrap();
+        let after = params_of(&vars);
+        for (name, v) in &before {
+            assert_eq!(v != &after[name], name.starts_with("stop."), "{name}");
+        }
+        let mut none = AdamWState::new(&vars, AdamWSettings::default()).unwrap();
+        none.retain(|n| n.starts_with("nothing."));
+        assert_eq!(none.variables(), 0);
     }
 
     /// A policy small enough for unit tests of training steps.

@@ -292,6 +292,10 @@ fn pretraining_resumes_exactly_and_its_checkpoint_evaluates() {
             "2",
             "--workers",
             workers,
+            "--stop-thresholds",
+            "0.5",
+            "--sim-stops",
+            "-0.99",
             "--out",
             out.to_str().unwrap(),
         ]);
@@ -309,6 +313,22 @@ fn pretraining_resumes_exactly_and_its_checkpoint_evaluates() {
             .map(|g| g["episodes"].as_u64().unwrap())
             .sum();
         assert_eq!(in_view_split, 2, "{groups:?}");
+        // `policy@0.5` stops where the config's threshold (0.5) does: the same episodes.
+        let of = |m: &str| -> Vec<serde_json::Value> {
+            let eps = r["episodes"].as_array().unwrap().iter().filter(|e| e["method"] == m);
+            eps.map(|e| {
+                let mut e = e.clone();
+                e["method"] = "-".into();
+                e
+            })
+            .collect()
+        };
+        assert_eq!(of("policy").len(), 2);
+        assert_eq!(of("policy"), of("policy@0.5"));
+        // A similarity stop at -0.99 fires at the first frame: one-step episodes, stopped.
+        for e in of("policy+sim-0.99").iter().chain(&of("policy+sim-0.99@0.5")) {
+            assert_eq!((e["length"].as_u64(), e["stopped"].as_bool()), (Some(1), Some(true)));
+        }
         results.push((r["scores"].clone(), r["episodes"].clone()));
     }
     assert_eq!(results[0], results[1]);
@@ -316,8 +336,13 @@ fn pretraining_resumes_exactly_and_its_checkpoint_evaluates() {
         let l = Lake::open(lake, LakeOptions::default()).await.unwrap();
         l.read(None, &Scan::default()).await.unwrap()
     });
-    assert_eq!(evals.len(), 2 * 2 * 3, "two runs of 2 episodes x 3 methods");
-    assert!(evals.iter().any(|e| e.checkpoint_id == "straight-s000006"));
+    assert_eq!(evals.len(), 2 * 2 * 6, "two runs of 2 episodes x 6 methods");
+    for e in &evals {
+        let policy = e.method.starts_with("gt_goal:policy");
+        assert_eq!(e.checkpoint_id == "straight-s000006", policy, "{e:?}");
+    }
+    let o = alldaynav(&["eval", "policy", "--stop-thresholds", "0.3,1.5", "--no-lake"]);
+    assert!(!o.status.success() && text(&o).contains("--stop-thresholds 1.5"), "{}", text(&o));
     let o = alldaynav(&["--lake", lake, "eval", "policy", "--checkpoint", "nope", "--no-lake"]);
     assert!(!o.status.success() && text(&o).contains("neither a policy folder"), "{}", text(&o));
 }

@@ -149,6 +149,18 @@ pub struct EvalPolicyArgs {
     /// turns in place for 2-5 steps, then the policy drives again).
     #[arg(long)]
     pub bump_recovery: bool,
+    /// Comma-separated stop thresholds: each adds the method `policy@T` (and `policy+bump@T`
+    /// with `--bump-recovery`), the same policy stopping when its stop probability is above
+    /// T instead of its config's `stop_threshold`, on the same episodes. Calibrate on
+    /// generated scenes (`--scenes train:9001,...`), not on S1-S5.
+    #[arg(long, value_delimiter = ',')]
+    pub stop_thresholds: Vec<f32>,
+    /// Comma-separated similarities: each adds the methods `policy+simS` (and the bump and
+    /// threshold variants), the same policy that also stops once the embedder's cosine
+    /// between its current frame and the goal image reaches S (not in the paper: the reward
+    /// model as a stop detector; S >= 0.75 makes every such stop a reward-model success).
+    #[arg(long, value_delimiter = ',', allow_negative_numbers = true)]
+    pub sim_stops: Vec<f32>,
     /// The blind baselines stop with this probability a step (0: never, so that their
     /// "passed the goal" compares with a policy's that does not stop either).
     #[arg(long, default_value_t = 0.02)]
@@ -212,17 +224,29 @@ pub async fn eval_policy(args: EvalPolicyArgs, uri: &str) -> Result<()> {
     if crate::bench_train::reexec_with_threads(args.threads)? {
         return Ok(());
     }
+    if let Some(s) = args.sim_stops.iter().find(|s| !(**s > -1.0 && **s <= 1.0)) {
+        bail!("--sim-stops {s}: a similarity is a cosine in (-1, 1]");
+    }
+    if let Some(t) = args.stop_thresholds.iter().find(|t| !(**t > 0.0 && **t < 1.0)) {
+        bail!("--stop-thresholds {t}: a stop threshold is a stop probability between 0 and 1");
+    }
     let (policy, checkpoint) =
         load_policy(&args.checkpoint, uri, &alldaynav_models::device(&args.device)?).await?;
     let embedder = alldaynav_models::load_embedder(&args.embedder, &Device::Cpu)?;
-    let mut methods =
-        vec![Method::Policy { policy: &policy, checkpoint: &checkpoint, bump_recovery: false }];
-    if args.bump_recovery {
-        methods.push(Method::Policy {
-            policy: &policy,
-            checkpoint: &checkpoint,
-            bump_recovery: true,
-        });
+    let mut methods = Vec::new();
+    for stop_threshold in std::iter::once(None).chain(args.stop_thresholds.iter().map(|t| Some(*t)))
+    {
+        for bump_recovery in std::iter::once(false).chain(args.bump_recovery.then_some(true)) {
+            for sim_stop in std::iter::once(None).chain(args.sim_stops.iter().map(|s| Some(*s))) {
+                methods.push(Method::Policy {
+                    policy: &policy,
+                    checkpoint: &checkpoint,
+                    bump_recovery,
+                    sim_stop,
+                    stop_threshold,
+                });
+            }
+        }
     }
     if args.baselines {
         methods.extend([Method::Random, Method::HeadingOnly]);

@@ -84,6 +84,14 @@ pub struct PolicyConfig {
     /// output) unless named, so earlier checkpoints load as the nets they are.
     #[serde(default)]
     pub stop_head: StopHead,
+    /// A control step stops when the stop probability is above this (0.5: a positive stop
+    /// logit, what every checkpoint before it did and what a config that does not name it
+    /// reads as). `eval policy --stop-thresholds` measures a checkpoint at others on the same
+    /// episodes (the shipped one gained within noise down to 0.05: BENCHMARKS.md, "Where the
+    /// stop is lost"). Only the decision moves; the stop logit, its loss and CQL's stop
+    /// dimension (`tanh` of the logit) do not.
+    #[serde(default = "half")]
+    pub stop_threshold: f32,
 }
 
 /// Where the stop logit comes from, and what its loss may train.
@@ -128,12 +136,17 @@ impl Default for PolicyConfig {
             head_reads_current: false,
             early_fusion: false,
             stop_head: StopHead::Shared,
+            stop_threshold: 0.5,
         }
     }
 }
 
 fn absent_is_off() -> bool {
     false
+}
+
+fn half() -> f32 {
+    0.5
 }
 
 impl PolicyConfig {
@@ -732,6 +745,7 @@ impl VlaPolicy {
                 cfg.heads
             );
         }
+        check_stop_threshold(cfg.stop_threshold)?;
         let patch = 3 * cfg.patch_h() * cfg.patch_w();
         let features = TinyFeatures {
             semantic: PatchEncoder::new(patch, cfg.semantic_dim, vb.pp("semantic"))?,
@@ -1048,9 +1062,24 @@ pub fn image_tensor(img: &image::RgbImage, cfg: &PolicyConfig, device: &Device) 
         .contiguous()
 }
 
+/// A stop threshold is a probability strictly between 0 and 1 (at 0 or 1 the policy would
+/// stop at every step or never).
+fn check_stop_threshold(t: f32) -> Result<()> {
+    if !(t > 0.0 && t < 1.0) {
+        candle_core::bail!(
+            "policy config: stop_threshold {t} is a stop probability: give a value between 0 \
+             and 1 (0.5 stops on a positive stop logit)"
+        );
+    }
+    Ok(())
+}
+
 /// One episode of control with caches: the goal encoded once, each seen frame pooled once.
 pub struct PolicySession<'a> {
     policy: &'a VlaPolicy,
+    /// The step stops when the stop logit is above this: `ln(t / (1 - t))` of the stop
+    /// threshold `t`, exactly 0 at 0.5.
+    stop_logit_above: f32,
     goal: Tensor,
     /// The goal image itself, for an `early_fusion` policy.
     goal_frame: Option<Tensor>,
@@ -1070,10 +1099,18 @@ impl<'a> PolicySession<'a> {
     pub fn new(policy: &'a VlaPolicy, goal: &Tensor) -> Result<Self> {
         Ok(Self {
             policy,
+            stop_logit_above: logit_of(policy.cfg.stop_threshold),
             goal: policy.encode_frames(goal)?,
             goal_frame: policy.fusion.is_some().then(|| goal.clone()),
             history: Default::default(),
         })
+    }
+
+    /// Stops above stop probability `threshold` instead of the config's `stop_threshold`.
+    pub fn with_stop_threshold(mut self, threshold: f32) -> Result<Self> {
+        check_stop_threshold(threshold)?;
+        self.stop_logit_above = logit_of(threshold);
+        Ok(self)
     }
 
     /// History frames the next step attends to.
@@ -1105,10 +1142,15 @@ impl<'a> PolicySession<'a> {
         let logit = out.stop_logit.squeeze(0)?.to_dtype(DType::F32)?.to_scalar::<f32>()?;
         Ok(PolicyDecision {
             waypoints: w.into_iter().map(|r| [r[0], r[1], r[2]]).collect(),
-            stop: logit > 0.0,
+            stop: logit > self.stop_logit_above,
             stop_probability: 1.0 / (1.0 + (-logit).exp()),
         })
     }
+}
+
+/// The logit of probability `p`; 0.5 gives exactly 0.
+fn logit_of(p: f32) -> f32 {
+    (p / (1.0 - p)).ln()
 }
 
 #[cfg(test)]
@@ -1622,6 +1664,30 @@ pub(crate) mod tests {
             assert_eq!(d.stop, want);
             assert_eq!(d.stop, d.stop_probability > 0.5);
         }
+    }
+
+    /// `stop_threshold` moves only the decision: a session stops when the stop probability is
+    /// above it, a config without it reads as 0.5, and 0, 1 or NaN are refused.
+    #[test]
+    fn stops_above_the_stop_threshold() {
+        let (_vm, p) = policy(3);
+        let plain = PolicySession::new(&p, &frame(1)).unwrap().step(&frame(2)).unwrap();
+        let prob = plain.stop_probability;
+        assert!(prob > 0.01 && prob < 0.99, "a random policy's stop probability {prob}");
+        for (threshold, want) in [(prob * 0.9, true), (prob + (1.0 - prob) * 0.1, false)] {
+            let mut s =
+                PolicySession::new(&p, &frame(1)).unwrap().with_stop_threshold(threshold).unwrap();
+            let d = s.step(&frame(2)).unwrap();
+            assert_eq!(d.stop, want, "threshold {threshold}, probability {prob}");
+            assert_eq!((d.waypoints.clone(), d.stop_probability), (plain.waypoints.clone(), prob));
+        }
+        for bad in [0.0, 1.0, f32::NAN, -0.1] {
+            assert!(PolicySession::new(&p, &frame(1)).unwrap().with_stop_threshold(bad).is_err());
+            let cfg = PolicyConfig { stop_threshold: bad, ..PolicyConfig::default() };
+            assert!(random_policy(&cfg, 1, &Device::Cpu).is_err(), "stop_threshold {bad}");
+        }
+        let v = serde_json::json!({ "stop_head": "detached" });
+        assert_eq!(serde_json::from_value::<PolicyConfig>(v).unwrap().stop_threshold, 0.5);
     }
 
     /// A stop MLP of its own: `detached`, the stop logit's gradient reaches the stop MLP and
