@@ -1485,7 +1485,7 @@ mod tests {
     }
 
     /// `train_only` updates the parameters with the prefix and leaves every other as it was;
-    /// a prefix no parameter has is refused by name.
+    /// a prefix no parameter has leaves the optimiser empty (which the job refuses by name).
     #[test]
     fn train_only_updates_its_prefix_alone() {
         use alldaynav_models::policy::StopHead;
