@@ -1522,11 +1522,10 @@ mod tests {
                 |k: usize| job(k).batch(&policy, &data, &mut ChaCha8Rng::seed_from_u64(3)).unwrap();
             let (whole, sharded) = (build(0), build(4));
             assert!(whole.shards.is_empty() && sharded.shards.len() > 2, "fusion {early_fusion}");
+            let max_abs =
+                |t: &Tensor| t.abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap();
             let close = |a: &Tensor, b: &Tensor, what: &str| {
-                let (a, b) = (a.flatten_all().unwrap(), b.flatten_all().unwrap());
-                let (a, b) = (a.to_vec1::<f32>().unwrap(), b.to_vec1::<f32>().unwrap());
-                let top = a.iter().fold(0.0f32, |m, v| m.max(v.abs()));
-                let worst = a.iter().zip(&b).map(|(x, y)| (x - y).abs()).fold(0.0, f32::max);
+                let (top, worst) = (max_abs(a), max_abs(&(a - b).unwrap()));
                 assert!(worst <= 1e-5 * top.max(1.0), "{what} (fusion {early_fusion}): {worst}");
             };
             for (a, b, what) in [
@@ -1549,16 +1548,7 @@ mod tests {
                 for (name, var) in vars.data().lock().unwrap().iter() {
                     match (gw.get(var.as_tensor()), gs.get(var.as_tensor())) {
                         (Some(a), Some(b)) => {
-                            let top =
-                                a.abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap();
-                            let worst = (a - b)
-                                .unwrap()
-                                .abs()
-                                .unwrap()
-                                .max_all()
-                                .unwrap()
-                                .to_scalar::<f32>()
-                                .unwrap();
+                            let (top, worst) = (max_abs(a), max_abs(&(a - b).unwrap()));
                             assert!(
                                 worst <= 1e-5 * top,
                                 "{name} (bc {bc_weight}): {worst} of {top}"

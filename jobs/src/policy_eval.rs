@@ -524,7 +524,9 @@ impl PolicyEvalJob<'_> {
             return Err(e);
         }
         let mut episodes = results.into_inner().expect("results");
-        let order = |m: &str| self.methods.iter().position(|x| x.name() == m).unwrap_or(usize::MAX);
+        // The methods' names once (each is built from its settings), in the methods' order.
+        let names: Vec<String> = self.methods.iter().map(Method::name).collect();
+        let order = |m: &str| names.iter().position(|x| x == m).unwrap_or(usize::MAX);
         episodes.sort_by(|a, b| {
             (cfg.scenes.iter().position(|s| *s == a.scene), order(&a.method), a.episode).cmp(&(
                 cfg.scenes.iter().position(|s| *s == b.scene),
@@ -534,18 +536,17 @@ impl PolicyEvalJob<'_> {
         });
         let mut scores = Vec::new();
         for scene in cfg.scenes.iter().map(String::as_str).chain(["all"]) {
-            for m in &self.methods {
-                let name = m.name();
+            for name in &names {
                 let eps: Vec<&EpisodeOutcome> = episodes
                     .iter()
-                    .filter(|e| (scene == "all" || e.scene == scene) && e.method == name)
+                    .filter(|e| (scene == "all" || e.scene == scene) && e.method == *name)
                     .collect();
                 let n = eps.len().max(1) as f32;
                 let share =
                     |f: fn(&EpisodeOutcome) -> bool| eps.iter().filter(|e| f(e)).count() as f32 / n;
                 scores.push(MethodScore {
                     scene: scene.to_string(),
-                    method: name,
+                    method: name.clone(),
                     episodes: eps.len() as u32,
                     sr_gt: share(|e| e.success_gt),
                     sr_reward: share(|e| e.success_reward),
@@ -590,7 +591,6 @@ impl PolicyEvalJob<'_> {
                 .collect();
             lake.append(&rows, &WriteContext::new("policy_eval", "eval").with_params(cfg)).await?;
         }
-        let names: Vec<String> = self.methods.iter().map(Method::name).collect();
         let names: Vec<&str> = names.iter().map(String::as_str).collect();
         Ok(PolicyEvalReport {
             config: cfg.clone(),
