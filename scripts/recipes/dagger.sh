@@ -1,15 +1,19 @@
 #!/usr/bin/env bash
-# The detached-stop-head and DAgger recipe of 2026-12-18 (BENCHMARKS.md, "A stop head of its
-# own, and the policy's own states"), end to end on a fresh lake: pursuit-expert data,
-# 1,500 pretraining steps of independent samples with hindsight goals, two rounds of policy
-# rollouts labelled by the expert, 500 fine-tuning steps on them, and the near-start
-# evaluation on S1-S5 with the blind baselines. About 1.5 h on 2 cores here when it was made;
-# its training steps have since become 2-4x faster (BENCHMARKS.md, "The shipped recipe's
-# step"), so expect well under an hour. Not part of the tests. Each step is an ordinary CLI call, so any of them can be rerun alone.
+# The shipped policy's recipe (the detached-stop-head and DAgger recipe of 2026-12-18 at the
+# sizes of 2026-12-21; BENCHMARKS.md, "Three times the scenes and the steps"), end to end on
+# a fresh lake: pursuit-expert data on 48 generated scenes, 5,000 pretraining steps of
+# independent samples with hindsight goals, two rounds of policy rollouts labelled by the
+# expert on 24 scenes, 1,500 fine-tuning steps on them, and the near-start evaluation on
+# S1-S5 with the blind baselines. 56 min on 2 cores here. Not part of the tests. Each step is
+# an ordinary CLI call, so any of them can be rerun alone.
 #
 #   bash scripts/recipes/dagger.sh [LAKE] [OUT]
 #
 # QUICK=1 runs the same steps at toy sizes (a minute or two), to check the script itself.
+# SCENES (48), ROLL_SCENES (24), PRE (5000), MID (1500) and FT (1500) change the sizes: the
+# generated scenes of the expert data and of each rollout round, the pretraining steps, the
+# step of the first round's policy and the fine-tuning steps. The checkpoint shipped before
+# 2026-12-21 had SCENES=16 ROLL_SCENES=16 PRE=1500 MID=500 FT=500.
 set -euo pipefail
 cd "$(dirname "$0")/../.."
 LAKE=${1:-out/dagger/lake}
@@ -19,8 +23,11 @@ if [ "${QUICK:-0}" = 1 ]; then
   SIZE='"scenes": 1, "episodes_per_scene": 4'; ROLL='"scenes": 1, "episodes_per_scene": 2, "max_steps": 20'
   PRE=4; MID=2; FT=2; EVAL_EPISODES=1
 else
-  SIZE='"scenes": 16, "episodes_per_scene": 40'; ROLL='"scenes": 16, "episodes_per_scene": 10, "max_steps": 100'
-  PRE=1500; MID=500; FT=500; EVAL_EPISODES=20
+  # The shipped checkpoint's sizes.
+  SCENES=${SCENES:-48}; ROLL_SCENES=${ROLL_SCENES:-24}
+  SIZE="\"scenes\": $SCENES, \"episodes_per_scene\": 40"
+  ROLL="\"scenes\": $ROLL_SCENES, \"episodes_per_scene\": 10, \"max_steps\": 100"
+  PRE=${PRE:-5000}; MID=${MID:-1500}; FT=${FT:-1500}; EVAL_EPISODES=20
 fi
 ckpt() { printf '%s-s%06d' "$1" "$2"; }
 export CARGO_TARGET_DIR=${CARGO_TARGET_DIR:-$HOME/.cache/alldaynav/target}
