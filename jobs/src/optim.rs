@@ -156,12 +156,9 @@ impl AdamWState {
     /// count in no gradient norm, and are not saved with the state.
     pub fn retain(&mut self, keep: impl Fn(&str) -> bool) {
         let kept: Vec<bool> = self.vars.iter().map(|(n, _)| keep(n)).collect();
-        let mut k = kept.iter();
-        self.vars.retain(|_| *k.next().expect("one flag a variable"));
-        let mut k = kept.iter();
-        self.m.retain(|_| *k.next().expect("one flag a variable"));
-        let mut k = kept.iter();
-        self.v.retain(|_| *k.next().expect("one flag a variable"));
+        retain_flagged(&mut self.vars, &kept);
+        retain_flagged(&mut self.m, &kept);
+        retain_flagged(&mut self.v, &kept);
     }
 
     /// How many variables the optimiser updates.
@@ -237,6 +234,12 @@ impl AdamWState {
         self.step = step.to_vec1::<f32>()?.first().copied().unwrap_or(0.0) as u64;
         Ok(())
     }
+}
+
+/// Keeps the items whose flag (one per item, in order) is set.
+fn retain_flagged<T>(items: &mut Vec<T>, flags: &[bool]) {
+    let mut flag = flags.iter();
+    items.retain(|_| *flag.next().expect("one flag an item"));
 }
 
 #[cfg(test)]

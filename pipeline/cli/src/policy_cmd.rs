@@ -227,8 +227,9 @@ pub async fn eval_policy(args: EvalPolicyArgs, uri: &str) -> Result<()> {
     if let Some(s) = args.sim_stops.iter().find(|s| !(**s > -1.0 && **s <= 1.0)) {
         bail!("--sim-stops {s}: a similarity is a cosine in (-1, 1]");
     }
-    if let Some(t) = args.stop_thresholds.iter().find(|t| !(**t > 0.0 && **t < 1.0)) {
-        bail!("--stop-thresholds {t}: a stop threshold is a stop probability between 0 and 1");
+    for t in &args.stop_thresholds {
+        alldaynav_models::policy::check_stop_threshold(*t)
+            .map_err(|e| anyhow::anyhow!("--stop-thresholds {t}: {e}"))?;
     }
     let (policy, checkpoint) =
         load_policy(&args.checkpoint, uri, &alldaynav_models::device(&args.device)?).await?;

@@ -1064,7 +1064,7 @@ pub fn image_tensor(img: &image::RgbImage, cfg: &PolicyConfig, device: &Device) 
 
 /// A stop threshold is a probability strictly between 0 and 1 (at 0 or 1 the policy would
 /// stop at every step or never).
-fn check_stop_threshold(t: f32) -> Result<()> {
+pub fn check_stop_threshold(t: f32) -> Result<()> {
     if !(t > 0.0 && t < 1.0) {
         candle_core::bail!(
             "policy config: stop_threshold {t} is a stop probability: give a value between 0 \
