@@ -16,6 +16,13 @@
 //! - **Policy loss**: `-Q(s, pi(s)) + bc_weight * BC`, BC the squared error to the data action
 //!   on transitions of successful episodes only (the paper's 0.1 * BC); only the policy's
 //!   parameters step on it.
+//! - **Hindsight stops** (`hindsight_stops`, off by default): an episode that passed a frame
+//!   at the success similarity without stopping gets the stop it could have taken there, as
+//!   one more transition with the reward model's reward for it; the steps up to it then
+//!   count as a successful trajectory for BC ([`hindsight_stop`]).
+//! - **Beyond the paper**, off by default: `stop_from_q = false` keeps the Q term off the
+//!   stop, and `conservative_gap_floor` clamps each sample's gap from below (CORL's
+//!   `cql_clip_diff_min`).
 //! - **Fast critic** (`fast_critic`, the default on the CPU): the critic's update, the
 //!   policy's action gradient and the target's EMA run on the fast MLP (`crate::cql_fast`),
 //!   the same step as the candle graph (`CqlJob::cql_step_graph`) within 1e-5 in a test.
@@ -123,6 +130,28 @@ pub struct CqlConfig {
     /// groups of samples that share a goal or current frame), the shards side by side on
     /// rayon's threads as in pretraining; 0: the whole batch as one graph.
     pub shard_samples: usize,
+    /// Hindsight stops: an episode that did not end in a success, but whose frame after some
+    /// step reached the reward model's success similarity, would have succeeded by stopping
+    /// at that frame (a stop ends the episode without moving, so its reward is known: the
+    /// step penalty and the success bonus). Each group adds that stop as a transition after
+    /// the step, and the episode's transitions up to it count as a successful trajectory for
+    /// BC and for `success_share`. See [`hindsight_stop`].
+    pub hindsight_stops: bool,
+    /// Whether the policy's Q term reaches its stop (the action's 25th value). `false`: the
+    /// Q term moves the waypoints only and the stop learns from BC alone (CQL; SAC always
+    /// moves both).
+    pub stop_from_q: bool,
+    /// Each sample's conservative gap `logsumexp - Q(s, a_data)` is clamped from below to
+    /// this (CORL's `cql_clip_diff_min`; `None`, the paper's CQL, clamps nothing).
+    /// Below the floor a sample's term is a constant: it no longer pushes Q(data) up by
+    /// `alpha` nor the proposals down. Without a floor, once the critic has pushed the
+    /// proposals far below the data, that push holds Q(data) `alpha / 2` above its TD target
+    /// at every bootstrap (BENCHMARKS.md, issue 9: the gap fell to -25 and the TD error rose
+    /// from 0.006 to 10-17 over 300 steps).
+    pub conservative_gap_floor: Option<f64>,
+    /// The reward model's success rule that hindsight stops apply (`success_similarity`,
+    /// `success_bonus`; the other fields are unused here).
+    pub reward: crate::reward::RewardConfig,
 }
 
 /// The off-policy learner of a run.
@@ -173,6 +202,10 @@ impl Default for CqlConfig {
             sac_init_temperature: 0.1,
             fast_critic: true,
             shard_samples: SHARD_SAMPLES,
+            hindsight_stops: false,
+            stop_from_q: true,
+            conservative_gap_floor: None,
+            reward: crate::reward::RewardConfig::default(),
         }
     }
 }
@@ -282,11 +315,55 @@ pub struct OnlineRound {
     pub env_steps: u64,
 }
 
-/// One episode of the current group: frames by step, goal images, its transitions.
+/// One episode of the current group: frames by step, goal images, its transitions (by step).
 struct EpisodeData {
     frames: BTreeMap<i64, RgbImage>,
     transitions: Vec<TransitionRow>,
-    successful: bool,
+    /// Transitions `..=i` make a successful trajectory: all of them when the episode ended in
+    /// a success, a hindsight stop and the steps before it ([`hindsight_stop`]), or none.
+    success_through: Option<usize>,
+}
+
+impl EpisodeData {
+    /// Whether transition `i` is part of a successful trajectory (BC's data).
+    fn in_success(&self, i: usize) -> bool {
+        self.success_through.is_some_and(|k| i <= k)
+    }
+}
+
+/// Adds the hindsight stop of an episode that did not succeed (`CqlConfig::hindsight_stops`):
+/// at the first step whose next frame reached `reward.success_similarity`, a stop taken at
+/// that frame, with the reward the reward model gives it (the step's own penalty and the
+/// success bonus; a stop ends the episode without moving), inserted after the step. Returns
+/// its index, the end of the successful trajectory, or `None` when no frame got there.
+fn hindsight_stop(e: &mut EpisodeData, reward: &crate::reward::RewardConfig) -> Option<usize> {
+    let k =
+        e.transitions.iter().position(|t| !t.stop && t.similarity >= reward.success_similarity)?;
+    let t = &e.transitions[k];
+    let at = t.step + 1;
+    let stop = TransitionRow {
+        transition_id: format!("{}:hindsight-stop", t.transition_id),
+        step: at,
+        obs_id: t.next_obs_id.clone(),
+        action: alldaynav_schemas::Waypoints([0.0; 24]),
+        stop: true,
+        reward: t.reward_step + reward.success_bonus,
+        reward_success: reward.success_bonus,
+        reward_progress: 0.0,
+        reward_collision: 0.0,
+        done: true,
+        success: true,
+        collision: false,
+        ..t.clone()
+    };
+    // A batch encodes every transition's next frame; the stop's is never used (done), and
+    // after the episode's last frame there is none, so the stop frame stands in for it.
+    if !e.frames.contains_key(&(at + 1)) {
+        let frame = e.frames.get(&at)?.clone();
+        e.frames.insert(at + 1, frame);
+    }
+    e.transitions.insert(k + 1, stop);
+    Some(k + 1)
 }
 
 fn step_rng(seed: u64, step: u64) -> ChaCha8Rng {
@@ -620,9 +697,8 @@ impl CqlJob {
             let e = by_ep.entry(t.episode_id.clone()).or_insert_with(|| EpisodeData {
                 frames: BTreeMap::new(),
                 transitions: Vec::new(),
-                successful: false,
+                success_through: None,
             });
-            e.successful |= t.success;
             e.transitions.push(t.clone());
         }
         let obs_filter = format!("episode_id IN ({})", crate::sql_list(ids));
@@ -641,8 +717,10 @@ impl CqlJob {
         }
         let mut out = Vec::new();
         for (_, mut e) in by_ep {
+            let succeeded = e.transitions.iter().any(|t| t.success);
             e.transitions
                 .retain(|t| e.frames.contains_key(&t.step) && e.frames.contains_key(&(t.step + 1)));
+            e.transitions.sort_by_key(|t| t.step);
             // Episodes may share a goal (a gallery image, a memory entry): each gets a copy.
             for t in &e.transitions {
                 let key = goal_key(&t.goal_id);
@@ -650,9 +728,15 @@ impl CqlJob {
                     e.frames.insert(key, img.clone());
                 }
             }
-            if !e.transitions.is_empty() {
-                out.push(e);
+            if e.transitions.is_empty() {
+                continue;
             }
+            e.success_through = match succeeded {
+                true => Some(e.transitions.len() - 1),
+                false if self.config.hindsight_stops => hindsight_stop(&mut e, &self.config.reward),
+                false => None,
+            };
+            out.push(e);
         }
         Ok(out)
     }
@@ -677,10 +761,10 @@ impl CqlJob {
                 "cql: a group of episodes has no usable transitions".into(),
             ));
         }
-        // SERL's batches: a share from the agent's own successful episodes (while it has
+        // SERL's batches: a share from the agent's own successful trajectories (while it has
         // any), the rest uniform.
         let succeeded: Vec<(usize, usize)> =
-            all.iter().copied().filter(|&(e, _)| data[e].successful).collect();
+            all.iter().copied().filter(|&(e, i)| data[e].in_success(i)).collect();
         let n_succeeded = if succeeded.is_empty() {
             0
         } else {
@@ -871,7 +955,7 @@ impl CqlJob {
             picks.iter().map(|&(e, i)| &data[e].transitions[i]).collect();
         let action: Vec<f32> = rows.iter().flat_map(|t| data_action(t)).collect();
         let successful: Vec<f32> =
-            picks.iter().map(|&(e, _)| if data[e].successful { 1.0 } else { 0.0 }).collect();
+            picks.iter().map(|&(e, i)| if data[e].in_success(i) { 1.0 } else { 0.0 }).collect();
         let n_successful = successful.iter().sum::<f32>() as f64;
         Ok(Batch {
             state,
@@ -946,12 +1030,21 @@ impl CqlJob {
         let y = (&batch.reward + ((&not_done * q_next)? * cfg.gamma)?)?;
         let td = (&q_data - &y)?.sqr()?.mean_all()?;
         let lse = self.logsumexp_proposals(critic, &s, &batch.policy_action.detach(), rng)?;
-        let conservative = ((&lse - &q_data)?.mean_all()? * cfg.alpha)?;
+        let gap = match cfg.conservative_gap_floor {
+            None => (&lse - &q_data)?,
+            Some(f) => (&lse - &q_data)?.maximum(f)?,
+        };
+        let conservative = (gap.mean_all()? * cfg.alpha)?;
         let critic_loss = (&td + &conservative)?;
         critic_opt.update(&critic_loss.backward()?, cfg.critic_lr)?;
 
         // Policy: up the critic's hill, held near the successful data.
-        let q_pi = critic.q(&s, &batch.policy_action)?;
+        let pi = &batch.policy_action;
+        let pi = match cfg.stop_from_q {
+            true => pi.clone(),
+            false => Tensor::cat(&[pi.narrow(1, 0, 24)?, pi.narrow(1, 24, 1)?.detach()], 1)?,
+        };
+        let q_pi = critic.q(&s, &pi)?;
         let bc = batch.bc_loss()?;
         let policy_loss = ((q_pi.mean_all()?.neg()?) + (&bc * cfg.bc_weight)?)?;
         policy_opt.update(&policy_loss.backward()?, cfg.policy_lr)?;
@@ -1429,6 +1522,77 @@ mod tests {
         }
     }
 
+    /// An unsuccessful episode of `sims.len()` steps (similarity after each step as given),
+    /// frames 0..=len, one goal.
+    fn episode_with_similarities(sims: &[f32]) -> EpisodeData {
+        let frames = (0..=sims.len() as i64)
+            .map(|s| (s, RgbImage::from_pixel(2, 2, image::Rgb([s as u8; 3]))))
+            .collect();
+        let transitions = sims
+            .iter()
+            .enumerate()
+            .map(|(s, &similarity)| TransitionRow {
+                transition_id: format!("t{s}"),
+                run_id: "r".into(),
+                episode_id: "e".into(),
+                step: s as i64,
+                obs_id: format!("o{s}"),
+                next_obs_id: format!("o{}", s + 1),
+                goal_id: "g".into(),
+                action: alldaynav_schemas::Waypoints([0.5; 24]),
+                stop: false,
+                reward: -0.11,
+                reward_success: 0.0,
+                reward_progress: 0.0,
+                reward_step: -0.01,
+                reward_collision: -0.1,
+                similarity,
+                done: s + 1 == sims.len(),
+                success: false,
+                collision: true,
+                policy_version: 3,
+            })
+            .collect();
+        EpisodeData { frames, transitions, success_through: None }
+    }
+
+    /// The hindsight stop goes right after the first step whose next frame reached the
+    /// success similarity: taken at that frame, rewarded as the reward model rewards such a
+    /// stop, and the end of the successful trajectory; the real steps after it stay, outside
+    /// it. No frame there: no stop. At the episode's last frame, the stop frame stands in for
+    /// the next frame the batch reads.
+    #[test]
+    fn hindsight_stop_follows_the_first_frame_at_the_success_similarity() {
+        let reward = crate::reward::RewardConfig::default();
+        let mut e = episode_with_similarities(&[0.2, 0.5, 0.8, 0.9, 0.3]);
+        assert_eq!(hindsight_stop(&mut e, &reward), Some(3));
+        e.success_through = Some(3);
+        let steps: Vec<(i64, bool)> = e.transitions.iter().map(|t| (t.step, t.stop)).collect();
+        assert_eq!(steps, [(0, false), (1, false), (2, false), (3, true), (3, false), (4, false)]);
+        let stop = &e.transitions[3];
+        assert_eq!((stop.obs_id.as_str(), stop.next_obs_id.as_str()), ("o3", "o3"));
+        assert_eq!(stop.reward, -0.01 + reward.success_bonus);
+        assert_eq!((stop.reward_success, stop.reward_collision), (reward.success_bonus, 0.0));
+        assert!(stop.done && stop.success && !stop.collision);
+        assert_eq!(data_action(stop), {
+            let mut a = [0.0; ACTION_DIM];
+            a[24] = 1.0;
+            a
+        });
+        let bc: Vec<bool> = (0..6).map(|i| e.in_success(i)).collect();
+        assert_eq!(bc, [true, true, true, true, false, false]);
+        assert_eq!(e.frames.len(), 6, "frames inside the episode need no stand-in");
+
+        let mut never = episode_with_similarities(&[0.2, 0.74, 0.6]);
+        assert_eq!(hindsight_stop(&mut never, &reward), None);
+        assert_eq!(never.transitions.len(), 3);
+
+        let mut last = episode_with_similarities(&[0.2, 0.3, 0.76]);
+        assert_eq!(hindsight_stop(&mut last, &reward), Some(3));
+        assert_eq!(last.transitions[3].step, 3);
+        assert_eq!(last.frames[&4], last.frames[&3], "the stop frame stands in for the next");
+    }
+
     /// With a constant critic `Q = c`, the importance-sampled logsumexp is exactly
     /// `log(n e^(c + 25 ln 2) + sum_j e^(c - log p_j)) - log 2n`: at least
     /// `c + 25 ln 2 - ln 2` (the uniform half alone), finite at 25 dimensions, and the same for
@@ -1507,7 +1671,7 @@ mod tests {
                             policy_version: -1,
                         })
                         .collect();
-                    EpisodeData { frames, transitions, successful: e % 2 == 0 }
+                    EpisodeData { frames, transitions, success_through: (e % 2 == 0).then_some(9) }
                 })
                 .collect();
             let job = |shard_samples: usize| {
@@ -1581,7 +1745,18 @@ mod tests {
                 .fold(0.0f32, f32::max)
         };
         let cfg = CqlConfig { batch: 16, proposal_actions: 6, ..Default::default() };
-        for kernel in [MatmulKernel::GemmCrate, MatmulKernel::default()] {
+        // The Q term kept off the stop, and a floor under the conservative gap that some of
+        // the samples' gaps (about 17-20 at the start) fall below, too (on one kernel): the
+        // same on both paths, and not the default's run.
+        let no_stop = CqlConfig { stop_from_q: false, ..cfg.clone() };
+        let floor = CqlConfig { conservative_gap_floor: Some(18.5), ..cfg.clone() };
+        let (mut policies, mut critics) = (Vec::new(), Vec::new());
+        for (cfg, kernel) in [
+            (cfg.clone(), MatmulKernel::GemmCrate),
+            (cfg.clone(), MatmulKernel::default()),
+            (no_stop, MatmulKernel::default()),
+            (floor, MatmulKernel::default()),
+        ] {
             let mut graph = CqlStepProblem::new(cfg.clone(), 24, false).unwrap();
             let mut fast = CqlStepProblem::new(cfg.clone(), 24, true).unwrap().with_kernel(kernel);
             for k in 0..10 {
@@ -1609,7 +1784,13 @@ mod tests {
                 let gap = worst(a, b);
                 assert!(gap <= 1e-5, "{kernel:?}: {what} differ by {gap}");
             }
+            policies.push(f.policy);
+            critics.push(f.critic);
         }
+        let moved = worst(&policies[1], &policies[2]);
+        assert!(moved > 1e-6, "stop_from_q = false changed nothing ({moved})");
+        let moved = worst(&critics[1], &critics[3]);
+        assert!(moved > 1e-6, "the gap floor changed nothing ({moved})");
     }
 
     #[test]

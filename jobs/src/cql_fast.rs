@@ -214,10 +214,14 @@ impl FastCqlCritic {
             let lse = total.ln() + m - ((2 * n) as f64).ln() as f32;
             let e = q_data[i] - y[i];
             td += e * e;
-            lse_gap += lse - q_data[i];
-            d_out[i] = (2.0 * e - alpha) * inv_b;
+            // A gap below the floor is clamped to it: a constant, with no gradient.
+            let gap = lse - q_data[i];
+            let floor = cfg.conservative_gap_floor.map_or(f32::NEG_INFINITY, |f| f as f32);
+            lse_gap += gap.max(floor);
+            let a = if gap < floor { 0.0 } else { alpha };
+            d_out[i] = (2.0 * e - a) * inv_b;
             for k in 0..n {
-                let w = |x: f32| alpha * inv_b * (x - m).exp() / total;
+                let w = |x: f32| a * inv_b * (x - m).exp() / total;
                 d_out[b + i * n + k] = w(all[k]);
                 d_out[b + b * n + i * n + k] = w(all[n + k]);
             }
@@ -233,7 +237,11 @@ impl FastCqlCritic {
         let q_pi_mean = q_pi.iter().sum::<f32>() * inv_b;
         let mut dx = vec![0f32; b * self.sizes[0]];
         self.critic.backward_from(&vec![-inv_b; b], false, Some(&mut dx))?;
-        let da: Vec<f32> = dx.chunks_exact(self.sizes[0]).flat_map(|r| r[d..].to_vec()).collect();
+        let mut da: Vec<f32> =
+            dx.chunks_exact(self.sizes[0]).flat_map(|r| r[d..].to_vec()).collect();
+        if !cfg.stop_from_q {
+            da.iter_mut().skip(ACTION_DIM - 1).step_by(ACTION_DIM).for_each(|g| *g = 0.0);
+        }
         let grads = batch.surrogate_grads(da, cfg.bc_weight)?;
         policy_opt.update(&grads, cfg.policy_lr)?;
         let bc: f32 = batch.bc_loss()?.to_scalar()?;

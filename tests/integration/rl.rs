@@ -113,6 +113,20 @@ async fn rewards_are_stored_and_cql_trains_reproducibly_from_a_snapshot() {
         assert!(a == b, "same seed and snapshot, same {kind}checkpoint");
     }
     assert!(ck.join("c1-loss.png").is_file() && ck.join("c1-loss.csv").is_file());
+    // The fields beyond the paper's CQL come through `--config`, change the run (here
+    // `stop_from_q`: these expert episodes all succeed, so no hindsight stop is added) and
+    // are in the checkpoint's resolved config.
+    let beyond = tmp.path().join("beyond.json");
+    std::fs::write(
+        &beyond,
+        r#"{"hindsight_stops": true, "stop_from_q": false, "conservative_gap_floor": 0.0}"#,
+    )
+    .unwrap();
+    let a = ["train", "cql", "--from", "scored-2", "--steps", "3", "--run-id", "c6"];
+    let b = ["--init-from", shipped, "--threads", "1", "--config", beyond.to_str().unwrap()];
+    ok(&run(&[&["--lake", l][..], &a, &b].concat()));
+    let (a, b) = (ck.join("c1-s000003.safetensors"), ck.join("c6-s000003.safetensors"));
+    assert!(std::fs::read(a).unwrap() != std::fs::read(b).unwrap(), "the fields change the run");
     // Stopped after one step (as if killed) and run again: it resumes from its checkpoint
     // (weights, target critic, both optimisers) to exactly the uninterrupted result.
     let resumable = |extra: &[&str]| {
@@ -151,6 +165,13 @@ async fn rewards_are_stored_and_cql_trains_reproducibly_from_a_snapshot() {
         lk.read(None, &Scan::default().filter("run_id = 'c1'")).await.unwrap();
     let kinds: std::collections::BTreeSet<&str> = rows.iter().map(|r| r.kind.as_str()).collect();
     assert_eq!(kinds, ["critic", "policy"].into_iter().collect());
+    let c6: Vec<CheckpointRow> =
+        lk.read(None, &Scan::default().filter("checkpoint_id = 'c6-s000003'")).await.unwrap();
+    let config = &serde_json::from_str::<serde_json::Value>(&c6[0].metrics_json).unwrap()["config"];
+    assert_eq!(
+        (&config["hindsight_stops"], &config["stop_from_q"], &config["conservative_gap_floor"]),
+        (&serde_json::json!(true), &serde_json::json!(false), &serde_json::json!(0.0))
+    );
     let snap = lk.resolve(&alldaynav_lake::AsOf::parse("scored-2")).await.unwrap();
     let want = format!("transitions@{}", snap.versions["transitions"]);
     assert!(rows.iter().all(|r| r.trained_from.contains(&want)), "{:?}", rows[0].trained_from);
