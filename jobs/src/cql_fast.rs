@@ -202,6 +202,7 @@ impl FastCqlCritic {
         let mut d_out = vec![0f32; q.len()];
         let (mut td, mut lse_gap) = (0f32, 0f32);
         let mut all = vec![0f32; 2 * n];
+        let floor = cfg.conservative_gap_floor.map_or(f32::NEG_INFINITY, |f| f as f32);
         for i in 0..b {
             for k in 0..n {
                 let noise = &p.noise[(i * n + k) * ACTION_DIM..(i * n + k + 1) * ACTION_DIM];
@@ -216,7 +217,6 @@ impl FastCqlCritic {
             td += e * e;
             // A gap below the floor is clamped to it: a constant, with no gradient.
             let gap = lse - q_data[i];
-            let floor = cfg.conservative_gap_floor.map_or(f32::NEG_INFINITY, |f| f as f32);
             lse_gap += gap.max(floor);
             let a = if gap < floor { 0.0 } else { alpha };
             d_out[i] = (2.0 * e - a) * inv_b;

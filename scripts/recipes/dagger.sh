@@ -31,7 +31,9 @@ else
 fi
 ckpt() { printf '%s-s%06d' "$1" "$2"; }
 export CARGO_TARGET_DIR=${CARGO_TARGET_DIR:-$HOME/.cache/alldaynav/target}
-cargo build --profile tuned -p alldaynav
+# `--workspace`, as scripts/run-main.sh builds: `-p` can rebuild the dependencies under other
+# features on a target the tests built.
+cargo build --profile tuned --workspace --bins
 BIN=$CARGO_TARGET_DIR/tuned/alldaynav
 run() { "$BIN" --lake "$LAKE" "$@"; }
 
