@@ -21,8 +21,10 @@
 //!   one more transition with the reward model's reward for it; the steps up to it then
 //!   count as a successful trajectory for BC ([`hindsight_stop`]).
 //! - **Beyond the paper**, off by default: `stop_from_q = false` keeps the Q term off the
-//!   stop, and `conservative_gap_floor` clamps each sample's gap from below (CORL's
-//!   `cql_clip_diff_min`).
+//!   stop, `conservative_gap_floor` clamps each sample's gap from below (CORL's
+//!   `cql_clip_diff_min`), and `critic_state: start` has the critic read the start policy's
+//!   readout, kept fixed, in place of the moving one of the policy being trained;
+//!   `policy_train_only` limits the policy's update to parameters by name prefix.
 //! - **Fast critic** (`fast_critic`, the default on the CPU): the critic's update, the
 //!   policy's action gradient and the target's EMA run on the fast MLP (`crate::cql_fast`),
 //!   the same step as the candle graph (`CqlJob::cql_step_graph`) within 1e-5 in a test.
@@ -149,9 +151,29 @@ pub struct CqlConfig {
     /// at every bootstrap (BENCHMARKS.md, issue 9: the gap fell to -25 and the TD error rose
     /// from 0.006 to 10-17 over 300 steps).
     pub conservative_gap_floor: Option<f64>,
+    /// Whose readout the critic reads as the state ([`CriticState`]; `policy`, the policy
+    /// being trained, unless named).
+    pub critic_state: CriticState,
+    /// Only the policy's parameters whose names start with one of these are updated
+    /// (`["head.", "stop."]`: the action head and the stop MLP, the trunk kept as it
+    /// started); empty: every parameter, the paper's.
+    pub policy_train_only: Vec<String>,
     /// The reward model's success rule that hindsight stops apply (`success_similarity`,
     /// `success_bonus`; the other fields are unused here).
     pub reward: crate::reward::RewardConfig,
+}
+
+/// Whose readout state `s` the critic's `Q(s, a)` reads.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum CriticState {
+    /// The readout of the policy being trained: the state moves under the critic as the
+    /// policy's encoder and backbone step.
+    Policy,
+    /// The readout of the start policy (`init_from`), kept as it was: a fixed state encoder
+    /// for the critic, one more forward pass of the policy per batch without gradient. The
+    /// policy's action still comes from the policy being trained.
+    Start,
 }
 
 /// The off-policy learner of a run.
@@ -205,6 +227,8 @@ impl Default for CqlConfig {
             hindsight_stops: false,
             stop_from_q: true,
             conservative_gap_floor: None,
+            critic_state: CriticState::Policy,
+            policy_train_only: Vec::new(),
             reward: crate::reward::RewardConfig::default(),
         }
     }
@@ -411,6 +435,10 @@ impl CqlJob {
 
         // The policy, from the pretrained weights; the critic and its target from the seed.
         let (policy_vars, policy) = self.load_policy(lake).await?;
+        let start_policy = match cfg.critic_state {
+            CriticState::Policy => None,
+            CriticState::Start => Some(self.load_policy(lake).await?.1),
+        };
         if cfg.history > policy.config().history_window {
             // A policy trained without history (window 0, the shipped one since 2026-12-18)
             // gets none; the batches hold what the policy can attend to.
@@ -442,6 +470,18 @@ impl CqlJob {
         copy_vars(&critic_vars, &target_vars, 1.0)?;
         let mut critic_opt = AdamWState::new(&critic_vars, cfg.optimiser.clone())?;
         let mut policy_opt = AdamWState::new(&policy_vars, cfg.optimiser.clone())?;
+        if !cfg.policy_train_only.is_empty() {
+            let prefixes = &cfg.policy_train_only;
+            policy_opt.retain(|name| prefixes.iter().any(|p| name.starts_with(p.as_str())));
+            if policy_opt.variables() == 0 {
+                return Err(JobError::Config(format!(
+                    "cql: policy_train_only {prefixes:?}: no parameter of the policy starts with \
+                     one of them (the action head's are `head.*`, the stop MLP's `stop.*`)"
+                )));
+            }
+            let variables = policy_opt.variables();
+            info!(prefixes = ?prefixes, variables, "policy: training only these");
+        }
         let mut sac = sac_mode.then(|| SacActor::new(cfg, dev)).transpose()?;
 
         // A run with checkpoints resumes from its last one: weights, target critic and both
@@ -511,7 +551,7 @@ impl CqlJob {
             }
             let data = &group.as_ref().expect("loaded").1;
             let mut rng = step_rng(cfg.seed, step);
-            let batch = self.batch(&policy, data, &mut rng)?;
+            let batch = self.batch(&policy, start_policy.as_ref(), data, &mut rng)?;
 
             let point = match (&mut sac, &critic2, &target2) {
                 (Some(actor), Some(critic2), Some(target2)) => {
@@ -745,6 +785,7 @@ impl CqlJob {
     fn batch(
         &self,
         policy: &VlaPolicy,
+        start_policy: Option<&VlaPolicy>,
         data: &[EpisodeData],
         rng: &mut ChaCha8Rng,
     ) -> Result<Batch, JobError> {
@@ -778,13 +819,6 @@ impl CqlJob {
             .collect();
         // Frames to encode: each sample's goal, current and next frame, and the history of both.
         let mut slots = FrameSlots::default();
-        struct Sample {
-            goal: usize,
-            current: usize,
-            next: usize,
-            history: Vec<(usize, usize)>,
-            next_history: Vec<(usize, usize)>,
-        }
         let mut samples = Vec::with_capacity(picks.len());
         // (slot, age) of the history frames before `step` that the episode has.
         let hist = |e: usize, step: i64, slots: &mut FrameSlots| {
@@ -820,7 +854,6 @@ impl CqlJob {
                 .collect::<candle_core::Result<Vec<_>>>()?
         };
         let frames = Tensor::cat(&imgs, 0)?;
-        let d = pc.d_model;
         let pick = |ix: Vec<u32>, t: &Tensor| -> candle_core::Result<Tensor> {
             let n = ix.len();
             t.index_select(&Tensor::from_vec(ix, n, dev)?, 0)
@@ -865,29 +898,7 @@ impl CqlJob {
         let detached: Vec<Tensor> = encoded.iter().map(|t| t.detach()).collect();
         let table = pick(row_of, &Tensor::cat(&detached, 0)?)?;
         let pooled = policy.pool_history(&table)?;
-        let history =
-            |hs: Vec<&Vec<(usize, usize)>>| -> candle_core::Result<Option<(Tensor, Tensor)>> {
-                let hmax = hs.iter().map(|h| h.len()).max().unwrap_or(0);
-                if hmax == 0 {
-                    return Ok(None);
-                }
-                let b = hs.len();
-                let (mut hidx, mut hbias) =
-                    (Vec::with_capacity(b * hmax * 4), Vec::with_capacity(b * hmax * 4));
-                for h in hs {
-                    for _ in 0..hmax - h.len() {
-                        hidx.extend([0u32; 4]);
-                        hbias.extend([MASKED; 4]);
-                    }
-                    for (f, age) in h {
-                        hidx.extend((0..4).map(|q| (f * 4 + q) as u32));
-                        hbias.extend([policy.decay(*age); 4]);
-                    }
-                }
-                let flat = pooled.reshape((pooled.dim(0)? * 4, d))?;
-                let h = pick(hidx, &flat)?.reshape((b, hmax * 4, d))?;
-                Ok(Some((h, Tensor::from_vec(hbias, (b, hmax * 4), dev)?)))
-            };
+        let history = |hs: Vec<&Vec<(usize, usize)>>| history_tokens(policy, &pooled, &hs);
         let as_action =
             |o: &alldaynav_models::policy::PolicyOutput| -> candle_core::Result<Tensor> {
                 let b = o.stop_logit.dim(0)?;
@@ -948,8 +959,11 @@ impl CqlJob {
             let parts: Vec<Tensor> = outputs.iter().map(|o| part(o).clone()).collect();
             pick(at.clone(), &Tensor::cat(&parts, 0)?)
         };
-        let (state, policy_action) = (whole(|o| &o.state)?, whole(|o| &o.policy_action)?);
-        let (next_state, next_action) = (whole(|o| &o.next_state)?, whole(|o| &o.next_action)?);
+        let (mut state, policy_action) = (whole(|o| &o.state)?, whole(|o| &o.policy_action)?);
+        let (mut next_state, next_action) = (whole(|o| &o.next_state)?, whole(|o| &o.next_action)?);
+        if let Some(start) = start_policy {
+            (state, next_state) = start_policy_states(start, &frames, &samples)?;
+        }
         let b = samples.len();
         let rows: Vec<&TransitionRow> =
             picks.iter().map(|&(e, i)| &data[e].transitions[i]).collect();
@@ -1343,6 +1357,90 @@ fn standard_normal(rng: &mut ChaCha8Rng) -> f32 {
 }
 
 /// Goal images live beside an episode's frames under negative keys (frames are steps >= 0).
+/// A sample of a batch: the frame slots of its goal, current and next frames, and its
+/// history's and its next step's history's (slot, age).
+struct Sample {
+    goal: usize,
+    current: usize,
+    next: usize,
+    history: Vec<(usize, usize)>,
+    next_history: Vec<(usize, usize)>,
+}
+
+/// The pooled history tokens [B, 4 n, d] and their attention bias [B, 4 n] of the samples'
+/// histories `hs` ((slot, age) each, the shorter ones masked at the front), from the pooled
+/// tokens [frames, 4, d] by slot; `None` when no sample has history.
+fn history_tokens(
+    policy: &VlaPolicy,
+    pooled: &Tensor,
+    hs: &[&Vec<(usize, usize)>],
+) -> candle_core::Result<Option<(Tensor, Tensor)>> {
+    let hmax = hs.iter().map(|h| h.len()).max().unwrap_or(0);
+    if hmax == 0 {
+        return Ok(None);
+    }
+    let (b, d, dev) = (hs.len(), policy.config().d_model, pooled.device());
+    let (mut hidx, mut hbias) =
+        (Vec::with_capacity(b * hmax * 4), Vec::with_capacity(b * hmax * 4));
+    for h in hs {
+        for _ in 0..hmax - h.len() {
+            hidx.extend([0u32; 4]);
+            hbias.extend([MASKED; 4]);
+        }
+        for (f, age) in h.iter() {
+            hidx.extend((0..4).map(|q| (f * 4 + q) as u32));
+            hbias.extend([policy.decay(*age); 4]);
+        }
+    }
+    let flat = pooled.reshape((pooled.dim(0)? * 4, d))?;
+    let n = hidx.len();
+    let h = flat.index_select(&Tensor::from_vec(hidx, n, dev)?, 0)?.reshape((b, hmax * 4, d))?;
+    Ok(Some((h, Tensor::from_vec(hbias, (b, hmax * 4), dev)?)))
+}
+
+/// The readout states [B, d] of the samples and of their next steps by `start`, the start
+/// policy kept fixed (`critic_state: start`), without gradient. `frames` are the batch's
+/// images by slot.
+fn start_policy_states(
+    start: &VlaPolicy,
+    frames: &Tensor,
+    samples: &[Sample],
+) -> Result<(Tensor, Tensor), JobError> {
+    let dev = frames.device();
+    let n = frames.dim(0)?;
+    let chunks: Vec<(usize, usize)> =
+        (0..n).step_by(SHARD_SAMPLES).map(|s| (s, SHARD_SAMPLES.min(n - s))).collect();
+    let encoded = on_shards(&chunks, |&(s, len)| {
+        Ok(start.encode_frames(&frames.narrow(0, s, len)?)?.detach())
+    })?;
+    let table = Tensor::cat(&encoded, 0)?;
+    let pooled = start.pool_history(&table)?;
+    let pick = |f: fn(&Sample) -> usize, t: &Tensor| -> candle_core::Result<Tensor> {
+        let ix: Vec<u32> = samples.iter().map(|x| f(x) as u32).collect();
+        let b = ix.len();
+        t.index_select(&Tensor::from_vec(ix, b, dev)?, 0)
+    };
+    let goal = pick(|x| x.goal, &table)?;
+    let state_at = |now: fn(&Sample) -> usize,
+                    hist: fn(&Sample) -> &Vec<(usize, usize)>|
+     -> candle_core::Result<Tensor> {
+        let hs: Vec<&Vec<(usize, usize)>> = samples.iter().map(hist).collect();
+        let h = history_tokens(start, &pooled, &hs)?;
+        let fused = match start.config().early_fusion {
+            true => start.fuse(&pick(|x| x.goal, frames)?, &pick(now, frames)?)?,
+            false => None,
+        };
+        let out = start.forward_batch(
+            &goal,
+            &pick(now, &table)?,
+            h.as_ref().map(|(a, b)| (a, b)),
+            fused.as_ref(),
+        )?;
+        Ok(out.state.detach())
+    };
+    Ok((state_at(|x| x.current, |x| &x.history)?, state_at(|x| x.next, |x| &x.next_history)?))
+}
+
 fn goal_key(goal_id: &str) -> i64 {
     // A stable hash of the id, kept negative.
     let h = goal_id
@@ -1682,8 +1780,9 @@ mod tests {
                     ..Default::default()
                 })
             };
-            let build =
-                |k: usize| job(k).batch(&policy, &data, &mut ChaCha8Rng::seed_from_u64(3)).unwrap();
+            let build = |k: usize| {
+                job(k).batch(&policy, None, &data, &mut ChaCha8Rng::seed_from_u64(3)).unwrap()
+            };
             let (whole, sharded) = (build(0), build(4));
             assert!(whole.shards.is_empty() && sharded.shards.len() > 2, "fusion {early_fusion}");
             let max_abs =
@@ -1700,6 +1799,34 @@ mod tests {
                 (&whole.action, &sharded.action, "data action"),
             ] {
                 close(a, b, what);
+            }
+            // `critic_state: start`: the start policy's readout in place of the policy's. With
+            // the policy's own weights it is the same state; with other weights another state
+            // beside the same actions.
+            let with_start = |start: &VlaPolicy| {
+                job(4)
+                    .batch(&policy, Some(start), &data, &mut ChaCha8Rng::seed_from_u64(3))
+                    .unwrap()
+            };
+            let same = with_start(&policy);
+            close(&whole.state, &same.state, "start policy's state");
+            close(&whole.next_state, &same.next_state, "start policy's next state");
+            let other_vars = VarMap::new();
+            let other_policy =
+                VlaPolicy::new(&pc, VarBuilder::from_varmap(&other_vars, DType::F32, &dev))
+                    .unwrap();
+            let other = with_start(&other_policy);
+            close(&whole.policy_action, &other.policy_action, "policy action beside another start");
+            close(&whole.next_action, &other.next_action, "next action beside another start");
+            for (a, b, what) in [
+                (&whole.state, &other.state, "state"),
+                (&whole.next_state, &other.next_state, "next"),
+            ] {
+                let gap = max_abs(&(a - b).unwrap());
+                assert!(
+                    gap > 1e-3,
+                    "{what} of another start policy (fusion {early_fusion}): {gap}"
+                );
             }
             // The Q term alone, then the BC alone (each at its own scale).
             let da: Vec<f32> = (0..24 * ACTION_DIM).map(|_| rng.random_range(-1.0..1.0)).collect();

@@ -119,7 +119,8 @@ async fn rewards_are_stored_and_cql_trains_reproducibly_from_a_snapshot() {
     let beyond = tmp.path().join("beyond.json");
     std::fs::write(
         &beyond,
-        r#"{"hindsight_stops": true, "stop_from_q": false, "conservative_gap_floor": 0.0}"#,
+        r#"{"hindsight_stops": true, "stop_from_q": false, "conservative_gap_floor": 0.0,
+            "critic_state": "start"}"#,
     )
     .unwrap();
     let a = ["train", "cql", "--from", "scored-2", "--steps", "3", "--run-id", "c6"];
@@ -127,6 +128,34 @@ async fn rewards_are_stored_and_cql_trains_reproducibly_from_a_snapshot() {
     ok(&run(&[&["--lake", l][..], &a, &b].concat()));
     let (a, b) = (ck.join("c1-s000003.safetensors"), ck.join("c6-s000003.safetensors"));
     assert!(std::fs::read(a).unwrap() != std::fs::read(b).unwrap(), "the fields change the run");
+    // `policy_train_only` updates the policy's parameters with those prefixes alone: the
+    // trunk stays the shipped one, where the paper's CQL (c1) moves it.
+    let only = tmp.path().join("only.json");
+    std::fs::write(&only, r#"{"policy_train_only": ["head."]}"#).unwrap();
+    let a = ["train", "cql", "--from", "scored-2", "--steps", "3", "--run-id", "c7"];
+    let b = ["--init-from", shipped, "--threads", "1", "--config", only.to_str().unwrap()];
+    ok(&run(&[&["--lake", l][..], &a, &b].concat()));
+    let load = |p: &std::path::Path| {
+        let t = candle_core::safetensors::load(p, &candle_core::Device::Cpu).unwrap();
+        let flat = |v: &candle_core::Tensor| v.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        t.iter().map(|(k, v)| (k.clone(), flat(v))).collect::<std::collections::BTreeMap<_, _>>()
+    };
+    let start = load(std::path::Path::new(shipped));
+    let (c7, c1) =
+        (load(&ck.join("c7-s000003.safetensors")), load(&ck.join("c1-s000003.safetensors")));
+    for (name, w) in &start {
+        assert_eq!(&c7[name] == w, !name.starts_with("head."), "c7's {name}");
+    }
+    let moved = start.iter().filter(|(n, w)| !n.starts_with("head.") && &c1[*n] != *w).count();
+    assert!(moved > 10, "the paper's CQL moves the trunk ({moved} tensors)");
+    // A prefix that names no parameter is refused, naming the field.
+    let none = tmp.path().join("none.json");
+    std::fs::write(&none, r#"{"policy_train_only": ["heads."]}"#).unwrap();
+    let a = ["train", "cql", "--from", "scored-2", "--steps", "3", "--run-id", "c8"];
+    let b = ["--init-from", shipped, "--threads", "1", "--config", none.to_str().unwrap()];
+    let e = run(&[&["--lake", l][..], &a, &b].concat());
+    let said = String::from_utf8_lossy(&e.stderr);
+    assert!(!e.status.success() && said.contains("policy_train_only [\"heads.\"]"), "{said}");
     // Stopped after one step (as if killed) and run again: it resumes from its checkpoint
     // (weights, target critic, both optimisers) to exactly the uninterrupted result.
     let resumable = |extra: &[&str]| {
@@ -172,6 +201,7 @@ async fn rewards_are_stored_and_cql_trains_reproducibly_from_a_snapshot() {
         (&config["hindsight_stops"], &config["stop_from_q"], &config["conservative_gap_floor"]),
         (&serde_json::json!(true), &serde_json::json!(false), &serde_json::json!(0.0))
     );
+    assert_eq!(config["critic_state"], serde_json::json!("start"));
     let snap = lk.resolve(&alldaynav_lake::AsOf::parse("scored-2")).await.unwrap();
     let want = format!("transitions@{}", snap.versions["transitions"]);
     assert!(rows.iter().all(|r| r.trained_from.contains(&want)), "{:?}", rows[0].trained_from);
