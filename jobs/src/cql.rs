@@ -1356,7 +1356,6 @@ fn standard_normal(rng: &mut ChaCha8Rng) -> f32 {
     ((-2.0 * u1.ln()).sqrt() * (std::f64::consts::TAU * u2).cos()) as f32
 }
 
-/// Goal images live beside an episode's frames under negative keys (frames are steps >= 0).
 /// A sample of a batch: the frame slots of its goal, current and next frames, and its
 /// history's and its next step's history's (slot, age).
 struct Sample {
@@ -1441,6 +1440,7 @@ fn start_policy_states(
     Ok((state_at(|x| x.current, |x| &x.history)?, state_at(|x| x.next, |x| &x.next_history)?))
 }
 
+/// Goal images live beside an episode's frames under negative keys (frames are steps >= 0).
 fn goal_key(goal_id: &str) -> i64 {
     // A stable hash of the id, kept negative.
     let h = goal_id
@@ -1724,7 +1724,8 @@ mod tests {
 
     /// A batch built in shards is the whole batch's: the same states and actions, and the
     /// same gradients of the policy's surrogate, up to float rounding (with and without the
-    /// policy's early fusion).
+    /// policy's early fusion). With `critic_state: start`, the start policy's states are the
+    /// policy's when it has the policy's weights, and others beside the same actions when not.
     #[test]
     fn sharded_batch_is_the_whole_batch() {
         let dev = Device::Cpu;
