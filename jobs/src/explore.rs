@@ -38,7 +38,7 @@ use arrow_array::cast::AsArray;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
-use tracing::info;
+use tracing::{info, warn};
 
 use crate::JobError;
 use crate::gallery::{default_gallery_dir, ensure_gallery, read_gallery};
@@ -182,6 +182,7 @@ impl ExploreJob<'_> {
         let file = alldaynav_sim::scenes::load(&cfg.scene)?;
         let mut sim = Simulator::new(file, cfg.sim)?;
         let writer = format!("{}/explorer", cfg.run_id);
+        refuse_memory_of_another_scene(lake, &sim.scene().name).await?;
         let at = self.resume_point(lake).await?;
         let ResumePoint { first_episode, clock, transitions: mut transitions_total } = match at {
             Some(r) => {
@@ -327,6 +328,19 @@ impl ExploreJob<'_> {
                     )
                 }
             };
+            // The simulator scores the walk against a goal it can reach (only a goal outside
+            // the main component moves, so runs that never met one are unchanged).
+            let reachable = sim.nearest_reachable(goal_pose);
+            if reachable != goal_pose {
+                warn!(
+                    episode = ep,
+                    goal = %row_goal.1,
+                    from = ?goal_pose,
+                    to = ?reachable,
+                    "explore: the goal's pose is not reachable; scored at the nearest reachable cell"
+                );
+            }
+            let goal_pose = reachable;
             let mut obs = sim.reset(&EpisodeSpec {
                 start,
                 goal: Some(goal_pose),
@@ -694,4 +708,29 @@ pub async fn follow_checkpoint(
     info!(checkpoint = %row.checkpoint_id, version = row.version, "explore: acting with a new checkpoint");
     *current = Some((p, row.version));
     Ok(())
+}
+
+/// The memory is one place's: a lake whose memory holds keyframes that runs in another
+/// simulated scene inserted is refused, since their captions would ground instructions to
+/// poses of that scene (memory from logs without a scene does not count).
+async fn refuse_memory_of_another_scene(lake: &Lake, scene: &str) -> Result<(), JobError> {
+    let runs: Vec<RunRow> = lake.read(None, &Scan::default()).await?;
+    let others: Vec<&RunRow> =
+        runs.iter().filter(|r| r.scene.as_deref().is_some_and(|s| s != scene)).collect();
+    if others.is_empty() {
+        return Ok(());
+    }
+    let ids: Vec<String> = others.iter().map(|r| r.run_id.clone()).collect();
+    let filter = format!("kind = 'insert' AND run_id IN ({})", crate::sql_list(&ids));
+    let mut inserted: Vec<alldaynav_schemas::MemoryEventRow> =
+        lake.read(None, &Scan::default().filter(filter)).await?;
+    inserted.sort_by(|a, b| a.run_id.cmp(&b.run_id));
+    let Some(first) = inserted.first() else { return Ok(()) };
+    let theirs = others.iter().find(|r| r.run_id == first.run_id).and_then(|r| r.scene.clone());
+    Err(JobError::Config(format!(
+        "explore: the lake's memory holds keyframes of scene {} (run `{}`), and memory is one \
+         place's; explore {scene} in another lake (--lake)",
+        theirs.unwrap_or_default(),
+        first.run_id
+    )))
 }

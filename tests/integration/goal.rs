@@ -317,6 +317,20 @@ fn explore_records_instructions_and_goals_deterministically() {
     }
     let rounds: std::collections::BTreeSet<i64> = ins.iter().map(|i| i.round).collect();
     assert!(rounds.len() >= 2, "rounds {rounds:?}");
+    // The memory is one place's: exploring another scene in the same lake is refused, naming
+    // the scene and run the memory came from, and leaves the lake as it was.
+    let lake = tmp.path().join("a");
+    let lake = lake.to_str().unwrap();
+    let o = alldaynav(&["--lake", lake, "explore", "--scene", "S2", "--episodes", "2"]);
+    assert!(!o.status.success());
+    assert!(text(&o).contains("memory holds keyframes of scene S1"), "{}", text(&o));
+    assert!(text(&o).contains("explore S2 in another lake"), "{}", text(&o));
+    let rt = tokio::runtime::Runtime::new().unwrap();
+    let (n_eps, n_mem) = rt.block_on(async {
+        let l = Lake::open(lake, LakeOptions::default()).await.unwrap();
+        (l.count_rows("episodes", None).await.unwrap(), l.count_rows("memory", None).await.unwrap())
+    });
+    assert_eq!((n_eps as usize, n_mem as usize), (eps.len(), mem.len()));
 }
 
 /// The explicit-map baseline: the explorer grounds instructions in an object map of its own

@@ -118,6 +118,31 @@ impl Simulator {
         &self.main
     }
 
+    /// `pose` when its cell is in the plan's main connected component, else the centre of the
+    /// nearest cell that is (ties to the lowest cell index), with `pose`'s yaw. A goal the
+    /// agent can walk to: the pose of a memory keyframe or a gallery match can lie in a
+    /// blocked cell beside a wall, or in a pocket the main component does not reach, and
+    /// `reset` refuses such a goal.
+    pub fn nearest_reachable(&self, pose: [f32; 3]) -> [f32; 3] {
+        if self.grid.cell_of(pose[0], pose[1]).is_some_and(|c| self.main[c]) {
+            return pose;
+        }
+        let d2 = |c: usize| {
+            let p = self.grid.centre_of(c);
+            (p[0] - pose[0]).powi(2) + (p[1] - pose[1]).powi(2)
+        };
+        let nearest = (0..self.main.len())
+            .filter(|&c| self.main[c])
+            .min_by(|&a, &b| d2(a).total_cmp(&d2(b)).then(a.cmp(&b)));
+        match nearest {
+            Some(c) => {
+                let p = self.grid.centre_of(c);
+                [p[0], p[1], pose[2]]
+            }
+            None => pose,
+        }
+    }
+
     /// Renders from any pose (goal images are renders at viewpoints).
     pub fn render_at(&self, pose: [f32; 3], meta: bool) -> (Frame, Option<RenderMeta>) {
         render(&self.scene, &self.grid, &self.cfg.camera, pose, meta)

@@ -467,3 +467,28 @@ fn expert_reaches_goals(cfg: ExpertConfig, min_spl: f32) {
         }
     }
 }
+
+/// A goal pose in a blocked cell moves to the nearest cell of the main component, keeping its
+/// yaw, and `reset` then accepts it from a start; a reachable pose stays as it is.
+#[test]
+fn a_goal_outside_the_main_component_moves_to_the_nearest_reachable_cell() {
+    let sim = sim("S2");
+    let main = sim.reachable().to_vec();
+    let blocked = (0..main.len()).find(|&c| !main[c]).expect("S2 has cells outside the plan");
+    let p = sim.grid().centre_of(blocked);
+    let moved = sim.nearest_reachable([p[0], p[1], 0.7]);
+    let cell = sim.grid().cell_of(moved[0], moved[1]).unwrap();
+    assert!(main[cell] && moved[2] == 0.7, "{moved:?}");
+    let d = |q: [f32; 2]| (q[0] - p[0]).hypot(q[1] - p[1]);
+    let nearest = (0..main.len())
+        .filter(|&c| main[c])
+        .map(|c| d(sim.grid().centre_of(c)))
+        .fold(f32::INFINITY, f32::min);
+    assert_eq!(d([moved[0], moved[1]]), nearest);
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(5);
+    let start = sim.random_pose(&mut rng);
+    assert_eq!(sim.nearest_reachable(start), start);
+    let mut sim = sim;
+    let spec = |goal| EpisodeSpec { start, goal: Some(goal), episode_index: 0, max_steps: 10 };
+    sim.reset(&spec(moved)).unwrap();
+}
