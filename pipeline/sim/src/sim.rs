@@ -119,10 +119,9 @@ impl Simulator {
     }
 
     /// `pose` when its cell is in the plan's main connected component, else the centre of the
-    /// nearest cell that is (ties to the lowest cell index), with `pose`'s yaw. A goal the
-    /// agent can walk to: the pose of a memory keyframe or a gallery match can lie in a
-    /// blocked cell beside a wall, or in a pocket the main component does not reach, and
-    /// `reset` refuses such a goal.
+    /// nearest cell that is (ties to the lowest cell index), with `pose`'s yaw: a goal the
+    /// agent can walk to. A memory keyframe's pose can lie outside it once a dynamic scene's
+    /// change has closed the spot, and `reset` refuses such a goal.
     pub fn nearest_reachable(&self, pose: [f32; 3]) -> [f32; 3] {
         if self.grid.cell_of(pose[0], pose[1]).is_some_and(|c| self.main[c]) {
             return pose;
