@@ -434,10 +434,14 @@ impl CqlJob {
         std::fs::create_dir_all(&self.files).map_err(|e| io_error(&self.files, e))?;
 
         // The policy, from the pretrained weights; the critic and its target from the seed.
-        let (policy_vars, policy) = self.load_policy(lake).await?;
+        let (pc, weights) = self.start_weights(lake).await?;
+        let (policy_vars, policy) = self.load_policy(&pc, &weights)?;
         let start_policy = match cfg.critic_state {
             CriticState::Policy => None,
-            CriticState::Start => Some(self.load_policy(lake).await?.1),
+            // Plain tensors, not variables: its forward builds no graph.
+            CriticState::Start => {
+                Some(alldaynav_models::policy::load_policy_weights(&pc, &weights, dev)?)
+            }
         };
         if cfg.history > policy.config().history_window {
             // A policy trained without history (window 0, the shipped one since 2026-12-18)
@@ -683,10 +687,10 @@ impl CqlJob {
         Ok(trs)
     }
 
-    /// The start policy, trainable: weights and its config from the shipped folder, a
+    /// Where the start policy comes from: weights and its config from the shipped folder, a
     /// checkpoint row of the lake (config from its `metrics_json`), or a safetensors file
     /// (config from a `config.json` beside it, else the tiny default).
-    async fn load_policy(&self, lake: &Lake) -> Result<(VarMap, VlaPolicy), JobError> {
+    async fn start_weights(&self, lake: &Lake) -> Result<(PolicyConfig, PathBuf), JobError> {
         let from_file = |w: PathBuf| -> Result<(PolicyConfig, PathBuf), JobError> {
             let pc = match std::fs::read_to_string(w.with_file_name("config.json")) {
                 Ok(s) => serde_json::from_str(&s)?,
@@ -707,9 +711,18 @@ impl CqlJob {
                 weights.display()
             )));
         }
+        Ok((pc, weights))
+    }
+
+    /// The start policy as variables to train.
+    fn load_policy(
+        &self,
+        pc: &PolicyConfig,
+        weights: &std::path::Path,
+    ) -> Result<(VarMap, VlaPolicy), JobError> {
         let vars = VarMap::new();
-        let policy = VlaPolicy::new(&pc, VarBuilder::from_varmap(&vars, DType::F32, &self.device))?;
-        vars.clone().load(&weights)?;
+        let policy = VlaPolicy::new(pc, VarBuilder::from_varmap(&vars, DType::F32, &self.device))?;
+        vars.clone().load(weights)?;
         Ok((vars, policy))
     }
 
