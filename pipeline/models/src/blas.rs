@@ -128,7 +128,13 @@ compile_error!("features `blis` and `openblas` both export cblas_sgemm: enable o
 ///   configurations) reads one element of a second row of A that a one-row problem does not
 ///   have, in the loop over the last k % 8 columns (flame/blis#821, fixed upstream by #824,
 ///   after 0.9). Where A ends at a page boundary that is a SIGSEGV: the models' unit tests
-///   died of it twice on a Zen 1 machine. A test below puts A against a guard page.
+///   died of it twice on a Zen 1 machine. A test below puts A against a guard page;
+/// - the sup path is also off for a product whose A is column-stored (A^T of a row-major
+///   matrix, as in a weight gradient `delta^T x`) and whose three sizes are all 128 or more.
+///   There the sup kernels took 1.3-1.8x the time of BLIS's packed path on the Zen 3 EPYC
+///   (256x256x256: 0.66-0.83 ms against 0.51-0.54 ms), and the critic's train step went from
+///   4.2-4.4 ms to 3.5-3.7 ms; below 128, or with A row-stored, the two were level or sup was
+///   faster (BENCHMARKS.md, "The small-matrix path off for column-stored A").
 #[cfg(feature = "blis")]
 #[allow(unsafe_code)]
 pub(crate) mod blis {
@@ -255,6 +261,17 @@ pub(crate) mod blis {
         });
     }
 
+    /// Whether a product may take BLIS 0.9's small-matrix path (the module's doc says why not).
+    pub(super) fn small_matrix_path(
+        m: usize,
+        n: usize,
+        k: usize,
+        (a_row_stride, _): (usize, usize),
+    ) -> bool {
+        let a_column_stored = a_row_stride == 1 && k > 1;
+        k.is_multiple_of(8) && !(a_column_stored && m.min(n).min(k) >= 128)
+    }
+
     #[allow(clippy::too_many_arguments)]
     pub(super) fn sgemm(
         m: usize,
@@ -277,8 +294,8 @@ pub(crate) mod blis {
         unsafe {
             // Without our runtime object, BLIS's global one (a null runtime), with the
             // process-wide thread count set first.
-            let mut runtime =
-                runtime_object_fits().then(|| Runtime::new(threads, k.is_multiple_of(8)));
+            let mut runtime = runtime_object_fits()
+                .then(|| Runtime::new(threads, small_matrix_path(m, n, k, a_strides)));
             let runtime_ptr = match runtime.as_mut() {
                 Some(r) => r as *mut Runtime,
                 None => {
@@ -349,6 +366,17 @@ mod openblas {
         } else {
             (TRANS, cs.max(rows) as c_int)
         }
+    }
+
+    /// Whether a product may take BLIS 0.9's small-matrix path (the module's doc says why not).
+    pub(super) fn small_matrix_path(
+        m: usize,
+        n: usize,
+        k: usize,
+        (a_row_stride, _): (usize, usize),
+    ) -> bool {
+        let a_column_stored = a_row_stride == 1 && k > 1;
+        k.is_multiple_of(8) && !(a_column_stored && m.min(n).min(k) >= 128)
     }
 
     #[allow(clippy::too_many_arguments)]
@@ -466,10 +494,17 @@ pub fn with_product_threads<R>(n: usize, f: impl FnOnce() -> R) -> R {
 mod tests {
     use super::*;
 
-    /// Every stride pattern the step uses, and an accumulating product, against a plain loop.
+    /// Every stride pattern the step uses, and an accumulating product, against a plain loop;
+    /// small, and large enough (all sizes 128 or more) that BLIS takes its packed path where A
+    /// is column-stored.
     #[test]
     fn every_kernel_multiplies_strided_views() {
-        let (m, n, k) = (37, 29, 41);
+        for (m, n, k) in [(37, 29, 41), (130, 136, 144)] {
+            multiplies_strided_views(m, n, k);
+        }
+    }
+
+    fn multiplies_strided_views(m: usize, n: usize, k: usize) {
         let a: Vec<f32> = (0..m * k).map(|i| ((i * 7919) % 101) as f32 / 50.0 - 1.0).collect();
         let b: Vec<f32> = (0..k * n).map(|i| ((i * 104729) % 97) as f32 / 48.0 - 1.0).collect();
         let kernels = [
@@ -479,6 +514,12 @@ mod tests {
             MatmulKernel::OpenBlas,
             MatmulKernel::GemmCrate,
         ];
+        #[cfg(feature = "blis")]
+        if m >= 128 {
+            // The case of interest: column-stored A on the packed path.
+            assert!(!blis::small_matrix_path(m, n, k, (1, m)));
+            assert!(blis::small_matrix_path(m, n, k, (k, 1)));
+        }
         for kernel in kernels {
             for (a_s, b_s) in
                 [((k, 1), (n, 1)), ((1, m), (n, 1)), ((k, 1), (1, k)), ((1, m), (1, k))]
@@ -494,7 +535,7 @@ mod tests {
                                 + if accumulate { 0.5 } else { 0.0 };
                             let got = d[i * n + j];
                             assert!(
-                                (got - want).abs() < 1e-4,
+                                (got - want).abs() < 1e-4 * (1.0 + want.abs()),
                                 "{kernel:?} {a_s:?} {b_s:?} acc {accumulate} [{i},{j}]: {got} vs {want}"
                             );
                         }
