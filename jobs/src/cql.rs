@@ -136,8 +136,9 @@ pub struct CqlConfig {
     /// step reached the reward model's success similarity, would have succeeded by stopping
     /// at that frame (a stop ends the episode without moving, so its reward is known: the
     /// step penalty and the success bonus). Each group adds that stop as a transition after
-    /// the step, and the episode's transitions up to it count as a successful trajectory for
-    /// BC and for `success_share`. See [`hindsight_stop`].
+    /// the step, and the episode's transitions up to it, back to where the episode took up
+    /// that goal, count as a successful trajectory for BC and for `success_share`. See
+    /// [`hindsight_stop`] and [`success_span`].
     pub hindsight_stops: bool,
     /// Whether the policy's Q term reaches its stop (the action's 25th value). `false`: the
     /// Q term moves the waypoints only and the stop learns from BC alone (CQL; SAC always
@@ -343,16 +344,27 @@ pub struct OnlineRound {
 struct EpisodeData {
     frames: BTreeMap<i64, RgbImage>,
     transitions: Vec<TransitionRow>,
-    /// Transitions `..=i` make a successful trajectory: all of them when the episode ended in
-    /// a success, a hindsight stop and the steps before it ([`hindsight_stop`]), or none.
-    success_through: Option<usize>,
+    /// Transitions `first..=last` make a successful trajectory: the final stretch towards
+    /// one goal of an episode that ended in a success, or of one that reached a hindsight stop
+    /// ([`hindsight_stop`]), up to that stop; or none. See [`success_span`].
+    success_span: Option<(usize, usize)>,
 }
 
 impl EpisodeData {
     /// Whether transition `i` is part of a successful trajectory (BC's data).
     fn in_success(&self, i: usize) -> bool {
-        self.success_through.is_some_and(|k| i <= k)
+        self.success_span.is_some_and(|(first, last)| (first..=last).contains(&i))
     }
+}
+
+/// The successful trajectory that ends at transition `last` (a success or a hindsight stop):
+/// the steps back to where the episode took up `last`'s goal. An episode that switches goals
+/// (the pretraining data's random walks do) succeeded for its last goal only, and the steps
+/// towards an earlier goal are no demonstration of reaching this one.
+fn success_span(transitions: &[TransitionRow], last: usize) -> (usize, usize) {
+    let goal = &transitions[last].goal_id;
+    let first = transitions[..last].iter().rposition(|t| &t.goal_id != goal).map_or(0, |i| i + 1);
+    (first, last)
 }
 
 /// Adds the hindsight stop of an episode that did not succeed (`CqlConfig::hindsight_stops`):
@@ -750,7 +762,7 @@ impl CqlJob {
             let e = by_ep.entry(t.episode_id.clone()).or_insert_with(|| EpisodeData {
                 frames: BTreeMap::new(),
                 transitions: Vec::new(),
-                success_through: None,
+                success_span: None,
             });
             e.transitions.push(t.clone());
         }
@@ -784,11 +796,12 @@ impl CqlJob {
             if e.transitions.is_empty() {
                 continue;
             }
-            e.success_through = match succeeded {
+            let last = match succeeded {
                 true => Some(e.transitions.len() - 1),
                 false if self.config.hindsight_stops => hindsight_stop(&mut e, &self.config.reward),
                 false => None,
             };
+            e.success_span = last.map(|last| success_span(&e.transitions, last));
             out.push(e);
         }
         Ok(out)
@@ -1664,7 +1677,7 @@ mod tests {
                 policy_version: 3,
             })
             .collect();
-        EpisodeData { frames, transitions, success_through: None }
+        EpisodeData { frames, transitions, success_span: None }
     }
 
     /// The hindsight stop goes right after the first step whose next frame reached the
@@ -1677,7 +1690,8 @@ mod tests {
         let reward = crate::reward::RewardConfig::default();
         let mut e = episode_with_similarities(&[0.2, 0.5, 0.8, 0.9, 0.3]);
         assert_eq!(hindsight_stop(&mut e, &reward), Some(3));
-        e.success_through = Some(3);
+        e.success_span = Some(success_span(&e.transitions, 3));
+        assert_eq!(e.success_span, Some((0, 3)), "one goal: the whole prefix");
         let steps: Vec<(i64, bool)> = e.transitions.iter().map(|t| (t.step, t.stop)).collect();
         assert_eq!(steps, [(0, false), (1, false), (2, false), (3, true), (3, false), (4, false)]);
         let stop = &e.transitions[3];
@@ -1702,6 +1716,29 @@ mod tests {
         assert_eq!(hindsight_stop(&mut last, &reward), Some(3));
         assert_eq!(last.transitions[3].step, 3);
         assert_eq!(last.frames[&4], last.frames[&3], "the stop frame stands in for the next");
+    }
+
+    /// An episode that switched goals succeeded for its last goal only: the successful
+    /// trajectory (BC's data) starts where the episode took that goal up, for a hindsight stop
+    /// and for a real success alike.
+    #[test]
+    fn a_successful_trajectory_starts_at_its_goal() {
+        let reward = crate::reward::RewardConfig::default();
+        let mut e = episode_with_similarities(&[0.2, 0.5, 0.3, 0.4, 0.8, 0.1]);
+        for t in &mut e.transitions[3..] {
+            t.goal_id = "g2".into();
+        }
+        let stop = hindsight_stop(&mut e, &reward).unwrap();
+        assert_eq!((stop, e.transitions[stop].goal_id.as_str()), (5, "g2"));
+        e.success_span = Some(success_span(&e.transitions, stop));
+        let bc: Vec<bool> = (0..e.transitions.len()).map(|i| e.in_success(i)).collect();
+        assert_eq!(bc, [false, false, false, true, true, true, false]);
+
+        // A real success at the end, after a switch at step 2; and one goal throughout.
+        let mut ts = episode_with_similarities(&[0.1; 5]).transitions;
+        ts[2..].iter_mut().for_each(|t| t.goal_id = "g2".into());
+        assert_eq!(success_span(&ts, 4), (2, 4));
+        assert_eq!(success_span(&ts[..2], 1), (0, 1));
     }
 
     /// With a constant critic `Q = c`, the importance-sampled logsumexp is exactly
@@ -1783,7 +1820,11 @@ mod tests {
                             policy_version: -1,
                         })
                         .collect();
-                    EpisodeData { frames, transitions, success_through: (e % 2 == 0).then_some(9) }
+                    EpisodeData {
+                        frames,
+                        transitions,
+                        success_span: (e % 2 == 0).then_some((0, 9)),
+                    }
                 })
                 .collect();
             let job = |shard_samples: usize| {
