@@ -368,17 +368,6 @@ mod openblas {
         }
     }
 
-    /// Whether a product may take BLIS 0.9's small-matrix path (the module's doc says why not).
-    pub(super) fn small_matrix_path(
-        m: usize,
-        n: usize,
-        k: usize,
-        (a_row_stride, _): (usize, usize),
-    ) -> bool {
-        let a_column_stored = a_row_stride == 1 && k > 1;
-        k.is_multiple_of(8) && !(a_column_stored && m.min(n).min(k) >= 128)
-    }
-
     #[allow(clippy::too_many_arguments)]
     pub(super) fn sgemm(
         m: usize,
