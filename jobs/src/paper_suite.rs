@@ -398,16 +398,21 @@ pub fn write_suite_report(
     for (scene, &change) in &setup.scene_changes {
         md.push_str(&format!(
             "## {scene}: before the change, right after it, recovered\n\n\
-             The scene changes from episode {change} on. SR by ground truth (and SR by the \
-             reward model) of the last evaluation scored before the change, the first scored \
-             after it and the run's last; in brackets the episode whose scene was scored.\n\n\
+             The scene changes from episode {change} on. SR by ground truth (SR by the reward \
+             model in brackets) and retrieval accuracy (scored against the scene as it is then: \
+             the memory must replace what moved) of the last evaluation scored before the \
+             change, the first scored after it and the run's last; `ep` is the episode whose \
+             scene was scored.\n\n\
              | method | before | right after | recovered |\n|---|---|---|---|\n"
         ));
         let cell = |e: Option<&EvalPoint>| {
             e.map_or("not reached".into(), |e| {
                 format!(
-                    "{:.2} ({:.2}) [ep {}]",
-                    e.score.sr_gt, e.score.sr_reward, e.score.scene_episode
+                    "SR {:.2} ({:.2}), retrieval {:.2} [ep {}]",
+                    e.score.sr_gt,
+                    e.score.sr_reward,
+                    e.score.retrieval_accuracy,
+                    e.score.scene_episode
                 )
             })
         };
@@ -581,7 +586,7 @@ mod tests {
         // S2 "changes" at episode 3 here: scored at episodes 0 and 5 (the test's minutes).
         assert!(
             md.contains(
-                "| alldaynav | 0.20 (0.10) [ep 0] | 0.20 (0.10) [ep 5] | 0.20 (0.10) [ep 5] |"
+                "| alldaynav | SR 0.20 (0.10), retrieval 0.50 [ep 0] | SR 0.20 (0.10), retrieval 0.50 [ep 5] | SR 0.20 (0.10), retrieval 0.50 [ep 5] |"
             ),
             "{md}"
         );
