@@ -23,7 +23,7 @@
 //! Per episode the frames, transitions and memory decisions are committed first and the
 //! `episodes` row last, so a complete episode is one with a row.
 
-use std::path::Path;
+use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
 
 use alldaynav_lake::{BufferedWriter, CommitPolicy, Lake, Scan, WriteContext};
@@ -144,6 +144,49 @@ pub struct Following<'a> {
     /// paper's asynchronous mode: act with whatever checkpoint is newest.
     pub lockstep_update_every: Option<u64>,
     pub poll: Duration,
+    /// The loop's evaluation points by episode count (`LifelongConfig::eval_at_episodes`):
+    /// once that many episodes are complete, the explorer waits for the run to be scored
+    /// there, so the point scores the memory and scene of that episode, not of whichever the
+    /// explorer reached while the evaluation ran.
+    pub holds: Option<EvaluationHolds<'a>>,
+}
+
+/// Where the lifelong explorer waits for its supervisor's evaluations.
+#[derive(Debug, Clone, Copy)]
+pub struct EvaluationHolds<'a> {
+    /// Episode counts, any order.
+    pub points: &'a [u64],
+    /// The run's report folder, where the supervisor writes [`evaluated_file`]s.
+    pub dir: &'a Path,
+}
+
+/// The file that says the run was scored with `point` episodes complete (the supervisor
+/// writes it after the evaluation, the explorer waits for it).
+pub fn evaluated_file(dir: &Path, point: u64) -> PathBuf {
+    dir.join(format!("evaluated-ep{point:04}"))
+}
+
+/// Waits while a point of `holds` is reached (as many episodes complete in the lake) and its
+/// [`evaluated_file`] is not there yet.
+pub async fn wait_for_evaluations(
+    lake: &Lake,
+    run_id: &str,
+    holds: EvaluationHolds<'_>,
+    poll: Duration,
+) -> Result<(), JobError> {
+    let pending: Vec<u64> =
+        holds.points.iter().copied().filter(|&p| !evaluated_file(holds.dir, p).exists()).collect();
+    if pending.is_empty() {
+        return Ok(());
+    }
+    let completed = crate::lifelong::run_episodes(lake, run_id).await?.len() as u64;
+    for p in pending.into_iter().filter(|&p| p <= completed) {
+        info!(point = p, completed, "explore: waiting for the evaluation at this episode count");
+        while !evaluated_file(holds.dir, p).exists() {
+            tokio::time::sleep(poll).await;
+        }
+    }
+    Ok(())
 }
 
 /// The job.
@@ -253,6 +296,9 @@ impl ExploreJob<'_> {
                         "explore: a lifelong run holds at most 10,000 episodes; start a new run id"
                     );
                     break;
+                }
+                if let Some(h) = f.holds {
+                    wait_for_evaluations(lake, &cfg.run_id, h, f.poll).await?;
                 }
                 follow_checkpoint(lake, &f, transitions_total, &mut following).await?;
             }

@@ -74,7 +74,8 @@ pub struct LifelongConfig {
     /// Held-out instructions per evaluation (the paper's 100).
     pub eval_instructions: u32,
     /// Also evaluate once the explorer has completed each of these numbers of episodes
-    /// (`bench-paper` puts points either side of the dynamic scene's change here).
+    /// (`bench-paper` puts points either side of the dynamic scene's change here); the
+    /// explorer waits at each until it is scored (`explore::EvaluationHolds`).
     pub eval_at_episodes: Vec<u64>,
     /// Rate of the online exponential moving averages of SR, SPL and length.
     pub ema_rate: f64,

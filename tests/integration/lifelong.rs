@@ -303,6 +303,38 @@ async fn two_lockstep_runs_with_one_seed_write_the_same_lake_and_a_report() {
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn an_evaluation_point_holds_the_explorer_until_it_is_scored() {
+    // Episodes of 25 steps take well under the supervisor's 2 s poll, so without the hold
+    // the explorer would be past the point (or done) before it was scored.
+    let tmp = tempfile::tempdir().unwrap();
+    let cfg = tmp.path().join("config.json");
+    let config = CONFIG.replace(r#""episodes": 6"#, r#""episodes": 5"#).replace(
+        r#""eval_instructions": 2"#,
+        r#""eval_instructions": 1, "eval_at_episodes": [1, 3]"#,
+    );
+    std::fs::write(&cfg, config).unwrap();
+    let lake = tmp.path().join("lake");
+    let out = tmp.path().join("report");
+    let o = Command::new(env!("CARGO_BIN_EXE_alldaynav"))
+        .args(["--lake", lake.to_str().unwrap(), "run", "--scene", "S1", "--run-id", "ll"])
+        .args(["--config", cfg.to_str().unwrap(), "--out", out.to_str().unwrap()])
+        .output()
+        .unwrap();
+    let said = String::from_utf8_lossy(&o.stdout).to_string();
+    assert!(o.status.success(), "{said}\n{}", String::from_utf8_lossy(&o.stderr));
+    let csv = std::fs::read_to_string(out.join("evaluations.csv")).unwrap();
+    // Start, the two points, the end: the episode counts they were scored at.
+    let at: Vec<u64> =
+        csv.lines().skip(1).map(|l| l.split(',').nth(1).unwrap().parse().unwrap()).collect();
+    assert_eq!(at, [0, 1, 3, 5], "{csv}");
+    for p in [1, 3] {
+        assert!(out.join(format!("evaluated-ep{p:04}")).is_file());
+    }
+    let explorer = std::fs::read_to_string(out.join("explorer.log")).unwrap();
+    assert!(explorer.contains("waiting for the evaluation"), "{explorer}");
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn bench_paper_runs_each_method_on_its_own_lake_and_reports_them() {
     let tmp = tempfile::tempdir().unwrap();
     let cfg = tmp.path().join("config.json");

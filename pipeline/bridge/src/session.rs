@@ -182,6 +182,7 @@ fn acting_policy(
         lake_dir: dir,
         lockstep_update_every: None,
         poll: Duration::from_secs(1),
+        holds: None,
     };
     shared.runtime.block_on(follow_checkpoint(&shared.lake, &f, 0, following))?;
     Ok(following.as_ref().map_or(shared.policy_version, |(_, v)| *v))

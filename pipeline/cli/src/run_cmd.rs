@@ -86,6 +86,10 @@ pub struct LoopArgs {
     /// Optimiser: stop after this many rounds.
     #[arg(long)]
     pub max_rounds: Option<u64>,
+    /// Explorer: at each of the config's `eval_at_episodes`, wait for the supervisor's
+    /// `evaluated-epNNNN` file in this folder (`alldaynav run` passes its report folder).
+    #[arg(long)]
+    pub evaluations_dir: Option<PathBuf>,
     #[arg(long, default_value = "scene-clip")]
     pub embedder: String,
     #[arg(long, default_value = "builtin")]
@@ -149,6 +153,12 @@ pub async fn loop_command(cmd: LoopCommand, uri: &str) -> Result<()> {
                         lockstep_update_every: (config.lockstep && config.learn)
                             .then_some(config.update_every),
                         poll: config.poll(),
+                        holds: args.evaluations_dir.as_deref().map(|dir| {
+                            alldaynav_jobs::explore::EvaluationHolds {
+                                points: &config.eval_at_episodes,
+                                dir,
+                            }
+                        }),
                     },
                 ),
                 resume: true,
@@ -341,6 +351,11 @@ pub async fn run_lifelong(
     std::fs::write(&config_path, serde_json::to_string_pretty(&config)?)?;
     let stop_file = out.join("optimiser.stop");
     let _ = std::fs::remove_file(&stop_file);
+    // An evaluation point is released by this supervisor only: a resumed run scores again
+    // the points it has passed (once, at its first look) and releases them then.
+    for &p in &config.eval_at_episodes {
+        let _ = std::fs::remove_file(alldaynav_jobs::explore::evaluated_file(&out, p));
+    }
     let lake = Lake::create(uri, LakeOptions::from_env()).await?;
     let t0 = Instant::now();
     let evaluator = Evaluator {
@@ -364,6 +379,9 @@ pub async fn run_lifelong(
         explorer_args.extend(["--minutes".into(), format!("{m}")]);
     }
     explorer_args.extend(["--embedder".into(), embedder.into(), "--vlm".into(), vlm.into()]);
+    if !config.eval_at_episodes.is_empty() {
+        explorer_args.extend(["--evaluations-dir".into(), out.display().to_string()]);
+    }
     let mut workers = vec![spawn("explorer", uri, &explorer_args, &out)?];
     if config.learn {
         workers.push(spawn(
@@ -430,8 +448,9 @@ pub async fn run_lifelong(
         if workers.iter_mut().all(|w| matches!(w.child.try_wait(), Ok(Some(_)))) {
             break Ok(());
         }
+        let completed = eps.len() as u64;
         let episode_point =
-            alldaynav_jobs::lifelong::episode_point_due(&mut at_episodes, eps.len() as u64);
+            alldaynav_jobs::lifelong::episode_point_due(&mut at_episodes, completed);
         if (episode_point
             || config.eval_every_minutes > 0.0 && t0.elapsed().as_secs_f64() / 60.0 >= next_eval)
             && !explorer_done
@@ -446,6 +465,12 @@ pub async fn run_lifelong(
             evals.push(e);
             if !episode_point {
                 next_eval += config.eval_every_minutes;
+            }
+        }
+        if episode_point {
+            // The explorer holds at these points until they are scored.
+            for &p in config.eval_at_episodes.iter().filter(|&&p| p <= completed) {
+                std::fs::write(alldaynav_jobs::explore::evaluated_file(&out, p), b"scored\n")?;
             }
         }
     };
