@@ -283,7 +283,7 @@ pub fn write_suite_report(
     ));
     md.push_str(&format!(
         "- Held-out protocol: the first {} of each scene's 100 held-out instructions, fixed \
-         starts, {}-step cap; evaluated before the run{} at the end. SR (gt): \
+         starts, {}-step cap; evaluated before the run{} at the end{}. SR (gt): \
          stopped with the goal region in view by ground truth; SR (reward): stopped with \
          the embedder's similarity to the goal image >= {} (the paper's definition); SPL from \
          the ground-truth successes.\n\n",
@@ -293,6 +293,20 @@ pub fn write_suite_report(
             format!(", every {} min and", b.eval_every_minutes)
         } else {
             " and".to_string()
+        },
+        if setup.scene_changes.is_empty() {
+            String::new()
+        } else {
+            // The points of `change_eval_points`, where the explorer waits to be scored.
+            let at: Vec<String> = setup
+                .scene_changes
+                .iter()
+                .map(|(scene, &c)| {
+                    let p = change_eval_points(c);
+                    format!("{scene} also with {} and {} episodes complete", p[0], p[1])
+                })
+                .collect();
+            format!("; {} (the explorer waits at each until it is scored)", at.join(", "))
         },
         b.explore.reward.success_similarity
     ));
@@ -583,6 +597,10 @@ mod tests {
         assert!(md.contains("| alldaynav | 0.200 | 0.400 | 0.100 | 0.200 | 5.0 | 15.0 |"), "{md}");
         assert!(md.contains("| alldaynav | 0.400 | 0.100 | 0.500 |"), "{md}");
         assert!(md.contains("4.0 min for this invocation; the 4 runs took 4.0 min"), "{md}");
+        assert!(
+            md.contains("at the end; S2 also with 2 and 4 episodes complete (the explorer waits"),
+            "{md}"
+        );
         // S2 "changes" at episode 3 here: scored at episodes 0 and 5 (the test's minutes).
         assert!(
             md.contains(
