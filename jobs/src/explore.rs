@@ -189,6 +189,23 @@ pub async fn wait_for_evaluations(
     Ok(())
 }
 
+/// The goal a walk is scored against: `pose`, or the nearest cell the simulator can reach when
+/// `pose` is off its main component (only a scene's change moves one there: a memory or map
+/// view taken where an object now stands), so runs that never meet one are unchanged.
+pub(crate) fn reachable_goal(sim: &Simulator, pose: [f32; 3], walk: &str, goal: &str) -> [f32; 3] {
+    let reachable = sim.nearest_reachable(pose);
+    if reachable != pose {
+        warn!(
+            walk,
+            goal,
+            from = ?pose,
+            to = ?reachable,
+            "the goal's pose is not reachable; the walk is scored at the nearest reachable cell"
+        );
+    }
+    reachable
+}
+
 /// The job.
 pub struct ExploreJob<'a> {
     pub config: ExploreConfig,
@@ -374,19 +391,7 @@ impl ExploreJob<'_> {
                     )
                 }
             };
-            // The simulator scores the walk against a goal it can reach (only a goal outside
-            // the main component moves, so runs that never met one are unchanged).
-            let reachable = sim.nearest_reachable(goal_pose);
-            if reachable != goal_pose {
-                warn!(
-                    episode = ep,
-                    goal = %row_goal.1,
-                    from = ?goal_pose,
-                    to = ?reachable,
-                    "explore: the goal's pose is not reachable; scored at the nearest reachable cell"
-                );
-            }
-            let goal_pose = reachable;
+            let goal_pose = reachable_goal(&sim, goal_pose, &format!("episode {ep}"), &row_goal.1);
             let mut obs = sim.reset(&EpisodeSpec {
                 start,
                 goal: Some(goal_pose),

@@ -27,7 +27,7 @@ use alldaynav_sim::{SimConfig, Simulator};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
-use tracing::{info, warn};
+use tracing::info;
 
 use crate::JobError;
 use crate::explore::{PolicyWalk, nearest_of_category};
@@ -207,20 +207,13 @@ impl HeldOutNavJob<'_> {
                 Some(p) => p,
                 None => crate::sim_episodes::random_object_view(&sim, &mut rng).1,
             };
-            // As the explorer does: a goal the scene's change has closed off (a memory or map
-            // view taken where an object now stands) is walked to at the nearest reachable
-            // cell; the retrieval is still scored at the pose chosen.
-            let reachable = sim.nearest_reachable(goal_pose);
-            if reachable != goal_pose {
-                warn!(
-                    instruction = %ins.instruction_id,
-                    goal = %g.goal_id,
-                    from = ?goal_pose,
-                    to = ?reachable,
-                    "held-out: the goal's pose is not reachable; walked to the nearest reachable cell"
-                );
-            }
-            let goal_pose = reachable;
+            // The retrieval is still scored at the pose chosen.
+            let goal_pose = crate::explore::reachable_goal(
+                &sim,
+                goal_pose,
+                &format!("held-out {}", ins.instruction_id),
+                &g.goal_id,
+            );
             let goal_img = crate::reward::decode(&g.image, &g.goal_id)?;
             let mut obs = sim.reset(&EpisodeSpec {
                 start,
