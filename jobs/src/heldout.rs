@@ -492,17 +492,253 @@ pub fn held_out_set(file: &SceneFile) -> Result<Vec<HeldOutInstruction>, JobErro
     Ok(out)
 }
 
-/// Writes `DIR/<scene>.jsonl` for every evaluation scene (S1-S5, large, dynamic).
+// ---- the complex ambiguous set (the paper's third hard case): each instruction fits several
+// goals, hedges between them, excludes one, or names a distractor before the goal ----
+
+/// Instructions per ambiguity kind and scene (fewer where the scene cannot make them).
+pub const AMBIGUOUS_PER_KIND: usize = 10;
+/// The ambiguity kinds, in the order the set interleaves them.
+pub const AMBIGUOUS_KINDS: &[&str] =
+    &["underspecified", "either_or", "exclusion", "distractor", "constrained"];
+
+/// Any of several instances: the category without the colour that would tell them apart.
+const UNDERSPECIFIED_TEMPLATES: &[&str] = &[
+    "Any {c} suits; there ought to be several around.",
+    "I don't mind which {c}, just one of them.",
+    "Some {c} or other, whichever suits.",
+];
+/// Two candidates, either of which counts.
+const EITHER_TEMPLATES: &[&str] = &[
+    "I left my keys by the {a} or maybe the {b}; I honestly forget which.",
+    "Perhaps the {a}, perhaps the {b}; either suits me.",
+    "It was the {a}, unless it was the {b}.",
+];
+/// A need served by several categories, minus the one named.
+const EXCLUSION_GROUPS: &[(&str, &[&str])] = &[
+    (
+        "A seat for my tired legs, though not the {x}.",
+        &["sofa", "armchair", "bench", "chair", "office chair"],
+    ),
+    (
+        "A surface for this tray, but not the {x}.",
+        &["desk", "dining table", "coffee table", "kitchen island", "nightstand"],
+    ),
+    (
+        "Storage for my folders, anything except the {x}.",
+        &["cabinet", "dresser", "wardrobe", "bookshelf", "filing cabinet"],
+    ),
+    ("Somewhere to lie down, apart from the {x}.", &["bed", "sofa"]),
+    ("A tap to fill this bucket, only not the {x}.", &["sink", "bathtub"]),
+];
+/// A distractor named before the goal.
+const DISTRACTOR_TEMPLATES: &[&str] = &[
+    "I walked past the {a} earlier, but now it is the {b}.",
+    "Forget the {a}; I am after the {b}.",
+    "Not the {a} this time, the {b}.",
+];
+/// An instance picked out by a room kind it is in or is not in.
+const CONSTRAINED_OUTSIDE_TEMPLATES: &[&str] =
+    &["A {c}, but not the one in the {k}.", "Any {c} outside the {k}."];
+const CONSTRAINED_INSIDE_TEMPLATE: &str = "The {c} over in the {k}, not any other.";
+
+/// The complex ambiguous set of one scene: up to [`AMBIGUOUS_PER_KIND`] instructions per
+/// kind of [`AMBIGUOUS_KINDS`], interleaved so that any prefix mixes the kinds. Every goal
+/// region holds every object that fits the words, so an ambiguous instruction has several
+/// right answers rather than none.
+pub fn ambiguous_set(file: &SceneFile) -> Result<Vec<HeldOutInstruction>, JobError> {
+    let scene = file.validate()?;
+    // Its own stream: the standard set's draws stay as they are.
+    let mut rng = ChaCha8Rng::seed_from_u64(alldaynav_sim::generate::fingerprint(file) ^ 0xA3B1);
+    let mut categories: Vec<&str> = scene.objects.iter().map(|o| o.category.name).collect();
+    categories.sort_unstable();
+    categories.dedup();
+
+    let mut underspecified = Vec::new();
+    for c in &categories {
+        let ids = ids_of(&scene, &[c]);
+        if ids.len() < 2 {
+            continue;
+        }
+        for t in UNDERSPECIFIED_TEMPLATES {
+            underspecified.push((t.replace("{c}", c), GoalTarget::Objects { ids: ids.clone() }));
+        }
+    }
+
+    let mut either = Vec::new();
+    for a in &categories {
+        for b in &categories {
+            if a == b {
+                continue;
+            }
+            let ids = ids_of(&scene, &[a, b]);
+            for t in EITHER_TEMPLATES {
+                either.push((
+                    t.replace("{a}", a).replace("{b}", b),
+                    GoalTarget::Objects { ids: ids.clone() },
+                ));
+            }
+        }
+    }
+
+    let mut exclusion = Vec::new();
+    for (text, group) in EXCLUSION_GROUPS {
+        let present: Vec<&str> = group.iter().copied().filter(|c| categories.contains(c)).collect();
+        if present.len() < 2 {
+            continue;
+        }
+        for x in &present {
+            let rest: Vec<&str> = present.iter().copied().filter(|c| c != x).collect();
+            exclusion
+                .push((text.replace("{x}", x), GoalTarget::Objects { ids: ids_of(&scene, &rest) }));
+        }
+    }
+
+    let mut distractor = Vec::new();
+    for a in 0..scene.objects.len() {
+        for b in 0..scene.objects.len() {
+            if scene.objects[a].category.name == scene.objects[b].category.name {
+                continue;
+            }
+            let (pa, _) = object_phrase(&scene, a);
+            let (pb, ids) = object_phrase(&scene, b);
+            for t in DISTRACTOR_TEMPLATES {
+                distractor.push((
+                    t.replace("{a}", &pa).replace("{b}", &pb),
+                    GoalTarget::Objects { ids: ids.clone() },
+                ));
+            }
+        }
+    }
+
+    let mut constrained = Vec::new();
+    for c in &categories {
+        let of_c: Vec<&alldaynav_sim::scene::Object> =
+            scene.objects.iter().filter(|o| o.category.name == *c).collect();
+        let mut kinds: Vec<&str> = of_c.iter().map(|o| scene.rooms[o.room].kind.name).collect();
+        kinds.sort_unstable();
+        kinds.dedup();
+        if kinds.len() < 2 {
+            continue;
+        }
+        for k in &kinds {
+            let split = |inside: bool| -> Vec<String> {
+                of_c.iter()
+                    .filter(|o| (scene.rooms[o.room].kind.name == *k) == inside)
+                    .map(|o| o.id.clone())
+                    .collect()
+            };
+            for t in CONSTRAINED_OUTSIDE_TEMPLATES {
+                constrained.push((
+                    t.replace("{c}", c).replace("{k}", k),
+                    GoalTarget::Objects { ids: split(false) },
+                ));
+            }
+            constrained.push((
+                CONSTRAINED_INSIDE_TEMPLATE.replace("{c}", c).replace("{k}", k),
+                GoalTarget::Objects { ids: split(true) },
+            ));
+        }
+    }
+
+    let pools = [underspecified, either, exclusion, distractor, constrained];
+    let mut drawn: Vec<std::vec::IntoIter<(String, GoalTarget)>> = pools
+        .into_iter()
+        .map(|p| take_unique(p, AMBIGUOUS_PER_KIND, &mut rng).into_iter())
+        .collect();
+    let mut out = Vec::new();
+    loop {
+        let before = out.len();
+        for (kind, items) in AMBIGUOUS_KINDS.iter().zip(drawn.iter_mut()) {
+            if let Some((text, target)) = items.next() {
+                out.push(HeldOutInstruction {
+                    instruction_id: format!("{}-a{:03}", scene.name, out.len()),
+                    scene: scene.name.clone(),
+                    category: (*kind).into(),
+                    text,
+                    target,
+                });
+            }
+        }
+        if out.len() == before {
+            break;
+        }
+    }
+    if out.len() < 3 * AMBIGUOUS_PER_KIND {
+        return Err(JobError::Config(format!(
+            "scene `{}` yields only {} ambiguous instructions (need {}); it needs more objects \
+             of a kind in more rooms",
+            scene.name,
+            out.len(),
+            3 * AMBIGUOUS_PER_KIND
+        )));
+    }
+    Ok(out)
+}
+
+/// Which held-out instructions an evaluation uses.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum InstructionSet {
+    /// The 100 of [`held_out_set`]: 20 per category, in category order.
+    #[default]
+    Standard,
+    /// The complex ambiguous ones of [`ambiguous_set`], kinds interleaved.
+    Ambiguous,
+}
+
+impl InstructionSet {
+    pub const ALL: [Self; 2] = [Self::Standard, Self::Ambiguous];
+
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::Standard => "standard",
+            Self::Ambiguous => "ambiguous",
+        }
+    }
+
+    pub fn from_name(name: &str) -> Option<Self> {
+        Self::ALL.into_iter().find(|s| s.name() == name)
+    }
+
+    /// The set of `file`'s scene.
+    pub fn build(self, file: &SceneFile) -> Result<Vec<HeldOutInstruction>, JobError> {
+        match self {
+            Self::Standard => held_out_set(file),
+            Self::Ambiguous => ambiguous_set(file),
+        }
+    }
+
+    /// Its file under the held-out folder: `<scene>.jsonl`, `ambiguous/<scene>.jsonl`.
+    pub fn file_name(self, scene: &str) -> String {
+        match self {
+            Self::Standard => format!("{scene}.jsonl"),
+            Self::Ambiguous => format!("ambiguous/{scene}.jsonl"),
+        }
+    }
+}
+
+/// Writes `DIR/<scene>.jsonl` and `DIR/ambiguous/<scene>.jsonl` for every evaluation scene
+/// (S1-S5, large, dynamic).
 pub fn write_held_out_sets(dir: &Path) -> Result<Vec<(String, usize)>, JobError> {
-    std::fs::create_dir_all(dir).map_err(|e| io_error(dir, e))?;
     let mut written = Vec::new();
     for name in alldaynav_sim::generate::eval_scene_names() {
         let file = alldaynav_sim::scenes::load(name)?;
-        let set = held_out_set(&file)?;
-        write_jsonl(&dir.join(format!("{name}.jsonl")), &set)?;
-        written.push((name.to_string(), set.len()));
+        for set in InstructionSet::ALL {
+            let path = dir.join(set.file_name(name));
+            if let Some(parent) = path.parent() {
+                std::fs::create_dir_all(parent).map_err(|e| io_error(parent, e))?;
+            }
+            let items = set.build(&file)?;
+            write_jsonl(&path, &items)?;
+            written.push((set.file_name(name), items.len()));
+        }
     }
     Ok(written)
+}
+
+/// The committed held-out folder, `data_samples/heldout` of the source tree.
+pub fn default_held_out_dir() -> std::path::PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("../data_samples/heldout")
 }
 
 /// Reads a held-out file; a line that does not parse is an error naming the line.
@@ -679,7 +915,7 @@ mod tests {
             let set = held_out_set(&file).unwrap();
             assert_eq!(set.len(), 5 * PER_CATEGORY);
             let mut bad = Vec::new();
-            for h in &set {
+            for h in set.iter().chain(&ambiguous_set(&file).unwrap()) {
                 assert!(!generated.contains(&h.text), "{name}: `{}` is a generator text", h.text);
                 let shared: Vec<String> =
                     content_words(&h.text, &slots).intersection(&gen_words).cloned().collect();
@@ -696,13 +932,102 @@ mod tests {
         let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("../data_samples/heldout");
         for name in alldaynav_sim::generate::eval_scene_names() {
             let file = alldaynav_sim::scenes::load(name).unwrap();
-            let committed = read_held_out(&dir.join(format!("{name}.jsonl"))).unwrap();
-            assert_eq!(
-                committed,
-                held_out_set(&file).unwrap(),
-                "{name}: run `alldaynav heldout write`"
-            );
+            for set in InstructionSet::ALL {
+                let committed = read_held_out(&dir.join(set.file_name(name))).unwrap();
+                assert_eq!(
+                    committed,
+                    set.build(&file).unwrap(),
+                    "{name} ({}): run `alldaynav heldout write`",
+                    set.name()
+                );
+            }
         }
+    }
+
+    /// The ambiguous set: kinds interleaved, every region names real objects, and each kind's
+    /// region is what its words say (several instances; both of an either-or; not the
+    /// excluded category; inside or outside the named room kind; the goal, not the
+    /// distractor).
+    #[test]
+    fn ambiguous_regions_fit_their_words() {
+        for name in alldaynav_sim::generate::eval_scene_names() {
+            let file = alldaynav_sim::scenes::load(name).unwrap();
+            let scene = file.validate().unwrap();
+            let set = ambiguous_set(&file).unwrap();
+            assert!(set.len() >= 3 * AMBIGUOUS_PER_KIND, "{name}: {} instructions", set.len());
+            let kinds: BTreeSet<&str> = set.iter().take(5).map(|i| i.category.as_str()).collect();
+            assert!(kinds.len() >= 3, "{name}: the first five are not interleaved: {kinds:?}");
+            let by_id = |id: &str| scene.objects.iter().find(|o| o.id == id).unwrap();
+            let named = |text: &str, c: &str| {
+                text.contains(&format!("the {c} "))
+                    || text.contains(&format!("the {c};"))
+                    || text.contains(&format!("the {c}."))
+                    || text.contains(&format!("the {c},"))
+            };
+            for ins in &set {
+                let GoalTarget::Objects { ids } = &ins.target else {
+                    panic!("{}: not an object region", ins.text)
+                };
+                assert!(!ids.is_empty(), "{}: empty region", ins.text);
+                let cats: BTreeSet<&str> = ids.iter().map(|i| by_id(i).category.name).collect();
+                match ins.category.as_str() {
+                    "underspecified" => {
+                        assert!(ids.len() >= 2 && cats.len() == 1, "{}: {ids:?}", ins.text);
+                        let c = cats.iter().next().unwrap();
+                        assert!(ins.text.contains(c), "{}", ins.text);
+                    }
+                    "either_or" => {
+                        assert_eq!(cats.len(), 2, "{}: {cats:?}", ins.text);
+                        assert!(cats.iter().all(|c| named(&ins.text, c)), "{}: {cats:?}", ins.text);
+                    }
+                    "exclusion" => {
+                        assert!(
+                            cats.iter().all(|c| !named(&ins.text, c)),
+                            "{}: the excluded category is in the region {cats:?}",
+                            ins.text
+                        );
+                    }
+                    "distractor" => {
+                        assert_eq!(cats.len(), 1, "{}", ins.text);
+                        let c = cats.iter().next().unwrap();
+                        // The goal comes last in every template.
+                        assert!(
+                            ins.text.trim_end_matches('.').ends_with(c),
+                            "{}: region {c}",
+                            ins.text
+                        );
+                    }
+                    "constrained" => {
+                        assert_eq!(cats.len(), 1, "{}", ins.text);
+                        let inside = ins.text.contains("not any other");
+                        let kind = room_kinds_in(&scene)
+                            .into_iter()
+                            .find(|k| ins.text.contains(&format!("the {k}")))
+                            .unwrap_or_else(|| panic!("{}: no room kind", ins.text));
+                        for id in ids {
+                            let o = by_id(id);
+                            assert_eq!(
+                                scene.rooms[o.room].kind.name == kind,
+                                inside,
+                                "{}: {id} in {}",
+                                ins.text,
+                                scene.rooms[o.room].name
+                            );
+                        }
+                    }
+                    other => panic!("unknown kind {other}"),
+                }
+            }
+        }
+    }
+
+    /// Room kinds of a scene, longest first (so "living room" is found before "room").
+    fn room_kinds_in(scene: &Scene) -> Vec<&'static str> {
+        let mut k: Vec<&'static str> = scene.rooms.iter().map(|r| r.kind.name).collect();
+        k.sort_unstable();
+        k.dedup();
+        k.sort_by_key(|s| std::cmp::Reverse(s.len()));
+        k
     }
 
     #[test]

@@ -73,6 +73,9 @@ pub struct LifelongConfig {
     pub eval_every_minutes: f64,
     /// Held-out instructions per evaluation (the paper's 100).
     pub eval_instructions: u32,
+    /// Which held-out set the evaluations draw them from (the standard 100, or the complex
+    /// ambiguous instructions of the paper's hard cases).
+    pub eval_set: crate::heldout::InstructionSet,
     /// Also evaluate once the explorer has completed each of these numbers of episodes
     /// (`bench-paper` puts points either side of the dynamic scene's change here); the
     /// explorer waits at each until it is scored (`explore::EvaluationHolds`).
@@ -100,6 +103,7 @@ impl Default for LifelongConfig {
             poll_seconds: 1.0,
             eval_every_minutes: 10.0,
             eval_instructions: 100,
+            eval_set: crate::heldout::InstructionSet::Standard,
             eval_at_episodes: Vec::new(),
             ema_rate: 0.05,
             explore: ExploreConfig::default(),

@@ -33,7 +33,7 @@ use crate::JobError;
 use crate::explore::{PolicyWalk, nearest_of_category};
 use crate::gallery::{default_gallery_dir, read_gallery};
 use crate::goal::{GoalConfig, GoalSource, HybridGoalRetriever, MemorySnapshot};
-use crate::heldout::{GroundTruthScorer, held_out_set};
+use crate::heldout::{GroundTruthScorer, InstructionSet};
 use crate::object_map::{ObjectMap, ObjectMapConfig};
 use crate::policy_eval::fnv;
 use crate::reward::RewardConfig;
@@ -46,8 +46,10 @@ pub struct HeldOutNavConfig {
     /// The run whose memory grounds the instructions (and whose trajectory anchors the
     /// temporal ones).
     pub memory_run: String,
-    /// Instructions evaluated (the first N of the scene's 100, in the set's order).
+    /// Instructions evaluated (the first N of the set, in its order).
     pub instructions: u32,
+    /// The standard 100 or the complex ambiguous set.
+    pub instruction_set: InstructionSet,
     pub seed: u64,
     /// The paper's 300-step cap.
     pub max_steps: u32,
@@ -71,6 +73,7 @@ impl Default for HeldOutNavConfig {
             scene: "S1".into(),
             memory_run: "lifelong".into(),
             instructions: 100,
+            instruction_set: InstructionSet::Standard,
             seed: 7,
             max_steps: 300,
             goal: GoalConfig::default(),
@@ -154,7 +157,7 @@ impl HeldOutNavJob<'_> {
         let cfg = &self.config;
         let t0 = std::time::Instant::now();
         let file = alldaynav_sim::scenes::load(&cfg.scene)?;
-        let set = held_out_set(&file)?;
+        let set = cfg.instruction_set.build(&file)?;
         // A run with no frames yet (the start of a lifelong run) has no trajectory: temporal
         // instructions then have no right answer.
         let (trajectory, last_episode) =

@@ -17,6 +17,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::JobError;
 use crate::files::{io_error, write_text};
+use crate::heldout::InstructionSet;
 use crate::lifelong::{EvalPoint, LifelongConfig};
 
 /// A method of the suite: ours, an ablation of ours, or a baseline.
@@ -100,11 +101,16 @@ impl PaperMethod {
     }
 
     /// The lifelong config of this method on `scene`, from the suite's `base`: run id
-    /// `paper-<method>-<scene>`, the method's changes, then resolved.
+    /// `paper-<method>-<scene>` (`-ambiguous` appended when evaluated on that set, so a
+    /// suite folder never keeps a run scored on the other set), the method's changes, then
+    /// resolved.
     pub fn configure(self, base: &LifelongConfig, scene: &str) -> LifelongConfig {
         let mut c = base.clone();
         c.scene = scene.to_string();
-        c.run_id = format!("paper-{}-{scene}", self.name());
+        c.run_id = match base.eval_set {
+            InstructionSet::Standard => format!("paper-{}-{scene}", self.name()),
+            InstructionSet::Ambiguous => format!("paper-{}-{scene}-ambiguous", self.name()),
+        };
         c.method = self.name().to_string();
         match self {
             Self::Alldaynav => {}
@@ -282,12 +288,22 @@ pub fn write_suite_report(
         if b.lockstep { "lock-step (deterministic)" } else { "asynchronous (the paper's)" }
     ));
     md.push_str(&format!(
-        "- Held-out protocol: the first {} of each scene's 100 held-out instructions, fixed \
+        "- Held-out protocol: the first {} of each scene's {}, fixed \
          starts, {}-step cap; evaluated before the run{} at the end{}. SR (gt): \
          stopped with the goal region in view by ground truth; SR (reward): stopped with \
          the embedder's similarity to the goal image >= {} (the paper's definition); SPL from \
          the ground-truth successes.\n\n",
         b.eval_instructions,
+        match b.eval_set {
+            InstructionSet::Standard => {
+                "100 held-out instructions (in category order: up to 20 they are all object \
+                 instructions)"
+            }
+            InstructionSet::Ambiguous => {
+                "complex ambiguous instructions (`data_samples/heldout/ambiguous`, the kinds \
+                 interleaved)"
+            }
+        },
         b.explore.max_steps,
         if b.eval_every_minutes > 0.0 {
             format!(", every {} min and", b.eval_every_minutes)
@@ -512,6 +528,10 @@ mod tests {
         let ours = PaperMethod::Alldaynav.configure(&base, "S2");
         assert_eq!(ours.run_id, "paper-alldaynav-S2");
         assert_eq!(ours.explore.scene, "S2");
+        let ambiguous = LifelongConfig { eval_set: InstructionSet::Ambiguous, ..base.clone() };
+        let on_ambiguous = PaperMethod::Alldaynav.configure(&ambiguous, "S2");
+        assert_eq!(on_ambiguous.run_id, "paper-alldaynav-S2-ambiguous");
+        assert_eq!(on_ambiguous.eval_set, InstructionSet::Ambiguous);
         for m in PaperMethod::ALL {
             assert_eq!(PaperMethod::from_name(m.name()), Some(m));
             let mut c = m.configure(&base, "S2");

@@ -218,8 +218,8 @@ impl RetrievalEvalJob<'_> {
         let cfg = &self.config;
         let file = alldaynav_sim::scenes::load(&cfg.scene)?;
         let path = cfg.held_out.clone().unwrap_or_else(|| {
-            Path::new(env!("CARGO_MANIFEST_DIR"))
-                .join(format!("../data_samples/heldout/{}.jsonl", cfg.scene))
+            crate::heldout::default_held_out_dir()
+                .join(crate::heldout::InstructionSet::Standard.file_name(&cfg.scene))
         });
         let set = read_held_out(&path)?;
         let (trajectory, last_episode) = run_trajectory(lake, &cfg.run_id).await?;
@@ -276,7 +276,10 @@ impl RetrievalEvalJob<'_> {
         }
         bar.finish_and_clear();
         let mut by_category = BTreeMap::new();
-        for cat in CATEGORIES {
+        // The set's own categories (the ambiguous set has kinds, not the five).
+        let categories: std::collections::BTreeSet<&str> =
+            set.iter().map(|i| i.category.as_str()).collect();
+        for cat in categories {
             let rows: Vec<&InstructionOutcome> =
                 outcomes.iter().filter(|o| o.category == cat).collect();
             let n = rows.len().max(1) as f32;

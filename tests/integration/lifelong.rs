@@ -196,6 +196,29 @@ async fn explorer_and_optimiser_survive_kill_9_and_resume_from_the_lake() {
     assert!(said.contains("(2 instructions, memory of ll): SR (reward)"), "{said}");
     let evals: Vec<EvaluationRow> = rows(l).await;
     assert_eq!(evals.iter().filter(|e| e.checkpoint_id == last.checkpoint_id).count(), 2);
+    // ... and on the complex ambiguous set, whose first two are of two different kinds.
+    let out = tmp.path().join("ambiguous");
+    let o = Command::new(env!("CARGO_BIN_EXE_alldaynav"))
+        .args(["--lake", l, "eval", "heldout", "--run", "ll", "--instructions", "2"])
+        .args(["--set", "ambiguous", "--checkpoint", &last.checkpoint_id])
+        .args(["--out", out.to_str().unwrap()])
+        .output()
+        .unwrap();
+    let said = String::from_utf8_lossy(&o.stdout);
+    assert!(o.status.success(), "{said}{}", String::from_utf8_lossy(&o.stderr));
+    let csv = std::fs::read_to_string(out.join("outcomes.csv")).unwrap();
+    assert!(
+        csv.contains("\nS1-a000,underspecified,") && csv.contains("\nS1-a001,either_or,"),
+        "{csv}"
+    );
+    let evals: Vec<EvaluationRow> = rows(l).await;
+    assert_eq!(evals.iter().filter(|e| e.checkpoint_id == last.checkpoint_id).count(), 4);
+    let o = Command::new(env!("CARGO_BIN_EXE_alldaynav"))
+        .args(["--lake", l, "eval", "heldout", "--run", "ll", "--set", "vague"])
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(!o.status.success() && err.contains("the sets are standard, ambiguous"), "{err}");
 
     // A restart with another config is refused, naming the run.
     let other = tmp.path().join("other.json");

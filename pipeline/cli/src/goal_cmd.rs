@@ -18,8 +18,9 @@ use rand::SeedableRng;
 
 #[derive(Debug, Subcommand)]
 pub enum HeldoutCommand {
-    /// Write the held-out instruction sets of every evaluation scene (100 each, with their
-    /// ground-truth goal regions).
+    /// Write the held-out instruction sets of every evaluation scene, with their ground-truth
+    /// goal regions: the standard 100 (`<scene>.jsonl`) and the complex ambiguous ones
+    /// (`ambiguous/<scene>.jsonl`).
     ///
     /// Example: alldaynav heldout write --out data_samples/heldout
     Write {
@@ -116,8 +117,8 @@ pub struct GoalArgs {
 pub async fn heldout(cmd: HeldoutCommand) -> Result<()> {
     match cmd {
         HeldoutCommand::Write { out } => {
-            for (scene, n) in alldaynav_jobs::heldout::write_held_out_sets(&out)? {
-                println!("{scene}: {n} instructions -> {}/{scene}.jsonl", out.display());
+            for (file, n) in alldaynav_jobs::heldout::write_held_out_sets(&out)? {
+                println!("{n} instructions -> {}/{file}", out.display());
             }
             Ok(())
         }
@@ -262,6 +263,7 @@ pub async fn eval_retrieval(
     lake: &Lake,
     scene: String,
     run: Option<String>,
+    set: alldaynav_jobs::heldout::InstructionSet,
     out: PathBuf,
     embedder: &str,
     vlm: &str,
@@ -270,7 +272,9 @@ pub async fn eval_retrieval(
     let v = alldaynav_models::load_vlm(vlm, &Device::Cpu)?;
     ensure_gallery(lake, e.as_ref()).await?;
     let run_id = run.unwrap_or_else(|| format!("explore-{scene}"));
-    let config = RetrievalEvalConfig { scene, run_id, ..Default::default() };
+    let held_out =
+        Some(alldaynav_jobs::heldout::default_held_out_dir().join(set.file_name(&scene)));
+    let config = RetrievalEvalConfig { scene, run_id, held_out, ..Default::default() };
     let r = RetrievalEvalJob { config, vlm: v.as_ref(), embedder: e.as_ref() }.run(lake).await?;
     write_retrieval_report(&r, &out)?;
     println!(

@@ -72,6 +72,9 @@ pub enum EvalCommand {
         /// Report folder (default out/retrieval-SCENE).
         #[arg(long)]
         out: Option<PathBuf>,
+        /// The held-out set: `standard` (the 100) or `ambiguous` (the complex ambiguous ones).
+        #[arg(long, default_value = "standard", value_parser = crate::run_cmd::parse_instruction_set)]
+        set: alldaynav_jobs::heldout::InstructionSet,
         #[arg(long, default_value = "scene-clip")]
         embedder: String,
         #[arg(long, default_value = "builtin")]
@@ -370,10 +373,10 @@ pub fn train(cmd: TrainCommand) -> Result<()> {
 
 pub async fn eval(cmd: EvalCommand, uri: &str) -> Result<()> {
     match cmd {
-        EvalCommand::Retrieval { scene, run, out, embedder, vlm } => {
+        EvalCommand::Retrieval { scene, run, out, set, embedder, vlm } => {
             let out = out.unwrap_or_else(|| PathBuf::from(format!("out/retrieval-{scene}")));
             let lake = crate::commands::open(uri).await?;
-            crate::goal_cmd::eval_retrieval(&lake, scene, run, out, &embedder, &vlm).await
+            crate::goal_cmd::eval_retrieval(&lake, scene, run, set, out, &embedder, &vlm).await
         }
         EvalCommand::Policy(args) => crate::policy_cmd::eval_policy(args, uri).await,
         EvalCommand::Heldout(args) => crate::run_cmd::eval_heldout(args, uri).await,

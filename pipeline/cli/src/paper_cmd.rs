@@ -30,6 +30,10 @@ pub struct BenchPaperArgs {
     /// Held-out instructions per evaluation (the paper's 100).
     #[arg(long)]
     pub eval_instructions: Option<u32>,
+    /// The held-out set: `standard` (the 100) or `ambiguous` (the complex ambiguous ones,
+    /// the paper's third hard case).
+    #[arg(long, value_parser = crate::run_cmd::parse_instruction_set)]
+    pub eval_set: Option<alldaynav_jobs::heldout::InstructionSet>,
     /// Held-out evaluation every this many minutes of a run (besides its start and end).
     #[arg(long)]
     pub eval_every: Option<f64>,
@@ -93,6 +97,7 @@ pub async fn bench_paper(args: BenchPaperArgs) -> Result<()> {
     base.episodes = args.episodes;
     base.minutes = args.minutes.or(base.minutes);
     base.eval_instructions = args.eval_instructions.unwrap_or(base.eval_instructions);
+    base.eval_set = args.eval_set.unwrap_or(base.eval_set);
     base.eval_every_minutes = args.eval_every.unwrap_or(base.eval_every_minutes);
     base.lockstep |= args.lockstep;
     base.check()?;

@@ -8,6 +8,7 @@ use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 
+use alldaynav_jobs::heldout::InstructionSet;
 use alldaynav_jobs::lifelong::{
     EvalPoint, LifelongConfig, OptimiserJob, online_ema, run_episodes, write_lifelong_report,
 };
@@ -47,6 +48,9 @@ pub struct RunArgs {
     /// Held-out instructions per evaluation (the paper's 100).
     #[arg(long)]
     pub eval_instructions: Option<u32>,
+    /// The held-out set: `standard` (the 100) or `ambiguous` (the complex ambiguous ones).
+    #[arg(long, value_parser = parse_instruction_set)]
+    pub eval_set: Option<InstructionSet>,
     /// A JSON file of `LifelongConfig` fields; the flags apply on top of it.
     #[arg(long)]
     pub config: Option<PathBuf>,
@@ -267,6 +271,7 @@ impl Evaluator {
                 scene: self.config.scene.clone(),
                 memory_run: self.config.run_id.clone(),
                 instructions: self.config.eval_instructions,
+                instruction_set: self.config.eval_set,
                 seed: self.config.seed,
                 max_steps: self.config.explore.max_steps,
                 goal: self.config.explore.goal,
@@ -302,6 +307,7 @@ pub async fn run(args: RunArgs, uri: &str) -> Result<()> {
     config.explore.bump_recovery |= args.bump_recovery;
     config.eval_every_minutes = args.eval_every.unwrap_or(config.eval_every_minutes);
     config.eval_instructions = args.eval_instructions.unwrap_or(config.eval_instructions);
+    config.eval_set = args.eval_set.unwrap_or(config.eval_set);
     let config = config.resolved();
     let out = args.out.clone().unwrap_or_else(|| PathBuf::from("out/run").join(&config.run_id));
     let r = run_lifelong(&config, uri, &args.embedder, &args.vlm, &out).await?;
@@ -509,6 +515,14 @@ fn print_eval(e: &EvalPoint) {
     println!("{}", eval_line(e));
 }
 
+/// A held-out set by name, for clap.
+pub fn parse_instruction_set(name: &str) -> Result<InstructionSet, String> {
+    InstructionSet::from_name(name).ok_or_else(|| {
+        let known: Vec<&str> = InstructionSet::ALL.iter().map(|s| s.name()).collect();
+        format!("unknown held-out set `{name}`; the sets are {}", known.join(", "))
+    })
+}
+
 /// `alldaynav eval heldout`.
 #[derive(Debug, Args)]
 pub struct EvalHeldOutArgs {
@@ -520,9 +534,12 @@ pub struct EvalHeldOutArgs {
     /// A policy folder or a policy checkpoint id of the lake.
     #[arg(long, default_value = SHIPPED_POLICY_DIR)]
     pub checkpoint: String,
-    /// Held-out instructions (the first N of the scene's 100).
+    /// Held-out instructions (the first N of the set).
     #[arg(long, default_value_t = 100)]
     pub instructions: u32,
+    /// The held-out set: `standard` (the 100) or `ambiguous` (the complex ambiguous ones).
+    #[arg(long, default_value = "standard", value_parser = parse_instruction_set)]
+    pub set: InstructionSet,
     #[arg(long, default_value_t = 1)]
     pub seed: u64,
     #[arg(long, default_value = "scene-clip")]
@@ -545,6 +562,7 @@ pub async fn eval_heldout(args: EvalHeldOutArgs, uri: &str) -> Result<()> {
             scene: args.scene.clone(),
             memory_run: args.run.clone(),
             instructions: args.instructions,
+            instruction_set: args.set,
             seed: args.seed,
             ..Default::default()
         },
