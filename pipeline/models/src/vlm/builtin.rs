@@ -418,14 +418,16 @@ impl BuiltinVlm {
     /// an activity the instruction voices, rooms, windows, and temporal cues against the
     /// entries' timestamps.
     pub fn scores(&self, instruction: &str, entries: &[MemoryChoice], now: i64) -> Vec<f32> {
-        let canon = canonical(instruction);
+        let (asked, ruled_out) = split_negated(instruction);
+        let canon = canonical(&asked);
         let ws = words(&canon);
         let want = facts(&canon);
+        let unwanted = facts(&canonical(&ruled_out));
         let mut wanted: Vec<(&'static str, f32)> =
             want.objects.iter().map(|(_, c)| (*c, 3.0)).collect();
         let needs: Vec<&Need> =
             NEEDS.iter().filter(|n| n.cues.iter().any(|c| has_cue(&ws, c))).collect();
-        tracing::debug!(instruction, needs = ?needs.iter().map(|n| n.name).collect::<Vec<_>>(), objects = ?want.objects, rooms = ?want.rooms, "selector query");
+        tracing::debug!(instruction, needs = ?needs.iter().map(|n| n.name).collect::<Vec<_>>(), objects = ?want.objects, rooms = ?want.rooms, ruled_out = ?unwanted.objects, "selector query");
         for need in needs {
             {
                 for (rank, c) in need.serves.iter().enumerate() {
@@ -437,8 +439,11 @@ impl BuiltinVlm {
                 }
             }
         }
+        // "Anything except the bookshelf": what is ruled out is not wanted, even where a need
+        // would serve it, and an entry that shows it counts against.
+        wanted.retain(|(c, _)| !unwanted.objects.iter().any(|(_, u)| u == c));
         let large_window = canon.contains("large window") || canon.contains("big window");
-        let temporal = temporal_bonus(&canon, entries, now);
+        let temporal = temporal_bonus(&canonical(instruction), entries, now);
         entries
             .iter()
             .enumerate()
@@ -457,6 +462,16 @@ impl BuiltinVlm {
                 for r in &want.rooms {
                     if f.rooms.contains(r) {
                         s += 2.0;
+                    }
+                }
+                for (_, u) in &unwanted.objects {
+                    if f.objects.iter().any(|(_, c)| c == u) {
+                        s -= NEGATED_PENALTY;
+                    }
+                }
+                for r in &unwanted.rooms {
+                    if f.rooms.contains(r) {
+                        s -= NEGATED_PENALTY;
                     }
                 }
                 if want.window && f.window {
@@ -482,6 +497,52 @@ impl BuiltinVlm {
     ) -> Option<Selection> {
         self.calibration.select(&self.scores(instruction, entries, now))
     }
+}
+
+/// What an entry loses for showing an object or a room the instruction rules out.
+const NEGATED_PENALTY: f32 = 2.0;
+
+/// Words that rule out what follows them, to the end of the clause.
+const NEGATION_CUES: &[&str] = &[
+    "not",
+    "except",
+    "apart from",
+    "other than",
+    "rather than",
+    "instead of",
+    "forget",
+    "without",
+    "outside",
+    "anything but",
+    "avoid",
+    "besides",
+    "excluding",
+];
+
+/// An instruction split into what it asks for and what it rules out: within each clause
+/// (split at `,;.!?` and at "but"), the words from a negation cue on are ruled out.
+/// "A lamp, but not the one in the office" asks for a lamp and rules out the office.
+fn split_negated(instruction: &str) -> (String, String) {
+    let lower = instruction.to_ascii_lowercase();
+    let (mut asked, mut ruled_out) = (Vec::new(), Vec::new());
+    for clause in lower.split([',', ';', '.', '!', '?']) {
+        for part in format!(" {clause} ").split(" but ") {
+            let ws = words(part);
+            let cut = (0..ws.len()).find(|&i| {
+                NEGATION_CUES.iter().any(|cue| {
+                    let c: Vec<&str> = cue.split(' ').collect();
+                    ws[i..].len() >= c.len()
+                        && ws[i..i + c.len()].iter().zip(&c).all(|(w, c)| w == c)
+                })
+            });
+            let cut = cut.unwrap_or(ws.len());
+            asked.push(ws[..cut].join(" "));
+            ruled_out.push(ws[cut..].join(" "));
+        }
+    }
+    let join =
+        |v: Vec<String>| v.into_iter().filter(|s| !s.is_empty()).collect::<Vec<_>>().join(" , ");
+    (join(asked), join(ruled_out))
 }
 
 /// When an instruction refers to, in microseconds on the entries' clock, if it says.
@@ -723,6 +784,33 @@ mod tests {
         assert_eq!(pick("the area you passed through lately"), 3);
         // Clock times against the entries' time of day (UTC): 00:04 is entry 2.
         assert_eq!(pick("the place you saw at 00:04"), 2);
+    }
+
+    #[test]
+    fn selection_reads_what_is_ruled_out() {
+        assert_eq!(
+            split_negated("A lamp, but not the one in the office."),
+            ("a lamp".to_string(), "not the one in the office".to_string())
+        );
+        assert_eq!(
+            split_negated("Not the mirror this time, the shoe rack."),
+            ("the shoe rack".to_string(), "not the mirror this time".to_string())
+        );
+        assert_eq!(
+            split_negated("go to the red sofa"),
+            ("go to the red sofa".into(), String::new())
+        );
+        let vlm = BuiltinVlm::new();
+        let e = entries();
+        let now = 8 * 60_000_000;
+        let pick = |s: &str| vlm.choose(s, &e, now).unwrap().index;
+        assert_eq!(pick("the sofa or the bed"), 1, "the first named wins a tie");
+        assert_eq!(pick("the sofa or the bed, not the sofa"), 3);
+        assert_eq!(pick("Forget the fridge; I am after the monitor."), 2);
+        assert_eq!(pick("Somewhere to lie down, apart from the sofa."), 3);
+        assert_eq!(pick("Somewhere to lie down, apart from the bed."), 1);
+        // A room ruled out: of the two rooms that serve a nap, the one not named.
+        assert_eq!(pick("I want to take a nap, but not in the bedroom."), 1);
     }
 
     #[test]
