@@ -594,16 +594,16 @@ pub fn ambiguous_set(file: &SceneFile) -> Result<Vec<HeldOutInstruction>, JobErr
     }
 
     let mut distractor = Vec::new();
-    for a in 0..scene.objects.len() {
-        for b in 0..scene.objects.len() {
+    let phrases: Vec<(String, Vec<String>)> =
+        (0..scene.objects.len()).map(|k| object_phrase(&scene, k)).collect();
+    for (a, (pa, _)) in phrases.iter().enumerate() {
+        for (b, (pb, ids)) in phrases.iter().enumerate() {
             if scene.objects[a].category.name == scene.objects[b].category.name {
                 continue;
             }
-            let (pa, _) = object_phrase(&scene, a);
-            let (pb, ids) = object_phrase(&scene, b);
             for t in DISTRACTOR_TEMPLATES {
                 distractor.push((
-                    t.replace("{a}", &pa).replace("{b}", &pb),
+                    t.replace("{a}", pa).replace("{b}", pb),
                     GoalTarget::Objects { ids: ids.clone() },
                 ));
             }
