@@ -411,4 +411,25 @@ async fn bench_paper_runs_each_method_on_its_own_lake_and_reports_them() {
     let said = String::from_utf8_lossy(&o.stdout).to_string();
     assert!(o.status.success(), "{said}");
     assert_eq!(said.matches("done before, kept").count(), 2, "{said}");
+    // A suite on the ambiguous set, its page beside the first: its own plots, the standard
+    // suite's left as they were.
+    let standard_plot = std::fs::read(page.parent().unwrap().join("results/curve_S1.png")).unwrap();
+    let ambiguous_page = page.with_file_name("results-ambiguous.md");
+    let o = Command::new(env!("CARGO_BIN_EXE_alldaynav"))
+        .args(["bench-paper", "--scenes", "S1", "--methods", "pretrained", "--eval-set"])
+        .args(["ambiguous", "--episodes", "1", "--lockstep", "--config", cfg.to_str().unwrap()])
+        .args(["--root", root.to_str().unwrap(), "--results", ambiguous_page.to_str().unwrap()])
+        .output()
+        .unwrap();
+    let said = String::from_utf8_lossy(&o.stdout).to_string();
+    assert!(o.status.success(), "{said}\n{}", String::from_utf8_lossy(&o.stderr));
+    let doc = std::fs::read_to_string(&ambiguous_page).unwrap();
+    assert!(doc.contains("](results/curve_S1-ambiguous.png)"), "{doc}");
+    assert!(doc.contains("](results/retrieval_S1-ambiguous.png)"), "{doc}");
+    assert!(page.parent().unwrap().join("results/curve_S1-ambiguous.png").is_file());
+    assert_eq!(
+        std::fs::read(page.parent().unwrap().join("results/curve_S1.png")).unwrap(),
+        standard_plot,
+        "the standard suite's plot is not overwritten"
+    );
 }

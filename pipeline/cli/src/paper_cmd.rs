@@ -18,7 +18,7 @@ pub struct BenchPaperArgs {
     #[arg(long, value_delimiter = ',', default_value = "S1,S2,S3,S4,S5")]
     pub scenes: Vec<String>,
     /// Methods, comma-separated: alldaynav, no-memory, no-self-instruction, no-bc,
-    /// pretrained, remembr (default all).
+    /// pretrained, remembr, serl, map (default all).
     #[arg(long, value_delimiter = ',')]
     pub methods: Vec<String>,
     /// Explorer episodes per run.
@@ -216,26 +216,31 @@ pub async fn bench_paper(args: BenchPaperArgs) -> Result<()> {
     let md = write_suite_report(&runs, &setup, &args.root)?;
     println!("report: {}", args.root.join("report.md").display());
     if let Some(page) = &args.results {
+        // Every page's plots share one `results/` folder beside it, named by scene; a suite on
+        // another held-out set gets the set in the names, so it never overwrites the
+        // standard suite's plots of the same scenes.
+        let suffix = match base.eval_set {
+            alldaynav_jobs::heldout::InstructionSet::Standard => String::new(),
+            other => format!("-{}", other.name()),
+        };
         let dir = page.parent().unwrap_or(Path::new(".")).join("results");
         std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
+        let mut linked = md;
         for s in &setup.scenes {
             for (prefix, ext) in
                 [("curve", "png"), ("curve", "svg"), ("retrieval", "png"), ("retrieval", "svg")]
             {
                 let name = format!("{prefix}_{s}.{ext}");
+                let copy = format!("{prefix}_{s}{suffix}.{ext}");
                 let from = args.root.join(&name);
                 if from.exists() {
-                    std::fs::copy(&from, dir.join(&name))
+                    std::fs::copy(&from, dir.join(&copy))
                         .with_context(|| format!("copying {}", from.display()))?;
                 }
+                linked = linked.replace(&format!("]({name})"), &format!("](results/{copy})"));
             }
         }
-        std::fs::write(
-            page,
-            md.replace("](curve_", "](results/curve_")
-                .replace("](retrieval_", "](results/retrieval_"),
-        )
-        .with_context(|| format!("writing {}", page.display()))?;
+        std::fs::write(page, linked).with_context(|| format!("writing {}", page.display()))?;
         println!("page: {}", page.display());
     }
     Ok(())
