@@ -24,7 +24,7 @@ OUT=${2:-out/dagger}
 mkdir -p "$OUT"
 if [ "${QUICK:-0}" = 1 ]; then
   SIZE='"scenes": 1, "episodes_per_scene": 4'; ROLL='"scenes": 1, "episodes_per_scene": 2, "max_steps": 20'
-  ROLL3='"scenes": 1, "episodes_per_scene": 2, "max_steps": 20'
+  ROLL3=$ROLL
   PRE=4; MID=2; FT=2; FT3=2; EVAL_EPISODES=1
 else
   # The shipped checkpoint's sizes.
