@@ -282,6 +282,7 @@ mod tests {
             distance,
             centre_x,
             room: "living".into(),
+            cell_share: Vec::new(),
         }
     }
 

@@ -58,6 +58,9 @@ pub struct PolicyEvalConfig {
     /// Per-step stop probability of the blind baselines (about one stop per expert episode).
     pub blind_stop_rate: f32,
     pub workers: usize,
+    /// Write each episode's top-down map with its trajectory here
+    /// (`<scene>-<method>-<episode>.png`; `None`: no maps).
+    pub trajectory_maps: Option<std::path::PathBuf>,
 }
 
 impl Default for PolicyEvalConfig {
@@ -72,6 +75,7 @@ impl Default for PolicyEvalConfig {
             success_similarity: 0.75,
             blind_stop_rate: 0.02,
             workers: 2,
+            trajectory_maps: None,
         }
     }
 }
@@ -89,6 +93,15 @@ pub enum Method<'a> {
         checkpoint: &'a str,
         bump_recovery: bool,
         sim_stop: Option<f32>,
+        stop_threshold: Option<f32>,
+    },
+    /// The feature policy (`alldaynav_models::nav`), its first waypoint executed, stopping
+    /// when its stop head's probability reaches its threshold; `nav+bump` behind the bump
+    /// reflex, `nav@T` at another threshold.
+    Nav {
+        policy: &'a alldaynav_models::nav::NavPolicy,
+        checkpoint: &'a str,
+        bump_recovery: bool,
         stop_threshold: Option<f32>,
     },
     Random,
@@ -111,13 +124,25 @@ impl Method<'_> {
                 }
                 name
             }
+            Self::Nav { bump_recovery, stop_threshold, .. } => {
+                let mut name = String::from("nav");
+                if *bump_recovery {
+                    name.push_str("+bump");
+                }
+                if let Some(t) = stop_threshold {
+                    name.push_str(&format!("@{t}"));
+                }
+                name
+            }
             Self::Random => "random".into(),
             Self::HeadingOnly => "heading_only".into(),
         }
     }
     fn checkpoint(&self) -> String {
         match self {
-            Self::Policy { checkpoint, .. } => checkpoint.to_string(),
+            Self::Policy { checkpoint, .. } | Self::Nav { checkpoint, .. } => {
+                checkpoint.to_string()
+            }
             _ => "none".into(),
         }
     }
@@ -146,6 +171,8 @@ pub struct EpisodeOutcome {
     /// The goal object covers at least [`IN_VIEW_MIN_PIXEL_SHARE`] of the first frame (by
     /// ground truth), so the first move could be read off the image.
     pub goal_in_view_at_start: bool,
+    /// Stopped within the success radius, whatever the heading.
+    pub stopped_inside_radius: bool,
 }
 
 /// The smallest share of the frame's pixels an object covers to count as in view.
@@ -169,6 +196,8 @@ pub struct StartBreakdown {
     pub mean_closest_distance_m: f32,
     /// Share of episodes that passed through the goal region ([`EpisodeOutcome::passed_goal`]).
     pub passed_goal_rate: f32,
+    /// Share of episodes that stopped within the success radius, whatever the heading.
+    pub stopped_inside_rate: f32,
     /// Share of steps that ended in a collision.
     pub collision_rate: f32,
 }
@@ -194,8 +223,36 @@ pub struct PolicyEvalReport {
     pub scores: Vec<MethodScore>,
     /// Every method's episodes over all scenes, by start (see [`start_breakdown`]).
     pub breakdown: Vec<StartBreakdown>,
+    /// Every other method against the checkpoint's `policy` on the same episodes (empty when
+    /// the checkpoint did not run).
+    pub against_checkpoint: Vec<crate::mcnemar::McNemar>,
     pub episodes: Vec<EpisodeOutcome>,
     pub seconds: f64,
+}
+
+/// [`crate::mcnemar::mcnemar`] of every method in `methods` but `reference` against it, by
+/// ground-truth success on the same (scene, episode).
+pub fn paired_tests(
+    methods: &[&str],
+    reference: &str,
+    episodes: &[EpisodeOutcome],
+) -> Vec<crate::mcnemar::McNemar> {
+    let outcomes = |m: &str| -> Vec<((String, u32), bool)> {
+        episodes
+            .iter()
+            .filter(|e| e.method == m)
+            .map(|e| ((e.scene.clone(), e.episode), e.success_gt))
+            .collect()
+    };
+    let reference_outcomes = outcomes(reference);
+    if reference_outcomes.is_empty() {
+        return Vec::new();
+    }
+    methods
+        .iter()
+        .filter(|m| **m != reference)
+        .map(|m| crate::mcnemar::mcnemar(m, reference, &outcomes(m), &reference_outcomes))
+        .collect()
 }
 
 /// Every method's episodes (in `methods` order) grouped by whether the goal was in view at
@@ -235,6 +292,8 @@ pub fn start_breakdown(methods: &[&str], episodes: &[EpisodeOutcome]) -> Vec<Sta
                 mean_final_distance_m: mean(|e| e.final_distance_m),
                 mean_closest_distance_m: mean(|e| e.closest_distance_m),
                 passed_goal_rate: eps.iter().filter(|e| e.passed_goal).count() as f32 / n,
+                stopped_inside_rate: eps.iter().filter(|e| e.stopped_inside_radius).count() as f32
+                    / n,
                 collision_rate: eps.iter().map(|e| e.collisions).sum::<u32>() as f32
                     / eps.iter().map(|e| e.length).sum::<u32>().max(1) as f32,
             });
@@ -333,7 +392,18 @@ impl PolicyEvalJob<'_> {
             })
         };
         let mut bump = match method {
-            Method::Policy { bump_recovery: true, .. } => Some(BumpRecovery::new(rng.random())),
+            Method::Policy { bump_recovery: true, .. }
+            | Method::Nav { bump_recovery: true, .. } => Some(BumpRecovery::new(rng.random())),
+            _ => None,
+        };
+        let mut nav = match method {
+            Method::Nav { policy, stop_threshold, .. } => {
+                let s = policy.session(&goal_img)?;
+                Some(match stop_threshold {
+                    Some(t) => s.with_stop_threshold(t),
+                    None => s,
+                })
+            }
             _ => None,
         };
         let mut session = match method {
@@ -365,8 +435,29 @@ impl PolicyEvalJob<'_> {
         let mut closest_distance_m = start_distance_m;
         let mut passed_goal = sim.at_goal();
         let mut collisions = 0u32;
+        let mut trajectory = vec![start];
         let stopped = loop {
             let action = match (&mut session, method) {
+                (_, Method::Nav { .. }) => {
+                    let s = nav.as_mut().expect("a nav session");
+                    let d = s.decide(&obs.frame.to_image())?;
+                    tracing::trace!(
+                        scene,
+                        episode = index,
+                        step = obs.step,
+                        primitive = d.primitive,
+                        stop_p = d.stop_probability,
+                        visible_p = d.visible_probability,
+                        distance_m = d.distance_m,
+                        true_distance_m = sim.geodesic_to_goal().unwrap_or(f32::NAN),
+                        "nav decision"
+                    );
+                    let proposed = d.action;
+                    match &mut bump {
+                        Some(b) => b.action(proposed, collided),
+                        None => proposed,
+                    }
+                }
                 (Some(s), Method::Policy { policy, .. }) => {
                     let frame =
                         image_tensor(&obs.frame.to_image(), policy.config(), policy.device())?;
@@ -407,6 +498,9 @@ impl PolicyEvalJob<'_> {
                 }
             };
             let out = sim.step(&action)?;
+            if let Some(s) = nav.as_mut() {
+                s.advance(&action, out.collision);
+            }
             tracing::trace!(
                 scene,
                 episode = index,
@@ -419,6 +513,7 @@ impl PolicyEvalJob<'_> {
             );
             collided = out.collision;
             collisions += u32::from(out.collision);
+            trajectory.push(sim.true_pose());
             obs = out.observation;
             if let Some(d) = sim.geodesic_to_goal() {
                 closest_distance_m = closest_distance_m.min(d);
@@ -428,6 +523,13 @@ impl PolicyEvalJob<'_> {
                 break out.stopped;
             }
         };
+        if let Some(dir) = &cfg.trajectory_maps {
+            std::fs::create_dir_all(dir).map_err(|e| crate::files::io_error(dir, e))?;
+            let img =
+                alldaynav_sim::map::top_down(sim.scene(), sim.grid(), &trajectory, Some(goal));
+            let path = dir.join(format!("{scene}-{}-{index:03}.png", method.name()));
+            img.save(&path).map_err(|e| JobError::Image(format!("{}: {e}", path.display())))?;
+        }
         let success_reward = match (stopped, self.embedder) {
             (true, Some(e)) => {
                 let v = e.embed_images(&[&obs.frame.to_image(), &goal_img])?;
@@ -450,6 +552,8 @@ impl PolicyEvalJob<'_> {
             passed_goal,
             collisions,
             goal_in_view_at_start,
+            stopped_inside_radius: stopped
+                && sim.geodesic_to_goal().is_some_and(|d| d <= sim.config().success_radius_m),
         })
     }
 
@@ -559,7 +663,9 @@ impl PolicyEvalJob<'_> {
         let checkpoint = self
             .methods
             .iter()
-            .find_map(|m| matches!(m, Method::Policy { .. }).then(|| m.checkpoint()))
+            .find_map(|m| {
+                matches!(m, Method::Policy { .. } | Method::Nav { .. }).then(|| m.checkpoint())
+            })
             .unwrap_or_else(|| "none".into());
         if let Some(lake) = lake {
             let now = alldaynav_lake::now_micros();
@@ -567,7 +673,7 @@ impl PolicyEvalJob<'_> {
                 .iter()
                 .map(|e| {
                     // Every policy method (`policy`, `policy+bump`, `policy@T`) ran the checkpoint.
-                    let ckpt = if e.method.starts_with("policy") {
+                    let ckpt = if e.method.starts_with("policy") || e.method.starts_with("nav") {
                         checkpoint.clone()
                     } else {
                         "none".into()
@@ -597,6 +703,7 @@ impl PolicyEvalJob<'_> {
             checkpoint,
             scores,
             breakdown: start_breakdown(&names, &episodes),
+            against_checkpoint: paired_tests(&names, "policy", &episodes),
             episodes,
             seconds: t0.elapsed().as_secs_f64(),
         })
@@ -621,38 +728,52 @@ pub fn write_policy_eval_report(out: &Path, r: &PolicyEvalReport) -> Result<(), 
         ));
     }
     md.push_str(&format!(
-        "\n## By start (all scenes)\n\nIn view: the goal object covers at least {:.1}% of the first frame.\n\n| method | start | episodes | SR (ground truth) | stop rate | passed the goal | collisions a step | mean start distance (m) | mean final distance (m) | mean closest distance (m) |\n|---|---|---|---|---|---|---|---|---|---|\n",
+        "\n## By start (all scenes)\n\nIn view: the goal object covers at least {:.1}% of the first frame.\n\n| method | start | episodes | SR (ground truth) | passed the goal | stopped | stopped within the radius | collisions a step | mean start distance (m) | mean final distance (m) | mean closest distance (m) |\n|---|---|---|---|---|---|---|---|---|---|---|\n",
         IN_VIEW_MIN_PIXEL_SHARE * 100.0
     ));
     for b in &r.breakdown {
         md.push_str(&format!(
-            "| {} | {} | {} | {:.2} | {:.2} | {:.2} | {:.2} | {:.2} | {:.2} | {:.2} |\n",
+            "| {} | {} | {} | {:.2} | {:.2} | {:.2} | {:.2} | {:.3} | {:.2} | {:.2} | {:.2} |\n",
             b.method,
             b.group,
             b.episodes,
             b.sr_gt,
-            b.stop_rate,
             b.passed_goal_rate,
+            b.stop_rate,
+            b.stopped_inside_rate,
             b.collision_rate,
             b.mean_start_distance_m,
             b.mean_final_distance_m,
             b.mean_closest_distance_m
         ));
     }
+    if !r.against_checkpoint.is_empty() {
+        md.push_str(&format!(
+            "\n## Against the checkpoint `{}` (McNemar, exact, paired episodes)\n\n| method | episodes | only it succeeded | only the checkpoint succeeded | p (two-sided) |\n|---|---|---|---|---|\n",
+            r.checkpoint
+        ));
+        for t in &r.against_checkpoint {
+            md.push_str(&format!(
+                "| {} | {} | {} | {} | {:.2e} |\n",
+                t.method, t.pairs, t.only_method, t.only_reference, t.p_value
+            ));
+        }
+    }
     write_text(&out.join("report.md"), &md)?;
     write_text(&out.join("results.json"), &serde_json::to_string_pretty(r)?)?;
     let mut csv = String::from(
-        "scene,method,episode,success_gt,success_reward,stopped,spl,length,start_distance_m,final_distance_m,closest_distance_m,passed_goal,collisions,goal_in_view_at_start\n",
+        "scene,method,episode,success_gt,success_reward,stopped,stopped_inside_radius,spl,length,start_distance_m,final_distance_m,closest_distance_m,passed_goal,collisions,goal_in_view_at_start\n",
     );
     for e in &r.episodes {
         csv.push_str(&format!(
-            "{},{},{},{},{},{},{},{},{},{},{},{},{},{}\n",
+            "{},{},{},{},{},{},{},{},{},{},{},{},{},{},{}\n",
             e.scene,
             e.method,
             e.episode,
             e.success_gt,
             e.success_reward,
             e.stopped,
+            e.stopped_inside_radius,
             e.spl,
             e.length,
             e.start_distance_m,
@@ -686,6 +807,7 @@ mod tests {
             passed_goal: success,
             collisions: if success { 0 } else { 5 },
             goal_in_view_at_start: in_view,
+            stopped_inside_radius: success,
         }
     }
 

@@ -80,12 +80,17 @@ impl Peer {
     /// Starts `scripts/bench/jax_train_step.py` with `args`, pinned to as many cores as we use,
     /// and waits for its first (compiled) step.
     fn start(threads: usize, args: &[String]) -> Result<Self> {
+        Self::start_script("jax_train_step.py", threads, args)
+    }
+
+    /// As [`Self::start`], with another peer script of `scripts/bench/`.
+    fn start_script(script: &str, threads: usize, args: &[String]) -> Result<Self> {
         let root = alldaynav_models::repo_root();
         let _ = Command::new("bash").arg(root.join("scripts/bench/setup.sh")).status();
         let cpus = (0..threads).map(|c| c.to_string()).collect::<Vec<_>>().join(",");
         let mut child = Command::new("taskset")
             .args(["-c", &cpus, "python3"])
-            .arg(root.join("scripts/bench/jax_train_step.py"))
+            .arg(root.join("scripts/bench").join(script))
             .args(["--threads", &threads.to_string()])
             .args(args)
             .stdin(Stdio::piped())
@@ -517,5 +522,57 @@ fn run_policy(
     println!("{:<22} (ratio JAX/this {:.2})", "", j / w);
     row("JAX/XLA", j);
     println!("ratio JAX/ours {:.2} (>= 1 means ours is faster)", j / o);
+    Ok(())
+}
+
+/// `bench nav-train-step`: the feature policy's train step (NavNet forward, backward and AdamW
+/// on one fixed batch with the trainer's layout) against the same step in JAX/XLA, in
+/// alternating rounds of one run; prints ms/step and samples/s of both and their ratio.
+#[allow(clippy::print_stdout)]
+pub fn run_nav(threads: usize, steps: usize, rounds: usize) -> Result<()> {
+    if reexec_with_threads(threads)? {
+        return Ok(());
+    }
+    alldaynav_jobs::allocator::keep_freed_memory();
+    let train = alldaynav_nav::train::NavTrainConfig::default();
+    let net = alldaynav_models::nav::NavNetConfig::default();
+    let mut ours = alldaynav_nav::train::StepBench::new(&net, &train, 1)?;
+    let args = vec![
+        "--segments".to_string(),
+        train.segments.to_string(),
+        "--segment-len".into(),
+        train.segment_len.to_string(),
+        "--pairs".into(),
+        train.pair_samples.to_string(),
+        "--config".into(),
+        serde_json::json!({
+            "cells": net.cells, "cell_dim": net.cell_dim, "d_model": net.d_model,
+            "pool_queries": net.pool_queries, "history_window": net.history_window,
+            "history_queries": net.history_queries, "trunk_hidden": net.trunk_hidden,
+            "trunk_blocks": net.trunk_blocks, "actions": net.vocab.len(),
+        })
+        .to_string(),
+    ];
+    let mut peer = Peer::start_script("jax_nav_step.py", threads, &args)?;
+    ours.run(2)?; // warm-up
+    let (mut t_ours, mut t_jax) = (Vec::new(), Vec::new());
+    for r in 0..rounds {
+        let o = ours.run(steps)?;
+        let j = peer.round(steps)?;
+        println!("round {r}: ours {o:.2} ms/step, JAX {j:.2} ms/step");
+        t_ours.push(o);
+        t_jax.push(j);
+    }
+    let version = peer.version.clone();
+    peer.stop();
+    let (o, j) = (median(t_ours), median(t_jax));
+    let b = ours.samples as f64;
+    println!(
+        "NavNet train step, {} samples a batch ({} runs of {} steps + {} pairs), {threads} thread(s), median of {rounds} rounds of {steps} steps:",
+        ours.samples, train.segments, train.segment_len, train.pair_samples
+    );
+    println!("  ours (candle, BLAS products): {o:.2} ms/step, {:.0} samples/s", b / o * 1e3);
+    println!("  JAX {version} (XLA, CPU):      {j:.2} ms/step, {:.0} samples/s", b / j * 1e3);
+    println!("  ratio (JAX time / ours): {:.2}", j / o);
     Ok(())
 }

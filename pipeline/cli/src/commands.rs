@@ -31,6 +31,10 @@ pub enum Command {
     /// Create, inspect, version, tag and export the lake.
     #[command(subcommand)]
     Lake(LakeCommand),
+    /// The feature policy: its frozen encoder, its labelled data from generated scenes, its
+    /// training.
+    #[command(subcommand)]
+    Nav(crate::nav_cmd::NavCommand),
     /// The built-in simulator: render frames, draw maps, validate and generate scenes.
     #[command(subcommand)]
     Sim(crate::sim_cmd::SimCommand),
@@ -226,6 +230,31 @@ pub enum BenchCommand {
         #[arg(long)]
         pretrain_config: Option<PathBuf>,
     },
+    /// The feature policy's control step in the simulator with a full history window: both
+    /// frozen encoders on the new frame, the net, the controller (ms/step and Hz).
+    ///
+    /// Example: alldaynav bench nav-step --threads 1
+    NavStep {
+        #[arg(long, default_value_t = 1)]
+        threads: usize,
+        #[arg(long, default_value_t = 300)]
+        steps: usize,
+        /// A feature-policy folder (default: data_samples/models/nav-policy).
+        #[arg(long)]
+        policy: Option<PathBuf>,
+    },
+    /// The feature policy's train step (NavNet on one fixed batch with the trainer's layout)
+    /// against the same step in JAX/XLA, in alternating rounds.
+    ///
+    /// Example: alldaynav bench nav-train-step --threads 2
+    NavTrainStep {
+        #[arg(long, default_value_t = 2)]
+        threads: usize,
+        #[arg(long, default_value_t = 20)]
+        steps: usize,
+        #[arg(long, default_value_t = 5)]
+        rounds: usize,
+    },
     /// The tiny policy's control step with a full history window: one new frame encoded,
     /// the backbone over goal, current and 64 pooled history frames (ms/step and Hz).
     ///
@@ -391,6 +420,7 @@ pub async fn run(cli: Cli) -> Result<()> {
     let uri = cli.lake.clone();
     match cli.command {
         Command::Lake(cmd) => lake_command(&uri, cmd).await,
+        Command::Nav(cmd) => crate::nav_cmd::run(cmd).await,
         Command::Sim(cmd) => crate::sim_cmd::run(cmd, &uri).await,
         Command::Memory(cmd) => crate::models_cmd::memory(cmd, &open(&uri).await?).await,
         Command::Ingest(args) => crate::ingest_cmd::ingest(args, &uri).await,
@@ -404,6 +434,12 @@ pub async fn run(cli: Cli) -> Result<()> {
             pretrain_config,
         }) => {
             crate::bench_train::run(&net, batch, threads, steps, rounds, pretrain_config.as_deref())
+        }
+        Command::Bench(BenchCommand::NavStep { threads, steps, policy }) => {
+            crate::models_cmd::bench_nav_step(threads, steps, policy.as_deref())
+        }
+        Command::Bench(BenchCommand::NavTrainStep { threads, steps, rounds }) => {
+            crate::bench_train::run_nav(threads, steps, rounds)
         }
         Command::Bench(BenchCommand::PolicyStep { threads, steps, goal_correlation, policy }) => {
             crate::models_cmd::bench_policy(threads, steps, goal_correlation, policy.as_deref())

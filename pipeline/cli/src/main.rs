@@ -8,6 +8,7 @@ mod commands;
 mod goal_cmd;
 mod ingest_cmd;
 mod models_cmd;
+mod nav_cmd;
 mod paper_cmd;
 mod policy_cmd;
 mod rl_cmd;

@@ -538,3 +538,64 @@ pub fn bench(embedder: &str, batch: usize, threads: usize, rounds: usize) -> Res
     );
     Ok(())
 }
+
+/// `bench nav-step`: the feature policy's control step in a simulator episode: the frame
+/// encoded by both frozen encoders, the net over goal, current and a full history window,
+/// the controller (map, goal belief, planning). Steps are timed once the history is full.
+#[allow(clippy::print_stdout)]
+pub fn bench_nav_step(
+    threads: usize,
+    steps: usize,
+    policy: Option<&std::path::Path>,
+) -> Result<()> {
+    use alldaynav_sim::{Environment, EpisodeSpec};
+    if crate::bench_train::reexec_with_threads(threads)? {
+        return Ok(());
+    }
+    let dir = policy
+        .map(|p| p.to_path_buf())
+        .unwrap_or_else(alldaynav_models::nav::NavPolicy::default_dir);
+    let policy = alldaynav_models::nav::NavPolicy::load_default_encoder(&dir, &Device::Cpu)?;
+    let mut sim = alldaynav_sim::Simulator::new(
+        alldaynav_sim::scenes::load("S1")?,
+        alldaynav_sim::SimConfig::default(),
+    )?;
+    let window = policy.config.net.history_window;
+    let mut times = Vec::with_capacity(steps);
+    let mut rng = <rand_chacha::ChaCha8Rng as rand::SeedableRng>::seed_from_u64(5);
+    while times.len() < steps {
+        // Episodes that do not stop (threshold above 1), so every step is a full one.
+        let start = sim.random_pose(&mut rng);
+        let goal = sim.random_pose(&mut rng);
+        let goal_img = sim.render_at(goal, false).0.to_image();
+        let spec = EpisodeSpec { start, goal: None, episode_index: 0, max_steps: 300 };
+        let mut obs = sim.reset(&spec)?;
+        let mut s = policy.session(&goal_img)?.with_stop_threshold(1.1);
+        for k in 0..300 {
+            let frame = obs.frame.to_image();
+            let t = Instant::now();
+            let d = s.decide(&frame)?;
+            let dt = t.elapsed().as_secs_f64() * 1e3;
+            if k >= window && times.len() < steps {
+                times.push(dt);
+            }
+            let out = sim.step(&d.action)?;
+            s.advance(&d.action, out.collision);
+            obs = out.observation;
+            if out.done {
+                break;
+            }
+        }
+    }
+    times.sort_by(f64::total_cmp);
+    let (p50, p99) = (times[times.len() / 2], times[(times.len() * 99 / 100).min(times.len() - 1)]);
+    println!(
+        "feature policy {} ({} history frames, controller {}), {threads} thread(s): p50 {p50:.2} ms/step ({:.0} Hz), p99 {p99:.2} ms, over {} steps",
+        dir.display(),
+        window,
+        matches!(policy.config.drive, alldaynav_models::nav::policy::Drive::Controller(_)),
+        1e3 / p50,
+        times.len()
+    );
+    Ok(())
+}

@@ -181,6 +181,17 @@ pub struct EvalPolicyArgs {
     /// Do not write rows to the lake.
     #[arg(long)]
     pub no_lake: bool,
+    /// A feature-policy folder (`alldaynav nav train --out DIR`): adds the methods `nav` (and
+    /// `nav+bump`, `nav@T` with the options above). Give `--checkpoint none` to leave the VLA
+    /// policy out.
+    #[arg(long)]
+    pub nav: Option<PathBuf>,
+    /// The feature encoder of `--nav` (default: data_samples/models/nav-encoder).
+    #[arg(long)]
+    pub nav_encoder: Option<PathBuf>,
+    /// Write every episode's top-down map with its trajectory into this folder.
+    #[arg(long)]
+    pub maps: Option<PathBuf>,
 }
 
 /// The `version` of policy checkpoint `id` in the lake; 0 for weights from a folder.
@@ -231,17 +242,49 @@ pub async fn eval_policy(args: EvalPolicyArgs, uri: &str) -> Result<()> {
         alldaynav_models::policy::check_stop_threshold(*t)
             .map_err(|e| anyhow::anyhow!("--stop-thresholds {t}: {e}"))?;
     }
-    let (policy, checkpoint) =
-        load_policy(&args.checkpoint, uri, &alldaynav_models::device(&args.device)?).await?;
+    let vla = if args.checkpoint == "none" {
+        None
+    } else {
+        Some(load_policy(&args.checkpoint, uri, &alldaynav_models::device(&args.device)?).await?)
+    };
+    let nav = match &args.nav {
+        Some(dir) => {
+            let enc_dir = args
+                .nav_encoder
+                .clone()
+                .unwrap_or_else(alldaynav_models::nav::NavEncoder::default_dir);
+            let encoder = alldaynav_models::nav::NavEncoder::load(&enc_dir, &Device::Cpu)?;
+            let p = alldaynav_models::nav::NavPolicy::load(dir, encoder)?;
+            Some((p, dir.display().to_string().trim_end_matches('/').to_string()))
+        }
+        None => None,
+    };
     let embedder = alldaynav_models::load_embedder(&args.embedder, &Device::Cpu)?;
     let mut methods = Vec::new();
-    for stop_threshold in std::iter::once(None).chain(args.stop_thresholds.iter().map(|t| Some(*t)))
+    if let Some((p, ckpt)) = &nav {
+        for stop_threshold in
+            std::iter::once(None).chain(args.stop_thresholds.iter().map(|t| Some(*t)))
+        {
+            for bump_recovery in std::iter::once(false).chain(args.bump_recovery.then_some(true)) {
+                methods.push(Method::Nav {
+                    policy: p,
+                    checkpoint: ckpt,
+                    bump_recovery,
+                    stop_threshold,
+                });
+            }
+        }
+    }
+    for stop_threshold in std::iter::once(None)
+        .chain(args.stop_thresholds.iter().map(|t| Some(*t)))
+        .filter(|_| vla.is_some())
     {
+        let (policy, checkpoint) = vla.as_ref().expect("filtered");
         for bump_recovery in std::iter::once(false).chain(args.bump_recovery.then_some(true)) {
             for sim_stop in std::iter::once(None).chain(args.sim_stops.iter().map(|s| Some(*s))) {
                 methods.push(Method::Policy {
-                    policy: &policy,
-                    checkpoint: &checkpoint,
+                    policy,
+                    checkpoint,
                     bump_recovery,
                     sim_stop,
                     stop_threshold,
@@ -268,6 +311,7 @@ pub async fn eval_policy(args: EvalPolicyArgs, uri: &str) -> Result<()> {
         max_start_distance_m: args.max_start_distance,
         blind_stop_rate: args.blind_stop_rate,
         workers: args.workers,
+        trajectory_maps: args.maps.clone(),
         ..Default::default()
     };
     let job = PolicyEvalJob { config, methods, embedder: Some(embedder.as_ref()) };

@@ -22,6 +22,8 @@ mod error;
 mod export;
 mod writer;
 
+pub mod progress;
+
 use std::collections::{BTreeMap, BTreeSet};
 use std::sync::Arc;
 use std::sync::atomic::{AtomicU64, Ordering};

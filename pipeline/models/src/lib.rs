@@ -22,6 +22,8 @@ mod hf_folder;
 pub mod hf_siglip;
 pub mod image_prep;
 pub mod minilm;
+pub mod nav;
+pub mod optim;
 pub mod policy;
 pub mod policy_paper;
 pub mod qwen3_vl;

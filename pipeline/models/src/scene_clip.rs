@@ -144,13 +144,14 @@ impl CustomOp1 for Col2Im3x3 {
 }
 
 /// A 3x3, stride 1, zero-padded convolution in NHWC as im2col + one matmul.
+/// A 3x3, stride 1, zero-padded convolution in NHWC, as an im2col product.
 #[derive(Debug, Clone)]
-struct Conv3x3 {
+pub struct Conv3x3 {
     proj: Linear,
 }
 
 impl Conv3x3 {
-    fn new(c_in: usize, c_out: usize, vb: VarBuilder<'_>) -> candle_core::Result<Self> {
+    pub fn new(c_in: usize, c_out: usize, vb: VarBuilder<'_>) -> candle_core::Result<Self> {
         Ok(Self { proj: linear(9 * c_in, c_out, vb)? })
     }
 }
@@ -164,14 +165,20 @@ impl Module for Conv3x3 {
 }
 
 /// Space-to-depth by `k` then a linear map: a k x k, stride k convolution.
+/// A k x k, stride k patch merge in NHWC (a strided convolution), as one product.
 #[derive(Debug, Clone)]
-struct PatchMerge {
+pub struct PatchMerge {
     k: usize,
     proj: Linear,
 }
 
 impl PatchMerge {
-    fn new(k: usize, c_in: usize, c_out: usize, vb: VarBuilder<'_>) -> candle_core::Result<Self> {
+    pub fn new(
+        k: usize,
+        c_in: usize,
+        c_out: usize,
+        vb: VarBuilder<'_>,
+    ) -> candle_core::Result<Self> {
         Ok(Self { k, proj: linear(k * k * c_in, c_out, vb)? })
     }
 }
@@ -204,7 +211,7 @@ pub struct ImageTower {
 impl ImageTower {
     pub fn new(cfg: &SceneClipConfig, vb: VarBuilder<'_>) -> candle_core::Result<Self> {
         let [c0, c1, c2] = cfg.channels;
-        let (gw, gh) = Self::grid(cfg);
+        let (gw, gh) = Self::pooled_grid(cfg);
         Ok(Self {
             stem: PatchMerge::new(4, 3, c0, vb.pp("stem"))?,
             merge1: PatchMerge::new(2, c0, c1, vb.pp("merge1"))?,
@@ -217,25 +224,37 @@ impl ImageTower {
     }
 
     /// The pooled grid the head sees: input / 32 in each direction.
-    fn grid(cfg: &SceneClipConfig) -> (usize, usize) {
+    fn pooled_grid(cfg: &SceneClipConfig) -> (usize, usize) {
         (cfg.image_width as usize / 32, cfg.image_height as usize / 32)
     }
 }
 
-impl Module for ImageTower {
-    fn forward(&self, x: &Tensor) -> candle_core::Result<Tensor> {
+impl ImageTower {
+    /// The last feature map before pooling, (B, H/16, W/16, C) in NHWC: 8 x 6 cells of 128
+    /// channels at 128 x 96. The navigation policy's semantic features are made of it.
+    pub fn feature_map(&self, x: &Tensor) -> candle_core::Result<Tensor> {
         // Centre the input so the first layer starts unbiased.
         let x = (x - 0.5)?;
         let x = self.stem.forward(&x)?.relu()?;
         let x = self.merge1.forward(&x)?.relu()?;
         let x = (&x + self.conv1.forward(&x)?.relu()?)?;
         let x = self.merge2.forward(&x)?.relu()?;
-        let x = (&x + self.conv2.forward(&x)?.relu()?)?;
+        &x + self.conv2.forward(&x)?.relu()?
+    }
+
+    /// The embedding (before normalisation) from [`Self::grid`]'s output.
+    pub fn embed_grid(&self, grid: &Tensor) -> candle_core::Result<Tensor> {
         // 2x2 average pool in NHWC.
-        let (b, h, w, c) = x.dims4()?;
-        let x = x.reshape((b, h / 2, 2, w / 2, 2, c))?.mean(4)?.mean(2)?;
+        let (b, h, w, c) = grid.dims4()?;
+        let x = grid.reshape((b, h / 2, 2, w / 2, 2, c))?.mean(4)?.mean(2)?;
         let x = x.reshape((b, ()))?;
         self.fc2.forward(&self.fc1.forward(&x)?.relu()?)
+    }
+}
+
+impl Module for ImageTower {
+    fn forward(&self, x: &Tensor) -> candle_core::Result<Tensor> {
+        self.embed_grid(&self.feature_map(x)?)
     }
 }
 

@@ -14,6 +14,7 @@ pub mod map;
 pub mod render;
 pub mod scene;
 pub mod scenes;
+pub mod search;
 pub mod sim;
 pub mod vocab;
 

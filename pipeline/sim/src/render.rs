@@ -85,7 +85,13 @@ pub struct VisibleObject {
     /// Mean column of its pixels, 0 (left edge) to 1 (right edge).
     pub centre_x: f32,
     pub room: String,
+    /// Share of each 16 x 16 pixel cell it covers, row-major from the top left
+    /// (`(width / 16) x (height / 16)` cells): where in the frame it is.
+    pub cell_share: Vec<f32>,
 }
+
+/// Side of the cells of [`VisibleObject::cell_share`], pixels (the feature grid's cells).
+pub const META_CELL_PX: usize = 16;
 
 /// What a frame shows, from the renderer's ground truth (for the built-in captioner only).
 #[derive(Debug, Clone, PartialEq, Serialize)]
@@ -477,9 +483,17 @@ pub fn render(
     }
     let mut counts = vec![0usize; scene.objects.len()];
     let mut column_sum = vec![0usize; scene.objects.len()];
+    let (gw, gh) = (w / META_CELL_PX, h / META_CELL_PX);
+    let mut cells: std::collections::BTreeMap<usize, Vec<f32>> = Default::default();
+    let per_cell = (META_CELL_PX * META_CELL_PX) as f32;
     for (px, o) in owner.iter().enumerate().filter(|(_, o)| **o != u16::MAX) {
         counts[*o as usize] += 1;
         column_sum[*o as usize] += px % w;
+        let (cx, cy) = ((px % w) / META_CELL_PX, (px / w) / META_CELL_PX);
+        if cx < gw && cy < gh {
+            cells.entry(*o as usize).or_insert_with(|| vec![0.0; gw * gh])[cy * gw + cx] +=
+                1.0 / per_cell;
+        }
     }
     let total = (w * h) as f32;
     let mut objects: Vec<VisibleObject> = counts
@@ -497,6 +511,7 @@ pub fn render(
                 distance: nearest[k],
                 centre_x: (column_sum[k] as f32 / *n as f32 + 0.5) / w as f32,
                 room: scene.rooms[o.room].name.clone(),
+                cell_share: cells.remove(&k).unwrap_or_else(|| vec![0.0; gw * gh]),
             }
         })
         .collect();
@@ -533,4 +548,35 @@ fn slab(x: f32, y: f32, dx: f32, dy: f32, o: &Object) -> Option<(f32, f32, bool)
         return None;
     }
     Some((tmin, tmax, tx0 > ty0))
+}
+
+/// The range (metres, along the ray) to the first wall, window or obstacle object for
+/// `columns` evenly spaced image columns of the camera at `pose`, left to right, at most
+/// `cam.max_dist`: what a planar laser scanner at the camera would read over the field of
+/// view. Rugs are not obstacles.
+pub fn range_scan(
+    scene: &Scene,
+    grid: &Grid,
+    cam: &CameraConfig,
+    pose: [f32; 3],
+    columns: usize,
+) -> Vec<f32> {
+    let w = cam.width as f32;
+    let f = (w / 2.0) / (cam.fov_deg.to_radians() / 2.0).tan();
+    let [x, y, yaw] = pose;
+    (0..columns)
+        .map(|i| {
+            // The centre of the i-th of `columns` equal bands of the image.
+            let col = (i as f32 + 0.5) * w / columns as f32;
+            let angle = yaw + ((w / 2.0 - col) / f).atan();
+            let (dx, dy) = (angle.cos(), angle.sin());
+            let wall = grid.cast(x, y, angle, cam.max_dist).dist;
+            scene
+                .objects
+                .iter()
+                .filter(|o| o.category.shape != Shape::Flat)
+                .filter_map(|o| slab(x, y, dx, dy, o).map(|(tmin, _, _)| tmin.max(0.0)))
+                .fold(wall, f32::min)
+        })
+        .collect()
 }

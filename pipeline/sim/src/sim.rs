@@ -60,6 +60,9 @@ pub struct Simulator {
     goal: Option<[f32; 3]>,
     goal_field: Option<Vec<f32>>,
     start_geodesic: Option<f32>,
+    /// Keep each observed frame's render metadata ([`Self::last_render_meta`]).
+    keep_meta: bool,
+    last_meta: Option<RenderMeta>,
 }
 
 impl Simulator {
@@ -93,6 +96,8 @@ impl Simulator {
             goal: None,
             goal_field: None,
             start_geodesic: None,
+            keep_meta: false,
+            last_meta: None,
         })
     }
 
@@ -189,9 +194,23 @@ impl Simulator {
         crate::expert::expert_action(&self.grid, field, self.pose, goal, cfg)
     }
 
-    fn observe(&self, collision: bool) -> (Observation, u32) {
+    /// With `keep`, every observation's frame is rendered with its metadata, kept for
+    /// [`Self::last_render_meta`] (the searching expert's labels read what was in view).
+    pub fn set_keep_render_meta(&mut self, keep: bool) {
+        self.keep_meta = keep;
+        self.last_meta = None;
+    }
+
+    /// The metadata of the last observed frame (ground truth: for labels and evaluation, never
+    /// for a policy), when [`Self::set_keep_render_meta`] is on.
+    pub fn last_render_meta(&self) -> Option<&RenderMeta> {
+        self.last_meta.as_ref()
+    }
+
+    fn observe(&mut self, collision: bool) -> (Observation, u32) {
         let t0 = Instant::now();
-        let (frame, _) = self.render_at(self.pose, false);
+        let (frame, meta) = self.render_at(self.pose, self.keep_meta);
+        self.last_meta = meta;
         let render_micros = t0.elapsed().as_micros() as u32;
         (Observation { frame, step: self.step, t_micros: self.t_micros, collision }, render_micros)
     }

@@ -492,3 +492,63 @@ fn a_goal_outside_the_main_component_moves_to_the_nearest_reachable_cell() {
     let spec = |goal| EpisodeSpec { start, goal: Some(goal), episode_index: 0, max_steps: 10 };
     sim.reset(&spec(moved)).unwrap();
 }
+
+/// The searching expert on issue 7's protocol (starts anywhere at least 1.5 m from an object's
+/// viewpoint, 300 steps): how often it finds and reaches the goal. Prints its figures.
+#[test]
+#[ignore = "a measurement: cargo test -p alldaynav-sim search_expert_protocol -- --ignored --nocapture"]
+#[allow(clippy::print_stdout)] // a measurement run by hand with --nocapture
+fn search_expert_protocol() {
+    use crate::search::{SearchConfig, SearchExpert};
+    use rand::Rng;
+    let cfg = SearchConfig::default();
+    let (mut n, mut ok, mut found, mut steps, mut steps_ok) = (0, 0, 0, 0u64, 0u64);
+    for scene in ["S1", "S2", "S3", "S4", "S5"] {
+        let mut s = sim(scene);
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(1);
+        let mut done = 0;
+        while done < 100 {
+            let k = rng.random_range(0..s.scene().objects.len());
+            let Some(vp) = s.viewpoint(k) else { continue };
+            let goal = [vp.x, vp.y, vp.yaw];
+            let start = s.random_pose(&mut rng);
+            let spec =
+                EpisodeSpec { start, goal: Some(goal), episode_index: 0, max_steps: MAX_STEPS };
+            if s.reset(&spec).is_err() || s.geodesic_to_goal().is_none_or(|d| d < 1.5) {
+                continue;
+            }
+            done += 1;
+            let id = s.scene().objects[k].id.clone();
+            let mut e = SearchExpert::new(&s, &id, cfg);
+            let mut t = 0;
+            loop {
+                let pose = s.true_pose();
+                let meta = s.render_at(pose, true).1.unwrap();
+                e.observe(&s, pose, &meta);
+                let a = e.action(&s).unwrap_or(Action::stop());
+                let out = s.step(&a).unwrap();
+                t += 1;
+                if out.done {
+                    break;
+                }
+            }
+            n += 1;
+            steps += t;
+            if e.goal_found() {
+                found += 1;
+            }
+            if s.success() {
+                ok += 1;
+                steps_ok += t;
+            }
+        }
+    }
+    println!(
+        "search expert: SR {:.3} ({ok}/{n}), goal found {:.3}, mean length {:.1}, mean length of successes {:.1}",
+        ok as f32 / n as f32,
+        found as f32 / n as f32,
+        steps as f32 / n as f32,
+        steps_ok as f32 / ok.max(1) as f32
+    );
+    assert!(ok as f32 >= 0.9 * n as f32, "the searching expert reaches most protocol goals");
+}

@@ -694,6 +694,7 @@ mod tests {
             distance: 2.0,
             centre_x: x,
             room: "living room".into(),
+            cell_share: Vec::new(),
         }
     }
 

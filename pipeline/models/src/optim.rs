@@ -13,7 +13,7 @@ use candle_core::{DType, Tensor, Var};
 use candle_nn::VarMap;
 use serde::{Deserialize, Serialize};
 
-use crate::JobError;
+use crate::ModelError;
 
 /// AdamW's hyperparameters (PyTorch's defaults but the weight decay).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -52,8 +52,9 @@ pub struct UpdateStats {
 }
 
 impl AdamWState {
-    pub fn new(varmap: &VarMap, settings: AdamWSettings) -> Result<Self, JobError> {
-        let data = varmap.data().lock().map_err(|_| JobError::Config("var map poisoned".into()))?;
+    pub fn new(varmap: &VarMap, settings: AdamWSettings) -> Result<Self, ModelError> {
+        let data =
+            varmap.data().lock().map_err(|_| ModelError::Input("var map poisoned".into()))?;
         let mut vars: Vec<(String, Var)> =
             data.iter().map(|(k, v)| (k.clone(), v.clone())).collect();
         vars.sort_by(|a, b| a.0.cmp(&b.0));
@@ -66,7 +67,7 @@ impl AdamWState {
     /// One update at learning rate `lr`: on the CPU in f32 one pass per variable over its
     /// gradient, moments and values ([`Self::update_fused`]), elsewhere as tensor ops
     /// ([`Self::update_tensors`]); the two compute the same f32 arithmetic.
-    pub fn update(&mut self, grads: &GradStore, lr: f64) -> Result<UpdateStats, JobError> {
+    pub fn update(&mut self, grads: &GradStore, lr: f64) -> Result<UpdateStats, ModelError> {
         let fusable = self.vars.iter().all(|(_, v)| v.device().is_cpu() && v.dtype() == DType::F32);
         if fusable { self.update_fused(grads, lr) } else { self.update_tensors(grads, lr) }
     }
@@ -79,7 +80,11 @@ impl AdamWState {
 
     /// The update as candle tensor ops, a dozen small ops and temporaries per variable (the
     /// path for any device and dtype).
-    pub fn update_tensors(&mut self, grads: &GradStore, lr: f64) -> Result<UpdateStats, JobError> {
+    pub fn update_tensors(
+        &mut self,
+        grads: &GradStore,
+        lr: f64,
+    ) -> Result<UpdateStats, ModelError> {
         let s = self.settings.clone();
         let mut sq = 0f64;
         let mut gs = Vec::with_capacity(self.vars.len());
@@ -112,9 +117,9 @@ impl AdamWState {
     /// The update on f32 CPU variables, each in one loop over its elements: the same f32
     /// operations in the same order as [`Self::update_tensors`] (candle's scalar ops are
     /// `x * mul + add` with the scalars cast to f32), without its temporaries.
-    pub fn update_fused(&mut self, grads: &GradStore, lr: f64) -> Result<UpdateStats, JobError> {
+    pub fn update_fused(&mut self, grads: &GradStore, lr: f64) -> Result<UpdateStats, ModelError> {
         let s = self.settings.clone();
-        let host = |t: &Tensor| -> Result<Vec<f32>, JobError> { Ok(t.flatten_all()?.to_vec1()?) };
+        let host = |t: &Tensor| -> Result<Vec<f32>, ModelError> { Ok(t.flatten_all()?.to_vec1()?) };
         let mut gs = Vec::with_capacity(self.vars.len());
         let mut sq = 0f64;
         for (_, var) in &self.vars {
@@ -174,14 +179,14 @@ impl AdamWState {
 
     /// Replaces the moments of the variable `name` (an optimiser kept elsewhere, such as the
     /// fast MLP's, saved through this one's [`Self::save`]); shapes must match.
-    pub fn set_moments(&mut self, name: &str, m: Tensor, v: Tensor) -> Result<(), JobError> {
+    pub fn set_moments(&mut self, name: &str, m: Tensor, v: Tensor) -> Result<(), ModelError> {
         let i = self
             .vars
             .iter()
             .position(|(n, _)| n == name)
-            .ok_or_else(|| JobError::Config(format!("optimiser has no variable `{name}`")))?;
+            .ok_or_else(|| ModelError::Input(format!("optimiser has no variable `{name}`")))?;
         if m.dims() != self.m[i].dims() || v.dims() != self.v[i].dims() {
-            return Err(JobError::Config(format!(
+            return Err(ModelError::Input(format!(
                 "optimiser: moments of `{name}` are {:?}/{:?}, the variable is {:?}",
                 m.dims(),
                 v.dims(),
@@ -193,7 +198,7 @@ impl AdamWState {
     }
 
     /// Saves the moments and the step count as safetensors (`m.<name>`, `v.<name>`, `step`).
-    pub fn save(&self, path: &Path) -> Result<(), JobError> {
+    pub fn save(&self, path: &Path) -> Result<(), ModelError> {
         let mut t: BTreeMap<String, Tensor> = BTreeMap::new();
         for (i, (name, _)) in self.vars.iter().enumerate() {
             t.insert(format!("m.{name}"), self.m[i].clone());
@@ -207,15 +212,15 @@ impl AdamWState {
     }
 
     /// Loads what [`Self::save`] wrote; every variable must be there with its shape.
-    pub fn load(&mut self, path: &Path) -> Result<(), JobError> {
+    pub fn load(&mut self, path: &Path) -> Result<(), ModelError> {
         let dev = self.m.first().map(|m| m.device().clone()).unwrap_or(candle_core::Device::Cpu);
         let t = candle_core::safetensors::load(path, &dev)?;
-        let get = |k: &str, like: &Tensor| -> Result<Tensor, JobError> {
+        let get = |k: &str, like: &Tensor| -> Result<Tensor, ModelError> {
             let x = t.get(k).ok_or_else(|| {
-                JobError::Config(format!("optimiser state {} has no `{k}`", path.display()))
+                ModelError::Input(format!("optimiser state {} has no `{k}`", path.display()))
             })?;
             if x.dims() != like.dims() {
-                return Err(JobError::Config(format!(
+                return Err(ModelError::Input(format!(
                     "optimiser state {}: `{k}` is {:?}, the model's is {:?}",
                     path.display(),
                     x.dims(),
@@ -229,7 +234,7 @@ impl AdamWState {
             self.v[i] = get(&format!("v.{name}"), &self.v[i])?;
         }
         let step = t.get("step").ok_or_else(|| {
-            JobError::Config(format!("optimiser state {} has no `step`", path.display()))
+            ModelError::Input(format!("optimiser state {} has no `step`", path.display()))
         })?;
         self.step = step.to_vec1::<f32>()?.first().copied().unwrap_or(0.0) as u64;
         Ok(())
@@ -253,7 +258,7 @@ mod tests {
         let dev = Device::Cpu;
         let vb = candle_nn::VarBuilder::from_varmap(&vm, DType::F32, &dev);
         let _ = candle_nn::linear(6, 3, vb.pp("l")).unwrap();
-        alldaynav_models::tiny::randomise(&vm, seed, &[]).unwrap();
+        crate::tiny::randomise(&vm, seed, &[]).unwrap();
         let x = Tensor::randn(0f32, 1.0, (16, 6), &dev).unwrap();
         let y = Tensor::randn(0f32, 1.0, (16, 3), &dev).unwrap();
         (vm, x, y)

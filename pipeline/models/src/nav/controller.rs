@@ -1,0 +1,368 @@
+//! The feature policy's controller: what turns the net's per-frame perception into motion.
+//!
+//! The net says, for each frame, whether the goal is in view and where its view is (a pose in
+//! the robot frame), how far it is, whether the robot is inside the success region, and the
+//! range to the nearest obstacle per image column (the structural encoder's depth head). The
+//! controller keeps what a frame alone cannot: an occupancy grid of the episode in the
+//! odometry frame ([`OccupancyMap`]) and a belief of where the goal view is, fused over the
+//! frames that saw it. Then, like the searching expert it replaces (and like modular
+//! image-goal agents, e.g. Krantz et al. 2023, "Navigating to Objects Specified by Images"):
+//! look around first; walk to the goal belief once there is one; otherwise walk to the
+//! nearest frontier of the grid; stop when the stop head says the robot is inside the
+//! success region. Paths are shortest paths on the grid, followed by pure pursuit in the
+//! 8-waypoint action format.
+
+use alldaynav_sim::env::{Action, MAX_STEP_M, MAX_TURN_RAD, WAYPOINTS};
+use alldaynav_sim::sim::wrap;
+use serde::{Deserialize, Serialize};
+
+use crate::nav::mapping::{MapConfig, OccupancyMap};
+
+/// Every setting of the controller.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ControllerConfig {
+    pub map: MapConfig,
+    /// Steps of the look-around in place at the start (8 x 30 degrees: the full circle with a
+    /// 120 degree camera), cut short when the goal comes into view.
+    pub scan_steps: u32,
+    /// A frame counts as seeing the goal at this in-view probability.
+    pub visible_threshold: f32,
+    /// Stop at this stop-head probability anywhere...
+    pub stop_threshold: f32,
+    /// ...or at this one when at the goal belief and facing its heading (within
+    /// `aligned_deg`): the belief brings the robot into the middle of the success region,
+    /// where the head is surer than at its edge.
+    pub stop_threshold_at_belief: f32,
+    pub aligned_deg: f32,
+    /// Each earlier estimate's weight is multiplied by this at every new one.
+    pub belief_decay: f32,
+    /// Pure pursuit's lookahead along the path, metres.
+    pub lookahead_m: f32,
+    /// Move only towards a point within this many degrees of the heading; turn first otherwise.
+    pub face_within_deg: f32,
+    /// Within this distance of the goal belief, turn to its heading instead of moving.
+    pub arrive_m: f32,
+    /// A frontier target counts as reached within this distance.
+    pub frontier_reached_m: f32,
+    /// Extra cost of a frontier per radian off the heading (metres per radian).
+    pub turn_cost_m_per_rad: f32,
+    /// Steps spent at the goal belief without a stop before the belief is dropped.
+    pub give_up_steps: u32,
+    /// A frontier not reached in this many steps is given up (and its surroundings with it).
+    pub frontier_timeout_steps: u32,
+}
+
+impl Default for ControllerConfig {
+    fn default() -> Self {
+        Self {
+            map: MapConfig::default(),
+            scan_steps: 8,
+            visible_threshold: 0.6,
+            stop_threshold: 0.95,
+            stop_threshold_at_belief: 0.5,
+            aligned_deg: 20.0,
+            belief_decay: 0.8,
+            lookahead_m: 0.6,
+            face_within_deg: 30.0,
+            arrive_m: 0.35,
+            frontier_reached_m: 0.3,
+            turn_cost_m_per_rad: 0.6,
+            give_up_steps: 12,
+            frontier_timeout_steps: 40,
+        }
+    }
+}
+
+/// What the net perceived in one frame.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Perception {
+    pub visible_probability: f32,
+    /// The goal view's pose in the robot frame (x, y metres, yaw).
+    pub goal_pose: [f32; 3],
+    pub distance_m: f32,
+    pub stop_probability: f32,
+    /// Range to the nearest obstacle per depth column, left to right, metres.
+    pub ranges: Vec<f32>,
+}
+
+/// What the controller is doing.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Phase {
+    Scan,
+    Explore,
+    Approach,
+    Stop,
+}
+
+#[derive(Debug, Clone, Copy)]
+struct Belief {
+    x: f32,
+    y: f32,
+    c: f32,
+    s: f32,
+    weight: f32,
+}
+
+/// One episode of the controller.
+#[derive(Debug, Clone)]
+pub struct Controller {
+    cfg: ControllerConfig,
+    map: OccupancyMap,
+    /// Angle of each depth column off the heading (left positive).
+    angles: Vec<f32>,
+    scan_left: u32,
+    belief: Option<Belief>,
+    frontier: Option<[f32; 2]>,
+    frontier_steps: u32,
+    /// Frontier targets given up: none is chosen within 0.6 m of one.
+    given_up: Vec<[f32; 2]>,
+    at_belief_steps: u32,
+    phase: Phase,
+}
+
+impl Controller {
+    /// A new episode for a camera of `fov_deg` and `width` pixels whose ranges come in
+    /// `columns` equal bands of the image.
+    pub fn new(cfg: ControllerConfig, fov_deg: f32, width: u32, columns: usize) -> Self {
+        let w = width as f32;
+        let f = (w / 2.0) / (fov_deg.to_radians() / 2.0).tan();
+        let angles = (0..columns)
+            .map(|i| {
+                let col = (i as f32 + 0.5) * w / columns as f32;
+                ((w / 2.0 - col) / f).atan()
+            })
+            .collect();
+        Self {
+            map: OccupancyMap::new(cfg.map),
+            scan_left: cfg.scan_steps,
+            cfg,
+            angles,
+            belief: None,
+            frontier: None,
+            frontier_steps: 0,
+            given_up: Vec::new(),
+            at_belief_steps: 0,
+            phase: Phase::Scan,
+        }
+    }
+
+    pub fn phase(&self) -> Phase {
+        self.phase
+    }
+
+    pub fn map(&self) -> &OccupancyMap {
+        &self.map
+    }
+
+    /// The goal belief's pose in the odometry frame, if any.
+    pub fn goal_belief(&self) -> Option<[f32; 3]> {
+        self.belief.map(|b| [b.x, b.y, b.s.atan2(b.c)])
+    }
+
+    /// One control step at odometry pose `pose`; `bumped` is where the last move collided
+    /// (its direction, world frame), if it did.
+    pub fn step(&mut self, pose: [f32; 3], bumped: Option<f32>, p: &Perception) -> Action {
+        self.map.integrate_scan(pose, &self.angles, &p.ranges);
+        self.map.mark_free(pose[0], pose[1], 0.1);
+        if let Some(dir) = bumped {
+            // Something is right there, across the direction of the move.
+            for off in [-0.35f32, 0.0, 0.35] {
+                let a = dir + off;
+                self.map.mark_bump(pose[0] + 0.3 * a.cos(), pose[1] + 0.3 * a.sin());
+            }
+            self.frontier = None;
+        }
+        if p.visible_probability >= self.cfg.visible_threshold {
+            self.update_belief(pose, p);
+        }
+        let at_belief = self.belief.is_some_and(|b| {
+            (b.x - pose[0]).hypot(b.y - pose[1]) <= self.cfg.arrive_m
+                && wrap(b.s.atan2(b.c) - pose[2]).abs() <= self.cfg.aligned_deg.to_radians()
+        });
+        if p.stop_probability >= self.cfg.stop_threshold
+            || (at_belief && p.stop_probability >= self.cfg.stop_threshold_at_belief)
+        {
+            self.phase = Phase::Stop;
+            return Action::stop();
+        }
+        if self.belief.is_none() && self.scan_left > 0 {
+            self.scan_left -= 1;
+            self.phase = Phase::Scan;
+            return turn_in_place(1.0);
+        }
+        self.scan_left = 0;
+        if bumped.is_some() {
+            // Back off a little before planning around it.
+            return Action { waypoints: [[-0.5, 0.0, 0.0]; WAYPOINTS], stop: false };
+        }
+        if let Some(a) = self.approach(pose) {
+            self.phase = Phase::Approach;
+            return a;
+        }
+        self.phase = Phase::Explore;
+        self.explore(pose)
+    }
+
+    fn update_belief(&mut self, pose: [f32; 3], p: &Perception) {
+        let [gx, gy, gyaw] = p.goal_pose;
+        let (c, s) = (pose[2].cos(), pose[2].sin());
+        let (x, y) = (pose[0] + c * gx - s * gy, pose[1] + s * gx + c * gy);
+        let yaw = pose[2] + gyaw;
+        // Near views localise better: their estimates weigh more.
+        let w = p.visible_probability / (1.0 + 0.5 * p.distance_m.max(0.0));
+        let b = self.belief.get_or_insert(Belief { x, y, c: 0.0, s: 0.0, weight: 0.0 });
+        let old = b.weight * self.cfg.belief_decay;
+        let total = old + w;
+        b.x = (b.x * old + x * w) / total;
+        b.y = (b.y * old + y * w) / total;
+        b.c = (b.c * old + yaw.cos() * w) / total;
+        b.s = (b.s * old + yaw.sin() * w) / total;
+        b.weight = total;
+    }
+
+    fn approach(&mut self, pose: [f32; 3]) -> Option<Action> {
+        let b = self.belief?;
+        let d = (b.x - pose[0]).hypot(b.y - pose[1]);
+        if d <= self.cfg.arrive_m {
+            self.at_belief_steps += 1;
+            if self.at_belief_steps > self.cfg.give_up_steps {
+                // The stop head does not agree this is the goal: look for it again.
+                self.belief = None;
+                self.at_belief_steps = 0;
+                self.scan_left = self.cfg.scan_steps;
+                return Some(turn_in_place(1.0));
+            }
+            let err = wrap(b.s.atan2(b.c) - pose[2]);
+            return Some(turn_in_place((err / MAX_TURN_RAD).clamp(-1.0, 1.0)));
+        }
+        let (_, dist) = self.map.distances_from([pose[0], pose[1]], true)?;
+        let to = self.map.nearest_reached(&dist, [b.x, b.y], 0.6)?;
+        let path = self.map.path_to(&dist, to)?;
+        Some(self.pursue(pose, &path, Some([b.x, b.y])))
+    }
+
+    fn explore(&mut self, pose: [f32; 3]) -> Action {
+        let reached = self.frontier.is_none_or(|f| {
+            let near = (f[0] - pose[0]).hypot(f[1] - pose[1]) <= self.cfg.frontier_reached_m;
+            let still = self.map.cell_of(f[0], f[1]).is_some_and(|c| self.map.is_frontier(c));
+            near || !still
+        });
+        let Some((_, dist)) = self.map.distances_from([pose[0], pose[1]], false) else {
+            return turn_in_place(1.0);
+        };
+        self.frontier_steps += 1;
+        if let Some(f) = self.frontier
+            && !reached
+            && self.frontier_steps > self.cfg.frontier_timeout_steps
+        {
+            self.given_up.push(f);
+            self.frontier = None;
+        }
+        if reached || self.frontier.is_none() {
+            self.frontier = self.pick_frontier(pose, &dist);
+            self.frontier_steps = 0;
+        }
+        let Some(f) = self.frontier else {
+            // Nothing known to explore: turn and let the scan open the map.
+            return turn_in_place(1.0);
+        };
+        let path = self.map.cell_of(f[0], f[1]).and_then(|c| self.map.path_to(&dist, c));
+        match path {
+            Some(path) => self.pursue(pose, &path, None),
+            None => {
+                self.frontier = None;
+                turn_in_place(1.0)
+            }
+        }
+    }
+
+    fn pick_frontier(&self, pose: [f32; 3], dist: &[f32]) -> Option<[f32; 2]> {
+        let cell = self.map.config().cell_m;
+        OccupancyMap::reachable_cells(dist)
+            .filter(|c| self.map.is_frontier(*c))
+            .filter(|c| {
+                let p = self.map.centre_of(*c);
+                self.given_up.iter().all(|g| (g[0] - p[0]).hypot(g[1] - p[1]) > 0.6)
+            })
+            .map(|c| {
+                let p = self.map.centre_of(c);
+                let bearing = wrap((p[1] - pose[1]).atan2(p[0] - pose[0]) - pose[2]).abs();
+                // Frontiers right under the robot teach nothing new.
+                let near = (p[0] - pose[0]).hypot(p[1] - pose[1]) < 0.4;
+                let cost = dist[c] * cell
+                    + self.cfg.turn_cost_m_per_rad * bearing
+                    + if near { 5.0 } else { 0.0 };
+                (cost, c)
+            })
+            .min_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)))
+            .map(|(_, c)| self.map.centre_of(c))
+    }
+
+    /// Pure pursuit along `path` from `pose`, simulated for the 8 waypoints; towards `end`
+    /// when the path's end is in reach.
+    fn pursue(&self, pose: [f32; 3], path: &[[f32; 2]], end: Option<[f32; 2]>) -> Action {
+        let mut a = Action { waypoints: [[0.0; 3]; WAYPOINTS], stop: false };
+        let (mut x, mut y, mut yaw) = (pose[0], pose[1], pose[2]);
+        let face = self.cfg.face_within_deg.to_radians();
+        let mut points: Vec<[f32; 2]> = path.to_vec();
+        if let Some(e) = end {
+            points.push(e);
+        }
+        for k in 0..WAYPOINTS {
+            // The furthest point within the lookahead that is in a clear line.
+            let mut target = points.last().copied().unwrap_or([x, y]);
+            let mut arc = 0.0;
+            let mut prev = [x, y];
+            let mut chosen = None;
+            for p in &points {
+                arc += (p[0] - prev[0]).hypot(p[1] - prev[1]);
+                prev = *p;
+                if arc > self.cfg.lookahead_m {
+                    break;
+                }
+                if self.map.segment_clear([x, y], *p) {
+                    chosen = Some(*p);
+                }
+            }
+            if let Some(c) = chosen {
+                target = c;
+            } else if let Some(p) = points.iter().find(|p| (p[0] - x).hypot(p[1] - y) > 0.05) {
+                target = *p;
+            }
+            let (dx, dy) = (target[0] - x, target[1] - y);
+            let dist = dx.hypot(dy);
+            let bearing = wrap(dy.atan2(dx) - yaw);
+            if dist < 0.03 {
+                break;
+            }
+            if bearing.abs() > face {
+                let turn = bearing.clamp(-MAX_TURN_RAD, MAX_TURN_RAD);
+                a.waypoints[k] = [0.0, 0.0, turn / MAX_TURN_RAD];
+                yaw = wrap(yaw + turn);
+                continue;
+            }
+            let d = dist.min(MAX_STEP_M);
+            let turn = (0.5 * bearing).clamp(-MAX_TURN_RAD, MAX_TURN_RAD);
+            a.waypoints[k] = [
+                d * bearing.cos() / MAX_STEP_M,
+                d * bearing.sin() / MAX_STEP_M,
+                turn / MAX_TURN_RAD,
+            ];
+            x += d * (yaw + bearing).cos();
+            y += d * (yaw + bearing).sin();
+            yaw = wrap(yaw + turn);
+            // Drop the points passed.
+            while points.len() > 1 && (points[0][0] - x).hypot(points[0][1] - y) < 0.15 {
+                points.remove(0);
+            }
+        }
+        a
+    }
+}
+
+/// A turn in place, repeated over the 8 waypoints.
+pub fn turn_in_place(dtheta: f32) -> Action {
+    Action { waypoints: [[0.0, 0.0, dtheta]; WAYPOINTS], stop: false }
+}

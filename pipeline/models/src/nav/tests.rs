@@ -1,0 +1,116 @@
+//! Unit tests of the feature policy's parts: the action vocabulary, the feature codec, the
+//! pose arithmetic, the occupancy map and the net's shapes.
+
+use super::features::{QUANT_RANGE, dequantise, quantise, symmetric_eigen};
+use super::mapping::{Known, MapConfig, OccupancyMap};
+use super::net::{NavNet, NavNetConfig, zero_inputs};
+use super::session::{dead_reckon, relative_pose};
+use super::vocab::ActionVocab;
+use candle_core::{DType, Device};
+use candle_nn::{VarBuilder, VarMap};
+
+#[test]
+fn every_primitive_is_its_own_nearest() {
+    let vocab = ActionVocab::default();
+    let p = vocab.primitives();
+    assert_eq!(p.len(), vocab.len());
+    assert_eq!(p.len(), 74);
+    for (i, w) in p.iter().enumerate() {
+        assert_eq!(vocab.nearest(&p, *w), i, "primitive {i} {w:?}");
+    }
+    // Turns in place come first and do not translate.
+    assert!(p[..vocab.turns_in_place.len()].iter().all(|w| w[0] == 0.0 && w[1] == 0.0));
+}
+
+#[test]
+fn quantised_features_round_trip_within_a_step() {
+    let v: Vec<f32> = (0..200).map(|i| (i as f32 - 100.0) / 20.0).collect();
+    let back = dequantise(&quantise(&v));
+    let step = QUANT_RANGE / 127.0;
+    for (a, b) in v.iter().zip(&back) {
+        let clamped = a.clamp(-QUANT_RANGE, QUANT_RANGE);
+        assert!((clamped - b).abs() <= step * 0.5 + 1e-6, "{a} -> {b}");
+    }
+}
+
+#[test]
+fn eigen_decomposition_of_a_known_matrix() {
+    // [[2, 1], [1, 2]]: eigenvalues 3 and 1.
+    let (values, vectors) = symmetric_eigen(&[2.0, 1.0, 1.0, 2.0], 2);
+    let mut sorted = values.clone();
+    sorted.sort_by(f64::total_cmp);
+    assert!((sorted[0] - 1.0).abs() < 1e-9 && (sorted[1] - 3.0).abs() < 1e-9, "{values:?}");
+    assert_eq!(vectors.len(), 4);
+}
+
+#[test]
+fn dead_reckoning_and_relative_pose_agree() {
+    let start = [1.0, 2.0, std::f32::consts::FRAC_PI_2];
+    // One step of 0.25 m straight on (waypoints are normalised: 1 = 0.25 m).
+    let moved = dead_reckon(start, [1.0, 0.0, 0.0], false);
+    assert!((moved[0] - 1.0).abs() < 1e-5 && (moved[1] - 2.25).abs() < 1e-5, "{moved:?}");
+    // A collision leaves the position where it was.
+    let blocked = dead_reckon(start, [1.0, 0.0, 0.0], true);
+    assert!((blocked[0] - 1.0).abs() < 1e-5 && (blocked[1] - 2.0).abs() < 1e-5, "{blocked:?}");
+    // The start, seen from the moved pose, is 0.25 m behind.
+    let rel = relative_pose(moved, start);
+    assert!((rel[0] + 0.25).abs() < 1e-5 && rel[1].abs() < 1e-5 && rel[2].abs() < 1e-5);
+    assert_eq!(relative_pose(start, start), [0.0, 0.0, 0.0]);
+}
+
+#[test]
+fn a_scan_maps_free_space_and_the_wall_and_plans_around_it() {
+    let mut map = OccupancyMap::new(MapConfig::default());
+    // A wall 2 m ahead of the start, seen by 31 rays over 60 degrees, read three times.
+    let angles: Vec<f32> = (0..31).map(|i| (i as f32 - 15.0).to_radians() * 2.0).collect();
+    let ranges: Vec<f32> = angles.iter().map(|a| 2.0 / a.cos()).collect();
+    for _ in 0..3 {
+        map.integrate_scan([0.0, 0.0, 0.0], &angles, &ranges);
+    }
+    let free = map.cell_of(1.0, 0.0).unwrap();
+    let wall = map.cell_of(2.0, 0.0).unwrap();
+    let behind = map.cell_of(3.0, 0.0).unwrap();
+    assert_eq!(map.known(free), Known::Free);
+    assert_eq!(map.known(wall), Known::Occupied);
+    assert_eq!(map.known(behind), Known::Unknown);
+    // Through known space only, the wall is in the way; through unknown space the path
+    // goes round it and never crosses an occupied cell.
+    let (_, known_only) = map.distances_from([0.0, 0.0], false).unwrap();
+    assert!(!known_only[behind].is_finite());
+    let (_, dist) = map.distances_from([0.0, 0.0], true).unwrap();
+    let path = map.path_to(&dist, behind).expect("a path round the wall");
+    assert!(path.len() > 30, "longer than the straight 3 m: {} cells", path.len());
+    for p in &path {
+        let c = map.cell_of(p[0], p[1]).unwrap();
+        assert_ne!(map.known(c), Known::Occupied, "{p:?}");
+    }
+}
+
+#[test]
+fn a_bump_stays_an_obstacle() {
+    let mut map = OccupancyMap::new(MapConfig::default());
+    map.mark_bump(0.5, 0.0);
+    // Free readings through the bumped cell do not clear it.
+    for _ in 0..10 {
+        map.integrate_scan([0.0, 0.0, 0.0], &[0.0], &[3.0]);
+    }
+    let c = map.cell_of(0.5, 0.0).unwrap();
+    assert_eq!(map.known(c), Known::Occupied);
+    assert!(map.blocked(c));
+}
+
+#[test]
+fn the_net_outputs_one_row_per_sample() {
+    let cfg =
+        NavNetConfig { history_window: 8, trunk_hidden: 32, trunk_blocks: 1, ..Default::default() };
+    let vm = VarMap::new();
+    let vb = VarBuilder::from_varmap(&vm, DType::F32, &Device::Cpu);
+    let net = NavNet::new(&cfg, vb).unwrap();
+    let out = net.forward(&zero_inputs(&cfg, 3, 2, &Device::Cpu).unwrap()).unwrap();
+    assert_eq!(out.action_logits.dims(), &[3, cfg.vocab.len()]);
+    assert_eq!(out.stop_logit.dims(), &[3]);
+    assert_eq!(out.distance.dims(), &[3]);
+    assert_eq!(out.visible_logit.dims(), &[3]);
+    assert_eq!(out.goal_pose.dims(), &[3, 4]);
+    assert_eq!(out.goal_cell_logits.dims(), &[3, cfg.cells]);
+}
