@@ -13,8 +13,9 @@ use std::path::Path;
 
 use alldaynav_lake::{Lake, LakeError, WriteContext};
 use alldaynav_schemas::{
-    CheckpointRow, Embedding, EpisodeRow, EvaluationRow, GalleryRow, InstructionRow, KeyframeRow,
-    MemoryEventRow, MemoryRow, ObservationRow, RunRow, TimestampMicros, TransitionRow, Waypoints,
+    CheckpointRow, Embedding, EpisodeRow, EvaluationRow, FeatureRow, GalleryRow, InstructionRow,
+    KeyframeRow, MemoryEventRow, MemoryRow, ObservationRow, RunRow, TimestampMicros, TransitionRow,
+    Waypoints,
 };
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -634,6 +635,16 @@ impl SampleLakeJob {
                     .reading(&snap, &["memory", "instructions", "checkpoints"]);
                 lake.append(&observations, &ctx).await?;
                 count("observations", observations.len());
+                let features: Vec<FeatureRow> = observations.iter().map(sample_features).collect();
+                let snap = lake.snapshot().await?;
+                lake.append(
+                    &features,
+                    &WriteContext::new("features", &writer)
+                        .reading(&snap, &["observations"])
+                        .with_params(&serde_json::json!({"encoder": SAMPLE_ENCODER})),
+                )
+                .await?;
+                count("features", features.len());
                 lake.append(&transitions, &ctx).await?;
                 count("transitions", transitions.len());
                 if !keyframes.is_empty() {
@@ -799,6 +810,28 @@ fn instruction_text(category: &str, obj: usize, room: usize, k: usize) -> String
         "spatial" => format!("the {} in the {}", o.0, ROOMS[room].0),
         "compositional" => format!("the {} {} near the {} wall", o.1, o.0, ROOMS[room].0),
         _ => format!("the {} I saw {} minutes ago", o.0, 1 + k % 9),
+    }
+}
+
+/// The encoder name of the sample lake's features: synthetic, like its embeddings.
+pub const SAMPLE_ENCODER: &str = "synthetic-sample";
+
+/// A frame's synthetic features: 48 cells of 8 numbers, a seeded function of its embedding
+/// (the real ones come from `alldaynav features`), quantised as the real ones are.
+fn sample_features(o: &ObservationRow) -> FeatureRow {
+    let emb = o.embedding.as_ref().map(|e| e.0.clone()).unwrap_or_default();
+    let (cells, dim) = (48usize, 8usize);
+    let v: Vec<f32> = (0..cells * dim)
+        .map(|i| emb.get((i * 7) % emb.len().max(1)).copied().unwrap_or(0.0) * 8.0)
+        .collect();
+    FeatureRow {
+        obs_id: o.obs_id.clone(),
+        run_id: o.run_id.clone(),
+        encoder: SAMPLE_ENCODER.into(),
+        encoder_hash: "sample".into(),
+        cells: cells as i32,
+        cell_dim: dim as i32,
+        features: alldaynav_models::nav::features::quantise(&v),
     }
 }
 

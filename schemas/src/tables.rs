@@ -281,3 +281,26 @@ lake_table! {
         committed_at: TimestampMicros,
     }
 }
+
+lake_table! {
+    /// A frame's frozen features for the feature policy (DESIGN.md section 5; issue 43):
+    /// computed once per frame by the encoder named here (`alldaynav features`) and kept, so
+    /// that training and evaluation read them instead of decoding and encoding the image
+    /// again. A frame may have rows of several encoders; a reader asks for one by hash.
+    FeatureRow, table = "features", version = 1, {
+        /// The frame (`observations.obs_id`).
+        obs_id: String,
+        run_id: String,
+        /// The encoder's name, e.g. nav-encoder-32x32 (32 semantic and 32 structural numbers a cell).
+        encoder: String,
+        /// Hash of the encoder's weights and its SceneClip's: features are only read with
+        /// the encoder that made them.
+        encoder_hash: String,
+        /// Feature cells (8 x 6 over the frame) and numbers per cell.
+        cells: i32,
+        cell_dim: i32,
+        /// `cells x cell_dim` signed bytes (two's complement), row-major by cell:
+        /// round(clamp(v, -4, 4) / 4 x 127).
+        features: Vec<u8>,
+    }
+}

@@ -4,10 +4,12 @@
 //!   by a policy checkpoint (DAgger), every state labelled by the searching expert;
 //! - [`dataset`]: the training set in memory (quantised frame features once, episodes as
 //!   runs of frames with labels);
+//! - [`features`]: frame features in the lake's `features` table, computed once per frame;
 //! - [`train`]: the trainer of [`alldaynav_models::nav::NavNet`] on cached features.
 
 pub mod dataset;
 pub mod encoder;
+pub mod features;
 pub mod generate;
 pub mod structural;
 pub mod train;

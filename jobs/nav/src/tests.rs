@@ -106,3 +106,70 @@ fn generated_episodes_are_labelled_and_deterministic() {
     assert_eq!(again.frames, data.frames);
     assert_eq!(again.episodes, data.episodes);
 }
+
+/// `features` over a lake's frames: one row per frame with the encoder's hash, nothing
+/// computed twice, the stored features equal to the encoder's (up to quantisation), and a
+/// frame without them a clear error.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn features_are_computed_once_per_frame_and_read_by_encoder() {
+    use crate::features::{FeatureJobConfig, compute_features, read_features};
+    use alldaynav_lake::{AsOf, Lake, LakeOptions, WriteContext};
+    use alldaynav_schemas::{Embedding, ObservationRow, TimestampMicros};
+    use alldaynav_sim::{SimConfig, Simulator};
+
+    let dir = tempfile::tempdir().unwrap();
+    let uri = dir.path().join("lake").display().to_string();
+    let lake = Lake::create(&uri, LakeOptions::default()).await.unwrap();
+    let sim = Simulator::new(alldaynav_sim::generate::training_scene(5000), SimConfig::default())
+        .unwrap();
+    let mut frames = Vec::new();
+    let rows: Vec<ObservationRow> = (0..5)
+        .map(|i| {
+            let mut rng = <rand_chacha::ChaCha8Rng as rand::SeedableRng>::seed_from_u64(i);
+            let pose = sim.random_pose(&mut rng);
+            let frame = sim.render_at(pose, false).0.to_image();
+            let mut jpeg = std::io::Cursor::new(Vec::new());
+            frame.write_to(&mut jpeg, image::ImageFormat::Jpeg).unwrap();
+            frames.push(image::load_from_memory(jpeg.get_ref()).unwrap().to_rgb8());
+            ObservationRow {
+                obs_id: format!("r-s{i:03}"),
+                run_id: "r".into(),
+                episode_id: None,
+                step: i as i64,
+                t: TimestampMicros(i as i64),
+                pose_x: None,
+                pose_y: None,
+                pose_yaw: None,
+                pose_source: "none".into(),
+                image: jpeg.into_inner(),
+                image_format: "jpeg".into(),
+                width: frame.width() as i32,
+                height: frame.height() as i32,
+                embedding: None::<Embedding>,
+                collision: false,
+            }
+        })
+        .collect();
+    lake.append(&rows, &WriteContext::new("test", "test")).await.unwrap();
+    let encoder = NavEncoder::load(&NavEncoder::default_dir(), &Device::Cpu).unwrap();
+    let cfg = FeatureJobConfig { batch: 2, ..Default::default() };
+    let first = compute_features(&lake, &encoder, &AsOf::Latest, &cfg).await.unwrap();
+    assert_eq!((first.frames, first.computed, first.already_computed), (5, 5, 0));
+    let again = compute_features(&lake, &encoder, &AsOf::Latest, &cfg).await.unwrap();
+    assert_eq!((again.computed, again.already_computed), (0, 5));
+    assert_eq!(lake.count_rows("features", None).await.unwrap(), 5);
+    // Stored features are the encoder's own, within a quantisation step.
+    let ids: Vec<String> = rows.iter().map(|r| r.obs_id.clone()).collect();
+    let stored = read_features(&lake, &encoder, &ids).await.unwrap();
+    let direct = encoder.encode(&frames.iter().collect::<Vec<_>>()).unwrap();
+    for (s, d) in stored.iter().zip(&direct) {
+        for (a, b) in s.iter().zip(&d.cells) {
+            assert!((a - b.clamp(-4.0, 4.0)).abs() <= 4.0 / 127.0, "{a} vs {b}");
+        }
+    }
+    let err = read_features(&lake, &encoder, &["nope".to_string()]).await.unwrap_err().to_string();
+    assert!(
+        err.contains("frame nope of table observations") && err.contains("alldaynav features"),
+        "{err}"
+    );
+}

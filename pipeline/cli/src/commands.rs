@@ -35,6 +35,24 @@ pub enum Command {
     /// training.
     #[command(subcommand)]
     Nav(crate::nav_cmd::NavCommand),
+    /// Compute every frame's frozen features (the feature policy's encoder) into the lake's
+    /// `features` table, once per frame and encoder; frames that have them are left alone.
+    ///
+    /// Example: alldaynav features --lake data/lake --run run-0001
+    Features {
+        /// The encoder folder (default: data_samples/models/nav-encoder).
+        #[arg(long)]
+        encoder: Option<PathBuf>,
+        /// Only this run's frames.
+        #[arg(long)]
+        run: Option<String>,
+        /// A tag or lake version of the frames to read; latest when absent.
+        #[arg(long)]
+        as_of: Option<String>,
+        /// Frames encoded per batch.
+        #[arg(long, default_value_t = 64)]
+        batch: usize,
+    },
     /// The built-in simulator: render frames, draw maps, validate and generate scenes.
     #[command(subcommand)]
     Sim(crate::sim_cmd::SimCommand),
@@ -421,6 +439,9 @@ pub async fn run(cli: Cli) -> Result<()> {
     match cli.command {
         Command::Lake(cmd) => lake_command(&uri, cmd).await,
         Command::Nav(cmd) => crate::nav_cmd::run(cmd).await,
+        Command::Features { encoder, run, as_of: at, batch } => {
+            crate::nav_cmd::features(&open(&uri).await?, encoder, run, &as_of(&at), batch).await
+        }
         Command::Sim(cmd) => crate::sim_cmd::run(cmd, &uri).await,
         Command::Memory(cmd) => crate::models_cmd::memory(cmd, &open(&uri).await?).await,
         Command::Ingest(args) => crate::ingest_cmd::ingest(args, &uri).await,

@@ -350,3 +350,27 @@ pub async fn run(cmd: NavCommand) -> Result<()> {
     }
     Ok(())
 }
+
+/// `alldaynav features`.
+#[allow(clippy::print_stdout)]
+pub async fn features(
+    lake: &alldaynav_lake::Lake,
+    encoder_dir: Option<PathBuf>,
+    run_id: Option<String>,
+    as_of: &alldaynav_lake::AsOf,
+    batch: usize,
+) -> Result<()> {
+    let enc = encoder(&encoder_dir)?;
+    let cfg = alldaynav_nav::features::FeatureJobConfig { run_id, batch };
+    let s = alldaynav_nav::features::compute_features(lake, &enc, as_of, &cfg).await?;
+    println!(
+        "{} frames: {} computed, {} had features of {} ({}) already; {:.1} s",
+        s.frames,
+        s.computed,
+        s.already_computed,
+        enc.name(),
+        enc.hash(),
+        s.seconds
+    );
+    Ok(())
+}

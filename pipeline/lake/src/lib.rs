@@ -30,8 +30,8 @@ use std::sync::atomic::{AtomicU64, Ordering};
 use std::time::Duration;
 
 use alldaynav_schemas::{
-    LakeRow, LineageRow, SchemaOptions, TABLE_NAMES, TimestampMicros, WRITE_ID_COLUMN, schema_for,
-    stored_schema,
+    ADDED_TABLES, LakeRow, LineageRow, SchemaOptions, TABLE_NAMES, TimestampMicros,
+    WRITE_ID_COLUMN, schema_for, stored_schema,
 };
 use arrow_array::cast::AsArray;
 use arrow_array::{ArrayRef, RecordBatch, StringArray};
@@ -282,12 +282,23 @@ impl Lake {
         if missing.len() == TABLE_NAMES.len() {
             return Err(LakeError::NotALake { uri });
         }
+        let (added, missing): (Vec<String>, Vec<String>) =
+            missing.into_iter().partition(|t| ADDED_TABLES.contains(&t.as_str()));
         if !missing.is_empty() {
             return Err(LakeError::MissingTables { uri, missing });
         }
         let mut schema_opts = opts.schema;
         if let Some(dim) = existing_embedding_dim(&db, &existing).await? {
             schema_opts.embedding_dim = dim;
+        }
+        // A lake made before a table was added gets it, empty: nothing else changes.
+        for name in &added {
+            let schema = stored_schema(schema_for(name, &schema_opts)?.as_ref());
+            match db.create_empty_table(name.as_str(), schema).execute().await {
+                Ok(_) => info!(table = name.as_str(), "upgraded the lake: created table"),
+                Err(lancedb::Error::TableAlreadyExists { .. }) => {}
+                Err(e) => return Err(e.into()),
+            }
         }
         Self::open_with(uri, db, opts.storage_options, schema_opts).await
     }

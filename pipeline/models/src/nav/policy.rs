@@ -68,7 +68,7 @@ impl NavPolicy {
     pub fn load(dir: &Path, encoder: NavEncoder) -> Result<Self, ModelError> {
         let folder = HfFolder::open(
             dir,
-            "train one with `alldaynav nav train --ship DIR` (the repository ships one in \
+            "train one with `alldaynav nav train --out DIR` or scripts/recipes/nav.sh (the repository ships one in \
              data_samples/models/nav-policy)",
         )?;
         let config: NavPolicyConfig = folder.config()?;
