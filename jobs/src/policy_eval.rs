@@ -660,24 +660,27 @@ impl PolicyEvalJob<'_> {
                 });
             }
         }
+        // Each learned method's own checkpoint (the VLA's and the feature policy's differ).
+        let checkpoints: std::collections::BTreeMap<String, String> = self
+            .methods
+            .iter()
+            .filter(|m| matches!(m, Method::Policy { .. } | Method::Nav { .. }))
+            .map(|m| (m.name(), m.checkpoint()))
+            .collect();
+        // The report's checkpoint: the VLA policy's when it ran, else the feature policy's.
         let checkpoint = self
             .methods
             .iter()
-            .find_map(|m| {
-                matches!(m, Method::Policy { .. } | Method::Nav { .. }).then(|| m.checkpoint())
-            })
+            .find(|m| matches!(m, Method::Policy { .. }))
+            .or_else(|| self.methods.iter().find(|m| matches!(m, Method::Nav { .. })))
+            .map(Method::checkpoint)
             .unwrap_or_else(|| "none".into());
         if let Some(lake) = lake {
             let now = alldaynav_lake::now_micros();
             let rows: Vec<EvaluationRow> = episodes
                 .iter()
                 .map(|e| {
-                    // Every policy method (`policy`, `policy+bump`, `policy@T`) ran the checkpoint.
-                    let ckpt = if e.method.starts_with("policy") || e.method.starts_with("nav") {
-                        checkpoint.clone()
-                    } else {
-                        "none".into()
-                    };
+                    let ckpt = checkpoints.get(&e.method).cloned().unwrap_or_else(|| "none".into());
                     EvaluationRow {
                         evaluation_id: format!(
                             "gt-goal-{}-{}-{}-{:03}",
@@ -749,7 +752,7 @@ pub fn write_policy_eval_report(out: &Path, r: &PolicyEvalReport) -> Result<(), 
     }
     if !r.against_checkpoint.is_empty() {
         md.push_str(&format!(
-            "\n## Against the checkpoint `{}` (McNemar, exact, paired episodes)\n\n| method | episodes | only it succeeded | only the checkpoint succeeded | p (two-sided) |\n|---|---|---|---|---|\n",
+            "\n## Against `policy`, the checkpoint `{}` (McNemar, exact, paired episodes)\n\n| method | episodes | only it succeeded | only `policy` succeeded | p (two-sided) |\n|---|---|---|---|---|\n",
             r.checkpoint
         ));
         for t in &r.against_checkpoint {

@@ -173,3 +173,34 @@ async fn features_are_computed_once_per_frame_and_read_by_encoder() {
         "{err}"
     );
 }
+
+/// The shipped checkpoint loads with the shipped encoder and drives a few steps.
+#[test]
+fn the_shipped_policy_loads_and_drives() {
+    use alldaynav_models::nav::NavPolicy;
+    use alldaynav_sim::{Environment, EpisodeSpec, SimConfig, Simulator};
+    let policy = NavPolicy::load_default_encoder(&NavPolicy::default_dir(), &Device::Cpu).unwrap();
+    let mut sim =
+        Simulator::new(alldaynav_sim::generate::training_scene(5000), SimConfig::default())
+            .unwrap();
+    let mut rng = <rand_chacha::ChaCha8Rng as rand::SeedableRng>::seed_from_u64(3);
+    let start = sim.random_pose(&mut rng);
+    let goal = sim.random_pose(&mut rng);
+    let goal_image = sim.render_at(goal, false).0.to_image();
+    let spec = EpisodeSpec { start, goal: None, episode_index: 0, max_steps: 10 };
+    let mut obs = sim.reset(&spec).unwrap();
+    let mut session = policy.session(&goal_image).unwrap();
+    for _ in 0..10 {
+        let d = session.decide(&obs.frame.to_image()).unwrap();
+        assert!((0.0..=1.0).contains(&d.stop_probability));
+        if d.action.stop {
+            break;
+        }
+        let out = sim.step(&d.action).unwrap();
+        session.advance(&d.action, out.collision);
+        obs = out.observation;
+        if out.done {
+            break;
+        }
+    }
+}
