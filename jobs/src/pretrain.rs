@@ -234,13 +234,13 @@ struct EpisodeData {
 
 /// The learning rate at `step` (0-based): linear warm-up, then cosine to `min_lr_ratio`.
 pub fn lr_at(cfg: &PretrainConfig, step: u64) -> f64 {
-    if step < cfg.warmup_steps {
-        return cfg.lr * (step + 1) as f64 / cfg.warmup_steps as f64;
-    }
-    let span = cfg.steps.saturating_sub(cfg.warmup_steps).max(1) as f64;
-    let p = ((step - cfg.warmup_steps) as f64 / span).min(1.0);
-    let min = cfg.lr * cfg.min_lr_ratio;
-    min + (cfg.lr - min) * 0.5 * (1.0 + (std::f64::consts::PI * p).cos())
+    alldaynav_models::optim::warmup_cosine_lr(
+        cfg.lr,
+        cfg.min_lr_ratio,
+        cfg.warmup_steps,
+        cfg.steps,
+        step,
+    )
 }
 
 /// The stop label of the sample at frame `p` of `ep` whose goal is `goal_id`, or frame

@@ -318,13 +318,13 @@ fn bce(logit: &Tensor, y: &Tensor, pos_weight: f32) -> candle_core::Result<Tenso
 
 /// The learning rate at `step`: linear warm-up, then cosine to `lr * min_lr_ratio`.
 pub fn learning_rate(cfg: &NavTrainConfig, step: u64) -> f64 {
-    if step < cfg.warmup_steps {
-        return cfg.lr * (step + 1) as f64 / cfg.warmup_steps as f64;
-    }
-    let span = cfg.steps.saturating_sub(cfg.warmup_steps).max(1) as f64;
-    let p = ((step - cfg.warmup_steps) as f64 / span).min(1.0);
-    let min = cfg.lr * cfg.min_lr_ratio;
-    min + 0.5 * (cfg.lr - min) * (1.0 + (std::f64::consts::PI * p).cos())
+    alldaynav_models::optim::warmup_cosine_lr(
+        cfg.lr,
+        cfg.min_lr_ratio,
+        cfg.warmup_steps,
+        cfg.steps,
+        step,
+    )
 }
 
 /// The loss terms of a batch (and the net's outputs).

@@ -247,6 +247,24 @@ fn retain_flagged<T>(items: &mut Vec<T>, flags: &[bool]) {
     items.retain(|_| *flag.next().expect("one flag an item"));
 }
 
+/// The learning rate at `step` (0-based) of a run of `steps`: linear warm-up over
+/// `warmup_steps`, then a cosine from `lr` to `lr * min_lr_ratio`.
+pub fn warmup_cosine_lr(
+    lr: f64,
+    min_lr_ratio: f64,
+    warmup_steps: u64,
+    steps: u64,
+    step: u64,
+) -> f64 {
+    if step < warmup_steps {
+        return lr * (step + 1) as f64 / warmup_steps as f64;
+    }
+    let span = steps.saturating_sub(warmup_steps).max(1) as f64;
+    let p = ((step - warmup_steps) as f64 / span).min(1.0);
+    let min = lr * min_lr_ratio;
+    min + (lr - min) * 0.5 * (1.0 + (std::f64::consts::PI * p).cos())
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -132,22 +132,17 @@ impl NavEncoder {
             None => None,
         };
         let hash = file_hash(&dir.join("model.safetensors"))?;
-        Ok(Self {
-            name: format!(
-                "nav-encoder-{}x{}",
-                cfg.semantic_dim,
-                cfg.structural.as_ref().map_or(0, |s| s.out_dim)
-            ),
+        let mut encoder = Self::from_parts(
             cfg,
             clip_cfg,
             tower,
             components,
             mean,
             structural,
-            device: device.clone(),
-            hash: format!("{hash}+{clip_hash}"),
-            dir: dir.to_path_buf(),
-        })
+            format!("{hash}+{clip_hash}"),
+        );
+        encoder.dir = dir.to_path_buf();
+        Ok(encoder)
     }
 
     /// Assembles an encoder from parts (the fitting job, tests).
