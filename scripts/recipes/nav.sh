@@ -3,7 +3,7 @@
 # projected by principal components, and StructNet trained on generated scenes to predict
 # ranges), searching-expert episodes with DART-style noise, perception pairs, a first
 # policy, its own rollouts labelled by the expert (one DAgger round), and the final policy
-# trained from scratch on all of it. Only generated scenes (training_scene seeds 5000-5479,
+# trained from scratch on all of it. Only generated scenes (training_scene seeds 5000-5579,
 # 7000-7059, 8000-8399, 9000-9039, 20000-20199, 21000-21299): never S1-S5, the large or the dynamic
 # scene. About 80 min on 2 cores here for about 2 M labelled steps; not part of the tests.
 # Each step is an ordinary CLI call, so any of them can be rerun alone.
@@ -13,7 +13,7 @@
 # The result is OUT/nav-encoder and OUT/nav-policy; to ship them, copy both folders to
 # data_samples/models/ (the policy refers to its encoder by hash, so they go together).
 # QUICK=1 runs the same steps at toy sizes (a few minutes), to check the script itself.
-# EXPERT_SCENES (480), ROLL_SCENES (400), STEPS1 (5000) and STEPS2 (10000) change the sizes.
+# EXPERT_SCENES (580), ROLL_SCENES (400), STEPS1 (5000) and STEPS2 (10000) change the sizes.
 # FIT_ENCODER=0 reuses data_samples/models/nav-encoder instead of fitting one.
 set -euo pipefail
 cd "$(dirname "$0")/../.."
@@ -25,7 +25,7 @@ if [ "${QUICK:-0}" = 1 ]; then
   ENC_CFG='{"scenes": 2, "frames_per_scene": 40}'
   STRUCT_CFG='{"scenes": 3, "frames_per_scene": 20, "steps": 20, "held_out_scenes": 1}'
 else
-  EXPERT_SCENES=${EXPERT_SCENES:-480}; ROLL_SCENES=${ROLL_SCENES:-400}; EPISODES=20
+  EXPERT_SCENES=${EXPERT_SCENES:-580}; ROLL_SCENES=${ROLL_SCENES:-400}; EPISODES=20
   PAIR_SCENES=200; NEAR_SCENES=300
   STEPS1=${STEPS1:-5000}; STEPS2=${STEPS2:-10000}
   ENC_CFG='{}'; STRUCT_CFG='{}'

@@ -131,6 +131,7 @@ pub async fn run(cmd: NavCommand) -> Result<()> {
             if crate::bench_train::reexec_with_threads(2)? {
                 return Ok(());
             }
+            alldaynav_jobs::allocator::keep_freed_memory();
             let cfg = match config {
                 Some(p) => read_json(&p)?,
                 None => alldaynav_nav::encoder::SemanticFitConfig::default(),
@@ -249,6 +250,7 @@ pub async fn run(cmd: NavCommand) -> Result<()> {
             if crate::bench_train::reexec_with_threads(2)? {
                 return Ok(());
             }
+            alldaynav_jobs::allocator::keep_freed_memory();
             let mut settings: TrainSettings = match &config {
                 Some(p) => read_json(p)?,
                 None => TrainSettings::default(),

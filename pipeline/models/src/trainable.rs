@@ -252,6 +252,86 @@ pub fn softmax_last_dim(x: &Tensor) -> Result<Tensor> {
     }
 }
 
+/// `ln(sum(exp(x)))` over the last dimension (the max subtracted first), differentiable: `x`
+/// [..., n] gives [...]. On the CPU in f32 it is one pass forward and one backward
+/// (`dx = exp(x - lse) g`), where the composed form takes five tensor passes over `x` forward
+/// and as many back; NavNet's correlation volume is its largest tensor. Elsewhere, composed.
+pub fn log_sum_exp_last_dim(x: &Tensor) -> Result<Tensor> {
+    if cpu_f32(&[x]) && x.rank() > 0 {
+        x.contiguous()?.apply_op1(LogSumExp)
+    } else {
+        let last = x.rank().saturating_sub(1);
+        let peak = x.max_keepdim(D::Minus1)?.detach();
+        x.broadcast_sub(&peak)?.exp()?.sum(D::Minus1)?.log()? + peak.squeeze(last)?
+    }
+}
+
+struct LogSumExp;
+
+impl CustomOp1 for LogSumExp {
+    fn name(&self) -> &'static str {
+        "fused-log-sum-exp-last-dim"
+    }
+
+    fn cpu_fwd(&self, storage: &CpuStorage, layout: &Layout) -> Result<(CpuStorage, Shape)> {
+        let op = CustomOp1::name(self);
+        let (src, d) = rows(f32_storage(storage, op)?, layout, op)?;
+        let mut dst = vec![0f32; src.len() / d];
+        dst.par_iter_mut().zip(src.par_chunks(d)).for_each(|(y, x)| {
+            let max = x.iter().copied().fold(f32::NEG_INFINITY, f32::max);
+            let sum: f32 = x.iter().map(|v| (v - max).exp()).sum();
+            *y = max + sum.ln();
+        });
+        let dims = layout.dims();
+        Ok((CpuStorage::F32(dst), Shape::from(&dims[..dims.len() - 1])))
+    }
+
+    fn bwd(&self, arg: &Tensor, res: &Tensor, grad_res: &Tensor) -> Result<Option<Tensor>> {
+        Ok(Some(arg.apply_op3_no_bwd(res, &grad_res.contiguous()?, &LogSumExpBackward)?))
+    }
+}
+
+/// `dx = exp(x - lse) g` per row, from the input `x`, its log-sum-exp and that one's gradient.
+struct LogSumExpBackward;
+
+impl CustomOp3 for LogSumExpBackward {
+    fn name(&self) -> &'static str {
+        "fused-log-sum-exp-last-dim-backward"
+    }
+
+    fn cpu_fwd(
+        &self,
+        x: &CpuStorage,
+        x_layout: &Layout,
+        lse: &CpuStorage,
+        lse_layout: &Layout,
+        g: &CpuStorage,
+        g_layout: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let op = self.name();
+        let (x, d) = rows(f32_storage(x, op)?, x_layout, op)?;
+        let (lse, _) = rows(f32_storage(lse, op)?, lse_layout, op)?;
+        let (g, _) = rows(f32_storage(g, op)?, g_layout, op)?;
+        if x.len() != lse.len() * d || lse.len() != g.len() {
+            candle_core::bail!(
+                "{op}: {} values against {} rows and {} gradients",
+                x.len(),
+                lse.len(),
+                g.len()
+            )
+        }
+        let mut dx = vec![0f32; x.len()];
+        dx.par_chunks_mut(d).zip(x.par_chunks(d)).zip(lse.par_iter().zip(g.par_iter())).for_each(
+            |((dx, x), (l, g))| {
+                for (dx, v) in dx.iter_mut().zip(x) {
+                    *dx = (v - l).exp() * g;
+                }
+            },
+        );
+        Ok((CpuStorage::F32(dx), x_layout.shape().clone()))
+    }
+}
+
 /// GELU, tanh approximation (candle's `gelu`), whose backward on the CPU in f32 is one pass
 /// computing the tanh once, where candle's composes about twelve tensor ops with a `powf` and a
 /// second `tanh`. The forward is candle's own formula.
@@ -1039,6 +1119,21 @@ mod tests {
             &candle_nn::ops::softmax(&t, D::Minus1).unwrap(),
         );
         assert!(d < 1e-6, "{d}");
+    }
+
+    #[test]
+    fn fused_log_sum_exp_matches_the_composed_one() {
+        let x = input();
+        let w = Tensor::arange(0f32, 6.0, &Device::Cpu).unwrap().reshape((2, 3)).unwrap();
+        let loss = |y: Tensor| (y * &w).unwrap().sqr().unwrap().sum_all().unwrap();
+        let fused = log_sum_exp_last_dim(&x).unwrap();
+        let plain = with_plain_ops(|| log_sum_exp_last_dim(&x)).unwrap();
+        assert_eq!(fused.dims(), &[2, 3]);
+        assert!(max_diff(&fused, &plain) < 1e-5, "{}", max_diff(&fused, &plain));
+        let g_fused = loss(fused).backward().unwrap();
+        let g_plain = loss(plain).backward().unwrap();
+        let (a, b) = (g_fused.get(x.as_tensor()).unwrap(), g_plain.get(x.as_tensor()).unwrap());
+        assert!(max_diff(a, b) < 1e-4, "{}", max_diff(a, b));
     }
 
     /// The fused bias add equals the composed one, forward and backward, for one bias row and

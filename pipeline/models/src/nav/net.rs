@@ -26,7 +26,8 @@ use serde::{Deserialize, Serialize};
 
 use crate::nav::vocab::ActionVocab;
 use crate::trainable::{
-    LayerNorm, Linear, batched_matmul, gelu, layer_norm, linear, softmax_last_dim,
+    LayerNorm, Linear, batched_matmul, gelu, layer_norm, linear, log_sum_exp_last_dim,
+    softmax_last_dim,
 };
 
 /// NavNet's architecture; `config.json` of a checkpoint folder.
@@ -267,22 +268,22 @@ impl NavNet {
         let cur = self.cell.forward(&x.current)?; // (B, N, d)
         let goal = goals.index_select(&x.goal_index, 0)?; // (B, N, d)
         // Early fusion: each current cell attends over the goal's cells.
-        let q = self.query.forward(&cur)?;
+        // The 1/sqrt(d) scale on the queries, the smaller tensor; the products read the keys
+        // transposed in place.
+        let q = (self.query.forward(&cur)? * (1.0 / (d as f64).sqrt()))?;
         let k = self.key.forward(&goal)?;
-        let corr =
-            (batched_matmul(&q, &k.transpose(1, 2)?.contiguous()?)? * (1.0 / (d as f64).sqrt()))?; // (B, N, N)
+        let corr = batched_matmul(&q, &k.transpose(1, 2)?)?; // (B, N, N)
         let attn = softmax_last_dim(&corr)?;
         let matched = batched_matmul(&attn, &goal)?; // (B, N, d)
         let fused =
             gelu(&self.fuse.forward(&Tensor::cat(&[&cur, &matched, &(&cur * &matched)?], 2)?)?)?;
         // Where the goal's content is in view: log-sum-exp of each cell's correlations.
-        let peak = corr.max_keepdim(2)?.detach();
-        let lse = (corr.broadcast_sub(&peak)?.exp()?.sum(2)?.log()? + peak.squeeze(2)?)?; // (B, N)
+        let lse = log_sum_exp_last_dim(&corr)?; // (B, N)
         // Readout of the fused cells by learned queries.
         let scores = self.pool.forward(&fused)?.transpose(1, 2)?.contiguous()?; // (B, P, N)
         let pooled = batched_matmul(&softmax_last_dim(&scores)?, &fused)?.reshape((b, ()))?;
-        let goal_mean = goal.mean(1)?;
-        let cur_mean = cur.mean(1)?;
+        let goal_mean = mean_over_cells(goals)?.index_select(&x.goal_index, 0)?;
+        let cur_mean = mean_over_cells(&cur)?;
         // Where the goal is: the goal-cell head's probabilities as weights over the cells give
         // its mass, its mean column and row (bearing and elevation) and the current cells'
         // features there (what StructNet says about its range).
@@ -302,8 +303,7 @@ impl NavNet {
             .history_query
             .forward(&Tensor::cat(&[&goal_mean, &cur_mean], 1)?)?
             .reshape((b, cfg.history_queries, d))?;
-        let logits = (batched_matmul(&hq, &tokens.transpose(1, 2)?.contiguous()?)?
-            * (1.0 / (d as f64).sqrt()))?;
+        let logits = (batched_matmul(&hq, &tokens.transpose(1, 2)?)? * (1.0 / (d as f64).sqrt()))?;
         let logits = logits.broadcast_add(&x.history_bias.unsqueeze(1)?)?;
         let hist = batched_matmul(&softmax_last_dim(&logits)?, &tokens)?.reshape((b, ()))?;
         let z = Tensor::cat(
@@ -324,6 +324,14 @@ impl NavNet {
             goal_cell_logits: cell_logits,
         })
     }
+}
+
+/// The mean of (B, N, d) over its N cells, as a product with a row of 1/N: candle's `mean`
+/// over a middle dimension is a strided reduction, several times slower here.
+fn mean_over_cells(x: &Tensor) -> candle_core::Result<Tensor> {
+    let (b, n, _) = x.dims3()?;
+    let row = Tensor::full(1.0 / n as f32, (b, 1, n), x.device())?;
+    batched_matmul(&row, x)?.squeeze(1)
 }
 
 /// Numbers of the goal's geometry in the trunk's input: its mass over the cells and its
