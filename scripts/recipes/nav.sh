@@ -5,7 +5,7 @@
 # policy, its own rollouts labelled by the expert (one DAgger round), and the final policy
 # trained from scratch on all of it. Only generated scenes (training_scene seeds 5000-5579,
 # 7000-7059, 8000-8399, 9000-9039, 20000-20199, 21000-21299): never S1-S5, the large or the dynamic
-# scene. About 80 min on 2 cores here for about 2 M labelled steps; not part of the tests.
+# scene. About 70 min on 2 cores here for 2.1 M labelled steps; not part of the tests.
 # Each step is an ordinary CLI call, so any of them can be rerun alone.
 #
 #   bash scripts/recipes/nav.sh [OUT]            (default out/nav)

@@ -226,7 +226,7 @@ fn episode(
         let mut action = expert;
         if let Some(s) = session.as_mut() {
             let f = encoder.encode(&[&frame])?.remove(0);
-            let d = s.decide_features(&f.cells)?;
+            let d = s.decide_features(&f.cells, Some(&f.embedding))?;
             features.push(f);
             let use_expert = rng.random::<f32>() < cfg.expert_mix;
             if !use_expert {

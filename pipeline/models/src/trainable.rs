@@ -583,6 +583,69 @@ impl CustomOp3 for BiasedProduct {
     }
 }
 
+/// `x + b` for `b` the shape of `x`'s trailing dimensions, broadcast over the leading ones
+/// (NavNet's per-cell position embedding). On the CPU in f32 the backward's sum over the
+/// leading dimensions is [`ColumnSums`], one contiguous pass, where candle's broadcast
+/// backward is a strided reduction several times slower. Elsewhere, candle's broadcast add.
+pub fn add_trailing(x: &Tensor, b: &Tensor) -> Result<Tensor> {
+    let (xd, bd) = (x.dims(), b.dims());
+    if bd.len() > xd.len() || xd[xd.len() - bd.len()..] != *bd {
+        candle_core::bail!("add_trailing: {bd:?} is not the trailing shape of {xd:?}")
+    }
+    if cpu_f32(&[x, b]) && b.elem_count() > 0 {
+        x.contiguous()?.apply_op2(&b.contiguous()?, AddTrailing)
+    } else {
+        x.broadcast_add(b)
+    }
+}
+
+struct AddTrailing;
+
+impl CustomOp2 for AddTrailing {
+    fn name(&self) -> &'static str {
+        "add-trailing"
+    }
+
+    fn cpu_fwd(
+        &self,
+        x: &CpuStorage,
+        x_layout: &Layout,
+        b: &CpuStorage,
+        b_layout: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let op = CustomOp2::name(self);
+        let (x, _) = rows(f32_storage(x, op)?, x_layout, op)?;
+        let Some((o1, o2)) = b_layout.contiguous_offsets() else {
+            candle_core::bail!("{op}: the bias must be contiguous")
+        };
+        let b = &f32_storage(b, op)?[o1..o2];
+        let mut y = vec![0f32; x.len()];
+        y.par_chunks_mut(b.len()).zip(x.par_chunks(b.len())).for_each(|(y, x)| {
+            for ((y, x), b) in y.iter_mut().zip(x).zip(b) {
+                *y = x + b;
+            }
+        });
+        Ok((CpuStorage::F32(y), x_layout.shape().clone()))
+    }
+
+    fn bwd(
+        &self,
+        x: &Tensor,
+        b: &Tensor,
+        _res: &Tensor,
+        grad: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>)> {
+        let k = b.elem_count();
+        let db = grad_for(b, || {
+            grad.contiguous()?
+                .reshape((x.elem_count() / k, k))?
+                .apply_op1_no_bwd(&ColumnSums)?
+                .reshape(b.shape())
+        })?;
+        Ok((Some(grad.clone()), db))
+    }
+}
+
 /// The sums of a matrix's columns, [m, n] to [n], in row order within each column (the
 /// bias gradient of [`BiasedProduct`]).
 struct ColumnSums;
@@ -1134,6 +1197,24 @@ mod tests {
         let g_plain = loss(plain).backward().unwrap();
         let (a, b) = (g_fused.get(x.as_tensor()).unwrap(), g_plain.get(x.as_tensor()).unwrap());
         assert!(max_diff(a, b) < 1e-4, "{}", max_diff(a, b));
+    }
+
+    #[test]
+    fn add_trailing_matches_the_broadcast_add() {
+        let x = input();
+        let b = Var::from_vec((0..24).map(|i| i as f32 / 10.0).collect(), (3, 8), &Device::Cpu)
+            .unwrap();
+        let w = Tensor::arange(0f32, 48.0, &Device::Cpu).unwrap().reshape((2, 3, 8)).unwrap();
+        let loss = |y: Tensor| (y * &w).unwrap().sqr().unwrap().sum_all().unwrap();
+        let fused = add_trailing(&x, &b).unwrap();
+        let plain = x.as_tensor().broadcast_add(b.as_tensor()).unwrap();
+        assert!(max_diff(&fused, &plain) < 1e-6);
+        let (gf, gp) = (loss(fused).backward().unwrap(), loss(plain).backward().unwrap());
+        for v in [x.as_tensor(), b.as_tensor()] {
+            let d = max_diff(gf.get(v).unwrap(), gp.get(v).unwrap());
+            assert!(d < 1e-3, "{d}");
+        }
+        assert!(add_trailing(&x, &Tensor::zeros(5, DType::F32, &Device::Cpu).unwrap()).is_err());
     }
 
     /// The fused bias add equals the composed one, forward and backward, for one bias row and

@@ -51,6 +51,14 @@ pub struct ControllerConfig {
     pub give_up_steps: u32,
     /// A frontier not reached in this many steps is given up (and its surroundings with it).
     pub frontier_timeout_steps: u32,
+    /// A second success detector, the paper's own (its reward compares embeddings): the
+    /// cosine of SceneClip's embeddings of the frame and the goal image. Never stop below
+    /// `similarity_veto_below` (`None`: no veto)...
+    pub similarity_veto_below: Option<f32>,
+    /// ...and also stop at `similarity_stop_at` or above when the stop head's probability is
+    /// at least `stop_threshold_similar` (`None`: the stop head alone).
+    pub similarity_stop_at: Option<f32>,
+    pub stop_threshold_similar: f32,
 }
 
 impl Default for ControllerConfig {
@@ -70,6 +78,9 @@ impl Default for ControllerConfig {
             turn_cost_m_per_rad: 0.6,
             give_up_steps: 12,
             frontier_timeout_steps: 40,
+            similarity_veto_below: None,
+            similarity_stop_at: None,
+            stop_threshold_similar: 0.5,
         }
     }
 }
@@ -84,6 +95,8 @@ pub struct Perception {
     pub stop_probability: f32,
     /// Range to the nearest obstacle per depth column, left to right, metres.
     pub ranges: Vec<f32>,
+    /// Cosine of the frame's and the goal image's embeddings, where the caller has them.
+    pub goal_similarity: Option<f32>,
 }
 
 /// What the controller is doing.
@@ -181,9 +194,7 @@ impl Controller {
             (b.x - pose[0]).hypot(b.y - pose[1]) <= self.cfg.arrive_m
                 && wrap(b.s.atan2(b.c) - pose[2]).abs() <= self.cfg.aligned_deg.to_radians()
         });
-        if p.stop_probability >= self.cfg.stop_threshold
-            || (at_belief && p.stop_probability >= self.cfg.stop_threshold_at_belief)
-        {
+        if self.stops(at_belief, p) {
             self.phase = Phase::Stop;
             return Action::stop();
         }
@@ -203,6 +214,18 @@ impl Controller {
         }
         self.phase = Phase::Explore;
         self.explore(pose)
+    }
+
+    /// The stop rule: the stop head (surer away from the goal belief), with the embedding
+    /// similarity as a veto and as a second detector where configured.
+    fn stops(&self, at_belief: bool, p: &Perception) -> bool {
+        let sim = p.goal_similarity;
+        let vetoed = matches!((self.cfg.similarity_veto_below, sim), (Some(v), Some(s)) if s < v);
+        let similar = matches!((self.cfg.similarity_stop_at, sim), (Some(t), Some(s)) if s >= t);
+        !vetoed
+            && (p.stop_probability >= self.cfg.stop_threshold
+                || (at_belief && p.stop_probability >= self.cfg.stop_threshold_at_belief)
+                || (similar && p.stop_probability >= self.cfg.stop_threshold_similar))
     }
 
     fn update_belief(&mut self, pose: [f32; 3], p: &Perception) {

@@ -26,8 +26,8 @@ use serde::{Deserialize, Serialize};
 
 use crate::nav::vocab::ActionVocab;
 use crate::trainable::{
-    LayerNorm, Linear, batched_matmul, gelu, layer_norm, linear, log_sum_exp_last_dim,
-    softmax_last_dim,
+    LayerNorm, Linear, add_trailing, batched_matmul, gelu, layer_norm, linear,
+    log_sum_exp_last_dim, softmax_last_dim,
 };
 
 /// NavNet's architecture; `config.json` of a checkpoint folder.
@@ -149,7 +149,7 @@ impl CellProjector {
     /// (N, cells, cell_dim) -> (N, cells, d).
     fn forward(&self, x: &Tensor) -> candle_core::Result<Tensor> {
         let h = gelu(&self.fc1.forward(&self.norm.forward(x)?)?)?;
-        self.fc2.forward(&h)?.broadcast_add(&self.position)
+        add_trailing(&self.fc2.forward(&h)?, &self.position)
     }
 }
 

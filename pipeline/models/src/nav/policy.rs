@@ -116,6 +116,7 @@ impl NavPolicy {
     /// An episode towards `goal`.
     pub fn session(&self, goal: &RgbImage) -> Result<NavPolicySession<'_>, ModelError> {
         let g = self.encoder.encode(&[goal])?.remove(0);
+        let goal_embedding = g.embedding.clone();
         let controller = match &self.config.drive {
             Drive::Head => None,
             Drive::Controller(c) => {
@@ -131,6 +132,7 @@ impl NavPolicy {
         Ok(NavPolicySession {
             policy: self,
             session: NavSession::new(&self.net, &g.cells)?,
+            goal_embedding,
             controller,
             stop_threshold: None,
         })
@@ -142,6 +144,8 @@ impl NavPolicy {
 pub struct NavPolicySession<'a> {
     policy: &'a NavPolicy,
     session: NavSession<'a>,
+    /// SceneClip's unit embedding of the goal image (the controller's similarity detector).
+    goal_embedding: Vec<f32>,
     controller: Option<Controller>,
     stop_threshold: Option<f32>,
 }
@@ -161,11 +165,17 @@ impl NavPolicySession<'_> {
     /// Encodes the frame and decides; call [`Self::advance`] after the environment's step.
     pub fn decide(&mut self, frame: &RgbImage) -> Result<NavDecision, ModelError> {
         let f = self.policy.encoder.encode(&[frame])?.remove(0);
-        self.decide_features(&f.cells)
+        self.decide_features(&f.cells, Some(&f.embedding))
     }
 
-    /// Decides on features computed elsewhere (the explorer encodes once for memory and policy).
-    pub fn decide_features(&mut self, cells: &[f32]) -> Result<NavDecision, ModelError> {
+    /// Decides on features computed elsewhere (the explorer encodes once for memory and
+    /// policy): the frame's cells and, where the caller has it, its SceneClip embedding (the
+    /// controller's similarity detector; without one it decides on the stop head alone).
+    pub fn decide_features(
+        &mut self,
+        cells: &[f32],
+        embedding: Option<&[f32]>,
+    ) -> Result<NavDecision, ModelError> {
         let mut d = self.session.decide(cells)?;
         if let Some(c) = self.controller.as_mut() {
             let ranges = self.policy.encoder.predicted_ranges(cells)?.unwrap_or_default();
@@ -179,6 +189,8 @@ impl NavPolicySession<'_> {
                 distance_m: d.distance_m,
                 stop_probability: d.stop_probability,
                 ranges,
+                goal_similarity: embedding
+                    .map(|e| crate::embedder::cosine(e, &self.goal_embedding)),
             };
             if let Some(t) = self.stop_threshold {
                 // The controller stops at its own threshold: move this one onto its scale.

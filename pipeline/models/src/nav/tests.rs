@@ -114,3 +114,36 @@ fn the_net_outputs_one_row_per_sample() {
     assert_eq!(out.goal_pose.dims(), &[3, 4]);
     assert_eq!(out.goal_cell_logits.dims(), &[3, cfg.cells]);
 }
+
+/// The embedding similarity vetoes a confident stop head below its veto, lets a less sure
+/// one stop above its trigger, and changes nothing where it is not configured.
+#[test]
+fn the_similarity_detector_vetoes_and_confirms_stops() {
+    use crate::nav::controller::{Controller, ControllerConfig, Perception};
+    let perceive = |stop_probability: f32, goal_similarity: Option<f32>| Perception {
+        visible_probability: 0.0,
+        goal_pose: [0.0; 3],
+        distance_m: 0.5,
+        stop_probability,
+        ranges: vec![3.0; 8],
+        goal_similarity,
+    };
+    let stops = |cfg: &ControllerConfig, p: &Perception| {
+        Controller::new(cfg.clone(), 120.0, 128, 8).step([0.0; 3], None, p).stop
+    };
+    let plain = ControllerConfig::default();
+    assert!(stops(&plain, &perceive(0.99, Some(0.1))));
+    assert!(!stops(&plain, &perceive(0.6, Some(0.9))));
+    let gated = ControllerConfig {
+        similarity_veto_below: Some(0.3),
+        similarity_stop_at: Some(0.8),
+        stop_threshold_similar: 0.5,
+        ..ControllerConfig::default()
+    };
+    assert!(!stops(&gated, &perceive(0.99, Some(0.1))), "vetoed below 0.3");
+    assert!(stops(&gated, &perceive(0.99, Some(0.5))));
+    assert!(stops(&gated, &perceive(0.6, Some(0.9))), "similar and fairly sure");
+    assert!(!stops(&gated, &perceive(0.4, Some(0.9))), "similar but the head says no");
+    // Without an embedding (features from the lake only), the stop head alone.
+    assert!(stops(&gated, &perceive(0.99, None)));
+}
