@@ -9,7 +9,7 @@ use image::RgbImage;
 use serde::{Deserialize, Serialize};
 
 use crate::nav::controller::{Controller, ControllerConfig, Perception};
-use crate::nav::features::NavEncoder;
+use crate::nav::features::{FrameFeatures, NavEncoder};
 use crate::nav::net::{NavNet, NavNetConfig};
 use crate::nav::session::{NavDecision, NavSession};
 use crate::{HfFolder, ModelError};
@@ -115,8 +115,8 @@ impl NavPolicy {
 
     /// An episode towards `goal`.
     pub fn session(&self, goal: &RgbImage) -> Result<NavPolicySession<'_>, ModelError> {
-        let g = self.encoder.encode(&[goal])?.remove(0);
-        let goal_embedding = g.embedding.clone();
+        let FrameFeatures { cells: goal_cells, embedding: goal_embedding } =
+            self.encoder.encode(&[goal])?.remove(0);
         let controller = match &self.config.drive {
             Drive::Head => None,
             Drive::Controller(c) => {
@@ -131,7 +131,7 @@ impl NavPolicy {
         };
         Ok(NavPolicySession {
             policy: self,
-            session: NavSession::new(&self.net, &g.cells)?,
+            session: NavSession::new(&self.net, &goal_cells)?,
             goal_embedding,
             controller,
             stop_threshold: None,
