@@ -28,7 +28,7 @@ use std::time::{Duration, Instant};
 
 use alldaynav_lake::{BufferedWriter, CommitPolicy, Lake, Scan, WriteContext};
 use alldaynav_models::ImageTextEmbedder;
-use alldaynav_models::policy::{PolicySession, VlaPolicy, image_tensor};
+use alldaynav_models::policy::VlaPolicy;
 use alldaynav_models::vlm::Vlm;
 use alldaynav_schemas::{EpisodeRow, ObservationRow, RunRow, TransitionRow};
 use alldaynav_sim::env::{Environment, EpisodeSpec, GroundTruth, MAX_STEPS};
@@ -48,8 +48,9 @@ use crate::object_map::{ObjectMap, ObjectMapConfig};
 use crate::reward::{EpisodeReward, RewardConfig};
 use crate::self_instruction::{SelfInstructionConfig, SelfInstructionJob};
 use crate::sim_episodes::{
-    BumpRecovery, EpisodeGoal, EpisodeStart, episode_row, expert_walk, frame_row, sim_run_row,
+    EpisodeGoal, EpisodeStart, episode_row, expert_walk, frame_row, sim_run_row,
 };
+use crate::walker::{GoalPolicy, GoalSession, WithBumpRecovery};
 
 /// Every setting of an exploration run.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -122,8 +123,9 @@ pub struct ExploreSummary {
 pub enum Actor<'a> {
     /// The simulator's shortest-path expert (frames only).
     Expert,
-    /// The VLA policy, `version` its checkpoint version (recorded in `policy_version`).
-    Policy { policy: &'a VlaPolicy, version: i64 },
+    /// A fixed policy (the VLA policy or the feature policy), `version` its checkpoint
+    /// version (recorded in `policy_version`).
+    Policy { policy: &'a dyn GoalPolicy, version: i64 },
     /// The lifelong explorer: the policy the optimiser process publishes, taken up between
     /// episodes.
     Learning(Following<'a>),
@@ -133,7 +135,12 @@ pub enum Actor<'a> {
 #[derive(Clone, Copy)]
 pub struct Following<'a> {
     /// The policy before the optimiser's first checkpoint (version 0).
-    pub initial: &'a VlaPolicy,
+    pub initial: &'a dyn GoalPolicy,
+    /// Take up the optimiser's checkpoints (VLA policies); `false` walks `initial` all run
+    /// (the feature policy, which has no online learner yet).
+    pub takes_checkpoints: bool,
+    /// Where the checkpoints it takes up are loaded.
+    pub device: &'a candle_core::Device,
     /// The optimiser's training run: its newest `kind = policy` checkpoint is the one to act
     /// with.
     pub optimiser_run: &'a str,
@@ -322,7 +329,7 @@ impl ExploreJob<'_> {
             let (acting, version) = match (self.actor, &following) {
                 (Actor::Expert, _) => (None, 0),
                 (Actor::Policy { policy, version }, _) => (Some(policy), version),
-                (Actor::Learning(_), Some((p, v))) => (Some(p), *v),
+                (Actor::Learning(_), Some((p, v))) => (Some(p as &dyn GoalPolicy), *v),
                 (Actor::Learning(f), None) => (Some(f.initial), 0),
             };
             let mut rng = episode_rng(cfg.seed, ep);
@@ -606,14 +613,14 @@ pub async fn offer_keyframes(
 /// One episode walked by the policy towards a goal image: the lifelong explorer's walk in the
 /// simulator, and the robot bridge's over its [`Environment`].
 pub struct PolicyWalk<'a> {
-    pub policy: &'a VlaPolicy,
+    pub policy: &'a dyn GoalPolicy,
     pub version: i64,
     pub embedder: &'a dyn ImageTextEmbedder,
     pub reward: &'a RewardConfig,
     pub run_id: &'a str,
     pub episode_id: &'a str,
     pub goal_id: &'a str,
-    /// `Some(seed)`: behind a [`BumpRecovery`] reflex with that seed; the transitions hold the
+    /// `Some(seed)`: behind a [`crate::sim_episodes::BumpRecovery`] reflex with that seed; the transitions hold the
     /// actions taken (the reflex's where it turned).
     pub bump_recovery: Option<u64>,
 }
@@ -643,23 +650,19 @@ impl PolicyWalk<'_> {
         obs: &mut alldaynav_sim::Observation,
         row: &mut dyn FnMut(&E, &alldaynav_sim::Observation) -> Result<ObservationRow, JobError>,
     ) -> Result<(Vec<ObservationRow>, Vec<TransitionRow>), JobError> {
-        let (p, dev) = (self.policy, self.policy.device());
-        let mut session = PolicySession::new(p, &image_tensor(goal, p.config(), dev)?)?;
+        let session = self.policy.begin(goal)?;
+        let mut session: Box<dyn GoalSession + '_> = match self.bump_recovery {
+            Some(seed) => Box::new(WithBumpRecovery::new(session, seed)),
+            None => session,
+        };
         let goal_e = self.embedder.embed_images(&[goal])?.pop().unwrap_or_default();
         let mut reward = EpisodeReward::new(self.reward);
         let mut frames = vec![row(env, obs)?];
         let mut transitions = Vec::new();
-        let mut bump = self.bump_recovery.map(BumpRecovery::new);
-        let mut collided = false;
         loop {
-            let d = session.step(&image_tensor(&obs.frame.to_image(), p.config(), dev)?)?;
-            let proposed = crate::sim_episodes::decision_action(&d);
-            let action = match bump.as_mut() {
-                Some(b) => b.action(proposed, collided),
-                None => proposed,
-            };
+            let action = session.act(&obs.frame.to_image())?;
             let out = env.step(&action)?;
-            collided = out.collision;
+            session.executed(&action, out.collision);
             if out.ended_without_outcome {
                 return Ok((frames, transitions));
             }
@@ -736,6 +739,9 @@ pub async fn follow_checkpoint(
     transitions: u64,
     current: &mut Option<(VlaPolicy, i64)>,
 ) -> Result<(), JobError> {
+    if !f.takes_checkpoints {
+        return Ok(());
+    }
     let owed = f.lockstep_update_every.map_or(0, |u| transitions / u.max(1));
     let mut waited = false;
     let row = loop {
@@ -755,7 +761,7 @@ pub async fn follow_checkpoint(
     if current.as_ref().is_some_and(|(_, v)| *v >= row.version) {
         return Ok(());
     }
-    let p = crate::checkpoints::load_checkpoint_policy(&row, f.lake_dir, f.initial.device())?;
+    let p = crate::checkpoints::load_checkpoint_policy(&row, f.lake_dir, f.device)?;
     info!(checkpoint = %row.checkpoint_id, version = row.version, "explore: acting with a new checkpoint");
     *current = Some((p, row.version));
     Ok(())

@@ -837,6 +837,22 @@ impl GroundTruthScorer {
         }
     }
 
+    /// The goal view nearest to `from` (by geodesic distance) among the scene's object
+    /// viewpoints that lie in `target`'s goal region: the ground-truth goal image of the
+    /// evaluation's "policy alone" figure ([`crate::nav_eval::GoalImages::GroundTruth`]).
+    /// `None` when no viewpoint is in the region (a temporal anchor before any trajectory).
+    pub fn nearest_goal_view(&self, target: &GoalTarget, from: [f32; 3]) -> Option<[f32; 3]> {
+        let sim = &self.sim;
+        let field = sim.grid().distance_field([from[0], from[1]]);
+        (0..sim.scene().objects.len())
+            .filter_map(|k| sim.viewpoint(k))
+            .map(|vp| [vp.x, vp.y, vp.yaw])
+            .filter_map(|p| Some((field[sim.grid().cell_of(p[0], p[1])?], p)))
+            .filter(|(d, p)| d.is_finite() && self.hit(target, *p))
+            .min_by(|a, b| a.0.total_cmp(&b.0))
+            .map(|(_, p)| p)
+    }
+
     /// Whether an image of `category` (a gallery goal, no pose) fits the target: only object
     /// targets can be met by a picture from elsewhere.
     pub fn category_hit(&self, target: &GoalTarget, category: &str) -> bool {
@@ -1052,5 +1068,24 @@ mod tests {
         assert!(scorer.hit(&ago, [2.0, 3.0, 1.0]), "9 min before 10 min is the first frame");
         let rooms = GoalTarget::Rooms { names: vec!["bedroom".into()] };
         assert!(scorer.hit(&rooms, [7.0, 1.5, 0.0]) && !scorer.hit(&rooms, [1.0, 1.0, 0.0]));
+    }
+
+    #[test]
+    fn ground_truth_goal_views_lie_in_their_regions() {
+        let file = alldaynav_sim::scenes::load("S1").unwrap();
+        let traj = Trajectory(vec![(0, [1.5, 2.0, 0.0]), (600_000_000, [7.0, 1.5, 0.0])]);
+        let scorer = GroundTruthScorer::new(file.clone(), 0, traj, 600_000_000).unwrap();
+        let from = [1.5, 2.0, 0.0];
+        let mut checked = 0;
+        for ins in held_out_set(&file).unwrap() {
+            let Some(p) = scorer.nearest_goal_view(&ins.target, from) else { continue };
+            assert!(
+                scorer.hit(&ins.target, p),
+                "{}: {p:?} is outside its region",
+                ins.instruction_id
+            );
+            checked += 1;
+        }
+        assert!(checked >= 90, "only {checked} of 100 instructions have a goal view");
     }
 }

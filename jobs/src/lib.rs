@@ -37,6 +37,7 @@ pub mod reward;
 pub mod sample_lake;
 pub mod self_instruction;
 pub mod sim_episodes;
+pub mod walker;
 
 pub use embedder_train::{TrainEmbedderConfig, TrainEmbedderJob, TrainEmbedderSummary};
 pub use memory::{

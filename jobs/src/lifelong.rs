@@ -52,6 +52,10 @@ pub struct LifelongConfig {
     /// optimiser trains it (the "no online learning" baseline). Memory, self-instruction and
     /// rewards run as usual.
     pub learn: bool,
+    /// The policy the explorer and the held-out evaluations walk with. The online optimiser
+    /// trains the VLA policy only, so `nav` needs `learn: false` (its online learner is
+    /// issue 44's).
+    pub policy: crate::walker::WalkingPolicy,
     pub scene: String,
     /// The root seed.
     pub seed: u64,
@@ -80,6 +84,11 @@ pub struct LifelongConfig {
     /// (`bench-paper` puts points either side of the dynamic scene's change here); the
     /// explorer waits at each until it is scored (`explore::EvaluationHolds`).
     pub eval_at_episodes: Vec<u64>,
+    /// Each evaluation point also walks the same instructions to ground-truth goal images
+    /// (`nav_eval::GoalImages::GroundTruth`): the policy alone, beside the run's own
+    /// retrieved goals, so the curve separates what memory contributes from what the policy
+    /// does.
+    pub eval_policy_alone: bool,
     /// Rate of the online exponential moving averages of SR, SPL and length.
     pub ema_rate: f64,
     pub explore: ExploreConfig,
@@ -92,6 +101,7 @@ impl Default for LifelongConfig {
             run_id: "lifelong-S1".into(),
             method: "lifelong".into(),
             learn: true,
+            policy: crate::walker::WalkingPolicy::Vla,
             scene: "S1".into(),
             seed: 1,
             episodes: 200,
@@ -105,6 +115,7 @@ impl Default for LifelongConfig {
             eval_instructions: 100,
             eval_set: crate::heldout::InstructionSet::Standard,
             eval_at_episodes: Vec::new(),
+            eval_policy_alone: false,
             ema_rate: 0.05,
             explore: ExploreConfig::default(),
             cql: CqlConfig::default(),
@@ -148,6 +159,12 @@ impl LifelongConfig {
         {
             return Err(JobError::Config(
                 "lifelong: minutes and poll_seconds must be positive".into(),
+            ));
+        }
+        if self.learn && self.policy == crate::walker::WalkingPolicy::Nav {
+            return Err(JobError::Config(
+                "lifelong: the online optimiser trains the VLA policy only; walk with `policy: vla`, or set `learn: false` (`alldaynav run --policy nav --no-learn`) to run the feature policy with memory and self-instruction but no online learning"
+                    .into(),
             ));
         }
         Ok(())
@@ -294,6 +311,10 @@ pub struct EvalPoint {
     pub episodes: u64,
     pub policy_version: i64,
     pub score: NavScore,
+    /// The same instructions walked to ground-truth goal images (the policy alone), when
+    /// the run evaluates that ([`LifelongConfig::eval_policy_alone`]).
+    #[serde(default)]
+    pub policy_alone: Option<NavScore>,
 }
 
 /// Online EMA of (success, SPL, length) over a run's episodes in index order.
@@ -354,12 +375,16 @@ pub async fn write_lifelong_report(
 
     // Held-out evaluations.
     let mut csv = String::from(
-        "minutes,episodes,policy_version,checkpoint,instructions,sr_reward,sr_gt,sr_retrieval_aware,retrieval_accuracy,spl,mean_length,eval_seconds\n",
+        "minutes,episodes,policy_version,checkpoint,instructions,sr_reward,sr_gt,sr_retrieval_aware,retrieval_accuracy,spl,mean_length,eval_seconds,gt_goals_instructions,gt_goals_sr_gt,gt_goals_spl\n",
     );
     for e in evals {
         let s = &e.score;
+        let alone = match &e.policy_alone {
+            Some(a) => format!("{},{:.4},{:.4}", a.episodes, a.sr_gt, a.spl),
+            None => ",,".into(),
+        };
         csv.push_str(&format!(
-            "{:.2},{},{},{},{},{:.4},{:.4},{:.4},{:.4},{:.4},{:.2},{:.1}\n",
+            "{:.2},{},{},{},{},{:.4},{:.4},{:.4},{:.4},{:.4},{:.2},{:.1},{alone}\n",
             e.minutes,
             e.episodes,
             e.policy_version,
@@ -390,7 +415,15 @@ pub async fn write_lifelong_report(
                 series("SR (reward model)", pts(&|e| e.score.sr_reward as f64)),
                 series("SR (ground truth)", pts(&|e| e.score.sr_gt as f64)),
                 series("SPL", pts(&|e| e.score.spl as f64)),
-            ],
+            ]
+            .into_iter()
+            .chain(evals.iter().any(|e| e.policy_alone.is_some()).then(|| {
+                let alone = evals
+                    .iter()
+                    .filter_map(|e| Some((e.minutes, e.policy_alone.as_ref()?.sr_gt as f64)));
+                series("SR, ground-truth goal images (policy alone)", alone.collect())
+            }))
+            .collect(),
         },
     )?;
     write_plot(
@@ -610,12 +643,16 @@ fn report_markdown(
     let mut md = header;
     md.push_str("## Held-out evaluation\n\n");
     md.push_str(
-        "| minutes | episodes | policy version | instructions | SR (reward) | SR (ground truth) | SR (retrieval-aware) | retrieval acc. | SPL | length |\n|---|---|---|---|---|---|---|---|---|---|\n",
+        "| minutes | episodes | policy version | instructions | SR (reward) | SR (ground truth) | SR (retrieval-aware) | retrieval acc. | SPL | length | SR, ground-truth goal images (policy alone) |\n|---|---|---|---|---|---|---|---|---|---|---|\n",
     );
     for e in evals {
         let s = &e.score;
+        let alone = match &e.policy_alone {
+            Some(a) => format!("{:.2} (SPL {:.3}, {} instructions)", a.sr_gt, a.spl, a.episodes),
+            None => "not evaluated".into(),
+        };
         md.push_str(&format!(
-            "| {:.1} | {} | {} | {} | {:.2} | {:.2} | {:.2} | {:.2} | {:.3} | {:.1} |\n",
+            "| {:.1} | {} | {} | {} | {:.2} | {:.2} | {:.2} | {:.2} | {:.3} | {:.1} | {alone} |\n",
             e.minutes,
             e.episodes,
             e.policy_version,

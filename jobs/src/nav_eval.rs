@@ -19,7 +19,6 @@ use std::collections::BTreeMap;
 
 use alldaynav_lake::{Lake, WriteContext};
 use alldaynav_models::ImageTextEmbedder;
-use alldaynav_models::policy::VlaPolicy;
 use alldaynav_models::vlm::Vlm;
 use alldaynav_schemas::EvaluationRow;
 use alldaynav_sim::env::{Environment, EpisodeSpec, GroundTruth};
@@ -65,6 +64,33 @@ pub struct HeldOutNavConfig {
     /// reflex, as [`crate::explore::ExploreConfig::bump_recovery`] (the lifelong run passes
     /// its explorer's setting).
     pub bump_recovery: bool,
+    /// Where each episode's goal image comes from: the run's own retrieval (the paper's
+    /// figure), or a ground-truth view of the instruction's goal region (the policy alone,
+    /// separating what the memory contributes from what the policy does).
+    pub goal_images: GoalImages,
+}
+
+/// The goal images of a held-out evaluation.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum GoalImages {
+    /// Instruction -> hybrid goal (memory, gallery fallback) -> its image.
+    #[default]
+    Retrieved,
+    /// The render of the goal region's view nearest to the start
+    /// ([`GroundTruthScorer::nearest_goal_view`]): evaluation-only ground truth, no
+    /// retrieval. Instructions whose region has no view are left out (`episodes` counts
+    /// the rest).
+    GroundTruth,
+}
+
+impl GoalImages {
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Self::Retrieved => "retrieved",
+            Self::GroundTruth => "ground_truth",
+        }
+    }
 }
 
 impl Default for HeldOutNavConfig {
@@ -81,6 +107,7 @@ impl Default for HeldOutNavConfig {
             cross_episode_memory: true,
             object_map: None,
             bump_recovery: false,
+            goal_images: GoalImages::Retrieved,
         }
     }
 }
@@ -141,7 +168,7 @@ impl NavScore {
 /// The job.
 pub struct HeldOutNavJob<'a> {
     pub config: HeldOutNavConfig,
-    pub policy: &'a VlaPolicy,
+    pub policy: &'a dyn crate::walker::GoalPolicy,
     /// The checkpoint id recorded with the rows.
     pub checkpoint: String,
     /// The `method` column of the rows (e.g. `lifelong`).
@@ -189,35 +216,53 @@ impl HeldOutNavJob<'_> {
             let mut rng = ChaCha8Rng::seed_from_u64(cfg.seed ^ fnv(&cfg.scene));
             rng.set_stream(i as u64 + 1);
             let start = sim.random_pose(&mut rng);
-            let g = match &mut object_map {
-                Some(m) => {
-                    // The same RNG draw as the hybrid retriever's, so starts stay aligned.
-                    let _: f32 = rand::Rng::random(&mut rng);
-                    m.choose(lake, self.embedder, &ins.text).await?
+            let (goal_pose, goal_img, goal_source, goal_id, retrieval_correct) = match cfg
+                .goal_images
+            {
+                GoalImages::GroundTruth => {
+                    let Some(p) = scorer.nearest_goal_view(&ins.target, start) else {
+                        continue;
+                    };
+                    let goal_img = sim.render_at(p, false).0.to_image();
+                    (p, goal_img, "ground_truth", format!("gt-{}", ins.instruction_id), true)
                 }
-                None => retriever.choose(&ins.text, &memory, now, &mut rng).await?,
-            };
-            let (goal_pose, retrieval_correct) = match (g.source, g.pose) {
-                (GoalSource::Memory | GoalSource::Map, Some(p)) => {
-                    (Some(p), scorer.hit(&ins.target, p))
+                GoalImages::Retrieved => {
+                    let g = match &mut object_map {
+                        Some(m) => {
+                            // The same RNG draw as the hybrid retriever's, so starts stay
+                            // aligned.
+                            let _: f32 = rand::Rng::random(&mut rng);
+                            m.choose(lake, self.embedder, &ins.text).await?
+                        }
+                        None => retriever.choose(&ins.text, &memory, now, &mut rng).await?,
+                    };
+                    let (goal_pose, retrieval_correct) = match (g.source, g.pose) {
+                        (GoalSource::Memory | GoalSource::Map, Some(p)) => {
+                            (Some(p), scorer.hit(&ins.target, p))
+                        }
+                        _ => {
+                            let cat = categories.get(&g.goal_id).map(String::as_str).unwrap_or("");
+                            (
+                                nearest_of_category(&sim, cat, start),
+                                scorer.category_hit(&ins.target, cat),
+                            )
+                        }
+                    };
+                    let goal_pose = match goal_pose {
+                        Some(p) => p,
+                        None => crate::sim_episodes::random_object_view(&sim, &mut rng).1,
+                    };
+                    // The retrieval is still scored at the pose chosen.
+                    let goal_pose = crate::explore::reachable_goal(
+                        &sim,
+                        goal_pose,
+                        &format!("held-out {}", ins.instruction_id),
+                        &g.goal_id,
+                    );
+                    let goal_img = crate::reward::decode(&g.image, &g.goal_id)?;
+                    (goal_pose, goal_img, g.source.as_str(), g.goal_id, retrieval_correct)
                 }
-                _ => {
-                    let cat = categories.get(&g.goal_id).map(String::as_str).unwrap_or("");
-                    (nearest_of_category(&sim, cat, start), scorer.category_hit(&ins.target, cat))
-                }
             };
-            let goal_pose = match goal_pose {
-                Some(p) => p,
-                None => crate::sim_episodes::random_object_view(&sim, &mut rng).1,
-            };
-            // The retrieval is still scored at the pose chosen.
-            let goal_pose = crate::explore::reachable_goal(
-                &sim,
-                goal_pose,
-                &format!("held-out {}", ins.instruction_id),
-                &g.goal_id,
-            );
-            let goal_img = crate::reward::decode(&g.image, &g.goal_id)?;
             let mut obs = sim.reset(&EpisodeSpec {
                 start,
                 goal: Some(goal_pose),
@@ -232,7 +277,7 @@ impl HeldOutNavJob<'_> {
                 reward: &cfg.reward,
                 run_id: "heldout",
                 episode_id: &episode_id,
-                goal_id: &g.goal_id,
+                goal_id: &goal_id,
                 bump_recovery: cfg.bump_recovery.then(|| rand::Rng::random(&mut rng)),
             };
             let (_, transitions) = walk.run(&mut sim, &goal_img, &mut obs, 0)?;
@@ -246,8 +291,8 @@ impl HeldOutNavJob<'_> {
             out.push(NavOutcome {
                 instruction_id: ins.instruction_id.clone(),
                 category: ins.category.clone(),
-                goal_source: g.source.as_str().into(),
-                goal_id: g.goal_id.clone(),
+                goal_source: goal_source.into(),
+                goal_id,
                 retrieval_correct,
                 stopped,
                 success_reward: last.is_some_and(|t| t.success),

@@ -519,6 +519,7 @@ mod tests {
                 seconds: 1.0,
                 scene_episode: minutes as u32,
             },
+            policy_alone: None,
         }
     }
 

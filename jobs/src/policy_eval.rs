@@ -61,6 +61,21 @@ pub struct PolicyEvalConfig {
     /// Write each episode's top-down map with its trajectory here
     /// (`<scene>-<method>-<episode>.png`; `None`: no maps).
     pub trajectory_maps: Option<std::path::PathBuf>,
+    /// What a goal image is: the goal object's canonical viewpoint (the protocol), or views
+    /// of it like the memory keyframes a lifelong run retrieves.
+    pub goal_views: GoalViews,
+}
+
+/// The goal images of the protocol's episodes.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case", deny_unknown_fields)]
+pub enum GoalViews {
+    /// The object's viewpoint (`Simulator::viewpoint`), object-centred.
+    #[default]
+    Viewpoint,
+    /// A view of the object `distance_m` away covering at least `min_share` of the frame
+    /// (`Simulator::view_of_object`); success is still the success region of that view.
+    ObjectView { distance_m: [f32; 2], min_share: f32 },
 }
 
 impl Default for PolicyEvalConfig {
@@ -76,6 +91,7 @@ impl Default for PolicyEvalConfig {
             blind_stop_rate: 0.02,
             workers: 2,
             trajectory_maps: None,
+            goal_views: GoalViews::Viewpoint,
         }
     }
 }
@@ -338,7 +354,13 @@ fn episode_specs(
                     "scene {scene}: no start {band} from a goal after 20000 draws; widen the band"
                 )));
             }
-            let (object, goal) = crate::sim_episodes::random_object_view(sim, &mut rng);
+            let (object, mut goal) = crate::sim_episodes::random_object_view(sim, &mut rng);
+            if let GoalViews::ObjectView { distance_m, min_share } = cfg.goal_views {
+                match sim.view_of_object(object, distance_m, min_share, &mut rng) {
+                    Some(view) => goal = view,
+                    None => continue,
+                }
+            }
             let start = sim.random_pose(&mut rng);
             let spec = EpisodeSpec { start, goal: Some(goal), episode_index: i, max_steps: 1 };
             if sim.reset(&spec).is_err() {

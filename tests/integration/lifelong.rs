@@ -326,6 +326,48 @@ async fn two_lockstep_runs_with_one_seed_write_the_same_lake_and_a_report() {
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_run_walks_with_the_feature_policy_and_scores_it_alone_beside_its_retrieved_goals() {
+    let tmp = tempfile::tempdir().unwrap();
+    let cfg = tmp.path().join("config.json");
+    std::fs::write(&cfg, CONFIG.replace(r#""episodes": 6"#, r#""episodes": 2"#)).unwrap();
+    let lake = tmp.path().join("lake");
+    let out = tmp.path().join("report");
+    let run = |extra: &[&str]| {
+        Command::new(env!("CARGO_BIN_EXE_alldaynav"))
+            .args(["--lake", lake.to_str().unwrap(), "run", "--scene", "S1", "--run-id", "ll"])
+            .args(["--config", cfg.to_str().unwrap(), "--out", out.to_str().unwrap()])
+            .args(["--policy", "nav"])
+            .args(extra)
+            .output()
+            .unwrap()
+    };
+    // The optimiser trains the VLA policy only: learning with the feature policy is refused.
+    let o = run(&[]);
+    let err = String::from_utf8_lossy(&o.stderr).to_string();
+    assert!(!o.status.success() && err.contains("--no-learn"), "{err}");
+    let o = run(&["--no-learn", "--eval-policy-alone"]);
+    let said = String::from_utf8_lossy(&o.stdout).to_string();
+    assert!(o.status.success(), "{said}\n{}", String::from_utf8_lossy(&o.stderr));
+    assert!(said.contains("explorer (no online learning)"), "{said}");
+    assert!(said.contains("ground-truth goal images (policy alone, 2 instructions)"), "{said}");
+    let csv = std::fs::read_to_string(out.join("evaluations.csv")).unwrap();
+    for line in csv.lines().skip(1) {
+        let cols: Vec<&str> = line.split(',').collect();
+        assert_eq!(cols[12], "2", "the policy-alone figure of every point: {csv}");
+    }
+    let evals: Vec<EvaluationRow> = rows(lake.to_str().unwrap()).await;
+    let methods: std::collections::BTreeSet<&str> =
+        evals.iter().map(|e| e.method.as_str()).collect();
+    assert_eq!(methods, ["lifelong", "lifelong-gt-goals"].into_iter().collect());
+    assert_eq!(evals.len(), 8, "two instructions, both ways, at the start and the end");
+    // No optimiser ran, so no checkpoints; every step acted with version 0.
+    let eps: Vec<EpisodeRow> = rows(lake.to_str().unwrap()).await;
+    assert_eq!(eps.len(), 2);
+    assert!(eps.iter().all(|e| e.policy_version == 0));
+    assert!(!out.join("optimiser.log").exists());
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn an_evaluation_point_holds_the_explorer_until_it_is_scored() {
     // Episodes of 25 steps take well under the supervisor's 2 s poll, so without the hold
     // the explorer would be past the point (or done) before it was scored.

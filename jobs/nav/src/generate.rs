@@ -50,6 +50,15 @@ pub struct NavDataConfig {
     pub expert_mix: f32,
     /// Parallel workers (each a simulator; one scene at a time).
     pub workers: usize,
+    /// Share of episodes whose goal image is a *view of* the goal object rather than its
+    /// canonical viewpoint: a pose `view_goal_m` away facing it, the object covering at least
+    /// `view_goal_min_share` of the frame. That is what a memory keyframe is (a frame the
+    /// explorer happened to take with the object in it), so a policy trained on both walks
+    /// to the run's own retrieved goals, not only to object-centred ones. 0 draws nothing
+    /// extra (earlier datasets stay as they were).
+    pub view_goal_share: f32,
+    pub view_goal_m: [f32; 2],
+    pub view_goal_min_share: f32,
 }
 
 impl Default for NavDataConfig {
@@ -66,6 +75,9 @@ impl Default for NavDataConfig {
             noise: 0.05,
             expert_mix: 0.3,
             workers: 2,
+            view_goal_share: 0.0,
+            view_goal_m: [0.8, 4.0],
+            view_goal_min_share: 0.02,
         }
     }
 }
@@ -169,7 +181,12 @@ fn draw_episode(
     for _ in 0..20_000 {
         let k = rng.random_range(0..sim.scene().objects.len());
         let Some(vp) = sim.viewpoint(k) else { continue };
-        let goal = [vp.x, vp.y, vp.yaw];
+        let mut goal = [vp.x, vp.y, vp.yaw];
+        if cfg.view_goal_share > 0.0 && rng.random::<f32>() < cfg.view_goal_share {
+            let view = sim.view_of_object(k, cfg.view_goal_m, cfg.view_goal_min_share, rng);
+            let Some(view) = view else { continue };
+            goal = view;
+        }
         let start = sim.random_pose(rng);
         let spec = EpisodeSpec { start, goal: Some(goal), episode_index: 0, max_steps: 1 };
         if sim.reset(&spec).is_err() {
@@ -407,6 +424,11 @@ pub struct PairDataConfig {
     pub near_max_turn_deg: f32,
     pub max_distance_m: f32,
     pub workers: usize,
+    /// Share of goals that are views of the goal object rather than its viewpoint, as
+    /// [`NavDataConfig::view_goal_share`] (0 draws nothing extra).
+    pub view_goal_share: f32,
+    pub view_goal_m: [f32; 2],
+    pub view_goal_min_share: f32,
 }
 
 impl Default for PairDataConfig {
@@ -423,6 +445,9 @@ impl Default for PairDataConfig {
             near_max_turn_deg: 57.0,
             max_distance_m: 6.0,
             workers: 2,
+            view_goal_share: 0.0,
+            view_goal_m: [0.8, 4.0],
+            view_goal_min_share: 0.02,
         }
     }
 }
@@ -481,7 +506,12 @@ pub fn generate_pairs(
             ChaCha8Rng::seed_from_u64(cfg.seed ^ seed.wrapping_mul(0x9E37_79B9_7F4A_7C15));
         let mut out = Vec::new();
         for g in 0..cfg.goals_per_scene {
-            let (k, goal) = random_object_view(&sim, &mut rng);
+            let (k, mut goal) = random_object_view(&sim, &mut rng);
+            if cfg.view_goal_share > 0.0 && rng.random::<f32>() < cfg.view_goal_share {
+                let view =
+                    sim.view_of_object(k, cfg.view_goal_m, cfg.view_goal_min_share, &mut rng);
+                goal = view.unwrap_or(goal);
+            }
             let goal_id = sim.scene().objects[k].id.clone();
             let goal_image = sim.render_at(goal, false).0.to_image();
             let goal_features = encoder.encode(&[&goal_image])?.remove(0);

@@ -177,7 +177,9 @@ fn acting_policy(
     })?;
     let optimiser_run = format!("{}-optimiser", cfg.run_id);
     let f = Following {
-        initial: &shared.policy,
+        initial: shared.policy.as_ref(),
+        takes_checkpoints: true,
+        device: shared.policy.device(),
         optimiser_run: &optimiser_run,
         lake_dir: dir,
         lockstep_update_every: None,

@@ -86,8 +86,8 @@ pub struct ExploreArgs {
     /// apply on top of it.
     #[arg(long)]
     pub config: Option<PathBuf>,
-    /// Let the policy walk (a policy folder such as data_samples/models/policy-tiny, or a
-    /// policy checkpoint id of the lake): it gets the goal image, and every step becomes a
+    /// Let the policy walk (a policy folder such as data_samples/models/policy-tiny or the
+    /// feature policy's data_samples/models/nav-policy, or a policy checkpoint id of the lake): it gets the goal image, and every step becomes a
     /// transition with its rewards. Default: the simulator's expert walks (frames only).
     #[arg(long)]
     pub policy: Option<String>,
@@ -180,13 +180,15 @@ pub async fn explore(args: ExploreArgs, lake: &Lake) -> Result<()> {
     let embedder = alldaynav_models::load_embedder(&args.embedder, &Device::Cpu)?;
     let vlm = alldaynav_models::load_vlm(&args.vlm, &Device::Cpu)?;
     let policy = match &args.policy {
-        Some(spec) => Some(crate::policy_cmd::load_policy(spec, lake.uri(), &Device::Cpu).await?),
+        Some(spec) => {
+            Some(crate::policy_cmd::load_goal_policy(spec, lake.uri(), &Device::Cpu).await?)
+        }
         None => None,
     };
     let actor = match &policy {
         // A folder's weights are version 0; a checkpoint's version is its row's.
         Some((p, id)) => alldaynav_jobs::explore::Actor::Policy {
-            policy: p,
+            policy: p.as_ref(),
             version: crate::policy_cmd::checkpoint_version(lake, id).await?,
         },
         None => alldaynav_jobs::explore::Actor::Expert,

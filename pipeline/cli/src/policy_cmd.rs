@@ -142,6 +142,11 @@ pub struct EvalPolicyArgs {
     /// the last approach.
     #[arg(long)]
     pub max_start_distance: Option<f32>,
+    /// Goal images are views of the goal object from this range of metres (e.g. `0.8-4`),
+    /// like the memory keyframes a lifelong run retrieves, instead of its canonical
+    /// viewpoint; the object covers at least 2% of the goal frame.
+    #[arg(long, value_parser = parse_metre_range)]
+    pub object_view_goals: Option<[f32; 2]>,
     /// Also run the blind random and heading-only baselines on the same episodes.
     #[arg(long, default_value_t = true, action = clap::ArgAction::Set)]
     pub baselines: bool,
@@ -228,6 +233,44 @@ pub async fn load_policy(
     Ok((p, row.checkpoint_id))
 }
 
+/// `LO-HI` metres, for clap.
+fn parse_metre_range(s: &str) -> Result<[f32; 2], String> {
+    let bad = || format!("`{s}`: expected a range of metres such as 0.8-4");
+    let (lo, hi) = s.split_once('-').ok_or_else(bad)?;
+    let (lo, hi): (f32, f32) =
+        (lo.trim().parse().map_err(|_| bad())?, hi.trim().parse().map_err(|_| bad())?);
+    if !(lo.is_finite() && hi.is_finite() && 0.0 <= lo && lo < hi) {
+        return Err(bad());
+    }
+    Ok([lo, hi])
+}
+
+/// Whether `dir` holds a feature-policy checkpoint (its `config.json` names the encoder it
+/// was trained on) rather than a VLA policy.
+fn is_nav_policy_dir(dir: &std::path::Path) -> bool {
+    std::fs::read_to_string(dir.join("config.json"))
+        .ok()
+        .and_then(|s| serde_json::from_str::<serde_json::Value>(&s).ok())
+        .is_some_and(|v| v.get("encoder_hash").is_some())
+}
+
+/// Loads a walking policy: a feature-policy folder (with the default encoder folder), or
+/// what [`load_policy`] loads (a VLA folder or a checkpoints-table id).
+pub async fn load_goal_policy(
+    spec: &str,
+    uri: &str,
+    device: &Device,
+) -> Result<(Box<dyn alldaynav_jobs::walker::GoalPolicy>, String)> {
+    let dir = std::path::Path::new(spec);
+    if dir.is_dir() && is_nav_policy_dir(dir) {
+        let p = alldaynav_models::nav::NavPolicy::load_default_encoder(dir, device)
+            .with_context(|| format!("the feature policy at {spec}"))?;
+        return Ok((Box::new(p), spec.trim_end_matches('/').to_string()));
+    }
+    let (p, id) = load_policy(spec, uri, device).await?;
+    Ok((Box::new(p), id))
+}
+
 pub async fn eval_policy(args: EvalPolicyArgs, uri: &str) -> Result<()> {
     use alldaynav_jobs::policy_eval::{
         Method, PolicyEvalConfig, PolicyEvalJob, write_policy_eval_report,
@@ -312,6 +355,12 @@ pub async fn eval_policy(args: EvalPolicyArgs, uri: &str) -> Result<()> {
         blind_stop_rate: args.blind_stop_rate,
         workers: args.workers,
         trajectory_maps: args.maps.clone(),
+        goal_views: match args.object_view_goals {
+            Some(distance_m) => {
+                alldaynav_jobs::policy_eval::GoalViews::ObjectView { distance_m, min_share: 0.02 }
+            }
+            None => alldaynav_jobs::policy_eval::GoalViews::Viewpoint,
+        },
         ..Default::default()
     };
     let job = PolicyEvalJob { config, methods, embedder: Some(embedder.as_ref()) };

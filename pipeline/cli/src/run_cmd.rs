@@ -12,8 +12,10 @@ use alldaynav_jobs::heldout::InstructionSet;
 use alldaynav_jobs::lifelong::{
     EvalPoint, LifelongConfig, OptimiserJob, online_ema, run_episodes, write_lifelong_report,
 };
-use alldaynav_jobs::nav_eval::{HeldOutNavConfig, HeldOutNavJob};
+use alldaynav_jobs::nav_eval::{GoalImages, HeldOutNavConfig, HeldOutNavJob};
+use alldaynav_jobs::walker::{GoalPolicy, WalkingPolicy};
 use alldaynav_lake::{Lake, LakeOptions};
+use alldaynav_models::nav::NavPolicy;
 use alldaynav_models::policy::{SHIPPED_POLICY_DIR, VlaPolicy, load_policy_dir};
 use anyhow::{Context, Result, bail};
 use candle_core::Device;
@@ -42,6 +44,19 @@ pub struct RunArgs {
     /// turns in place for 2-5 steps (not in the paper; `explore.bump_recovery`).
     #[arg(long)]
     pub bump_recovery: bool,
+    /// What walks (explorer and held-out): `vla`, the paper's VLA policy (policy-tiny) that
+    /// the online optimiser trains; `nav`, the feature policy (data_samples/models/nav-policy),
+    /// which has no online learner yet and so needs `--no-learn`. Default: the config's
+    /// (`vla`).
+    #[arg(long, value_parser = parse_walking_policy)]
+    pub policy: Option<WalkingPolicy>,
+    /// Run the explorer alone: memory, self-instruction and rewards, but no optimiser.
+    #[arg(long)]
+    pub no_learn: bool,
+    /// Each evaluation point also walks the held-out instructions to ground-truth goal
+    /// images (the policy alone, beside the run's retrieved goals).
+    #[arg(long)]
+    pub eval_policy_alone: bool,
     /// Held-out evaluation every this many minutes (besides the start and the end).
     #[arg(long)]
     pub eval_every: Option<f64>,
@@ -117,6 +132,26 @@ fn shipped_policy() -> Result<VlaPolicy> {
         .with_context(|| format!("the shipped policy at {}", dir.display()))
 }
 
+/// The shipped feature policy with its encoder.
+fn shipped_nav_policy() -> Result<NavPolicy> {
+    let dir = NavPolicy::default_dir();
+    NavPolicy::load_default_encoder(&dir, &Device::Cpu)
+        .with_context(|| format!("the shipped feature policy at {}", dir.display()))
+}
+
+/// The policy a run starts from, by the config's `policy`.
+fn shipped_walking_policy(policy: WalkingPolicy) -> Result<Box<dyn GoalPolicy>> {
+    Ok(match policy {
+        WalkingPolicy::Vla => Box::new(shipped_policy()?),
+        WalkingPolicy::Nav => Box::new(shipped_nav_policy()?),
+    })
+}
+
+pub fn parse_walking_policy(name: &str) -> Result<WalkingPolicy, String> {
+    WalkingPolicy::from_name(name)
+        .ok_or_else(|| format!("unknown policy `{name}`; the policies are vla and nav"))
+}
+
 /// The lake folder of a local lake (checkpoint files live under it).
 fn lake_dir(uri: &str) -> Result<PathBuf> {
     if uri.contains("://") {
@@ -142,29 +177,32 @@ pub async fn loop_command(cmd: LoopCommand, uri: &str) -> Result<()> {
         LoopCommand::Explorer(args) => {
             let embedder = alldaynav_models::load_embedder(&args.embedder, &Device::Cpu)?;
             let vlm = alldaynav_models::load_vlm(&args.vlm, &Device::Cpu)?;
-            let initial = shipped_policy()?;
             let optimiser_run = config.optimiser_run();
             let minutes = args.minutes.or(config.minutes);
+            let initial = shipped_walking_policy(config.policy)?;
+            let actor =
+                alldaynav_jobs::explore::Actor::Learning(alldaynav_jobs::explore::Following {
+                    initial: initial.as_ref(),
+                    // The optimiser publishes VLA checkpoints only.
+                    takes_checkpoints: config.policy == WalkingPolicy::Vla,
+                    device: &Device::Cpu,
+                    optimiser_run: &optimiser_run,
+                    lake_dir: &dir,
+                    lockstep_update_every: (config.lockstep && config.learn)
+                        .then_some(config.update_every),
+                    poll: config.poll(),
+                    holds: args.evaluations_dir.as_deref().map(|dir| {
+                        alldaynav_jobs::explore::EvaluationHolds {
+                            points: &config.eval_at_episodes,
+                            dir,
+                        }
+                    }),
+                });
             let job = alldaynav_jobs::explore::ExploreJob {
                 config: config.explore.clone(),
                 embedder: embedder.as_ref(),
                 vlm: vlm.as_ref(),
-                actor: alldaynav_jobs::explore::Actor::Learning(
-                    alldaynav_jobs::explore::Following {
-                        initial: &initial,
-                        optimiser_run: &optimiser_run,
-                        lake_dir: &dir,
-                        lockstep_update_every: (config.lockstep && config.learn)
-                            .then_some(config.update_every),
-                        poll: config.poll(),
-                        holds: args.evaluations_dir.as_deref().map(|dir| {
-                            alldaynav_jobs::explore::EvaluationHolds {
-                                points: &config.eval_at_episodes,
-                                dir,
-                            }
-                        }),
-                    },
-                ),
+                actor,
                 resume: true,
                 deadline: minutes.map(|m| Instant::now() + Duration::from_secs_f64(m * 60.0)),
             };
@@ -240,20 +278,26 @@ struct Evaluator {
     config: LifelongConfig,
     embedder: Box<dyn alldaynav_models::ImageTextEmbedder>,
     vlm: Box<dyn alldaynav_models::vlm::Vlm>,
-    shipped: VlaPolicy,
+    shipped: Box<dyn GoalPolicy>,
     dir: PathBuf,
     t0: Instant,
 }
 
 impl Evaluator {
     async fn evaluate(&self, lake: &Lake) -> Result<EvalPoint> {
-        let row = alldaynav_jobs::checkpoints::latest_policy_checkpoint(
-            lake,
-            &self.config.optimiser_run(),
-        )
-        .await?;
+        let row = match self.config.policy {
+            WalkingPolicy::Vla => {
+                alldaynav_jobs::checkpoints::latest_policy_checkpoint(
+                    lake,
+                    &self.config.optimiser_run(),
+                )
+                .await?
+            }
+            // The optimiser trains the VLA policy only (and a run with `nav` has none).
+            WalkingPolicy::Nav => None,
+        };
         let loaded;
-        let (policy, checkpoint, version) = match &row {
+        let (policy, checkpoint, version): (&dyn GoalPolicy, String, i64) = match &row {
             Some(r) => {
                 loaded = alldaynav_jobs::checkpoints::load_checkpoint_policy(
                     r,
@@ -262,33 +306,50 @@ impl Evaluator {
                 )?;
                 (&loaded, r.checkpoint_id.clone(), r.version)
             }
-            None => (&self.shipped, "pretrained".to_string(), 0),
+            None => (self.shipped.as_ref(), "pretrained".to_string(), 0),
         };
         let minutes = self.t0.elapsed().as_secs_f64() / 60.0;
         let episodes = run_episodes(lake, &self.config.run_id).await?.len() as u64;
+        let config = HeldOutNavConfig {
+            scene: self.config.scene.clone(),
+            memory_run: self.config.run_id.clone(),
+            instructions: self.config.eval_instructions,
+            instruction_set: self.config.eval_set,
+            seed: self.config.seed,
+            max_steps: self.config.explore.max_steps,
+            goal: self.config.explore.goal,
+            reward: self.config.explore.reward.clone(),
+            cross_episode_memory: !self.config.explore.memory.clear_each_episode,
+            object_map: self.config.explore.object_map,
+            bump_recovery: self.config.explore.bump_recovery,
+            goal_images: GoalImages::Retrieved,
+        };
         let job = HeldOutNavJob {
-            config: HeldOutNavConfig {
-                scene: self.config.scene.clone(),
-                memory_run: self.config.run_id.clone(),
-                instructions: self.config.eval_instructions,
-                instruction_set: self.config.eval_set,
-                seed: self.config.seed,
-                max_steps: self.config.explore.max_steps,
-                goal: self.config.explore.goal,
-                reward: self.config.explore.reward.clone(),
-                cross_episode_memory: !self.config.explore.memory.clear_each_episode,
-                object_map: self.config.explore.object_map,
-                bump_recovery: self.config.explore.bump_recovery,
-            },
+            config: config.clone(),
             policy,
-            checkpoint,
+            checkpoint: checkpoint.clone(),
             method: self.config.method.clone(),
             embedder: self.embedder.as_ref(),
             vlm: self.vlm.as_ref(),
             write: true,
         };
         let (score, _) = job.run(lake).await?;
-        Ok(EvalPoint { minutes, episodes, policy_version: version, score })
+        let policy_alone = if self.config.eval_policy_alone {
+            let job = HeldOutNavJob {
+                config: HeldOutNavConfig { goal_images: GoalImages::GroundTruth, ..config },
+                policy,
+                checkpoint,
+                // Its own method name, so its `evaluations` rows stand apart.
+                method: format!("{}-gt-goals", self.config.method),
+                embedder: self.embedder.as_ref(),
+                vlm: self.vlm.as_ref(),
+                write: true,
+            };
+            Some(job.run(lake).await?.0)
+        } else {
+            None
+        };
+        Ok(EvalPoint { minutes, episodes, policy_version: version, score, policy_alone })
     }
 }
 
@@ -305,6 +366,9 @@ pub async fn run(args: RunArgs, uri: &str) -> Result<()> {
     config.minutes = args.minutes.or(config.minutes);
     config.lockstep |= args.lockstep;
     config.explore.bump_recovery |= args.bump_recovery;
+    config.policy = args.policy.unwrap_or(config.policy);
+    config.learn &= !args.no_learn;
+    config.eval_policy_alone |= args.eval_policy_alone;
     config.eval_every_minutes = args.eval_every.unwrap_or(config.eval_every_minutes);
     config.eval_instructions = args.eval_instructions.unwrap_or(config.eval_instructions);
     config.eval_set = args.eval_set.unwrap_or(config.eval_set);
@@ -368,7 +432,7 @@ pub async fn run_lifelong(
         config: config.clone(),
         embedder: alldaynav_models::load_embedder(embedder, &Device::Cpu)?,
         vlm: alldaynav_models::load_vlm(vlm, &Device::Cpu)?,
-        shipped: shipped_policy()?,
+        shipped: shipped_walking_policy(config.policy)?,
         dir: dir.clone(),
         t0,
     };
@@ -497,8 +561,14 @@ pub async fn run_lifelong(
 }
 
 fn eval_line(e: &EvalPoint) -> String {
+    let alone = e.policy_alone.as_ref().map_or(String::new(), |a| {
+        format!(
+            "; to ground-truth goal images (policy alone, {} instructions): SR gt {:.2}, SPL {:.3}",
+            a.episodes, a.sr_gt, a.spl
+        )
+    });
     format!(
-        "held-out at {:.1} min ({} episodes, policy v{}, {} instructions): SR gt {:.2}, SR reward {:.2}, SPL {:.3}, length {:.1} ({:.0} s)",
+        "held-out at {:.1} min ({} episodes, policy v{}, {} instructions): SR gt {:.2}, SR reward {:.2}, SPL {:.3}, length {:.1} ({:.0} s){alone}",
         e.minutes,
         e.episodes,
         e.policy_version,
@@ -531,9 +601,14 @@ pub struct EvalHeldOutArgs {
     /// The run whose memory grounds the instructions.
     #[arg(long)]
     pub run: String,
-    /// A policy folder or a policy checkpoint id of the lake.
+    /// A policy folder (the VLA policy's, or the feature policy's such as
+    /// data_samples/models/nav-policy) or a policy checkpoint id of the lake.
     #[arg(long, default_value = SHIPPED_POLICY_DIR)]
     pub checkpoint: String,
+    /// Walk to ground-truth goal images of each instruction's goal region (the policy
+    /// alone) instead of the run's retrieved goals.
+    #[arg(long)]
+    pub ground_truth_goals: bool,
     /// Held-out instructions (the first N of the set).
     #[arg(long, default_value_t = 100)]
     pub instructions: u32,
@@ -553,7 +628,7 @@ pub struct EvalHeldOutArgs {
 
 pub async fn eval_heldout(args: EvalHeldOutArgs, uri: &str) -> Result<()> {
     let (policy, checkpoint) =
-        crate::policy_cmd::load_policy(&args.checkpoint, uri, &Device::Cpu).await?;
+        crate::policy_cmd::load_goal_policy(&args.checkpoint, uri, &Device::Cpu).await?;
     let lake = crate::commands::open(uri).await?;
     let embedder = alldaynav_models::load_embedder(&args.embedder, &Device::Cpu)?;
     let vlm = alldaynav_models::load_vlm(&args.vlm, &Device::Cpu)?;
@@ -564,11 +639,16 @@ pub async fn eval_heldout(args: EvalHeldOutArgs, uri: &str) -> Result<()> {
             instructions: args.instructions,
             instruction_set: args.set,
             seed: args.seed,
+            goal_images: if args.ground_truth_goals {
+                GoalImages::GroundTruth
+            } else {
+                GoalImages::Retrieved
+            },
             ..Default::default()
         },
-        policy: &policy,
+        policy: policy.as_ref(),
         checkpoint,
-        method: "heldout".into(),
+        method: if args.ground_truth_goals { "heldout-gt-goals" } else { "heldout" }.into(),
         embedder: embedder.as_ref(),
         vlm: vlm.as_ref(),
         write: true,

@@ -157,6 +157,40 @@ impl Simulator {
         viewpoint(&self.scene, &self.grid, &self.main, k)
     }
 
+    /// A view *of* object `k` rather than its canonical viewpoint: a reachable pose
+    /// `distance_m` (min, max) from it with a line of sight, facing it within 0.5 rad, from
+    /// which it covers at least `min_share` of the frame. What a memory keyframe of the
+    /// object looks like (a frame an explorer happened to take with it in view). `None`
+    /// after 100 draws without one.
+    pub fn view_of_object(
+        &self,
+        k: usize,
+        distance_m: [f32; 2],
+        min_share: f32,
+        rng: &mut impl Rng,
+    ) -> Option<[f32; 3]> {
+        let o = self.scene.objects.get(k)?;
+        let (lo, hi) = (distance_m[0], distance_m[1].max(distance_m[0] + 1e-3));
+        for _ in 0..100 {
+            let d = rng.random_range(lo..hi);
+            let a = rng.random_range(-std::f32::consts::PI..std::f32::consts::PI);
+            let (x, y) = (o.x + a.cos() * d, o.y + a.sin() * d);
+            let yaw = (o.y - y).atan2(o.x - x) + rng.random_range(-0.5..0.5);
+            let reachable = self.grid.cell_of(x, y).is_some_and(|c| self.main[c]);
+            if !reachable || !self.grid.line_of_sight([x, y], [o.x, o.y]) {
+                continue;
+            }
+            let (_, meta) = self.render_at([x, y, yaw], true);
+            let share = meta
+                .and_then(|m| m.objects.iter().find(|v| v.id == o.id).map(|v| v.pixel_share))
+                .unwrap_or(0.0);
+            if share >= min_share {
+                return Some([x, y, yaw]);
+            }
+        }
+        None
+    }
+
     /// A uniformly drawn reachable pose.
     pub fn random_pose(&self, rng: &mut impl Rng) -> [f32; 3] {
         let cells: Vec<usize> = (0..self.main.len()).filter(|c| self.main[*c]).collect();
