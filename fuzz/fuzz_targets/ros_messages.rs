@@ -12,10 +12,9 @@ fuzz_target!(|data: &[u8]| {
     let _ = ros::Twist::decode(data);
     let _ = ros::LaserScan::decode(data);
     if let Ok(img) = ros::Image::decode(data) {
-        // Keep the image small so the fuzzer spends its time on parsing, not on pixels.
-        if u64::from(img.width) * u64::from(img.height) <= 1 << 16 {
-            let _ = frames::encode_raw(img.width, img.height, &img.encoding, img.step, &img.data);
-        }
+        // Any declared size: the encoder checks it against the bytes present before it
+        // allocates (a 911-byte message declaring width 0x55555556 once overflowed it).
+        let _ = frames::encode_raw(img.width, img.height, &img.encoding, img.step, &img.data);
     }
     let _ = frames::probe(data);
 });

@@ -27,7 +27,7 @@ pub use udf::{cosine_distance_udf, cosine_similarity_udf};
 /// What SQL over the lake can fail with.
 #[derive(Debug, thiserror::Error)]
 pub enum QueryError {
-    #[error("{0}")]
+    #[error(transparent)]
     Lake(#[from] LakeError),
     #[error("SQL error: {}", first_line(.0))]
     Sql(String),

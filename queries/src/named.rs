@@ -34,6 +34,8 @@ const FILES: &[&str] = named!(
     "memory_seen_between",
     "self_instruction_rounds",
     "goal_fallbacks",
+    "optimiser_rounds",
+    "policy_versions",
 );
 
 fn header<'a>(sql: &'a str, key: &str) -> Option<&'a str> {
@@ -102,4 +104,26 @@ pub fn named_query(name: &str) -> Result<NamedQuery, QueryError> {
         name: name.to_string(),
         known: all.iter().map(|q| q.name).collect::<Vec<_>>().join(", "),
     })
+}
+
+#[cfg(test)]
+mod registry_tests {
+    /// A `.sql` file left out of `FILES` is a query the README documents and the binary
+    /// does not know (issue 49: `optimiser_rounds`, `policy_versions`).
+    #[test]
+    fn every_sql_file_is_a_named_query() {
+        let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("sql");
+        let mut files: Vec<String> = std::fs::read_dir(&dir)
+            .unwrap()
+            .filter_map(|e| {
+                let p = e.unwrap().path();
+                (p.extension()? == "sql").then(|| p.file_stem()?.to_str().map(String::from))?
+            })
+            .collect();
+        files.sort();
+        let mut named: Vec<String> =
+            super::named_queries().iter().map(|q| q.name.to_string()).collect();
+        named.sort();
+        assert_eq!(files, named, "queries/sql/ and the registry in named.rs differ");
+    }
 }

@@ -20,6 +20,7 @@ use std::process::ExitCode;
 use clap::Parser;
 
 fn main() -> ExitCode {
+    quiet_broken_pipe();
     choose_blas_kernels();
     let cli = commands::Cli::parse();
     init_tracing(cli.verbose);
@@ -39,6 +40,16 @@ fn main() -> ExitCode {
     }
 }
 
+/// Rust ignores SIGPIPE, so printing into a closed pipe (`alldaynav lake info | head -3`)
+/// panics; the default action ends the process quietly, as other command-line tools do.
+#[allow(unsafe_code)]
+fn quiet_broken_pipe() {
+    // SAFETY: the first thing `main` does, before any thread or handler exists.
+    unsafe {
+        libc::signal(libc::SIGPIPE, libc::SIG_DFL);
+    }
+}
+
 /// BLIS reads `BLIS_ARCH_TYPE` once, when it first runs; on a CPU its detection does not know
 /// it would run reference kernels (`alldaynav_models::blas::blis_arch_override`).
 #[allow(unsafe_code)]
@@ -52,7 +63,22 @@ fn choose_blas_kernels() {
 
 #[allow(clippy::print_stderr)] // the binary edge: the one place errors reach the user
 fn report(e: &anyhow::Error) {
-    eprintln!("error: {e:#}");
+    eprintln!("error: {}", one_line(e));
+}
+
+/// The error and its causes on one line, leaving out a cause whose text the line already
+/// holds (library errors such as `lance: {0}` print their source themselves, so `{:#}`
+/// would say it twice).
+fn one_line(e: &anyhow::Error) -> String {
+    let mut line = e.to_string();
+    for cause in e.chain().skip(1) {
+        let c = cause.to_string();
+        if !line.contains(&c) {
+            line.push_str(": ");
+            line.push_str(&c);
+        }
+    }
+    line
 }
 
 fn init_tracing(verbose: u8) {
@@ -69,4 +95,31 @@ fn init_tracing(verbose: u8) {
         .with_ansi(std::io::IsTerminal::is_terminal(&std::io::stderr()))
         .with_target(false)
         .init();
+}
+
+#[cfg(test)]
+mod tests {
+    /// An error that prints its source in its own message, as `#[error("lance: {0}")]`
+    /// with `#[from]` does.
+    #[derive(Debug)]
+    struct Wrapping(std::io::Error);
+
+    impl std::fmt::Display for Wrapping {
+        fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+            write!(f, "lance: {}", self.0)
+        }
+    }
+
+    impl std::error::Error for Wrapping {
+        fn source(&self) -> Option<&(dyn std::error::Error + 'static)> {
+            Some(&self.0)
+        }
+    }
+
+    #[test]
+    fn a_cause_already_in_the_message_is_said_once() {
+        let io = std::io::Error::other("manifest truncated");
+        let e = anyhow::Error::new(Wrapping(io)).context("reading table `memory`");
+        assert_eq!(super::one_line(&e), "reading table `memory`: lance: manifest truncated");
+    }
 }

@@ -12,7 +12,7 @@ pub fn encode_raw(
     data: &[u8],
 ) -> Result<Vec<u8>, String> {
     let channels = match encoding {
-        "rgb8" | "bgr8" | "8UC3" => 3,
+        "rgb8" | "bgr8" | "8UC3" => 3u64,
         "mono8" | "8UC1" => 1,
         "rgba8" | "bgra8" => 4,
         other => {
@@ -21,19 +21,19 @@ pub fn encode_raw(
             ));
         }
     };
-    let row = (width * channels) as usize;
-    let step = if step == 0 { row } else { step as usize };
-    if step < row
-        || data.len() < step * (height as usize).saturating_sub(1) + row
-        || width == 0
-        || height == 0
-    {
+    // Sizes in u64: a declared width or height near u32::MAX must be refused, not overflow.
+    let row = u64::from(width) * channels;
+    let step = if step == 0 { row } else { u64::from(step) };
+    let needed = step.saturating_mul(u64::from(height).saturating_sub(1)).saturating_add(row);
+    if step < row || (data.len() as u64) < needed || width == 0 || height == 0 {
         return Err(format!(
             "{width}x{height} {encoding} needs {} bytes, the message has {}",
-            step * height as usize,
+            step.saturating_mul(u64::from(height)),
             data.len()
         ));
     }
+    // Within `data`, so these fit in usize.
+    let (row, step) = (row as usize, step as usize);
     let mut rgb = image::RgbImage::new(width, height);
     for y in 0..height as usize {
         let line = &data[y * step..y * step + row];
@@ -127,5 +127,16 @@ mod tests {
         assert!(encode_raw(2, 1, "yuv422", 4, &bgr).unwrap_err().contains("not supported"));
         let mono = encode_raw(1, 1, "mono8", 1, &[7]).unwrap();
         assert_eq!(image::load_from_memory(&mono).unwrap().to_rgb8().get_pixel(0, 0).0, [7, 7, 7]);
+    }
+
+    #[test]
+    fn declared_sizes_that_overflow_are_refused_not_a_panic() {
+        // The crafted recording of issue 49: width 0x55555556, rgb8 (3 x width wraps u32).
+        let e = encode_raw(0x5555_5556, 1, "rgb8", 0, &[0u8; 16]).unwrap_err();
+        assert!(e.contains("needs"), "{e}");
+        for (w, h, step) in [(u32::MAX, u32::MAX, 0), (u32::MAX, 2, u32::MAX), (1, u32::MAX, 4)] {
+            let e = encode_raw(w, h, "rgba8", step, &[0u8; 64]).unwrap_err();
+            assert!(e.contains("needs"), "{w}x{h} step {step}: {e}");
+        }
     }
 }

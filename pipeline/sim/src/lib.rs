@@ -41,6 +41,8 @@ pub enum SimError {
     /// An environment outside the process (the robot bridge) failed or went away.
     #[error("environment `{env}`: {reason}")]
     Remote { env: String, reason: String },
+    #[error("camera {width}x{height}: {reason}")]
+    BadCamera { width: u32, height: u32, reason: String },
 }
 
 #[cfg(test)]

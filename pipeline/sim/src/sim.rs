@@ -14,6 +14,10 @@ use crate::geometry::{Grid, Viewpoint, check_reachability, viewpoint};
 use crate::render::{CameraConfig, Frame, RenderMeta, render};
 use crate::scene::{Scene, SceneFile};
 
+/// The largest camera side the renderer accepts (a frame is width x height x 3 bytes, and
+/// its per-column buffers scale with the width).
+pub const MAX_CAMERA_SIDE: u32 = 4096;
+
 /// Simulator settings.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
@@ -68,6 +72,14 @@ pub struct Simulator {
 impl Simulator {
     /// Validates `file`, rasterises it and checks that every room and object is reachable.
     pub fn new(file: SceneFile, cfg: SimConfig) -> Result<Self, SimError> {
+        let (width, height) = (cfg.camera.width, cfg.camera.height);
+        if width == 0 || height == 0 || width > MAX_CAMERA_SIDE || height > MAX_CAMERA_SIDE {
+            return Err(SimError::BadCamera {
+                width,
+                height,
+                reason: format!("each side must be 1-{MAX_CAMERA_SIDE} pixels"),
+            });
+        }
         let scene = file.validate()?;
         let grid = Grid::build(&scene);
         let main = check_reachability(&scene, &grid)?;

@@ -552,3 +552,33 @@ fn search_expert_protocol() {
     );
     assert!(ok as f32 >= 0.9 * n as f32, "the searching expert reaches most protocol goals");
 }
+
+#[test]
+fn camera_sizes_out_of_range_are_refused_before_anything_is_allocated() {
+    for (w, h) in [(0, 96), (128, 0), (100_000, 100_000), (crate::sim::MAX_CAMERA_SIDE + 1, 96)] {
+        let mut cfg = SimConfig::default();
+        cfg.camera.width = w;
+        cfg.camera.height = h;
+        let e = Simulator::new(scenes::load("S1").unwrap(), cfg).unwrap_err();
+        assert!(matches!(e, SimError::BadCamera { .. }), "{w}x{h}: {e}");
+        assert!(e.to_string().contains("1-4096 pixels"), "{e}");
+    }
+}
+
+#[test]
+fn views_of_an_object_face_it_and_show_it() {
+    let s = sim("S1");
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(5);
+    let mut found = 0;
+    for k in 0..s.scene().objects.len() {
+        let Some(p) = s.view_of_object(k, [0.8, 4.0], 0.02, &mut rng) else { continue };
+        let o = &s.scene().objects[k];
+        let d = (o.x - p[0]).hypot(o.y - p[1]);
+        assert!((0.8..=4.0).contains(&d), "object {k}: {d} m away");
+        let meta = s.render_at(p, true).1.unwrap();
+        let share = meta.objects.iter().find(|v| v.id == o.id).map_or(0.0, |v| v.pixel_share);
+        assert!(share >= 0.02, "object {k}: covers {share}");
+        found += 1;
+    }
+    assert!(found * 2 >= s.scene().objects.len(), "only {found} objects have a view");
+}
