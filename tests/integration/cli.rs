@@ -205,3 +205,40 @@ fn every_command_has_help_with_an_example() {
         );
     }
 }
+
+/// Issue 49: a 350-term expression aborted with a stack overflow; an unknown tag's message
+/// came twice; a closed pipe panicked; two documented named queries were unknown.
+#[test]
+fn deep_expressions_closed_pipes_and_messages_said_once() {
+    let tmp = tempfile::tempdir().unwrap();
+    let lake = tmp.path().join("lake");
+    assert!(alldaynav(&lake, &["lake", "init"]).status.success());
+    let deep = format!("SELECT {} AS n", vec!["1"; 350].join("+"));
+    let o = alldaynav(&lake, &["sql", &deep, "--format", "csv"]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert!(stdout(&o).contains("350"), "{}", stdout(&o));
+
+    let o = alldaynav(&lake, &["sql", "SELECT 1", "--as-of", "nosuchtag"]);
+    let err = stderr(&o);
+    assert!(!o.status.success());
+    assert_eq!(err.matches("unknown tag `nosuchtag`").count(), 1, "{err}");
+
+    for q in ["optimiser_rounds", "policy_versions"] {
+        let o = alldaynav(&lake, &["query", q]);
+        assert!(o.status.success(), "{q}: {}", stderr(&o));
+    }
+
+    // The reader goes away after the first byte: no panic message, no "error:" line.
+    let mut child = Command::new(env!("CARGO_BIN_EXE_alldaynav"))
+        .arg("--lake")
+        .arg(&lake)
+        .args(["lake", "info", "--schema"])
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    drop(child.stdout.take());
+    let o = child.wait_with_output().unwrap();
+    let err = stderr(&o);
+    assert!(!err.contains("panicked") && !err.contains("Broken pipe"), "{err}");
+}

@@ -24,14 +24,30 @@ fn main() -> ExitCode {
     choose_blas_kernels();
     let cli = commands::Cli::parse();
     init_tracing(cli.verbose);
-    let runtime = match tokio::runtime::Builder::new_multi_thread().enable_all().build() {
+    // Deep SQL expressions (`SELECT 1+1+...+1`, thousands of terms) recurse in the parser
+    // and planner, and DataFusion may plan on any worker: every thread that runs a command
+    // gets a large stack (reserved address space; only what is touched is memory).
+    let runtime = match tokio::runtime::Builder::new_multi_thread()
+        .enable_all()
+        .thread_stack_size(COMMAND_STACK_BYTES)
+        .build()
+    {
         Ok(rt) => rt,
         Err(e) => {
             report(&anyhow::anyhow!("cannot start the async runtime: {e}"));
             return ExitCode::FAILURE;
         }
     };
-    match runtime.block_on(commands::run(cli)) {
+    let command = std::thread::Builder::new()
+        .name("command".into())
+        .stack_size(COMMAND_STACK_BYTES)
+        .spawn(move || runtime.block_on(commands::run(cli)));
+    let outcome = match command.map(|t| t.join()) {
+        Ok(Ok(outcome)) => outcome,
+        Ok(Err(panic)) => std::panic::resume_unwind(panic),
+        Err(e) => Err(anyhow::anyhow!("cannot start the command thread: {e}")),
+    };
+    match outcome {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {
             report(&e);
@@ -39,6 +55,9 @@ fn main() -> ExitCode {
         }
     }
 }
+
+/// Stack of the threads that run a command.
+const COMMAND_STACK_BYTES: usize = 256 << 20;
 
 /// Rust ignores SIGPIPE, so printing into a closed pipe (`alldaynav lake info | head -3`)
 /// panics; the default action ends the process quietly, as other command-line tools do.
