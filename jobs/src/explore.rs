@@ -620,8 +620,9 @@ pub struct PolicyWalk<'a> {
     pub run_id: &'a str,
     pub episode_id: &'a str,
     pub goal_id: &'a str,
-    /// `Some(seed)`: behind a [`crate::sim_episodes::BumpRecovery`] reflex with that seed; the transitions hold the
-    /// actions taken (the reflex's where it turned).
+    /// `Some(seed)`: behind a [`crate::sim_episodes::BumpRecovery`] reflex with that seed
+    /// (`crate::walker::WithBumpRecovery`); the transitions hold the actions taken (the
+    /// reflex's where it turned).
     pub bump_recovery: Option<u64>,
 }
 
