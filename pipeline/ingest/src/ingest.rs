@@ -153,12 +153,12 @@ impl Decoded {
                 match info.kind {
                     TopicKind::RosCompressedImage => {
                         let c = ros::CompressedImage::decode(&m.data).map_err(|e| e.to_string())?;
-                        let t = stamp_or(Some(c.header.stamp_ns), m.log_time_ns);
+                        let t = stamp_or(Some(c.header.stamp_ns), m.log_time_ns)?;
                         self.frames.entry(topic).or_default().push(Frame::compressed(t, c.data)?);
                     }
                     TopicKind::RosImage => {
                         let i = ros::Image::decode(&m.data).map_err(|e| e.to_string())?;
-                        let t = stamp_or(Some(i.header.stamp_ns), m.log_time_ns);
+                        let t = stamp_or(Some(i.header.stamp_ns), m.log_time_ns)?;
                         let f = Frame::raw(t, i.width, i.height, &i.encoding, i.step, &i.data)?;
                         self.frames.entry(topic).or_default().push(f);
                     }
@@ -168,7 +168,7 @@ impl Decoded {
                             .map_err(|e| e.to_string())?;
                         let f = match image {
                             FoxgloveImage::Compressed { stamp_ns, data, .. } => {
-                                Frame::compressed(stamp_or(stamp_ns, m.log_time_ns), data)?
+                                Frame::compressed(stamp_or(stamp_ns, m.log_time_ns)?, data)?
                             }
                             FoxgloveImage::Raw {
                                 stamp_ns,
@@ -178,7 +178,7 @@ impl Decoded {
                                 step,
                                 data,
                             } => {
-                                let t = stamp_or(stamp_ns, m.log_time_ns);
+                                let t = stamp_or(stamp_ns, m.log_time_ns)?;
                                 Frame::raw(t, width, height, &encoding, step, &data)?
                             }
                         };
@@ -186,29 +186,30 @@ impl Decoded {
                     }
                     TopicKind::RosOdometry => {
                         let o = ros::Odometry::decode(&m.data).map_err(|e| e.to_string())?;
-                        let t = stamp_or(Some(o.header.stamp_ns), m.log_time_ns);
-                        self.poses.entry(topic).or_default().push((t, o.pose));
+                        let t = stamp_or(Some(o.header.stamp_ns), m.log_time_ns)?;
+                        self.poses.entry(topic).or_default().push((t, finite_pose(o.pose)?));
                     }
                     TopicKind::RosPoseStamped => {
                         let p = ros::PoseStamped::decode(&m.data).map_err(|e| e.to_string())?;
-                        let t = stamp_or(Some(p.header.stamp_ns), m.log_time_ns);
-                        self.poses.entry(topic).or_default().push((t, p.pose));
+                        let t = stamp_or(Some(p.header.stamp_ns), m.log_time_ns)?;
+                        self.poses.entry(topic).or_default().push((t, finite_pose(p.pose)?));
                     }
                     TopicKind::FoxglovePoseInFrame => {
                         let (stamp, p) = crate::foxglove::decode_pose(encoding, &m.data)
                             .map_err(|e| e.to_string())?;
-                        let t = stamp_or(stamp, m.log_time_ns);
-                        self.poses.entry(topic).or_default().push((t, p));
+                        let t = stamp_or(stamp, m.log_time_ns)?;
+                        self.poses.entry(topic).or_default().push((t, finite_pose(p)?));
                     }
                     TopicKind::RosLaserScan => {
                         let s = ros::LaserScan::decode(&m.data).map_err(|e| e.to_string())?;
-                        let t = stamp_or(Some(s.header.stamp_ns), m.log_time_ns);
+                        let t = stamp_or(Some(s.header.stamp_ns), m.log_time_ns)?;
                         self.scans.entry(topic).or_default().push((t, s.nearest()));
                     }
                     TopicKind::RosTwist => {
                         // A bare Twist has no header: the log time is its time.
                         let c = ros::Twist::decode(&m.data).map_err(|e| e.to_string())?;
-                        self.commands.entry(topic).or_default().push((m.log_time_ns as i64, c));
+                        let t = stamp_or(None, m.log_time_ns)?;
+                        self.commands.entry(topic).or_default().push((t, c));
                     }
                     TopicKind::Other => {}
                 }
@@ -309,10 +310,30 @@ fn pick(
     }
 }
 
-fn stamp_or(stamp_ns: Option<i64>, log_ns: u64) -> i64 {
-    match stamp_ns {
+/// The latest time a recording may name, 2200-01-01 in ns since the epoch: later times are
+/// faults (u64::MAX once wrapped round to 1677), not a robot's clock.
+const LATEST_TIME_NS: i64 = 7_258_118_400_000_000_000;
+
+/// A message's time: its header stamp when it has one, else its log time; refused when
+/// neither lies between the epoch and [`LATEST_TIME_NS`].
+fn stamp_or(stamp_ns: Option<i64>, log_ns: u64) -> Result<i64, String> {
+    let t = match stamp_ns {
         Some(s) if s > 0 => s,
-        _ => log_ns as i64,
+        _ => i64::try_from(log_ns).unwrap_or(i64::MAX),
+    };
+    if t > LATEST_TIME_NS {
+        // One text for every such message, so the skip reasons group.
+        return Err("a time after 2200-01-01 (header stamp, or log time)".into());
+    }
+    Ok(t)
+}
+
+/// A pose with a NaN or infinite coordinate is refused, not stored as exact.
+fn finite_pose(p: Pose2) -> Result<Pose2, String> {
+    if p.x.is_finite() && p.y.is_finite() && p.yaw.is_finite() {
+        Ok(p)
+    } else {
+        Err("a non-finite pose (NaN or infinite x, y or yaw)".into())
     }
 }
 
@@ -716,6 +737,32 @@ fn finish_summary(summary: &mut IngestSummary, d: &Decoded, topics: &Topics, fra
             );
             tracing::warn!("{w}");
             summary.warnings.push(w);
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn times_outside_the_epoch_to_2200_are_refused() {
+        assert_eq!(stamp_or(Some(5), 9), Ok(5), "the header stamp first");
+        assert_eq!(stamp_or(Some(0), 9), Ok(9), "no stamp: the log time");
+        assert!(stamp_or(None, u64::MAX).unwrap_err().contains("2200"), "not 1677");
+        assert!(stamp_or(Some(LATEST_TIME_NS + 1), 9).is_err());
+        assert_eq!(stamp_or(None, LATEST_TIME_NS as u64), Ok(LATEST_TIME_NS));
+    }
+
+    #[test]
+    fn non_finite_poses_are_refused() {
+        assert!(finite_pose(Pose2 { x: 1.0, y: 2.0, yaw: 0.5 }).is_ok());
+        for p in [
+            Pose2 { x: f64::NAN, y: 0.0, yaw: 0.0 },
+            Pose2 { x: 0.0, y: f64::INFINITY, yaw: 0.0 },
+            Pose2 { x: 0.0, y: 0.0, yaw: f64::NEG_INFINITY },
+        ] {
+            assert!(finite_pose(p).unwrap_err().contains("non-finite"));
         }
     }
 }
