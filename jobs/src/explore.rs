@@ -715,20 +715,7 @@ pub(crate) fn nearest_of_category(
     category: &str,
     from: [f32; 3],
 ) -> Option<[f32; 3]> {
-    let field = sim.grid().distance_field([from[0], from[1]]);
-    sim.scene()
-        .objects
-        .iter()
-        .enumerate()
-        .filter(|(_, o)| o.category.name == category)
-        .filter_map(|(k, _)| sim.viewpoint(k))
-        .filter_map(|vp| {
-            let c = sim.grid().cell_of(vp.x, vp.y)?;
-            Some((field[c], [vp.x, vp.y, vp.yaw]))
-        })
-        .filter(|(d, _)| d.is_finite())
-        .min_by(|a, b| a.0.total_cmp(&b.0))
-        .map(|(_, p)| p)
+    sim.nearest_viewpoint(from, |k, _| sim.scene().objects[k].category.name == category)
 }
 
 /// Before an episode of the lifelong explorer: the optimiser's newest policy checkpoint,

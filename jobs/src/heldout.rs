@@ -842,15 +842,7 @@ impl GroundTruthScorer {
     /// evaluation's "policy alone" figure ([`crate::nav_eval::GoalImages::GroundTruth`]).
     /// `None` when no viewpoint is in the region (a temporal anchor before any trajectory).
     pub fn nearest_goal_view(&self, target: &GoalTarget, from: [f32; 3]) -> Option<[f32; 3]> {
-        let sim = &self.sim;
-        let field = sim.grid().distance_field([from[0], from[1]]);
-        (0..sim.scene().objects.len())
-            .filter_map(|k| sim.viewpoint(k))
-            .map(|vp| [vp.x, vp.y, vp.yaw])
-            .filter_map(|p| Some((field[sim.grid().cell_of(p[0], p[1])?], p)))
-            .filter(|(d, p)| d.is_finite() && self.hit(target, *p))
-            .min_by(|a, b| a.0.total_cmp(&b.0))
-            .map(|(_, p)| p)
+        self.sim.nearest_viewpoint(from, |_, p| self.hit(target, p))
     }
 
     /// Whether an image of `category` (a gallery goal, no pose) fits the target: only object

@@ -161,7 +161,7 @@ impl LifelongConfig {
                 "lifelong: minutes and poll_seconds must be positive".into(),
             ));
         }
-        if self.learn && self.policy == crate::walker::WalkingPolicy::Nav {
+        if self.learn && !self.policy.trained_online() {
             return Err(JobError::Config(
                 "lifelong: the online optimiser trains the VLA policy only; walk with `policy: vla`, or set `learn: false` (`alldaynav run --policy nav --no-learn`) to run the feature policy with memory and self-instruction but no online learning"
                     .into(),

@@ -85,10 +85,12 @@ pub enum GoalImages {
 }
 
 impl GoalImages {
-    pub fn as_str(self) -> &'static str {
+    /// The `method` of the evaluation rows: `base` for retrieved goals, `base-gt-goals` for
+    /// ground-truth ones, so the two kinds of rows stand apart.
+    pub fn method(self, base: &str) -> String {
         match self {
-            Self::Retrieved => "retrieved",
-            Self::GroundTruth => "ground_truth",
+            Self::Retrieved => base.to_string(),
+            Self::GroundTruth => format!("{base}-gt-goals"),
         }
     }
 }

@@ -127,6 +127,12 @@ impl WalkingPolicy {
         }
     }
 
+    /// Whether the online optimiser trains this policy (publishes its checkpoints). Only
+    /// the VLA policy's: a run with the feature policy walks the shipped one throughout.
+    pub fn trained_online(self) -> bool {
+        matches!(self, Self::Vla)
+    }
+
     pub fn from_name(name: &str) -> Option<Self> {
         match name {
             "vla" => Some(Self::Vla),

@@ -87,8 +87,9 @@ pub struct ExploreArgs {
     #[arg(long)]
     pub config: Option<PathBuf>,
     /// Let the policy walk (a policy folder such as data_samples/models/policy-tiny or the
-    /// feature policy's data_samples/models/nav-policy, or a policy checkpoint id of the lake): it gets the goal image, and every step becomes a
-    /// transition with its rewards. Default: the simulator's expert walks (frames only).
+    /// feature policy's data_samples/models/nav-policy, or a policy checkpoint id of the
+    /// lake): it gets the goal image, and every step becomes a transition with its rewards.
+    /// Default: the simulator's expert walks (frames only).
     #[arg(long)]
     pub policy: Option<String>,
 }

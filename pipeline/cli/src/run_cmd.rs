@@ -183,8 +183,7 @@ pub async fn loop_command(cmd: LoopCommand, uri: &str) -> Result<()> {
             let actor =
                 alldaynav_jobs::explore::Actor::Learning(alldaynav_jobs::explore::Following {
                     initial: initial.as_ref(),
-                    // The optimiser publishes VLA checkpoints only.
-                    takes_checkpoints: config.policy == WalkingPolicy::Vla,
+                    takes_checkpoints: config.policy.trained_online(),
                     device: &Device::Cpu,
                     optimiser_run: &optimiser_run,
                     lake_dir: &dir,
@@ -285,16 +284,14 @@ struct Evaluator {
 
 impl Evaluator {
     async fn evaluate(&self, lake: &Lake) -> Result<EvalPoint> {
-        let row = match self.config.policy {
-            WalkingPolicy::Vla => {
-                alldaynav_jobs::checkpoints::latest_policy_checkpoint(
-                    lake,
-                    &self.config.optimiser_run(),
-                )
-                .await?
-            }
-            // The optimiser trains the VLA policy only (and a run with `nav` has none).
-            WalkingPolicy::Nav => None,
+        let row = if self.config.policy.trained_online() {
+            alldaynav_jobs::checkpoints::latest_policy_checkpoint(
+                lake,
+                &self.config.optimiser_run(),
+            )
+            .await?
+        } else {
+            None
         };
         let loaded;
         let (policy, checkpoint, version): (&dyn GoalPolicy, String, i64) = match &row {
@@ -339,8 +336,7 @@ impl Evaluator {
                 config: HeldOutNavConfig { goal_images: GoalImages::GroundTruth, ..config },
                 policy,
                 checkpoint,
-                // Its own method name, so its `evaluations` rows stand apart.
-                method: format!("{}-gt-goals", self.config.method),
+                method: GoalImages::GroundTruth.method(&self.config.method),
                 embedder: self.embedder.as_ref(),
                 vlm: self.vlm.as_ref(),
                 write: true,
@@ -629,6 +625,8 @@ pub struct EvalHeldOutArgs {
 pub async fn eval_heldout(args: EvalHeldOutArgs, uri: &str) -> Result<()> {
     let (policy, checkpoint) =
         crate::policy_cmd::load_goal_policy(&args.checkpoint, uri, &Device::Cpu).await?;
+    let goal_images =
+        if args.ground_truth_goals { GoalImages::GroundTruth } else { GoalImages::Retrieved };
     let lake = crate::commands::open(uri).await?;
     let embedder = alldaynav_models::load_embedder(&args.embedder, &Device::Cpu)?;
     let vlm = alldaynav_models::load_vlm(&args.vlm, &Device::Cpu)?;
@@ -639,16 +637,12 @@ pub async fn eval_heldout(args: EvalHeldOutArgs, uri: &str) -> Result<()> {
             instructions: args.instructions,
             instruction_set: args.set,
             seed: args.seed,
-            goal_images: if args.ground_truth_goals {
-                GoalImages::GroundTruth
-            } else {
-                GoalImages::Retrieved
-            },
+            goal_images,
             ..Default::default()
         },
         policy: policy.as_ref(),
         checkpoint,
-        method: if args.ground_truth_goals { "heldout-gt-goals" } else { "heldout" }.into(),
+        method: goal_images.method("heldout"),
         embedder: embedder.as_ref(),
         vlm: vlm.as_ref(),
         write: true,

@@ -169,6 +169,23 @@ impl Simulator {
         viewpoint(&self.scene, &self.grid, &self.main, k)
     }
 
+    /// The object viewpoint nearest to `from` by geodesic distance among those `keep`
+    /// accepts (given the object's index and the viewpoint's pose); ties go to the lower
+    /// index. `None` when none is kept and reachable.
+    pub fn nearest_viewpoint(
+        &self,
+        from: [f32; 3],
+        keep: impl Fn(usize, [f32; 3]) -> bool,
+    ) -> Option<[f32; 3]> {
+        let field = self.grid.distance_field([from[0], from[1]]);
+        (0..self.scene.objects.len())
+            .filter_map(|k| self.viewpoint(k).map(|vp| (k, [vp.x, vp.y, vp.yaw])))
+            .filter_map(|(k, p)| Some((field[self.grid.cell_of(p[0], p[1])?], k, p)))
+            .filter(|&(d, k, p)| d.is_finite() && keep(k, p))
+            .min_by(|a, b| a.0.total_cmp(&b.0))
+            .map(|(_, _, p)| p)
+    }
+
     /// A view *of* object `k` rather than its canonical viewpoint: a reachable pose
     /// `distance_m` (min, max) from it with a line of sight, facing it within 0.5 rad, from
     /// which it covers at least `min_share` of the frame. What a memory keyframe of the
