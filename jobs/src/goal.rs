@@ -1,8 +1,10 @@
 //! Hybrid goal retrieval (DESIGN.md section 4, "Retrieval" and "Hybrid goal"): the VLM picks
 //! the memory entry an instruction asks for, with a confidence; the gallery is searched
 //! instead when memory is empty, when it is sparse (with probability `max(0, 1 - |M| / 20)`)
-//! or when the confidence is below 0.6. Gallery search is by text through the embedder: the
-//! instruction's text embedding against the gallery images' embeddings.
+//! or when the confidence is below 0.6 (not for an instruction about the robot's own past,
+//! which no gallery image can show: `GoalConfig::keep_memory_for_own_past`). Gallery search
+//! is by text through the embedder: the instruction's text embedding against the gallery
+//! images' embeddings.
 
 use alldaynav_lake::{Lake, Scan};
 use alldaynav_models::ImageTextEmbedder;
@@ -26,11 +28,21 @@ pub struct GoalConfig {
     /// to the instruction's text embedding, not among the whole memory (the ReMEmbR-style
     /// baseline's retrieval). `None`: the whole memory (ours).
     pub caption_top_k: Option<usize>,
+    /// Not in the paper: an instruction about the robot's own past ("where you were 5
+    /// minutes ago": [`alldaynav_models::vlm::refers_to_own_past`]) keeps the memory's
+    /// choice below `min_confidence`, since no gallery image can show that place (the
+    /// paper's rule, `false`, sends it to the gallery, where it always fails).
+    pub keep_memory_for_own_past: bool,
 }
 
 impl Default for GoalConfig {
     fn default() -> Self {
-        Self { min_confidence: 0.6, sparse_memory_size: 20.0, caption_top_k: None }
+        Self {
+            min_confidence: 0.6,
+            sparse_memory_size: 20.0,
+            caption_top_k: None,
+            keep_memory_for_own_past: true,
+        }
     }
 }
 
@@ -174,7 +186,9 @@ impl HybridGoalRetriever<'_> {
                 candidates.len()
             ))
         })?;
-        if sel.confidence < self.config.min_confidence {
+        let own_past = self.config.keep_memory_for_own_past
+            && alldaynav_models::vlm::refers_to_own_past(instruction);
+        if sel.confidence < self.config.min_confidence && !own_past {
             return self
                 .gallery_goal(
                     instruction,

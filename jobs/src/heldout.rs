@@ -837,6 +837,20 @@ impl GroundTruthScorer {
         }
     }
 
+    /// The largest pixel share of a target object in the view from `pose`, for object
+    /// targets (`None` for rooms and anchors): how large the goal shows in a goal image.
+    pub fn target_share(&self, target: &GoalTarget, pose: [f32; 3]) -> Option<f32> {
+        let GoalTarget::Objects { ids } = target else { return None };
+        Some(
+            self.view(pose)
+                .objects
+                .iter()
+                .filter(|o| ids.contains(&o.id))
+                .map(|o| o.pixel_share)
+                .fold(0.0, f32::max),
+        )
+    }
+
     /// The goal view nearest to `from` (by geodesic distance) among the scene's object
     /// viewpoints that lie in `target`'s goal region: the ground-truth goal image of the
     /// evaluation's "policy alone" figure ([`crate::nav_eval::GoalImages::GroundTruth`]).

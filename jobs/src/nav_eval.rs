@@ -127,6 +127,15 @@ pub struct NavOutcome {
     pub success_gt: bool,
     pub spl: f32,
     pub length: u32,
+    /// Where the episode failed, by evaluation-only ground truth: the largest pixel share of
+    /// a target object in the goal image's view (object targets; 0 when none is in view).
+    pub goal_target_share: Option<f32>,
+    /// Geodesic metres from the start to the goal image's pose.
+    pub start_to_goal_m: Option<f32>,
+    /// Geodesic metres from where the episode ended to the goal image's pose.
+    pub end_to_goal_m: Option<f32>,
+    /// Frames of the walk whose view was in the instruction's goal region (0: never reached).
+    pub frames_in_region: u32,
 }
 
 /// The scores of one checkpoint.
@@ -282,7 +291,7 @@ impl HeldOutNavJob<'_> {
                 goal_id: &goal_id,
                 bump_recovery: cfg.bump_recovery.then(|| rand::Rng::random(&mut rng)),
             };
-            let (_, transitions) = walk.run(&mut sim, &goal_img, &mut obs, 0)?;
+            let (frames, transitions) = walk.run(&mut sim, &goal_img, &mut obs, 0)?;
             let last = transitions.last();
             let stopped = last.is_some_and(|t| t.stop);
             let success_gt = stopped && scorer.hit(&ins.target, sim.true_pose());
@@ -290,6 +299,11 @@ impl HeldOutNavJob<'_> {
                 Some(l) if success_gt => l / l.max(sim.path_length()).max(1e-6),
                 _ => 0.0,
             };
+            let frames_in_region = frames
+                .iter()
+                .filter_map(|f| Some([f.pose_x?, f.pose_y?, f.pose_yaw?]))
+                .filter(|&p| scorer.hit(&ins.target, p))
+                .count() as u32;
             out.push(NavOutcome {
                 instruction_id: ins.instruction_id.clone(),
                 category: ins.category.clone(),
@@ -301,6 +315,10 @@ impl HeldOutNavJob<'_> {
                 success_gt,
                 spl,
                 length: obs.step,
+                goal_target_share: scorer.target_share(&ins.target, goal_pose),
+                start_to_goal_m: sim.shortest_path_length(),
+                end_to_goal_m: sim.geodesic_to_goal(),
+                frames_in_region,
             });
         }
         let score = NavScore::of(&self.checkpoint, &out, t0.elapsed().as_secs_f64(), last_episode);

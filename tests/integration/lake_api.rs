@@ -79,6 +79,11 @@ async fn append_scan_versions_and_as_of() {
     assert_eq!(lake.count_rows("runs", Some(tagged.versions["runs"])).await.unwrap(), 3);
     assert_eq!(lake.count_rows("runs", None).await.unwrap(), 4);
     assert!(lake.tag("before").await.is_err(), "duplicate tag must be refused");
+    // A name Lance would refuse (a run on scene `train:40000`) is refused first, naming the
+    // fix, and `tag_name` makes a valid one.
+    let err = lake.tag("lifelong-train:40000-ep0030").await.unwrap_err().to_string();
+    assert!(err.contains("lifelong-train-40000-ep0030"), "{err}");
+    assert_eq!(alldaynav_lake::tag_name("lifelong-train:40000"), "lifelong-train-40000");
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]

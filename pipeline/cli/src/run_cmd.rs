@@ -544,7 +544,7 @@ pub async fn run_lifelong(
     outcome?;
     // The snapshot the run's data ends at, to re-train from (`train cql --from TAG`).
     let n = run_episodes(&lake, &config.run_id).await?.len();
-    let tag = format!("{}-ep{n:04}", config.run_id);
+    let tag = alldaynav_lake::tag_name(&format!("{}-ep{n:04}", config.run_id));
     if !lake.tags().await?.iter().any(|t| t.name == tag) {
         lake.tag(&tag).await?;
     }
@@ -651,11 +651,12 @@ pub async fn eval_heldout(args: EvalHeldOutArgs, uri: &str) -> Result<()> {
     if let Some(dir) = &args.out {
         std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
         let mut csv = String::from(
-            "instruction_id,category,goal_source,goal_id,retrieval_correct,stopped,success_reward,success_gt,spl,length\n",
+            "instruction_id,category,goal_source,goal_id,retrieval_correct,stopped,success_reward,success_gt,spl,length,goal_target_share,start_to_goal_m,end_to_goal_m,frames_in_region\n",
         );
+        let opt = |x: Option<f32>| x.map(|v| format!("{v:.3}")).unwrap_or_default();
         for o in &outcomes {
             csv.push_str(&format!(
-                "{},{},{},{},{},{},{},{},{:.4},{}\n",
+                "{},{},{},{},{},{},{},{},{:.4},{},{},{},{},{}\n",
                 o.instruction_id,
                 o.category,
                 o.goal_source,
@@ -665,7 +666,11 @@ pub async fn eval_heldout(args: EvalHeldOutArgs, uri: &str) -> Result<()> {
                 o.success_reward,
                 o.success_gt,
                 o.spl,
-                o.length
+                o.length,
+                opt(o.goal_target_share),
+                opt(o.start_to_goal_m),
+                opt(o.end_to_goal_m),
+                o.frames_in_region
             ));
         }
         std::fs::write(dir.join("outcomes.csv"), csv)?;

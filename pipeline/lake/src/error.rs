@@ -24,6 +24,11 @@ pub enum LakeError {
     #[error("tag `{0}` already exists; pick another name or delete it first")]
     TagExists(String),
     #[error(
+        "tag name `{0}` is not allowed: use letters, digits, '.', '-' and '_' (e.g. `{fixed}`)",
+        fixed = crate::tag_name(.0)
+    )]
+    BadTagName(String),
+    #[error(
         "unknown lake version {version} (latest is {latest}); list versions with `alldaynav lake versions`"
     )]
     UnknownVersion { version: u64, latest: u64 },

@@ -186,6 +186,15 @@ pub struct TableVersion {
     pub timestamp_micros: i64,
 }
 
+/// `text` as a lake tag name: every character Lance does not allow in a tag (anything but
+/// ASCII letters, digits, '.', '-' and '_') becomes '-', so a run on scene `train:40000`
+/// tags `lifelong-train-40000-ep0030`.
+pub fn tag_name(text: &str) -> String {
+    text.chars()
+        .map(|c| if c.is_ascii_alphanumeric() || matches!(c, '.' | '-' | '_') { c } else { '-' })
+        .collect()
+}
+
 /// A lake tag: one Lance tag of the same name on every table.
 #[derive(Debug, Clone, PartialEq, Eq, Serialize)]
 pub struct LakeTag {
@@ -765,8 +774,12 @@ impl Lake {
         Ok(out)
     }
 
-    /// Tags the current version of every table as `name`.
+    /// Tags the current version of every table as `name` (letters, digits, '.', '-', '_':
+    /// [`tag_name`] makes one from any text).
     pub async fn tag(&self, name: &str) -> Result<LakeTag> {
+        if name.is_empty() || tag_name(name) != name {
+            return Err(LakeError::BadTagName(name.to_string()));
+        }
         if self.tags().await?.iter().any(|t| t.name == name) {
             return Err(LakeError::TagExists(name.to_string()));
         }

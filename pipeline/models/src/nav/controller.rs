@@ -49,6 +49,11 @@ pub struct ControllerConfig {
     pub turn_cost_m_per_rad: f32,
     /// Steps spent at the goal belief without a stop before the belief is dropped.
     pub give_up_steps: u32,
+    /// Stop at the goal belief instead of dropping it for the this-many-th time (0: never;
+    /// 2 measured best on the validation scenes, docs/experiments/2026-12-24-keyframe-goals.md).
+    /// An episode that never stops always fails, while the belief is a fused estimate of
+    /// where the goal view is: once the search has come back to it, it is the best guess.
+    pub stop_after_give_ups: u32,
     /// A frontier not reached in this many steps is given up (and its surroundings with it).
     pub frontier_timeout_steps: u32,
     /// A second success detector, the paper's own (its reward compares embeddings): the
@@ -77,6 +82,7 @@ impl Default for ControllerConfig {
             frontier_reached_m: 0.3,
             turn_cost_m_per_rad: 0.6,
             give_up_steps: 12,
+            stop_after_give_ups: 2,
             frontier_timeout_steps: 40,
             similarity_veto_below: None,
             similarity_stop_at: None,
@@ -132,6 +138,7 @@ pub struct Controller {
     /// Frontier targets given up: none is chosen within 0.6 m of one.
     given_up: Vec<[f32; 2]>,
     at_belief_steps: u32,
+    give_ups: u32,
     phase: Phase,
 }
 
@@ -157,6 +164,7 @@ impl Controller {
             frontier_steps: 0,
             given_up: Vec::new(),
             at_belief_steps: 0,
+            give_ups: 0,
             phase: Phase::Scan,
         }
     }
@@ -209,7 +217,7 @@ impl Controller {
             return Action { waypoints: [[-0.5, 0.0, 0.0]; WAYPOINTS], stop: false };
         }
         if let Some(a) = self.approach(pose) {
-            self.phase = Phase::Approach;
+            self.phase = if a.stop { Phase::Stop } else { Phase::Approach };
             return a;
         }
         self.phase = Phase::Explore;
@@ -251,6 +259,10 @@ impl Controller {
         if d <= self.cfg.arrive_m {
             self.at_belief_steps += 1;
             if self.at_belief_steps > self.cfg.give_up_steps {
+                self.give_ups += 1;
+                if self.give_ups == self.cfg.stop_after_give_ups {
+                    return Some(Action::stop());
+                }
                 // The stop head does not agree this is the goal: look for it again.
                 self.belief = None;
                 self.at_belief_steps = 0;

@@ -147,3 +147,34 @@ fn the_similarity_detector_vetoes_and_confirms_stops() {
     // Without an embedding (features from the lake only), the stop head alone.
     assert!(stops(&gated, &perceive(0.99, None)));
 }
+
+/// At a goal belief the stop head keeps disagreeing with: the controller drops the belief and
+/// searches again, and with `stop_after_give_ups` it stops there on that give-up instead of
+/// walking until the step cap (an episode that never stops always fails).
+#[test]
+fn the_controller_stops_at_its_belief_after_the_configured_give_ups() {
+    use crate::nav::controller::{Controller, ControllerConfig, Perception, Phase};
+    // The goal view is where the robot stands, facing its way, seen in every frame; the stop
+    // head is never sure.
+    let p = Perception {
+        visible_probability: 0.9,
+        goal_pose: [0.0; 3],
+        distance_m: 0.2,
+        stop_probability: 0.1,
+        ranges: vec![3.0; 8],
+        goal_similarity: None,
+    };
+    let steps_to_stop = |give_ups: u32| {
+        let cfg = ControllerConfig { stop_after_give_ups: give_ups, ..ControllerConfig::default() };
+        let mut c = Controller::new(cfg, 120.0, 128, 8);
+        (1..=200u32).find(|_| c.step([0.0; 3], None, &p).stop).map(|n| (n, c.phase()))
+    };
+    assert_eq!(steps_to_stop(0), None, "never: the old behaviour");
+    let (one, phase) = steps_to_stop(1).expect("stops on the first give-up");
+    assert_eq!(phase, Phase::Stop);
+    let (two, _) = steps_to_stop(2).expect("stops on the second give-up");
+    let g = ControllerConfig::default().give_up_steps;
+    assert_eq!(one, g + 1);
+    assert!(two > one + g, "{two} steps for two give-ups, {one} for one");
+    assert_eq!(ControllerConfig::default().stop_after_give_ups, 2);
+}

@@ -451,8 +451,9 @@ impl BuiltinVlm {
                 let f = facts(&e.caption);
                 let mut s = 0.0;
                 for (cat, w) in &wanted {
-                    if let Some((colour, _)) = f.objects.iter().find(|(_, c)| c == cat) {
-                        s += w;
+                    if let Some(rank) = f.objects.iter().position(|(_, c)| c == cat) {
+                        let colour = &f.objects[rank].0;
+                        s += w + PROMINENCE_WEIGHT * prominence(&e.caption, cat, rank);
                         let asked = want.objects.iter().find(|(_, c)| c == cat).map(|(c, _)| c);
                         if let Some(asked) = asked.filter(|c| !c.is_empty()) {
                             s += if asked == colour { 1.5 } else { -1.5 };
@@ -501,6 +502,43 @@ impl BuiltinVlm {
 
 /// What an entry loses for showing an object or a room the instruction rules out.
 const NEGATED_PENALTY: f32 = 2.0;
+
+/// At most this much of an entry's score comes from how prominent the wanted object is in
+/// it ([`prominence`]): less than the calibration's `tie_margin`, so it orders entries that
+/// show the same thing without outweighing any evidence of what they show.
+const PROMINENCE_WEIGHT: f32 = 0.3;
+
+/// How much an entry's caption makes `category` the subject of the view, in [0, 1]: named
+/// first (captions list objects largest first), close by rather than in the distance, and
+/// ahead rather than to a side. Among entries that all show the object, the goal image
+/// should be the one where it is largest: a keyframe where it is a speck in the distance
+/// puts the goal view where the object is barely in view.
+fn prominence(caption: &str, category: &str, rank: usize) -> f32 {
+    let lower = caption.to_ascii_lowercase();
+    // The words after the object's first mention, up to the next item of the list.
+    let after = lower
+        .find(category)
+        .map(|at| {
+            let rest = &lower[at + category.len()..];
+            let end = [",", ";", ".", " and "]
+                .iter()
+                .filter_map(|sep| rest.find(sep))
+                .min()
+                .unwrap_or(rest.len());
+            &rest[..end]
+        })
+        .unwrap_or("");
+    let first = 1.0 / (1 + rank) as f32;
+    let near = if after.contains("close by") {
+        1.0
+    } else if after.contains("in the distance") {
+        0.0
+    } else {
+        0.5
+    };
+    let ahead = if after.contains("ahead") { 1.0 } else { 0.0 };
+    (0.4 * first + 0.4 * near + 0.2 * ahead).clamp(0.0, 1.0)
+}
 
 /// Words that rule out what follows them, to the end of the clause.
 const NEGATION_CUES: &[&str] = &[
@@ -619,6 +657,14 @@ fn when(lower: &str, entries: &[MemoryChoice], now: i64) -> Option<When> {
         return Some(When::Latest);
     }
     None
+}
+
+/// Whether an instruction asks for a moment of the robot's own past ("where you were 5
+/// minutes ago", "your initial spot", "the area you passed through lately"): the same
+/// parser as the selector's temporal cues. No picture from elsewhere can show such a place.
+pub fn refers_to_own_past(instruction: &str) -> bool {
+    let probe = [MemoryChoice { caption: String::new(), timestamp_micros: 0 }];
+    when(&canonical(instruction), &probe, 0).is_some()
 }
 
 /// Per-entry bonus for the time the instruction refers to.
@@ -812,6 +858,44 @@ mod tests {
         assert_eq!(pick("Somewhere to lie down, apart from the bed."), 1);
         // A room ruled out: of the two rooms that serve a nap, the one not named.
         assert_eq!(pick("I want to take a nap, but not in the bedroom."), 1);
+    }
+
+    #[test]
+    fn among_entries_showing_the_object_the_one_where_it_is_the_subject_wins() {
+        let vlm = BuiltinVlm::new();
+        let e: Vec<MemoryChoice> = [
+            "A kitchen; a white fridge on the left and a red sofa on the right in the distance.",
+            "A living room; a red sofa on the left, a grey lamp ahead.",
+            "View of the living room: a red sofa ahead close by and a grey lamp on the left.",
+            "A bedroom; a blue bed ahead.",
+        ]
+        .iter()
+        .map(|c| MemoryChoice { caption: c.to_string(), timestamp_micros: 0 })
+        .collect();
+        let sofa = vlm.choose("go to the red sofa", &e, 0).unwrap();
+        assert_eq!(sofa.index, 2, "named first, ahead and close by");
+        assert!(prominence(&e[2].caption, "sofa", 0) > prominence(&e[1].caption, "sofa", 0));
+        assert!(prominence(&e[1].caption, "sofa", 0) > prominence(&e[0].caption, "sofa", 1));
+        // Prominence only orders entries that show the same thing: it never outweighs a
+        // colour that does not match, nor a wanted room.
+        let scores = vlm.scores("go to the red sofa", &e, 0);
+        assert!(scores[0] - scores[3] > 2.0 && scores[2] - scores[0] < 0.5, "{scores:?}");
+    }
+
+    #[test]
+    fn instructions_about_the_robots_own_past_are_told_apart() {
+        for t in [
+            "The spot from 8 mins previously.",
+            "Return to where you were initially.",
+            "The area you passed through lately.",
+            "the place you saw at 00:04",
+            "Where you began this trip.",
+        ] {
+            assert!(refers_to_own_past(t), "{t}");
+        }
+        for t in ["go to the red sofa", "I need to wash my hands", "the room with a large window"] {
+            assert!(!refers_to_own_past(t), "{t}");
+        }
     }
 
     #[test]

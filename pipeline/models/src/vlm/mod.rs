@@ -9,7 +9,9 @@ pub(crate) mod prompts;
 use async_trait::async_trait;
 use serde::{Deserialize, Serialize};
 
-pub use builtin::{BuiltinVlm, ScoreFeatures, SelectorCalibration, caption_from_meta};
+pub use builtin::{
+    BuiltinVlm, ScoreFeatures, SelectorCalibration, caption_from_meta, refers_to_own_past,
+};
 pub use openai::{OpenAiVlm, OpenAiVlmConfig};
 
 use crate::ModelError;

@@ -62,6 +62,7 @@ pub fn select_prompt(instruction: &str, entries: &[MemoryChoice], now_micros: i6
     }
     s.push_str(&format!(
         "\nInstruction: \"{instruction}\"\nWhich entry is the place the instruction asks for? \
+         If several show it, choose the one where it is closest and most central. \
          Answer with JSON only, exactly of this form: {{\"index\": N}}"
     ));
     s
