@@ -418,6 +418,17 @@ impl BuiltinVlm {
     /// an activity the instruction voices, rooms, windows, and temporal cues against the
     /// entries' timestamps.
     pub fn scores(&self, instruction: &str, entries: &[MemoryChoice], now: i64) -> Vec<f32> {
+        self.evidence(instruction, entries, now).0
+    }
+
+    /// [`Self::scores`], and the object categories the instruction wants (named, or serving
+    /// a need or an activity it voices).
+    fn evidence(
+        &self,
+        instruction: &str,
+        entries: &[MemoryChoice],
+        now: i64,
+    ) -> (Vec<f32>, Vec<&'static str>) {
         let (asked, ruled_out) = split_negated(instruction);
         let canon = canonical(&asked);
         let ws = words(&canon);
@@ -444,16 +455,15 @@ impl BuiltinVlm {
         wanted.retain(|(c, _)| !unwanted.objects.iter().any(|(_, u)| u == c));
         let large_window = canon.contains("large window") || canon.contains("big window");
         let temporal = temporal_bonus(&canonical(instruction), entries, now);
-        entries
+        let scores = entries
             .iter()
             .enumerate()
             .map(|(i, e)| {
                 let f = facts(&e.caption);
                 let mut s = 0.0;
                 for (cat, w) in &wanted {
-                    if let Some(rank) = f.objects.iter().position(|(_, c)| c == cat) {
-                        let colour = &f.objects[rank].0;
-                        s += w + PROMINENCE_WEIGHT * prominence(&e.caption, cat, rank);
+                    if let Some((colour, _)) = f.objects.iter().find(|(_, c)| c == cat) {
+                        s += w;
                         let asked = want.objects.iter().find(|(_, c)| c == cat).map(|(c, _)| c);
                         if let Some(asked) = asked.filter(|c| !c.is_empty()) {
                             s += if asked == colour { 1.5 } else { -1.5 };
@@ -486,33 +496,56 @@ impl BuiltinVlm {
                 }
                 s
             })
-            .collect()
+            .collect();
+        (scores, wanted.iter().map(|(c, _)| *c).collect())
     }
 
     /// The best entry and its calibrated confidence.
+    /// Among entries with the best evidence, the one where the wanted object is the subject
+    /// ([`prominence`]); the confidence is the evidence's alone, so the calibration is
+    /// untouched.
     pub fn choose(
         &self,
         instruction: &str,
         entries: &[MemoryChoice],
         now: i64,
     ) -> Option<Selection> {
-        self.calibration.select(&self.scores(instruction, entries, now))
+        let (scores, wanted) = self.evidence(instruction, entries, now);
+        let mut sel = self.calibration.select(&scores)?;
+        let best = scores[sel.index];
+        let subject = |i: usize| {
+            let f = facts(&entries[i].caption);
+            wanted
+                .iter()
+                .filter_map(|cat| {
+                    let rank = f.objects.iter().position(|(_, c)| c == cat)?;
+                    Some(prominence(&entries[i].caption, cat, rank))
+                })
+                .fold(0.0f32, f32::max)
+        };
+        let mut top = subject(sel.index);
+        for i in 0..scores.len() {
+            // Strictly more prominent, so ties stay with the lowest index.
+            if (scores[i] - best).abs() <= 1e-4 && i != sel.index {
+                let p = subject(i);
+                if p > top {
+                    (top, sel.index) = (p, i);
+                }
+            }
+        }
+        Some(sel)
     }
 }
 
 /// What an entry loses for showing an object or a room the instruction rules out.
 const NEGATED_PENALTY: f32 = 2.0;
 
-/// At most this much of an entry's score comes from how prominent the wanted object is in
-/// it ([`prominence`]): less than the calibration's `tie_margin`, so it orders entries that
-/// show the same thing without outweighing any evidence of what they show.
-const PROMINENCE_WEIGHT: f32 = 0.3;
-
 /// How much an entry's caption makes `category` the subject of the view, in [0, 1]: named
 /// first (captions list objects largest first), close by rather than in the distance, and
 /// ahead rather than to a side. Among entries that all show the object, the goal image
 /// should be the one where it is largest: a keyframe where it is a speck in the distance
-/// puts the goal view where the object is barely in view.
+/// puts the goal view where the object is barely in view. Only breaks ties of evidence
+/// ([`BuiltinVlm::choose`]).
 fn prominence(caption: &str, category: &str, rank: usize) -> f32 {
     let lower = caption.to_ascii_lowercase();
     // The words after the object's first mention, up to the next item of the list.
@@ -876,10 +909,22 @@ mod tests {
         assert_eq!(sofa.index, 2, "named first, ahead and close by");
         assert!(prominence(&e[2].caption, "sofa", 0) > prominence(&e[1].caption, "sofa", 0));
         assert!(prominence(&e[1].caption, "sofa", 0) > prominence(&e[0].caption, "sofa", 1));
-        // Prominence only orders entries that show the same thing: it never outweighs a
-        // colour that does not match, nor a wanted room.
+        // Prominence only orders entries with the same evidence, and leaves the scores (and
+        // so the calibrated confidence) as they were.
         let scores = vlm.scores("go to the red sofa", &e, 0);
-        assert!(scores[0] - scores[3] > 2.0 && scores[2] - scores[0] < 0.5, "{scores:?}");
+        assert_eq!(scores[0], scores[2], "{scores:?}");
+        assert_eq!(sofa.confidence, vlm.calibration().select(&scores).unwrap().confidence);
+        let lamp = vlm.choose("the grey lamp in the living room", &e, 0).unwrap();
+        assert_eq!(lamp.index, 1, "named second but ahead: more prominent than on the left");
+        // Categories that serve a need count as wanted too.
+        let sinks: Vec<MemoryChoice> = [
+            "A bathroom; a white mirror ahead and a white sink on the left in the distance.",
+            "In the bathroom, a white sink ahead close by.",
+        ]
+        .iter()
+        .map(|c| MemoryChoice { caption: c.to_string(), timestamp_micros: 0 })
+        .collect();
+        assert_eq!(vlm.choose("I need to wash my hands", &sinks, 0).unwrap().index, 1);
     }
 
     #[test]
