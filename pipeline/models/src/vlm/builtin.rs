@@ -524,9 +524,9 @@ impl BuiltinVlm {
                 .fold(0.0f32, f32::max)
         };
         let mut top = subject(sel.index);
-        for i in 0..scores.len() {
+        for (i, score) in scores.iter().enumerate() {
             // Strictly more prominent, so ties stay with the lowest index.
-            if (scores[i] - best).abs() <= 1e-4 && i != sel.index {
+            if (score - best).abs() <= 1e-4 && i != sel.index {
                 let p = subject(i);
                 if p > top {
                     (top, sel.index) = (p, i);
