@@ -304,7 +304,13 @@ fn explore_records_instructions_and_goals_deterministically() {
         let row = ins.iter().find(|i| i.instruction_id == id).expect("instruction in the lake");
         assert_eq!(row.text, e.instruction);
         match (e.goal_source.as_str(), e.fallback_reason.as_deref()) {
-            ("memory", None) => assert!(e.confidence.unwrap() >= 0.6, "{e:?}"),
+            // Below 0.6 only for an instruction about the robot's own past, which no
+            // gallery image can show.
+            ("memory", None) => assert!(
+                e.confidence.unwrap() >= 0.6
+                    || alldaynav_models::vlm::refers_to_own_past(&e.instruction),
+                "{e:?}"
+            ),
             ("gallery", Some("low_confidence")) => assert!(e.confidence.unwrap() < 0.6, "{e:?}"),
             ("gallery", Some("sparse_memory" | "empty_memory")) => assert!(e.confidence.is_none()),
             other => panic!("unexpected goal record {other:?}"),
