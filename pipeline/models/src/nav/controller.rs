@@ -49,8 +49,8 @@ pub struct ControllerConfig {
     pub turn_cost_m_per_rad: f32,
     /// Steps spent at the goal belief without a stop before the belief is dropped.
     pub give_up_steps: u32,
-    /// Stop at the goal belief instead of dropping it for the this-many-th time (0: never;
-    /// 2 measured best on the validation scenes, docs/experiments/2026-12-24-keyframe-goals.md).
+    /// On the N-th give-up, stop at the goal belief instead of dropping it (0: never; 2
+    /// measured best on the validation scenes, docs/experiments/2026-12-24-keyframe-goals.md).
     /// An episode that never stops always fails, while the belief is a fused estimate of
     /// where the goal view is: once the search has come back to it, it is the best guess.
     pub stop_after_give_ups: u32,
