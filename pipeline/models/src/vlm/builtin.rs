@@ -170,6 +170,8 @@ pub fn caption_from_meta(meta: &RenderMeta, variant: u64) -> String {
 pub(crate) struct CaptionFacts {
     pub rooms: Vec<&'static str>,
     pub objects: Vec<(String, &'static str)>,
+    /// Byte offset just past each object's first mention in the lower-case text.
+    pub ends: Vec<usize>,
     pub window: bool,
 }
 
@@ -180,7 +182,7 @@ pub(crate) fn facts(text: &str) -> CaptionFacts {
     let mut taken = vec![false; lower.len()];
     let mut cats: Vec<&'static str> = CATEGORIES.iter().map(|c| c.name).collect();
     cats.sort_by_key(|c| std::cmp::Reverse(c.len()));
-    let mut found: Vec<(usize, String, &'static str)> = Vec::new();
+    let mut found: Vec<(usize, String, &'static str, usize)> = Vec::new();
     for cat in cats {
         let mut from = 0;
         while let Some(off) = lower[from..].find(cat) {
@@ -200,15 +202,16 @@ pub(crate) fn facts(text: &str) -> CaptionFacts {
                 .iter()
                 .find_map(|w| COLOURS.iter().find(|(c, _)| c == w).map(|(c, _)| c.to_string()))
                 .unwrap_or_default();
-            found.push((at, colour, cat));
+            found.push((at, colour, cat, end));
         }
     }
     found.sort_by_key(|f| f.0);
     // A relation clause names objects again: keep each (colour, category) once.
-    let mut objects: Vec<(String, &'static str)> = Vec::new();
-    for (_, c, k) in found {
+    let (mut objects, mut ends): (Vec<(String, &'static str)>, Vec<usize>) = Default::default();
+    for (_, c, k, end) in found {
         if !objects.iter().any(|(c2, k2)| *c2 == c && *k2 == k) {
             objects.push((c, k));
+            ends.push(end);
         }
     }
     let mut rooms: Vec<&'static str> = Vec::new();
@@ -218,7 +221,7 @@ pub(crate) fn facts(text: &str) -> CaptionFacts {
         }
     }
     // "living room" also contains "room"; no kind is a substring of another, so no clash.
-    CaptionFacts { rooms, objects, window: lower.contains("window") }
+    CaptionFacts { rooms, objects, ends, window: lower.contains("window") }
 }
 
 /// Turns the selector's evidence scores into a calibrated confidence, in two steps:
@@ -519,7 +522,7 @@ impl BuiltinVlm {
                 .iter()
                 .filter_map(|cat| {
                     let rank = f.objects.iter().position(|(_, c)| c == cat)?;
-                    Some(prominence(&entries[i].caption, cat, rank))
+                    Some(prominence(&entries[i].caption, f.ends[rank], rank))
                 })
                 .fold(0.0f32, f32::max)
         };
@@ -546,21 +549,19 @@ const NEGATED_PENALTY: f32 = 2.0;
 /// should be the one where it is largest: a keyframe where it is a speck in the distance
 /// puts the goal view where the object is barely in view. Only breaks ties of evidence
 /// ([`BuiltinVlm::choose`]).
-fn prominence(caption: &str, category: &str, rank: usize) -> f32 {
+/// `mention_end` is the byte offset just past the object's first mention (as
+/// [`facts`] finds it: "office chair" is not a "chair") and `rank` its place in the caption's
+/// list of objects.
+fn prominence(caption: &str, mention_end: usize, rank: usize) -> f32 {
     let lower = caption.to_ascii_lowercase();
     // The words after the object's first mention, up to the next item of the list.
-    let after = lower
-        .find(category)
-        .map(|at| {
-            let rest = &lower[at + category.len()..];
-            let end = [",", ";", ".", " and "]
-                .iter()
-                .filter_map(|sep| rest.find(sep))
-                .min()
-                .unwrap_or(rest.len());
-            &rest[..end]
-        })
-        .unwrap_or("");
+    let rest = lower.get(mention_end..).unwrap_or("");
+    let end = [",", ";", ".", " and "]
+        .iter()
+        .filter_map(|sep| rest.find(sep))
+        .min()
+        .unwrap_or(rest.len());
+    let after = &rest[..end];
     let first = 1.0 / (1 + rank) as f32;
     let near = if after.contains("close by") {
         1.0
@@ -907,8 +908,19 @@ mod tests {
         .collect();
         let sofa = vlm.choose("go to the red sofa", &e, 0).unwrap();
         assert_eq!(sofa.index, 2, "named first, ahead and close by");
-        assert!(prominence(&e[2].caption, "sofa", 0) > prominence(&e[1].caption, "sofa", 0));
-        assert!(prominence(&e[1].caption, "sofa", 0) > prominence(&e[0].caption, "sofa", 1));
+        let of = |i: usize| {
+            let f = facts(&e[i].caption);
+            let rank = f.objects.iter().position(|(_, c)| *c == "sofa").unwrap();
+            prominence(&e[i].caption, f.ends[rank], rank)
+        };
+        assert!(of(2) > of(1) && of(1) > of(0), "{} {} {}", of(2), of(1), of(0));
+        // "office chair" is not a "chair": the chair's own words are read (second, to a
+        // side, in the distance), not the office chair's (ahead, close by).
+        let text = "an office chair ahead close by and a red chair on the left in the distance";
+        let f = facts(text);
+        let rank = f.objects.iter().position(|(_, c)| *c == "chair").unwrap();
+        assert_eq!((rank, f.objects[0].1), (1, "office chair"));
+        assert!((prominence(text, f.ends[rank], rank) - 0.2).abs() < 1e-6);
         // Prominence only orders entries with the same evidence, and leaves the scores (and
         // so the calibrated confidence) as they were.
         let scores = vlm.scores("go to the red sofa", &e, 0);
