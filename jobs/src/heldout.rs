@@ -819,11 +819,9 @@ impl GroundTruthScorer {
     /// Whether a goal seen from `pose` is correct for `target`.
     pub fn hit(&self, target: &GoalTarget, pose: [f32; 3]) -> bool {
         match target {
-            GoalTarget::Objects { ids } => self
-                .view(pose)
-                .objects
-                .iter()
-                .any(|o| o.pixel_share >= MIN_TARGET_SHARE && ids.contains(&o.id)),
+            GoalTarget::Objects { .. } => {
+                self.target_share(target, pose).is_some_and(|s| s >= MIN_TARGET_SHARE)
+            }
             GoalTarget::Rooms { names } => {
                 self.room_name(pose[0], pose[1]).is_some_and(|r| names.iter().any(|n| n == r))
             }
