@@ -64,6 +64,25 @@ pub struct ControllerConfig {
     /// at least `stop_threshold_similar` (`None`: the stop head alone).
     pub similarity_stop_at: Option<f32>,
     pub stop_threshold_similar: f32,
+    /// The best guess: from this step of the episode on (`None`: never), walk back to the pose
+    /// where the success detector scored highest so far and stop there. It changes only
+    /// episodes that have not stopped by then, and an episode that never stops always fails.
+    /// 240 of the 300-step cap, ranked by similarity, measured best on the validation scenes
+    /// (docs/experiments/2026-12-24-best-guess-stop.md).
+    pub best_guess_after_steps: Option<u32>,
+    /// What ranks the poses seen for the best guess.
+    pub best_guess_score: BestGuessScore,
+}
+
+/// What ranks the poses of an episode for [`ControllerConfig::best_guess_after_steps`].
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum BestGuessScore {
+    /// The stop head's probability of being inside the success region.
+    StopHead,
+    /// The cosine of SceneClip's embeddings of the frame and the goal image (the stop head
+    /// where the caller gives none).
+    Similarity,
 }
 
 impl Default for ControllerConfig {
@@ -87,6 +106,8 @@ impl Default for ControllerConfig {
             similarity_veto_below: None,
             similarity_stop_at: None,
             stop_threshold_similar: 0.5,
+            best_guess_after_steps: Some(240),
+            best_guess_score: BestGuessScore::Similarity,
         }
     }
 }
@@ -140,6 +161,11 @@ pub struct Controller {
     at_belief_steps: u32,
     give_ups: u32,
     phase: Phase,
+    steps: u32,
+    /// The highest-scoring pose so far (score, pose) for the best guess.
+    best_seen: Option<(f32, [f32; 3])>,
+    /// Walking to the best guess: the belief is that pose and no longer moves.
+    guessing: bool,
 }
 
 impl Controller {
@@ -166,6 +192,9 @@ impl Controller {
             at_belief_steps: 0,
             give_ups: 0,
             phase: Phase::Scan,
+            steps: 0,
+            best_seen: None,
+            guessing: false,
         }
     }
 
@@ -195,14 +224,31 @@ impl Controller {
             }
             self.frontier = None;
         }
-        if p.visible_probability >= self.cfg.visible_threshold {
+        self.steps += 1;
+        let score = match (self.cfg.best_guess_score, p.goal_similarity) {
+            (BestGuessScore::Similarity, Some(s)) => s,
+            _ => p.stop_probability,
+        };
+        if self.best_seen.is_none_or(|(b, _)| score > b) {
+            self.best_seen = Some((score, pose));
+        }
+        if !self.guessing
+            && self.cfg.best_guess_after_steps.is_some_and(|n| self.steps > n)
+            && let Some((_, [x, y, yaw])) = self.best_seen
+        {
+            self.guessing = true;
+            self.belief = Some(Belief { x, y, c: yaw.cos(), s: yaw.sin(), weight: 1.0 });
+            self.at_belief_steps = 0;
+            self.scan_left = 0;
+        }
+        if !self.guessing && p.visible_probability >= self.cfg.visible_threshold {
             self.update_belief(pose, p);
         }
         let at_belief = self.belief.is_some_and(|b| {
             (b.x - pose[0]).hypot(b.y - pose[1]) <= self.cfg.arrive_m
                 && wrap(b.s.atan2(b.c) - pose[2]).abs() <= self.cfg.aligned_deg.to_radians()
         });
-        if self.stops(at_belief, p) {
+        if self.stops(at_belief, p) || (self.guessing && at_belief) {
             self.phase = Phase::Stop;
             return Action::stop();
         }
@@ -219,6 +265,11 @@ impl Controller {
         if let Some(a) = self.approach(pose) {
             self.phase = if a.stop { Phase::Stop } else { Phase::Approach };
             return a;
+        }
+        if self.guessing {
+            // The best guess is out of the map's reach: this is as close as it gets.
+            self.phase = Phase::Stop;
+            return Action::stop();
         }
         self.phase = Phase::Explore;
         self.explore(pose)
@@ -260,7 +311,7 @@ impl Controller {
             self.at_belief_steps += 1;
             if self.at_belief_steps > self.cfg.give_up_steps {
                 self.give_ups += 1;
-                if self.give_ups == self.cfg.stop_after_give_ups {
+                if self.guessing || self.give_ups == self.cfg.stop_after_give_ups {
                     return Some(Action::stop());
                 }
                 // The stop head does not agree this is the goal: look for it again.

@@ -178,3 +178,52 @@ fn the_controller_stops_at_its_belief_after_the_configured_give_ups() {
     assert!(two > one + g, "{two} steps for two give-ups, {one} for one");
     assert_eq!(ControllerConfig::default().stop_after_give_ups, 2);
 }
+
+/// With a best guess configured, an episode that has not stopped by then walks back to the
+/// pose where the goal looked most like the goal image and stops there; without one, the
+/// same episode searches until the step cap.
+#[test]
+fn the_best_guess_walks_back_to_the_most_similar_pose_and_stops() {
+    use crate::nav::controller::{BestGuessScore, Controller, ControllerConfig, Perception};
+    use crate::nav::session::dead_reckon;
+    let peak_step = 60u32;
+    let walk = |cfg: ControllerConfig| {
+        let mut c = Controller::new(cfg, 120.0, 128, 8);
+        let (mut pose, mut peak) = ([0.0f32; 3], None);
+        for step in 1..=300u32 {
+            let p = Perception {
+                visible_probability: 0.0,
+                goal_pose: [0.0; 3],
+                distance_m: 3.0,
+                stop_probability: 0.1,
+                // Nothing in range: open floor, frontiers at the edge of what is trusted.
+                ranges: vec![10.0; 8],
+                goal_similarity: Some(if step == peak_step { 0.9 } else { 0.2 }),
+            };
+            if step == peak_step {
+                peak = Some(pose);
+            }
+            let a = c.step(pose, None, &p);
+            if a.stop {
+                return Some((step, pose, peak.unwrap()));
+            }
+            pose = dead_reckon(pose, a.waypoints[0], false);
+        }
+        None
+    };
+    let without = ControllerConfig { best_guess_after_steps: None, ..ControllerConfig::default() };
+    assert_eq!(walk(without), None, "no best guess: never stops");
+    let after = 100;
+    let cfg = ControllerConfig {
+        best_guess_after_steps: Some(after),
+        best_guess_score: BestGuessScore::Similarity,
+        ..ControllerConfig::default()
+    };
+    let (step, at, peak) = walk(cfg.clone()).expect("stops on its best guess");
+    assert!(step > after, "stopped at step {step}, before the best guess");
+    let dist = (at[0] - peak[0]).hypot(at[1] - peak[1]);
+    assert!(peak[0].hypot(peak[1]) > 0.3, "the peak pose {peak:?} is away from the start");
+    assert!(dist <= cfg.arrive_m, "stopped {dist} m from the most similar pose");
+    let yaw = alldaynav_sim::sim::wrap(at[2] - peak[2]).abs();
+    assert!(yaw <= cfg.aligned_deg.to_radians(), "stopped {yaw} rad off its heading");
+}
