@@ -746,6 +746,37 @@ pub fn read_held_out(path: &Path) -> Result<Vec<HeldOutInstruction>, JobError> {
     read_jsonl(path, "a held-out instruction")
 }
 
+/// `n` instructions of `set` taken in turn from each category (in the order the categories
+/// first appear), so that a short evaluation covers every kind, each with its position in
+/// `set`, in set order. The position seeds the episode's start: an instruction starts at the
+/// same place however many are evaluated, and all of them are the whole set in its order.
+pub fn across_categories(
+    set: &[HeldOutInstruction],
+    n: usize,
+) -> Vec<(usize, &HeldOutInstruction)> {
+    let mut by_category: Vec<(&str, Vec<usize>)> = Vec::new();
+    for (i, ins) in set.iter().enumerate() {
+        match by_category.iter_mut().find(|(c, _)| *c == ins.category) {
+            Some((_, v)) => v.push(i),
+            None => by_category.push((&ins.category, vec![i])),
+        }
+    }
+    let mut chosen = Vec::with_capacity(n.min(set.len()));
+    let mut round = 0;
+    while chosen.len() < n.min(set.len()) {
+        for (_, v) in &by_category {
+            if let Some(&i) = v.get(round)
+                && chosen.len() < n
+            {
+                chosen.push(i);
+            }
+        }
+        round += 1;
+    }
+    chosen.sort_unstable();
+    chosen.into_iter().map(|i| (i, &set[i])).collect()
+}
+
 /// Where the agent was when: the run's frames as (time, pose), sorted by time.
 #[derive(Debug, Clone, Default)]
 pub struct Trajectory(pub Vec<(i64, [f32; 3])>);
@@ -922,6 +953,24 @@ mod tests {
             })
             .collect();
         vlm.write_instructions(&captions, 10_000).into_iter().map(|i| i.text).collect()
+    }
+
+    #[test]
+    fn a_short_evaluation_takes_every_category_in_turn() {
+        let file = alldaynav_sim::scenes::load("S1").unwrap();
+        let set = held_out_set(&file).unwrap();
+        let twenty = across_categories(&set, 20);
+        let mut counts = std::collections::BTreeMap::new();
+        for (_, ins) in &twenty {
+            *counts.entry(ins.category.as_str()).or_insert(0) += 1;
+        }
+        assert_eq!(counts.len(), 5, "{counts:?}");
+        assert!(counts.values().all(|&c| c == 4), "{counts:?}");
+        assert!(twenty.windows(2).all(|w| w[0].0 < w[1].0), "in set order");
+        assert!(twenty.iter().all(|(i, ins)| set[*i].instruction_id == ins.instruction_id));
+        let all: Vec<usize> = across_categories(&set, 1000).iter().map(|(i, _)| *i).collect();
+        assert_eq!(all, (0..set.len()).collect::<Vec<_>>(), "all of them: the set in its order");
+        assert_eq!(across_categories(&set, 3).len(), 3);
     }
 
     #[test]

@@ -45,7 +45,8 @@ pub struct HeldOutNavConfig {
     /// The run whose memory grounds the instructions (and whose trajectory anchors the
     /// temporal ones).
     pub memory_run: String,
-    /// Instructions evaluated (the first N of the set, in its order).
+    /// Instructions evaluated: N of the set, taken in turn from each category
+    /// ([`crate::heldout::across_categories`]); the whole set at its size.
     pub instructions: u32,
     /// The standard 100 or the complex ambiguous set.
     pub instruction_set: InstructionSet,
@@ -223,7 +224,7 @@ impl HeldOutNavJob<'_> {
             None => None,
         };
         let mut out = Vec::new();
-        for (i, ins) in set.iter().take(cfg.instructions as usize).enumerate() {
+        for (i, ins) in crate::heldout::across_categories(&set, cfg.instructions as usize) {
             let mut rng = ChaCha8Rng::seed_from_u64(cfg.seed ^ fnv(&cfg.scene));
             rng.set_stream(i as u64 + 1);
             let start = sim.random_pose(&mut rng);

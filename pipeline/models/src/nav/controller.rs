@@ -136,6 +136,24 @@ pub enum Phase {
     Stop,
 }
 
+/// Which rule ended the episode.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum StopReason {
+    /// The stop head was sure (`stop_threshold`).
+    StopHead,
+    /// At the goal belief, facing its heading, the stop head agreed (`stop_threshold_at_belief`).
+    StopHeadAtBelief,
+    /// The embedding similarity trigger (`similarity_stop_at`).
+    Similar,
+    /// The N-th give-up at the goal belief (`stop_after_give_ups`).
+    GaveUp,
+    /// At the best guess (`best_guess_after_steps`).
+    BestGuess,
+    /// The best guess was out of the map's reach.
+    BestGuessOutOfReach,
+}
+
 #[derive(Debug, Clone, Copy)]
 struct Belief {
     x: f32,
@@ -166,6 +184,7 @@ pub struct Controller {
     best_seen: Option<(f32, [f32; 3])>,
     /// Walking to the best guess: the belief is that pose and no longer moves.
     guessing: bool,
+    stop_reason: Option<StopReason>,
 }
 
 impl Controller {
@@ -195,7 +214,20 @@ impl Controller {
             steps: 0,
             best_seen: None,
             guessing: false,
+            stop_reason: None,
         }
+    }
+
+    /// Which rule stopped the episode, once it has stopped.
+    pub fn stop_reason(&self) -> Option<StopReason> {
+        self.stop_reason
+    }
+
+    fn stop_for(&mut self, reason: StopReason) -> Action {
+        tracing::debug!(?reason, step = self.steps, give_ups = self.give_ups, "controller stops");
+        self.phase = Phase::Stop;
+        self.stop_reason = Some(reason);
+        Action::stop()
     }
 
     pub fn phase(&self) -> Phase {
@@ -248,9 +280,11 @@ impl Controller {
             (b.x - pose[0]).hypot(b.y - pose[1]) <= self.cfg.arrive_m
                 && wrap(b.s.atan2(b.c) - pose[2]).abs() <= self.cfg.aligned_deg.to_radians()
         });
-        if self.stops(at_belief, p) || (self.guessing && at_belief) {
-            self.phase = Phase::Stop;
-            return Action::stop();
+        if let Some(reason) = self.stops(at_belief, p) {
+            return self.stop_for(reason);
+        }
+        if self.guessing && at_belief {
+            return self.stop_for(StopReason::BestGuess);
         }
         if self.belief.is_none() && self.scan_left > 0 {
             self.scan_left -= 1;
@@ -263,13 +297,16 @@ impl Controller {
             return Action { waypoints: [[-0.5, 0.0, 0.0]; WAYPOINTS], stop: false };
         }
         if let Some(a) = self.approach(pose) {
-            self.phase = if a.stop { Phase::Stop } else { Phase::Approach };
+            if a.stop {
+                let reason = if self.guessing { StopReason::BestGuess } else { StopReason::GaveUp };
+                return self.stop_for(reason);
+            }
+            self.phase = Phase::Approach;
             return a;
         }
         if self.guessing {
             // The best guess is out of the map's reach: this is as close as it gets.
-            self.phase = Phase::Stop;
-            return Action::stop();
+            return self.stop_for(StopReason::BestGuessOutOfReach);
         }
         self.phase = Phase::Explore;
         self.explore(pose)
@@ -277,14 +314,21 @@ impl Controller {
 
     /// The stop rule: the stop head (surer away from the goal belief), with the embedding
     /// similarity as a veto and as a second detector where configured.
-    fn stops(&self, at_belief: bool, p: &Perception) -> bool {
+    fn stops(&self, at_belief: bool, p: &Perception) -> Option<StopReason> {
         let sim = p.goal_similarity;
         let vetoed = matches!((self.cfg.similarity_veto_below, sim), (Some(v), Some(s)) if s < v);
         let similar = matches!((self.cfg.similarity_stop_at, sim), (Some(t), Some(s)) if s >= t);
-        !vetoed
-            && (p.stop_probability >= self.cfg.stop_threshold
-                || (at_belief && p.stop_probability >= self.cfg.stop_threshold_at_belief)
-                || (similar && p.stop_probability >= self.cfg.stop_threshold_similar))
+        if vetoed {
+            None
+        } else if p.stop_probability >= self.cfg.stop_threshold {
+            Some(StopReason::StopHead)
+        } else if at_belief && p.stop_probability >= self.cfg.stop_threshold_at_belief {
+            Some(StopReason::StopHeadAtBelief)
+        } else if similar && p.stop_probability >= self.cfg.stop_threshold_similar {
+            Some(StopReason::Similar)
+        } else {
+            None
+        }
     }
 
     fn update_belief(&mut self, pose: [f32; 3], p: &Perception) {
@@ -311,7 +355,10 @@ impl Controller {
             self.at_belief_steps += 1;
             if self.at_belief_steps > self.cfg.give_up_steps {
                 self.give_ups += 1;
-                if self.guessing || self.give_ups == self.cfg.stop_after_give_ups {
+                if self.guessing {
+                    return Some(Action::stop());
+                }
+                if self.give_ups == self.cfg.stop_after_give_ups {
                     return Some(Action::stop());
                 }
                 // The stop head does not agree this is the goal: look for it again.

@@ -167,7 +167,11 @@ fn the_controller_stops_at_its_belief_after_the_configured_give_ups() {
     let steps_to_stop = |give_ups: u32| {
         let cfg = ControllerConfig { stop_after_give_ups: give_ups, ..ControllerConfig::default() };
         let mut c = Controller::new(cfg, 120.0, 128, 8);
-        (1..=200u32).find(|_| c.step([0.0; 3], None, &p).stop).map(|n| (n, c.phase()))
+        let stopped = (1..=200u32).find(|_| c.step([0.0; 3], None, &p).stop);
+        if stopped.is_some() {
+            assert_eq!(c.stop_reason(), Some(crate::nav::controller::StopReason::GaveUp));
+        }
+        stopped.map(|n| (n, c.phase()))
     };
     assert_eq!(steps_to_stop(0), None, "never: the old behaviour");
     let (one, phase) = steps_to_stop(1).expect("stops on the first give-up");
@@ -205,6 +209,7 @@ fn the_best_guess_walks_back_to_the_most_similar_pose_and_stops() {
             }
             let a = c.step(pose, None, &p);
             if a.stop {
+                assert_eq!(c.stop_reason(), Some(crate::nav::controller::StopReason::BestGuess));
                 return Some((step, pose, peak.unwrap()));
             }
             pose = dead_reckon(pose, a.waypoints[0], false);
