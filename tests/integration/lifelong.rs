@@ -475,3 +475,71 @@ async fn bench_paper_runs_each_method_on_its_own_lake_and_reports_them() {
         "the standard suite's plot is not overwritten"
     );
 }
+
+/// The process ids of `pid`'s children (Linux's /proc; each thread lists those it started).
+fn children_of(pid: u32) -> Vec<u32> {
+    let tasks = std::fs::read_dir(format!("/proc/{pid}/task")).unwrap();
+    let mut out: Vec<u32> = tasks
+        .flatten()
+        .flat_map(|t| {
+            std::fs::read_to_string(t.path().join("children"))
+                .unwrap_or_default()
+                .split_whitespace()
+                .filter_map(|p| p.parse().ok())
+                .collect::<Vec<u32>>()
+        })
+        .collect();
+    out.sort_unstable();
+    out
+}
+
+/// Whether `pid` is gone or a zombie (ended, not yet reaped by whoever adopted it).
+fn ended(pid: u32) -> bool {
+    std::fs::read_to_string(format!("/proc/{pid}/stat"))
+        .map(|s| s.rsplit(')').next().is_some_and(|rest| rest.trim_start().starts_with('Z')))
+        .unwrap_or(true)
+}
+
+/// Issue 49: with `run` killed by SIGKILL, its explorer and optimiser end too, instead of
+/// an orphaned optimiser publishing beside the one a resumed run starts.
+#[cfg(target_os = "linux")]
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_children_of_run_end_when_it_is_killed() {
+    let tmp = tempfile::tempdir().unwrap();
+    let lake = tmp.path().join("lake");
+    let l = lake.to_str().unwrap();
+    let cfg = tmp.path().join("config.json");
+    std::fs::write(&cfg, CONFIG.replace(r#""episodes": 6"#, r#""episodes": 40"#)).unwrap();
+    let log = tmp.path().join("run.log");
+    let f = std::fs::File::create(&log).unwrap();
+    let mut run = Command::new(env!("CARGO_BIN_EXE_alldaynav"))
+        .args(["--lake", l, "run", "--scene", "S1", "--run-id", "ll"])
+        .args([
+            "--config",
+            cfg.to_str().unwrap(),
+            "--out",
+            tmp.path().join("out").to_str().unwrap(),
+        ])
+        .stdout(f.try_clone().unwrap())
+        .stderr(f)
+        .stdin(Stdio::null())
+        .spawn()
+        .unwrap();
+    let pid = run.id();
+    wait_for(l, "an episode", &mut [(&mut run, &log)], async |lk| {
+        lk.count_rows_where("episodes", None, "run_id = 'll'").await.unwrap_or(0) >= 1
+    })
+    .await;
+    let children = children_of(pid);
+    assert_eq!(children.len(), 2, "explorer and optimiser: {children:?}");
+    run.kill().unwrap();
+    run.wait().unwrap();
+    let t = Instant::now();
+    while !children.iter().all(|&c| ended(c)) {
+        assert!(
+            t.elapsed() < Duration::from_secs(10),
+            "children {children:?} still running 10 s after `run` was killed"
+        );
+        tokio::time::sleep(Duration::from_millis(100)).await;
+    }
+}

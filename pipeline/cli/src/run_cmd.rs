@@ -162,7 +162,48 @@ fn lake_dir(uri: &str) -> Result<PathBuf> {
     Ok(PathBuf::from(uri))
 }
 
+/// The environment variable through which `run` tells its children its process id.
+const SUPERVISOR_PID_ENV: &str = "ALLDAYNAV_SUPERVISOR_PID";
+
+/// A child of `run` ends when `run` does: a watcher thread exits the process once its parent
+/// is no longer the supervisor that started it (killed with SIGKILL, the child is re-parented).
+/// An orphaned optimiser would otherwise publish the same checkpoint ids as the one a resumed
+/// run starts. Ending here is what a SIGKILL of the child would do: the lake's commits are
+/// atomic and the next run resumes from them. Started by hand (no supervisor), nothing watches.
+#[cfg(unix)]
+fn end_with_supervisor() -> Result<()> {
+    let Some(value) = std::env::var_os(SUPERVISOR_PID_ENV) else { return Ok(()) };
+    let supervisor: u32 = value
+        .to_str()
+        .and_then(|v| v.parse().ok())
+        .with_context(|| format!("{SUPERVISOR_PID_ENV}={value:?} is not a process id"))?;
+    let gone = move || std::os::unix::process::parent_id() != supervisor;
+    if gone() {
+        bail!(
+            "the `run` process {supervisor} that started this one has ended; start `run` again to resume"
+        );
+    }
+    std::thread::Builder::new().name("supervisor-watch".into()).spawn(move || {
+        loop {
+            // A thread of its own, not a tokio worker: blocking here is the point.
+            #[allow(clippy::disallowed_methods)]
+            std::thread::sleep(Duration::from_millis(200));
+            if gone() {
+                tracing::error!(supervisor, "the `run` process ended: ending this one with it");
+                std::process::exit(3);
+            }
+        }
+    })?;
+    Ok(())
+}
+
+#[cfg(not(unix))]
+fn end_with_supervisor() -> Result<()> {
+    Ok(())
+}
+
 pub async fn loop_command(cmd: LoopCommand, uri: &str) -> Result<()> {
+    end_with_supervisor()?;
     let args = match &cmd {
         LoopCommand::Explorer(a) | LoopCommand::Optimiser(a) => a,
     };
@@ -255,6 +296,7 @@ fn spawn(name: &'static str, uri: &str, extra: &[String], out: &Path) -> Result<
     let mut cmd = Command::new(std::env::current_exe()?);
     cmd.arg("--lake").arg(uri).arg("loop").arg(name).args(extra);
     cmd.env("RAYON_NUM_THREADS", "1")
+        .env(SUPERVISOR_PID_ENV, std::process::id().to_string())
         .env(
             "ALLDAYNAV_LOG",
             std::env::var("ALLDAYNAV_LOG").unwrap_or_else(|_| "warn,alldaynav=info".into()),
