@@ -357,6 +357,35 @@ async fn real_rosbag2_files_without_cameras_are_refused_clearly() {
     assert_eq!(lake_version(l.to_str().unwrap()).await, before, "nothing written");
 }
 
+/// A Foxglove camera in flatbuffer encoding is refused as such, not as a missing camera.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_flatbuffer_camera_is_refused_by_its_encoding() {
+    let tmp = tempfile::tempdir().unwrap();
+    let f = tmp.path().join("flatbuffer.mcap");
+    {
+        let out = std::io::BufWriter::new(std::fs::File::create(&f).unwrap());
+        let mut w = mcap::WriteOptions::new().create(out).unwrap();
+        let s = w.add_schema("foxglove.CompressedImage", "flatbuffer", b"\0").unwrap();
+        let ch = w.add_channel(s, "/camera/front", "flatbuffer", &Default::default()).unwrap();
+        let header = mcap::records::MessageHeader {
+            channel_id: ch,
+            sequence: 1,
+            log_time: 1,
+            publish_time: 1,
+        };
+        w.write_to_known_channel(&header, &[0u8; 16]).unwrap();
+        w.finish().unwrap();
+    }
+    let l = tmp.path().join("lake");
+    let e = err(&alldaynav(&["--lake", l.to_str().unwrap(), "ingest", f.to_str().unwrap()]));
+    assert!(
+        e.contains("/camera/front (foxglove.CompressedImage in flatbuffer encoding)")
+            && e.contains("does not read")
+            && !e.contains("no camera image topic"),
+        "{e}"
+    );
+}
+
 /// The committed ROS 2 sample is what the project's writer makes today, and ingests.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn committed_sample_mcap_is_current() {

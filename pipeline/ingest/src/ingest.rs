@@ -515,6 +515,14 @@ impl IngestJob<'_> {
         let files: Vec<String> = rec.files.iter().map(|f| f.display().to_string()).collect();
         let image = pick(rec, self.cfg.image_topic.as_deref(), "camera image", "--image-topic", TopicKind::is_image)?
             .ok_or_else(|| {
+                let unreadable = rec.unreadable_image_topics();
+                if !unreadable.is_empty() {
+                    return IngestError::Topics(format!(
+                        "the camera topics of {} are in a message encoding this ingest does not read: {}. It reads sensor_msgs images in cdr and Foxglove images in protobuf or json; re-record or convert the camera topic to one of those",
+                        files.join(", "),
+                        unreadable.join(", ")
+                    ));
+                }
                 IngestError::Topics(format!(
                     "no camera image topic in {} (looked for sensor_msgs/msg/CompressedImage, sensor_msgs/msg/Image, foxglove.CompressedImage, foxglove.RawImage); topics found: {}",
                     files.join(", "),

@@ -83,6 +83,19 @@ pub struct Recording {
 }
 
 impl Recording {
+    /// Camera topics whose schema this ingest knows, in a message encoding it does not read
+    /// (e.g. Foxglove's flatbuffer), as `topic (schema in encoding)`.
+    pub fn unreadable_image_topics(&self) -> Vec<String> {
+        self.topics
+            .values()
+            .filter(|t| t.kind == TopicKind::Other)
+            .filter(|t| {
+                ["cdr", "protobuf"].iter().any(|e| TopicKind::classify(&t.schema, e).is_image())
+            })
+            .map(|t| format!("{} ({} in {} encoding)", t.topic, t.schema, t.message_encoding))
+            .collect()
+    }
+
     pub fn topic_list(&self) -> String {
         if self.topics.is_empty() {
             return "none".into();
