@@ -353,6 +353,17 @@ async fn bad_input_gets_4xx_and_a_silent_robot_holds_up_no_one() {
             200
         );
     }
+    // An instruction over 2,000 bytes is refused and leaves the running episode running.
+    let long = serde_json::json!({ "text": "go to the sofa ".repeat(200) }).to_string();
+    let (s, b) =
+        call(&http, post.clone(), &u(&format!("/v1/sessions/{mid}/instruction")), t, Some(long))
+            .await;
+    assert_eq!(s, 400, "{b}");
+    assert!(b["error"].as_str().unwrap().contains("2,000 bytes"), "{b}");
+    let f = frame_message(&jpeg(32, 24), 12, None, false);
+    let (s, w) =
+        call(&http, post.clone(), &u(&format!("/v1/sessions/{mid}/frames")), t, frame(&f)).await;
+    assert_eq!((s, w["step"].as_u64()), (200, Some(2)), "the episode goes on: {w}");
     let t0 = Instant::now();
     server.stop().await;
     assert!(t0.elapsed() < Duration::from_secs(10), "shutdown took {:?}", t0.elapsed());
@@ -364,7 +375,7 @@ async fn bad_input_gets_4xx_and_a_silent_robot_holds_up_no_one() {
     assert_eq!((silent[0].outcome.as_str(), silent[0].length), ("timeout", 0));
     assert!(episodes.iter().any(|e| e.instruction == "go to the bed"));
     let cut: Vec<_> = episodes.iter().filter(|e| e.instruction == "go to the armchair").collect();
-    assert_eq!((cut.len(), cut[0].outcome.as_str(), cut[0].length), (1, "interrupted", 1));
+    assert_eq!((cut.len(), cut[0].outcome.as_str(), cut[0].length), (1, "interrupted", 2));
     assert!(
         episodes.iter().any(|e| e.instruction == "find the lamp"),
         "the Python client's episode"

@@ -468,7 +468,10 @@ async fn instruction(
     body: Result<Bytes, BytesRejection>,
 ) -> Response {
     let r = match parse::<InstructionRequest>(body) {
-        Ok(m) => b.ask(&id, |reply| Request::Instruction { text: m.text, reply }).await,
+        Ok(m) => match crate::session::check_instruction_text(m.text.as_deref()) {
+            Ok(()) => b.ask(&id, |reply| Request::Instruction { text: m.text, reply }).await,
+            Err(e) => Err(e),
+        },
         Err(e) => Err(e),
     };
     answer(r)
@@ -547,10 +550,15 @@ async fn serve_websocket(b: Arc<Bridge>, id: String, mut socket: WebSocket) {
 
 async fn serve_message(b: &Bridge, id: &str, m: ClientMessage) -> ServerMessage {
     let r = match m {
-        ClientMessage::Instruction(i) => b
-            .ask(id, |reply| Request::Instruction { text: i.text, reply })
-            .await
-            .map(ServerMessage::Goal),
+        ClientMessage::Instruction(i) => {
+            match crate::session::check_instruction_text(i.text.as_deref()) {
+                Ok(()) => b
+                    .ask(id, |reply| Request::Instruction { text: i.text, reply })
+                    .await
+                    .map(ServerMessage::Goal),
+                Err(e) => Err(e),
+            }
+        }
         ClientMessage::Frame(f) => serve_frame(b, id, Ok(f)).await.map(ServerMessage::Waypoints),
         ClientMessage::EndEpisode(e) => b
             .ask(id, |reply| Request::End { reason: e.reason, reply })
