@@ -216,7 +216,9 @@ async fn bad_input_gets_4xx_and_a_silent_robot_holds_up_no_one() {
     let cfg = ServeConfig { max_frame_bytes: 64 << 10, ..config(8) };
     let server = start(dir.path(), cfg).await;
     let u = |p: &str| format!("{}{p}", server.url);
-    let http = reqwest::Client::new();
+    // A connection of its own per request: the server closes one after refusing an
+    // oversized body unread, and a pooled connection reused after that is a broken pipe.
+    let http = reqwest::Client::builder().pool_max_idle_per_host(0).build().unwrap();
     use reqwest::Method;
     let post = Method::POST;
 
