@@ -761,18 +761,12 @@ pub fn across_categories(
             None => by_category.push((&ins.category, vec![i])),
         }
     }
-    let mut chosen = Vec::with_capacity(n.min(set.len()));
-    let mut round = 0;
-    while chosen.len() < n.min(set.len()) {
-        for (_, v) in &by_category {
-            if let Some(&i) = v.get(round)
-                && chosen.len() < n
-            {
-                chosen.push(i);
-            }
-        }
-        round += 1;
-    }
+    let n = n.min(set.len());
+    let longest = by_category.iter().map(|(_, v)| v.len()).max().unwrap_or(0);
+    let mut chosen: Vec<usize> = (0..longest)
+        .flat_map(|round| by_category.iter().filter_map(move |(_, v)| v.get(round).copied()))
+        .take(n)
+        .collect();
     chosen.sort_unstable();
     chosen.into_iter().map(|i| (i, &set[i])).collect()
 }

@@ -468,10 +468,7 @@ async fn instruction(
     body: Result<Bytes, BytesRejection>,
 ) -> Response {
     let r = match parse::<InstructionRequest>(body) {
-        Ok(m) => match crate::session::check_instruction_text(m.text.as_deref()) {
-            Ok(()) => b.ask(&id, |reply| Request::Instruction { text: m.text, reply }).await,
-            Err(e) => Err(e),
-        },
+        Ok(m) => ask_instruction(&b, &id, m.text).await,
         Err(e) => Err(e),
     };
     answer(r)
@@ -548,16 +545,30 @@ async fn serve_websocket(b: Arc<Bridge>, id: String, mut socket: WebSocket) {
     }
 }
 
+/// Asks session `id` for the goal of an instruction (or of one of the server's own when
+/// `None`). A text that is empty or over 2,000 bytes is refused (400) here, before it reaches
+/// the session: there it would end the episode in progress and use up an episode number.
+async fn ask_instruction(
+    b: &Bridge,
+    id: &str,
+    text: Option<String>,
+) -> Result<crate::protocol::GoalChosen, ApiError> {
+    match text.as_deref() {
+        Some(t) if t.trim().is_empty() => {
+            return Err(ApiError::new(400, "instruction text is empty"));
+        }
+        Some(t) if t.len() > 2_000 => {
+            return Err(ApiError::new(400, "instruction text is longer than 2,000 bytes"));
+        }
+        _ => {}
+    }
+    b.ask(id, |reply| Request::Instruction { text, reply }).await
+}
+
 async fn serve_message(b: &Bridge, id: &str, m: ClientMessage) -> ServerMessage {
     let r = match m {
         ClientMessage::Instruction(i) => {
-            match crate::session::check_instruction_text(i.text.as_deref()) {
-                Ok(()) => b
-                    .ask(id, |reply| Request::Instruction { text: i.text, reply })
-                    .await
-                    .map(ServerMessage::Goal),
-                Err(e) => Err(e),
-            }
+            ask_instruction(b, id, i.text).await.map(ServerMessage::Goal)
         }
         ClientMessage::Frame(f) => serve_frame(b, id, Ok(f)).await.map(ServerMessage::Waypoints),
         ClientMessage::EndEpisode(e) => b

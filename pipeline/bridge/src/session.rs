@@ -190,19 +190,6 @@ fn acting_policy(
     Ok(following.as_ref().map_or(shared.policy_version, |(_, v)| *v))
 }
 
-/// An instruction's text as the robot sent it, refused (400) when empty or over 2,000 bytes.
-/// The server checks it before the request reaches the session, so a bad instruction leaves
-/// an episode in progress running and uses no episode number.
-pub(crate) fn check_instruction_text(text: Option<&str>) -> Result<(), ApiError> {
-    match text {
-        Some(t) if t.trim().is_empty() => Err(ApiError::new(400, "instruction text is empty")),
-        Some(t) if t.len() > 2_000 => {
-            Err(ApiError::new(400, "instruction text is longer than 2,000 bytes"))
-        }
-        _ => Ok(()),
-    }
-}
-
 /// The hybrid goal for `text` (or one of the server's self-instructions when `None`).
 fn choose_goal(
     shared: &Shared,
@@ -214,7 +201,7 @@ fn choose_goal(
 ) -> Result<Goal, ApiError> {
     let cfg = &shared.config;
     let internal = |e: &dyn std::fmt::Display| ApiError::new(500, e.to_string());
-    check_instruction_text(text.as_deref())?;
+    // The server has refused empty and oversized texts (`ask_instruction`).
     let (text, instruction_id) = match text {
         Some(t) => (t, None),
         None => {

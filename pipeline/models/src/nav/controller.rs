@@ -257,22 +257,7 @@ impl Controller {
             self.frontier = None;
         }
         self.steps += 1;
-        let score = match (self.cfg.best_guess_score, p.goal_similarity) {
-            (BestGuessScore::Similarity, Some(s)) => s,
-            _ => p.stop_probability,
-        };
-        if self.best_seen.is_none_or(|(b, _)| score > b) {
-            self.best_seen = Some((score, pose));
-        }
-        if !self.guessing
-            && self.cfg.best_guess_after_steps.is_some_and(|n| self.steps > n)
-            && let Some((_, [x, y, yaw])) = self.best_seen
-        {
-            self.guessing = true;
-            self.belief = Some(Belief { x, y, c: yaw.cos(), s: yaw.sin(), weight: 1.0 });
-            self.at_belief_steps = 0;
-            self.scan_left = 0;
-        }
+        self.track_best_guess(pose, p);
         if !self.guessing && p.visible_probability >= self.cfg.visible_threshold {
             self.update_belief(pose, p);
         }
@@ -331,6 +316,27 @@ impl Controller {
         }
     }
 
+    /// Keeps the highest-scoring pose so far and, once the episode has run past
+    /// `best_guess_after_steps`, makes it the belief to walk to and stop at.
+    fn track_best_guess(&mut self, pose: [f32; 3], p: &Perception) {
+        let score = match (self.cfg.best_guess_score, p.goal_similarity) {
+            (BestGuessScore::Similarity, Some(s)) => s,
+            _ => p.stop_probability,
+        };
+        if self.best_seen.is_none_or(|(b, _)| score > b) {
+            self.best_seen = Some((score, pose));
+        }
+        if !self.guessing
+            && self.cfg.best_guess_after_steps.is_some_and(|n| self.steps > n)
+            && let Some((_, [x, y, yaw])) = self.best_seen
+        {
+            self.guessing = true;
+            self.belief = Some(Belief { x, y, c: yaw.cos(), s: yaw.sin(), weight: 1.0 });
+            self.at_belief_steps = 0;
+            self.scan_left = 0;
+        }
+    }
+
     fn update_belief(&mut self, pose: [f32; 3], p: &Perception) {
         let [gx, gy, gyaw] = p.goal_pose;
         let (c, s) = (pose[2].cos(), pose[2].sin());
@@ -355,10 +361,7 @@ impl Controller {
             self.at_belief_steps += 1;
             if self.at_belief_steps > self.cfg.give_up_steps {
                 self.give_ups += 1;
-                if self.guessing {
-                    return Some(Action::stop());
-                }
-                if self.give_ups == self.cfg.stop_after_give_ups {
+                if self.guessing || self.give_ups == self.cfg.stop_after_give_ups {
                     return Some(Action::stop());
                 }
                 // The stop head does not agree this is the goal: look for it again.
