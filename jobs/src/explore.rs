@@ -249,6 +249,14 @@ impl ExploreJob<'_> {
         let file = alldaynav_sim::scenes::load(&cfg.scene)?;
         let mut sim = Simulator::new(file, cfg.sim)?;
         let writer = format!("{}/explorer", cfg.run_id);
+        // Held to the end: a second explorer of this run would number the same episodes.
+        let _lease = lake
+            .lease_run_within(
+                &cfg.run_id,
+                alldaynav_lake::WriterRole::Explorer,
+                alldaynav_lake::LEASE_PATIENCE,
+            )
+            .await?;
         refuse_memory_of_another_scene(lake, &sim.scene().name).await?;
         let at = self.resume_point(lake).await?;
         let ResumePoint { first_episode, clock, transitions: mut transitions_total } = match at {

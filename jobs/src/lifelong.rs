@@ -238,6 +238,14 @@ impl OptimiserJob {
         let cfg = &self.config;
         cfg.check()?;
         let run = cfg.optimiser_run();
+        // Held to the end: a second optimiser would publish the same checkpoint ids.
+        let _lease = lake
+            .lease_run_within(
+                &cfg.run_id,
+                alldaynav_lake::WriterRole::Optimiser,
+                alldaynav_lake::LEASE_PATIENCE,
+            )
+            .await?;
         let mut summary = OptimiserSummary::default();
         loop {
             let last = crate::checkpoints::latest_policy_checkpoint(lake, &run).await?;

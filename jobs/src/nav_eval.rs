@@ -344,8 +344,27 @@ impl HeldOutNavJob<'_> {
                     created_at: at,
                 })
                 .collect();
-            lake.append(&rows, &WriteContext::new("heldout_nav_eval", "eval").with_params(cfg))
-                .await?;
+            // The same checkpoint against the same memory version is the same evaluation
+            // point: a resumed run that scores it again keeps the rows it wrote first.
+            let filter = format!(
+                "checkpoint_id = '{}' AND method = '{}'",
+                self.checkpoint.replace('\'', "''"),
+                self.method.replace('\'', "''")
+            );
+            let existing: std::collections::BTreeSet<String> = lake
+                .read::<EvaluationRow>(None, &alldaynav_lake::Scan::default().filter(filter))
+                .await?
+                .into_iter()
+                .map(|r| r.evaluation_id)
+                .collect();
+            let rows: Vec<EvaluationRow> =
+                rows.into_iter().filter(|r| !existing.contains(&r.evaluation_id)).collect();
+            if rows.is_empty() {
+                info!(checkpoint = %self.checkpoint, "this evaluation point is in the lake already");
+            } else {
+                lake.append(&rows, &WriteContext::new("heldout_nav_eval", "eval").with_params(cfg))
+                    .await?;
+            }
         }
         Ok((score, out))
     }

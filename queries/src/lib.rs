@@ -44,7 +44,11 @@ pub enum QueryError {
 impl From<DataFusionError> for QueryError {
     fn from(e: DataFusionError) -> Self {
         // Plan errors carry the useful part ("table 'x' not found") after a prefix.
-        QueryError::Sql(e.to_string())
+        let text = e.to_string();
+        match LakeError::missing_data_file(&text) {
+            Some(damage) => QueryError::Lake(damage),
+            None => QueryError::Sql(text),
+        }
     }
 }
 

@@ -148,3 +148,28 @@ async fn a_lake_from_before_the_features_table_is_upgraded() {
     let err = Lake::open(uri.to_str().unwrap(), LakeOptions::default()).await.unwrap_err();
     assert!(matches!(err, LakeError::MissingTables { .. }), "{err}");
 }
+
+/// Issue 49: an object store that cannot be reached is one line saying why, not the AWS
+/// SDK's 2 KB debug dump with its retries logged above it.
+#[test]
+fn an_unreachable_object_store_is_one_line() {
+    // A port nothing listens on: refused at once, without a network.
+    let o = std::process::Command::new(env!("CARGO_BIN_EXE_alldaynav"))
+        .args(["--lake", "s3://no-bucket/lake", "lake", "info"])
+        .env("AWS_ENDPOINT_URL", "http://127.0.0.1:9")
+        .env("AWS_ALLOW_HTTP", "true")
+        .env("AWS_ACCESS_KEY_ID", "x")
+        .env("AWS_SECRET_ACCESS_KEY", "y")
+        .env("AWS_REGION", "us-east-1")
+        .env_remove("ALLDAYNAV_LOG")
+        .output()
+        .unwrap();
+    assert!(!o.status.success());
+    let e = String::from_utf8_lossy(&o.stderr);
+    assert_eq!(e.lines().count(), 1, "{e}");
+    assert!(
+        e.starts_with("error: cannot reach lake `s3://no-bucket/lake`: the endpoint refused"),
+        "{e}"
+    );
+    assert!(e.len() < 300, "{e}");
+}

@@ -536,3 +536,43 @@ print("ok", d.num_rows, len(e), len(t))
         Err(e) => assert!(!crate::required(), "python3: {e}"),
     }
 }
+
+/// Issue 49: concurrent ingests of one run name once all committed (three `runs` rows and
+/// every frame three times). One takes the run's lease; the others are refused naming it,
+/// and the lake holds the run once.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn concurrent_ingests_of_one_run_commit_it_once() {
+    let tmp = tempfile::tempdir().unwrap();
+    let lake = tmp.path().join("lake");
+    let l = lake.to_str().unwrap();
+    ok(&alldaynav(&["--lake", l, "lake", "init"]));
+    let mcap = crate::repo_root().join("data_samples/mcap/sim-s1-ros2.mcap");
+    let children: Vec<std::process::Child> = (0..4)
+        .map(|_| {
+            Command::new(env!("CARGO_BIN_EXE_alldaynav"))
+                .args(["--lake", l, "ingest", mcap.to_str().unwrap(), "--run", "same"])
+                .stdout(std::process::Stdio::null())
+                .stderr(std::process::Stdio::piped())
+                .spawn()
+                .unwrap()
+        })
+        .collect();
+    let outs: Vec<std::process::Output> =
+        children.into_iter().map(|c| c.wait_with_output().unwrap()).collect();
+    let committed = outs.iter().filter(|o| o.status.success()).count();
+    assert_eq!(committed, 1, "exactly one ingest commits the run");
+    for o in outs.iter().filter(|o| !o.status.success()) {
+        let e = String::from_utf8_lossy(&o.stderr);
+        // Refused by the lease while the winner writes, or by the run check after it.
+        assert!(
+            e.contains("is being written by another process") || e.contains("already in the lake"),
+            "{e}"
+        );
+    }
+    let rows = frames(l, "same").await;
+    let distinct: std::collections::BTreeSet<&str> =
+        rows.iter().map(|r| r.obs_id.as_str()).collect();
+    assert_eq!(rows.len(), distinct.len(), "every frame once");
+    let runs = alldaynav(&["--lake", l, "sql", "--format", "csv", "SELECT count(*) FROM runs"]);
+    assert_eq!(ok(&runs).lines().nth(1), Some("1"));
+}

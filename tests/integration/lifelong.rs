@@ -543,3 +543,130 @@ async fn the_children_of_run_end_when_it_is_killed() {
         tokio::time::sleep(Duration::from_millis(100)).await;
     }
 }
+
+/// Which child of `run` a process is, from its command line.
+fn role_of(pid: u32) -> String {
+    let cmd = std::fs::read(format!("/proc/{pid}/cmdline")).unwrap_or_default();
+    let args: Vec<String> =
+        cmd.split(|b| *b == 0).map(|a| String::from_utf8_lossy(a).into_owned()).collect();
+    args.iter().find(|a| *a == "explorer" || *a == "optimiser").cloned().unwrap_or_default()
+}
+
+/// The id column of every table whose rows are never replaced under a new id.
+const ID_COLUMNS: [(&str, &str); 11] = [
+    ("runs", "run_id"),
+    ("observations", "obs_id"),
+    ("transitions", "transition_id"),
+    ("keyframes", "keyframe_id"),
+    ("memory_events", "event_id"),
+    ("instructions", "instruction_id"),
+    ("episodes", "episode_id"),
+    ("checkpoints", "checkpoint_id"),
+    ("evaluations", "evaluation_id"),
+    ("gallery", "gallery_id"),
+    ("lineage", "write_id"),
+];
+
+/// Issue 49: `run`, its explorer and its optimiser killed with SIGKILL at 20 points of a
+/// seeded schedule, `run` started again after each. After every kill: no committed row is
+/// lost, no id is in any table twice, and the policy checkpoints' versions rise strictly in
+/// commit order (a second optimiser would publish the same ones).
+#[cfg(target_os = "linux")]
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn run_survives_a_seeded_schedule_of_20_kills() {
+    let tmp = tempfile::tempdir().unwrap();
+    let lake = tmp.path().join("lake");
+    let l = lake.to_str().unwrap();
+    let cfg = tmp.path().join("config.json");
+    std::fs::write(&cfg, CONFIG.replace(r#""episodes": 6"#, r#""episodes": 400"#)).unwrap();
+    let out = tmp.path().join("out");
+    // splitmix64: the schedule is the same on every machine.
+    let mut state: u64 = 49;
+    let mut next = move || {
+        state = state.wrapping_add(0x9E37_79B9_7F4A_7C15);
+        let mut z = state;
+        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+        z ^ (z >> 31)
+    };
+    let mut seen: std::collections::BTreeMap<&str, std::collections::BTreeSet<String>> =
+        Default::default();
+    let (mut kills, mut rows_checked) = (std::collections::BTreeMap::<String, u32>::new(), 0usize);
+    for point in 0..20 {
+        let log = tmp.path().join(format!("run-{point}.log"));
+        let f = std::fs::File::create(&log).unwrap();
+        let mut run = Command::new(env!("CARGO_BIN_EXE_alldaynav"))
+            .args(["--lake", l, "run", "--scene", "S1", "--run-id", "ll"])
+            .args(["--config", cfg.to_str().unwrap(), "--out", out.to_str().unwrap()])
+            .stdout(f.try_clone().unwrap())
+            .stderr(f)
+            .stdin(Stdio::null())
+            .spawn()
+            .unwrap();
+        let pid = run.id();
+        let delay = Duration::from_millis(1_500 + next() % 6_000);
+        let t = Instant::now();
+        while t.elapsed() < delay {
+            if let Some(s) = run.try_wait().unwrap() {
+                panic!(
+                    "run ended ({s}) before kill {point}:\n{}",
+                    std::fs::read_to_string(&log).unwrap()
+                );
+            }
+            tokio::time::sleep(Duration::from_millis(50)).await;
+        }
+        let children = children_of(pid);
+        let wanted = ["run", "explorer", "optimiser"][(next() % 3) as usize];
+        let victim = children.iter().copied().find(|c| role_of(*c) == wanted);
+        let (victim, killed) = match victim {
+            Some(c) => (c, wanted),
+            None => (pid, "run"),
+        };
+        let status = Command::new("kill").args(["-9", &victim.to_string()]).status().unwrap();
+        assert!(status.success());
+        *kills.entry(killed.to_string()).or_default() += 1;
+        // `run` ends when a child dies (it stops the other); its children end when it dies.
+        let t = Instant::now();
+        while run.try_wait().unwrap().is_none() || !children.iter().all(|&c| ended(c)) {
+            assert!(
+                t.elapsed() < Duration::from_secs(30),
+                "kill {point} ({killed}): processes still running after 30 s"
+            );
+            tokio::time::sleep(Duration::from_millis(100)).await;
+        }
+
+        let lk = open(l).await;
+        for (table, column) in ID_COLUMNS {
+            let batches = lk.scan(table, None, &Scan::default().columns(&[column])).await.unwrap();
+            let mut ids = Vec::new();
+            for b in &batches {
+                use arrow::array::AsArray;
+                ids.extend(b.column(0).as_string::<i32>().iter().flatten().map(str::to_string));
+            }
+            let set: std::collections::BTreeSet<String> = ids.iter().cloned().collect();
+            assert_eq!(ids.len(), set.len(), "kill {point} ({killed}): an id twice in `{table}`");
+            let prior = seen.entry(table).or_default();
+            let lost: Vec<&String> = prior.difference(&set).collect();
+            assert!(lost.is_empty(), "kill {point} ({killed}): `{table}` lost {lost:?}");
+            rows_checked += ids.len();
+            *prior = set;
+        }
+        let mut ck: Vec<CheckpointRow> =
+            lk.read(None, &Scan::default().filter("kind = 'policy'")).await.unwrap();
+        ck.sort_by_key(|c| c.created_at.0);
+        for w in ck.windows(2) {
+            assert!(
+                w[1].version > w[0].version,
+                "kill {point} ({killed}): checkpoint versions {} then {}",
+                w[0].version,
+                w[1].version
+            );
+        }
+    }
+    let episodes = seen["episodes"].len();
+    let checkpoints = seen["checkpoints"].len();
+    eprintln!(
+        "kill schedule: 20 kills survived ({kills:?}); {rows_checked} rows checked over 20 checks; duplicates 0, lost 0; {episodes} episodes and {checkpoints} checkpoints at the end"
+    );
+    assert!(episodes >= 2 && checkpoints >= 1, "the run made progress across the resumes");
+}

@@ -8,6 +8,7 @@ mod export;
 mod goal;
 mod ingest;
 mod lake_api;
+mod lake_damage;
 mod lifelong;
 mod models;
 mod pretrain;

@@ -80,6 +80,8 @@ pub struct Bridge {
     next_session: AtomicU64,
     memory_tx: Mutex<Option<Sender<MemoryWork>>>,
     memory_thread: Mutex<Option<std::thread::JoinHandle<()>>>,
+    /// The run's lease, held while the bridge serves (one writer per run).
+    _lease: Option<alldaynav_lake::RunLease>,
 }
 
 impl Bridge {
@@ -93,6 +95,7 @@ impl Bridge {
                 "the bearer token must be at least {MIN_TOKEN_LEN} characters (set ALLDAYNAV_BRIDGE_TOKEN or --token-file)"
             )));
         }
+        let lease = opts.lake.lease_run(&cfg.run_id, alldaynav_lake::WriterRole::Bridge)?;
         let next = continue_run(&opts.lake, &cfg).await?;
         // The hybrid goal falls back to the gallery: load it into a lake that lacks it.
         alldaynav_jobs::gallery::ensure_gallery(&opts.lake, opts.embedder.as_ref()).await?;
@@ -124,6 +127,7 @@ impl Bridge {
             next_session: AtomicU64::new(0),
             memory_tx: Mutex::new(Some(memory_tx)),
             memory_thread: Mutex::new(Some(worker)),
+            _lease: lease,
         }))
     }
 

@@ -405,6 +405,23 @@ pub enum LakeCommand {
     ///
     /// Example: alldaynav lake compact
     Compact,
+    /// Check every table's manifests and data files against lineage: good, unreadable (with
+    /// the last readable version) or rolled back (lineage recorded a newer version than any
+    /// left). Exits non-zero when a table is damaged.
+    ///
+    /// Example: alldaynav lake check --json
+    Check {
+        /// Print the outcome as JSON.
+        #[arg(long)]
+        json: bool,
+    },
+    /// Restore every damaged table to its last good version, recorded in lineage (job
+    /// `lake-repair`). Newer manifests are moved under `<table>.lance/_damaged/`, never
+    /// deleted; the rows only they held are lost, and `--as-of` a lake version that needs
+    /// them is refused from then on.
+    ///
+    /// Example: alldaynav lake repair
+    Repair,
 }
 
 #[derive(Debug, Args)]
@@ -728,6 +745,46 @@ async fn lake_command(uri: &str, cmd: LakeCommand) -> Result<()> {
             }
             Ok(())
         }
+        LakeCommand::Check { json } => {
+            let check = alldaynav_lake::check_lake(uri, &LakeOptions::from_env()).await?;
+            if json {
+                println!("{}", serde_json::to_string_pretty(&check)?);
+            } else {
+                print!("{}", render_check(&check));
+            }
+            let damaged: Vec<&str> =
+                check.tables.iter().filter(|t| !t.is_good()).map(|t| t.table.as_str()).collect();
+            if !damaged.is_empty() {
+                bail!(
+                    "{} damaged ({}); `alldaynav --lake {uri} lake repair` restores each to its last good version",
+                    if damaged.len() == 1 {
+                        "1 table is".to_string()
+                    } else {
+                        format!("{} tables are", damaged.len())
+                    },
+                    damaged.join(", ")
+                );
+            }
+            Ok(())
+        }
+        LakeCommand::Repair => {
+            let repairs = alldaynav_lake::repair_lake(uri, &LakeOptions::from_env()).await?;
+            if repairs.is_empty() {
+                println!("every table of {uri} is good; nothing to repair");
+            }
+            for r in &repairs {
+                println!(
+                    "{}: restored version {} as version {} (lost versions {:?}, {} rows; {} manifests moved aside)",
+                    r.table,
+                    r.restored_from,
+                    r.new_version,
+                    r.lost_versions,
+                    r.rows_lost,
+                    r.moved_aside.len()
+                );
+            }
+            Ok(())
+        }
         LakeCommand::Compact => {
             let lake = open(uri).await?;
             let commits = lake.compact().await?;
@@ -738,6 +795,31 @@ async fn lake_command(uri: &str, cmd: LakeCommand) -> Result<()> {
             Ok(())
         }
     }
+}
+
+/// `lake check`'s table: one line per table.
+fn render_check(check: &alldaynav_lake::LakeCheck) -> String {
+    use alldaynav_lake::TableState;
+    let mut out =
+        format!("lake {}\n\n{:<16} {:>7} {:>9}  state\n", check.uri, "table", "newest", "recorded");
+    for t in &check.tables {
+        let newest = t.newest.map_or("-".to_string(), |v| v.to_string());
+        let state = match &t.state {
+            TableState::Good => "good".to_string(),
+            TableState::RolledBack => {
+                format!(
+                    "rolled back: lineage recorded version {}, newest left is {newest}",
+                    t.recorded
+                )
+            }
+            TableState::Unreadable { reason, last_readable } => format!(
+                "unreadable: {reason}; last readable version {}",
+                last_readable.map_or("none".to_string(), |v| v.to_string())
+            ),
+        };
+        out.push_str(&format!("{:<16} {:>7} {:>9}  {state}\n", t.table, newest, t.recorded));
+    }
+    out
 }
 
 fn format_micros(us: i64) -> String {

@@ -100,9 +100,15 @@ fn one_line(e: &anyhow::Error) -> String {
     line
 }
 
+/// The log filter without -v or `ALLDAYNAV_LOG`.
+pub(crate) const DEFAULT_LOG: &str = "error,alldaynav=info";
+
 fn init_tracing(verbose: u8) {
     let default = match verbose {
-        0 => "warn,alldaynav=info",
+        // Our crates (every `alldaynav*` target) at info; the stack only at error, so a
+        // failing object store is our one-line error, not pages of AWS SDK retries (-v shows
+        // them).
+        0 => DEFAULT_LOG,
         1 => "info",
         _ => "debug",
     };

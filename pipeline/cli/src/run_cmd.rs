@@ -299,7 +299,7 @@ fn spawn(name: &'static str, uri: &str, extra: &[String], out: &Path) -> Result<
         .env(SUPERVISOR_PID_ENV, std::process::id().to_string())
         .env(
             "ALLDAYNAV_LOG",
-            std::env::var("ALLDAYNAV_LOG").unwrap_or_else(|_| "warn,alldaynav=info".into()),
+            std::env::var("ALLDAYNAV_LOG").unwrap_or_else(|_| crate::DEFAULT_LOG.into()),
         )
         .stdin(Stdio::null())
         .stdout(file.try_clone()?)

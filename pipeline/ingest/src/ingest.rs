@@ -7,7 +7,7 @@
 use std::collections::BTreeMap;
 use std::path::PathBuf;
 
-use alldaynav_lake::{Lake, Scan, WriteContext};
+use alldaynav_lake::{Lake, RunLease, Scan, WriteContext, WriterRole};
 use alldaynav_schemas::{ObservationRow, RunRow, TimestampMicros, TransitionRow, Waypoints};
 use serde::{Deserialize, Serialize};
 
@@ -352,6 +352,8 @@ impl IngestJob<'_> {
         let (rows, refs) = self.observation_rows(&topics, &d, frames, 0, &mut summary);
         let trs = self.transition_rows(&topics, &d, &refs, 0..refs.len() - 1, true, &mut summary);
         finish_summary(&mut summary, &d, &topics, rows.len());
+        // The check that the run is new and the commit are one writer's: held to the end.
+        let _lease = self.lake.lease_run(&summary.run_id, WriterRole::Ingest)?;
         self.refuse_existing(&summary.run_id).await?;
         self.commit(&summary, &rows, &trs, true).await?;
         tracing::info!(run = %summary.run_id, frames = summary.frames, transitions = summary.transitions, "ingested");
@@ -390,6 +392,8 @@ impl IngestJob<'_> {
         let mut committed: Vec<FrameRef> = Vec::new();
         let mut transitions_to = 0usize;
         let mut summary: Option<IngestSummary> = None;
+        // Taken with the first frames and held while following.
+        let mut _lease: Option<RunLease> = None;
         let mut last_change = std::time::Instant::now();
         loop {
             if file.poll(&mut rec)? > 0 {
@@ -427,6 +431,7 @@ impl IngestJob<'_> {
                 }
                 None => {
                     let s = self.summary(&rec, &topics);
+                    _lease = self.lake.lease_run(&s.run_id, WriterRole::Ingest)?;
                     self.refuse_existing(&s.run_id).await?;
                     summary.insert(s)
                 }

@@ -38,6 +38,22 @@ pub enum LakeError {
     BadFilter { table: String, filter: String, reason: String },
     #[error("invalid lake URI `{uri}`: {reason}")]
     BadUri { uri: String, reason: String },
+    #[error(
+        "table `{table}` of lake `{uri}` is damaged ({reason}); see what is wrong with `alldaynav --lake {uri} lake check` and restore its last good version with `lake repair`"
+    )]
+    DamagedTable { uri: String, table: String, reason: String },
+    #[error(
+        "lake version {lake_version} needs `{table}` version {table_version}, which was lost to damage and replaced by `lake repair` at lake version {repaired_at}; use a lake version after {repaired_at}, or one from before the loss"
+    )]
+    LostVersion { lake_version: u64, table: String, table_version: u64, repaired_at: u64 },
+    #[error("cannot reach lake `{uri}`: {reason}")]
+    Unreachable { uri: String, reason: String },
+    #[error("cannot repair table `{table}`: {reason}")]
+    Unrepairable { table: String, reason: String },
+    #[error(
+        "run `{run}` is being written by another process ({holder}), so this {role} may not write it; wait for that one to end or stop it (lease file `{path}`)"
+    )]
+    RunLeased { run: String, role: String, holder: String, path: String },
     #[error("I/O error at `{path}`: {source}")]
     Io {
         path: String,
@@ -46,10 +62,14 @@ pub enum LakeError {
     },
     #[error(transparent)]
     Schema(#[from] alldaynav_schemas::SchemaError),
+    #[error(
+        "table `{table}` is damaged: its data file `{file}` is missing; see what is wrong with `alldaynav lake check` and restore its last good version with `lake repair`"
+    )]
+    MissingDataFile { table: String, file: String },
     #[error("lancedb: {0}")]
-    LanceDb(#[from] lancedb::Error),
+    LanceDb(lancedb::Error),
     #[error("lance: {0}")]
-    Lance(#[from] lance::Error),
+    Lance(lance::Error),
     #[error("arrow: {0}")]
     Arrow(#[from] ArrowError),
     #[error("parquet: {0}")]
@@ -58,6 +78,57 @@ pub enum LakeError {
     DataFusion(#[from] DataFusionError),
     #[error("json: {0}")]
     Json(#[from] serde_json::Error),
+}
+
+impl LakeError {
+    /// Recognises Lance's "Not found: <lake>/<table>.lance/data/<file>" (a data file that a
+    /// manifest names is gone), in any error's text, as [`LakeError::MissingDataFile`].
+    pub fn missing_data_file(text: &str) -> Option<LakeError> {
+        let rest = &text[text.find("Not found: ")? + "Not found: ".len()..];
+        let path = rest.split([',', ' ', '\n']).next()?;
+        let (table_dir, file) = path.rsplit_once(".lance/data/")?;
+        let table = table_dir.rsplit('/').next()?;
+        Some(LakeError::MissingDataFile { table: table.to_string(), file: format!("data/{file}") })
+    }
+}
+
+/// What went wrong reaching an object store, in one line, from the debug dump Lance gives
+/// (the AWS SDK's error chain with source locations).
+pub(crate) fn object_store_reason(text: &str) -> String {
+    let has = |s: &str| text.contains(s);
+    if has("Failed to get AWS credentials")
+        || has("InvalidAccessKeyId")
+        || has("SignatureDoesNotMatch")
+    {
+        "no valid AWS credentials (set AWS_ACCESS_KEY_ID and AWS_SECRET_ACCESS_KEY, or AWS_PROFILE)"
+            .into()
+    } else if has("NoSuchBucket") {
+        "the bucket does not exist (create it, or check the URI)".into()
+    } else if has("ConnectionRefused") || has("tcp connect error") {
+        "the endpoint refused the connection (check AWS_ENDPOINT_URL, and that the server runs)"
+            .into()
+    } else if has("dns error") || has("failed to lookup address") {
+        "the endpoint's host name does not resolve (check AWS_ENDPOINT_URL)".into()
+    } else if has("AccessDenied") || has("Forbidden") {
+        "access denied (check the credentials' permissions on the bucket)".into()
+    } else {
+        // The first clause, before Lance's `Debug` of its sources.
+        let line = text.lines().next().unwrap_or(text);
+        let cut = line.find(" {").or_else(|| line.find(" (")).unwrap_or(line.len());
+        line[..cut.min(240)].to_string()
+    }
+}
+
+impl From<lance::Error> for LakeError {
+    fn from(e: lance::Error) -> Self {
+        Self::missing_data_file(&e.to_string()).unwrap_or(LakeError::Lance(e))
+    }
+}
+
+impl From<lancedb::Error> for LakeError {
+    fn from(e: lancedb::Error) -> Self {
+        Self::missing_data_file(&e.to_string()).unwrap_or(LakeError::LanceDb(e))
+    }
 }
 
 impl From<LakeError> for DataFusionError {

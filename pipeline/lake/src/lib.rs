@@ -18,15 +18,18 @@
 //! is ever invisible to lineage. What a crash can
 //! lose is only what a [`BufferedWriter`] had not yet flushed.
 
+mod check;
 mod error;
 mod export;
+mod guard;
+mod lease;
 mod writer;
 
 pub mod progress;
 
 use std::collections::{BTreeMap, BTreeSet};
-use std::sync::Arc;
 use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::{Arc, Mutex, PoisonError};
 use std::time::Duration;
 
 use alldaynav_schemas::{
@@ -42,12 +45,18 @@ use lancedb::Table;
 use serde::{Deserialize, Serialize};
 use tracing::{debug, info, warn};
 
+use crate::guard::{caught, lance_reason};
+
 /// How long a table must have been left alone before [`Lake::open`] takes a commit of it
 /// without a lineage row for a crashed writer's.
 pub const RECOVERY_GRACE: Duration = Duration::from_secs(30);
 
+pub use check::{
+    LakeCheck, REPAIR_JOB, TableCheck, TableRepair, TableState, check_lake, repair_lake,
+};
 pub use error::{LakeError, Result};
 pub use export::ExportedTable;
+pub use lease::{LEASE_PATIENCE, RunLease, WriterRole};
 pub use writer::{BufferedWriter, CommitPolicy};
 
 /// The lake a command uses when none is named.
@@ -209,6 +218,9 @@ pub struct Lake {
     schema: SchemaOptions,
     tables: BTreeMap<String, Table>,
     write_seq: AtomicU64,
+    /// The newest version lineage records of each table: a table found below it was rolled
+    /// back (a lost manifest), and no write may reuse its version numbers.
+    recorded: Mutex<BTreeMap<String, u64>>,
 }
 
 impl std::fmt::Debug for Lake {
@@ -236,19 +248,38 @@ fn normalise_uri(uri: &str) -> Result<String> {
     Ok(uri.trim_end_matches('/').to_string())
 }
 
+/// An object-store lake that cannot be reached is one line saying why; a local one keeps
+/// Lance's error.
+fn unreachable_lake(uri: &str, e: lancedb::Error) -> LakeError {
+    if is_local(uri) {
+        return e.into();
+    }
+    LakeError::Unreachable {
+        uri: uri.to_string(),
+        reason: error::object_store_reason(&e.to_string()),
+    }
+}
+
 fn is_local(uri: &str) -> bool {
     !uri.contains("://")
 }
 
 impl Lake {
     async fn connect(uri: &str, opts: &LakeOptions) -> Result<lancedb::Connection> {
-        Ok(lancedb::connect(uri)
+        lancedb::connect(uri)
             .storage_options(opts.storage_options.clone())
             // Strong consistency: the explorer and optimiser are separate processes sharing
             // the lake, and each must see the other's commits on its next read.
             .read_consistency_interval(Duration::ZERO)
             .execute()
-            .await?)
+            .await
+            .map_err(|e| unreachable_lake(uri, e))
+    }
+
+    /// The lake's table names: the first call that reaches the store.
+    async fn table_names(uri: &str, db: &lancedb::Connection) -> Result<BTreeSet<String>> {
+        let names = db.table_names().execute().await.map_err(|e| unreachable_lake(uri, e))?;
+        Ok(names.into_iter().collect())
     }
 
     /// Creates a lake at `uri`, or adds whatever tables an existing lake lacks. Idempotent.
@@ -259,7 +290,7 @@ impl Lake {
                 .map_err(|source| LakeError::Io { path: uri.clone(), source })?;
         }
         let db = Self::connect(&uri, &opts).await?;
-        let existing: BTreeSet<String> = db.table_names().execute().await?.into_iter().collect();
+        let existing = Self::table_names(&uri, &db).await?;
         let mut schema_opts = opts.schema;
         if let Some(dim) = existing_embedding_dim(&db, &existing).await? {
             schema_opts.embedding_dim = dim;
@@ -275,17 +306,27 @@ impl Lake {
                 }
             }
         }
-        Self::open_with(uri, db, opts.storage_options, schema_opts).await
+        let lake = Self::open_with(uri, db, opts.storage_options, schema_opts).await?;
+        lake.record_unrecorded_commits().await?;
+        Ok(lake)
     }
 
     /// Opens an existing lake. A folder without lake tables is [`LakeError::NotALake`].
     pub async fn open(uri: &str, opts: LakeOptions) -> Result<Self> {
+        let lake = Self::open_without_recovery(uri, opts).await?;
+        lake.record_unrecorded_commits().await?;
+        Ok(lake)
+    }
+
+    /// [`Lake::open`] without recording crashed writers' commits (the repair writes its
+    /// placeholders first).
+    pub(crate) async fn open_without_recovery(uri: &str, opts: LakeOptions) -> Result<Self> {
         let uri = normalise_uri(uri)?;
         if is_local(&uri) && !std::path::Path::new(&uri).is_dir() {
             return Err(LakeError::NotALake { uri });
         }
         let db = Self::connect(&uri, &opts).await?;
-        let existing: BTreeSet<String> = db.table_names().execute().await?.into_iter().collect();
+        let existing = Self::table_names(&uri, &db).await?;
         let missing: Vec<String> =
             TABLE_NAMES.iter().filter(|t| !existing.contains(**t)).map(|t| t.to_string()).collect();
         if missing.len() == TABLE_NAMES.len() {
@@ -320,12 +361,33 @@ impl Lake {
     ) -> Result<Self> {
         let mut tables = BTreeMap::new();
         for name in TABLE_NAMES {
-            tables.insert(name.to_string(), db.open_table(*name).execute().await?);
+            let damaged = |reason: String| LakeError::DamagedTable {
+                uri: uri.clone(),
+                table: name.to_string(),
+                reason,
+            };
+            // Opening reads the newest manifest, and checking out its version is where a
+            // damaged one panics inside Lance: both run caught.
+            let table = caught(db.open_table(*name).execute())
+                .await
+                .map_err(damaged)?
+                .map_err(|e| damaged(lance_reason(&e)))?;
+            caught(table.version())
+                .await
+                .map_err(damaged)?
+                .map_err(|e| damaged(lance_reason(&e)))?;
+            tables.insert(name.to_string(), table);
         }
-        let lake = Self { uri, storage_options, schema, tables, write_seq: AtomicU64::new(0) };
+        let lake = Self {
+            uri,
+            storage_options,
+            schema,
+            tables,
+            write_seq: AtomicU64::new(0),
+            recorded: Mutex::new(BTreeMap::new()),
+        };
         let lineage_rows = lake.table("lineage")?.count_rows(None).await? as u64;
         lake.write_seq.store(lineage_rows, Ordering::SeqCst);
-        lake.record_unrecorded_commits().await?;
         Ok(lake)
     }
 
@@ -377,6 +439,7 @@ impl Lake {
         let logical = schema_for(table, &self.schema)?;
         check_schema(table, &logical, batch.schema().as_ref())?;
         let rows = batch.num_rows() as u64;
+        self.refuse_if_rolled_back(table).await?;
         let write_id = self.next_write_id(ctx);
         let stamped = stamp_write_id(&batch, &logical, &write_id)?;
         let added = tbl.add(stamped).execute().await?;
@@ -406,6 +469,7 @@ impl Lake {
                 committed_at: now_micros(),
             })
             .await?;
+        self.note_recorded(table, table_version);
         debug!(table, table_version, rows, write_id, "committed");
         Ok(Commit { table: table.to_string(), table_version, rows, write_id, lake_version })
     }
@@ -421,6 +485,7 @@ impl Lake {
         let tbl = self.table(table)?;
         let logical = R::schema(&self.schema);
         let batch = R::to_batch(rows, &self.schema)?;
+        self.refuse_if_rolled_back(table).await?;
         let write_id = self.next_write_id(ctx);
         let stamped = stamp_write_id(&batch, &logical, &write_id)?;
         let schema = stamped.schema();
@@ -430,6 +495,64 @@ impl Lake {
         let res = merge.execute(Box::new(reader)).await?;
         let table_version = if res.version == 0 { tbl.version().await? } else { res.version };
         self.record_commit(table, table_version, rows.len() as u64, write_id, ctx).await
+    }
+
+    fn note_recorded(&self, table: &str, version: u64) {
+        let mut recorded = self.recorded.lock().unwrap_or_else(PoisonError::into_inner);
+        let e = recorded.entry(table.to_string()).or_default();
+        *e = (*e).max(version);
+    }
+
+    /// Refuses a write to a table that is behind lineage: its next version number was
+    /// already used by a commit whose manifest is gone, and reusing it would make a lake
+    /// version that once read those rows read others.
+    async fn refuse_if_rolled_back(&self, table: &str) -> Result<()> {
+        let recorded = self
+            .recorded
+            .lock()
+            .unwrap_or_else(PoisonError::into_inner)
+            .get(table)
+            .copied()
+            .unwrap_or(0);
+        let latest = self.table(table)?.version().await?;
+        if latest < recorded {
+            return Err(self.rolled_back(table, latest, recorded));
+        }
+        Ok(())
+    }
+
+    fn rolled_back(&self, table: &str, latest: u64, recorded: u64) -> LakeError {
+        LakeError::DamagedTable {
+            uri: self.uri.clone(),
+            table: table.to_string(),
+            reason: format!(
+                "its newest readable version is {latest} but lineage recorded version {recorded}: a manifest is missing or damaged, and its rows with it"
+            ),
+        }
+    }
+
+    /// Records a repair in lineage (job [`REPAIR_JOB`], zero rows); the lake version.
+    pub(crate) async fn record_repair(
+        &self,
+        table: &str,
+        table_version: u64,
+        params: &serde_json::Value,
+    ) -> Result<u64> {
+        let ctx = WriteContext::new(REPAIR_JOB, REPAIR_JOB);
+        let write_id = self.next_write_id(&ctx);
+        self.note_recorded(table, table_version);
+        self.write_lineage(LineageRow {
+            write_id,
+            job: ctx.job,
+            writer: ctx.writer,
+            table_name: table.to_string(),
+            table_version: table_version as i64,
+            rows: 0,
+            reads: vec![],
+            params_json: params.to_string(),
+            committed_at: now_micros(),
+        })
+        .await
     }
 
     fn next_write_id(&self, ctx: &WriteContext) -> String {
@@ -463,7 +586,11 @@ impl Lake {
             let latest = tbl.version().await?;
             // Version 1 is the empty table made by `create`.
             let last_recorded = recorded.get(name).copied().unwrap_or(1);
-            if latest <= last_recorded {
+            self.note_recorded(name, last_recorded);
+            if latest < last_recorded {
+                return Err(self.rolled_back(name, latest, last_recorded));
+            }
+            if latest == last_recorded {
                 continue;
             }
             let ds = self.dataset(name, None).await?;
@@ -533,8 +660,43 @@ impl Lake {
         Ok(Snapshot { versions, lake_version })
     }
 
-    /// Resolves `--as-of` to a version of every table.
+    /// Resolves `--as-of` to a version of every table. A snapshot that needs a version lost
+    /// to damage (see [`repair_lake`]) is refused: those version numbers now hold other rows.
     pub async fn resolve(&self, as_of: &AsOf) -> Result<Snapshot> {
+        let snap = self.resolve_versions(as_of).await?;
+        if !matches!(as_of, AsOf::Latest) {
+            self.refuse_lost_versions(&snap).await?;
+        }
+        Ok(snap)
+    }
+
+    async fn refuse_lost_versions(&self, snap: &Snapshot) -> Result<()> {
+        let filter = format!("job = '{REPAIR_JOB}'");
+        let batches = self.scan("lineage", None, &Scan::default().filter(filter)).await?;
+        if batches.iter().all(|b| b.num_rows() == 0) {
+            return Ok(());
+        }
+        let mut repairs = Vec::new();
+        for b in &batches {
+            repairs.extend(LineageRow::from_batch(b)?);
+        }
+        let lost = check::lost_versions(&repairs);
+        for (table, version) in &snap.versions {
+            let needs = if table == "lineage" { snap.lake_version } else { *version };
+            if lost.get(table).is_some_and(|l| l.contains(&needs)) {
+                let lineage = self.read_lineage(None).await?;
+                return Err(LakeError::LostVersion {
+                    lake_version: snap.lake_version,
+                    table: table.clone(),
+                    table_version: needs,
+                    repaired_at: check::repaired_at(&lineage, table),
+                });
+            }
+        }
+        Ok(())
+    }
+
+    async fn resolve_versions(&self, as_of: &AsOf) -> Result<Snapshot> {
         match as_of {
             AsOf::Latest => self.snapshot().await,
             AsOf::Tag(name) => {

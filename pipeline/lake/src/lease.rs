@@ -1,0 +1,213 @@
+//! One writer per run and role.
+//!
+//! Jobs that write a run's rows (the explorer, the optimiser, an ingest, a bridge session)
+//! first take that run's lease for their role. Checking "does this run exist yet?" and then
+//! writing is a race two processes can both win (three concurrent `ingest --run same` once
+//! all committed); the lease makes the check and the write one writer's.
+//!
+//! A lease is an exclusive `flock` on `<lake>/_leases/<run>.<lock>.lock` (`episodes` for the
+//! explorer, an ingest and a bridge, `optimiser` for the optimiser), holding its
+//! holder's description. The operating system releases it when the holder's file closes,
+//! which includes `kill -9` and a crash, so a lease never outlives its process and there is
+//! nothing stale to clean up. Lakes on an object store (`s3://`) have no such lock: there
+//! the lease is not taken and a warning says so.
+
+use std::fs::{File, OpenOptions, TryLockError};
+use std::io::{Read, Seek, SeekFrom, Write};
+use std::path::PathBuf;
+
+use serde::Serialize;
+use tracing::{debug, warn};
+
+use crate::{Lake, LakeError, Result, is_local};
+
+/// How long the explorer and optimiser wait for a lease whose holder is ending (a killed
+/// `run`'s children exit within about 0.2 s).
+pub const LEASE_PATIENCE: std::time::Duration = std::time::Duration::from_secs(5);
+
+/// What a lease holder does to its run.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum WriterRole {
+    /// Walks episodes and writes frames, transitions and episodes.
+    Explorer,
+    /// Trains and writes checkpoints.
+    Optimiser,
+    /// Writes a recording's frames and commands.
+    Ingest,
+    /// Writes a robot's session through the bridge.
+    Bridge,
+}
+
+impl WriterRole {
+    /// The lock a role takes: the explorer, an ingest and a bridge all write a run's frames
+    /// and number its episodes, so they exclude each other; the optimiser writes only its
+    /// checkpoints.
+    fn lock_name(self) -> &'static str {
+        match self {
+            Self::Optimiser => "optimiser",
+            Self::Explorer | Self::Ingest | Self::Bridge => "episodes",
+        }
+    }
+
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Self::Explorer => "explorer",
+            Self::Optimiser => "optimiser",
+            Self::Ingest => "ingest",
+            Self::Bridge => "bridge",
+        }
+    }
+}
+
+/// A held lease; dropping it (or the process ending) releases it.
+#[derive(Debug)]
+pub struct RunLease {
+    file: File,
+    path: PathBuf,
+}
+
+impl RunLease {
+    pub fn path(&self) -> &std::path::Path {
+        &self.path
+    }
+}
+
+impl Drop for RunLease {
+    fn drop(&mut self) {
+        // Empty the file so no reader takes a released lease for a held one; closing the file
+        // releases the lock itself.
+        let _ = self.file.set_len(0);
+        let _ = self.file.unlock();
+        debug!(path = %self.path.display(), "released the run lease");
+    }
+}
+
+/// A run id as a file name: letters, digits, '.', '-', '_' kept, anything else as `_XX`.
+fn file_stem(run_id: &str) -> String {
+    let mut out = String::new();
+    for c in run_id.chars() {
+        if c.is_ascii_alphanumeric() || matches!(c, '-' | '_') {
+            out.push(c);
+        } else {
+            for b in c.to_string().bytes() {
+                out.push_str(&format!("_{b:02x}"));
+            }
+        }
+    }
+    out
+}
+
+impl Lake {
+    /// Takes the lease of `run_id` for `role`, or fails with [`LakeError::RunLeased`] naming
+    /// the process that holds it. `None` on an object-store lake (no lock to take there).
+    pub fn lease_run(&self, run_id: &str, role: WriterRole) -> Result<Option<RunLease>> {
+        if !is_local(self.uri()) {
+            warn!(
+                run = run_id,
+                role = role.as_str(),
+                "run leases need a local lake; on an object store one writer per run is up to you"
+            );
+            return Ok(None);
+        }
+        let dir = PathBuf::from(self.uri()).join("_leases");
+        let io = |path: &PathBuf| {
+            let path = path.display().to_string();
+            move |source| LakeError::Io { path, source }
+        };
+        std::fs::create_dir_all(&dir).map_err(io(&dir))?;
+        let path = dir.join(format!("{}.{}.lock", file_stem(run_id), role.lock_name()));
+        let mut file = OpenOptions::new()
+            .read(true)
+            .write(true)
+            .create(true)
+            .truncate(false)
+            .open(&path)
+            .map_err(io(&path))?;
+        match file.try_lock() {
+            Ok(()) => {}
+            Err(TryLockError::WouldBlock) => {
+                let mut holder = String::new();
+                let _ = file.read_to_string(&mut holder);
+                let holder = holder.trim();
+                return Err(LakeError::RunLeased {
+                    run: run_id.to_string(),
+                    role: role.as_str().to_string(),
+                    holder: if holder.is_empty() {
+                        "a process starting up".into()
+                    } else {
+                        holder.to_string()
+                    },
+                    path: path.display().to_string(),
+                });
+            }
+            Err(TryLockError::Error(source)) => return Err(io(&path)(source)),
+        }
+        // Who holds it, as the refused writer's message shows it.
+        let text = format!(
+            "pid {}, {}, since {}: {}",
+            std::process::id(),
+            role.as_str(),
+            chrono::Utc::now().to_rfc3339_opts(chrono::SecondsFormat::Secs, true),
+            std::env::args().collect::<Vec<_>>().join(" ")
+        );
+        file.set_len(0)
+            .and_then(|()| file.seek(SeekFrom::Start(0)))
+            .and_then(|_| file.write_all(text.as_bytes()))
+            .and_then(|()| file.flush())
+            .map_err(io(&path))?;
+        debug!(path = %path.display(), "took the run lease");
+        Ok(Some(RunLease { file, path }))
+    }
+}
+
+impl Lake {
+    /// [`Lake::lease_run`], waiting up to `patience` for a holder that is ending: a killed
+    /// `run`'s children notice within a fraction of a second and exit, and a `run` started
+    /// again at once should take over from them, not fail.
+    pub async fn lease_run_within(
+        &self,
+        run_id: &str,
+        role: WriterRole,
+        patience: std::time::Duration,
+    ) -> Result<Option<RunLease>> {
+        let t = std::time::Instant::now();
+        loop {
+            match self.lease_run(run_id, role) {
+                Err(LakeError::RunLeased { .. }) if t.elapsed() < patience => {
+                    tokio::time::sleep(std::time::Duration::from_millis(100)).await;
+                }
+                other => return other,
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[tokio::test]
+    async fn a_second_writer_of_a_run_is_refused_until_the_first_lets_go() {
+        let tmp = tempfile::tempdir().unwrap();
+        let uri = tmp.path().join("lake");
+        let lake = Lake::create(uri.to_str().unwrap(), Default::default()).await.unwrap();
+        let first = lake.lease_run("r", WriterRole::Ingest).unwrap().unwrap();
+        // The explorer shares the lock of an ingest; the optimiser has its own.
+        let e = lake.lease_run("r", WriterRole::Explorer).unwrap_err();
+        let LakeError::RunLeased { holder, .. } = &e else { panic!("{e}") };
+        assert!(holder.contains(&format!("pid {}", std::process::id())), "{holder}");
+        assert!(holder.contains("ingest"), "{holder}");
+        let optimiser = lake.lease_run("r", WriterRole::Optimiser).unwrap();
+        assert!(optimiser.is_some());
+        assert!(lake.lease_run("other", WriterRole::Explorer).unwrap().is_some());
+        drop(first);
+        assert!(lake.lease_run("r", WriterRole::Explorer).unwrap().is_some());
+    }
+
+    #[test]
+    fn run_ids_become_safe_file_names() {
+        assert_eq!(file_stem("s1-run_2"), "s1-run_2");
+        assert_eq!(file_stem("a/b c"), "a_2fb_20c");
+    }
+}
