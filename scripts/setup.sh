@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # Installs everything AllDayNav-rs needs on a fresh Debian machine with a Rust toolchain:
-# protoc (lance's build), BLIS (the fast train step), the Python tools the tests use (moto's S3 server, DuckDB and
-# pyarrow to read the Parquet export, numpy for the MiniLM reference), and all-MiniLM-L6-v2. Idempotent; sourced by run-main.sh and test.sh.
+# protoc (lance's build), BLIS (the fast train step), the Python tools the tests use (moto's S3 server, DuckDB,
+# pyarrow and pandas to read the Parquet and LeRobot exports, lancedb and pylance to open the lake, numpy for the MiniLM reference), and all-MiniLM-L6-v2. Idempotent; sourced by run-main.sh and test.sh.
 set -euo pipefail
 
 log() { printf '[setup] %s\n' "$*" >&2; }
@@ -20,9 +20,11 @@ if [ ${#APT[@]} -gt 0 ]; then
 fi
 
 PY=${PYTHON:-python3}
-if ! "$PY" -c 'import moto.server, duckdb, pyarrow, numpy' >/dev/null 2>&1; then
-    log "installing Python test tools: moto[server] duckdb pyarrow numpy"
-    "$PY" -m pip install --quiet --disable-pip-version-check 'moto[server]>=5' duckdb pyarrow numpy
+# The readers the export tests open our files with: DuckDB, pyarrow and pandas (Parquet,
+# LeRobot's tasks index), lancedb and pylance (the lake itself), rosbags (a ROS 2 export folder).
+if ! "$PY" -c 'import moto.server, duckdb, pyarrow, numpy, pandas, lance, lancedb, rosbags' >/dev/null 2>&1; then
+    log "installing Python test tools: moto[server] duckdb pyarrow numpy pandas pylance lancedb rosbags"
+    "$PY" -m pip install --quiet --disable-pip-version-check 'moto[server]>=5' duckdb pyarrow numpy pandas pylance lancedb rosbags
 fi
 
 # all-MiniLM-L6-v2, the frozen text tower of the built-in embedder: a plain Hugging Face folder

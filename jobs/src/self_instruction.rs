@@ -85,18 +85,39 @@ impl SelfInstructionJob {
             .filter_map(|l| serde_json::from_str::<StoredParams>(&l.params_json).ok())
             .map(|p| p.trigger)
             .max_by_key(|t| t.round);
+        let esc = run_id.replace('\'', "''");
+        let written: Vec<InstructionRow> = lake
+            .read(
+                None,
+                &alldaynav_lake::Scan::default()
+                    .filter(format!("run_id = '{esc}' AND NOT held_out")),
+            )
+            .await?;
+        // A round whose rows were committed but whose lineage row was not (the explorer
+        // killed in between) is the last round all the same: writing it again would repeat
+        // its instruction ids. Its trigger is taken as now (episodes so far, memory now).
+        let newest = written.iter().map(|r| r.round).max();
+        let last = match (last, newest) {
+            (l, Some(round)) if l.is_none_or(|t| round > t.round) => {
+                let episodes =
+                    lake.count_rows_where("episodes", None, &format!("run_id = '{esc}'")).await?;
+                let memory_size = lake.count_rows("memory", None).await?;
+                let memory_version = written
+                    .iter()
+                    .find(|r| r.round == round)
+                    .map_or(0, |r| r.memory_version.max(0) as u64);
+                tracing::warn!(
+                    run = run_id,
+                    round,
+                    "a round without its lineage row: kept as the last round"
+                );
+                Some(RoundTrigger { round, episode: episodes, memory_size, memory_version })
+            }
+            (l, _) => l,
+        };
         let mut job = Self { config, run_id: run_id.into(), last, current: Vec::new() };
         if let Some(t) = last {
-            let esc = run_id.replace('\'', "''");
-            job.current = lake
-                .read::<InstructionRow>(
-                    None,
-                    &alldaynav_lake::Scan::default().filter(format!(
-                        "run_id = '{esc}' AND round = {} AND NOT held_out",
-                        t.round
-                    )),
-                )
-                .await?;
+            job.current = written.into_iter().filter(|r| r.round == t.round).collect();
             job.current.sort_by(|a, b| a.instruction_id.cmp(&b.instruction_id));
         }
         Ok(job)

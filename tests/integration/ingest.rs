@@ -484,7 +484,7 @@ async fn follow_ingests_a_growing_recording() {
 
 /// `export lerobot`: the LeRobot v3.0 layout, read back by pyarrow.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-async fn lerobot_export_reads_back_in_pyarrow() {
+async fn lerobot_export_reads_back_in_pyarrow_and_as_lerobot_loads_tasks() {
     let tmp = tempfile::tempdir().unwrap();
     let l = tmp.path().join("lake");
     let l = l.to_str().unwrap();
@@ -519,6 +519,17 @@ assert [r["length"] for r in e] == [r["dataset_to_index"] - r["dataset_from_inde
 assert e[0]["dataset_from_index"] == 0 and e[-1]["dataset_to_index"] == 89
 t = pq.read_table(f"{root}/meta/tasks.parquet").to_pylist()
 assert len(t) >= 1 and all(r["task"] for r in t)
+# LeRobot's loader reads a frame's task text from the tasks table's pandas index:
+# `meta.tasks.iloc[task_index].name`.
+import pandas as pd
+tasks = pd.read_parquet(f"{root}/meta/tasks.parquet")
+assert tasks.index.name == "task", tasks.index.name
+for frame in range(0, d.num_rows, 7):
+    task_index = d.column("task_index")[frame].as_py()
+    episode = d.column("episode_index")[frame].as_py()
+    text = tasks.iloc[task_index].name
+    assert isinstance(text, str) and text in e[episode]["tasks"], (text, e[episode]["tasks"])
+    assert int(tasks.loc[text, "task_index"]) == task_index
 print("ok", d.num_rows, len(e), len(t))
 "#;
     let o = Command::new("python3").args(["-c", check, out.to_str().unwrap()]).output();
@@ -530,7 +541,7 @@ print("ok", d.num_rows, len(e), len(t))
             if !crate::required()
                 && String::from_utf8_lossy(&o.stderr).contains("No module named") =>
         {
-            eprintln!("skipped: pyarrow missing (scripts/setup.sh installs it)");
+            eprintln!("skipped: pyarrow or pandas missing (scripts/setup.sh installs them)");
         }
         Ok(o) => panic!("pyarrow check failed: {}", String::from_utf8_lossy(&o.stderr)),
         Err(e) => assert!(!crate::required(), "python3: {e}"),
@@ -575,4 +586,72 @@ async fn concurrent_ingests_of_one_run_commit_it_once() {
     assert_eq!(rows.len(), distinct.len(), "every frame once");
     let runs = alldaynav(&["--lake", l, "sql", "--format", "csv", "SELECT count(*) FROM runs"]);
     assert_eq!(ok(&runs).lines().nth(1), Some("1"));
+}
+
+/// Issue 47: a ROS 2 export to a folder is a rosbag2 bag (`metadata.yaml` beside the MCAP
+/// files, QoS in every channel's metadata) that the third-party `rosbags` reader opens: its
+/// `AnyReader` finds every topic with its type and count, and reads every message's
+/// timestamp back as the frame's.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_ros2_export_folder_opens_in_rosbags() {
+    let tmp = tempfile::tempdir().unwrap();
+    let l = tmp.path().join("lake");
+    let l = l.to_str().unwrap();
+    crate::sim_expert_episodes(l, "S1", 2, 5);
+    let original = frames(l, "sim-expert").await;
+    let bag = tmp.path().join("sim_bag");
+    let b = bag.to_str().unwrap();
+    let export = ["--lake", l, "export", "mcap", "--run", "sim-expert", "--ros2", "--out", b];
+    ok(&alldaynav(&[&export[..], &["--split-every", "25"]].concat()));
+    assert!(bag.join("metadata.yaml").is_file() && bag.join("sim_bag_0.mcap").is_file());
+    // The same folder again: refused, nothing mixed into it.
+    assert!(err(&alldaynav(&export)).contains("already holds"));
+    let check = r#"
+import json, sys
+from pathlib import Path
+from rosbags.highlevel import AnyReader
+with AnyReader([Path(sys.argv[1])]) as reader:
+    topics = {c.topic: [c.msgtype, 0] for c in reader.connections}
+    counts = {c.topic: c.msgcount for c in reader.connections}
+    qos = all(c.ext.offered_qos_profiles for c in reader.connections)
+    stamps = []
+    for conn, t, raw in reader.messages():
+        topics[conn.topic][1] += 1
+        if conn.topic == "/camera/image/compressed":
+            msg = reader.deserialize(raw, conn.msgtype)
+            stamps.append((t, msg.header.stamp.sec * 10**9 + msg.header.stamp.nanosec, msg.format))
+    print(json.dumps({"topics": topics, "counts": counts, "qos": qos, "stamps": stamps,
+                      "start": reader.start_time, "end": reader.end_time}))
+"#;
+    let o = Command::new("python3").args(["-c", check, b]).output().unwrap();
+    if !o.status.success() {
+        let e = String::from_utf8_lossy(&o.stderr);
+        if !crate::required() && e.contains("No module named") {
+            eprintln!("skipped: rosbags missing (scripts/setup.sh installs it)");
+            return;
+        }
+        panic!("rosbags could not read the bag: {e}");
+    }
+    let r: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    let n = original.len() as u64;
+    let topics = &r["topics"];
+    for (topic, ty) in [
+        ("/camera/image/compressed", "sensor_msgs/msg/CompressedImage"),
+        ("/odom", "nav_msgs/msg/Odometry"),
+        ("/scan", "sensor_msgs/msg/LaserScan"),
+        ("/cmd_vel", "geometry_msgs/msg/Twist"),
+    ] {
+        assert_eq!(topics[topic][0], ty, "{r}");
+        assert_eq!(topics[topic][1].as_u64(), Some(n), "{topic}: every message read");
+        assert_eq!(r["counts"][topic].as_u64(), Some(n), "{topic}: metadata.yaml's count");
+    }
+    assert_eq!(r["qos"], true, "offered_qos_profiles on every channel");
+    let stamps = r["stamps"].as_array().unwrap();
+    for (s, f) in stamps.iter().zip(&original) {
+        let t_ns = f.t.0 as u64 * 1000;
+        assert_eq!(s[0].as_u64(), Some(t_ns), "log time");
+        assert_eq!(s[1].as_u64(), Some(t_ns), "header stamp");
+        assert_eq!(s[2], "jpeg");
+    }
+    assert_eq!(r["start"].as_u64(), Some(original[0].t.0 as u64 * 1000));
 }

@@ -580,8 +580,10 @@ async fn run_survives_a_seeded_schedule_of_20_kills() {
     let cfg = tmp.path().join("config.json");
     std::fs::write(&cfg, CONFIG.replace(r#""episodes": 6"#, r#""episodes": 400"#)).unwrap();
     let out = tmp.path().join("out");
-    // splitmix64: the schedule is the same on every machine.
-    let mut state: u64 = 49;
+    // splitmix64: the schedule is the same on every machine (ALLDAYNAV_KILL_SEED picks
+    // another one, to look for other windows by hand).
+    let mut state: u64 =
+        std::env::var("ALLDAYNAV_KILL_SEED").ok().and_then(|s| s.parse().ok()).unwrap_or(49);
     let mut next = move || {
         state = state.wrapping_add(0x9E37_79B9_7F4A_7C15);
         let mut z = state;

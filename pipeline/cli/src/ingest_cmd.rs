@@ -60,9 +60,12 @@ pub enum LayoutArg {
 #[derive(Debug, Subcommand)]
 pub enum ExportCommand {
     /// A run's frames and poses as MCAP: Foxglove schemas (default; opens in Foxglove) or
-    /// ROS 2 CDR (--ros2).
+    /// ROS 2 CDR (--ros2). With --ros2 and an --out that does not end in `.mcap`, a rosbag2
+    /// folder: `NAME_0.mcap` (and more with --split-every) beside the `metadata.yaml` that
+    /// `ros2 bag info` and `ros2 bag play` read.
     ///
     /// Example: alldaynav export mcap --run sim-expert --out out/sim.mcap
+    /// Example: alldaynav export mcap --run sim-expert --ros2 --out out/sim_bag
     Mcap {
         #[arg(long)]
         run: String,

@@ -1,6 +1,7 @@
 //! `alldaynav export mcap --run R`: a run's frames and poses as an MCAP file, in Foxglove
 //! protobuf schemas (opens in Foxglove) or as ROS 2 CDR (what rosbag2 writes; the project's
-//! own writer for `data_samples/mcap/`).
+//! own writer for `data_samples/mcap/`). ROS 2 exports carry rosbag2's per-channel
+//! `offered_qos_profiles`, and to a folder they are a rosbag2 bag with its `metadata.yaml`.
 
 use std::collections::BTreeMap;
 use std::path::Path;
@@ -103,18 +104,37 @@ impl McapExportJob<'_> {
         }
         let mut summary = ExportSummary { files: Vec::new(), frames: 0, poses: 0, commands: 0 };
         let split = chunks.len() > 1;
+        let bag =
+            self.flavour == ExportFlavour::Ros2 && out.extension().is_none_or(|e| e != "mcap");
+        if bag {
+            refuse_non_empty(out)?;
+            std::fs::create_dir_all(out)
+                .map_err(|e| IngestError::Io { path: out.display().to_string(), source: e })?;
+        }
+        let bag_name = out.file_name().map(|s| s.to_string_lossy().to_string()).unwrap_or_default();
+        let mut files = Vec::new();
         for (k, part) in chunks.into_iter().enumerate() {
-            let path = if split {
+            let path = if bag {
+                out.join(format!("{bag_name}_{k}.mcap"))
+            } else if split {
                 let stem =
                     out.file_stem().map(|s| s.to_string_lossy().to_string()).unwrap_or_default();
                 out.with_file_name(format!("{stem}-{k:03}.mcap"))
             } else {
                 out.to_path_buf()
             };
-            let (f, p, c) = self.write_file(&run, part, commands, &path)?;
-            summary.frames += f;
-            summary.poses += p;
-            summary.commands += c;
+            let counts = self.write_file(&run, part, commands, &path)?;
+            summary.frames += counts.frames;
+            summary.poses += counts.poses;
+            summary.commands += counts.commands;
+            summary.files.push(path.display().to_string());
+            files.push((path, counts));
+        }
+        if bag {
+            let yaml = rosbag2_metadata(&files, commands.is_some());
+            let path = out.join("metadata.yaml");
+            std::fs::write(&path, yaml)
+                .map_err(|e| IngestError::Io { path: path.display().to_string(), source: e })?;
             summary.files.push(path.display().to_string());
         }
         Ok(summary)
@@ -126,7 +146,7 @@ impl McapExportJob<'_> {
         obs: &[ObservationRow],
         commands: Option<&BTreeMap<String, [f32; 3]>>,
         path: &Path,
-    ) -> Result<(usize, usize, usize), IngestError> {
+    ) -> Result<FileCounts, IngestError> {
         let file = std::fs::File::create(path)
             .map_err(|e| IngestError::Io { path: path.display().to_string(), source: e })?;
         let mut opts = mcap::WriteOptions::new()
@@ -150,7 +170,14 @@ impl McapExportJob<'_> {
                 .emit_attachment_indexes(false),
         };
         let mut w = opts.create(std::io::BufWriter::new(file)).map_err(|e| mcap_err(path, e))?;
-        let none = BTreeMap::new();
+        // rosbag2 keeps each topic's QoS in its channel's metadata; `ros2 bag play` offers
+        // the same QoS again from it.
+        let channel_metadata: BTreeMap<String, String> = match self.flavour {
+            ExportFlavour::Ros2 => {
+                [("offered_qos_profiles".to_string(), OFFERED_QOS_PROFILES.to_string())].into()
+            }
+            ExportFlavour::Foxglove => BTreeMap::new(),
+        };
         let mut channel = |ty: &str, topic: &str| -> Result<u16, IngestError> {
             let (schema_encoding, schema, encoding) = match self.flavour {
                 ExportFlavour::Foxglove => (
@@ -163,7 +190,7 @@ impl McapExportJob<'_> {
                 }
             };
             let s = w.add_schema(ty, schema_encoding, &schema).map_err(|e| mcap_err(path, e))?;
-            w.add_channel(s, topic, encoding, &none).map_err(|e| mcap_err(path, e))
+            w.add_channel(s, topic, encoding, &channel_metadata).map_err(|e| mcap_err(path, e))
         };
         let (img_ch, pose_ch, scan_ch) = match self.flavour {
             ExportFlavour::Foxglove => (
@@ -279,6 +306,94 @@ impl McapExportJob<'_> {
         w.write_metadata(&mcap::records::Metadata { name: "alldaynav".into(), metadata: md })
             .map_err(|e| mcap_err(path, e))?;
         w.finish().map_err(|e| mcap_err(path, e))?;
-        Ok((obs.len(), poses, n_commands))
+        let stamp = |o: Option<&ObservationRow>| o.map_or(0, |o| (o.t.0.max(0) as u64) * 1000);
+        Ok(FileCounts {
+            frames: obs.len(),
+            poses,
+            scans: if scan_ch.is_some() { obs.len() } else { 0 },
+            commands: n_commands,
+            start_ns: stamp(obs.first()),
+            end_ns: stamp(obs.last()),
+        })
     }
+}
+
+/// What one written file holds, for rosbag2's `metadata.yaml`.
+#[derive(Debug, Clone, Copy)]
+struct FileCounts {
+    frames: usize,
+    poses: usize,
+    scans: usize,
+    commands: usize,
+    start_ns: u64,
+    end_ns: u64,
+}
+
+impl FileCounts {
+    fn messages(&self) -> usize {
+        self.frames + self.poses + self.scans + self.commands
+    }
+}
+
+/// The QoS rosbag2 records for a topic published reliably, volatile, keep-last (what a
+/// sensor driver and `ros2 bag record` use), as rosbag2 writes it: a YAML list in a string.
+/// Durations at rmw's "infinite" (i64::MAX nanoseconds).
+const OFFERED_QOS_PROFILES: &str = "- history: 3\n  depth: 0\n  reliability: 1\n  durability: 2\n  deadline:\n    sec: 9223372036\n    nsec: 854775807\n  lifespan:\n    sec: 9223372036\n    nsec: 854775807\n  liveliness: 1\n  liveliness_lease_duration:\n    sec: 9223372036\n    nsec: 854775807\n  avoid_ros_namespace_conventions: false";
+
+/// A bag folder must be new or empty: an export never mixes with another recording.
+fn refuse_non_empty(dir: &Path) -> Result<(), IngestError> {
+    let holds = std::fs::read_dir(dir).map(|mut d| d.next().is_some()).unwrap_or(false);
+    if holds {
+        return Err(IngestError::Input(format!(
+            "`{}` already holds files; export a rosbag2 folder to a new or empty one",
+            dir.display()
+        )));
+    }
+    Ok(())
+}
+
+/// rosbag2's `metadata.yaml` (version 5, storage `mcap`) for the files of one bag folder:
+/// what `ros2 bag info` prints and `ros2 bag play` and the `rosbags` reader open.
+fn rosbag2_metadata(files: &[(std::path::PathBuf, FileCounts)], commands: bool) -> String {
+    let start = files.iter().map(|f| f.1.start_ns).min().unwrap_or(0);
+    let end = files.iter().map(|f| f.1.end_ns).max().unwrap_or(0);
+    let total: usize = files.iter().map(|f| f.1.messages()).sum();
+    let sum = |k: fn(&FileCounts) -> usize| files.iter().map(|f| k(&f.1)).sum::<usize>();
+    let mut topics = vec![
+        ("/camera/image/compressed", "sensor_msgs/msg/CompressedImage", sum(|c| c.frames)),
+        ("/odom", "nav_msgs/msg/Odometry", sum(|c| c.poses)),
+        ("/scan", "sensor_msgs/msg/LaserScan", sum(|c| c.scans)),
+    ];
+    if commands {
+        topics.push(("/cmd_vel", "geometry_msgs/msg/Twist", sum(|c| c.commands)));
+    }
+    let qos = serde_json::to_string(OFFERED_QOS_PROFILES).unwrap_or_default();
+    let mut y =
+        String::from("rosbag2_bagfile_information:\n  version: 5\n  storage_identifier: mcap\n");
+    y += &format!("  duration:\n    nanoseconds: {}\n", end - start);
+    y += &format!("  starting_time:\n    nanoseconds_since_epoch: {start}\n");
+    y += &format!("  message_count: {total}\n  topics_with_message_count:\n");
+    for (name, ty, n) in topics {
+        y += &format!(
+            "    - topic_metadata:\n        name: {name}\n        type: {ty}\n        serialization_format: cdr\n        offered_qos_profiles: {qos}\n      message_count: {n}\n"
+        );
+    }
+    y += "  compression_format: \"\"\n  compression_mode: \"\"\n  relative_file_paths:\n";
+    let name = |p: &std::path::PathBuf| {
+        p.file_name().map(|n| n.to_string_lossy().to_string()).unwrap_or_default()
+    };
+    for (p, _) in files {
+        y += &format!("    - {}\n", name(p));
+    }
+    y += "  files:\n";
+    for (p, c) in files {
+        y += &format!(
+            "    - path: {}\n      starting_time:\n        nanoseconds_since_epoch: {}\n      duration:\n        nanoseconds: {}\n      message_count: {}\n",
+            name(p),
+            c.start_ns,
+            c.end_ns - c.start_ns,
+            c.messages()
+        );
+    }
+    y
 }

@@ -50,6 +50,41 @@ fn write_parquet(path: &Path, batch: &RecordBatch) -> Result<(), IngestError> {
     Ok(())
 }
 
+/// `meta/tasks.parquet` as LeRobot writes it, with pandas: a DataFrame of `task_index`
+/// indexed by the task text. LeRobot reads the text from the index
+/// (`tasks.iloc[i].name`), so the index is declared in the `pandas` schema metadata that
+/// pyarrow restores, not left a plain column.
+fn tasks_table(tasks: &[String]) -> Result<RecordBatch, IngestError> {
+    let pandas = serde_json::json!({
+        "index_columns": ["task"],
+        "column_indexes": [{
+            "name": null, "field_name": null, "pandas_type": "unicode",
+            "numpy_type": "object", "metadata": {"encoding": "UTF-8"}
+        }],
+        "columns": [
+            {"name": "task_index", "field_name": "task_index", "pandas_type": "int64",
+             "numpy_type": "int64", "metadata": null},
+            {"name": "task", "field_name": "task", "pandas_type": "unicode",
+             "numpy_type": "object", "metadata": null}
+        ],
+        "creator": {"library": "alldaynav", "version": env!("CARGO_PKG_VERSION")},
+        "pandas_version": "2.2.0"
+    });
+    let schema = Schema::new(vec![
+        Field::new("task_index", DataType::Int64, false),
+        Field::new("task", DataType::Utf8, false),
+    ])
+    .with_metadata([("pandas".to_string(), pandas.to_string())].into());
+    RecordBatch::try_new(
+        Arc::new(schema),
+        vec![
+            Arc::new(Int64Array::from((0..tasks.len() as i64).collect::<Vec<_>>())),
+            Arc::new(StringArray::from(tasks.to_vec())),
+        ],
+    )
+    .map_err(|e| IngestError::Input(e.to_string()))
+}
+
 fn vec3(values: Vec<f32>) -> Result<ArrayRef, IngestError> {
     let field = Arc::new(Field::new("item", DataType::Float32, true));
     let a = FixedSizeListArray::try_new(field, 3, Arc::new(Float32Array::from(values)), None)
@@ -232,12 +267,7 @@ pub async fn export_lerobot(
     .map_err(|e| IngestError::Input(e.to_string()))?;
     write_parquet(&out.join("data/chunk-000/file-000.parquet"), &batch)?;
 
-    let tasks_batch = RecordBatch::try_from_iter(vec![
-        ("task", Arc::new(StringArray::from(tasks.clone())) as ArrayRef),
-        ("task_index", Arc::new(Int64Array::from((0..tasks.len() as i64).collect::<Vec<_>>()))),
-    ])
-    .map_err(|e| IngestError::Input(e.to_string()))?;
-    write_parquet(&out.join("meta/tasks.parquet"), &tasks_batch)?;
+    write_parquet(&out.join("meta/tasks.parquet"), &tasks_table(&tasks)?)?;
 
     let n = ep_rows.len();
     let mut task_lists = arrow_array::builder::ListBuilder::new(StringBuilder::new());

@@ -59,6 +59,11 @@ pub use export::ExportedTable;
 pub use lease::{LEASE_PATIENCE, RunLease, WriterRole};
 pub use writer::{BufferedWriter, CommitPolicy};
 
+/// The Lance file format of every table a lake creates, pinned (not Lance's moving
+/// "stable") so that a Lance upgrade cannot change what other readers (pylance, lancedb in
+/// Python, DuckDB's lance extension) are handed. Tables keep the format they were made with.
+pub const LANCE_FILE_FORMAT: &str = "2.2";
+
 /// The lake a command uses when none is named.
 pub const DEFAULT_LAKE_URI: &str = "./lake";
 
@@ -268,6 +273,7 @@ impl Lake {
     async fn connect(uri: &str, opts: &LakeOptions) -> Result<lancedb::Connection> {
         lancedb::connect(uri)
             .storage_options(opts.storage_options.clone())
+            .storage_option("new_table_data_storage_version", LANCE_FILE_FORMAT)
             // Strong consistency: the explorer and optimiser are separate processes sharing
             // the lake, and each must see the other's commits on its next read.
             .read_consistency_interval(Duration::ZERO)
