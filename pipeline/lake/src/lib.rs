@@ -17,6 +17,12 @@
 //! another live process is still recording is not mistaken for one), so nothing committed
 //! is ever invisible to lineage. What a crash can
 //! lose is only what a [`BufferedWriter`] had not yet flushed.
+//!
+//! **Damage.** A table whose newest manifest does not read, or that is behind what lineage
+//! recorded (a lost manifest), makes [`Lake::open`] fail naming it; [`check_lake`] reports
+//! every table's state and [`repair_lake`] restores the last good version, recorded in
+//! lineage, without reusing a version number. **Writers.** [`Lake::lease_run`] gives one
+//! process a run to write (see [`WriterRole`]).
 
 mod check;
 mod error;
