@@ -500,6 +500,19 @@ fn ended(pid: u32) -> bool {
         .unwrap_or(true)
 }
 
+/// `alldaynav run` of run `ll` on S1 with `config`, its output in `log`.
+fn spawn_run(lake: &str, config: &Path, out: &Path, log: &Path) -> Child {
+    let f = std::fs::File::create(log).unwrap();
+    Command::new(env!("CARGO_BIN_EXE_alldaynav"))
+        .args(["--lake", lake, "run", "--scene", "S1", "--run-id", "ll"])
+        .args(["--config", config.to_str().unwrap(), "--out", out.to_str().unwrap()])
+        .stdout(f.try_clone().unwrap())
+        .stderr(f)
+        .stdin(Stdio::null())
+        .spawn()
+        .unwrap()
+}
+
 /// Issue 49: with `run` killed by SIGKILL, its explorer and optimiser end too, instead of
 /// an orphaned optimiser publishing beside the one a resumed run starts.
 #[cfg(target_os = "linux")]
@@ -511,20 +524,7 @@ async fn the_children_of_run_end_when_it_is_killed() {
     let cfg = tmp.path().join("config.json");
     std::fs::write(&cfg, CONFIG.replace(r#""episodes": 6"#, r#""episodes": 40"#)).unwrap();
     let log = tmp.path().join("run.log");
-    let f = std::fs::File::create(&log).unwrap();
-    let mut run = Command::new(env!("CARGO_BIN_EXE_alldaynav"))
-        .args(["--lake", l, "run", "--scene", "S1", "--run-id", "ll"])
-        .args([
-            "--config",
-            cfg.to_str().unwrap(),
-            "--out",
-            tmp.path().join("out").to_str().unwrap(),
-        ])
-        .stdout(f.try_clone().unwrap())
-        .stderr(f)
-        .stdin(Stdio::null())
-        .spawn()
-        .unwrap();
+    let mut run = spawn_run(l, &cfg, &tmp.path().join("out"), &log);
     let pid = run.id();
     wait_for(l, "an episode", &mut [(&mut run, &log)], async |lk| {
         lk.count_rows_where("episodes", None, "run_id = 'll'").await.unwrap_or(0) >= 1
@@ -596,15 +596,7 @@ async fn run_survives_a_seeded_schedule_of_20_kills() {
     let (mut kills, mut rows_checked) = (std::collections::BTreeMap::<String, u32>::new(), 0usize);
     for point in 0..20 {
         let log = tmp.path().join(format!("run-{point}.log"));
-        let f = std::fs::File::create(&log).unwrap();
-        let mut run = Command::new(env!("CARGO_BIN_EXE_alldaynav"))
-            .args(["--lake", l, "run", "--scene", "S1", "--run-id", "ll"])
-            .args(["--config", cfg.to_str().unwrap(), "--out", out.to_str().unwrap()])
-            .stdout(f.try_clone().unwrap())
-            .stderr(f)
-            .stdin(Stdio::null())
-            .spawn()
-            .unwrap();
+        let mut run = spawn_run(l, &cfg, &out, &log);
         let pid = run.id();
         let delay = Duration::from_millis(1_500 + next() % 6_000);
         let t = Instant::now();

@@ -20,9 +20,7 @@
 
 use std::collections::{BTreeMap, BTreeSet, HashMap};
 
-use alldaynav_schemas::{ADDED_TABLES, LakeRow, LineageRow, TABLE_NAMES};
-use arrow_array::RecordBatch;
-use futures::TryStreamExt;
+use alldaynav_schemas::{ADDED_TABLES, LineageRow, TABLE_NAMES};
 use lance::Dataset;
 use lance::dataset::builder::DatasetBuilder;
 use serde::{Deserialize, Serialize};
@@ -201,20 +199,13 @@ async fn check_table(at: &TableAt, table: &str, recorded: u64) -> TableCheck {
 }
 
 /// Lineage rows of the lineage table at `version`, in commit order.
-async fn lineage_rows(at: &TableAt, version: u64) -> Result<Vec<LineageRow>> {
+async fn lineage_of(at: &TableAt, version: u64) -> Result<Vec<LineageRow>> {
     let ds = at.load(version).await.map_err(|reason| LakeError::DamagedTable {
         uri: at.uri.clone(),
         table: "lineage".into(),
         reason,
     })?;
-    let mut scanner = ds.scan();
-    scanner.scan_in_order(true);
-    let batches: Vec<RecordBatch> = scanner.try_into_stream().await?.try_collect().await?;
-    let mut rows = Vec::new();
-    for b in &batches {
-        rows.extend(LineageRow::from_batch(b)?);
-    }
-    Ok(rows)
+    crate::lineage_rows(&ds).await
 }
 
 /// Checks every table of the lake at `uri` without opening it as a [`Lake`] (which refuses
@@ -233,7 +224,7 @@ pub async fn check_lake(uri: &str, opts: &LakeOptions) -> Result<LakeCheck> {
     }
     let mut recorded = BTreeMap::<String, u64>::new();
     if let Some(v) = lineage.good_version() {
-        for row in lineage_rows(&lineage_at, v).await? {
+        for row in lineage_of(&lineage_at, v).await? {
             let e = recorded.entry(row.table_name).or_default();
             *e = (*e).max(row.table_version.max(0) as u64);
         }

@@ -378,13 +378,9 @@ impl Lake {
                 table: name.to_string(),
                 reason,
             };
-            // Opening reads the newest manifest, and checking out its version is where a
-            // damaged one panics inside Lance: both run caught.
+            // Opening loads the newest manifest, which is where a damaged one panics inside
+            // Lance: it runs caught.
             let table = caught(db.open_table(*name).execute())
-                .await
-                .map_err(damaged)?
-                .map_err(|e| damaged(lance_reason(&e)))?;
-            caught(table.version())
                 .await
                 .map_err(damaged)?
                 .map_err(|e| damaged(lance_reason(&e)))?;
@@ -742,15 +738,7 @@ impl Lake {
     /// table is append-only and never compacted, so its scan order is its commit order, and
     /// row `i` (from 0) was committed as lake version `i + 2` (version 1 is the empty table).
     pub async fn read_lineage(&self, version: Option<u64>) -> Result<Vec<LineageRow>> {
-        let ds = self.dataset("lineage", version).await?;
-        let mut scanner = ds.scan();
-        scanner.scan_in_order(true);
-        let batches: Vec<RecordBatch> = scanner.try_into_stream().await?.try_collect().await?;
-        let mut rows = Vec::new();
-        for b in &batches {
-            rows.extend(LineageRow::from_batch(b)?);
-        }
-        Ok(rows)
+        lineage_rows(&*self.dataset("lineage", version).await?).await
     }
 
     /// Scans `table` at `version` (latest when `None`) with a filter, projection and limit.
@@ -1124,6 +1112,19 @@ fn stamp_write_id(batch: &RecordBatch, logical: &Schema, write_id: &str) -> Resu
     }
     cols.push(Arc::new(StringArray::from(vec![write_id; batch.num_rows()])));
     Ok(RecordBatch::try_new(stored, cols)?)
+}
+
+/// Every row of a lineage dataset, in scan order (its commit order: see
+/// [`Lake::read_lineage`]).
+pub(crate) async fn lineage_rows(ds: &Dataset) -> Result<Vec<LineageRow>> {
+    let mut scanner = ds.scan();
+    scanner.scan_in_order(true);
+    let batches: Vec<RecordBatch> = scanner.try_into_stream().await?.try_collect().await?;
+    let mut rows = Vec::new();
+    for b in &batches {
+        rows.extend(LineageRow::from_batch(b)?);
+    }
+    Ok(rows)
 }
 
 fn first_line(s: &str) -> String {
