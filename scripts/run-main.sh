@@ -13,6 +13,7 @@ source scripts/setup.sh
 # `--workspace`, not `-p alldaynav`: the same features as the test build, so after the tests
 # nothing is rebuilt (with `-p`, 11 minutes of lance, datafusion and polars again here).
 cargo build --profile tuned --workspace --bins
+link_alldaynav
 if [ $# -eq 0 ]; then
     set -- --scene S1 --episodes 30 --eval-instructions 20 --policy nav --no-learn --eval-policy-alone
 fi

@@ -4,6 +4,7 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 source scripts/setup.sh
+source scripts/setup-test-tools.sh
 # The S3 test starts moto_server itself; with ALLDAYNAV_REQUIRE_ALL set, a missing tool
 # fails instead of skipping.
 export ALLDAYNAV_REQUIRE_ALL=1
@@ -17,4 +18,5 @@ if [ -z "${BLIS_ARCH_TYPE:-}" ] && grep -qw avx512f /proc/cpuinfo && grep -qw av
     && grep -qw avx512bw /proc/cpuinfo && grep -qw avx512vl /proc/cpuinfo; then
     export BLIS_ARCH_TYPE=0
 fi
-exec cargo test --profile tuned --workspace "$@"
+cargo test --profile tuned --workspace "$@"
+link_alldaynav

@@ -1340,25 +1340,20 @@ mod tests {
         assert!(dl <= 1e-5 && dp <= 5e-4, "loss {dl}, params {dp}");
     }
 
-    /// OpenBLAS sums in another order, and AdamW divides by sqrt(v), so a parameter whose
-    /// gradient is near zero can move by a fraction of the learning rate differently. Losses
-    /// still agree to 1e-5 and parameters to half a learning rate (5e-4).
-    #[cfg(feature = "openblas")]
+    /// BLIS and OpenBLAS sum in their own order, and AdamW divides by sqrt(v), so a parameter
+    /// whose gradient is near zero can move by a fraction of the learning rate differently.
+    /// Losses still agree to 1e-5 and parameters to half a learning rate (5e-4). A build on
+    /// the `gemm` crate alone links no library, and has nothing to compare here.
     #[test]
-    fn openblas_kernel_agrees_with_plain_candle() {
-        for threads in [1, 2] {
-            let (dl, dp) = compare(MatmulKernel::OpenBlas, threads, ThreadSplit::default());
-            assert!(dl <= 1e-5 && dp <= 5e-4, "threads {threads}: loss {dl}, params {dp}");
-        }
-    }
-
-    /// BLIS, like OpenBLAS, sums in its own order: the same bounds.
-    #[cfg(feature = "blis")]
-    #[test]
-    fn blis_kernel_agrees_with_plain_candle() {
-        for threads in [1, 2] {
-            let (dl, dp) = compare(MatmulKernel::Blis, threads, ThreadSplit::default());
-            assert!(dl <= 1e-5 && dp <= 5e-4, "threads {threads}: loss {dl}, params {dp}");
+    fn blas_kernels_agree_with_plain_candle() {
+        for &kernel in MatmulKernel::LIBRARIES {
+            for threads in [1, 2] {
+                let (dl, dp) = compare(kernel, threads, ThreadSplit::default());
+                assert!(
+                    dl <= 1e-5 && dp <= 5e-4,
+                    "{kernel:?}, threads {threads}: loss {dl}, params {dp}"
+                );
+            }
         }
     }
 

@@ -5,7 +5,7 @@
 #![allow(clippy::print_stdout)] // a benchmark prints its figures
 
 use std::io::{BufRead, BufReader, Write};
-use std::path::Path;
+use std::path::{Path, PathBuf};
 use std::process::{Command, Stdio};
 use std::time::Instant;
 
@@ -88,8 +88,13 @@ impl Peer {
         let root = alldaynav_models::repo_root();
         let _ = Command::new("bash").arg(root.join("scripts/bench/setup.sh")).status();
         let cpus = (0..threads).map(|c| c.to_string()).collect::<Vec<_>>().join(",");
+        // The project virtual environment that scripts/bench/setup.sh installs into.
+        let venv = std::env::var_os("ALLDAYNAV_VENV")
+            .map(PathBuf::from)
+            .unwrap_or_else(|| root.join(".venv"));
         let mut child = Command::new("taskset")
-            .args(["-c", &cpus, "python3"])
+            .args(["-c", &cpus])
+            .arg(venv.join("bin/python"))
             .arg(root.join("scripts/bench").join(script))
             .args(["--threads", &threads.to_string()])
             .args(args)
@@ -98,7 +103,8 @@ impl Peer {
             .stderr(Stdio::inherit())
             .spawn()
             .context(
-                "cannot start the JAX peer (python3 with jax and optax; see scripts/bench/setup.sh)",
+                "cannot start the JAX peer (the project venv's python with jax and optax; see \
+                 scripts/bench/setup.sh)",
             )?;
         let input = child.stdin.take().context("peer stdin")?;
         let mut output = BufReader::new(child.stdout.take().context("peer stdout")?);

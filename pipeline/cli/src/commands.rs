@@ -11,9 +11,22 @@ use alldaynav_schemas::{SchemaOptions, TABLE_NAMES, render_schema, schema_versio
 use anyhow::{Context, Result, bail};
 use clap::{Args, Parser, Subcommand};
 
+/// `--version`: the crate's version and the matrix-product kernel the build linked (the BLIS
+/// sub-configuration that runs is chosen at run time; `bench` commands print it).
+fn version_line() -> &'static str {
+    static LINE: std::sync::OnceLock<String> = std::sync::OnceLock::new();
+    LINE.get_or_init(|| {
+        format!(
+            "{} (matrix products: {})",
+            env!("CARGO_PKG_VERSION"),
+            alldaynav_models::blas::BUILD_CHOICE
+        )
+    })
+}
+
 /// AllDayNav-rs: lifelong navigation over a persistent experience lake.
 #[derive(Debug, Parser)]
-#[command(name = "alldaynav", version, about, long_about = None)]
+#[command(name = "alldaynav", version = version_line(), about, long_about = None)]
 pub struct Cli {
     /// The lake: a folder or an s3:// URI (S3 options from AWS_ENDPOINT_URL,
     /// AWS_ACCESS_KEY_ID, AWS_SECRET_ACCESS_KEY, AWS_REGION, AWS_ALLOW_HTTP).

@@ -3,9 +3,10 @@
 //! with. candle's own CPU kernel (the `gemm` crate) runs at 11-14 GFLOP/s on one core of this
 //! machine's AVX2 EPYC, where BLIS runs at 35-42 (BENCHMARKS.md).
 //!
-//! Kernels by cargo feature (the jobs crate turns on `blis` by default): `blis`, BLIS's typed
-//! API (Debian `libblis-openmp-dev`); `openblas`, OpenBLAS's cblas (`libopenblas-dev`); with
-//! neither, the `gemm` crate.
+//! The kernel is chosen when the crate is built (`build.rs`): BLIS's typed API where a
+//! `libblis` is found (Debian `libblis-openmp-dev`) or feature `blis` asks for it; OpenBLAS's
+//! cblas with feature `openblas` (`libopenblas-dev`); otherwise, or with `ALLDAYNAV_BLAS=gemm`,
+//! the pure-Rust `gemm` crate, which always builds. [`kernels_in_use`] says which one runs.
 
 /// A raw matmul on row-major buffers: dst[m x n] = (accumulate ? dst : 0) + A * B, where A is
 /// m x k and B is k x n, each given with (row stride, column stride), in the chosen
@@ -31,11 +32,11 @@ pub fn matmul(
         dst.len() >= m * n && a.len() > last(m, k, a_strides) && b.len() > last(k, n, b_strides)
     );
     match kernel {
-        #[cfg(feature = "blis")]
+        #[cfg(matmul_blis)]
         MatmulKernel::Blis => {
             blis::sgemm(m, n, k, dst, accumulate, a, a_strides, b, b_strides, threads)
         }
-        #[cfg(feature = "openblas")]
+        #[cfg(matmul_openblas)]
         MatmulKernel::OpenBlas => {
             openblas::sgemm(m, n, k, dst, accumulate, a, a_strides, b, b_strides, threads)
         }
@@ -48,13 +49,13 @@ pub fn matmul(
 /// Which matmul kernel [`matmul`] uses.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum MatmulKernel {
-    /// BLIS's sgemm (feature `blis`, the default): the fastest on both CPUs this machine has
+    /// BLIS's sgemm (chosen where a `libblis` is found at build time): the fastest on both CPUs this machine has
     /// had; at 256x256x256 3.6x OpenBLAS 0.3.21's speed on one thread of the AVX2 EPYC, where
     /// OpenBLAS falls to 11 GFLOP/s below about 384 columns (BENCHMARKS.md).
-    #[cfg(feature = "blis")]
+    #[cfg(matmul_blis)]
     Blis,
-    /// OpenBLAS sgemm (feature `openblas`, instead of `blis`).
-    #[cfg(feature = "openblas")]
+    /// OpenBLAS sgemm (feature `openblas` or `ALLDAYNAV_BLAS=openblas`, instead of BLIS).
+    #[cfg(matmul_openblas)]
     OpenBlas,
     /// The `gemm` crate, candle's own kernel: bit-for-bit closest to plain candle.
     GemmCrate,
@@ -62,11 +63,11 @@ pub enum MatmulKernel {
 
 impl Default for MatmulKernel {
     fn default() -> Self {
-        #[cfg(feature = "blis")]
+        #[cfg(matmul_blis)]
         return MatmulKernel::Blis;
-        #[cfg(all(feature = "openblas", not(feature = "blis")))]
+        #[cfg(all(matmul_openblas, not(matmul_blis)))]
         return MatmulKernel::OpenBlas;
-        #[cfg(not(any(feature = "blis", feature = "openblas")))]
+        #[cfg(not(any(matmul_blis, matmul_openblas)))]
         return MatmulKernel::GemmCrate;
     }
 }
@@ -113,10 +114,6 @@ fn gemm_crate(
     }
 }
 
-// Both libraries export `cblas_sgemm`, and which one a call binds to would depend on link order.
-#[cfg(all(feature = "blis", feature = "openblas"))]
-compile_error!("features `blis` and `openblas` both export cblas_sgemm: enable one of them");
-
 /// BLIS through its typed API, which takes any row and column strides (no layout flags) and
 /// does not clash with OpenBLAS's symbols.
 ///
@@ -135,7 +132,7 @@ compile_error!("features `blis` and `openblas` both export cblas_sgemm: enable o
 ///   (256x256x256: 0.66-0.83 ms against 0.51-0.54 ms), and the critic's train step went from
 ///   4.2-4.4 ms to 3.5-3.7 ms; below 128, or with A row-stored, the two were level or sup was
 ///   faster (BENCHMARKS.md, "The small-matrix path off for column-stored A").
-#[cfg(feature = "blis")]
+#[cfg(matmul_blis)]
 #[allow(unsafe_code)]
 pub(crate) mod blis {
     use std::ffi::{CStr, c_char, c_void};
@@ -177,7 +174,7 @@ pub(crate) mod blis {
         }
     }
 
-    #[link(name = "blis")]
+    // Linked by the build script, which found the library.
     unsafe extern "C" {
         #[allow(clippy::too_many_arguments)]
         fn bli_sgemm_ex(
@@ -200,6 +197,7 @@ pub(crate) mod blis {
             cntx: *const c_void,
             rntm: *mut Runtime,
         );
+        fn bli_init();
         fn bli_thread_set_num_threads(n: Dim);
         fn bli_info_get_int_type_size() -> Dim;
         fn bli_info_get_version_str() -> *const c_char;
@@ -231,8 +229,11 @@ pub(crate) mod blis {
     /// The kernels BLIS runs in this process (its sub-configuration: "skx", "zen", "haswell",
     /// "generic", ...); chosen once, when BLIS first runs, from `BLIS_ARCH_TYPE` or the CPU.
     pub fn arch() -> String {
-        // SAFETY: a query; BLIS initialises itself on first use and returns a static string.
+        // SAFETY: `bli_init` is idempotent and thread-safe (BLIS's own init-once); the query
+        // then returns a static string. Without the init, a query before the first product
+        // aborts the process ("uninitialized context in gks").
         let (id, name) = unsafe {
+            bli_init();
             let id = bli_arch_query_id();
             (id, CStr::from_ptr(bli_arch_string(id)).to_string_lossy().into_owned())
         };
@@ -327,7 +328,7 @@ pub(crate) mod blis {
     }
 }
 
-#[cfg(feature = "openblas")]
+#[cfg(matmul_openblas)]
 #[allow(unsafe_code)]
 mod openblas {
     use std::os::raw::c_int;
@@ -336,7 +337,7 @@ mod openblas {
     const NO_TRANS: c_int = 111;
     const TRANS: c_int = 112;
 
-    #[link(name = "openblas")]
+    // Linked by the build script, which found the library.
     unsafe extern "C" {
         fn cblas_sgemm(
             order: c_int,
@@ -439,13 +440,28 @@ pub fn blis_arch_override() -> Option<String> {
     Some(BLIS_ARCH_SKX.to_string())
 }
 
+impl MatmulKernel {
+    /// The BLAS libraries this build links (none in a `gemm`-only build), for tests that
+    /// compare each against the `gemm` crate.
+    pub const LIBRARIES: &'static [MatmulKernel] = &[
+        #[cfg(matmul_blis)]
+        MatmulKernel::Blis,
+        #[cfg(matmul_openblas)]
+        MatmulKernel::OpenBlas,
+    ];
+}
+
+/// What the build script chose, and from where ("blis from /usr/lib/x86_64-linux-gnu",
+/// "gemm crate (pure Rust)").
+pub const BUILD_CHOICE: &str = env!("ALLDAYNAV_MATMUL_BUILD");
+
 /// The kernels [`MatmulKernel::default`] runs: BLIS's sub-configuration ("skx", "zen",
 /// "generic", ...), OpenBLAS or the `gemm` crate. For benchmarks to print beside their figures.
 pub fn kernels_in_use() -> String {
     match MatmulKernel::default() {
-        #[cfg(feature = "blis")]
+        #[cfg(matmul_blis)]
         MatmulKernel::Blis => format!("BLIS {}", blis::arch()),
-        #[cfg(feature = "openblas")]
+        #[cfg(matmul_openblas)]
         MatmulKernel::OpenBlas => "OpenBLAS".to_string(),
         MatmulKernel::GemmCrate => "gemm crate".to_string(),
     }
@@ -497,13 +513,13 @@ mod tests {
         let a: Vec<f32> = (0..m * k).map(|i| ((i * 7919) % 101) as f32 / 50.0 - 1.0).collect();
         let b: Vec<f32> = (0..k * n).map(|i| ((i * 104729) % 97) as f32 / 48.0 - 1.0).collect();
         let kernels = [
-            #[cfg(feature = "blis")]
+            #[cfg(matmul_blis)]
             MatmulKernel::Blis,
-            #[cfg(feature = "openblas")]
+            #[cfg(matmul_openblas)]
             MatmulKernel::OpenBlas,
             MatmulKernel::GemmCrate,
         ];
-        #[cfg(feature = "blis")]
+        #[cfg(matmul_blis)]
         if m >= 128 {
             // The case of interest: column-stored A on the packed path.
             assert!(!blis::small_matrix_path(m, n, k, (1, m)));
@@ -536,7 +552,7 @@ mod tests {
 
     /// f32 buffers that end at a page boundary followed by a page that cannot be read, so a
     /// kernel that reads one element past an operand faults at once instead of now and then.
-    #[cfg(all(feature = "blis", target_os = "linux", target_arch = "x86_64"))]
+    #[cfg(all(matmul_blis, target_os = "linux", target_arch = "x86_64"))]
     #[allow(unsafe_code)]
     mod guarded {
         use std::ffi::{c_int, c_long, c_void};
@@ -603,7 +619,7 @@ mod tests {
 
     /// Small products in every stride pattern, each operand against a guard page, checked
     /// against a plain loop.
-    #[cfg(all(feature = "blis", target_os = "linux", target_arch = "x86_64"))]
+    #[cfg(all(matmul_blis, target_os = "linux", target_arch = "x86_64"))]
     fn guarded_products() {
         use guarded::Guarded;
         for m in 1..=8 {
@@ -635,7 +651,7 @@ mod tests {
     /// of small products runs here on whatever kernels BLIS chose, then in a child process on
     /// the haswell ones (`BLIS_ARCH_TYPE=3`, where the faulty millikernel lives; with the
     /// small-matrix path on, the child died at 1 x 16 x 2, A row-major, B column-major).
-    #[cfg(all(feature = "blis", target_os = "linux", target_arch = "x86_64"))]
+    #[cfg(all(matmul_blis, target_os = "linux", target_arch = "x86_64"))]
     #[test]
     fn blis_products_stay_inside_their_operands() {
         const CHILD: &str = "ALLDAYNAV_GUARDED_PRODUCTS_CHILD";

@@ -1743,9 +1743,9 @@ mod profile {
     /// Where the shipped recipe's train step goes (64 samples, no history, early fusion, a
     /// detached stop head): the encoders, the fusion CNN and the backbone with the heads, each
     /// forward and backward. A profiling aid, not a test: `RAYON_NUM_THREADS=1
-    /// OMP_WAIT_POLICY=PASSIVE cargo test --profile tuned -p alldaynav-models --features blis
-    /// profile_train_step -- --ignored --nocapture` (without `blis` the products run in the
-    /// `gemm` crate, not in the BLAS the training jobs use).
+    /// OMP_WAIT_POLICY=PASSIVE cargo test --profile tuned -p alldaynav-models
+    /// profile_train_step -- --ignored --nocapture` (the products run in the BLAS the build
+    /// script found, as in the training jobs).
     #[test]
     #[ignore = "a profiling aid that prints timings; run it with --ignored --nocapture"]
     #[allow(clippy::print_stderr)] // a profiling aid prints its figures
