@@ -482,7 +482,8 @@ async fn follow_ingests_a_growing_recording() {
     assert_eq!(live_tr, whole_tr);
 }
 
-/// `export lerobot`: the LeRobot v3.0 layout, read back by pyarrow.
+/// `export lerobot`: the LeRobot v3.0 layout, read back by pyarrow, by pandas as lerobot's
+/// loader reads the tasks, and by lerobot itself where ALLDAYNAV_LEROBOT_PYTHON names it.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn lerobot_export_reads_back_in_pyarrow_and_as_lerobot_loads_tasks() {
     let tmp = tempfile::tempdir().unwrap();
@@ -545,6 +546,17 @@ print("ok", d.num_rows, len(e), len(t))
         }
         Ok(o) => panic!("pyarrow check failed: {}", String::from_utf8_lossy(&o.stderr)),
         Err(e) => assert!(!crate::required(), "python3: {e}"),
+    }
+    // lerobot's own LeRobotDataset, where a Python with the `lerobot` package is named (it
+    // brings torch and about 8 GB, so set-up does not install it).
+    match std::env::var_os("ALLDAYNAV_LEROBOT_PYTHON") {
+        Some(python) => {
+            let script = crate::repo_root().join("scripts/check_lerobot.py");
+            let o = Command::new(python).arg(script).arg(&out).args(["89", "3"]).output().unwrap();
+            assert!(o.status.success(), "lerobot: {}", String::from_utf8_lossy(&o.stderr));
+            assert!(String::from_utf8_lossy(&o.stdout).starts_with("ok 89 3"));
+        }
+        None => eprintln!("lerobot's own loader skipped: set ALLDAYNAV_LEROBOT_PYTHON"),
     }
 }
 
