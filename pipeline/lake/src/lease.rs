@@ -183,6 +183,39 @@ impl Lake {
     }
 }
 
+/// A held lake-wide lock ([`Lake::lock_lake`]); dropping it (or the process ending) releases it.
+#[derive(Debug)]
+pub struct LakeLock {
+    _file: Option<File>,
+}
+
+impl Lake {
+    /// Waits for the exclusive lake-wide lock `name` (`<lake>/_leases/_<name>.lock`): for
+    /// work that any process opening the lake may start and only one may do, such as recording
+    /// a crashed writer's commits. On an object store there is no lock to take, and the
+    /// guard holds nothing.
+    pub async fn lock_lake(&self, name: &str) -> Result<LakeLock> {
+        if !is_local(self.uri()) {
+            return Ok(LakeLock { _file: None });
+        }
+        let dir = PathBuf::from(self.uri()).join("_leases");
+        let path = dir.join(format!("_{}.lock", file_stem(name)));
+        let io = |source| LakeError::Io { path: path.display().to_string(), source };
+        std::fs::create_dir_all(&dir).map_err(io)?;
+        let file =
+            OpenOptions::new().write(true).create(true).truncate(false).open(&path).map_err(io)?;
+        loop {
+            match file.try_lock() {
+                Ok(()) => return Ok(LakeLock { _file: Some(file) }),
+                Err(TryLockError::WouldBlock) => {
+                    tokio::time::sleep(std::time::Duration::from_millis(20)).await;
+                }
+                Err(TryLockError::Error(source)) => return Err(io(source)),
+            }
+        }
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -203,6 +236,50 @@ mod tests {
         assert!(lake.lease_run("other", WriterRole::Explorer).unwrap().is_some());
         drop(first);
         assert!(lake.lease_run("r", WriterRole::Explorer).unwrap().is_some());
+    }
+
+    /// A crashed writer's commit (rows, no lineage row) found by several processes opening
+    /// the lake at once, as `run`, its explorer and its optimiser do: recorded once.
+    #[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+    async fn concurrent_opens_record_an_orphan_commit_once() {
+        use alldaynav_schemas::{LakeRow, RunRow, TimestampMicros};
+        let tmp = tempfile::tempdir().unwrap();
+        let uri = tmp.path().join("lake").to_str().unwrap().to_string();
+        let lake = Lake::create(&uri, Default::default()).await.unwrap();
+        let row = RunRow {
+            run_id: "crashed".into(),
+            kind: "lifelong".into(),
+            started_at: TimestampMicros(1),
+            seed: 1,
+            config_json: "{}".into(),
+            code_version: "test".into(),
+            scene: None,
+            source: "sim".into(),
+        };
+        // The data commit of `append_batch` without the lineage row that follows it.
+        let batch = RunRow::to_batch(&[row], &lake.schema).unwrap();
+        let logical = RunRow::schema(&lake.schema);
+        let stamped = crate::stamp_write_id(&batch, &logical, "crashed-writer-1").unwrap();
+        lake.table("runs").unwrap().add(stamped).execute().await.unwrap();
+        drop(lake);
+        let opts = || crate::LakeOptions {
+            recovery_grace: Some(std::time::Duration::ZERO),
+            ..Default::default()
+        };
+        let opens: Vec<_> = (0..4)
+            .map(|_| {
+                let uri = uri.clone();
+                tokio::spawn(async move { Lake::open(&uri, opts()).await.map(|_| ()) })
+            })
+            .collect();
+        for open in opens {
+            open.await.unwrap().unwrap();
+        }
+        let lake = Lake::open(&uri, opts()).await.unwrap();
+        let recorded = lake.read_lineage(None).await.unwrap();
+        let rows: Vec<_> = recorded.iter().filter(|l| l.write_id == "crashed-writer-1").collect();
+        assert_eq!(rows.len(), 1, "{rows:?}");
+        assert_eq!((rows[0].job.as_str(), rows[0].rows), ("unrecorded", 1));
     }
 
     #[test]

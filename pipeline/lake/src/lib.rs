@@ -14,7 +14,8 @@
 //! **Crash safety.** Data is committed before its lineage row. A crash between the two leaves
 //! rows whose write id has no lineage row; [`Lake::open`] finds such commits and records them
 //! as job `unrecorded` (once the table has been quiet for [`RECOVERY_GRACE`], so a commit
-//! another live process is still recording is not mistaken for one), so nothing committed
+//! another live process is still recording is not mistaken for one, and under a lake-wide
+//! lock, so processes opening the lake together record an orphan once), so nothing committed
 //! is ever invisible to lineage. What a crash can
 //! lose is only what a [`BufferedWriter`] had not yet flushed.
 //!
@@ -62,7 +63,7 @@ pub use check::{
 };
 pub use error::{LakeError, Result};
 pub use export::ExportedTable;
-pub use lease::{LEASE_PATIENCE, RunLease, WriterRole};
+pub use lease::{LEASE_PATIENCE, LakeLock, RunLease, WriterRole};
 pub use writer::{BufferedWriter, CommitPolicy};
 
 /// The Lance file format of every table a lake creates, pinned (not Lance's moving
@@ -81,6 +82,9 @@ pub struct LakeOptions {
     pub storage_options: Vec<(String, String)>,
     /// Schema options used when creating tables; an existing lake's own width wins.
     pub schema: SchemaOptions,
+    /// How long a table must have been left alone before its commits without lineage are
+    /// taken for a crashed writer's and recorded (`None`: [`RECOVERY_GRACE`]).
+    pub recovery_grace: Option<Duration>,
 }
 
 impl LakeOptions {
@@ -98,7 +102,7 @@ impl LakeOptions {
                 storage_options.push((key.to_string(), v));
             }
         }
-        Self { storage_options, schema: SchemaOptions::default() }
+        Self { storage_options, ..Self::default() }
     }
 }
 
@@ -232,6 +236,8 @@ pub struct Lake {
     /// The newest version lineage records of each table: a table found below it was rolled
     /// back (a lost manifest), and no write may reuse its version numbers.
     recorded: Mutex<BTreeMap<String, u64>>,
+    /// [`LakeOptions::recovery_grace`], resolved.
+    recovery_grace: Duration,
 }
 
 impl std::fmt::Debug for Lake {
@@ -318,7 +324,8 @@ impl Lake {
                 }
             }
         }
-        let lake = Self::open_with(uri, db, opts.storage_options, schema_opts).await?;
+        let grace = opts.recovery_grace.unwrap_or(RECOVERY_GRACE);
+        let lake = Self::open_with(uri, db, opts.storage_options, schema_opts, grace).await?;
         lake.record_unrecorded_commits().await?;
         Ok(lake)
     }
@@ -362,7 +369,8 @@ impl Lake {
                 Err(e) => return Err(e.into()),
             }
         }
-        Self::open_with(uri, db, opts.storage_options, schema_opts).await
+        let grace = opts.recovery_grace.unwrap_or(RECOVERY_GRACE);
+        Self::open_with(uri, db, opts.storage_options, schema_opts, grace).await
     }
 
     async fn open_with(
@@ -370,6 +378,7 @@ impl Lake {
         db: lancedb::Connection,
         storage_options: Vec<(String, String)>,
         schema: SchemaOptions,
+        recovery_grace: Duration,
     ) -> Result<Self> {
         let mut tables = BTreeMap::new();
         for name in TABLE_NAMES {
@@ -393,6 +402,7 @@ impl Lake {
             tables,
             write_seq: AtomicU64::new(0),
             recorded: Mutex::new(BTreeMap::new()),
+            recovery_grace,
         };
         let lineage_rows = lake.table("lineage")?.count_rows(None).await? as u64;
         lake.write_seq.store(lineage_rows, Ordering::SeqCst);
@@ -581,6 +591,10 @@ impl Lake {
     /// Finds commits whose rows have no lineage row (a crash between the data commit and its
     /// lineage commit) and records them as job `unrecorded` (tables committed to within
     /// [`RECOVERY_GRACE`] are left for a later open).
+    ///
+    /// Several processes open a lake at once (`run`, its explorer and its optimiser), and each
+    /// would find the same orphans: the recording runs under the lake's recovery lock
+    /// ([`Lake::lock_lake`]), with lineage read again inside it, so an orphan is recorded once.
     async fn record_unrecorded_commits(&self) -> Result<()> {
         let lineage = self.read_lineage(None).await?;
         let mut recorded: BTreeMap<&str, u64> = BTreeMap::new();
@@ -588,7 +602,7 @@ impl Lake {
             let e = recorded.entry(l.table_name.as_str()).or_default();
             *e = (*e).max(l.table_version as u64);
         }
-        let known: BTreeSet<&str> = lineage.iter().map(|l| l.write_id.as_str()).collect();
+        let mut candidates = Vec::new();
         for name in TABLE_NAMES.iter().filter(|t| **t != "lineage") {
             let tbl = self.table(name)?;
             let latest = tbl.version().await?;
@@ -607,10 +621,22 @@ impl Lake {
             // RECOVERY_GRACE is taken to hold a crashed writer's commit; a later open
             // records it.
             let age = chrono::Utc::now() - ds.version().timestamp;
-            if age.to_std().unwrap_or_default() < RECOVERY_GRACE {
+            if age.to_std().unwrap_or_default() < self.recovery_grace {
                 debug!(table = name, "newest commit is recent; recovery deferred");
                 continue;
             }
+            candidates.push(*name);
+        }
+        if candidates.is_empty() {
+            return Ok(());
+        }
+        let _lock = self.lock_lake("recovery").await?;
+        // What another process recorded while this one waited for the lock is known now.
+        let lineage = self.read_lineage(None).await?;
+        let known: BTreeSet<&str> = lineage.iter().map(|l| l.write_id.as_str()).collect();
+        for name in candidates {
+            let ds = self.dataset(name, None).await?;
+            let latest = ds.version().version;
             let mut scanner = ds.scan();
             scanner.project(&[WRITE_ID_COLUMN])?;
             let batches: Vec<RecordBatch> = scanner.try_into_stream().await?.try_collect().await?;
