@@ -99,6 +99,26 @@ fn file_stem(run_id: &str) -> String {
 }
 
 impl Lake {
+    /// Opens (creating it and `<lake>/_leases/` where missing) the lock file `file_name`
+    /// of a local lake, unlocked.
+    fn lock_file(&self, file_name: &str) -> Result<(File, PathBuf)> {
+        let dir = PathBuf::from(self.uri()).join("_leases");
+        let io = |path: &PathBuf| {
+            let path = path.display().to_string();
+            move |source| LakeError::Io { path, source }
+        };
+        std::fs::create_dir_all(&dir).map_err(io(&dir))?;
+        let path = dir.join(file_name);
+        let file = OpenOptions::new()
+            .read(true)
+            .write(true)
+            .create(true)
+            .truncate(false)
+            .open(&path)
+            .map_err(io(&path))?;
+        Ok((file, path))
+    }
+
     /// Takes the lease of `run_id` for `role`, or fails with [`LakeError::RunLeased`] naming
     /// the process that holds it. `None` on an object-store lake (no lock to take there).
     pub fn lease_run(&self, run_id: &str, role: WriterRole) -> Result<Option<RunLease>> {
@@ -110,20 +130,9 @@ impl Lake {
             );
             return Ok(None);
         }
-        let dir = PathBuf::from(self.uri()).join("_leases");
-        let io = |path: &PathBuf| {
-            let path = path.display().to_string();
-            move |source| LakeError::Io { path, source }
-        };
-        std::fs::create_dir_all(&dir).map_err(io(&dir))?;
-        let path = dir.join(format!("{}.{}.lock", file_stem(run_id), role.lock_name()));
-        let mut file = OpenOptions::new()
-            .read(true)
-            .write(true)
-            .create(true)
-            .truncate(false)
-            .open(&path)
-            .map_err(io(&path))?;
+        let (mut file, path) =
+            self.lock_file(&format!("{}.{}.lock", file_stem(run_id), role.lock_name()))?;
+        let io = |source| LakeError::Io { path: path.display().to_string(), source };
         match file.try_lock() {
             Ok(()) => {}
             Err(TryLockError::WouldBlock) => {
@@ -141,7 +150,7 @@ impl Lake {
                     path: path.display().to_string(),
                 });
             }
-            Err(TryLockError::Error(source)) => return Err(io(&path)(source)),
+            Err(TryLockError::Error(source)) => return Err(io(source)),
         }
         // Who holds it, as the refused writer's message shows it.
         let text = format!(
@@ -155,7 +164,7 @@ impl Lake {
             .and_then(|()| file.seek(SeekFrom::Start(0)))
             .and_then(|_| file.write_all(text.as_bytes()))
             .and_then(|()| file.flush())
-            .map_err(io(&path))?;
+            .map_err(io)?;
         debug!(path = %path.display(), "took the run lease");
         Ok(Some(RunLease { file, path }))
     }
@@ -198,12 +207,8 @@ impl Lake {
         if !is_local(self.uri()) {
             return Ok(LakeLock { _file: None });
         }
-        let dir = PathBuf::from(self.uri()).join("_leases");
-        let path = dir.join(format!("_{}.lock", file_stem(name)));
+        let (file, path) = self.lock_file(&format!("_{}.lock", file_stem(name)))?;
         let io = |source| LakeError::Io { path: path.display().to_string(), source };
-        std::fs::create_dir_all(&dir).map_err(io)?;
-        let file =
-            OpenOptions::new().write(true).create(true).truncate(false).open(&path).map_err(io)?;
         loop {
             match file.try_lock() {
                 Ok(()) => return Ok(LakeLock { _file: Some(file) }),
