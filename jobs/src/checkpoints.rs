@@ -88,6 +88,33 @@ pub fn round_updates(metrics_json: &str) -> u64 {
         .unwrap_or(0)
 }
 
+/// Whether a checkpoint row holds the feature policy (a checkpoint folder written by the
+/// online learner, `metrics_json.nav_policy`) rather than the VLA policy (a safetensors file).
+pub fn is_nav_checkpoint(row: &CheckpointRow) -> bool {
+    serde_json::from_str::<serde_json::Value>(&row.metrics_json)
+        .is_ok_and(|m| m["nav_policy"].as_bool() == Some(true))
+}
+
+/// The local path of a row's `path`: a relative one is under the folder lake `lake_dir`.
+pub fn checkpoint_path(row: &CheckpointRow, lake_dir: &Path) -> PathBuf {
+    let p = Path::new(&row.path);
+    if p.is_absolute() { p.to_path_buf() } else { lake_dir.join(p) }
+}
+
+/// The policy of a checkpoint row, whichever kind it holds.
+pub fn load_checkpoint_goal_policy(
+    row: &CheckpointRow,
+    lake_dir: &Path,
+    device: &candle_core::Device,
+) -> Result<Box<dyn crate::walker::GoalPolicy>, JobError> {
+    if is_nav_checkpoint(row) {
+        let dir = checkpoint_path(row, lake_dir);
+        Ok(Box::new(alldaynav_models::nav::NavPolicy::load_default_encoder(&dir, device)?))
+    } else {
+        Ok(Box::new(load_checkpoint_policy(row, lake_dir, device)?))
+    }
+}
+
 /// Loads the policy of a checkpoint row; a relative `path` is under the folder lake `lake_dir`.
 pub fn load_checkpoint_policy(
     row: &CheckpointRow,

@@ -136,8 +136,8 @@ pub enum Actor<'a> {
 pub struct Following<'a> {
     /// The policy before the optimiser's first checkpoint (version 0).
     pub initial: &'a dyn GoalPolicy,
-    /// Take up the optimiser's checkpoints (VLA policies); `false` walks `initial` all run
-    /// (the feature policy, which has no online learner yet).
+    /// Take up the optimiser's checkpoints (of the VLA policy or the feature policy);
+    /// `false` walks `initial` all run.
     pub takes_checkpoints: bool,
     /// Where the checkpoints it takes up are loaded.
     pub device: &'a candle_core::Device,
@@ -312,7 +312,7 @@ impl ExploreJob<'_> {
         let expert = ExpertConfig::default();
         let mut summary = ExploreSummary::default();
         let mut gap = clock;
-        let mut following: Option<(VlaPolicy, i64)> = None;
+        let mut following: Option<(Box<dyn GoalPolicy>, i64)> = None;
         let todo = cfg.episodes.saturating_sub(first_episode);
         let bar = crate::progress::bar(todo as u64, "explore (episodes)");
         for ep in first_episode..cfg.episodes {
@@ -332,12 +332,15 @@ impl ExploreJob<'_> {
                 if let Some(h) = f.holds {
                     wait_for_evaluations(lake, &cfg.run_id, h, f.poll).await?;
                 }
-                follow_checkpoint(lake, &f, transitions_total, &mut following).await?;
+                follow_checkpoint_with(lake, &f, transitions_total, &mut following, |row| {
+                    crate::checkpoints::load_checkpoint_goal_policy(row, f.lake_dir, f.device)
+                })
+                .await?;
             }
             let (acting, version) = match (self.actor, &following) {
                 (Actor::Expert, _) => (None, 0),
                 (Actor::Policy { policy, version }, _) => (Some(policy), version),
-                (Actor::Learning(_), Some((p, v))) => (Some(p as &dyn GoalPolicy), *v),
+                (Actor::Learning(_), Some((p, v))) => (Some(p.as_ref()), *v),
                 (Actor::Learning(f), None) => (Some(f.initial), 0),
             };
             let mut rng = episode_rng(cfg.seed, ep);
@@ -735,6 +738,21 @@ pub async fn follow_checkpoint(
     transitions: u64,
     current: &mut Option<(VlaPolicy, i64)>,
 ) -> Result<(), JobError> {
+    follow_checkpoint_with(lake, f, transitions, current, |row| {
+        crate::checkpoints::load_checkpoint_policy(row, f.lake_dir, f.device)
+    })
+    .await
+}
+
+/// [`follow_checkpoint`] for any policy kind, loaded by `load` (the explorer's: the VLA
+/// policy or the feature policy, by the row, [`crate::checkpoints::load_checkpoint_goal_policy`]).
+pub async fn follow_checkpoint_with<P>(
+    lake: &Lake,
+    f: &Following<'_>,
+    transitions: u64,
+    current: &mut Option<(P, i64)>,
+    load: impl Fn(&alldaynav_schemas::CheckpointRow) -> Result<P, JobError>,
+) -> Result<(), JobError> {
     if !f.takes_checkpoints {
         return Ok(());
     }
@@ -757,7 +775,7 @@ pub async fn follow_checkpoint(
     if current.as_ref().is_some_and(|(_, v)| *v >= row.version) {
         return Ok(());
     }
-    let p = crate::checkpoints::load_checkpoint_policy(&row, f.lake_dir, f.device)?;
+    let p = load(&row)?;
     info!(checkpoint = %row.checkpoint_id, version = row.version, "explore: acting with a new checkpoint");
     *current = Some((p, row.version));
     Ok(())

@@ -77,6 +77,9 @@ pub enum JobError {
     Candle(#[from] candle_core::Error),
     #[error(transparent)]
     Model(#[from] alldaynav_models::ModelError),
+    /// From the navigation room (`alldaynav-nav`: features, hindsight samples).
+    #[error(transparent)]
+    Nav(#[from] alldaynav_nav::NavError),
     #[error("json: {0}")]
     Json(#[from] serde_json::Error),
     #[error("I/O error at `{path}`: {source}")]

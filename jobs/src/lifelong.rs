@@ -52,10 +52,13 @@ pub struct LifelongConfig {
     /// optimiser trains it (the "no online learning" baseline). Memory, self-instruction and
     /// rewards run as usual.
     pub learn: bool,
-    /// The policy the explorer and the held-out evaluations walk with. The online optimiser
-    /// trains the VLA policy only, so `nav` needs `learn: false` (its online learner is
-    /// issue 44's).
+    /// The policy the explorer and the held-out evaluations walk with, and the optimiser
+    /// trains: `vla` by the paper's CQL + BC (`cql`), `nav` by hindsight BC (`nav_online`).
     pub policy: crate::walker::WalkingPolicy,
+    /// The feature policy's folder that `policy: nav` walks with (`None`: the shipped
+    /// `data_samples/models/nav-policy`). A run continued after a hindsight round
+    /// (`scripts/recipes/hindsight-rounds.sh`) names the round's checkpoint here.
+    pub nav_policy: Option<std::path::PathBuf>,
     pub scene: String,
     /// The root seed.
     pub seed: u64,
@@ -93,6 +96,9 @@ pub struct LifelongConfig {
     pub ema_rate: f64,
     pub explore: ExploreConfig,
     pub cql: CqlConfig,
+    /// The feature policy's online learner (`policy: nav`): relabelling, the replay, the
+    /// trainer of its rounds.
+    pub nav_online: alldaynav_nav::online::NavOnlineConfig,
 }
 
 impl Default for LifelongConfig {
@@ -102,6 +108,7 @@ impl Default for LifelongConfig {
             method: "lifelong".into(),
             learn: true,
             policy: crate::walker::WalkingPolicy::Vla,
+            nav_policy: None,
             scene: "S1".into(),
             seed: 1,
             episodes: 200,
@@ -119,6 +126,7 @@ impl Default for LifelongConfig {
             ema_rate: 0.05,
             explore: ExploreConfig::default(),
             cql: CqlConfig::default(),
+            nav_online: alldaynav_nav::online::NavOnlineConfig::default(),
         }
     }
 }
@@ -159,12 +167,6 @@ impl LifelongConfig {
         {
             return Err(JobError::Config(
                 "lifelong: minutes and poll_seconds must be positive".into(),
-            ));
-        }
-        if self.learn && !self.policy.trained_online() {
-            return Err(JobError::Config(
-                "lifelong: the online optimiser trains the VLA policy only; walk with `policy: vla`, or set `learn: false` (`alldaynav run --policy nav --no-learn`) to run the feature policy with memory and self-instruction but no online learning"
-                    .into(),
             ));
         }
         Ok(())
@@ -247,6 +249,12 @@ impl OptimiserJob {
             )
             .await?;
         let mut summary = OptimiserSummary::default();
+        // The feature policy's replay, made (or read) before the first boundary is read, so
+        // that the first round trains on every episode complete by then.
+        let replay = match cfg.policy {
+            crate::walker::WalkingPolicy::Nav => Some(self.nav_replay()?),
+            crate::walker::WalkingPolicy::Vla => None,
+        };
         loop {
             let last = crate::checkpoints::latest_policy_checkpoint(lake, &run).await?;
             let (paid, steps) = last.as_ref().map_or((0, 0), |r| {
@@ -264,9 +272,29 @@ impl OptimiserJob {
                 continue;
             }
             let b = at.expect("owed > 0 needs a boundary");
-            let pay = owed.min(cfg.max_updates_per_round);
+            let cap = match cfg.policy {
+                crate::walker::WalkingPolicy::Vla => cfg.max_updates_per_round,
+                crate::walker::WalkingPolicy::Nav => cfg.nav_online.max_updates_per_round,
+            };
+            let pay = owed.min(cap);
             if pay < owed {
                 info!(owed, pay, "optimiser: behind the explorer; dropping the oldest updates");
+            }
+            let round = OnlineRound {
+                last_episode: b.last_episode.clone(),
+                updates: b.updates,
+                env_steps: b.env_steps,
+            };
+            if let Some(replay) = &replay {
+                let steps_now = pay * cfg.steps_per_update;
+                let id =
+                    self.nav_round(lake, last.as_ref(), replay, round, steps, steps_now).await?;
+                summary.rounds += 1;
+                summary.updates_paid += pay;
+                summary.updates_dropped += owed - pay;
+                summary.gradient_steps += steps_now;
+                summary.last_checkpoint = Some(id);
+                continue;
             }
             let snap = lake.snapshot().await?;
             let mut cql = cfg.cql.clone();
@@ -279,11 +307,7 @@ impl OptimiserJob {
                 shipped_policy: self.shipped_policy.clone(),
                 device: self.device.clone(),
                 stop_after: None,
-                round: Some(OnlineRound {
-                    last_episode: b.last_episode.clone(),
-                    updates: b.updates,
-                    env_steps: b.env_steps,
-                }),
+                round: Some(round),
             };
             let s = job.run(lake).await?;
             info!(
@@ -299,6 +323,92 @@ impl OptimiserJob {
             summary.gradient_steps += s.steps - s.resumed_from_step;
             summary.last_checkpoint = Some(s.policy_checkpoint);
         }
+    }
+}
+
+impl OptimiserJob {
+    /// The feature policy's replay, kept beside the run's checkpoints
+    /// (`<files>/<optimiser run>-replay`).
+    fn nav_replay(&self) -> Result<alldaynav_nav::online::Replay, JobError> {
+        let encoder = alldaynav_models::nav::NavEncoder::load(
+            &alldaynav_models::nav::NavEncoder::default_dir(),
+            &self.device,
+        )?;
+        let dir = self.files.join(format!("{}-replay", self.config.optimiser_run()));
+        Ok(alldaynav_nav::online::Replay::load_or_generate(
+            &dir,
+            &encoder,
+            &self.config.nav_online.replay,
+        )?)
+    }
+
+    /// One round of the feature policy's online learner: `steps_now` gradient steps from
+    /// the last checkpoint (the starting policy before the first), published as the
+    /// checkpoint folder `<files>/<optimiser run>-sNNNNNN` and its `checkpoints` row.
+    async fn nav_round(
+        &self,
+        lake: &Lake,
+        last: Option<&alldaynav_schemas::CheckpointRow>,
+        replay: &alldaynav_nav::online::Replay,
+        round: OnlineRound,
+        steps_before: u64,
+        steps_now: u64,
+    ) -> Result<String, JobError> {
+        let cfg = &self.config;
+        let run = cfg.optimiser_run();
+        let init = match last {
+            Some(r) => crate::checkpoints::checkpoint_file(&self.files, &self.path_prefix, &r.path),
+            None => {
+                cfg.nav_policy.clone().unwrap_or_else(alldaynav_models::nav::NavPolicy::default_dir)
+            }
+        };
+        let step = steps_before + steps_now;
+        let id = format!("{run}-s{step:06}");
+        let outcome = alldaynav_nav::online::train_round(alldaynav_nav::online::Round {
+            lake,
+            config: &cfg.nav_online,
+            replay,
+            run_id: &cfg.run_id,
+            through_episode: &round.last_episode,
+            init: &init,
+            out: self.files.join(&id),
+            steps: steps_now,
+            seed: cfg.seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) ^ step,
+        })
+        .await?;
+        // The versions after the round: its own `hindsight` and `features` commits, and
+        // `transitions` as far as the explorer has got (the round read only the episodes
+        // through `round.last_episode`, which its `metrics_json.round` records).
+        let snap = lake.snapshot().await?;
+        let tables = ["transitions", "hindsight", "features"];
+        let trained_from = tables
+            .iter()
+            .filter_map(|t| snap.versions.get(*t).map(|v| format!("{t}@{v}")))
+            .collect();
+        let row = alldaynav_schemas::CheckpointRow {
+            checkpoint_id: id.clone(),
+            run_id: run.clone(),
+            kind: "policy".into(),
+            version: last.map_or(1, |r| r.version + 1),
+            path: format!("{}{id}", self.path_prefix),
+            trained_from,
+            train_step: step as i64,
+            metrics_json: serde_json::to_string(&serde_json::json!({
+                "nav_policy": true,
+                "round": round,
+                "outcome": outcome,
+            }))?,
+            created_at: alldaynav_lake::now_micros(),
+        };
+        lake.append(
+            &[row],
+            &alldaynav_lake::WriteContext::new("nav_online", &run)
+                .reading(&snap, &tables)
+                .with_params(&cfg.nav_online),
+        )
+        .await?;
+        info!(checkpoint = %id, steps = steps_now, hindsight_steps = outcome.hindsight_steps, "optimiser: published a feature-policy checkpoint");
+        Ok(id)
     }
 }
 

@@ -788,6 +788,16 @@ impl SampleLakeJob {
             count("evaluations", evals.len());
             info!(run = run_id, memory = memory.len(), "sample run written");
         }
+        // Hindsight samples of every walk, by the real relabelling job (its default rule).
+        let relabelled = alldaynav_nav::hindsight::relabel(
+            lake,
+            &alldaynav_nav::hindsight::RelabelConfig {
+                success_bonus: crate::reward::RewardConfig::default().success_bonus,
+                ..Default::default()
+            },
+        )
+        .await?;
+        count("hindsight", relabelled.samples as usize);
         let memory_rows = lake.count_rows("memory", None).await?;
         summary.rows.insert("memory".into(), memory_rows);
         Ok(summary)

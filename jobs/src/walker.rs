@@ -127,10 +127,10 @@ impl WalkingPolicy {
         }
     }
 
-    /// Whether the online optimiser trains this policy (publishes its checkpoints). Only
-    /// the VLA policy's: a run with the feature policy walks the shipped one throughout.
+    /// Whether the online optimiser trains this policy (publishes its checkpoints): the VLA
+    /// policy by CQL + BC, the feature policy by hindsight BC (`alldaynav_nav::online`).
     pub fn trained_online(self) -> bool {
-        matches!(self, Self::Vla)
+        matches!(self, Self::Vla | Self::Nav)
     }
 
     pub fn from_name(name: &str) -> Option<Self> {

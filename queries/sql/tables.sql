@@ -11,5 +11,7 @@ UNION ALL SELECT 'episodes', COUNT(*) FROM episodes
 UNION ALL SELECT 'checkpoints', COUNT(*) FROM checkpoints
 UNION ALL SELECT 'evaluations', COUNT(*) FROM evaluations
 UNION ALL SELECT 'gallery', COUNT(*) FROM gallery
+UNION ALL SELECT 'features', COUNT(*) FROM features
+UNION ALL SELECT 'hindsight', COUNT(*) FROM hindsight
 UNION ALL SELECT 'lineage', COUNT(*) FROM lineage
 ORDER BY table_name;

@@ -36,6 +36,7 @@ const FILES: &[&str] = named!(
     "goal_fallbacks",
     "optimiser_rounds",
     "policy_versions",
+    "hindsight_by_horizon",
 );
 
 fn header<'a>(sql: &'a str, key: &str) -> Option<&'a str> {

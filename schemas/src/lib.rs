@@ -200,6 +200,7 @@ pub fn schema_for(name: &str, opts: &SchemaOptions) -> Result<SchemaRef, SchemaE
         EvaluationRow,
         GalleryRow,
         FeatureRow,
+        HindsightRow,
         LineageRow
     );
     Err(SchemaError::UnknownTable(name.to_string()))
@@ -219,12 +220,13 @@ pub const TABLE_NAMES: &[&str] = &[
     "evaluations",
     "gallery",
     "features",
+    "hindsight",
     "lineage",
 ];
 
 /// Tables added after the first lakes were made: opening a lake without one creates it
 /// empty (an upgrade that loses nothing), where a lake missing any other table is an error.
-pub const ADDED_TABLES: &[&str] = &["features"];
+pub const ADDED_TABLES: &[&str] = &["features", "hindsight"];
 
 /// Renders a schema as stable text: one line per column with type, nullability and doc,
 /// then the metadata sorted by key. Used by the snapshot tests and `lake info`.

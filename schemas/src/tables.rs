@@ -304,3 +304,45 @@ lake_table! {
         features: Vec<u8>,
     }
 }
+
+lake_table! {
+    /// A hindsight-relabelled sample (GCSL / HER; issue 44): the steps an episode walked from
+    /// step `step` reached the frame of step `goal_step`, so that frame is a goal those steps
+    /// achieved. Written by `alldaynav relabel` from `transitions`; what the feature policy's
+    /// online BC and CQL batches select. Poses are dead-reckoned from the executed moves and
+    /// collision flags (what the robot itself knows), never read from a simulator.
+    HindsightRow, table = "hindsight", version = 1, {
+        /// `<episode_id>/g<goal_step>/<step>`.
+        sample_id: String,
+        /// The walk's run and episode.
+        run_id: String,
+        episode_id: String,
+        /// The relabelled state's step (`transitions.step`).
+        step: i64,
+        /// The relabelled state's frame (`transitions.obs_id`).
+        obs_id: String,
+        /// The transition taken from that state (its action is the sample's action label).
+        transition_id: String,
+        /// The step at which the walk reached the goal.
+        goal_step: i64,
+        /// The goal: the frame of `goal_step` (`observations.obs_id`).
+        goal_obs_id: String,
+        /// `goal_step - step`.
+        horizon: i64,
+        /// The goal view's position in the robot frame at `step`: metres ahead...
+        goal_x: f32,
+        /// ...and metres to the left.
+        goal_y: f32,
+        /// The goal view's heading relative to the robot's, radians (counter-clockwise).
+        goal_yaw: f32,
+        /// Straight-line metres from the state to the goal view.
+        distance_m: f32,
+        /// The state lies inside the goal's success region (1 m, 45 degrees): the stop target.
+        reached: bool,
+        /// The reward rule's parts of the transition (step and collision) plus its success
+        /// bonus on the goal's own step, where the walk "stops" in hindsight.
+        reward: f32,
+        /// The relabelling rule and its settings, e.g. `future:horizon=48,stride=4`.
+        rule: String,
+    }
+}

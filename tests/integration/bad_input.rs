@@ -130,8 +130,9 @@ async fn unknown_tags_versions_and_bad_queries() {
     assert_eq!(lake.snapshot().await.unwrap(), before, "no table moved");
 }
 
-/// A lake made before the `features` table existed opens: the table is added, empty, and
-/// nothing already committed changes. A lake missing an original table is still an error.
+/// A lake made before the `features` and `hindsight` tables existed opens: the tables are
+/// added, empty, and nothing already committed changes. A lake missing an original table is
+/// still an error.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_lake_from_before_the_features_table_is_upgraded() {
     let tmp = tempfile::tempdir().unwrap();
@@ -140,8 +141,10 @@ async fn a_lake_from_before_the_features_table_is_upgraded() {
     lake.append_batch("runs", runs_batch(), &WriteContext::new("test", "t")).await.unwrap();
     drop(lake);
     std::fs::remove_dir_all(uri.join("features.lance")).unwrap();
+    std::fs::remove_dir_all(uri.join("hindsight.lance")).unwrap();
     let lake = Lake::open(uri.to_str().unwrap(), LakeOptions::default()).await.unwrap();
     assert_eq!(lake.count_rows("features", None).await.unwrap(), 0);
+    assert_eq!(lake.count_rows("hindsight", None).await.unwrap(), 0);
     assert_eq!(lake.count_rows("runs", None).await.unwrap(), 1);
     drop(lake);
     std::fs::remove_dir_all(uri.join("runs.lance")).unwrap();

@@ -341,10 +341,6 @@ async fn a_run_walks_with_the_feature_policy_and_scores_it_alone_beside_its_retr
             .output()
             .unwrap()
     };
-    // The optimiser trains the VLA policy only: learning with the feature policy is refused.
-    let o = run(&[]);
-    let err = String::from_utf8_lossy(&o.stderr).to_string();
-    assert!(!o.status.success() && err.contains("--no-learn"), "{err}");
     let o = run(&["--no-learn", "--eval-policy-alone"]);
     let said = String::from_utf8_lossy(&o.stdout).to_string();
     assert!(o.status.success(), "{said}\n{}", String::from_utf8_lossy(&o.stderr));
@@ -365,6 +361,64 @@ async fn a_run_walks_with_the_feature_policy_and_scores_it_alone_beside_its_retr
     assert_eq!(eps.len(), 2);
     assert!(eps.iter().all(|e| e.policy_version == 0));
     assert!(!out.join("optimiser.log").exists());
+}
+
+/// The feature policy learns online: in lock-step, the optimiser relabels the explorer's
+/// walks into `hindsight`, computes their features, trains a round from the last checkpoint
+/// beside its replay and publishes a checkpoint folder; the explorer walks with it.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_feature_policy_learns_online_from_hindsight_in_lock_step() {
+    let tmp = tempfile::tempdir().unwrap();
+    let cfg = tmp.path().join("config.json");
+    let nav_online = r#""nav_online": {
+        "replay": {"expert": {"first_scene_seed": 5000, "scenes": 1, "episodes_per_scene": 2,
+                              "max_steps": 40},
+                   "pairs": [{"first_scene_seed": 20000, "scenes": 1, "goals_per_scene": 2,
+                              "views_per_goal": 8}]},
+        "train": {"segments": 2, "segment_len": 4, "pair_samples": 8, "hindsight_segments": 2,
+                  "hindsight_segment_len": 4, "warmup_steps": 0}},
+      "cql":"#;
+    std::fs::write(
+        &cfg,
+        CONFIG.replace(r#""episodes": 6"#, r#""episodes": 3"#).replace(r#""cql":"#, nav_online),
+    )
+    .unwrap();
+    let lake = tmp.path().join("lake");
+    let out = tmp.path().join("report");
+    let o = Command::new(env!("CARGO_BIN_EXE_alldaynav"))
+        .args(["--lake", lake.to_str().unwrap(), "run", "--scene", "S1", "--run-id", "ll"])
+        .args(["--config", cfg.to_str().unwrap(), "--out", out.to_str().unwrap()])
+        .args(["--policy", "nav", "--lockstep"])
+        .output()
+        .unwrap();
+    let said = String::from_utf8_lossy(&o.stdout).to_string();
+    let log = std::fs::read_to_string(out.join("optimiser.log")).unwrap_or_default();
+    assert!(o.status.success(), "{said}\n{}\n{log}", String::from_utf8_lossy(&o.stderr));
+    let lake = lake.to_str().unwrap();
+    let checkpoints: Vec<CheckpointRow> = rows(lake).await;
+    assert!(!checkpoints.is_empty(), "{log}");
+    for c in &checkpoints {
+        assert!(c.metrics_json.contains(r#""nav_policy":true"#), "{}", c.metrics_json);
+        let dir = Path::new(lake).join(&c.path);
+        assert!(dir.join("model.safetensors").is_file() && dir.join("config.json").is_file());
+    }
+    let hindsight = open(lake).await.count_rows("hindsight", None).await.unwrap();
+    assert!(hindsight > 0);
+    // Every update owed was paid (lock-step), and the episodes after the first walked with
+    // the checkpoints that paid them.
+    let transitions: Vec<TransitionRow> = rows(lake).await;
+    let owed = transitions.len() as u64 / 20;
+    let paid = checkpoints
+        .iter()
+        .map(|c| alldaynav_jobs::checkpoints::round_updates(&c.metrics_json))
+        .max()
+        .unwrap_or(0);
+    assert_eq!(paid, owed, "updates paid / owed");
+    let steps = checkpoints.iter().map(|c| c.train_step).max().unwrap_or(0);
+    assert_eq!(steps as u64, 2 * owed, "2 gradient steps an update");
+    let eps: Vec<EpisodeRow> = rows(lake).await;
+    assert_eq!(eps.len(), 3);
+    assert!(eps.iter().any(|e| e.policy_version > 0), "{eps:?}");
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]

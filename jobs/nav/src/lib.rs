@@ -5,12 +5,17 @@
 //! - [`dataset`]: the training set in memory (quantised frame features once, episodes as
 //!   runs of frames with labels);
 //! - [`features`]: frame features in the lake's `features` table, computed once per frame;
+//! - [`hindsight`]: the walks' own frames as goals they reached (GCSL), in the `hindsight`
+//!   table, and as training episodes;
+//! - [`online`]: the lifelong optimiser's round (hindsight BC beside an expert replay);
 //! - [`train`]: the trainer of [`alldaynav_models::nav::NavNet`] on cached features.
 
 pub mod dataset;
 pub mod encoder;
 pub mod features;
 pub mod generate;
+pub mod hindsight;
+pub mod online;
 pub mod structural;
 pub mod train;
 

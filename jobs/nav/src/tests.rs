@@ -61,7 +61,8 @@ fn training_lowers_the_loss_on_a_small_dataset() {
         log_every: 50,
         ..Default::default()
     };
-    let report = train(Some(&data), None, &net, &vars, &train_cfg, |_| {}).unwrap();
+    let data = crate::train::TrainData { episodes: Some(&data), ..Default::default() };
+    let report = train(data, &net, &vars, &train_cfg, |_| {}).unwrap();
     assert_eq!(report.steps, 150);
     let first = report.curve.first().unwrap().loss;
     let last = report.curve.last().unwrap().loss;
@@ -203,4 +204,159 @@ fn the_shipped_policy_loads_and_drives() {
             break;
         }
     }
+}
+
+/// A transition of a test episode: `w` the first waypoint executed (normalised).
+fn transition(step: i64, w: [f32; 3], stop: bool) -> alldaynav_schemas::TransitionRow {
+    let mut action = [0.0; 24];
+    action[..3].copy_from_slice(&w);
+    alldaynav_schemas::TransitionRow {
+        transition_id: format!("r/e0/t{step}"),
+        run_id: "r".into(),
+        episode_id: "r-e0".into(),
+        step,
+        obs_id: format!("r-e0-s{step:03}"),
+        next_obs_id: format!("r-e0-s{:03}", step + 1),
+        goal_id: "g".into(),
+        action: alldaynav_schemas::Waypoints(action),
+        stop,
+        reward: -0.01,
+        reward_success: 0.0,
+        reward_progress: 0.0,
+        reward_step: -0.01,
+        reward_collision: 0.0,
+        similarity: 0.0,
+        done: false,
+        success: false,
+        collision: false,
+        policy_version: 0,
+    }
+}
+
+/// The hindsight rule on a walk of 6 steps straight ahead then 4 turns of 30 degrees: goals
+/// at every 4th step and the last frame, each over the states up to `max_horizon` before it;
+/// the goal's pose from dead reckoning, the stop target by the success region, the success
+/// bonus on the goal's own step only.
+#[test]
+fn hindsight_relabels_each_goal_over_the_steps_that_reached_it() {
+    use crate::hindsight::{RelabelConfig, relabel_episode};
+    let steps: Vec<_> = (0..10)
+        .map(|i| transition(i, if i < 6 { [1.0, 0.0, 0.0] } else { [0.0, 0.0, 1.0] }, false))
+        .collect();
+    let cfg = RelabelConfig { max_horizon: 5, ..Default::default() };
+    let rows = relabel_episode(&steps, &cfg);
+    // Goals 4, 8 and 10 (the last frame); states 0..=4, 3..=8 and 5..=9.
+    let goals: Vec<(i64, usize)> = [4, 8, 10]
+        .iter()
+        .map(|g| (*g, rows.iter().filter(|r| r.goal_step == *g).count()))
+        .collect();
+    assert_eq!(goals, vec![(4, 5), (8, 6), (10, 5)]);
+    assert!(rows.iter().all(|r| r.horizon == r.goal_step - r.step && r.horizon <= 5));
+    let at = |g: i64, t: i64| rows.iter().find(|r| r.goal_step == g && r.step == t).unwrap();
+    // Four steps of 0.25 m straight ahead.
+    let r = at(4, 0);
+    assert!((r.goal_x - 1.0).abs() < 1e-5 && r.goal_y.abs() < 1e-5 && r.goal_yaw.abs() < 1e-5);
+    assert!(r.reached && r.reward == -0.01, "1 m ahead, facing the same way: inside");
+    assert!(!at(8, 3).reached, "0.75 m away but turned 60 degrees");
+    let own = at(8, 8);
+    assert!(own.reached && own.horizon == 0 && (own.reward - 9.99).abs() < 1e-5);
+    assert_eq!(own.goal_obs_id, "r-e0-s008");
+    assert_eq!(at(10, 9).goal_obs_id, "r-e0-s010", "the last frame is the last next_obs_id");
+    // From step 6 (after the straight part), goal 10 lies 4 turns = 120 degrees to the left.
+    assert!((at(10, 6).goal_yaw - 4.0 * std::f32::consts::PI / 6.0).abs() < 1e-4);
+    assert!(!at(10, 6).reached);
+    assert_eq!(relabel_episode(&steps, &cfg), rows, "the rule is a pure function");
+}
+
+/// `relabel` over a lake: samples once per episode and rule, and back as training episodes
+/// with their frames' features; a run without samples is a clear error.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn relabelled_walks_become_training_episodes() {
+    use crate::features::{FeatureJobConfig, compute_features};
+    use crate::hindsight::{HindsightDataConfig, RelabelConfig, hindsight_dataset, relabel};
+    use alldaynav_lake::{AsOf, Lake, LakeOptions, WriteContext};
+    use alldaynav_schemas::{ObservationRow, TimestampMicros};
+    use alldaynav_sim::{SimConfig, Simulator};
+
+    let dir = tempfile::tempdir().unwrap();
+    let uri = dir.path().join("lake").display().to_string();
+    let lake = Lake::create(&uri, LakeOptions::default()).await.unwrap();
+    let sim = Simulator::new(alldaynav_sim::generate::training_scene(5000), SimConfig::default())
+        .unwrap();
+    let mut rng = <rand_chacha::ChaCha8Rng as rand::SeedableRng>::seed_from_u64(4);
+    let steps: Vec<_> = (0..9).map(|i| transition(i, [0.0, 0.0, 1.0], i == 8)).collect();
+    let frames: Vec<ObservationRow> = (0..10)
+        .map(|i| {
+            let frame = sim.render_at(sim.random_pose(&mut rng), false).0.to_image();
+            let mut jpeg = std::io::Cursor::new(Vec::new());
+            frame.write_to(&mut jpeg, image::ImageFormat::Jpeg).unwrap();
+            ObservationRow {
+                obs_id: format!("r-e0-s{i:03}"),
+                run_id: "r".into(),
+                episode_id: Some("r-e0".into()),
+                step: i,
+                t: TimestampMicros(i),
+                pose_x: None,
+                pose_y: None,
+                pose_yaw: None,
+                pose_source: "none".into(),
+                image: jpeg.into_inner(),
+                image_format: "jpeg".into(),
+                width: frame.width() as i32,
+                height: frame.height() as i32,
+                embedding: None,
+                collision: false,
+            }
+        })
+        .collect();
+    let ctx = WriteContext::new("test", "test");
+    lake.append(&frames, &ctx).await.unwrap();
+    lake.append(&steps, &ctx).await.unwrap();
+    let encoder = NavEncoder::load(&NavEncoder::default_dir(), &Device::Cpu).unwrap();
+    let data_cfg = HindsightDataConfig { run_id: Some("r".into()), ..Default::default() };
+    let err = hindsight_dataset(&lake, &encoder, &data_cfg).await.unwrap_err().to_string();
+    assert!(err.contains("alldaynav relabel --run r"), "{err}");
+
+    let cfg = RelabelConfig { run_id: Some("r".into()), ..Default::default() };
+    let first = relabel(&lake, &cfg).await.unwrap();
+    // Goals 4, 8 and 9 (the last frame) over states 0..=4, 0..=8 and 0..=8.
+    assert_eq!((first.episodes, first.samples, first.already_relabelled), (1, 23, 0));
+    let again = relabel(&lake, &cfg).await.unwrap();
+    assert_eq!((again.samples, again.already_relabelled), (0, 1));
+    assert_eq!(lake.count_rows("hindsight", None).await.unwrap(), 23);
+
+    let err = hindsight_dataset(&lake, &encoder, &data_cfg).await.unwrap_err().to_string();
+    assert!(err.contains("no features") && err.contains("alldaynav features"), "{err}");
+    let feature_cfg = FeatureJobConfig { run_id: Some("r".into()), ..Default::default() };
+    compute_features(&lake, &encoder, &AsOf::Latest, &feature_cfg).await.unwrap();
+    let data = hindsight_dataset(&lake, &encoder, &data_cfg).await.unwrap();
+    assert_eq!((data.frame_count(), data.episodes.len(), data.steps()), (10, 3, 23));
+    let e = data.episodes.iter().find(|e| e.goal_frame == 4).unwrap();
+    assert_eq!((e.first_frame, e.steps.len()), (0, 5));
+    // Turning in place: every state of a goal lies at its position, inside by distance;
+    // the goal's own step and the walk's stop carry no motion label.
+    assert!(e.steps.iter().all(|s| s.geodesic_m < 1e-4 && s.found));
+    assert!(e.steps[4].label_stop && e.steps[4].at_goal && !e.steps[0].label_stop);
+    let last = data.episodes.iter().find(|e| e.goal_frame == 9).unwrap();
+    assert!(last.steps[8].label_stop, "the walk's own stop");
+
+    // Hindsight alone trains (its masked heads included).
+    let (net, vars) = small_net(&NavNetConfig {
+        cells: encoder.cells(),
+        cell_dim: encoder.cell_dim(),
+        ..small_cfg()
+    });
+    let train_cfg = NavTrainConfig {
+        steps: 3,
+        segments: 0,
+        pair_samples: 0,
+        hindsight_segments: 2,
+        hindsight_segment_len: 4,
+        warmup_steps: 1,
+        log_every: 3,
+        ..Default::default()
+    };
+    let data = crate::train::TrainData { hindsight: Some(&data), ..Default::default() };
+    let report = train(data, &net, &vars, &train_cfg, |_| {}).unwrap();
+    assert!(report.curve.iter().all(|r| r.loss.is_finite() && r.visible_bce == 0.0));
 }

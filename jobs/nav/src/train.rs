@@ -6,7 +6,9 @@
 //!
 //! A batch is `segments` runs of `segment_len` consecutive steps, each from an episode drawn
 //! in proportion to its length: the samples of a run share their goal's projection and most
-//! of their history window.
+//! of their history window. Three sources can fill a batch: the searching expert's episodes
+//! and perception pairs (every head labelled) and hindsight-relabelled walks
+//! ([`crate::hindsight`], the heads a walk cannot label masked).
 
 use alldaynav_models::nav::net::NavNet;
 use alldaynav_models::nav::session::{HistoryRef, InputsBuilder, context, relative_pose};
@@ -31,6 +33,15 @@ pub struct NavTrainConfig {
     pub segment_len: usize,
     /// One-step samples per batch from the perception pairs.
     pub pair_samples: usize,
+    /// Runs per batch from the hindsight-relabelled walks ([`crate::hindsight`]), and their
+    /// length. Their labels are the walk's own: its moves (the action, GCSL's label), the
+    /// goal view's dead-reckoned pose, and the success region by that pose (the stop); the
+    /// labels they lack (goal in view, geodesic distance, goal cells) are masked.
+    pub hindsight_segments: usize,
+    pub hindsight_segment_len: usize,
+    /// Train the action head on the walk's own moves too (GCSL); otherwise only the stop
+    /// and the goal view's pose learn from hindsight.
+    pub hindsight_action: bool,
     pub lr: f64,
     pub warmup_steps: u64,
     /// The cosine schedule ends at `lr * min_lr_ratio`.
@@ -63,6 +74,9 @@ impl Default for NavTrainConfig {
             segments: 32,
             segment_len: 8,
             pair_samples: 128,
+            hindsight_segments: 0,
+            hindsight_segment_len: 8,
+            hindsight_action: true,
             lr: 1e-3,
             warmup_steps: 100,
             min_lr_ratio: 0.05,
@@ -118,10 +132,22 @@ struct Targets {
     stop: Tensor,
     stop_mask: Tensor,
     distance: Tensor,
+    distance_mask: Tensor,
     visible: Tensor,
+    visible_mask: Tensor,
     goal_pose: Tensor,
     goal_pose_mask: Tensor,
     goal_cells: Tensor,
+    goal_cells_mask: Tensor,
+}
+
+/// What a source's samples are labelled with.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Supervision {
+    /// The searching expert's labels on generated scenes: every head.
+    Expert,
+    /// A walk's own frames as goals (hindsight): its moves, the stop and the goal's pose.
+    Hindsight { action: bool },
 }
 
 /// One source of a batch: a dataset, and how many runs of how many steps to draw from it.
@@ -131,6 +157,7 @@ struct Source<'a> {
     cumulative: Vec<u64>,
     segments: usize,
     len: usize,
+    supervision: Supervision,
 }
 
 impl<'a> Source<'a> {
@@ -139,6 +166,7 @@ impl<'a> Source<'a> {
         net: &NavNet,
         segments: usize,
         len: usize,
+        supervision: Supervision,
     ) -> Result<Self, NavError> {
         let mut cumulative = Vec::with_capacity(data.episodes.len());
         let mut total = 0u64;
@@ -156,7 +184,7 @@ impl<'a> Source<'a> {
                 cfg.cells, cfg.cell_dim, data.cells, data.cell_dim
             )));
         }
-        Ok(Self { data, cumulative, segments, len })
+        Ok(Self { data, cumulative, segments, len, supervision })
     }
 
     fn draw_episode(&self, rng: &mut ChaCha8Rng) -> usize {
@@ -174,10 +202,21 @@ struct Labels {
     stop: Vec<f32>,
     stop_mask: Vec<f32>,
     distance: Vec<f32>,
+    distance_mask: Vec<f32>,
     visible: Vec<f32>,
+    visible_mask: Vec<f32>,
     goal_pose: Vec<f32>,
     goal_pose_mask: Vec<f32>,
     goal_cells: Vec<f32>,
+    goal_cells_mask: Vec<f32>,
+}
+
+/// The data of a training run: any of expert episodes, perception pairs and hindsight walks.
+#[derive(Debug, Clone, Copy, Default)]
+pub struct TrainData<'a> {
+    pub episodes: Option<&'a NavDataset>,
+    pub pairs: Option<&'a NavDataset>,
+    pub hindsight: Option<&'a NavDataset>,
 }
 
 /// Builds batches from the episode data and the perception pairs.
@@ -193,23 +232,30 @@ pub struct Batcher<'a> {
 
 impl<'a> Batcher<'a> {
     /// `episodes`: runs of `cfg.segment_len` steps, `cfg.segments` of them a batch; `pairs`:
-    /// `cfg.pair_samples` one-step samples a batch.
-    pub fn new(
-        episodes: Option<&'a NavDataset>,
-        pairs: Option<&'a NavDataset>,
-        net: &NavNet,
-        cfg: &NavTrainConfig,
-    ) -> Result<Self, NavError> {
+    /// `cfg.pair_samples` one-step samples a batch; `hindsight`: runs of
+    /// `cfg.hindsight_segment_len` steps, `cfg.hindsight_segments` of them.
+    pub fn new(data: TrainData<'a>, net: &NavNet, cfg: &NavTrainConfig) -> Result<Self, NavError> {
         let mut sources = Vec::new();
-        if let Some(d) = episodes.filter(|_| cfg.segments > 0) {
-            sources.push(Source::new(d, net, cfg.segments, cfg.segment_len)?);
+        if let Some(d) = data.episodes.filter(|_| cfg.segments > 0) {
+            sources.push(Source::new(d, net, cfg.segments, cfg.segment_len, Supervision::Expert)?);
         }
-        if let Some(d) = pairs.filter(|_| cfg.pair_samples > 0) {
-            sources.push(Source::new(d, net, cfg.pair_samples, 1)?);
+        if let Some(d) = data.pairs.filter(|_| cfg.pair_samples > 0) {
+            sources.push(Source::new(d, net, cfg.pair_samples, 1, Supervision::Expert)?);
+        }
+        if let Some(d) = data.hindsight.filter(|_| cfg.hindsight_segments > 0) {
+            let kind = Supervision::Hindsight { action: cfg.hindsight_action };
+            sources.push(Source::new(
+                d,
+                net,
+                cfg.hindsight_segments,
+                cfg.hindsight_segment_len,
+                kind,
+            )?);
         }
         if sources.is_empty() {
             return Err(NavError::Config(
-                "nothing to train on: no episode data and no pairs (or zero samples of each)"
+                "nothing to train on: no episode data, pairs or hindsight walks (or zero \
+                 samples of each)"
                     .into(),
             ));
         }
@@ -242,10 +288,13 @@ impl<'a> Batcher<'a> {
             stop: Tensor::from_vec(l.stop, bs, device)?,
             stop_mask: Tensor::from_vec(l.stop_mask, bs, device)?,
             distance: Tensor::from_vec(l.distance, bs, device)?,
+            distance_mask: Tensor::from_vec(l.distance_mask, bs, device)?,
             visible: Tensor::from_vec(l.visible, bs, device)?,
+            visible_mask: Tensor::from_vec(l.visible_mask, bs, device)?,
             goal_pose: Tensor::from_vec(l.goal_pose, (bs, 4), device)?,
             goal_pose_mask: Tensor::from_vec(l.goal_pose_mask, bs, device)?,
             goal_cells: Tensor::from_vec(l.goal_cells, (bs, crate::dataset::GOAL_CELLS), device)?,
+            goal_cells_mask: Tensor::from_vec(l.goal_cells_mask, bs, device)?,
         };
         Ok((b.build(device)?, targets))
     }
@@ -282,18 +331,24 @@ impl<'a> Batcher<'a> {
                 d.frame_into(e.first_frame + t as u32, &mut cells);
                 b.add_sample(goal, &cells, &history, context(&e.moves[..t]));
                 let s = &e.steps[t];
+                let (expert, own_moves) = match src.supervision {
+                    Supervision::Expert => (1.0f32, true),
+                    Supervision::Hindsight { action } => (0.0, action),
+                };
                 l.action.push(if s.label_stop {
                     0
                 } else {
                     self.vocab.nearest(&self.primitives, s.label) as u32
                 });
-                l.action_mask.push(if s.label_stop { 0.0f32 } else { 1.0 });
+                l.action_mask.push(if s.label_stop || !own_moves { 0.0f32 } else { 1.0 });
                 let deep = s.geodesic_m <= self.stop_positive_m
                     && s.goal_pose[2].abs() <= self.stop_positive_deg;
                 l.stop.push(f32::from(s.at_goal && deep));
                 l.stop_mask.push(f32::from(!s.at_goal || deep));
                 l.distance.push((1.0 + s.geodesic_m.min(30.0)).ln());
+                l.distance_mask.push(expert);
                 l.visible.push(f32::from(s.visible));
+                l.visible_mask.push(expert);
                 l.goal_pose.extend([
                     s.goal_pose[0] / 4.0,
                     s.goal_pose[1] / 4.0,
@@ -302,6 +357,7 @@ impl<'a> Batcher<'a> {
                 ]);
                 l.goal_pose_mask.push(f32::from(s.found));
                 l.goal_cells.extend(s.goal_cells.iter().map(|v| *v as f32 / 255.0));
+                l.goal_cells_mask.push(expert);
             }
         }
     }
@@ -356,12 +412,18 @@ fn losses(
     let stop = ((bce(&out.stop_logit, &t.stop, cfg.stop_pos_weight)? * &t.stop_mask)?
         .sum_all()?
         / n_stop as f64)?;
-    let dist = (&out.distance - &t.distance)?.sqr()?.mean_all()?;
-    let vis = bce(&out.visible_logit, &t.visible, 1.0)?.mean_all()?;
+    // The heads a source has no labels for are masked per sample.
+    let masked_mean = |per_sample: Tensor, mask: &Tensor| -> candle_core::Result<Tensor> {
+        let n = mask.sum_all()?.to_scalar::<f32>()?.max(1.0);
+        (per_sample * mask)?.sum_all()? / n as f64
+    };
+    let dist = masked_mean((&out.distance - &t.distance)?.sqr()?, &t.distance_mask)?;
+    let vis = masked_mean(bce(&out.visible_logit, &t.visible, 1.0)?, &t.visible_mask)?;
     let n_xy = t.goal_pose_mask.sum_all()?.to_scalar::<f32>()?.max(1.0);
     let xy = ((&out.goal_pose - &t.goal_pose)?.sqr()?.sum(1)? * &t.goal_pose_mask)?.sum_all()?;
     let xy = (xy / n_xy as f64)?;
-    let cells = bce(&out.goal_cell_logits, &t.goal_cells, 1.0)?.mean_all()?;
+    let cells =
+        masked_mean(bce(&out.goal_cell_logits, &t.goal_cells, 1.0)?.mean(1)?, &t.goal_cells_mask)?;
     let loss = (&ce
         + (&cells * cfg.goal_cell_weight as f64)?
         + (&stop * cfg.stop_weight as f64)?
@@ -402,7 +464,8 @@ impl StepBench {
             1,
             seed + 1,
         );
-        let batcher = Batcher::new(Some(&episodes), Some(&pairs), &net, cfg)?;
+        let data = TrainData { episodes: Some(&episodes), pairs: Some(&pairs), hindsight: None };
+        let batcher = Batcher::new(data, &net, cfg)?;
         let mut rng = ChaCha8Rng::seed_from_u64(seed);
         let (inputs, targets) = batcher.batch(&net, &mut rng, &device)?;
         let samples = targets.action.dim(0)?;
@@ -422,18 +485,17 @@ impl StepBench {
     }
 }
 
-/// Trains `net` (its variables in `vars`) on episode data and perception pairs for
-/// `cfg.steps` steps.
+/// Trains `net` (its variables in `vars`) on episode data, perception pairs and hindsight
+/// walks for `cfg.steps` steps.
 pub fn train(
-    episodes: Option<&NavDataset>,
-    pairs: Option<&NavDataset>,
+    data: TrainData<'_>,
     net: &NavNet,
     vars: &VarMap,
     cfg: &NavTrainConfig,
     mut on_log: impl FnMut(&LossRow),
 ) -> Result<NavTrainReport, NavError> {
     let device = net.device().clone();
-    let batcher = Batcher::new(episodes, pairs, net, cfg)?;
+    let batcher = Batcher::new(data, net, cfg)?;
     let mut opt = AdamWState::new(vars, cfg.optimiser.clone())?;
     let mut rng = ChaCha8Rng::seed_from_u64(cfg.seed);
     let t0 = std::time::Instant::now();

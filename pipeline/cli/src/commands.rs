@@ -66,6 +66,22 @@ pub enum Command {
         #[arg(long, default_value_t = 64)]
         batch: usize,
     },
+    /// Hindsight relabelling (GCSL): every walk's frames become goals that its earlier steps
+    /// reached, as samples in the lake's `hindsight` table (goal frame, horizon, the goal's
+    /// dead-reckoned pose, stop target, relabelled reward), for the feature policy's online
+    /// training (`alldaynav nav train --hindsight-run RUN`). Episodes relabelled before under
+    /// the same rule are left alone.
+    ///
+    /// Example: alldaynav relabel --lake data/lake --run lifelong-S1
+    Relabel {
+        /// Only this run's episodes.
+        #[arg(long)]
+        run: Option<String>,
+        /// A settings file (JSON, `RelabelConfig`: max_horizon, goal_stride, the success
+        /// region, success_bonus).
+        #[arg(long)]
+        config: Option<PathBuf>,
+    },
     /// The built-in simulator: render frames, draw maps, validate and generate scenes.
     #[command(subcommand)]
     Sim(crate::sim_cmd::SimCommand),
@@ -468,7 +484,10 @@ pub async fn run(cli: Cli) -> Result<()> {
     let uri = cli.lake.clone();
     match cli.command {
         Command::Lake(cmd) => lake_command(&uri, cmd).await,
-        Command::Nav(cmd) => crate::nav_cmd::run(cmd).await,
+        Command::Nav(cmd) => crate::nav_cmd::run(cmd, &uri).await,
+        Command::Relabel { run, config } => {
+            crate::nav_cmd::relabel(&open(&uri).await?, run, config).await
+        }
         Command::Features { encoder, run, as_of: at, batch } => {
             crate::nav_cmd::features(&open(&uri).await?, encoder, run, &as_of(&at), batch).await
         }

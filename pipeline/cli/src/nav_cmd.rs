@@ -86,11 +86,18 @@ pub enum NavCommand {
         config: Option<PathBuf>,
         #[arg(long)]
         steps: Option<u64>,
-        /// Start from this checkpoint folder's weights.
+        /// Start from this checkpoint folder: its weights, net and drive (the settings'
+        /// `net` is not used).
         #[arg(long)]
         init: Option<PathBuf>,
         #[arg(long)]
         encoder: Option<PathBuf>,
+        /// Also train on this run's hindsight samples in the lake (`--lake`; written by
+        /// `alldaynav relabel --run RUN`, the rule of the settings' `hindsight`), their frames'
+        /// features read from the `features` table. Needs `train.hindsight_segments` > 0
+        /// (16 when the settings leave it at 0).
+        #[arg(long)]
+        hindsight_run: Option<String>,
     },
     /// Agreement of a policy with a dataset's labels along its episodes, through the driving
     /// code path (teacher forcing).
@@ -111,6 +118,7 @@ pub enum NavCommand {
 struct TrainSettings {
     train: NavTrainConfig,
     net: NavNetConfig,
+    hindsight: alldaynav_nav::hindsight::HindsightDataConfig,
 }
 
 fn read_json<T: serde::de::DeserializeOwned>(path: &std::path::Path) -> Result<T> {
@@ -125,7 +133,7 @@ fn encoder(dir: &Option<PathBuf>) -> Result<NavEncoder> {
 }
 
 #[allow(clippy::print_stdout)]
-pub async fn run(cmd: NavCommand) -> Result<()> {
+pub async fn run(cmd: NavCommand, lake_uri: &str) -> Result<()> {
     match cmd {
         NavCommand::FitEncoder { out, scene_clip, config, structural, structural_config } => {
             if crate::bench_train::reexec_with_threads(2)? {
@@ -246,7 +254,16 @@ pub async fn run(cmd: NavCommand) -> Result<()> {
                 out.display()
             );
         }
-        NavCommand::Train { data, pairs, out, config, steps, init, encoder: enc_dir } => {
+        NavCommand::Train {
+            data,
+            pairs,
+            out,
+            config,
+            steps,
+            init,
+            encoder: enc_dir,
+            hindsight_run,
+        } => {
             if crate::bench_train::reexec_with_threads(2)? {
                 return Ok(());
             }
@@ -276,13 +293,54 @@ pub async fn run(cmd: NavCommand) -> Result<()> {
             };
             let set = load(&data)?;
             let pair_set = load(&pairs)?;
-            let (policy, vars) = NavPolicy::fresh(settings.net.clone(), enc)?;
-            if let Some(dir) = &init {
-                let mut vars = vars.clone();
-                vars.load(dir.join("model.safetensors"))
-                    .with_context(|| format!("loading --init {}", dir.display()))?;
-            }
-            for (name, s) in [("episodes", &set), ("pairs", &pair_set)] {
+            let hindsight_set = match &hindsight_run {
+                Some(run) => {
+                    settings.hindsight.run_id = Some(run.clone());
+                    if settings.train.hindsight_segments == 0 {
+                        settings.train.hindsight_segments = 16;
+                    }
+                    let lake = crate::commands::open(lake_uri).await?;
+                    let enc = encoder(&enc_dir)?;
+                    Some(
+                        alldaynav_nav::hindsight::hindsight_dataset(
+                            &lake,
+                            &enc,
+                            &settings.hindsight,
+                        )
+                        .await?,
+                    )
+                }
+                None => None,
+            };
+            let (policy, vars) = match &init {
+                // The init's own net and drive (its controller settings) carry over.
+                Some(dir) => {
+                    let c: alldaynav_models::nav::NavPolicyConfig =
+                        read_json(&dir.join("config.json"))?;
+                    if c.encoder_hash != enc.hash() {
+                        bail!(
+                            "--init {} was trained on features of encoder {} ({}), not of {} ({})",
+                            dir.display(),
+                            c.encoder_name,
+                            c.encoder_hash,
+                            enc.name(),
+                            enc.hash()
+                        );
+                    }
+                    settings.net = c.net.clone();
+                    let (mut policy, vars) = NavPolicy::fresh(c.net, enc)?;
+                    policy.config.drive = c.drive;
+                    let mut loading = vars.clone();
+                    loading
+                        .load(dir.join("model.safetensors"))
+                        .with_context(|| format!("loading --init {}", dir.display()))?;
+                    (policy, vars)
+                }
+                None => NavPolicy::fresh(settings.net.clone(), enc)?,
+            };
+            for (name, s) in
+                [("episodes", &set), ("pairs", &pair_set), ("hindsight", &hindsight_set)]
+            {
                 if let Some(s) = s {
                     println!(
                         "{name}: {} episodes, {} steps, {} frames",
@@ -292,30 +350,28 @@ pub async fn run(cmd: NavCommand) -> Result<()> {
                     );
                 }
             }
-            let report = train(
-                set.as_ref(),
-                pair_set.as_ref(),
-                &policy.net,
-                &vars,
-                &settings.train,
-                |row| {
-                    println!(
-                        "step {:>6} lr {:.2e} loss {:.4} ce {:.4} acc {:.3} stop {:.4} ({:.3}) dist {:.4} vis {:.4} xy {:.4} cells {:.4} {:.0} samples/s",
-                        row.step,
-                        row.lr,
-                        row.loss,
-                        row.action_ce,
-                        row.action_accuracy,
-                        row.stop_bce,
-                        row.stop_accuracy,
-                        row.distance_mse,
-                        row.visible_bce,
-                        row.goal_pose_mse,
-                        row.goal_cell_bce,
-                        row.samples_per_s
-                    );
-                },
-            )?;
+            let train_data = alldaynav_nav::train::TrainData {
+                episodes: set.as_ref(),
+                pairs: pair_set.as_ref(),
+                hindsight: hindsight_set.as_ref(),
+            };
+            let report = train(train_data, &policy.net, &vars, &settings.train, |row| {
+                println!(
+                    "step {:>6} lr {:.2e} loss {:.4} ce {:.4} acc {:.3} stop {:.4} ({:.3}) dist {:.4} vis {:.4} xy {:.4} cells {:.4} {:.0} samples/s",
+                    row.step,
+                    row.lr,
+                    row.loss,
+                    row.action_ce,
+                    row.action_accuracy,
+                    row.stop_bce,
+                    row.stop_accuracy,
+                    row.distance_mse,
+                    row.visible_bce,
+                    row.goal_pose_mse,
+                    row.goal_cell_bce,
+                    row.samples_per_s
+                );
+            })?;
             std::fs::create_dir_all(&out)?;
             vars.save(out.join("model.safetensors"))?;
             std::fs::write(
@@ -326,6 +382,8 @@ pub async fn run(cmd: NavCommand) -> Result<()> {
                 "command": std::env::args().collect::<Vec<_>>().join(" "),
                 "data": data,
                 "pairs": pairs,
+                "hindsight": hindsight_run.as_ref().map(|_| &settings.hindsight),
+                "lake": hindsight_run.as_ref().map(|_| lake_uri),
                 "train": settings.train,
                 "report": report,
             });
@@ -350,6 +408,37 @@ pub async fn run(cmd: NavCommand) -> Result<()> {
             println!("{steps} steps: primitive agreement {acc:.3}, stop agreement {stop:.3}");
         }
     }
+    Ok(())
+}
+
+/// `alldaynav relabel`.
+#[allow(clippy::print_stdout)]
+pub async fn relabel(
+    lake: &alldaynav_lake::Lake,
+    run_id: Option<String>,
+    config: Option<PathBuf>,
+) -> Result<()> {
+    let mut cfg: alldaynav_nav::hindsight::RelabelConfig = match &config {
+        Some(p) => read_json(p)?,
+        None => alldaynav_nav::hindsight::RelabelConfig {
+            // The reward rule's own bonus: one rule in one place.
+            success_bonus: alldaynav_jobs::reward::RewardConfig::default().success_bonus,
+            ..Default::default()
+        },
+    };
+    if run_id.is_some() {
+        cfg.run_id = run_id;
+    }
+    let s = alldaynav_nav::hindsight::relabel(lake, &cfg).await?;
+    println!(
+        "{} episodes: {} relabelled into {} samples ({} inside their goal's success region), {} had samples of rule {} already",
+        s.episodes,
+        s.episodes - s.already_relabelled,
+        s.samples,
+        s.reached,
+        s.already_relabelled,
+        cfg.rule()
+    );
     Ok(())
 }
 

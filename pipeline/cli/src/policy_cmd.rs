@@ -267,6 +267,19 @@ pub async fn load_goal_policy(
             .with_context(|| format!("the feature policy at {spec}"))?;
         return Ok((Box::new(p), spec.trim_end_matches('/').to_string()));
     }
+    if !dir.is_dir() {
+        // A feature-policy checkpoint of the lake (the online learner's folders).
+        let lake = crate::commands::open(uri).await?;
+        if let Some(row) = alldaynav_jobs::checkpoints::policy_checkpoint(&lake, spec).await?
+            && alldaynav_jobs::checkpoints::is_nav_checkpoint(&row)
+        {
+            let lake_dir = std::path::Path::new(uri);
+            let p =
+                alldaynav_jobs::checkpoints::load_checkpoint_goal_policy(&row, lake_dir, device)
+                    .with_context(|| format!("checkpoint {spec}"))?;
+            return Ok((p, row.checkpoint_id));
+        }
+    }
     let (p, id) = load_policy(spec, uri, device).await?;
     Ok((Box::new(p), id))
 }

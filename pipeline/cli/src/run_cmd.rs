@@ -44,12 +44,16 @@ pub struct RunArgs {
     /// turns in place for 2-5 steps (not in the paper; `explore.bump_recovery`).
     #[arg(long)]
     pub bump_recovery: bool,
-    /// What walks (explorer and held-out): `vla`, the paper's VLA policy (policy-tiny) that
-    /// the online optimiser trains; `nav`, the feature policy (data_samples/models/nav-policy),
-    /// which has no online learner yet and so needs `--no-learn`. Default: the config's
-    /// (`vla`).
+    /// What walks (explorer and held-out) and what the optimiser trains: `vla`, the paper's
+    /// VLA policy (policy-tiny) by CQL + BC; `nav`, the feature policy
+    /// (data_samples/models/nav-policy) by hindsight BC. Default: the config's (`vla`).
     #[arg(long, value_parser = parse_walking_policy)]
     pub policy: Option<WalkingPolicy>,
+    /// With `--policy nav`: walk with the feature policy in this folder instead of the
+    /// shipped one (e.g. a hindsight round's checkpoint, `alldaynav nav train
+    /// --hindsight-run`).
+    #[arg(long)]
+    pub nav_policy: Option<PathBuf>,
     /// Run the explorer alone: memory, self-instruction and rewards, but no optimiser.
     #[arg(long)]
     pub no_learn: bool,
@@ -132,18 +136,18 @@ fn shipped_policy() -> Result<VlaPolicy> {
         .with_context(|| format!("the shipped policy at {}", dir.display()))
 }
 
-/// The shipped feature policy with its encoder.
-fn shipped_nav_policy() -> Result<NavPolicy> {
-    let dir = NavPolicy::default_dir();
+/// The feature policy in `dir` (the shipped one when `None`) with the default encoder.
+fn nav_policy(dir: Option<&Path>) -> Result<NavPolicy> {
+    let dir = dir.map_or_else(NavPolicy::default_dir, Path::to_path_buf);
     NavPolicy::load_default_encoder(&dir, &Device::Cpu)
-        .with_context(|| format!("the shipped feature policy at {}", dir.display()))
+        .with_context(|| format!("the feature policy at {}", dir.display()))
 }
 
-/// The policy a run starts from, by the config's `policy`.
-fn shipped_walking_policy(policy: WalkingPolicy) -> Result<Box<dyn GoalPolicy>> {
-    Ok(match policy {
+/// The policy a run starts from, by the config's `policy` (and `nav_policy`).
+fn starting_policy(config: &LifelongConfig) -> Result<Box<dyn GoalPolicy>> {
+    Ok(match config.policy {
         WalkingPolicy::Vla => Box::new(shipped_policy()?),
-        WalkingPolicy::Nav => Box::new(shipped_nav_policy()?),
+        WalkingPolicy::Nav => Box::new(nav_policy(config.nav_policy.as_deref())?),
     })
 }
 
@@ -220,7 +224,7 @@ pub async fn loop_command(cmd: LoopCommand, uri: &str) -> Result<()> {
             let vlm = alldaynav_models::load_vlm(&args.vlm, &Device::Cpu)?;
             let optimiser_run = config.optimiser_run();
             let minutes = args.minutes.or(config.minutes);
-            let initial = shipped_walking_policy(config.policy)?;
+            let initial = starting_policy(&config)?;
             let actor =
                 alldaynav_jobs::explore::Actor::Learning(alldaynav_jobs::explore::Following {
                     initial: initial.as_ref(),
@@ -338,12 +342,12 @@ impl Evaluator {
         let loaded;
         let (policy, checkpoint, version): (&dyn GoalPolicy, String, i64) = match &row {
             Some(r) => {
-                loaded = alldaynav_jobs::checkpoints::load_checkpoint_policy(
+                loaded = alldaynav_jobs::checkpoints::load_checkpoint_goal_policy(
                     r,
                     &self.dir,
                     &Device::Cpu,
                 )?;
-                (&loaded, r.checkpoint_id.clone(), r.version)
+                (loaded.as_ref(), r.checkpoint_id.clone(), r.version)
             }
             None => (self.shipped.as_ref(), "pretrained".to_string(), 0),
         };
@@ -406,6 +410,9 @@ pub async fn run(args: RunArgs, uri: &str) -> Result<()> {
     config.explore.bump_recovery |= args.bump_recovery;
     config.policy = args.policy.unwrap_or(config.policy);
     config.learn &= !args.no_learn;
+    if args.nav_policy.is_some() {
+        config.nav_policy = args.nav_policy.clone();
+    }
     config.eval_policy_alone |= args.eval_policy_alone;
     config.eval_every_minutes = args.eval_every.unwrap_or(config.eval_every_minutes);
     config.eval_instructions = args.eval_instructions.unwrap_or(config.eval_instructions);
@@ -470,18 +477,27 @@ pub async fn run_lifelong(
         config: config.clone(),
         embedder: alldaynav_models::load_embedder(embedder, &Device::Cpu)?,
         vlm: alldaynav_models::load_vlm(vlm, &Device::Cpu)?,
-        shipped: shipped_walking_policy(config.policy)?,
+        shipped: starting_policy(&config)?,
         dir: dir.clone(),
         t0,
     };
     alldaynav_jobs::gallery::ensure_gallery(&lake, evaluator.embedder.as_ref()).await?;
+    let cfg_arg = config_path.to_string_lossy().to_string();
+    let optimiser_args =
+        ["--config".into(), cfg_arg.clone(), "--stop-file".into(), stop_file.display().to_string()];
+    // The feature policy's optimiser starts before the start's evaluation: it makes its
+    // replay meanwhile (minutes), so that its first round is ready when the explorer starts.
+    let optimiser_first = config.learn && config.policy == WalkingPolicy::Nav;
+    let mut workers = Vec::new();
+    if optimiser_first {
+        workers.push(spawn("optimiser", uri, &optimiser_args, &out)?);
+    }
     let mut evals = Vec::new();
     // The start: the current checkpoint (pretrained on a new run) before anything runs.
     let e = evaluator.evaluate(&lake).await?;
     print_eval(&e);
     evals.push(e);
 
-    let cfg_arg = config_path.to_string_lossy().to_string();
     let mut explorer_args = vec!["--config".to_string(), cfg_arg.clone()];
     if let Some(m) = config.minutes {
         explorer_args.extend(["--minutes".into(), format!("{m}")]);
@@ -490,14 +506,9 @@ pub async fn run_lifelong(
     if !config.eval_at_episodes.is_empty() {
         explorer_args.extend(["--evaluations-dir".into(), out.display().to_string()]);
     }
-    let mut workers = vec![spawn("explorer", uri, &explorer_args, &out)?];
-    if config.learn {
-        workers.push(spawn(
-            "optimiser",
-            uri,
-            &["--config".into(), cfg_arg, "--stop-file".into(), stop_file.display().to_string()],
-            &out,
-        )?);
+    workers.insert(0, spawn("explorer", uri, &explorer_args, &out)?);
+    if config.learn && !optimiser_first {
+        workers.push(spawn("optimiser", uri, &optimiser_args, &out)?);
     }
     let logs: Vec<String> = workers.iter().map(|w| w.log.display().to_string()).collect();
     println!(
