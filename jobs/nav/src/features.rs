@@ -42,7 +42,8 @@ pub struct FeatureJobSummary {
     pub seconds: f64,
 }
 
-fn sql_quote(s: &str) -> String {
+/// A SQL string literal (the lake's scan filters are SQL text).
+pub(crate) fn sql_quote(s: &str) -> String {
     format!("'{}'", s.replace('\'', "''"))
 }
 

@@ -23,6 +23,7 @@ use tracing::info;
 
 use crate::NavError;
 use crate::dataset::{GOAL_CELLS, NavDataset, NavEpisode, NavStep};
+use crate::features::sql_quote;
 
 /// The relabelling rule's settings.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -78,10 +79,6 @@ pub struct RelabelSummary {
     pub samples: u64,
     /// Of those, states inside their goal's success region (stop targets).
     pub reached: u64,
-}
-
-fn sql_quote(s: &str) -> String {
-    format!("'{}'", s.replace('\'', "''"))
 }
 
 /// The frame executed from a transition: its first waypoint, or no motion for a stop.
