@@ -476,6 +476,11 @@ pub(crate) async fn open(uri: &str) -> Result<Lake> {
     Ok(Lake::open(uri, LakeOptions::from_env()).await?)
 }
 
+/// [`open`] for commands that only read (no crash recovery, writes refused).
+pub(crate) async fn open_read_only(uri: &str) -> Result<Lake> {
+    Ok(Lake::open(uri, LakeOptions::read_only_from_env()).await?)
+}
+
 fn as_of(s: &Option<String>) -> AsOf {
     s.as_deref().map(AsOf::parse).unwrap_or(AsOf::Latest)
 }
@@ -612,7 +617,7 @@ pub async fn run(cli: Cli) -> Result<()> {
             crate::sim_cmd::bench_render(&scene, frames, width, height)
         }
         Command::Sql { query, out } => {
-            let lake = open(&uri).await?;
+            let lake = open_read_only(&uri).await?;
             let sql = LakeSql::new(&lake, &as_of(&out.as_of)).await?;
             let result = sql.sql(&query).await?;
             emit(&result, &out)
@@ -625,7 +630,7 @@ pub async fn run(cli: Cli) -> Result<()> {
                 return Ok(());
             }
             let name = name.unwrap_or_default();
-            let lake = open(&uri).await?;
+            let lake = open_read_only(&uri).await?;
             let sql = LakeSql::new(&lake, &as_of(&out.as_of)).await?;
             let result = sql.named_with(&name, &params).await?;
             emit(&result, &out)

@@ -17,6 +17,10 @@ pub enum LakeError {
     MissingTables { uri: String, missing: Vec<String> },
     #[error("unknown table `{0}` (known: {known})", known = alldaynav_schemas::TABLE_NAMES.join(", "))]
     UnknownTable(String),
+    #[error(
+        "the lake at {uri} was opened read-only (as `alldaynav sql` and `query` open it), so {action} was refused; nothing was written. Write through a command that opens it for writing"
+    )]
+    ReadOnly { uri: String, action: String },
     #[error("append to `{table}` rejected: {reason}; nothing was written")]
     SchemaMismatch { table: String, reason: String },
     #[error("unknown tag `{0}`; list tags with `alldaynav lake versions`")]

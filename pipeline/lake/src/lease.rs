@@ -287,6 +287,57 @@ mod tests {
         assert_eq!((rows[0].job.as_str(), rows[0].rows), ("unrecorded", 1));
     }
 
+    /// A read-only open (`alldaynav sql`) reads a crashed writer's rows, writes nothing
+    /// (no recovery, every write refused), and leaves the commit to the next writable open.
+    #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+    async fn read_only_open_writes_nothing_and_leaves_recovery_to_writers() {
+        use alldaynav_schemas::{LakeRow, RunRow, TimestampMicros};
+        let tmp = tempfile::tempdir().unwrap();
+        let uri = tmp.path().join("lake").to_str().unwrap().to_string();
+        let lake = Lake::create(&uri, Default::default()).await.unwrap();
+        let row = RunRow {
+            run_id: "crashed".into(),
+            kind: "lifelong".into(),
+            started_at: TimestampMicros(1),
+            seed: 1,
+            config_json: "{}".into(),
+            code_version: "test".into(),
+            scene: None,
+            source: "sim".into(),
+        };
+        let batch = RunRow::to_batch(std::slice::from_ref(&row), &lake.schema).unwrap();
+        let logical = RunRow::schema(&lake.schema);
+        let stamped = crate::stamp_write_id(&batch, &logical, "crashed-writer-2").unwrap();
+        lake.table("runs").unwrap().add(stamped).execute().await.unwrap();
+        drop(lake);
+        let grace = Some(std::time::Duration::ZERO);
+        let reader = Lake::open(
+            &uri,
+            crate::LakeOptions { read_only: true, recovery_grace: grace, ..Default::default() },
+        )
+        .await
+        .unwrap();
+        let before = reader.snapshot().await.unwrap();
+        assert_eq!(reader.count_rows("runs", None).await.unwrap(), 1);
+        let ctx = crate::WriteContext::new("test", "reader");
+        let refused = reader.append(&[row], &ctx).await.unwrap_err();
+        assert!(
+            matches!(&refused, LakeError::ReadOnly { action, .. } if action.contains("runs")),
+            "{refused}"
+        );
+        assert!(reader.tag("t").await.is_err());
+        assert!(reader.compact_table("runs", &ctx).await.is_err());
+        assert_eq!(reader.snapshot().await.unwrap(), before, "a read-only open moved a version");
+        assert!(reader.read_lineage(None).await.unwrap().is_empty());
+        drop(reader);
+        let writer =
+            Lake::open(&uri, crate::LakeOptions { recovery_grace: grace, ..Default::default() })
+                .await
+                .unwrap();
+        let lineage = writer.read_lineage(None).await.unwrap();
+        assert!(lineage.iter().any(|l| l.write_id == "crashed-writer-2"), "{lineage:?}");
+    }
+
     #[test]
     fn run_ids_become_safe_file_names() {
         assert_eq!(file_stem("s1-run_2"), "s1-run_2");

@@ -85,9 +85,20 @@ pub struct LakeOptions {
     /// How long a table must have been left alone before its commits without lineage are
     /// taken for a crashed writer's and recorded (`None`: [`RECOVERY_GRACE`]).
     pub recovery_grace: Option<Duration>,
+    /// Open for reading only (`alldaynav sql`, `query`): no crash recovery on open (it reads
+    /// all of lineage and may write), and every write is refused with
+    /// [`LakeError::ReadOnly`]. A commit a crashed writer left without lineage stays
+    /// readable and is recorded by the next writable open. (A table that a newer version of
+    /// the schema added is still created, empty, so that old lakes open.)
+    pub read_only: bool,
 }
 
 impl LakeOptions {
+    /// [`Self::from_env`], opened for reading only ([`Self::read_only`]).
+    pub fn read_only_from_env() -> Self {
+        Self { read_only: true, ..Self::from_env() }
+    }
+
     /// Options from `ALLDAYNAV_S3_*` / `AWS_*` environment variables, for `s3://` lakes.
     pub fn from_env() -> Self {
         let mut storage_options = Vec::new();
@@ -238,6 +249,8 @@ pub struct Lake {
     recorded: Mutex<BTreeMap<String, u64>>,
     /// [`LakeOptions::recovery_grace`], resolved.
     recovery_grace: Duration,
+    /// [`LakeOptions::read_only`].
+    read_only: bool,
 }
 
 impl std::fmt::Debug for Lake {
@@ -333,7 +346,9 @@ impl Lake {
     /// Opens an existing lake. A folder without lake tables is [`LakeError::NotALake`].
     pub async fn open(uri: &str, opts: LakeOptions) -> Result<Self> {
         let lake = Self::open_without_recovery(uri, opts).await?;
-        lake.record_unrecorded_commits().await?;
+        if !lake.read_only {
+            lake.record_unrecorded_commits().await?;
+        }
         Ok(lake)
     }
 
@@ -370,7 +385,17 @@ impl Lake {
             }
         }
         let grace = opts.recovery_grace.unwrap_or(RECOVERY_GRACE);
-        Self::open_with(uri, db, opts.storage_options, schema_opts, grace).await
+        let mut lake = Self::open_with(uri, db, opts.storage_options, schema_opts, grace).await?;
+        lake.read_only = opts.read_only;
+        Ok(lake)
+    }
+
+    /// Refuses `action` on a lake opened with [`LakeOptions::read_only`].
+    fn refuse_read_only(&self, action: &str) -> Result<()> {
+        if self.read_only {
+            return Err(LakeError::ReadOnly { uri: self.uri.clone(), action: action.to_string() });
+        }
+        Ok(())
     }
 
     async fn open_with(
@@ -403,6 +428,7 @@ impl Lake {
             write_seq: AtomicU64::new(0),
             recorded: Mutex::new(BTreeMap::new()),
             recovery_grace,
+            read_only: false,
         };
         let lineage_rows = lake.table("lineage")?.count_rows(None).await? as u64;
         lake.write_seq.store(lineage_rows, Ordering::SeqCst);
@@ -447,6 +473,7 @@ impl Lake {
         batch: RecordBatch,
         ctx: &WriteContext,
     ) -> Result<Commit> {
+        self.refuse_read_only(&format!("an append to `{table}`"))?;
         if table == "lineage" {
             return Err(LakeError::SchemaMismatch {
                 table: table.into(),
@@ -500,6 +527,7 @@ impl Lake {
         ctx: &WriteContext,
     ) -> Result<Commit> {
         let table = R::TABLE;
+        self.refuse_read_only(&format!("an upsert into `{table}`"))?;
         let tbl = self.table(table)?;
         let logical = R::schema(&self.schema);
         let batch = R::to_batch(rows, &self.schema)?;
@@ -556,6 +584,7 @@ impl Lake {
         table_version: u64,
         params: &serde_json::Value,
     ) -> Result<u64> {
+        self.refuse_read_only("a repair")?;
         let ctx = WriteContext::new(REPAIR_JOB, REPAIR_JOB);
         let write_id = self.next_write_id(&ctx);
         self.note_recorded(table, table_version);
@@ -820,6 +849,7 @@ impl Lake {
         column: &str,
         ctx: &WriteContext,
     ) -> Result<Commit> {
+        self.refuse_read_only(&format!("a vector index on `{table}`"))?;
         let tbl = self.table(table)?;
         let rows = tbl.count_rows(None).await? as u64;
         let partitions = ((rows as f64).sqrt() as u32).clamp(1, 256);
@@ -965,6 +995,7 @@ impl Lake {
     /// Tags the current version of every table as `name` (letters, digits, '.', '-', '_':
     /// [`tag_name`] makes one from any text).
     pub async fn tag(&self, name: &str) -> Result<LakeTag> {
+        self.refuse_read_only(&format!("tag `{name}`"))?;
         if name.is_empty() || tag_name(name) != name {
             return Err(LakeError::BadTagName(name.to_string()));
         }
@@ -1019,6 +1050,7 @@ impl Lake {
     /// `None` when there was nothing to merge. The lineage table is never compacted (its
     /// scan order is the commit order).
     pub async fn compact_table(&self, name: &str, ctx: &WriteContext) -> Result<Option<Commit>> {
+        self.refuse_read_only(&format!("compacting `{name}`"))?;
         if name == "lineage" {
             return Ok(None);
         }
