@@ -22,6 +22,7 @@ pub mod lifelong;
 pub mod mcnemar;
 pub mod memory;
 pub mod memory_bench;
+pub mod memory_mirror;
 pub mod memory_sheet;
 pub mod nav_eval;
 pub mod object_map;

@@ -222,6 +222,9 @@ pub struct MemoryUpdateJob<'a> {
     episode_entries: std::collections::BTreeSet<String>,
     committed: Vec<MemoryEventRow>,
     memory_commits: usize,
+    /// The memory table at the batch's version, searched in process (`None` where the
+    /// memory is too large for one, or at another version: then LanceDB answers).
+    mirror: Option<crate::memory_mirror::MemoryMirror>,
 }
 
 impl<'a> MemoryUpdateJob<'a> {
@@ -239,6 +242,7 @@ impl<'a> MemoryUpdateJob<'a> {
             cfg,
             writer: writer.into(),
             base: None,
+            mirror: None,
             items: Vec::new(),
             events: Vec::new(),
             entries: Default::default(),
@@ -285,8 +289,29 @@ impl<'a> MemoryUpdateJob<'a> {
             self.episode_entries.clear();
         }
         if self.base.is_none() {
-            self.base = Some(self.lake.snapshot().await.map_err(JobError::Lake)?);
+            let base = self.lake.snapshot().await.map_err(JobError::Lake)?;
+            self.refresh_mirror(base.versions["memory"]).await?;
+            self.base = Some(base);
         }
+        Ok(())
+    }
+
+    /// Keeps the mirror at the memory table's `version`: reloaded from the lake when it holds
+    /// another, dropped when the memory is too large for one.
+    async fn refresh_mirror(&mut self, version: u64) -> Result<(), JobError> {
+        let cap = match (self.cfg.use_index, self.cfg.index_min_entries) {
+            (true, n) if n > 0 => n.min(crate::memory_mirror::MIRROR_MAX_ENTRIES),
+            _ => crate::memory_mirror::MIRROR_MAX_ENTRIES,
+        };
+        if self.mirror.as_ref().is_some_and(|m| m.version() == version && (m.len() as u64) < cap) {
+            return Ok(());
+        }
+        let rows = self.lake.count_rows("memory", Some(version)).await.map_err(JobError::Lake)?;
+        self.mirror = if rows < cap {
+            Some(crate::memory_mirror::MemoryMirror::load(self.lake, version).await?)
+        } else {
+            None
+        };
         Ok(())
     }
 
@@ -356,7 +381,16 @@ impl<'a> MemoryUpdateJob<'a> {
             || self.episode_entries.iter().any(|id| !self.entries.contains_key(id));
         let base = self.base.as_ref().map(|s| s.versions["memory"]);
         let mut best: Option<Match> = None;
-        if search_lake {
+        let mirror = self.mirror.as_ref().filter(|m| Some(m.version()) == base);
+        if let (true, Some(m)) = (search_lake, mirror) {
+            let clear = self.cfg.clear_each_episode;
+            let visible = |id: &str| {
+                !self.entries.contains_key(id) && (!clear || self.episode_entries.contains(id))
+            };
+            if let Some((row, similarity)) = m.nearest(e, visible) {
+                best = Some(Match { row: row.clone(), similarity, captioned: true });
+            }
+        } else if search_lake {
             let filter = (!filters.is_empty()).then(|| filters.join(" AND "));
             let hits = self
                 .lake
@@ -566,7 +600,13 @@ impl<'a> MemoryUpdateJob<'a> {
         if !self.entries.is_empty() {
             let rows: Vec<MemoryRow> = self.entries.values().map(|p| p.row.clone()).collect();
             let ctx = self.ctx("memory_update", &["memory"]);
-            self.lake.upsert("entry_id", &rows, &ctx).await.map_err(JobError::Lake)?;
+            let commit = self.lake.upsert("entry_id", &rows, &ctx).await.map_err(JobError::Lake)?;
+            // The mirror follows its own commit; anything else moving the table reloads it.
+            if let Some(m) = self.mirror.as_mut()
+                && !m.apply_upsert(&rows, commit.table_version)
+            {
+                self.mirror = None;
+            }
         }
         if !self.events.is_empty() {
             let ctx = self.ctx("memory_update", &["memory"]);
@@ -595,7 +635,13 @@ impl<'a> MemoryUpdateJob<'a> {
             let every = self.cfg.compact_every;
             if every > 0 && self.memory_commits.is_multiple_of(every) {
                 let ctx = WriteContext::new("memory_compact", &self.writer);
-                self.lake.compact_table("memory", &ctx).await.map_err(JobError::Lake)?;
+                let commit =
+                    self.lake.compact_table("memory", &ctx).await.map_err(JobError::Lake)?;
+                if let (Some(m), Some(c)) = (self.mirror.as_mut(), commit)
+                    && !m.apply_unchanged(c.table_version)
+                {
+                    self.mirror = None;
+                }
             }
             self.maybe_index().await?;
         }

@@ -1,6 +1,10 @@
-//! `alldaynav bench memory-lookup`: the memory update's nearest-entry lookup (a LanceDB
-//! vector search on the `memory` table, top 1 by cosine) at growing memory sizes, exact and
-//! through the IVF index, on synthetic vectors.
+//! `alldaynav bench memory-lookup`: the memory update's nearest-entry lookup at growing
+//! memory sizes, on synthetic vectors, in every way it can be answered: a LanceDB vector
+//! search on the `memory` table (top 1 by cosine), exact and through the IVF index; the
+//! update's in-process mirror of the table ([`crate::memory_mirror`], up to the size where
+//! the update keeps one); and, as the reference, a plain in-process brute force over the
+//! same unit vectors. With `export_dir` it also writes the vectors and queries as raw
+//! little-endian f32 files, for the numpy peer (`scripts/bench/memory_lookup_numpy.py`).
 //!
 //! The vectors imitate a memory's: entries come in groups (views of one place) around
 //! random unit centres, and each query is a revisit, a noisy copy of a stored entry. Rows
@@ -27,6 +31,8 @@ pub struct LookupBenchConfig {
     /// Entries per place (group of similar vectors).
     pub views_per_place: usize,
     pub seed: u64,
+    /// Write `vectors-N.f32` and `queries-N.f32` (row-major, `dim` floats a row) here.
+    pub export_dir: Option<std::path::PathBuf>,
 }
 
 impl Default for LookupBenchConfig {
@@ -37,6 +43,7 @@ impl Default for LookupBenchConfig {
             dim: alldaynav_schemas::DEFAULT_EMBEDDING_DIM as usize,
             views_per_place: 8,
             seed: 5,
+            export_dir: None,
         }
     }
 }
@@ -51,8 +58,33 @@ pub struct LookupFigures {
     pub mean_ms: f64,
     /// Share of queries whose top 1 equals the exact search's (1 for exact).
     pub agreement: f64,
-    /// Seconds to build the index (indexed mode only).
+    /// Seconds to build the index (indexed), to load the mirror from the lake (mirror).
     pub build_s: Option<f64>,
+}
+
+fn figures(
+    entries: usize,
+    mode: &'static str,
+    mut times: Vec<f64>,
+    agreement: f64,
+    build_s: Option<f64>,
+) -> LookupFigures {
+    times.sort_by(f64::total_cmp);
+    let mean_ms = times.iter().sum::<f64>() / times.len().max(1) as f64;
+    LookupFigures {
+        entries,
+        mode,
+        p50_ms: percentile(&times, 0.5),
+        p99_ms: percentile(&times, 0.99),
+        mean_ms,
+        agreement,
+        build_s,
+    }
+}
+
+fn write_f32(path: &std::path::Path, rows: &[Vec<f32>]) -> Result<(), JobError> {
+    let bytes: Vec<u8> = rows.iter().flatten().flat_map(|x| x.to_le_bytes()).collect();
+    std::fs::write(path, bytes).map_err(|e| crate::files::io_error(path, e))
 }
 
 fn unit(v: &mut [f32]) {
@@ -160,8 +192,21 @@ pub async fn run(
                 q
             })
             .collect();
+        if let Some(d) = &cfg.export_dir {
+            std::fs::create_dir_all(d).map_err(|e| crate::files::io_error(d, e))?;
+            write_f32(&d.join(format!("vectors-{n}.f32")), &vectors)?;
+            write_f32(&d.join(format!("queries-{n}.f32")), &queries[5..])?;
+        }
         let mut exact_ids = Vec::new();
-        for (mode, use_index) in [("exact", false), ("indexed", true)] {
+        for (mode, use_index) in [("exact", false), ("mirror", false), ("indexed", true)] {
+            if mode == "mirror" {
+                if n as u64 >= crate::memory_mirror::MIRROR_MAX_ENTRIES {
+                    continue;
+                }
+                out.push(mirror_figures(&lake, &queries, &exact_ids).await?);
+                out.push(brute_force_figures(&vectors, cfg.dim, &queries, &exact_ids));
+                continue;
+            }
             let build_s = if use_index {
                 let t = Instant::now();
                 lake.create_vector_index("memory", "embedding", &ctx)
@@ -187,17 +232,8 @@ pub async fn run(
                     exact_ids.push(id);
                 }
             }
-            times.sort_by(f64::total_cmp);
-            let mean_ms = times.iter().sum::<f64>() / times.len().max(1) as f64;
-            let f = LookupFigures {
-                entries: n,
-                mode,
-                p50_ms: percentile(&times, 0.5),
-                p99_ms: percentile(&times, 0.99),
-                mean_ms,
-                agreement: if use_index { agree as f64 / times.len().max(1) as f64 } else { 1.0 },
-                build_s,
-            };
+            let agreement = if use_index { agree as f64 / times.len().max(1) as f64 } else { 1.0 };
+            let f = figures(n, mode, times, agreement, build_s);
             tracing::info!(?f, "lookup");
             out.push(f);
         }
@@ -205,6 +241,53 @@ pub async fn run(
         let _ = std::fs::remove_dir_all(&uri);
     }
     Ok(out)
+}
+
+/// The update's mirror: loaded once from the lake at its version, then searched in process.
+async fn mirror_figures(
+    lake: &Lake,
+    queries: &[Vec<f32>],
+    exact_ids: &[String],
+) -> Result<LookupFigures, JobError> {
+    let version = lake.snapshot().await.map_err(JobError::Lake)?.versions["memory"];
+    let t = Instant::now();
+    let mirror = crate::memory_mirror::MemoryMirror::load(lake, version).await?;
+    let build_s = t.elapsed().as_secs_f64();
+    let (mut times, mut agree) = (Vec::new(), 0usize);
+    for (i, q) in queries.iter().enumerate() {
+        let t = Instant::now();
+        let id = mirror.nearest(q, |_| true).map(|(r, _)| r.entry_id.clone());
+        let ms = t.elapsed().as_secs_f64() * 1e3;
+        if i >= 5 {
+            times.push(ms);
+            agree += usize::from(id.as_ref() == exact_ids.get(i - 5));
+        }
+    }
+    let agreement = agree as f64 / times.len().max(1) as f64;
+    Ok(figures(mirror.len(), "mirror", times, agreement, Some(build_s)))
+}
+
+/// The reference: a brute force over one contiguous block of the same unit vectors.
+fn brute_force_figures(
+    vectors: &[Vec<f32>],
+    dim: usize,
+    queries: &[Vec<f32>],
+    exact_ids: &[String],
+) -> LookupFigures {
+    let block: Vec<f32> = vectors.iter().flatten().copied().collect();
+    let (mut times, mut agree) = (Vec::new(), 0usize);
+    for (i, q) in queries.iter().enumerate() {
+        let t = Instant::now();
+        let top = crate::memory_mirror::brute_force_top1(&block, dim, q);
+        let ms = t.elapsed().as_secs_f64() * 1e3;
+        if i >= 5 {
+            times.push(ms);
+            let id = top.map(|k| format!("mem-{k:08}"));
+            agree += usize::from(id.as_ref() == exact_ids.get(i - 5));
+        }
+    }
+    let agreement = agree as f64 / times.len().max(1) as f64;
+    figures(vectors.len(), "brute", times, agreement, None)
 }
 
 #[cfg(test)]

@@ -348,6 +348,10 @@ pub enum BenchCommand {
         /// Also write the figures as JSON here.
         #[arg(long)]
         json: Option<std::path::PathBuf>,
+        /// Write the vectors and queries as raw f32 files here, for the numpy peer
+        /// (scripts/bench/memory_lookup_numpy.py DIR).
+        #[arg(long)]
+        export_vectors: Option<std::path::PathBuf>,
     },
     /// Renderer frames per second on one core.
     ///
@@ -573,10 +577,17 @@ pub async fn run(cli: Cli) -> Result<()> {
             crate::goal_cmd::explore(args, &lake).await
         }
         Command::Goal(args) => crate::goal_cmd::goal(args, &open(&uri).await?).await,
-        Command::Bench(BenchCommand::MemoryLookup { sizes, queries, dir, json }) => {
+        Command::Bench(BenchCommand::MemoryLookup {
+            sizes,
+            queries,
+            dir,
+            json,
+            export_vectors,
+        }) => {
             let cfg = alldaynav_jobs::memory_bench::LookupBenchConfig {
                 sizes,
                 queries,
+                export_dir: export_vectors,
                 ..Default::default()
             };
             std::fs::create_dir_all(&dir)?;
