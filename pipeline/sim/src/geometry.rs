@@ -9,6 +9,28 @@ use crate::vocab::Shape;
 
 /// Grid cell size, metres.
 pub const CELL: f32 = 0.05;
+
+/// `v.floor()`, inlined: without SSE4.1 (the default x86-64 target) `floor` is a libm call,
+/// and the renderer takes several a pixel. The same float for every finite `v` (a cast
+/// truncates towards zero, then one step down for negative non-integers); beyond `i32`'s
+/// range, and for NaN, it is `floor` itself.
+#[inline(always)]
+pub(crate) fn floor_fast(v: f32) -> f32 {
+    if v.abs() < 2_147_483_648.0 {
+        let t = v as i32 as f32;
+        if t > v { t - 1.0 } else { t }
+    } else {
+        v.floor()
+    }
+}
+
+/// `v.rem_euclid(1.0)` as `v - floor(v)`, without the software `fmod` behind `%`: the same
+/// float for every finite `v` (the fractional part is exact, and for negative `v` both round
+/// the same real number, `v - floor(v)`), up to the sign of a zero.
+#[inline(always)]
+pub(crate) fn fract_euclid(v: f32) -> f32 {
+    v - floor_fast(v)
+}
 /// Agent radius, metres (a small indoor robot).
 pub const AGENT_RADIUS: f32 = 0.18;
 
@@ -190,8 +212,8 @@ impl Grid {
 
     /// Cell containing (x, y), if inside the grid.
     pub fn cell_of(&self, x: f32, y: f32) -> Option<usize> {
-        let i = ((x - self.origin[0]) / CELL).floor();
-        let j = ((y - self.origin[1]) / CELL).floor();
+        let i = floor_fast((x - self.origin[0]) / CELL);
+        let j = floor_fast((y - self.origin[1]) / CELL);
         if i < 0.0 || j < 0.0 || i as usize >= self.w || j as usize >= self.h {
             return None;
         }
@@ -213,7 +235,7 @@ impl Grid {
         let (dx, dy) = (angle.cos(), angle.sin());
         let gx = (x - self.origin[0]) / CELL;
         let gy = (y - self.origin[1]) / CELL;
-        let (mut i, mut j) = (gx.floor() as isize, gy.floor() as isize);
+        let (mut i, mut j) = (floor_fast(gx) as isize, floor_fast(gy) as isize);
         let step_i: isize = if dx >= 0.0 { 1 } else { -1 };
         let step_j: isize = if dy >= 0.0 { 1 } else { -1 };
         let t_dx = if dx.abs() < 1e-9 { f32::INFINITY } else { (1.0 / dx).abs() };

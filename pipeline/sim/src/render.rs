@@ -5,7 +5,7 @@
 
 use serde::{Deserialize, Serialize};
 
-use crate::geometry::Grid;
+use crate::geometry::{Grid, floor_fast, fract_euclid};
 use crate::scene::{Object, Scene};
 use crate::vocab::{FloorStyle, Shape, WallStyle};
 
@@ -147,24 +147,24 @@ fn wall_texture(style: WallStyle, base: [u8; 3], along: f32, z: f32) -> [u8; 3] 
             scale(base, 0.96 + 0.04 * noise((along * 20.0) as i32, (z * 20.0) as i32, 3))
         }
         WallStyle::Stripes => {
-            if (along * 4.0).rem_euclid(1.0) < 0.5 {
+            if fract_euclid(along * 4.0) < 0.5 {
                 base
             } else {
                 scale(base, 0.85)
             }
         }
         WallStyle::Tiles => {
-            let (u, v) = ((along * 5.0).rem_euclid(1.0), (z * 5.0).rem_euclid(1.0));
+            let (u, v) = (fract_euclid(along * 5.0), fract_euclid(z * 5.0));
             if u < 0.06 || v < 0.06 { scale(base, 0.7) } else { base }
         }
         WallStyle::Wallpaper => {
-            let (u, v) = ((along * 6.0).rem_euclid(1.0) - 0.5, (z * 6.0).rem_euclid(1.0) - 0.5);
+            let (u, v) = (fract_euclid(along * 6.0) - 0.5, fract_euclid(z * 6.0) - 0.5);
             if u * u + v * v < 0.04 { scale(base, 0.75) } else { base }
         }
         WallStyle::Wood => {
-            let plank = (along * 6.0).floor() as i32;
+            let plank = floor_fast(along * 6.0) as i32;
             let f = 0.85 + 0.15 * noise(plank, 0, 7);
-            if (along * 6.0).rem_euclid(1.0) < 0.05 { scale(base, 0.6) } else { scale(base, f) }
+            if fract_euclid(along * 6.0) < 0.05 { scale(base, 0.6) } else { scale(base, f) }
         }
     }
 }
@@ -172,15 +172,15 @@ fn wall_texture(style: WallStyle, base: [u8; 3], along: f32, z: f32) -> [u8; 3] 
 fn floor_texture(style: FloorStyle, base: [u8; 3], x: f32, y: f32) -> [u8; 3] {
     match style {
         FloorStyle::Planks => {
-            let row = (y * 5.0).floor() as i32;
+            let row = floor_fast(y * 5.0) as i32;
             let offset = noise(row, 1, 11) * 2.0;
-            let col = ((x + offset) * 1.0).floor() as i32;
+            let col = floor_fast((x + offset) * 1.0) as i32;
             let f = 0.85 + 0.2 * noise(row, col, 13);
-            if (y * 5.0).rem_euclid(1.0) < 0.06 { scale(base, 0.6) } else { scale(base, f) }
+            if fract_euclid(y * 5.0) < 0.06 { scale(base, 0.6) } else { scale(base, f) }
         }
         FloorStyle::Tiles => {
-            let (i, j) = ((x * 2.5).floor() as i32, (y * 2.5).floor() as i32);
-            let (u, v) = ((x * 2.5).rem_euclid(1.0), (y * 2.5).rem_euclid(1.0));
+            let (i, j) = (floor_fast(x * 2.5) as i32, floor_fast(y * 2.5) as i32);
+            let (u, v) = (fract_euclid(x * 2.5), fract_euclid(y * 2.5));
             if u < 0.04 || v < 0.04 {
                 scale(base, 0.6)
             } else if (i + j) % 2 == 0 {
@@ -206,7 +206,7 @@ fn profile(o: &Object, u: f32, v: f32) -> Option<[u8; 3]> {
     Some(match o.category.shape {
         Shape::Box => {
             // Doors and drawers: dark seams every third of the height, a handle.
-            if edge || (v * 3.0).rem_euclid(1.0) < 0.04 {
+            if edge || fract_euclid(v * 3.0) < 0.04 {
                 scale(c, 0.7)
             } else if (0.85..0.9).contains(&u) && (0.45..0.6).contains(&v) {
                 [90, 90, 95]
@@ -239,7 +239,7 @@ fn profile(o: &Object, u: f32, v: f32) -> Option<[u8; 3]> {
             if v < 0.12 {
                 DARK
             } else if v < 0.55 || (arm && v < 0.75) {
-                if (u * 3.0).rem_euclid(1.0) < 0.02 { scale(c, 0.75) } else { c }
+                if fract_euclid(u * 3.0) < 0.02 { scale(c, 0.75) } else { c }
             } else if !arm {
                 scale(c, 0.85)
             } else {
@@ -289,11 +289,11 @@ fn profile(o: &Object, u: f32, v: f32) -> Option<[u8; 3]> {
             }
         }
         Shape::Shelves => {
-            if edge || (v * 5.0).rem_euclid(1.0) < 0.08 {
+            if edge || fract_euclid(v * 5.0) < 0.08 {
                 c
             } else {
-                let book = (u * 24.0).floor() as i32;
-                let shelf = (v * 5.0).floor() as i32;
+                let book = floor_fast(u * 24.0) as i32;
+                let shelf = floor_fast(v * 5.0) as i32;
                 let k = hash2(book, shelf, 29) % 5;
                 [[150, 40, 40], [40, 90, 150], [200, 170, 60], [50, 120, 60], [230, 230, 220]]
                     [k as usize]
@@ -404,7 +404,7 @@ pub fn render(
                     if meta {
                         window_px += 1;
                     }
-                    if (wall.along * 2.0).rem_euclid(1.0) < 0.04 { [240, 240, 240] } else { GLASS }
+                    if fract_euclid(wall.along * 2.0) < 0.04 { [240, 240, 240] } else { GLASS }
                 } else {
                     wall_texture(k.wall, k.wall_rgb, wall.along, z)
                 };
@@ -417,9 +417,10 @@ pub fn render(
         }
         // Objects in front of the wall, far to near.
         hits.clear();
+        let inverse = inverse_direction(dx, dy);
         for &k in &objs {
             let o = &scene.objects[k];
-            let (tmin, tmax, face_x) = match slab(x, y, dx, dy, o) {
+            let (tmin, tmax, face_x) = match slab_inv(x, y, inverse, o) {
                 Some(t) => t,
                 None => continue,
             };
@@ -527,8 +528,18 @@ pub fn render(
 
 /// Ray against an object's footprint box: (t_enter, t_exit, entered through an x face).
 fn slab(x: f32, y: f32, dx: f32, dy: f32, o: &Object) -> Option<(f32, f32, bool)> {
+    slab_inv(x, y, inverse_direction(dx, dy), o)
+}
+
+/// 1 / the ray direction's components (an infinity of the component's sign near zero): once
+/// per ray, not once per object.
+fn inverse_direction(dx: f32, dy: f32) -> (f32, f32) {
     let inv = |d: f32| if d.abs() < 1e-9 { f32::INFINITY.copysign(d) } else { 1.0 / d };
-    let (ix, iy) = (inv(dx), inv(dy));
+    (inv(dx), inv(dy))
+}
+
+/// [`slab`] with the direction's inverse computed already.
+fn slab_inv(x: f32, y: f32, (ix, iy): (f32, f32), o: &Object) -> Option<(f32, f32, bool)> {
     let (x0, x1) = (o.x - o.half[0], o.x + o.half[0]);
     let (y0, y1) = (o.y - o.half[1], o.y + o.half[1]);
     let (mut tx0, mut tx1) = ((x0 - x) * ix, (x1 - x) * ix);

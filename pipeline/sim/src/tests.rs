@@ -1,7 +1,7 @@
 //! Simulator tests: geometry against brute force, determinism, the scene set, bad scene files,
 //! motion and the expert.
 
-use rand::SeedableRng;
+use rand::{Rng, SeedableRng};
 
 use crate::env::{Action, Environment, EpisodeSpec, GroundTruth, MAX_STEPS};
 use crate::expert::ExpertConfig;
@@ -581,4 +581,45 @@ fn views_of_an_object_face_it_and_show_it() {
         found += 1;
     }
     assert!(found * 2 >= s.scene().objects.len(), "only {found} objects have a view");
+}
+
+/// The renderer's output, pinned: a faster renderer must draw the same bytes (every shipped
+/// model and figure was made on them). The hash covers 40 seeded poses in S1 and the large
+/// scene, frames and metadata.
+#[test]
+fn rendered_bytes_are_pinned() {
+    let mut h = 0xcbf2_9ce4_8422_2325u64;
+    for scene in ["S1", "large"] {
+        let s = sim(scene);
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(11);
+        for _ in 0..20 {
+            let pose = s.random_pose(&mut rng);
+            let (f, m) = s.render_at(pose, true);
+            h = (h ^ pixel_hash(&f.rgb)).wrapping_mul(0x0100_0000_01b3);
+            let meta = serde_json::to_string(&m).expect("metadata serialises");
+            h = (h ^ pixel_hash(meta.as_bytes())).wrapping_mul(0x0100_0000_01b3);
+        }
+    }
+    assert_eq!(h, 0xde18_20bf_8093_4c6e, "rendered bytes changed: hash {h:#x}");
+}
+
+#[test]
+fn fast_floor_and_fraction_match_std() {
+    use crate::geometry::{floor_fast, fract_euclid};
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(3);
+    let mut values: Vec<f32> = vec![0.0, -0.0, 1.0, -1.0, 0.5, -0.5, 1e-9, -1e-9, 2.5e9, -2.5e9];
+    values.extend([f32::MAX, f32::MIN, f32::INFINITY, f32::NEG_INFINITY]);
+    for _ in 0..200_000 {
+        let scale = [1.0f32, 30.0, 1e4, 1e8][rng.random_range(0..4)];
+        values.push(rng.random_range(-1.0f32..1.0) * scale);
+    }
+    for v in values {
+        assert_eq!(floor_fast(v), v.floor(), "floor of {v}");
+        if v.is_finite() {
+            let (a, b) = (fract_euclid(v), v.rem_euclid(1.0));
+            // Equal as numbers (a zero's sign may differ, which no comparison sees).
+            assert!(a == b, "fraction of {v}: {a} against {b}");
+        }
+    }
+    assert!(floor_fast(f32::NAN).is_nan());
 }
