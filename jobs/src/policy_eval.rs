@@ -189,6 +189,11 @@ pub struct EpisodeOutcome {
     pub goal_in_view_at_start: bool,
     /// Stopped within the success radius, whatever the heading.
     pub stopped_inside_radius: bool,
+    /// The final heading's difference from the goal view's, degrees (ground truth).
+    pub final_heading_error_deg: f32,
+    /// Which of the feature policy's controller rules ended the episode (`nav` methods that
+    /// stopped; empty otherwise).
+    pub stop_reason: String,
 }
 
 /// The smallest share of the frame's pixels an object covers to count as in view.
@@ -576,6 +581,15 @@ impl PolicyEvalJob<'_> {
             goal_in_view_at_start,
             stopped_inside_radius: stopped
                 && sim.geodesic_to_goal().is_some_and(|d| d <= sim.config().success_radius_m),
+            final_heading_error_deg: alldaynav_sim::sim::wrap(sim.true_pose()[2] - goal[2])
+                .abs()
+                .to_degrees(),
+            stop_reason: nav
+                .as_ref()
+                .and_then(|s| s.controller())
+                .and_then(|c| c.stop_reason())
+                .map(|r| format!("{r:?}"))
+                .unwrap_or_default(),
         })
     }
 
@@ -787,11 +801,11 @@ pub fn write_policy_eval_report(out: &Path, r: &PolicyEvalReport) -> Result<(), 
     write_text(&out.join("report.md"), &md)?;
     write_text(&out.join("results.json"), &serde_json::to_string_pretty(r)?)?;
     let mut csv = String::from(
-        "scene,method,episode,success_gt,success_reward,stopped,stopped_inside_radius,spl,length,start_distance_m,final_distance_m,closest_distance_m,passed_goal,collisions,goal_in_view_at_start\n",
+        "scene,method,episode,success_gt,success_reward,stopped,stopped_inside_radius,spl,length,start_distance_m,final_distance_m,closest_distance_m,passed_goal,collisions,goal_in_view_at_start,final_heading_error_deg,stop_reason\n",
     );
     for e in &r.episodes {
         csv.push_str(&format!(
-            "{},{},{},{},{},{},{},{},{},{},{},{},{},{},{}\n",
+            "{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{}\n",
             e.scene,
             e.method,
             e.episode,
@@ -806,7 +820,9 @@ pub fn write_policy_eval_report(out: &Path, r: &PolicyEvalReport) -> Result<(), 
             e.closest_distance_m,
             e.passed_goal,
             e.collisions,
-            e.goal_in_view_at_start
+            e.goal_in_view_at_start,
+            e.final_heading_error_deg,
+            e.stop_reason
         ));
     }
     write_text(&out.join("episodes.csv"), &csv)
@@ -833,6 +849,8 @@ mod tests {
             collisions: if success { 0 } else { 5 },
             goal_in_view_at_start: in_view,
             stopped_inside_radius: success,
+            final_heading_error_deg: 0.0,
+            stop_reason: String::new(),
         }
     }
 

@@ -72,6 +72,18 @@ pub struct ControllerConfig {
     pub best_guess_after_steps: Option<u32>,
     /// What ranks the poses seen for the best guess.
     pub best_guess_score: BestGuessScore,
+    /// Turn to face the goal before a stop (`None`: stop where the rule fired). When the stop
+    /// head fires away from the goal belief (`stop_threshold`, or the similarity trigger) and
+    /// the belief's heading is more than this many degrees off, turn in place towards it and
+    /// stop once within it: the head says the robot is inside the success region, which
+    /// turning in place does not leave, while its heading is the half of the region it
+    /// judges worst (a stop inside 1 m facing more than 45 degrees away fails).
+    pub align_before_stop_deg: Option<f32>,
+    /// Path following keeps turning the way it turned last while it turns in place (`false`:
+    /// every step picks its side afresh). Each new heading adds a range scan to the map,
+    /// which can move the path's first clear point to the other side: without the commitment
+    /// the robot can turn left and right in place for the rest of the episode.
+    pub commit_turns: bool,
 }
 
 /// What ranks the poses of an episode for [`ControllerConfig::best_guess_after_steps`].
@@ -108,6 +120,8 @@ impl Default for ControllerConfig {
             stop_threshold_similar: 0.5,
             best_guess_after_steps: Some(240),
             best_guess_score: BestGuessScore::Similarity,
+            align_before_stop_deg: None,
+            commit_turns: false,
         }
     }
 }
@@ -152,6 +166,9 @@ pub enum StopReason {
     BestGuess,
     /// The best guess was out of the map's reach.
     BestGuessOutOfReach,
+    /// The stop head or the similarity trigger fired, then the robot turned to the goal
+    /// belief's heading (`align_before_stop_deg`).
+    Aligned,
 }
 
 #[derive(Debug, Clone, Copy)]
@@ -184,6 +201,13 @@ pub struct Controller {
     best_seen: Option<(f32, [f32; 3])>,
     /// Walking to the best guess: the belief is that pose and no longer moves.
     guessing: bool,
+    /// Turning to the belief's heading before a stop (`align_before_stop_deg`).
+    aligning: bool,
+    /// The side (+1 left, -1 right) of path following's last turn in place, while the steps
+    /// since have all been such turns (0 otherwise).
+    pursuit_turn: f32,
+    /// Whether this step's action came from path following.
+    pursued: bool,
     stop_reason: Option<StopReason>,
 }
 
@@ -214,6 +238,9 @@ impl Controller {
             steps: 0,
             best_seen: None,
             guessing: false,
+            aligning: false,
+            pursuit_turn: 0.0,
+            pursued: false,
             stop_reason: None,
         }
     }
@@ -246,6 +273,25 @@ impl Controller {
     /// One control step at odometry pose `pose`; `bumped` is where the last move collided
     /// (its direction, world frame), if it did.
     pub fn step(&mut self, pose: [f32; 3], bumped: Option<f32>, p: &Perception) -> Action {
+        self.pursued = false;
+        let a = self.step_inner(pose, bumped, p);
+        if !self.pursued {
+            self.pursuit_turn = 0.0;
+        }
+        tracing::trace!(
+            step = self.steps,
+            ?pose,
+            phase = ?self.phase,
+            belief = ?self.goal_belief(),
+            frontier = ?self.frontier,
+            at_belief_steps = self.at_belief_steps,
+            first = ?a.waypoints[0],
+            "controller step"
+        );
+        a
+    }
+
+    fn step_inner(&mut self, pose: [f32; 3], bumped: Option<f32>, p: &Perception) -> Action {
         self.map.integrate_scan(pose, &self.angles, &p.ranges);
         self.map.mark_free(pose[0], pose[1], 0.1);
         if let Some(dir) = bumped {
@@ -265,7 +311,19 @@ impl Controller {
             (b.x - pose[0]).hypot(b.y - pose[1]) <= self.cfg.arrive_m
                 && wrap(b.s.atan2(b.c) - pose[2]).abs() <= self.cfg.aligned_deg.to_radians()
         });
+        if self.aligning {
+            return match self.alignment_turn(pose) {
+                Some(turn) => turn,
+                None => self.stop_for(StopReason::Aligned),
+            };
+        }
         if let Some(reason) = self.stops(at_belief, p) {
+            if matches!(reason, StopReason::StopHead | StopReason::Similar)
+                && let Some(turn) = self.alignment_turn(pose)
+            {
+                self.aligning = true;
+                return turn;
+            }
             return self.stop_for(reason);
         }
         if self.guessing && at_belief {
@@ -314,6 +372,15 @@ impl Controller {
         } else {
             None
         }
+    }
+
+    /// The turn towards the goal belief's heading while it is more than
+    /// `align_before_stop_deg` off (`None`: aligned, no belief, or the option is off).
+    fn alignment_turn(&self, pose: [f32; 3]) -> Option<Action> {
+        let limit = self.cfg.align_before_stop_deg?.to_radians();
+        let b = self.belief?;
+        let err = wrap(b.s.atan2(b.c) - pose[2]);
+        (err.abs() > limit).then(|| turn_in_place((err / MAX_TURN_RAD).clamp(-1.0, 1.0)))
     }
 
     /// Keeps the highest-scoring pose so far and, once the episode has run past
@@ -376,7 +443,8 @@ impl Controller {
         let (_, dist) = self.map.distances_from([pose[0], pose[1]], true)?;
         let to = self.map.nearest_reached(&dist, [b.x, b.y], 0.6)?;
         let path = self.map.path_to(&dist, to)?;
-        Some(self.pursue(pose, &path, Some([b.x, b.y])))
+        let a = self.pursue(pose, &path, Some([b.x, b.y]));
+        Some(self.committed(a))
     }
 
     fn explore(&mut self, pose: [f32; 3]) -> Action {
@@ -406,7 +474,10 @@ impl Controller {
         };
         let path = self.map.cell_of(f[0], f[1]).and_then(|c| self.map.path_to(&dist, c));
         match path {
-            Some(path) => self.pursue(pose, &path, None),
+            Some(path) => {
+                let a = self.pursue(pose, &path, None);
+                self.committed(a)
+            }
             None => {
                 self.frontier = None;
                 turn_in_place(1.0)
@@ -434,6 +505,23 @@ impl Controller {
             })
             .min_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)))
             .map(|(_, c)| self.map.centre_of(c))
+    }
+
+    /// `a` from path following, with its turn in place kept on the side of the last one
+    /// (`commit_turns`).
+    fn committed(&mut self, mut a: Action) -> Action {
+        self.pursued = true;
+        let [fx, fy, turn] = a.waypoints[0];
+        let in_place = fx.hypot(fy) < 1e-4 && turn.abs() > 1e-4;
+        if !in_place {
+            self.pursuit_turn = 0.0;
+            return a;
+        }
+        if self.cfg.commit_turns && self.pursuit_turn * turn < 0.0 {
+            a = turn_in_place(self.pursuit_turn * turn.abs());
+        }
+        self.pursuit_turn = a.waypoints[0][2].signum();
+        a
     }
 
     /// Pure pursuit along `path` from `pose`, simulated for the 8 waypoints; towards `end`
