@@ -346,7 +346,10 @@ impl Lake {
     /// Opens an existing lake. A folder without lake tables is [`LakeError::NotALake`].
     pub async fn open(uri: &str, opts: LakeOptions) -> Result<Self> {
         let lake = Self::open_without_recovery(uri, opts).await?;
-        if !lake.read_only {
+        if lake.read_only {
+            // A reader records nothing, but a rolled-back table is still refused by name.
+            lake.refuse_rolled_back(&lake.recorded_versions().await?).await?;
+        } else {
             lake.record_unrecorded_commits().await?;
         }
         Ok(lake)
@@ -624,23 +627,55 @@ impl Lake {
     /// Several processes open a lake at once (`run`, its explorer and its optimiser), and each
     /// would find the same orphans: the recording runs under the lake's recovery lock
     /// ([`Lake::lock_lake`]), with lineage read again inside it, so an orphan is recorded once.
-    async fn record_unrecorded_commits(&self) -> Result<()> {
-        let lineage = self.read_lineage(None).await?;
-        let mut recorded: BTreeMap<&str, u64> = BTreeMap::new();
-        for l in &lineage {
-            let e = recorded.entry(l.table_name.as_str()).or_default();
-            *e = (*e).max(l.table_version as u64);
+    /// The newest version lineage records of each table, from lineage's two columns that
+    /// say it (the full rows carry parameters and reads, and cost an open most of its time).
+    async fn recorded_versions(&self) -> Result<BTreeMap<String, u64>> {
+        let scan = Scan::default().columns(&["table_name", "table_version"]);
+        let mut recorded: BTreeMap<String, u64> = BTreeMap::new();
+        for b in self.scan("lineage", None, &scan).await? {
+            let column = |c: &str| {
+                b.column_by_name(c).cloned().ok_or_else(|| LakeError::DamagedTable {
+                    uri: self.uri.clone(),
+                    table: "lineage".into(),
+                    reason: format!("no column `{c}`"),
+                })
+            };
+            let (names, versions) = (column("table_name")?, column("table_version")?);
+            let names = names.as_string::<i32>();
+            let versions = versions.as_primitive::<arrow_array::types::Int64Type>();
+            for (name, version) in names.iter().zip(versions.iter()) {
+                if let (Some(name), Some(version)) = (name, version) {
+                    let e = recorded.entry(name.to_string()).or_default();
+                    *e = (*e).max(version as u64);
+                }
+            }
         }
+        Ok(recorded)
+    }
+
+    /// Refuses a lake with a table behind what lineage records of it (a lost manifest).
+    async fn refuse_rolled_back(&self, recorded: &BTreeMap<String, u64>) -> Result<()> {
+        for name in TABLE_NAMES.iter().filter(|t| **t != "lineage") {
+            let latest = self.table(name)?.version().await?;
+            // Version 1 is the empty table made by `create`.
+            let last_recorded = recorded.get(*name).copied().unwrap_or(1);
+            if latest < last_recorded {
+                return Err(self.rolled_back(name, latest, last_recorded));
+            }
+        }
+        Ok(())
+    }
+
+    async fn record_unrecorded_commits(&self) -> Result<()> {
+        let recorded = self.recorded_versions().await?;
+        self.refuse_rolled_back(&recorded).await?;
         let mut candidates = Vec::new();
         for name in TABLE_NAMES.iter().filter(|t| **t != "lineage") {
             let tbl = self.table(name)?;
             let latest = tbl.version().await?;
             // Version 1 is the empty table made by `create`.
-            let last_recorded = recorded.get(name).copied().unwrap_or(1);
+            let last_recorded = recorded.get(*name).copied().unwrap_or(1);
             self.note_recorded(name, last_recorded);
-            if latest < last_recorded {
-                return Err(self.rolled_back(name, latest, last_recorded));
-            }
             if latest == last_recorded {
                 continue;
             }
