@@ -357,9 +357,51 @@ impl<'a> MemoryUpdateJob<'a> {
         Ok(())
     }
 
-    /// The nearest visible entry: the committed table's (through LanceDB, without the
-    /// entries this batch changed) or this batch's own, whichever is more similar.
+    /// The nearest visible entry: the committed table's (from the mirror or through LanceDB,
+    /// without the entries this batch changed) or this batch's own, whichever is more similar.
     async fn nearest(&self, e: &[f32]) -> Result<Option<Match>, JobError> {
+        let search_lake = !self.cfg.clear_each_episode
+            || self.episode_entries.iter().any(|id| !self.entries.contains_key(id));
+        let base = self.base.as_ref().map(|s| s.versions["memory"]);
+        let mut best: Option<Match> = if !search_lake {
+            None
+        } else {
+            match self.mirror.as_ref().filter(|m| Some(m.version()) == base) {
+                Some(m) => {
+                    let clear = self.cfg.clear_each_episode;
+                    let visible = |id: &str| {
+                        !self.entries.contains_key(id)
+                            && (!clear || self.episode_entries.contains(id))
+                    };
+                    m.nearest(e, visible).map(|(row, similarity)| Match {
+                        row: row.clone(),
+                        similarity,
+                        captioned: true,
+                    })
+                }
+                None => self.lake_nearest(e, base).await?,
+            }
+        };
+        for p in self.entries.values() {
+            let similarity = cosine(e, &p.row.embedding.0);
+            let better = match &best {
+                None => true,
+                Some(b) => {
+                    similarity > b.similarity
+                        || (similarity == b.similarity && p.row.entry_id < b.row.entry_id)
+                }
+            };
+            if better {
+                best = Some(Match { row: p.row.clone(), similarity, captioned: p.captioned });
+            }
+        }
+        Ok(best)
+    }
+
+    /// The nearest committed entry through LanceDB at `base`, with the same visibility as the
+    /// mirror's (this batch's changed entries hidden; this episode's alone when memory is
+    /// cleared each episode).
+    async fn lake_nearest(&self, e: &[f32], base: Option<u64>) -> Result<Option<Match>, JobError> {
         let quote = |id: &String| format!("'{}'", id.replace('\'', "''"));
         let mut filters = Vec::new();
         if self.cfg.clear_each_episode {
@@ -377,50 +419,22 @@ impl<'a> MemoryUpdateJob<'a> {
             let changed: Vec<String> = self.entries.keys().map(quote).collect();
             filters.push(format!("entry_id NOT IN ({})", changed.join(", ")));
         }
-        let search_lake = !self.cfg.clear_each_episode
-            || self.episode_entries.iter().any(|id| !self.entries.contains_key(id));
-        let base = self.base.as_ref().map(|s| s.versions["memory"]);
-        let mut best: Option<Match> = None;
-        let mirror = self.mirror.as_ref().filter(|m| Some(m.version()) == base);
-        if let (true, Some(m)) = (search_lake, mirror) {
-            let clear = self.cfg.clear_each_episode;
-            let visible = |id: &str| {
-                !self.entries.contains_key(id) && (!clear || self.episode_entries.contains(id))
-            };
-            if let Some((row, similarity)) = m.nearest(e, visible) {
-                best = Some(Match { row: row.clone(), similarity, captioned: true });
-            }
-        } else if search_lake {
-            let filter = (!filters.is_empty()).then(|| filters.join(" AND "));
-            let hits = self
-                .lake
-                .nearest("memory", "embedding", e, 1, base, self.cfg.use_index, filter.as_deref())
-                .await
-                .map_err(JobError::Lake)?;
-            if let Some(b) = hits.iter().find(|b| b.num_rows() > 0) {
-                let row = MemoryRow::from_batch(b).map_err(|e| JobError::Config(e.to_string()))?;
-                if let Some(row) = row.into_iter().next() {
-                    // Our own cosine, so a decision's numbers do not depend on which side
-                    // (lake or batch) the entry was on.
-                    let similarity = cosine(e, &row.embedding.0);
-                    best = Some(Match { row, similarity, captioned: true });
-                }
-            }
-        }
-        for p in self.entries.values() {
-            let similarity = cosine(e, &p.row.embedding.0);
-            let better = match &best {
-                None => true,
-                Some(b) => {
-                    similarity > b.similarity
-                        || (similarity == b.similarity && p.row.entry_id < b.row.entry_id)
-                }
-            };
-            if better {
-                best = Some(Match { row: p.row.clone(), similarity, captioned: p.captioned });
-            }
-        }
-        Ok(best)
+        let filter = (!filters.is_empty()).then(|| filters.join(" AND "));
+        let hits = self
+            .lake
+            .nearest("memory", "embedding", e, 1, base, self.cfg.use_index, filter.as_deref())
+            .await
+            .map_err(JobError::Lake)?;
+        let Some(b) = hits.iter().find(|b| b.num_rows() > 0) else {
+            return Ok(None);
+        };
+        let row = MemoryRow::from_batch(b).map_err(|e| JobError::Config(e.to_string()))?;
+        // Our own cosine, so a decision's numbers do not depend on which side (lake or
+        // batch) the entry was on.
+        Ok(row.into_iter().next().map(|row| {
+            let similarity = cosine(e, &row.embedding.0);
+            Match { row, similarity, captioned: true }
+        }))
     }
 
     /// The decision of item `i`, or `None` when it needs a caption not yet written.

@@ -243,14 +243,12 @@ mod tests {
         assert!(lake.lease_run("r", WriterRole::Explorer).unwrap().is_some());
     }
 
-    /// A crashed writer's commit (rows, no lineage row) found by several processes opening
-    /// the lake at once, as `run`, its explorer and its optimiser do: recorded once.
-    #[tokio::test(flavor = "multi_thread", worker_threads = 4)]
-    async fn concurrent_opens_record_an_orphan_commit_once() {
+    /// A new lake at `uri` with a crashed writer's commit: one `runs` row stamped `write_id`,
+    /// the data commit of `append_batch` without the lineage row that follows it. Returns the
+    /// row.
+    async fn crashed_commit(uri: &str, write_id: &str) -> alldaynav_schemas::RunRow {
         use alldaynav_schemas::{LakeRow, RunRow, TimestampMicros};
-        let tmp = tempfile::tempdir().unwrap();
-        let uri = tmp.path().join("lake").to_str().unwrap().to_string();
-        let lake = Lake::create(&uri, Default::default()).await.unwrap();
+        let lake = Lake::create(uri, Default::default()).await.unwrap();
         let row = RunRow {
             run_id: "crashed".into(),
             kind: "lifelong".into(),
@@ -261,12 +259,20 @@ mod tests {
             scene: None,
             source: "sim".into(),
         };
-        // The data commit of `append_batch` without the lineage row that follows it.
-        let batch = RunRow::to_batch(&[row], &lake.schema).unwrap();
+        let batch = RunRow::to_batch(std::slice::from_ref(&row), &lake.schema).unwrap();
         let logical = RunRow::schema(&lake.schema);
-        let stamped = crate::stamp_write_id(&batch, &logical, "crashed-writer-1").unwrap();
+        let stamped = crate::stamp_write_id(&batch, &logical, write_id).unwrap();
         lake.table("runs").unwrap().add(stamped).execute().await.unwrap();
-        drop(lake);
+        row
+    }
+
+    /// A crashed writer's commit (rows, no lineage row) found by several processes opening
+    /// the lake at once, as `run`, its explorer and its optimiser do: recorded once.
+    #[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+    async fn concurrent_opens_record_an_orphan_commit_once() {
+        let tmp = tempfile::tempdir().unwrap();
+        let uri = tmp.path().join("lake").to_str().unwrap().to_string();
+        crashed_commit(&uri, "crashed-writer-1").await;
         let opts = || crate::LakeOptions {
             recovery_grace: Some(std::time::Duration::ZERO),
             ..Default::default()
@@ -291,25 +297,9 @@ mod tests {
     /// (no recovery, every write refused), and leaves the commit to the next writable open.
     #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
     async fn read_only_open_writes_nothing_and_leaves_recovery_to_writers() {
-        use alldaynav_schemas::{LakeRow, RunRow, TimestampMicros};
         let tmp = tempfile::tempdir().unwrap();
         let uri = tmp.path().join("lake").to_str().unwrap().to_string();
-        let lake = Lake::create(&uri, Default::default()).await.unwrap();
-        let row = RunRow {
-            run_id: "crashed".into(),
-            kind: "lifelong".into(),
-            started_at: TimestampMicros(1),
-            seed: 1,
-            config_json: "{}".into(),
-            code_version: "test".into(),
-            scene: None,
-            source: "sim".into(),
-        };
-        let batch = RunRow::to_batch(std::slice::from_ref(&row), &lake.schema).unwrap();
-        let logical = RunRow::schema(&lake.schema);
-        let stamped = crate::stamp_write_id(&batch, &logical, "crashed-writer-2").unwrap();
-        lake.table("runs").unwrap().add(stamped).execute().await.unwrap();
-        drop(lake);
+        let row = crashed_commit(&uri, "crashed-writer-2").await;
         let grace = Some(std::time::Duration::ZERO);
         let reader = Lake::open(
             &uri,
