@@ -294,7 +294,11 @@ impl Column for Vec<u8> {
         _: &SchemaOptions,
         _: &str,
     ) -> Result<ArrayRef, SchemaError> {
-        let mut b = BinaryBuilder::new();
+        // Sized once: images are most of a batch's bytes, and a growing buffer copies them
+        // again at every doubling.
+        let values: Vec<&Vec<u8>> = values.collect();
+        let bytes = values.iter().map(|v| v.len()).sum();
+        let mut b = BinaryBuilder::with_capacity(values.len(), bytes);
         for v in values {
             b.append_value(v);
         }
@@ -319,7 +323,9 @@ impl Column for Option<Vec<u8>> {
         _: &SchemaOptions,
         _: &str,
     ) -> Result<ArrayRef, SchemaError> {
-        let mut b = BinaryBuilder::new();
+        let values: Vec<&Option<Vec<u8>>> = values.collect();
+        let bytes = values.iter().map(|v| v.as_ref().map_or(0, Vec::len)).sum();
+        let mut b = BinaryBuilder::with_capacity(values.len(), bytes);
         for v in values {
             b.append_option(v.as_deref());
         }

@@ -54,17 +54,97 @@ pub fn encode_raw(
     Ok(out)
 }
 
-/// Checks a compressed image decodes; its format and size.
+/// A compressed image's format and size from its header, on the ingest's hot path: the
+/// structure is checked (a JPEG's markers up to its frame header and its end-of-image marker,
+/// a PNG's signature, header chunk and end chunk), so a truncated or foreign payload is
+/// refused, but the pixels are not decoded. A frame is fully decoded where it is used (the
+/// memory job rejects one that does not decode, with its reason).
 pub fn probe(data: &[u8]) -> Result<(String, u32, u32), String> {
-    let format = match image::guess_format(data) {
-        Ok(image::ImageFormat::Jpeg) => "jpeg",
-        Ok(image::ImageFormat::Png) => "png",
-        Ok(other) => return Err(format!("image format {other:?} is not supported (JPEG or PNG)")),
-        Err(e) => return Err(format!("the image does not decode: {e}")),
-    };
-    let img =
-        image::load_from_memory(data).map_err(|e| format!("the image does not decode: {e}"))?;
-    Ok((format.into(), img.width(), img.height()))
+    if data.starts_with(&[0xFF, 0xD8]) {
+        let (width, height) = jpeg_size(data)?;
+        return Ok(("jpeg".into(), width, height));
+    }
+    if data.starts_with(PNG_SIGNATURE) {
+        let (width, height) = png_size(data)?;
+        return Ok(("png".into(), width, height));
+    }
+    match image::guess_format(data) {
+        Ok(other) => Err(format!("image format {other:?} is not supported (JPEG or PNG)")),
+        Err(e) => Err(format!("the image does not decode: {e}")),
+    }
+}
+
+const PNG_SIGNATURE: &[u8] = b"\x89PNG\r\n\x1a\n";
+
+/// Walks a JPEG's marker segments to its frame header (SOF0-SOF15 but DHT, JPG and DAC) and
+/// checks that the entropy-coded data ends with the end-of-image marker.
+fn jpeg_size(data: &[u8]) -> Result<(u32, u32), String> {
+    let bad = |what: &str| Err(format!("the image does not decode: JPEG {what}"));
+    // An encoder may pad after EOI; a truncated file has no EOI at its end.
+    let end = data.iter().rposition(|&b| b != 0).map_or(0, |i| i + 1);
+    if end < 4 || data[end - 2..end] != [0xFF, 0xD9] {
+        return bad("has no end-of-image marker (truncated?)");
+    }
+    let mut i = 2;
+    while i + 4 <= end {
+        if data[i] != 0xFF {
+            return bad(&format!("has no marker at byte {i}"));
+        }
+        let marker = data[i + 1];
+        match marker {
+            // Fill bytes before a marker.
+            0xFF => {
+                i += 1;
+                continue;
+            }
+            // Markers without a length.
+            0x01 | 0xD0..=0xD7 => {
+                i += 2;
+                continue;
+            }
+            0xD9 | 0xDA => return bad("ends before its frame header"),
+            _ => {}
+        }
+        let len = usize::from(u16::from_be_bytes([data[i + 2], data[i + 3]]));
+        if len < 2 || i + 2 + len > end {
+            return bad(&format!("segment 0x{marker:02X} at byte {i} runs past the end"));
+        }
+        let is_frame_header =
+            matches!(marker, 0xC0..=0xCF) && !matches!(marker, 0xC4 | 0xC8 | 0xCC);
+        if is_frame_header {
+            // Length, precision, height, width, components.
+            if len < 8 {
+                return bad("frame header is too short");
+            }
+            let s = &data[i + 4..];
+            let height = u32::from(u16::from_be_bytes([s[1], s[2]]));
+            let width = u32::from(u16::from_be_bytes([s[3], s[4]]));
+            if width == 0 || height == 0 {
+                return bad(&format!("frame header says {width}x{height}"));
+            }
+            return Ok((width, height));
+        }
+        i += 2 + len;
+    }
+    bad("ends before its frame header")
+}
+
+/// A PNG's size from its IHDR chunk; the file must end with the IEND chunk.
+fn png_size(data: &[u8]) -> Result<(u32, u32), String> {
+    const IEND: &[u8] = &[0, 0, 0, 0, b'I', b'E', b'N', b'D', 0xAE, 0x42, 0x60, 0x82];
+    let bad = |what: &str| Err(format!("the image does not decode: PNG {what}"));
+    if data.len() < 33 + IEND.len() || &data[12..16] != b"IHDR" {
+        return bad("has no header chunk");
+    }
+    if !data.ends_with(IEND) {
+        return bad("has no end chunk (truncated?)");
+    }
+    let width = u32::from_be_bytes([data[16], data[17], data[18], data[19]]);
+    let height = u32::from_be_bytes([data[20], data[21], data[22], data[23]]);
+    if width == 0 || height == 0 {
+        return bad(&format!("header says {width}x{height}"));
+    }
+    Ok((width, height))
 }
 
 fn lerp_yaw(a: f64, b: f64, w: f64) -> f64 {
@@ -138,5 +218,40 @@ mod tests {
             let e = encode_raw(w, h, "rgba8", step, &[0u8; 64]).unwrap_err();
             assert!(e.contains("needs"), "{w}x{h} step {step}: {e}");
         }
+    }
+
+    fn jpeg(width: u32, height: u32) -> Vec<u8> {
+        let img = image::RgbImage::from_fn(width, height, |x, y| {
+            image::Rgb([(x * 7) as u8, (y * 13) as u8, ((x + y) * 3) as u8])
+        });
+        let mut out = Vec::new();
+        image::DynamicImage::ImageRgb8(img)
+            .write_to(&mut std::io::Cursor::new(&mut out), image::ImageFormat::Jpeg)
+            .unwrap();
+        out
+    }
+
+    #[test]
+    fn headers_give_the_decoded_size_and_truncation_is_refused() {
+        for (w, h) in [(128, 96), (1, 1), (640, 480), (37, 5)] {
+            let j = jpeg(w, h);
+            let full = image::load_from_memory(&j).unwrap();
+            assert_eq!(probe(&j).unwrap(), ("jpeg".into(), full.width(), full.height()));
+            // Cut anywhere after the header: no end-of-image marker.
+            for cut in [j.len() / 2, j.len() - 1, 20] {
+                let e = probe(&j[..cut]).unwrap_err();
+                assert!(e.contains("does not decode"), "{w}x{h} cut at {cut}: {e}");
+            }
+            let mut padded = j.clone();
+            padded.extend_from_slice(&[0, 0, 0]);
+            assert_eq!(probe(&padded).unwrap().1, w, "zero padding after EOI is kept");
+        }
+        let png = encode_raw(3, 2, "rgb8", 9, &[9u8; 18]).unwrap();
+        assert_eq!(probe(&png).unwrap(), ("png".into(), 3, 2));
+        assert!(probe(&png[..png.len() - 4]).unwrap_err().contains("truncated"));
+        assert!(probe(b"not a jpeg").unwrap_err().contains("does not decode"));
+        assert!(probe(&[0xFF, 0xD8, 0xFF, 0xD9]).unwrap_err().contains("frame header"));
+        let gif = b"GIF89a\x01\x00\x01\x00\x00\x00\x00;";
+        assert!(probe(gif).unwrap_err().contains("not supported"));
     }
 }

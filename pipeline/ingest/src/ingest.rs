@@ -127,7 +127,7 @@ struct FrameRef {
 }
 
 /// Decoded messages, per topic, in arrival order until [`Decoded::sort`].
-#[derive(Default)]
+#[derive(Debug, Default, PartialEq)]
 struct Decoded {
     frames: BTreeMap<String, Vec<Frame>>,
     poses: BTreeMap<String, Vec<(i64, Pose2)>>,
@@ -138,10 +138,89 @@ struct Decoded {
 
 const NONE_POSES: &[(i64, Pose2)] = &[];
 
+/// Below this many messages one thread decodes them (a `--follow` poll's few new ones).
+const PARALLEL_DECODE_MIN_MESSAGES: usize = 2_000;
+
 impl Decoded {
     /// Decodes `messages` of the topics `want` keeps; a message that does not decode is
-    /// counted under its topic with the reason.
-    fn decode(&mut self, rec: &Recording, messages: &[RawMessage], want: impl Fn(&str) -> bool) {
+    /// counted under its topic with the reason. Large batches are split into contiguous
+    /// parts decoded on the machine's cores and joined in message order, so the result is
+    /// the same as one thread's.
+    fn decode(
+        &mut self,
+        rec: &Recording,
+        messages: &[RawMessage],
+        want: impl Fn(&str) -> bool + Sync,
+    ) {
+        let threads = if messages.len() < PARALLEL_DECODE_MIN_MESSAGES {
+            1
+        } else {
+            std::thread::available_parallelism().map_or(1, |n| n.get()).min(8)
+        };
+        self.decode_on(rec, messages, want, threads);
+    }
+
+    fn decode_on(
+        &mut self,
+        rec: &Recording,
+        messages: &[RawMessage],
+        want: impl Fn(&str) -> bool + Sync,
+        threads: usize,
+    ) {
+        if threads < 2 {
+            return self.decode_part(rec, messages, &want);
+        }
+        let part = messages.len().div_ceil(threads);
+        let parts: Vec<Decoded> = std::thread::scope(|scope| {
+            let handles: Vec<_> = messages
+                .chunks(part)
+                .map(|chunk| {
+                    let want = &want;
+                    scope.spawn(move || {
+                        let mut d = Decoded::default();
+                        d.decode_part(rec, chunk, want);
+                        d
+                    })
+                })
+                .collect();
+            // A panic in a part is a bug in a decoder: raise it here as it would have been.
+            handles
+                .into_iter()
+                .map(|h| h.join().unwrap_or_else(|p| std::panic::resume_unwind(p)))
+                .collect()
+        });
+        for d in parts {
+            self.append(d);
+        }
+    }
+
+    /// Appends what a later part of the messages decoded to.
+    fn append(&mut self, later: Decoded) {
+        fn join<T>(into: &mut BTreeMap<String, Vec<T>>, from: BTreeMap<String, Vec<T>>) {
+            for (topic, v) in from {
+                into.entry(topic).or_default().extend(v);
+            }
+        }
+        join(&mut self.frames, later.frames);
+        join(&mut self.poses, later.poses);
+        join(&mut self.scans, later.scans);
+        join(&mut self.commands, later.commands);
+        for (topic, c) in later.counts {
+            let mine = self.counts.entry(topic).or_default();
+            mine.used += c.used;
+            mine.skipped += c.skipped;
+            for (reason, n) in c.reasons {
+                *mine.reasons.entry(reason).or_default() += n;
+            }
+        }
+    }
+
+    fn decode_part(
+        &mut self,
+        rec: &Recording,
+        messages: &[RawMessage],
+        want: &impl Fn(&str) -> bool,
+    ) {
         for m in messages {
             let Some(info) = rec.topics.get(&m.topic) else { continue };
             if !want(&m.topic) {
@@ -247,6 +326,7 @@ impl Decoded {
     }
 }
 
+#[derive(Debug, PartialEq)]
 struct Frame {
     t_ns: i64,
     image: Vec<u8>,
@@ -339,24 +419,37 @@ fn finite_pose(p: Pose2) -> Result<Pose2, String> {
 
 impl IngestJob<'_> {
     pub async fn run(&self, paths: &[PathBuf]) -> Result<IngestSummary, IngestError> {
+        let start = std::time::Instant::now();
+        let ms = |since: std::time::Instant| since.elapsed().as_secs_f64() * 1e3;
         let rec = read_all(paths, self.cfg.allow_truncated)?;
+        let read_ms = ms(start);
         let topics = self.topics(&rec)?;
         let mut summary = self.summary(&rec, &topics);
+        let at = std::time::Instant::now();
         let mut d = Decoded::default();
         d.decode(&rec, &rec.messages, |t| topics.uses(t));
+        drop(rec);
         d.sort();
+        let decode_ms = ms(at);
         let frames = d.frames.remove(&topics.image).unwrap_or_default();
         if frames.is_empty() {
             return Err(no_frames(&topics, &d));
         }
+        let at = std::time::Instant::now();
         let (rows, refs) = self.observation_rows(&topics, &d, frames, 0, &mut summary);
         let trs = self.transition_rows(&topics, &d, &refs, 0..refs.len() - 1, true, &mut summary);
         finish_summary(&mut summary, &d, &topics, rows.len());
+        let rows_ms = ms(at);
         // The check that the run is new and the commit are one writer's: held to the end.
+        let at = std::time::Instant::now();
         let _lease = self.lake.lease_run(&summary.run_id, WriterRole::Ingest)?;
         self.refuse_existing(&summary.run_id).await?;
+        let check_ms = ms(at);
+        let at = std::time::Instant::now();
         self.commit(&summary, &rows, &trs, true).await?;
+        let commit_ms = ms(at);
         tracing::info!(run = %summary.run_id, frames = summary.frames, transitions = summary.transitions, "ingested");
+        tracing::debug!(read_ms, decode_ms, rows_ms, check_ms, commit_ms, "ingest phases");
         Ok(summary)
     }
 
@@ -757,6 +850,25 @@ fn finish_summary(summary: &mut IngestSummary, d: &Decoded, topics: &Topics, fra
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn decoding_on_several_threads_gives_one_threads_result() {
+        let path = concat!(env!("CARGO_MANIFEST_DIR"), "/../../data_samples/mcap/sim-s1-ros2.mcap");
+        let mut rec = crate::read::read_all(&[path.into()], false).unwrap();
+        // A message that does not decode, in the middle, is counted the same way.
+        let mut bad = rec.messages[rec.messages.len() / 2].clone();
+        bad.data.truncate(3);
+        rec.messages.insert(rec.messages.len() / 2, bad);
+        let mut one = Decoded::default();
+        one.decode_on(&rec, &rec.messages, |_| true, 1);
+        assert_eq!(one.frames.values().map(Vec::len).sum::<usize>(), 89);
+        assert!(one.counts.values().any(|c| c.skipped == 1));
+        for threads in [2, 3, 7] {
+            let mut many = Decoded::default();
+            many.decode_on(&rec, &rec.messages, |_| true, threads);
+            assert!(many == one, "{threads} threads");
+        }
+    }
 
     #[test]
     fn times_outside_the_epoch_to_2200_are_refused() {
