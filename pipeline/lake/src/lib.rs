@@ -620,13 +620,6 @@ impl Lake {
         Ok(if added.version == 0 { tbl.version().await? } else { added.version })
     }
 
-    /// Finds commits whose rows have no lineage row (a crash between the data commit and its
-    /// lineage commit) and records them as job `unrecorded` (tables committed to within
-    /// [`RECOVERY_GRACE`] are left for a later open).
-    ///
-    /// Several processes open a lake at once (`run`, its explorer and its optimiser), and each
-    /// would find the same orphans: the recording runs under the lake's recovery lock
-    /// ([`Lake::lock_lake`]), with lineage read again inside it, so an orphan is recorded once.
     /// The newest version lineage records of each table, from lineage's two columns that
     /// say it (the full rows carry parameters and reads, and cost an open most of its time).
     async fn recorded_versions(&self) -> Result<BTreeMap<String, u64>> {
@@ -654,27 +647,35 @@ impl Lake {
     }
 
     /// Refuses a lake with a table behind what lineage records of it (a lost manifest).
-    async fn refuse_rolled_back(&self, recorded: &BTreeMap<String, u64>) -> Result<()> {
-        for name in TABLE_NAMES.iter().filter(|t| **t != "lineage") {
+    /// Returns each data table's latest version with the last one lineage records (version 1,
+    /// the empty table made by `create`, where lineage has none).
+    async fn refuse_rolled_back(
+        &self,
+        recorded: &BTreeMap<String, u64>,
+    ) -> Result<Vec<(&'static str, u64, u64)>> {
+        let mut versions = Vec::with_capacity(TABLE_NAMES.len());
+        for name in TABLE_NAMES.iter().copied().filter(|t| *t != "lineage") {
             let latest = self.table(name)?.version().await?;
-            // Version 1 is the empty table made by `create`.
-            let last_recorded = recorded.get(*name).copied().unwrap_or(1);
+            let last_recorded = recorded.get(name).copied().unwrap_or(1);
             if latest < last_recorded {
                 return Err(self.rolled_back(name, latest, last_recorded));
             }
+            versions.push((name, latest, last_recorded));
         }
-        Ok(())
+        Ok(versions)
     }
 
+    /// Finds commits whose rows have no lineage row (a crash between the data commit and its
+    /// lineage commit) and records them as job `unrecorded` (tables committed to within
+    /// [`RECOVERY_GRACE`] are left for a later open).
+    ///
+    /// Several processes open a lake at once (`run`, its explorer and its optimiser), and each
+    /// would find the same orphans: the recording runs under the lake's recovery lock
+    /// ([`Lake::lock_lake`]), with lineage read again inside it, so an orphan is recorded once.
     async fn record_unrecorded_commits(&self) -> Result<()> {
         let recorded = self.recorded_versions().await?;
-        self.refuse_rolled_back(&recorded).await?;
         let mut candidates = Vec::new();
-        for name in TABLE_NAMES.iter().filter(|t| **t != "lineage") {
-            let tbl = self.table(name)?;
-            let latest = tbl.version().await?;
-            // Version 1 is the empty table made by `create`.
-            let last_recorded = recorded.get(*name).copied().unwrap_or(1);
+        for (name, latest, last_recorded) in self.refuse_rolled_back(&recorded).await? {
             self.note_recorded(name, last_recorded);
             if latest == last_recorded {
                 continue;
@@ -689,7 +690,7 @@ impl Lake {
                 debug!(table = name, "newest commit is recent; recovery deferred");
                 continue;
             }
-            candidates.push(*name);
+            candidates.push(name);
         }
         if candidates.is_empty() {
             return Ok(());
