@@ -468,6 +468,9 @@ impl PolicyEvalJob<'_> {
                 (_, Method::Nav { .. }) => {
                     let s = nav.as_mut().expect("a nav session");
                     let d = s.decide(&obs.frame.to_image())?;
+                    // Ground truth beside the net's estimates, for failure analysis only:
+                    // the goal view in the robot frame, and in the odometry (start) frame
+                    // the controller's belief lives in.
                     tracing::trace!(
                         scene,
                         episode = index,
@@ -477,6 +480,11 @@ impl PolicyEvalJob<'_> {
                         visible_p = d.visible_probability,
                         distance_m = d.distance_m,
                         true_distance_m = sim.geodesic_to_goal().unwrap_or(f32::NAN),
+                        goal_pose = ?d.goal_pose,
+                        true_goal_pose = ?alldaynav_models::nav::session::relative_pose(sim.true_pose(), goal),
+                        belief = ?s.controller().and_then(|c| c.goal_belief()),
+                        belief_fitted = s.controller().is_some_and(|c| c.belief_fitted()),
+                        true_goal_in_odometry = ?alldaynav_models::nav::session::relative_pose(start, goal),
                         "nav decision"
                     );
                     let proposed = d.action;

@@ -355,6 +355,13 @@ pub fn render(
     let shade = |c: [u8; 3], d: f32, room: usize| {
         scale(c, light.get(room).copied().unwrap_or(1.0) / (1.0 + 0.06 * d))
     };
+    // The floor's and ceiling's distance along the view axis per row, before the division by
+    // the column's cos(offset): the same division in the same order as per pixel, done once
+    // per row (a row above the horizon has no floor, one below it no ceiling).
+    let rows: Vec<f32> = (0..h).map(|row| row as f32 + 0.5).collect();
+    let ceiling_axis: Vec<f32> =
+        rows.iter().map(|r| (cam.ceiling_m - cam.height_m) * f / (horizon - r)).collect();
+    let floor_axis: Vec<f32> = rows.iter().map(|r| cam.height_m * f / (r - horizon)).collect();
     let [x, y, yaw] = pose;
     let cam_room = scene.room_at(x, y).unwrap_or(0);
     // Object candidates once per frame: everything but what is behind a wall is tested per column.
@@ -370,49 +377,55 @@ pub fn render(
         let wall_top =
             (horizon - f * (cam.ceiling_m - cam.height_m) / wall_perp.max(1e-3)).max(0.0);
         let wall_bottom = (horizon + f * cam.height_m / wall_perp.max(1e-3)).min(h as f32);
-        for row in 0..h {
-            let r = row as f32 + 0.5;
+        // Rows [0, top) are ceiling, [top, bottom) wall, [bottom, h) floor.
+        let top = rows.iter().take_while(|r| **r < wall_top).count();
+        let bottom = top + rows[top..].iter().take_while(|r| **r < wall_bottom).count();
+        for row in 0..top {
+            let d = ceiling_axis[row] / cos_off;
+            let (cx, cy) = (x + dx * d, y + dy * d);
+            let room = grid.cell_of(cx, cy).map_or(cam_room, |i| grid.room[i] as usize);
+            let c = shade(
+                scale(
+                    [235, 232, 225],
+                    0.97 + 0.03 * noise((cx * 4.0) as i32, (cy * 4.0) as i32, 31),
+                ),
+                d,
+                room,
+            );
             let px = (row * w + col) * 3;
-            let c = if r < wall_top {
-                // Ceiling.
-                let d = (cam.ceiling_m - cam.height_m) * f / (horizon - r) / cos_off;
-                let (cx, cy) = (x + dx * d, y + dy * d);
-                let room = grid.cell_of(cx, cy).map_or(cam_room, |i| grid.room[i] as usize);
-                shade(
-                    scale(
-                        [235, 232, 225],
-                        0.97 + 0.03 * noise((cx * 4.0) as i32, (cy * 4.0) as i32, 31),
-                    ),
-                    d,
-                    room,
-                )
-            } else if r >= wall_bottom {
-                let d = cam.height_m * f / (r - horizon) / cos_off;
-                let (fx, fy) = (x + dx * d, y + dy * d);
-                let room = grid
-                    .cell_of(fx, fy)
-                    .map(|i| grid.room[i] as usize)
-                    .filter(|r| *r < scene.rooms.len())
-                    .unwrap_or(cam_room);
-                let k = scene.rooms[room].kind;
-                shade(floor_texture(k.floor, k.floor_rgb, fx, fy), d, room)
-            } else {
-                let z = cam.height_m + (horizon - r) * wall_perp / f;
-                let room = (wall.room as usize).min(scene.rooms.len() - 1);
-                let k = scene.rooms[room].kind;
-                let mut c = if wall.window && (0.8..2.1).contains(&z) {
-                    if meta {
-                        window_px += 1;
-                    }
-                    if fract_euclid(wall.along * 2.0) < 0.04 { [240, 240, 240] } else { GLASS }
-                } else {
-                    wall_texture(k.wall, k.wall_rgb, wall.along, z)
-                };
-                if wall.x_side {
-                    c = scale(c, 0.85);
+            rgb[px..px + 3].copy_from_slice(&c);
+        }
+        // The wall's room, style and shading are the column's.
+        let wall_room = (wall.room as usize).min(scene.rooms.len() - 1);
+        let wall_kind = scene.rooms[wall_room].kind;
+        let wall_light = light.get(wall_room).copied().unwrap_or(1.0) / (1.0 + 0.06 * wall.dist);
+        for row in top..bottom {
+            let z = cam.height_m + (horizon - rows[row]) * wall_perp / f;
+            let mut c = if wall.window && (0.8..2.1).contains(&z) {
+                if meta {
+                    window_px += 1;
                 }
-                shade(c, wall.dist, room)
+                if fract_euclid(wall.along * 2.0) < 0.04 { [240, 240, 240] } else { GLASS }
+            } else {
+                wall_texture(wall_kind.wall, wall_kind.wall_rgb, wall.along, z)
             };
+            if wall.x_side {
+                c = scale(c, 0.85);
+            }
+            let px = (row * w + col) * 3;
+            rgb[px..px + 3].copy_from_slice(&scale(c, wall_light));
+        }
+        for row in bottom..h {
+            let d = floor_axis[row] / cos_off;
+            let (fx, fy) = (x + dx * d, y + dy * d);
+            let room = grid
+                .cell_of(fx, fy)
+                .map(|i| grid.room[i] as usize)
+                .filter(|r| *r < scene.rooms.len())
+                .unwrap_or(cam_room);
+            let k = scene.rooms[room].kind;
+            let c = shade(floor_texture(k.floor, k.floor_rgb, fx, fy), d, room);
+            let px = (row * w + col) * 3;
             rgb[px..px + 3].copy_from_slice(&c);
         }
         // Objects in front of the wall, far to near.

@@ -17,6 +17,7 @@ use alldaynav_sim::sim::wrap;
 use serde::{Deserialize, Serialize};
 
 use crate::nav::mapping::{MapConfig, OccupancyMap};
+use crate::nav::scan_match::{ScanMatchConfig, match_scan};
 
 /// Every setting of the controller.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -84,6 +85,23 @@ pub struct ControllerConfig {
     /// which can move the path's first clear point to the other side: without the commitment
     /// the robot can turn left and right in place for the rest of the episode.
     pub commit_turns: bool,
+    /// Form a belief from the frame that saw the goal most surely since the last look-around
+    /// began, at this in-view probability or above, when the look-around ends without one
+    /// (`None`: only frames at `visible_threshold`). 0.3 measured best on the validation
+    /// scenes (docs/experiments/2026-12-25-belief-fallback.md): a tenth of the near-start
+    /// failures never had a frame at 0.6, while their surest frame's estimate was often
+    /// within a metre.
+    pub fallback_visible_threshold: Option<f32>,
+    /// On the `stop_after_give_ups`-th give-up, walk to the best guess and stop there
+    /// (`false`: stop at the goal belief where the give-up happened, which the stop head
+    /// has just refused twice).
+    pub last_give_up_to_best_guess: bool,
+    /// Once per belief, within `scan_match_within_m` of it, fit the goal image's predicted
+    /// range scan into the map near it and move the belief to the best fit; later sightings
+    /// still move it (`None`: the fused estimates alone). See [`crate::nav::scan_match`].
+    /// Off: it halves the belief's heading error but did not raise SR beyond noise.
+    pub scan_match: Option<ScanMatchConfig>,
+    pub scan_match_within_m: f32,
 }
 
 /// What ranks the poses of an episode for [`ControllerConfig::best_guess_after_steps`].
@@ -122,6 +140,10 @@ impl Default for ControllerConfig {
             best_guess_score: BestGuessScore::Similarity,
             align_before_stop_deg: None,
             commit_turns: false,
+            fallback_visible_threshold: Some(0.3),
+            last_give_up_to_best_guess: true,
+            scan_match: None,
+            scan_match_within_m: 1.0,
         }
     }
 }
@@ -209,6 +231,13 @@ pub struct Controller {
     /// Whether this step's action came from path following.
     pursued: bool,
     stop_reason: Option<StopReason>,
+    /// The surest sighting since the last look-around began, in the odometry frame, with
+    /// its in-view probability (`fallback_visible_threshold`).
+    surest_sighting: Option<(f32, Belief)>,
+    /// The goal image's predicted ranges per depth column (`scan_match`).
+    goal_scan: Option<Vec<f32>>,
+    /// The current belief has been fitted by scan matching.
+    matched: bool,
 }
 
 impl Controller {
@@ -242,7 +271,16 @@ impl Controller {
             pursuit_turn: 0.0,
             pursued: false,
             stop_reason: None,
+            surest_sighting: None,
+            goal_scan: None,
+            matched: false,
         }
+    }
+
+    /// Gives the goal image's predicted ranges (one per depth column), for `scan_match`.
+    pub fn with_goal_scan(mut self, ranges: Vec<f32>) -> Self {
+        self.goal_scan = Some(ranges);
+        self
     }
 
     /// Which rule stopped the episode, once it has stopped.
@@ -263,6 +301,11 @@ impl Controller {
 
     pub fn map(&self) -> &OccupancyMap {
         &self.map
+    }
+
+    /// Whether the current goal belief was fitted by scan matching (`scan_match`).
+    pub fn belief_fitted(&self) -> bool {
+        self.matched
     }
 
     /// The goal belief's pose in the odometry frame, if any.
@@ -304,9 +347,11 @@ impl Controller {
         }
         self.steps += 1;
         self.track_best_guess(pose, p);
+        self.note_sighting(pose, p);
         if !self.guessing && p.visible_probability >= self.cfg.visible_threshold {
             self.update_belief(pose, p);
         }
+        self.fit_belief_by_scan(pose);
         let at_belief = self.belief.is_some_and(|b| {
             (b.x - pose[0]).hypot(b.y - pose[1]) <= self.cfg.arrive_m
                 && wrap(b.s.atan2(b.c) - pose[2]).abs() <= self.cfg.aligned_deg.to_radians()
@@ -335,6 +380,9 @@ impl Controller {
             return turn_in_place(1.0);
         }
         self.scan_left = 0;
+        if self.belief.is_none() {
+            self.adopt_surest_sighting();
+        }
         if bumped.is_some() {
             // Back off a little before planning around it.
             return Action { waypoints: [[-0.5, 0.0, 0.0]; WAYPOINTS], stop: false };
@@ -393,24 +441,73 @@ impl Controller {
         if self.best_seen.is_none_or(|(b, _)| score > b) {
             self.best_seen = Some((score, pose));
         }
-        if !self.guessing
-            && self.cfg.best_guess_after_steps.is_some_and(|n| self.steps > n)
-            && let Some((_, [x, y, yaw])) = self.best_seen
+        if !self.guessing && self.cfg.best_guess_after_steps.is_some_and(|n| self.steps > n) {
+            self.start_guessing();
+        }
+    }
+
+    /// Makes the best-scoring pose so far the belief to walk to and stop at; false when
+    /// there is none.
+    fn start_guessing(&mut self) -> bool {
+        let Some((_, [x, y, yaw])) = self.best_seen else { return false };
+        self.guessing = true;
+        self.belief = Some(Belief { x, y, c: yaw.cos(), s: yaw.sin(), weight: 1.0 });
+        self.at_belief_steps = 0;
+        self.scan_left = 0;
+        true
+    }
+
+    /// The frame's estimate of the goal view in the odometry frame, with its weight.
+    fn sighting(pose: [f32; 3], p: &Perception) -> (f32, f32, f32, f32) {
+        let [gx, gy, gyaw] = p.goal_pose;
+        let (c, s) = (pose[2].cos(), pose[2].sin());
+        let (x, y) = (pose[0] + c * gx - s * gy, pose[1] + s * gx + c * gy);
+        // Near views localise better: their estimates weigh more.
+        let w = p.visible_probability / (1.0 + 0.5 * p.distance_m.max(0.0));
+        (x, y, pose[2] + gyaw, w)
+    }
+
+    /// Once per belief, when the robot comes within `scan_match_within_m` of it: the goal
+    /// scan's best fit near it becomes the belief.
+    fn fit_belief_by_scan(&mut self, pose: [f32; 3]) {
+        let (Some(cfg), Some(scan), Some(b)) = (&self.cfg.scan_match, &self.goal_scan, self.belief)
+        else {
+            return;
+        };
+        if self.matched
+            || self.guessing
+            || (b.x - pose[0]).hypot(b.y - pose[1]) > self.cfg.scan_match_within_m
         {
-            self.guessing = true;
-            self.belief = Some(Belief { x, y, c: yaw.cos(), s: yaw.sin(), weight: 1.0 });
-            self.at_belief_steps = 0;
-            self.scan_left = 0;
+            return;
+        }
+        self.matched = true;
+        let prior = [b.x, b.y, b.s.atan2(b.c)];
+        if let Some(m) = match_scan(&self.map, prior, &self.angles, scan, cfg) {
+            tracing::debug!(step = self.steps, ?prior, fitted = ?m.pose, m.mean_likelihood, "belief fitted by scan matching");
+            let [x, y, yaw] = m.pose;
+            self.belief = Some(Belief { x, y, c: yaw.cos(), s: yaw.sin(), weight: b.weight });
+        }
+    }
+
+    fn note_sighting(&mut self, pose: [f32; 3], p: &Perception) {
+        let Some(t) = self.cfg.fallback_visible_threshold else { return };
+        let v = p.visible_probability;
+        if v >= t && self.surest_sighting.is_none_or(|(best, _)| v > best) {
+            let (x, y, yaw, w) = Self::sighting(pose, p);
+            self.surest_sighting =
+                Some((v, Belief { x, y, c: yaw.cos(), s: yaw.sin(), weight: w }));
+        }
+    }
+
+    fn adopt_surest_sighting(&mut self) {
+        if let Some((v, b)) = self.surest_sighting.take() {
+            tracing::debug!(step = self.steps, visible = v, "belief from the surest sighting");
+            self.belief = Some(b);
         }
     }
 
     fn update_belief(&mut self, pose: [f32; 3], p: &Perception) {
-        let [gx, gy, gyaw] = p.goal_pose;
-        let (c, s) = (pose[2].cos(), pose[2].sin());
-        let (x, y) = (pose[0] + c * gx - s * gy, pose[1] + s * gx + c * gy);
-        let yaw = pose[2] + gyaw;
-        // Near views localise better: their estimates weigh more.
-        let w = p.visible_probability / (1.0 + 0.5 * p.distance_m.max(0.0));
+        let (x, y, yaw, w) = Self::sighting(pose, p);
         let b = self.belief.get_or_insert(Belief { x, y, c: 0.0, s: 0.0, weight: 0.0 });
         let old = b.weight * self.cfg.belief_decay;
         let total = old + w;
@@ -427,15 +524,7 @@ impl Controller {
         if d <= self.cfg.arrive_m {
             self.at_belief_steps += 1;
             if self.at_belief_steps > self.cfg.give_up_steps {
-                self.give_ups += 1;
-                if self.guessing || self.give_ups == self.cfg.stop_after_give_ups {
-                    return Some(Action::stop());
-                }
-                // The stop head does not agree this is the goal: look for it again.
-                self.belief = None;
-                self.at_belief_steps = 0;
-                self.scan_left = self.cfg.scan_steps;
-                return Some(turn_in_place(1.0));
+                return self.give_up(pose);
             }
             let err = wrap(b.s.atan2(b.c) - pose[2]);
             return Some(turn_in_place((err / MAX_TURN_RAD).clamp(-1.0, 1.0)));
@@ -445,6 +534,29 @@ impl Controller {
         let path = self.map.path_to(&dist, to)?;
         let a = self.pursue(pose, &path, Some([b.x, b.y]));
         Some(self.committed(a))
+    }
+
+    /// The stop head did not agree at the goal belief: a stop on the N-th give-up (at the
+    /// best guess, where configured), else the belief dropped and a new look-around.
+    fn give_up(&mut self, pose: [f32; 3]) -> Option<Action> {
+        self.at_belief_steps = 0;
+        self.give_ups += 1;
+        if !self.guessing
+            && self.give_ups == self.cfg.stop_after_give_ups
+            && self.cfg.last_give_up_to_best_guess
+            && self.start_guessing()
+        {
+            return self.approach(pose);
+        }
+        if self.guessing || self.give_ups == self.cfg.stop_after_give_ups {
+            return Some(Action::stop());
+        }
+        // The stop head does not agree this is the goal: look for it again.
+        self.belief = None;
+        self.matched = false;
+        self.scan_left = self.cfg.scan_steps;
+        self.surest_sighting = None;
+        Some(turn_in_place(1.0))
     }
 
     fn explore(&mut self, pose: [f32; 3]) -> Action {

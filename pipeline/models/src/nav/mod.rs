@@ -8,6 +8,7 @@ pub mod features;
 pub mod mapping;
 pub mod net;
 pub mod policy;
+pub mod scan_match;
 pub mod session;
 pub mod structural;
 pub mod vocab;

@@ -126,7 +126,14 @@ impl NavPolicy {
                         reason: "its controller needs predicted ranges, and the encoder has no structural CNN".into(),
                     });
                 }
-                Some(Controller::new(c.clone(), 120.0, 128, self.encoder.range_columns()))
+                let controller =
+                    Controller::new(c.clone(), 120.0, 128, self.encoder.range_columns());
+                Some(match &c.scan_match {
+                    Some(_) => controller.with_goal_scan(
+                        self.encoder.predicted_ranges(&goal_cells)?.unwrap_or_default(),
+                    ),
+                    None => controller,
+                })
             }
         };
         Ok(NavPolicySession {

@@ -165,7 +165,11 @@ fn the_controller_stops_at_its_belief_after_the_configured_give_ups() {
         goal_similarity: None,
     };
     let steps_to_stop = |give_ups: u32| {
-        let cfg = ControllerConfig { stop_after_give_ups: give_ups, ..ControllerConfig::default() };
+        let cfg = ControllerConfig {
+            stop_after_give_ups: give_ups,
+            last_give_up_to_best_guess: false,
+            ..ControllerConfig::default()
+        };
         let mut c = Controller::new(cfg, 120.0, 128, 8);
         let stopped = (1..=200u32).find(|_| c.step([0.0; 3], None, &p).stop);
         if stopped.is_some() {
@@ -231,4 +235,67 @@ fn the_best_guess_walks_back_to_the_most_similar_pose_and_stops() {
     assert!(dist <= cfg.arrive_m, "stopped {dist} m from the most similar pose");
     let yaw = alldaynav_sim::sim::wrap(at[2] - peak[2]).abs();
     assert!(yaw <= cfg.aligned_deg.to_radians(), "stopped {yaw} rad off its heading");
+}
+
+/// With `last_give_up_to_best_guess`, the give-up that ends the episode stops at the best
+/// guess (the pose whose frame looked most like the goal image), not where it gave up.
+#[test]
+fn the_last_give_up_stops_at_the_best_guess() {
+    use crate::nav::controller::{Controller, ControllerConfig, Perception, StopReason};
+    let p = |similarity: f32| Perception {
+        visible_probability: 0.9,
+        goal_pose: [0.0; 3],
+        distance_m: 0.2,
+        stop_probability: 0.1,
+        ranges: vec![3.0; 8],
+        goal_similarity: Some(similarity),
+    };
+    for (to_best_guess, reason) in [(true, StopReason::BestGuess), (false, StopReason::GaveUp)] {
+        let cfg =
+            ControllerConfig { last_give_up_to_best_guess: to_best_guess, ..Default::default() };
+        let mut c = Controller::new(cfg, 120.0, 128, 8);
+        let stopped =
+            (1..=200u32).find(|n| c.step([0.0; 3], None, &p(if *n == 1 { 0.9 } else { 0.2 })).stop);
+        assert!(stopped.is_some(), "stops on the second give-up");
+        assert_eq!(c.stop_reason(), Some(reason));
+    }
+}
+
+/// A goal seen only at an in-view probability below `visible_threshold` still gives a belief
+/// once the look-around ends, from the surest such frame, when a fallback is configured.
+#[test]
+fn the_surest_sighting_becomes_the_belief_after_the_look_around() {
+    use crate::nav::controller::{Controller, ControllerConfig, Perception};
+    let run = |fallback: Option<f32>| {
+        let cfg = ControllerConfig { fallback_visible_threshold: fallback, ..Default::default() };
+        let scan = cfg.scan_steps;
+        let mut c = Controller::new(cfg, 120.0, 128, 8);
+        let mut yaw = 0.0f32;
+        for step in 0..=scan {
+            // Seen once, fairly surely, 2 m ahead at the third step of the turn.
+            let seen = step == 2;
+            let p = Perception {
+                visible_probability: if seen { 0.45 } else { 0.05 },
+                goal_pose: if seen { [2.0, 0.0, 0.0] } else { [0.5, 0.5, 0.0] },
+                distance_m: 2.0,
+                stop_probability: 0.0,
+                ranges: vec![5.0; 8],
+                goal_similarity: None,
+            };
+            let a = c.step([0.0, 0.0, yaw], None, &p);
+            yaw = alldaynav_sim::sim::wrap(
+                yaw + a.waypoints[0][2] * alldaynav_sim::env::MAX_TURN_RAD,
+            );
+            if seen {
+                // Where that frame put the goal, in the odometry frame.
+                assert!(c.goal_belief().is_none(), "below visible_threshold: no belief yet");
+            }
+        }
+        c.goal_belief()
+    };
+    assert_eq!(run(None), None, "without the fallback: still no belief");
+    let b = run(Some(0.3)).expect("a belief from the surest sighting");
+    let yaw_then = 2.0 * alldaynav_sim::env::MAX_TURN_RAD;
+    let (x, y) = (2.0 * yaw_then.cos(), 2.0 * yaw_then.sin());
+    assert!((b[0] - x).hypot(b[1] - y) < 1e-3, "belief {b:?}, sighting at ({x}, {y})");
 }
