@@ -380,8 +380,8 @@ pub fn render(
         // Rows [0, top) are ceiling, [top, bottom) wall, [bottom, h) floor.
         let top = rows.iter().take_while(|r| **r < wall_top).count();
         let bottom = top + rows[top..].iter().take_while(|r| **r < wall_bottom).count();
-        for row in 0..top {
-            let d = ceiling_axis[row] / cos_off;
+        for (row, axis) in ceiling_axis[..top].iter().enumerate() {
+            let d = axis / cos_off;
             let (cx, cy) = (x + dx * d, y + dy * d);
             let room = grid.cell_of(cx, cy).map_or(cam_room, |i| grid.room[i] as usize);
             let c = shade(
@@ -399,8 +399,8 @@ pub fn render(
         let wall_room = (wall.room as usize).min(scene.rooms.len() - 1);
         let wall_kind = scene.rooms[wall_room].kind;
         let wall_light = light.get(wall_room).copied().unwrap_or(1.0) / (1.0 + 0.06 * wall.dist);
-        for row in top..bottom {
-            let z = cam.height_m + (horizon - rows[row]) * wall_perp / f;
+        for (row, r) in rows.iter().enumerate().take(bottom).skip(top) {
+            let z = cam.height_m + (horizon - r) * wall_perp / f;
             let mut c = if wall.window && (0.8..2.1).contains(&z) {
                 if meta {
                     window_px += 1;
@@ -415,8 +415,8 @@ pub fn render(
             let px = (row * w + col) * 3;
             rgb[px..px + 3].copy_from_slice(&scale(c, wall_light));
         }
-        for row in bottom..h {
-            let d = floor_axis[row] / cos_off;
+        for (row, axis) in floor_axis.iter().enumerate().skip(bottom) {
+            let d = axis / cos_off;
             let (fx, fy) = (x + dx * d, y + dy * d);
             let room = grid
                 .cell_of(fx, fy)
