@@ -13,7 +13,7 @@ use crate::JobError;
 
 /// The policy checkpoint row `id`, if the lake has one.
 pub async fn policy_checkpoint(lake: &Lake, id: &str) -> Result<Option<CheckpointRow>, JobError> {
-    let filter = format!("checkpoint_id = '{}' AND kind = 'policy'", id.replace('\'', "''"));
+    let filter = format!("checkpoint_id = {} AND kind = 'policy'", alldaynav_lake::sql_string(id));
     let rows: Vec<CheckpointRow> = lake.read(None, &Scan::default().filter(filter)).await?;
     Ok(rows.into_iter().next())
 }
@@ -57,7 +57,7 @@ pub async fn latest_policy_checkpoint(
     run_id: &str,
 ) -> Result<Option<CheckpointRow>, JobError> {
     use arrow_array::cast::AsArray;
-    let filter = format!("run_id = '{}' AND kind = 'policy'", run_id.replace('\'', "''"));
+    let filter = format!("run_id = {} AND kind = 'policy'", alldaynav_lake::sql_string(run_id));
     let batches = lake
         .scan(
             "checkpoints",
@@ -74,7 +74,7 @@ pub async fn latest_policy_checkpoint(
         })
         .max();
     let Some((_, id)) = newest else { return Ok(None) };
-    let one = format!("{filter} AND checkpoint_id = '{}'", id.replace('\'', "''"));
+    let one = format!("{filter} AND checkpoint_id = {}", alldaynav_lake::sql_string(&id));
     let rows: Vec<CheckpointRow> = lake.read(None, &Scan::default().filter(one)).await?;
     Ok(rows.into_iter().next())
 }

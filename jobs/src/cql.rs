@@ -523,7 +523,8 @@ impl CqlJob {
         let known: Vec<RunRow> = lake
             .read(
                 None,
-                &Scan::default().filter(format!("run_id = '{}'", cfg.run_id.replace('\'', "''"))),
+                &Scan::default()
+                    .filter(format!("run_id = {}", alldaynav_lake::sql_string(&cfg.run_id))),
             )
             .await?;
         if known.is_empty() {
@@ -663,7 +664,10 @@ impl CqlJob {
         let cfg = &self.config;
         let mut filter = "goal_id <> ''".to_string();
         if let Some(r) = &self.round {
-            filter = format!("{filter} AND episode_id <= '{}'", r.last_episode.replace('\'', "''"));
+            filter = format!(
+                "{filter} AND episode_id <= {}",
+                alldaynav_lake::sql_string(&r.last_episode)
+            );
         }
         if !cfg.runs.is_empty() {
             filter = format!("{filter} AND run_id IN ({})", crate::sql_list(&cfg.runs));

@@ -504,9 +504,9 @@ impl ExploreJob<'_> {
     /// refused unless `resume` is set and it was made with the same config.
     async fn resume_point(&self, lake: &Lake) -> Result<Option<ResumePoint>, JobError> {
         let cfg = &self.config;
-        let esc = cfg.run_id.replace('\'', "''");
+        let esc = alldaynav_lake::sql_string(&cfg.run_id);
         let runs: Vec<RunRow> =
-            lake.read(None, &Scan::default().filter(format!("run_id = '{esc}'"))).await?;
+            lake.read(None, &Scan::default().filter(format!("run_id = {esc}"))).await?;
         let Some(run) = runs.into_iter().next() else { return Ok(None) };
         if !self.resume {
             return Err(JobError::Config(format!(
@@ -523,7 +523,7 @@ impl ExploreJob<'_> {
             )));
         }
         let (next, clock) = episodes_begun(lake, &cfg.run_id).await?;
-        let filter = format!("run_id = '{esc}'");
+        let filter = format!("run_id = {esc}");
         let transitions = lake.count_rows_where("transitions", None, &filter).await?;
         // Frames are stamped `gap + simulated time`; a fresh simulator's time starts at 0.
         Ok(Some(ResumePoint { first_episode: next, clock: clock + 1_000_000, transitions }))
@@ -568,7 +568,7 @@ impl ExploreJob<'_> {
 /// Where a run's episodes stand in the lake: the index after every episode begun (one cut
 /// off by a crash has frames but no `episodes` row) and the time of the run's last frame.
 pub async fn episodes_begun(lake: &Lake, run_id: &str) -> Result<(u32, i64), JobError> {
-    let filter = format!("run_id = '{}'", run_id.replace('\'', "''"));
+    let filter = format!("run_id = {}", alldaynav_lake::sql_string(run_id));
     let batches = lake
         .scan(
             "observations",

@@ -295,9 +295,9 @@ pub async fn search_gallery(
         .filter(|c| !c.is_empty())
         .map(|c| c.value(0))
         .unwrap_or(1.0);
-    let escaped = id.replace('\'', "''");
+    let escaped = alldaynav_lake::sql_string(&id);
     let row = lake
-        .read::<GalleryRow>(None, &Scan::default().filter(format!("gallery_id = '{escaped}'")))
+        .read::<GalleryRow>(None, &Scan::default().filter(format!("gallery_id = {escaped}")))
         .await?
         .into_iter()
         .next()

@@ -24,13 +24,13 @@ pub async fn write_stage_heatmaps(
     out: &Path,
 ) -> Result<Vec<(String, String, usize)>, JobError> {
     let sim = Simulator::new(alldaynav_sim::scenes::load(scene)?, SimConfig::default())?;
-    let esc = run_id.replace('\'', "''");
+    let esc = alldaynav_lake::sql_string(run_id);
     let batches = lake
         .scan(
             "observations",
             None,
             &Scan::default()
-                .filter(format!("run_id = '{esc}' AND step >= 0 AND pose_x IS NOT NULL"))
+                .filter(format!("run_id = {esc} AND step >= 0 AND pose_x IS NOT NULL"))
                 .columns(&["episode_id", "pose_x", "pose_y"]),
         )
         .await?;

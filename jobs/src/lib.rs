@@ -50,7 +50,7 @@ pub use sim_episodes::{SimEpisodesSummary, SimExpertEpisodesConfig, SimExpertEpi
 
 /// `'a', 'b', ...`: ids as a SQL list, quotes doubled.
 pub(crate) fn sql_list<'s>(ids: impl IntoIterator<Item = &'s String>) -> String {
-    ids.into_iter().map(|i| format!("'{}'", i.replace('\'', "''"))).collect::<Vec<_>>().join(", ")
+    alldaynav_lake::sql_strings(ids.into_iter().map(String::as_str))
 }
 
 /// Pearson correlation of two equally long series (0 where either is constant).

@@ -192,12 +192,12 @@ pub async fn boundary(
     run_id: &str,
     update_every: u64,
 ) -> Result<Option<Boundary>, JobError> {
-    let esc = run_id.replace('\'', "''");
+    let esc = alldaynav_lake::sql_string(run_id);
     let eps = lake
         .scan(
             "episodes",
             None,
-            &Scan::default().filter(format!("run_id = '{esc}'")).columns(&["episode_id"]),
+            &Scan::default().filter(format!("run_id = {esc}")).columns(&["episode_id"]),
         )
         .await?;
     use arrow_array::cast::AsArray;
@@ -206,7 +206,7 @@ pub async fn boundary(
         .flat_map(|b| b.column(0).as_string::<i32>().iter().flatten().map(str::to_string))
         .max();
     let Some(last) = last else { return Ok(None) };
-    let filter = format!("run_id = '{esc}' AND episode_id <= '{}'", last.replace('\'', "''"));
+    let filter = format!("run_id = {esc} AND episode_id <= {}", alldaynav_lake::sql_string(&last));
     let env_steps = lake.count_rows_where("transitions", None, &filter).await?;
     Ok(Some(Boundary { last_episode: last, env_steps, updates: env_steps / update_every.max(1) }))
 }
@@ -455,7 +455,7 @@ pub fn online_ema(episodes: &[EpisodeRow], rate: f64) -> Vec<(i64, f64, f64, f64
 
 /// A run's episodes in index order.
 pub async fn run_episodes(lake: &Lake, run_id: &str) -> Result<Vec<EpisodeRow>, JobError> {
-    let filter = format!("run_id = '{}'", run_id.replace('\'', "''"));
+    let filter = format!("run_id = {}", alldaynav_lake::sql_string(run_id));
     let mut eps: Vec<EpisodeRow> = lake.read(None, &Scan::default().filter(filter)).await?;
     eps.sort_by_key(|e| e.index);
     Ok(eps)
@@ -685,7 +685,7 @@ async fn episode_step_stats(
             "transitions",
             None,
             &Scan::default()
-                .filter(format!("run_id = '{}'", run_id.replace('\'', "''")))
+                .filter(format!("run_id = {}", alldaynav_lake::sql_string(run_id)))
                 .columns(&["episode_id", "collision", "stop", "reward"]),
         )
         .await?;

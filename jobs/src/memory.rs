@@ -402,7 +402,7 @@ impl<'a> MemoryUpdateJob<'a> {
     /// mirror's (this batch's changed entries hidden; this episode's alone when memory is
     /// cleared each episode).
     async fn lake_nearest(&self, e: &[f32], base: Option<u64>) -> Result<Option<Match>, JobError> {
-        let quote = |id: &String| format!("'{}'", id.replace('\'', "''"));
+        let quote = |id: &String| alldaynav_lake::sql_string(id);
         let mut filters = Vec::new();
         if self.cfg.clear_each_episode {
             let visible: Vec<String> = self
@@ -728,9 +728,9 @@ pub struct MemoryBuildJob<'a> {
 impl MemoryBuildJob<'_> {
     pub async fn run(&self, run_id: &str) -> Result<MemoryBuildSummary, JobError> {
         let lake = self.lake;
-        let quoted = run_id.replace('\'', "''");
+        let quoted = alldaynav_lake::sql_string(run_id);
         let runs: Vec<RunRow> = lake
-            .read(None, &Scan::default().filter(format!("run_id = '{quoted}'")))
+            .read(None, &Scan::default().filter(format!("run_id = {quoted}")))
             .await
             .map_err(JobError::Lake)?;
         let run = runs.into_iter().next().ok_or_else(|| {
@@ -746,7 +746,7 @@ impl MemoryBuildJob<'_> {
             _ => None,
         };
         let mut obs: Vec<ObservationRow> = lake
-            .read(None, &Scan::default().filter(format!("run_id = '{quoted}'")))
+            .read(None, &Scan::default().filter(format!("run_id = {quoted}")))
             .await
             .map_err(JobError::Lake)?;
         obs.sort_by(|a, b| {
@@ -855,8 +855,8 @@ impl MemoryReplayJob<'_> {
             until.map(alldaynav_lake::AsOf::LakeVersion).unwrap_or(alldaynav_lake::AsOf::Latest);
         let snap = src.resolve(&as_of).await.map_err(JobError::Lake)?;
         let v = |t: &str| Some(snap.versions[t]);
-        let quoted = run_id.replace('\'', "''");
-        let by_run = Scan::default().filter(format!("run_id = '{quoted}'"));
+        let quoted = alldaynav_lake::sql_string(run_id);
+        let by_run = Scan::default().filter(format!("run_id = {quoted}"));
         let runs: Vec<RunRow> = src.read(v("runs"), &by_run).await.map_err(JobError::Lake)?;
         if runs.is_empty() {
             return Err(JobError::Config(format!(
@@ -883,9 +883,9 @@ impl MemoryReplayJob<'_> {
         }
         let mut rec_events: Vec<MemoryEventRow> =
             src.read(v("memory_events"), &by_run).await.map_err(JobError::Lake)?;
-        let prefix = format!("mem-{}", run_id.replace('%', "").replace('\'', "''"));
+        let prefix = alldaynav_lake::sql_string(&format!("mem-{}%", run_id.replace('%', "")));
         let mut rec_memory: Vec<MemoryRow> = src
-            .read(v("memory"), &Scan::default().filter(format!("entry_id LIKE '{prefix}%'")))
+            .read(v("memory"), &Scan::default().filter(format!("entry_id LIKE {prefix}")))
             .await
             .map_err(JobError::Lake)?;
         let observations: Vec<ObservationRow> =
@@ -975,8 +975,8 @@ pub async fn entry_history(
     lake: &Lake,
     entry_id: &str,
 ) -> Result<(Option<MemoryRow>, Vec<MemoryEventRow>), JobError> {
-    let q = entry_id.replace('\'', "''");
-    let filter = Scan::default().filter(format!("entry_id = '{q}'"));
+    let q = alldaynav_lake::sql_string(entry_id);
+    let filter = Scan::default().filter(format!("entry_id = {q}"));
     let entry: Vec<MemoryRow> = lake.read(None, &filter).await.map_err(JobError::Lake)?;
     let mut events: Vec<MemoryEventRow> = lake.read(None, &filter).await.map_err(JobError::Lake)?;
     events.sort_by(|a, b| a.t.0.cmp(&b.t.0).then(a.event_id.cmp(&b.event_id)));

@@ -347,9 +347,9 @@ impl HeldOutNavJob<'_> {
             // The same checkpoint against the same memory version is the same evaluation
             // point: a resumed run that scores it again keeps the rows it wrote first.
             let filter = format!(
-                "checkpoint_id = '{}' AND method = '{}'",
-                self.checkpoint.replace('\'', "''"),
-                self.method.replace('\'', "''")
+                "checkpoint_id = {} AND method = {}",
+                alldaynav_lake::sql_string(&self.checkpoint),
+                alldaynav_lake::sql_string(&self.method)
             );
             let existing: std::collections::BTreeSet<String> = lake
                 .read::<EvaluationRow>(None, &alldaynav_lake::Scan::default().filter(filter))

@@ -137,7 +137,7 @@ impl ObjectMap {
         config: ObjectMapConfig,
     ) -> Result<Self, JobError> {
         let mut map = Self::new(config, sim.config().camera.fov_deg);
-        let filter = format!("run_id = '{}' AND step >= 0", run_id.replace('\'', "''"));
+        let filter = format!("run_id = {} AND step >= 0", alldaynav_lake::sql_string(run_id));
         let batches = lake
             .scan(
                 "observations",
@@ -241,9 +241,9 @@ impl ObjectMap {
             return gallery(FallbackReason::LowConfidence, Some(similarity), n).await;
         }
         let o = self.objects.values().nth(best).expect("index of a mapped object");
-        let esc = o.view_obs_id.replace('\'', "''");
+        let esc = alldaynav_lake::sql_string(&o.view_obs_id);
         let row: ObservationRow = lake
-            .read::<ObservationRow>(None, &Scan::default().filter(format!("obs_id = '{esc}'")))
+            .read::<ObservationRow>(None, &Scan::default().filter(format!("obs_id = {esc}")))
             .await?
             .into_iter()
             .next()

@@ -530,7 +530,8 @@ impl PretrainJob {
         let known: Vec<RunRow> = lake
             .read(
                 None,
-                &Scan::default().filter(format!("run_id = '{}'", cfg.run_id.replace('\'', "''"))),
+                &Scan::default()
+                    .filter(format!("run_id = {}", alldaynav_lake::sql_string(&cfg.run_id))),
             )
             .await?;
         if known.is_empty() {

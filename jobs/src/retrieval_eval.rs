@@ -155,13 +155,13 @@ fn column<'a, T: 'static>(b: &'a arrow_array::RecordBatch, name: &str) -> Result
 
 /// The run's trajectory (frames with a known pose) and its last episode index.
 pub async fn run_trajectory(lake: &Lake, run_id: &str) -> Result<(Trajectory, u32), JobError> {
-    let esc = run_id.replace('\'', "''");
+    let esc = alldaynav_lake::sql_string(run_id);
     let batches = lake
         .scan(
             "observations",
             None,
             &Scan::default()
-                .filter(format!("run_id = '{esc}'"))
+                .filter(format!("run_id = {esc}"))
                 .columns(&["t", "pose_x", "pose_y", "pose_yaw"]),
         )
         .await?;
@@ -190,7 +190,7 @@ pub async fn run_trajectory(lake: &Lake, run_id: &str) -> Result<(Trajectory, u3
         .scan(
             "episodes",
             None,
-            &Scan::default().filter(format!("run_id = '{esc}'")).columns(&["index"]),
+            &Scan::default().filter(format!("run_id = {esc}")).columns(&["index"]),
         )
         .await?;
     let mut last = 0i64;

@@ -145,11 +145,11 @@ pub fn decode(bytes: &[u8], what: &str) -> Result<RgbImage, JobError> {
 impl RewardJob<'_> {
     pub async fn run(&self, lake: &Lake, run_id: &str) -> Result<RewardSummary, JobError> {
         let snap = lake.snapshot().await?;
-        let q = run_id.replace('\'', "''");
+        let q = alldaynav_lake::sql_string(run_id);
         let mut trs: Vec<TransitionRow> = lake
             .read(
                 Some(snap.versions["transitions"]),
-                &Scan::default().filter(format!("run_id = '{q}'")),
+                &Scan::default().filter(format!("run_id = {q}")),
             )
             .await?;
         if trs.is_empty() {
@@ -216,6 +216,7 @@ impl RewardJob<'_> {
         &self,
         lake: &Lake,
         snap: &alldaynav_lake::Snapshot,
+        // The run id as a SQL literal.
         run: &str,
         trs: &[TransitionRow],
     ) -> Result<BTreeMap<String, Vec<f32>>, JobError> {
@@ -224,7 +225,7 @@ impl RewardJob<'_> {
         let obs: Vec<ObservationRow> = lake
             .read(
                 Some(snap.versions["observations"]),
-                &Scan::default().filter(format!("run_id = '{run}'")),
+                &Scan::default().filter(format!("run_id = {run}")),
             )
             .await?;
         let images = images_by_id(lake, snap, &obs, &wanted).await.map_err(|e| match e {

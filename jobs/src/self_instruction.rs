@@ -85,12 +85,11 @@ impl SelfInstructionJob {
             .filter_map(|l| serde_json::from_str::<StoredParams>(&l.params_json).ok())
             .map(|p| p.trigger)
             .max_by_key(|t| t.round);
-        let esc = run_id.replace('\'', "''");
+        let esc = alldaynav_lake::sql_string(run_id);
         let written: Vec<InstructionRow> = lake
             .read(
                 None,
-                &alldaynav_lake::Scan::default()
-                    .filter(format!("run_id = '{esc}' AND NOT held_out")),
+                &alldaynav_lake::Scan::default().filter(format!("run_id = {esc} AND NOT held_out")),
             )
             .await?;
         // A round whose rows were committed but whose lineage row was not (the explorer
@@ -100,7 +99,7 @@ impl SelfInstructionJob {
         let last = match (last, newest) {
             (l, Some(round)) if l.is_none_or(|t| round > t.round) => {
                 let episodes =
-                    lake.count_rows_where("episodes", None, &format!("run_id = '{esc}'")).await?;
+                    lake.count_rows_where("episodes", None, &format!("run_id = {esc}")).await?;
                 let memory_size = lake.count_rows("memory", None).await?;
                 let memory_version = written
                     .iter()

@@ -77,7 +77,7 @@ impl NamedQuery {
         let mut sql = self.sql.to_string();
         for (name, default) in declared {
             let value = given.iter().rev().find(|(k, _)| k == name).map(|(_, v)| v.as_str());
-            let literal = format!("'{}'", value.unwrap_or(default).replace('\'', "''"));
+            let literal = alldaynav_lake::sql_string(value.unwrap_or(default));
             sql = sql.replace(&format!("${{{name}}}"), &literal);
         }
         Ok(sql)

@@ -203,3 +203,27 @@ async fn compaction_keeps_content_versions_and_lineage() {
     let again = Lake::open(tmp.path().to_str().unwrap(), LakeOptions::default()).await.unwrap();
     assert_eq!(again.read_lineage(None).await.unwrap().len(), lineage.len());
 }
+
+/// Ids with quotes in them (a robot named "o'hare") are matched exactly through the one
+/// quoting rule, and an id that would close the literal early cannot widen the filter.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn filters_quote_values_through_sql_string() {
+    use alldaynav_lake::{sql_string, sql_strings};
+    assert_eq!(sql_string("o'hare"), "'o''hare'");
+    assert_eq!(sql_strings(["a", "b'c"]), "'a', 'b''c'");
+    let tmp = tempfile::tempdir().unwrap();
+    let lake = small_lake(tmp.path()).await;
+    let ctx = WriteContext::new("test_job", "tester");
+    let ids = ["o'hare", "plain", "x' OR '1'='1"];
+    let rows: Vec<RunRow> =
+        ids.iter().map(|id| RunRow { run_id: id.to_string(), ..run(1) }).collect();
+    lake.append(&rows, &ctx).await.unwrap();
+    for id in ids {
+        let filter = format!("run_id = {}", sql_string(id));
+        let got: Vec<RunRow> = lake.read(None, &Scan::default().filter(filter)).await.unwrap();
+        assert_eq!(got.iter().map(|r| r.run_id.as_str()).collect::<Vec<_>>(), vec![id]);
+    }
+    let filter = format!("run_id IN ({})", sql_strings(["o'hare", "plain"]));
+    let got: Vec<RunRow> = lake.read(None, &Scan::default().filter(filter)).await.unwrap();
+    assert_eq!(got.len(), 2);
+}

@@ -42,15 +42,10 @@ pub struct FeatureJobSummary {
     pub seconds: f64,
 }
 
-/// A SQL string literal (the lake's scan filters are SQL text).
-pub(crate) fn sql_quote(s: &str) -> String {
-    format!("'{}'", s.replace('\'', "''"))
-}
-
 /// The `obs_id`s that have features of `encoder_hash`.
 async fn computed_ids(lake: &Lake, encoder_hash: &str) -> Result<BTreeSet<String>, NavError> {
     let scan = Scan::default()
-        .filter(format!("encoder_hash = {}", sql_quote(encoder_hash)))
+        .filter(format!("encoder_hash = {}", alldaynav_lake::sql_string(encoder_hash)))
         .columns(&["obs_id"]);
     let mut out = BTreeSet::new();
     for b in lake.scan("features", None, &scan).await? {
@@ -76,7 +71,7 @@ pub async fn compute_features(
     let version = snapshot.versions.get("observations").copied();
     let mut scan = Scan::default();
     if let Some(run) = &cfg.run_id {
-        scan = scan.filter(format!("run_id = {}", sql_quote(run)));
+        scan = scan.filter(format!("run_id = {}", alldaynav_lake::sql_string(run)));
     }
     let frames: Vec<ObservationRow> = lake.read(version, &scan).await?;
     let done = computed_ids(lake, encoder.hash()).await?;
@@ -149,7 +144,7 @@ pub async fn read_features(
     let mut found: BTreeMap<String, Vec<f32>> = BTreeMap::new();
     let mut others: BTreeMap<String, BTreeSet<String>> = BTreeMap::new();
     for chunk in obs_ids.chunks(500) {
-        let list = chunk.iter().map(|s| sql_quote(s)).collect::<Vec<_>>().join(", ");
+        let list = alldaynav_lake::sql_strings(chunk.iter().map(String::as_str));
         let rows: Vec<FeatureRow> =
             lake.read(None, &Scan::default().filter(format!("obs_id IN ({list})"))).await?;
         for r in rows {

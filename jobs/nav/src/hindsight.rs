@@ -23,7 +23,7 @@ use tracing::info;
 
 use crate::NavError;
 use crate::dataset::{GOAL_CELLS, NavDataset, NavEpisode, NavStep};
-use crate::features::sql_quote;
+use alldaynav_lake::sql_string;
 
 /// The relabelling rule's settings.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -150,7 +150,7 @@ async fn episodes(
 ) -> Result<BTreeMap<String, Vec<TransitionRow>>, NavError> {
     let mut scan = Scan::default();
     if let Some(run) = run_id {
-        scan = scan.filter(format!("run_id = {}", sql_quote(run)));
+        scan = scan.filter(format!("run_id = {}", sql_string(run)));
     }
     let rows: Vec<TransitionRow> = lake.read(version, &scan).await?;
     let mut by_episode: BTreeMap<String, Vec<TransitionRow>> = BTreeMap::new();
@@ -170,9 +170,9 @@ pub async fn relabel(lake: &Lake, cfg: &RelabelConfig) -> Result<RelabelSummary,
     let version = snapshot.versions.get("transitions").copied();
     let by_episode = episodes(lake, version, cfg.run_id.as_deref()).await?;
     let rule = cfg.rule();
-    let mut filter = format!("rule = {}", sql_quote(&rule));
+    let mut filter = format!("rule = {}", sql_string(&rule));
     if let Some(run) = &cfg.run_id {
-        filter = format!("{filter} AND run_id = {}", sql_quote(run));
+        filter = format!("{filter} AND run_id = {}", sql_string(run));
     }
     let scan = Scan::default().filter(filter).columns(&["episode_id"]);
     let mut done = BTreeSet::new();
@@ -245,12 +245,12 @@ pub async fn hindsight_dataset(
     encoder: &NavEncoder,
     cfg: &HindsightDataConfig,
 ) -> Result<NavDataset, NavError> {
-    let mut filter = format!("rule = {}", sql_quote(&cfg.rule));
+    let mut filter = format!("rule = {}", sql_string(&cfg.rule));
     if let Some(run) = &cfg.run_id {
-        filter = format!("{filter} AND run_id = {}", sql_quote(run));
+        filter = format!("{filter} AND run_id = {}", sql_string(run));
     }
     if let Some(last) = &cfg.through_episode {
-        filter = format!("{filter} AND episode_id <= {}", sql_quote(last));
+        filter = format!("{filter} AND episode_id <= {}", sql_string(last));
     }
     let samples: Vec<HindsightRow> = lake.read(None, &Scan::default().filter(filter)).await?;
     if samples.is_empty() {

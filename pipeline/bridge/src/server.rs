@@ -296,7 +296,7 @@ impl Bridge {
 
 /// The episode index a run continues from (0 for a new run, which is recorded).
 async fn continue_run(lake: &Lake, cfg: &ServeConfig) -> Result<u32, BridgeError> {
-    let filter = format!("run_id = '{}'", cfg.run_id.replace('\'', "''"));
+    let filter = format!("run_id = {}", alldaynav_lake::sql_string(&cfg.run_id));
     let runs: Vec<RunRow> = lake.read(None, &Scan::default().filter(filter)).await?;
     if let Some(run) = runs.first() {
         if run.kind != "bridge" {

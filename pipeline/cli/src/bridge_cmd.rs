@@ -290,9 +290,9 @@ fn tempfile_dir() -> Result<PathBuf> {
 
 /// A run's frames in time order.
 async fn run_frames(lake: &Lake, run: &str) -> Result<Vec<RecordedFrame>> {
-    let esc = run.replace('\'', "''");
+    let esc = alldaynav_lake::sql_string(run);
     let mut rows: Vec<ObservationRow> =
-        lake.read(None, &Scan::default().filter(format!("run_id = '{esc}' AND step >= 0"))).await?;
+        lake.read(None, &Scan::default().filter(format!("run_id = {esc} AND step >= 0"))).await?;
     if rows.is_empty() {
         bail!("run `{run}` has no frames in the lake");
     }

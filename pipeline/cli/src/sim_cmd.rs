@@ -232,7 +232,7 @@ fn summary(sim: &Simulator) -> String {
 async fn recorded_trajectory(lake_uri: &str, episode: &str) -> Result<Vec<[f32; 3]>> {
     let lake =
         alldaynav_lake::Lake::open(lake_uri, alldaynav_lake::LakeOptions::from_env()).await?;
-    let filter = format!("episode_id = '{}'", episode.replace('\'', "''"));
+    let filter = format!("episode_id = {}", alldaynav_lake::sql_string(episode));
     let scan = alldaynav_lake::Scan::default()
         .filter(filter)
         .columns(&["step", "pose_x", "pose_y", "pose_yaw"]);

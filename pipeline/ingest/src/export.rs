@@ -69,8 +69,8 @@ fn mcap_err(file: &Path, e: mcap::McapError) -> IngestError {
 
 impl McapExportJob<'_> {
     pub async fn run(&self, run_id: &str, out: &Path) -> Result<ExportSummary, IngestError> {
-        let q = run_id.replace('\'', "''");
-        let by_run = Scan::default().filter(format!("run_id = '{q}'"));
+        let q = alldaynav_lake::sql_string(run_id);
+        let by_run = Scan::default().filter(format!("run_id = {q}"));
         let runs: Vec<RunRow> = self.lake.read(None, &by_run).await?;
         let run = runs.into_iter().next().ok_or_else(|| {
             IngestError::Input(format!(

@@ -454,9 +454,9 @@ impl IngestJob<'_> {
     }
 
     async fn refuse_existing(&self, run_id: &str) -> Result<(), IngestError> {
-        let quoted = run_id.replace('\'', "''");
+        let quoted = alldaynav_lake::sql_string(run_id);
         let existing: Vec<RunRow> =
-            self.lake.read(None, &Scan::default().filter(format!("run_id = '{quoted}'"))).await?;
+            self.lake.read(None, &Scan::default().filter(format!("run_id = {quoted}"))).await?;
         if !existing.is_empty() {
             return Err(IngestError::Input(format!(
                 "run `{run_id}` is already in the lake; ingest under another name with --run"

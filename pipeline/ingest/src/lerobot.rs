@@ -106,8 +106,8 @@ pub async fn export_lerobot(
     run_id: &str,
     out: &Path,
 ) -> Result<LeRobotSummary, IngestError> {
-    let q = run_id.replace('\'', "''");
-    let by_run = Scan::default().filter(format!("run_id = '{q}'"));
+    let q = alldaynav_lake::sql_string(run_id);
+    let by_run = Scan::default().filter(format!("run_id = {q}"));
     let mut obs: Vec<ObservationRow> = lake.read(None, &by_run).await?;
     if obs.is_empty() {
         return Err(IngestError::Input(format!(

@@ -191,6 +191,17 @@ impl AsOf {
     }
 }
 
+/// `s` as a SQL string literal: in single quotes, each quote doubled. Scan filters and
+/// queries are SQL text; this is the one place a value is quoted into one.
+pub fn sql_string(s: &str) -> String {
+    format!("'{}'", s.replace('\'', "''"))
+}
+
+/// `values` as a comma-separated list of SQL string literals, for `IN (...)`.
+pub fn sql_strings<'s>(values: impl IntoIterator<Item = &'s str>) -> String {
+    values.into_iter().map(sql_string).collect::<Vec<_>>().join(", ")
+}
+
 /// A scan request: optional SQL filter, projection and limit.
 #[derive(Debug, Clone, Default)]
 pub struct Scan {
