@@ -70,6 +70,8 @@ pub enum JobError {
     Lake(alldaynav_lake::LakeError),
     #[error(transparent)]
     Sim(#[from] alldaynav_sim::SimError),
+    #[error(transparent)]
+    Schema(#[from] alldaynav_schemas::SchemaError),
     #[error("configuration: {0}")]
     Config(String),
     #[error("image: {0}")]

@@ -14,7 +14,8 @@
 use alldaynav_lake::{Lake, Scan, WriteContext};
 use alldaynav_models::{ImageTextEmbedder, Vlm, VlmFrame, cosine};
 use alldaynav_schemas::{
-    Embedding, KeyframeRow, LakeRow, MemoryEventRow, MemoryRow, ObservationRow, RunRow,
+    Embedding, KeyframeRow, LakeRow, MemoryEventKind, MemoryEventRow, MemoryRow, ObservationRow,
+    RunRow,
 };
 use alldaynav_sim::{SimConfig, Simulator};
 use serde::{Deserialize, Serialize};
@@ -456,7 +457,7 @@ impl<'a> MemoryUpdateJob<'a> {
         };
         let c = match &self.items[i] {
             Item::Rejected { reason, .. } => {
-                event.kind = "reject".into();
+                event.kind = MemoryEventKind::Reject.to_string();
                 event.reason = Some(reason.clone());
                 return Ok(Some(event));
             }
@@ -479,9 +480,9 @@ impl<'a> MemoryUpdateJob<'a> {
                 event.align_old = Some(align_old);
                 event.entry_id = Some(entry.entry_id.clone());
                 if m.similarity >= SAME_VIEW {
-                    event.kind = "skip_duplicate".into();
+                    event.kind = MemoryEventKind::SkipDuplicate.to_string();
                 } else if align_new > align_old {
-                    event.kind = "replace".into();
+                    event.kind = MemoryEventKind::Replace.to_string();
                     let replaced = MemoryRow {
                         image: obs.image.clone(),
                         image_format: obs.image_format.clone(),
@@ -499,14 +500,14 @@ impl<'a> MemoryUpdateJob<'a> {
                         PendingEntry { row: replaced, captioned: true },
                     );
                 } else {
-                    event.kind = "skip_worse".into();
+                    event.kind = MemoryEventKind::SkipWorse.to_string();
                 }
             }
             other => {
                 event.similarity = other.map(|m| m.similarity);
                 let (caption, caption_embedding, captioned) = match self.captions.get(&obs.obs_id) {
                     Some(Err(reason)) => {
-                        event.kind = "reject".into();
+                        event.kind = MemoryEventKind::Reject.to_string();
                         event.reason = Some(reason.clone());
                         return Ok(Some(event));
                     }
@@ -529,7 +530,7 @@ impl<'a> MemoryUpdateJob<'a> {
                     revision: 0,
                 };
                 self.entries.insert(entry_id.clone(), PendingEntry { row, captioned });
-                event.kind = "insert".into();
+                event.kind = MemoryEventKind::Insert.to_string();
                 event.entry_id = Some(entry_id);
             }
         }
@@ -631,7 +632,7 @@ impl<'a> MemoryUpdateJob<'a> {
             self.lake.append(&self.keyframes, &ctx).await.map_err(JobError::Lake)?;
         }
         for ev in &self.events {
-            if let ("insert", Some(id)) = (ev.kind.as_str(), &ev.entry_id)
+            if let (Ok(MemoryEventKind::Insert), Some(id)) = (ev.event_kind(), &ev.entry_id)
                 && self.cfg.clear_each_episode
             {
                 self.episode_entries.insert(id.clone());
@@ -795,13 +796,14 @@ impl MemoryBuildJob<'_> {
         update.flush().await?;
         bar.finish_and_clear();
         for ev in update.committed_events() {
-            match ev.kind.as_str() {
-                "insert" => summary.inserts += 1,
-                "replace" => summary.replaces += 1,
-                "skip_duplicate" => summary.skip_duplicate += 1,
-                "reject" => summary.rejects += 1,
-                _ => summary.skip_worse += 1,
-            }
+            let count = match ev.event_kind()? {
+                MemoryEventKind::Insert => &mut summary.inserts,
+                MemoryEventKind::Replace => &mut summary.replaces,
+                MemoryEventKind::SkipDuplicate => &mut summary.skip_duplicate,
+                MemoryEventKind::SkipWorse => &mut summary.skip_worse,
+                MemoryEventKind::Reject => &mut summary.rejects,
+            };
+            *count += 1;
         }
         summary.memory_entries = lake.count_rows("memory", None).await.map_err(JobError::Lake)?;
         Ok(summary)

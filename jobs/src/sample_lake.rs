@@ -14,8 +14,8 @@ use std::path::Path;
 use alldaynav_lake::{Lake, LakeError, WriteContext};
 use alldaynav_schemas::{
     CheckpointRow, Embedding, EpisodeRow, EvaluationRow, FeatureRow, GalleryRow, InstructionRow,
-    KeyframeRow, MemoryEventRow, MemoryRow, ObservationRow, RunRow, TimestampMicros, TransitionRow,
-    Waypoints,
+    KeyframeRow, MemoryEventKind, MemoryEventRow, MemoryRow, ObservationRow, RunRow,
+    TimestampMicros, TransitionRow, Waypoints,
 };
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -551,11 +551,11 @@ impl SampleLakeJob {
                                     let align_old =
                                         cosine(&m.row.embedding.0, &m.row.caption_embedding.0);
                                     let kind = if align_new > align_old {
-                                        "replace"
+                                        MemoryEventKind::Replace
                                     } else {
-                                        "skip_worse"
+                                        MemoryEventKind::SkipWorse
                                     };
-                                    if kind == "replace" {
+                                    if kind == MemoryEventKind::Replace {
                                         m.row.embedding = Embedding(emb.clone());
                                         m.row.image = observations
                                             .last()
@@ -572,7 +572,7 @@ impl SampleLakeJob {
                                         event_id,
                                         run_id: run_id.clone(),
                                         t: TimestampMicros(t),
-                                        kind: kind.into(),
+                                        kind: kind.to_string(),
                                         entry_id: Some(m.row.entry_id.clone()),
                                         obs_id: obs_id(s),
                                         similarity: Some(simm),
@@ -589,7 +589,7 @@ impl SampleLakeJob {
                                         event_id,
                                         run_id: run_id.clone(),
                                         t: TimestampMicros(t),
-                                        kind: "insert".into(),
+                                        kind: MemoryEventKind::Insert.to_string(),
                                         entry_id: Some(entry_id.clone()),
                                         obs_id: obs_id(s),
                                         similarity: best_similarity,
@@ -659,7 +659,12 @@ impl SampleLakeJob {
                     let changed: Vec<MemoryRow> = {
                         let mut ids: Vec<&str> = events
                             .iter()
-                            .filter(|e| e.kind == "insert" || e.kind == "replace")
+                            .filter(|e| {
+                                matches!(
+                                    e.event_kind(),
+                                    Ok(MemoryEventKind::Insert | MemoryEventKind::Replace)
+                                )
+                            })
                             .filter_map(|e| e.entry_id.as_deref())
                             .collect();
                         ids.sort_unstable();

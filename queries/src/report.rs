@@ -99,7 +99,7 @@ pub fn write_report(export: &Path, out: &Path) -> Result<Report, QueryError> {
     let mut size = 0usize;
     for i in 0..events.height() {
         let run = ev_run.get(i).unwrap_or("?").to_string();
-        if ev_kind.get(i) == Some("insert") {
+        if ev_kind.get(i) == Some(alldaynav_schemas::MemoryEventKind::Insert.as_str()) {
             size += 1;
         }
         growth.entry(run.clone()).or_default().push((i as f64, size as f64));

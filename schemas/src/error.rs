@@ -15,6 +15,8 @@ pub enum SchemaError {
     VectorWidth { column: String, row: usize, expected: usize, found: usize },
     #[error("unknown lake table `{0}` (known: {known})", known = crate::TABLE_NAMES.join(", "))]
     UnknownTable(String),
+    #[error("`{table}.{column}` holds `{found}`, which is not one of: {known}")]
+    UnknownValue { table: String, column: String, found: String, known: String },
     #[error(transparent)]
     Arrow(#[from] ArrowError),
 }

@@ -160,6 +160,65 @@ lake_table! {
     }
 }
 
+/// What a memory decision did: the values of `memory_events.kind` (stored as text, so SQL
+/// over the lake reads them as written).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, Hash)]
+pub enum MemoryEventKind {
+    /// A new entry.
+    Insert,
+    /// An entry's image replaced by a better-aligned view of the same place.
+    Replace,
+    /// The same place, and no better a view.
+    SkipDuplicate,
+    /// A near match whose view aligns worse with the entry's caption.
+    SkipWorse,
+    /// A candidate that could not be decided (`reason` says why).
+    Reject,
+}
+
+impl MemoryEventKind {
+    pub const ALL: [Self; 5] =
+        [Self::Insert, Self::Replace, Self::SkipDuplicate, Self::SkipWorse, Self::Reject];
+
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Self::Insert => "insert",
+            Self::Replace => "replace",
+            Self::SkipDuplicate => "skip_duplicate",
+            Self::SkipWorse => "skip_worse",
+            Self::Reject => "reject",
+        }
+    }
+}
+
+impl std::fmt::Display for MemoryEventKind {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.as_str())
+    }
+}
+
+impl std::str::FromStr for MemoryEventKind {
+    type Err = crate::SchemaError;
+
+    fn from_str(s: &str) -> Result<Self, Self::Err> {
+        Self::ALL.into_iter().find(|k| k.as_str() == s).ok_or_else(|| {
+            crate::SchemaError::UnknownValue {
+                table: <MemoryEventRow as crate::LakeRow>::TABLE.into(),
+                column: "kind".into(),
+                found: s.into(),
+                known: Self::ALL.map(Self::as_str).join(", "),
+            }
+        })
+    }
+}
+
+impl MemoryEventRow {
+    /// The decision's kind; an error naming the value for one this build does not know.
+    pub fn event_kind(&self) -> Result<MemoryEventKind, crate::SchemaError> {
+        self.kind.parse()
+    }
+}
+
 lake_table! {
     /// A self-generated (or held-out) navigation instruction.
     InstructionRow, table = "instructions", version = 1, {

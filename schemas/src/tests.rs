@@ -135,3 +135,14 @@ fn missing_column_is_named() {
     let err = ObservationRow::from_batch(&cut).unwrap_err().to_string();
     assert!(err.contains("`step`") && err.contains("observations"), "{err}");
 }
+
+#[test]
+fn memory_event_kinds_round_trip_and_an_unknown_one_is_named() {
+    use crate::MemoryEventKind;
+    for k in MemoryEventKind::ALL {
+        assert_eq!(k.as_str().parse::<MemoryEventKind>().unwrap(), k);
+    }
+    let e = "skip_better".parse::<MemoryEventKind>().unwrap_err().to_string();
+    assert!(e.contains("memory_events.kind") && e.contains("skip_better"), "{e}");
+    assert!(e.contains("skip_worse"), "the known kinds are listed: {e}");
+}
