@@ -670,7 +670,7 @@ impl CqlJob {
             );
         }
         if !cfg.runs.is_empty() {
-            filter = format!("{filter} AND run_id IN ({})", crate::sql_list(&cfg.runs));
+            filter = format!("{filter} AND run_id IN ({})", alldaynav_lake::sql_strings(&cfg.runs));
         }
         let mut trs: Vec<TransitionRow> =
             lake.read(Some(snap.versions["transitions"]), &Scan::default().filter(filter)).await?;
@@ -770,7 +770,7 @@ impl CqlJob {
             });
             e.transitions.push(t.clone());
         }
-        let obs_filter = format!("episode_id IN ({})", crate::sql_list(ids));
+        let obs_filter = format!("episode_id IN ({})", alldaynav_lake::sql_strings(ids));
         let obs: Vec<alldaynav_schemas::ObservationRow> = lake
             .read(Some(snap.versions["observations"]), &Scan::default().filter(obs_filter))
             .await?;

@@ -792,7 +792,7 @@ async fn refuse_memory_of_another_scene(lake: &Lake, scene: &str) -> Result<(), 
         return Ok(());
     }
     let ids: Vec<String> = others.iter().map(|r| r.run_id.clone()).collect();
-    let filter = format!("kind = 'insert' AND run_id IN ({})", crate::sql_list(&ids));
+    let filter = format!("kind = 'insert' AND run_id IN ({})", alldaynav_lake::sql_strings(&ids));
     let mut inserted: Vec<alldaynav_schemas::MemoryEventRow> =
         lake.read(None, &Scan::default().filter(filter)).await?;
     inserted.sort_by(|a, b| a.run_id.cmp(&b.run_id));

@@ -48,11 +48,6 @@ pub use memory::{
 pub use sample_lake::{SampleLakeConfig, SampleLakeJob, SampleLakeSummary};
 pub use sim_episodes::{SimEpisodesSummary, SimExpertEpisodesConfig, SimExpertEpisodesJob};
 
-/// `'a', 'b', ...`: ids as a SQL list, quotes doubled.
-pub(crate) fn sql_list<'s>(ids: impl IntoIterator<Item = &'s String>) -> String {
-    alldaynav_lake::sql_strings(ids.into_iter().map(String::as_str))
-}
-
 /// Pearson correlation of two equally long series (0 where either is constant).
 pub(crate) fn pearson(a: &[f32], b: &[f32]) -> f32 {
     let n = a.len().max(1) as f32;

@@ -381,7 +381,8 @@ impl PretrainJob {
         let eps: Vec<EpisodeRow> = lake
             .read(
                 Some(snap.versions["episodes"]),
-                &Scan::default().filter(format!("run_id IN ({})", crate::sql_list(&ids))),
+                &Scan::default()
+                    .filter(format!("run_id IN ({})", alldaynav_lake::sql_strings(&ids))),
             )
             .await?;
         let experts = eps
@@ -401,7 +402,7 @@ impl PretrainJob {
         ids: &[String],
         experts: &BTreeSet<String>,
     ) -> Result<Vec<EpisodeData>, JobError> {
-        let filter = format!("episode_id IN ({})", crate::sql_list(ids));
+        let filter = format!("episode_id IN ({})", alldaynav_lake::sql_strings(ids));
         let obs: Vec<ObservationRow> = lake
             .read(Some(snap.versions["observations"]), &Scan::default().filter(filter.clone()))
             .await?;

@@ -258,7 +258,7 @@ pub(crate) async fn images_by_id(
     }
     let missing: Vec<&String> = wanted.iter().filter(|w| !images.contains_key(*w)).collect();
     if !missing.is_empty() {
-        let list = crate::sql_list(missing);
+        let list = alldaynav_lake::sql_strings(missing);
         let mem: Vec<MemoryRow> = lake
             .read(
                 Some(snap.versions["memory"]),
@@ -282,7 +282,7 @@ pub(crate) async fn images_by_id(
         // An earlier frame of the run as the goal (the explicit-map baseline's best views).
         let still: Vec<&String> = wanted.iter().filter(|w| !images.contains_key(*w)).collect();
         if !still.is_empty() {
-            let list = crate::sql_list(still);
+            let list = alldaynav_lake::sql_strings(still);
             let frames: Vec<ObservationRow> = lake
                 .read(
                     Some(snap.versions["observations"]),

@@ -144,7 +144,7 @@ pub async fn read_features(
     let mut found: BTreeMap<String, Vec<f32>> = BTreeMap::new();
     let mut others: BTreeMap<String, BTreeSet<String>> = BTreeMap::new();
     for chunk in obs_ids.chunks(500) {
-        let list = alldaynav_lake::sql_strings(chunk.iter().map(String::as_str));
+        let list = alldaynav_lake::sql_strings(chunk);
         let rows: Vec<FeatureRow> =
             lake.read(None, &Scan::default().filter(format!("obs_id IN ({list})"))).await?;
         for r in rows {

@@ -198,8 +198,8 @@ pub fn sql_string(s: &str) -> String {
 }
 
 /// `values` as a comma-separated list of SQL string literals, for `IN (...)`.
-pub fn sql_strings<'s>(values: impl IntoIterator<Item = &'s str>) -> String {
-    values.into_iter().map(sql_string).collect::<Vec<_>>().join(", ")
+pub fn sql_strings<S: AsRef<str>>(values: impl IntoIterator<Item = S>) -> String {
+    values.into_iter().map(|v| sql_string(v.as_ref())).collect::<Vec<_>>().join(", ")
 }
 
 /// A scan request: optional SQL filter, projection and limit.

@@ -352,9 +352,9 @@ pub fn render(
             1.0 + cam.lighting_jitter * (2.0 * noise(r as i32, 0, cam.lighting_seed as u32) - 1.0)
         })
         .collect();
-    let shade = |c: [u8; 3], d: f32, room: usize| {
-        scale(c, light.get(room).copied().unwrap_or(1.0) / (1.0 + 0.06 * d))
-    };
+    // A room's light at distance `d`: every surface's shading factor.
+    let light_at = |d: f32, room: usize| light.get(room).copied().unwrap_or(1.0) / (1.0 + 0.06 * d);
+    let shade = |c: [u8; 3], d: f32, room: usize| scale(c, light_at(d, room));
     // The floor's and ceiling's distance along the view axis per row, before the division by
     // the column's cos(offset): the same division in the same order as per pixel, done once
     // per row (a row above the horizon has no floor, one below it no ceiling).
@@ -398,7 +398,7 @@ pub fn render(
         // The wall's room, style and shading are the column's.
         let wall_room = (wall.room as usize).min(scene.rooms.len() - 1);
         let wall_kind = scene.rooms[wall_room].kind;
-        let wall_light = light.get(wall_room).copied().unwrap_or(1.0) / (1.0 + 0.06 * wall.dist);
+        let wall_light = light_at(wall.dist, wall_room);
         for (row, r) in rows.iter().enumerate().take(bottom).skip(top) {
             let z = cam.height_m + (horizon - r) * wall_perp / f;
             let mut c = if wall.window && (0.8..2.1).contains(&z) {
